@@ -139,3 +139,23 @@ def test_dppo_bad_input(data):
         DPPO("MlpPolicy", None, preferences=prefs, dist_temperature=0.0)
     with pytest.raises(RuntimeError, match="the DPPO predictor is not fitted yet"):
         DPPO("MlpPolicy", None, preferences=prefs, device="cpu").predict_scores(np.zeros((1, 10, 4)), np.zeros((1, 10, 2)))
+
+
+def test_dropout_matches_nn_dropout_in_distribution():
+    from sb3_pref.algos.dppo.policies import Dropout
+
+    x = torch.ones(1000, 257, requires_grad=True)  # numel not a multiple of 4
+    layer = Dropout(0.25)
+    torch.manual_seed(0)
+    y = layer(x)
+    kept = (y != 0).float().mean().item()
+    assert abs(kept - 0.75) < 0.005
+    assert torch.allclose(y[y != 0], torch.full_like(y[y != 0], 1 / 0.75))  # inverted scaling, as nn.Dropout
+    y.sum().backward()
+    assert torch.equal(x.grad, y.detach())  # the gradient flows through kept elements only
+    torch.manual_seed(0)
+    assert torch.equal(layer(x), y)  # seeded by the global generator
+    layer.eval()
+    assert layer(x) is x
+    with pytest.raises(ValueError, match=r"dropout probability must be in \[0, 1\), got 1.0"):
+        Dropout(1.0)
