@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import shutil
 import sys
 from pathlib import Path
@@ -267,6 +268,51 @@ def test_benchmark_aggregates_finished_runs_and_resumes(env_dirs, first_run, tmp
     lines = capsys.readouterr().out.splitlines()
     assert [line.split()[0] for line in lines] == ["[done]", "[pending]"] and "--seed 1" in lines[1]
     assert not (run.parent / "point-reach_2").exists()
+
+
+def test_benchmark_runs_on_a_local_ray(env_dirs, tmp_path, capsys):
+    pytest.importorskip("ray", reason="the ray extra is not installed (CI installs it)")
+    bench = _load_zoo("benchmark")
+    _, dataset = env_dirs
+    (dataset.parent / "point-reach.npz").write_bytes(dataset.read_bytes())
+    out = tmp_path / "ray"
+    train_args = ["--eval-freq", "10", "--eval-episodes", "1", "--n-feedback", "30", "--verbose", "0", "-params", *TINY_PARAMS]
+    argv = ["--envs", "point-reach", "--methods", "gt", "mr-linear", "--seeds", "0", "--out", str(out), "-n", "20",
+            "--dataset-dir", str(dataset.parent), "--backend", "ray", "--train-args", *train_args]  # fmt: skip
+    assert bench.main(argv) == 0
+    log = capsys.readouterr().out
+    assert "2 runs: 0 finished before, 2 to run (ray, 1 at a time)" in log
+    assert "gt seed 0: done" in log and "mr-linear seed 0: done" in log
+    results = pd.read_csv(out / "results.csv")
+    assert sorted(results["method"]) == ["gt", "mr-linear"] and (results["n_timesteps"] == 20).all()
+    for method in ("gt", "mr-linear"):
+        run = out / "runs" / "point-reach" / method / "seed_0" / "iql" / "point-reach_1"
+        summary = json.loads((run / "summary.json").read_text())
+        assert summary["reward"] == ("gt" if method == "gt" else "mr-linear") and 0.0 <= summary["success_rate"] <= 1.0
+    import ray
+
+    assert not ray.is_initialized()  # the benchmark shut down the Ray it started
+
+
+def test_benchmark_processes_share_a_grid_through_claims(tmp_path):
+    import socket
+    import subprocess
+
+    bench = _load_zoo("benchmark")
+    folder = tmp_path / "runs" / "point-reach" / "gt" / "seed_0"
+    folder.mkdir(parents=True)
+    job = bench.Job("point-reach", "gt", 0, folder, ("--algo", "iql", "--env", "no-such-env"))
+    claim = folder / "claim.json"
+    claim.write_text(json.dumps({"host": socket.gethostname(), "pid": os.getpid()}))  # a live owner
+    status = bench.run_job(job)
+    assert status["skipped"] == f"running in another benchmark process ({claim})"
+    assert not (folder / "train.log").exists() and claim.exists()
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    claim.write_text(json.dumps({"host": socket.gethostname(), "pid": dead.pid}))  # its owner died: taken over
+    status = bench.run_job(job)
+    assert "skipped" not in status and status["rc"] == 2  # train.py refused the unknown env
+    assert "no-such-env" in (folder / "train.log").read_text() and not claim.exists()
 
 
 def test_benchmark_dry_run_lists_the_other_methods_with_their_flags(tmp_path, capsys):

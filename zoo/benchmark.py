@@ -15,6 +15,7 @@ import argparse
 import concurrent.futures
 import json
 import os
+import socket
 import subprocess
 import sys
 import time
@@ -151,17 +152,63 @@ def make_jobs(args: argparse.Namespace) -> list[Job]:
 
 
 def run_job(job: Job, threads: int = 1) -> dict[str, Any]:
-    """Run one zoo/train.py process; its output goes to ``<folder>/train.log``."""
+    """Run one zoo/train.py process; its output goes to ``<folder>/train.log``.
+
+    A job another benchmark process has finished or is running (its ``claim.json``) is skipped, so several
+    benchmark processes can share one grid.
+    """
+    status = {"env": job.env, "method": job.method, "seed": job.seed, "rc": 0, "seconds": 0.0}
+    if job.finished_run() is not None:
+        return {**status, "skipped": "finished by another benchmark process"}
     job.folder.mkdir(parents=True, exist_ok=True)
+    if not _claim(job.folder / "claim.json"):
+        return {**status, "skipped": f"running in another benchmark process ({job.folder / 'claim.json'})"}
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
     t0 = time.perf_counter()
-    with open(job.folder / "train.log", "a") as log:
-        log.write(f"$ {sys.executable} {TRAIN_SCRIPT} {' '.join(job.argv)}\n")
-        log.flush()
-        rc = subprocess.run(
-            [sys.executable, str(TRAIN_SCRIPT), *job.argv], stdout=log, stderr=subprocess.STDOUT, env=env
-        ).returncode
-    return {"env": job.env, "method": job.method, "seed": job.seed, "rc": rc, "seconds": time.perf_counter() - t0}
+    try:
+        with open(job.folder / "train.log", "a") as log:
+            log.write(f"$ {sys.executable} {TRAIN_SCRIPT} {' '.join(job.argv)}\n")
+            log.flush()
+            rc = subprocess.run(
+                [sys.executable, str(TRAIN_SCRIPT), *job.argv], stdout=log, stderr=subprocess.STDOUT, env=env
+            ).returncode
+    finally:
+        (job.folder / "claim.json").unlink(missing_ok=True)
+    return {**status, "rc": rc, "seconds": time.perf_counter() - t0}
+
+
+def _claim(path: Path) -> bool:
+    """Create the claim file; False while a live process on this host holds it (a dead owner's claim is taken over;
+    a claim from another host counts as live: delete it by hand if that run died)."""
+    me = {"host": socket.gethostname(), "pid": os.getpid()}
+    for _ in range(2):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                owner = json.loads(path.read_text())
+            except (OSError, ValueError):
+                owner = {}
+            if owner.get("host") != me["host"] or _alive(owner.get("pid")):
+                return False
+            path.unlink(missing_ok=True)
+            continue
+        with os.fdopen(fd, "w") as f:
+            json.dump(me, f)
+        return True
+    return False
+
+
+def _alive(pid: Any) -> bool:
+    if not isinstance(pid, int) or pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def prepare_datasets(jobs: list[Job], out: Path) -> None:
@@ -193,13 +240,21 @@ def run_jobs(jobs: list[Job], n_jobs: int = 1, backend: str = "local", ray_addre
     statuses = []
     if backend == "ray":
         ray = _require_ray()
-        if not ray.is_initialized():
-            ray.init(address=ray_address)
-        remote = ray.remote(num_cpus=threads)(run_job)
-        refs = [remote.remote(j, threads) for j in todo]
-        for status in ray.get(refs):
-            _report(status)
-            statuses.append(status)
+        started = not ray.is_initialized()
+        if started:
+            # no address: a single-node Ray on this machine (Ray >= 2.10 has no "local_mode" any more)
+            ray.init(address=ray_address, include_dashboard=False, log_to_driver=False)
+        # this file is a script, not an importable module: ship its functions to the workers by value
+        ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+        try:
+            remote = ray.remote(num_cpus=threads)(run_job)
+            refs = [remote.remote(j, threads) for j in todo]
+            for status in ray.get(refs):
+                _report(status)
+                statuses.append(status)
+        finally:
+            if started:
+                ray.shutdown()
         return statuses
     # Each run is its own process (zoo/train.py); the threads only wait on them.
     with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, n_jobs)) as pool:
@@ -218,6 +273,9 @@ def _require_ray() -> Any:
 
 
 def _report(status: dict[str, Any]) -> None:
+    if "skipped" in status:
+        print(f"[benchmark] {status['env']} {status['method']} seed {status['seed']}: skipped, {status['skipped']}", flush=True)
+        return
     state = "done" if status["rc"] == 0 else f"FAILED (exit {status['rc']}, see train.log)"
     print(
         f"[benchmark] {status['env']} {status['method']} seed {status['seed']}: {state} in {status['seconds']:.0f} s",
