@@ -346,6 +346,8 @@ def test_benchmark_bad_input(tmp_path, capsys):
     bench = _load_zoo("benchmark")
     assert bench.main(["--envs", "point-reach", "--methods", "cudaa", "--out", str(tmp_path)]) == 2
     assert "unknown method 'cudaa' (did you mean 'cuda'?)" in capsys.readouterr().err
+    assert bench.main(["--envs", "point-reach", "--out", str(tmp_path), "--threads", "0"]) == 2
+    assert "--threads must be >= 1, got 0" in capsys.readouterr().err
     if importlib.util.find_spec("ray") is None:
         assert bench.main(["--envs", "point-reach", "--methods", "gt", "--out", str(tmp_path), "--backend", "ray"]) == 2
         assert "--backend ray needs Ray: pip install 'sb3-pref[ray]'" in capsys.readouterr().err

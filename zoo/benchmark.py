@@ -107,6 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=str, default="benchmark", help="output folder")
     p.add_argument("-n", "--n-timesteps", type=int, default=None, help="IQL gradient steps per run (default: the yml's)")
     p.add_argument("--n-jobs", type=int, default=1, help="runs in parallel (local backend)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads per run (default: cpu_count // n_jobs)")
     p.add_argument("--backend", choices=("local", "ray"), default="local")
     p.add_argument("--ray-address", type=str, default=None, help="Ray cluster address (default: start or join a local one)")
     p.add_argument("--dataset-dir", type=str, default=None, help="use <dir>/<env>.npz as each task's dataset when it exists")
@@ -123,6 +124,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def make_jobs(args: argparse.Namespace) -> list[Job]:
+    for name in ("n_jobs", "threads"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise BenchmarkError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
     unknown = [m for m in args.methods if m not in METHODS]
     if unknown:
         import difflib
@@ -226,7 +231,9 @@ def prepare_datasets(jobs: list[Job], out: Path) -> None:
             raise BenchmarkError(f"collecting the {env} dataset failed (exit {rc}); see {log_path}")
 
 
-def run_jobs(jobs: list[Job], n_jobs: int = 1, backend: str = "local", ray_address: str | None = None) -> list[dict[str, Any]]:
+def run_jobs(
+    jobs: list[Job], n_jobs: int = 1, backend: str = "local", ray_address: str | None = None, threads: int | None = None
+) -> list[dict[str, Any]]:
     """Run the jobs that have not finished; returns one status dict per job run."""
     todo = [j for j in jobs if j.finished_run() is None]
     skipped = len(jobs) - len(todo)
@@ -236,7 +243,7 @@ def run_jobs(jobs: list[Job], n_jobs: int = 1, backend: str = "local", ray_addre
     )
     if not todo:
         return []
-    threads = max(1, (os.cpu_count() or 1) // max(1, n_jobs))
+    threads = threads or max(1, (os.cpu_count() or 1) // max(1, n_jobs))
     statuses = []
     if backend == "ray":
         ray = _require_ray()
@@ -469,7 +476,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.aggregate_only:
             if not args.no_prepare:
                 prepare_datasets(jobs, Path(args.out))
-            statuses = run_jobs(jobs, args.n_jobs, args.backend, args.ray_address)
+            statuses = run_jobs(jobs, args.n_jobs, args.backend, args.ray_address, args.threads)
             failed = [s for s in statuses if s["rc"] != 0]
             if failed:
                 print(f"[benchmark] {len(failed)} run(s) failed; rerun the same command to retry them", flush=True)
