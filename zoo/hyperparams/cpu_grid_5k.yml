@@ -1,5 +1,5 @@
 # The setting of the committed issue-6 grid (docs/methods.md, "Benchmark rows"): cpu_grid.yml with half its
-# gradient steps, so that 10 methods x 2 tasks x 3 seeds fit in about 2.5 hours on 2 shared CPU cores. Pass it with
+# gradient steps (DPPO a fifth), so that 10 methods x 2 tasks x 3 seeds fit in about 2.5 hours on 2 shared CPU cores. Pass it with
 # `-conf zoo/hyperparams/cpu_grid_5k.yml`. Everything not listed keeps the paper's value from <algo>.yml (500
 # labeled pairs, ~10k augmented pairs, z = 3.1, K = 20, 7 score / 3 reward models, OPRL's 5 rounds).
 # Reductions, all for time:
@@ -19,7 +19,8 @@ ipl:
   n_timesteps: 5000     # the same gradient-step budget as IQL
   log_interval: 1000
 dppo:
-  n_timesteps: 5000     # the same gradient-step budget as IQL
+  n_timesteps: 2000     # for time: a DPPO step takes ~15x an IQL step on CPU (256 windows x 25 steps through
+                        # the actor); 2k steps still show it 10x the state-action rows IQL's 5k steps do
   predictor_epochs: 10  # paper setting 200; 10 as the reward models here (the predictor takes the reward model's place)
   log_interval: 1000
 eval:
