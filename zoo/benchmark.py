@@ -249,7 +249,9 @@ def run_jobs(
         ray = _require_ray()
         started = not ray.is_initialized()
         if started:
-            # no address: a single-node Ray on this machine (Ray >= 2.10 has no "local_mode" any more)
+            # no address: a single-node Ray on this machine (Ray >= 2.10 has no "local_mode" any more). Ray starts
+            # workers at nice 15, where the runs starve beside any other busy process; they are the real work here.
+            os.environ.setdefault("RAY_worker_niceness", "0")
             ray.init(address=ray_address, include_dashboard=False, log_to_driver=False)
         # this file is a script, not an importable module: ship its functions to the workers by value
         ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
