@@ -1,0 +1,72 @@
+"""Pearson correlation of each benchmark run's learned reward with the ground-truth reward (the paper's Table 12).
+
+For every finished run of a ``zoo/benchmark.py`` output folder that saved a reward model (``reward_model.pt``:
+MR-linear, MR-exp, PT, OPRL), relabels the run's own dataset (as ``config.yml`` resolves it, from the
+``$SB3_PREF_DATA`` cache) with that model and correlates the per-step rewards with the GT rewards over all
+episodes. Writes ``<out>/reward_correlation.csv`` and prints mean +/- std over seeds per task and method.
+
+    python benchmarks/reward_correlation.py --out logs/benchmark-other
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import yaml
+
+from sb3_pref import pipeline as pl
+from sb3_pref.reward.ensemble import RewardEnsemble
+from sb3_pref.reward.pt import PTReward
+from sb3_pref.reward.relabel import pearson
+from sb3_pref.utils import atomic_path
+
+
+def finished_runs(out: Path) -> list[tuple[str, str, int, Path]]:
+    """(env, method, seed, run folder) of every run under ``<out>/runs`` with a summary and a reward model."""
+    runs = []
+    for summary in sorted(out.glob("runs/*/*/seed_*/*/*/summary.json")):
+        run = summary.parent
+        if (run / "reward_model.pt").exists():
+            seed_dir = run.parent.parent
+            runs.append((seed_dir.parent.parent.name, seed_dir.parent.name, int(seed_dir.name.split("_")[1]), run))
+    return runs
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", required=True, help="a zoo/benchmark.py output folder")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    runs = finished_runs(out)
+    if not runs:
+        print(f"reward_correlation.py: error: no finished run with a reward_model.pt under {out / 'runs'}", file=sys.stderr)
+        return 2
+    datasets: dict[tuple, object] = {}
+    rows = []
+    for env, method, seed, run in runs:
+        config = yaml.safe_load((run / "config.yml").read_text())
+        data_kwargs = {k: v for k, v in (config.get("data") or {}).items() if v is not None}
+        key = (env, config.get("dataset"), tuple(sorted(data_kwargs.items())))
+        if key not in datasets:
+            datasets[key] = pl.load_dataset(env, config.get("dataset"), **data_kwargs)
+        kind = config["reward"].get("model", "mr-linear")
+        model = (PTReward if kind == "pt" else RewardEnsemble).load(run / "reward_model.pt", device="cpu")
+        r = pearson(datasets[key], model)
+        rows.append({"env": env, "method": method, "seed": seed, "reward_model": kind, "pearson": r, "run": str(run)})
+        print(f"{env} {method} seed {seed}: Pearson {r:.3f}", flush=True)
+    table = pd.DataFrame(rows)
+    with atomic_path(out / "reward_correlation.csv") as tmp:
+        table.to_csv(tmp, index=False)
+    summary = table.groupby(["env", "method"])["pearson"].agg(["mean", "std", "count"]).round(3)
+    print(summary.to_string())
+    print(f"-> {out / 'reward_correlation.csv'}")
+    return 0
+
+
+if __name__ == "__main__":
+    np.set_printoptions(precision=3)
+    sys.exit(main())
