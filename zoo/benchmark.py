@@ -283,7 +283,8 @@ def _require_ray() -> Any:
 
 def _report(status: dict[str, Any]) -> None:
     if "skipped" in status:
-        print(f"[benchmark] {status['env']} {status['method']} seed {status['seed']}: skipped, {status['skipped']}", flush=True)
+        name = f"{status['env']} {status['method']} seed {status['seed']}"
+        print(f"[benchmark] {name}: skipped, {status['skipped']}", flush=True)
         return
     state = "done" if status["rc"] == 0 else f"FAILED (exit {status['rc']}, see train.log)"
     print(
