@@ -140,6 +140,21 @@ def test_fused_padding_stays_zero_and_unfused_networks_train():
     assert all(not th.equal(a, b.detach()) for a, b in zip(before, other.policy.parameters(), strict=True))
 
 
+def test_direct_adam_step_equals_optimizer_step():
+    data = random_data(300, 6, 2)
+    models = []
+    for direct in (True, False):
+        model = IQL("MlpPolicy", None, dataset=data, seed=0, policy_kwargs=SMALL)
+        model.direct_adam = direct
+        models.append(model.learn(30))
+    direct, plain = models
+    for a, b in zip(direct.policy.state_dict().values(), plain.policy.state_dict().values(), strict=True):
+        assert th.equal(a, b)
+    for a, b in zip(direct.policy.optimizer.state.values(), plain.policy.optimizer.state.values(), strict=True):
+        assert all(th.equal(a[k], b[k]) for k in ("step", "exp_avg", "exp_avg_sq"))
+    assert float(direct.policy.optimizer.state[direct.policy.flat_["actor"]]["step"]) == 30
+
+
 def test_same_seed_same_policy():
     data = random_data(500, 6, 2)
     actions = []

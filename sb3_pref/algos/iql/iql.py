@@ -9,9 +9,11 @@ reference code's value; the paper's table prints 0.05).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any, ClassVar, TypeVar
 
 import torch as th
+import torch.optim.optimizer as _optim
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 
@@ -31,6 +33,42 @@ from sb3_pref.algos.iql.policies import (
 SelfIQL = TypeVar("SelfIQL", bound="IQL")
 
 LOSS_NAMES = ("value_loss", "critic_loss", "actor_loss")
+
+
+def direct_adam_step(optimizer: th.optim.Optimizer) -> Callable[[], None]:
+    """``optimizer.step`` as a direct ``torch._fused_adam_`` call per group, for a fused ``Adam`` with its state
+    created; ``optimizer.step`` itself otherwise. Same arithmetic on the optimizer's own state tensors, without
+    ``Optimizer.step``'s Python bookkeeping (~0.2 ms per call, ~5 % of an IQL step on 2 threads)."""
+    d = optimizer.defaults
+    plain = (
+        type(optimizer) is th.optim.Adam and d.get("fused") and not d.get("amsgrad") and not d.get("maximize")
+        and not d.get("capturable") and not d.get("differentiable") and not d.get("decoupled_weight_decay")
+        and not optimizer._optimizer_step_pre_hooks and not optimizer._optimizer_step_post_hooks
+        and not _optim._global_optimizer_pre_hooks and not _optim._global_optimizer_post_hooks
+    )  # fmt: skip
+    groups = []
+    for group in optimizer.param_groups:
+        params = [p for p in group["params"] if p.grad is not None]
+        states = [optimizer.state.get(p, {}) for p in params]
+        if not all("step" in st for st in states):
+            plain = False
+            break
+        groups.append((group, params, [p.grad for p in params], [st["exp_avg"] for st in states],
+                       [st["exp_avg_sq"] for st in states], [st["step"] for st in states]))  # fmt: skip
+    if not plain:
+        return optimizer.step
+
+    def step() -> None:
+        for group, params, grads, exp_avgs, exp_avg_sqs, steps in groups:
+            th._foreach_add_(steps, 1)
+            beta1, beta2 = group["betas"]
+            th._fused_adam_(
+                params, grads, exp_avgs, exp_avg_sqs, [], steps, amsgrad=False, lr=group["lr"], beta1=beta1,
+                beta2=beta2, weight_decay=group["weight_decay"], eps=group["eps"], maximize=False,
+                grad_scale=None, found_inf=None,
+            )  # fmt: skip
+
+    return step
 
 
 class FusedUpdate:
@@ -75,7 +113,9 @@ class FusedUpdate:
         for i in range(len(weights) - 1, -1, -1):
             last, width = i == len(weights) - 1, dims[i]
             w = weights[i][..., :width] if last else weights[i][:, :width, :].transpose(1, 2)
-            self._bwd.append((self.acts[i], w, grads[i], self.d_h[i - 1] if i else None, self.acts[i][..., :width]))
+            # the weight gradient goes through a contiguous buffer (bmm writing a strided view loops over members)
+            g_w = (grads[i], buf(*grads[i].shape))
+            self._bwd.append((self.acts[i], w, g_w, self.d_h[i - 1] if i else None, self.acts[i][..., :width]))
         # views of the outputs and output gradients used by the losses
         o, o_ng, g = self.out, self.out_no_grad, self.d_out
         self.v, self.q, self.pre_mean = o[0, 0], o[1:3, 0], o[-1]
@@ -85,15 +125,20 @@ class FusedUpdate:
 
     @staticmethod
     def _forward_plan(layers: list[th.Tensor], acts: list[th.Tensor], out: th.Tensor) -> list[tuple[th.Tensor, ...]]:
-        plan = [(acts[i], w, acts[i + 1][..., :-1], acts[i + 1]) for i, w in enumerate(layers[:-1])]
+        # A hidden layer's matmul writes a contiguous buffer and its ReLU writes the next input (which skips the
+        # ones column): bmm into a strided output falls back to one gemm per member, which scales worse with threads.
+        plan = []
+        for i, w in enumerate(layers[:-1]):
+            relu_out = acts[i + 1][..., :-1]
+            plan.append((acts[i], w, relu_out.new_empty(relu_out.shape), relu_out))
         return [*plan, (layers[-1], acts[-1].transpose(1, 2), out, None)]
 
     @staticmethod
     def _forward(plan: list[tuple[th.Tensor, ...]]) -> None:
-        for a, b, out, relu in plan:
+        for a, b, out, relu_out in plan:
             th.bmm(a, b, out=out)
-            if relu is not None:
-                relu.relu_()  # the ones column stays 1
+            if relu_out is not None:
+                th.clamp_min(out, 0.0, out=relu_out)  # the ones column stays 1
 
     def __call__(
         self,
@@ -143,15 +188,16 @@ class FusedUpdate:
 
         # backward through the gradient members; bias gradients come with the weights (the ones column)
         grad = self.d_out
-        for i, (x, w, g_w, d_h, mask) in enumerate(self._bwd):
+        for i, (x, w, (g_w, g_tmp), d_h, mask) in enumerate(self._bwd):
             if i == 0:  # the transposed output layer
-                th.bmm(grad, x, out=g_w)
+                th.bmm(grad, x, out=g_tmp)
                 if d_h is not None:
                     grad = th.bmm(grad.transpose(1, 2), w, out=d_h)
             else:
-                th.bmm(x.transpose(1, 2), grad, out=g_w)
+                th.bmm(x.transpose(1, 2), grad, out=g_tmp)
                 if d_h is not None:
                     grad = th.bmm(grad, w, out=d_h)
+            g_w.copy_(g_tmp)
             if d_h is not None:
                 grad = th.ops.aten.threshold_backward.grad_input(grad, mask, 0.0, grad_input=grad)
 
@@ -185,6 +231,8 @@ class IQL(OfflineAlgorithm):
     #: train with ``FusedUpdate`` when the policy's networks are fused (ReLU, one ``net_arch``); ``False``
     #: runs ``losses`` + autograd instead (same numbers, slower)
     fused_update: bool = True
+    #: in the fused update, step a fused Adam through ``direct_adam_step`` (same numbers as ``optimizer.step``)
+    direct_adam: bool = True
 
     def __init__(
         self,
@@ -308,9 +356,12 @@ class IQL(OfflineAlgorithm):
                 update = self._fused_update = FusedUpdate(
                     policy.fused_, sampler.batch_size, self.gamma, self.expectile, self.beta, self.max_exp_adv
                 )
+            adam_step = direct_adam_step(policy.optimizer) if self.direct_adam else policy.optimizer.step
             for _ in range(gradient_steps):
                 update(*sampler.sample(), self._loss_sums)  # overwrites the gradients: no zero_grad
-                policy.optimizer.step()
+                adam_step()
+                if adam_step is policy.optimizer.step and self.direct_adam:
+                    adam_step = direct_adam_step(policy.optimizer)  # the first step created Adam's state
                 policy.update_target(self.tau)
             self._n_updates += gradient_steps
             self._loss_count += gradient_steps
