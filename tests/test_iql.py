@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 import torch as th
@@ -153,6 +155,13 @@ def test_direct_adam_step_equals_optimizer_step():
     for a, b in zip(direct.policy.optimizer.state.values(), plain.policy.optimizer.state.values(), strict=True):
         assert all(th.equal(a[k], b[k]) for k in ("step", "exp_avg", "exp_avg_sq"))
     assert float(direct.policy.optimizer.state[direct.policy.flat_["actor"]]["step"]) == 30
+    # after load_state_dict (new state tensors) the cached direct step is rebuilt, not left on the old tensors
+    for model in models:
+        model.policy.optimizer.load_state_dict(copy.deepcopy(plain.policy.optimizer.state_dict()))
+        model.learn(10, reset_num_timesteps=False)
+    for a, b in zip(direct.policy.state_dict().values(), plain.policy.state_dict().values(), strict=True):
+        assert th.equal(a, b)
+    assert float(direct.policy.optimizer.state[direct.policy.flat_["actor"]]["step"]) == 40
 
 
 def test_same_seed_same_policy():

@@ -295,9 +295,10 @@ class IQL(OfflineAlgorithm):
         self._loss_count = 0
         self._loss_fn = th.compile(self.losses) if self.compile else self.losses
         self._fused_update: FusedUpdate | None = None
+        self._adam_step: tuple[tuple[Any, ...], Callable[[], None]] | None = None
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_loss_sums", "_loss_fn", "_fused_update"]
+        return [*super()._excluded_save_params(), "_loss_sums", "_loss_fn", "_fused_update", "_adam_step"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer"], []
@@ -356,12 +357,19 @@ class IQL(OfflineAlgorithm):
                 update = self._fused_update = FusedUpdate(
                     policy.fused_, sampler.batch_size, self.gamma, self.expectile, self.beta, self.max_exp_adv
                 )
-            adam_step = direct_adam_step(policy.optimizer) if self.direct_adam else policy.optimizer.step
+            adam_step = policy.optimizer.step
+            if self.direct_adam:  # learn() calls train(1) per step: build the direct step once per optimizer
+                opt = policy.optimizer  # load_state_dict replaces state and param_groups: rebuild then
+                key = (opt, opt.state, opt.param_groups)
+                if self._adam_step is None or any(a is not b for a, b in zip(self._adam_step[0], key, strict=True)):
+                    self._adam_step = (key, direct_adam_step(opt))
+                adam_step = self._adam_step[1]
             for _ in range(gradient_steps):
                 update(*sampler.sample(), self._loss_sums)  # overwrites the gradients: no zero_grad
                 adam_step()
                 if adam_step is policy.optimizer.step and self.direct_adam:
                     adam_step = direct_adam_step(policy.optimizer)  # the first step created Adam's state
+                    self._adam_step = (key, adam_step)
                 policy.update_target(self.tau)
             self._n_updates += gradient_steps
             self._loss_count += gradient_steps
