@@ -150,6 +150,8 @@ def test_direct_adam_step_equals_optimizer_step():
         model.direct_adam = direct
         models.append(model.learn(30))
     direct, plain = models
+    cached = direct._adam_step[1]  # the direct step is what ran, not optimizer.step
+    assert cached is not None and cached != direct.policy.optimizer.step and plain._adam_step is None
     for a, b in zip(direct.policy.state_dict().values(), plain.policy.state_dict().values(), strict=True):
         assert th.equal(a, b)
     for a, b in zip(direct.policy.optimizer.state.values(), plain.policy.optimizer.state.values(), strict=True):

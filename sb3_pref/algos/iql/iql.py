@@ -35,10 +35,10 @@ SelfIQL = TypeVar("SelfIQL", bound="IQL")
 LOSS_NAMES = ("value_loss", "critic_loss", "actor_loss")
 
 
-def direct_adam_step(optimizer: th.optim.Optimizer) -> Callable[[], None]:
-    """``optimizer.step`` as a direct ``torch._fused_adam_`` call per group, for a fused ``Adam`` with its state
-    created; ``optimizer.step`` itself otherwise. Same arithmetic on the optimizer's own state tensors, without
-    ``Optimizer.step``'s Python bookkeeping (~0.2 ms per call, ~5 % of an IQL step on 2 threads)."""
+def direct_adam_step(optimizer: th.optim.Optimizer) -> Callable[[], None] | None:
+    """``optimizer.step`` as a direct ``torch._fused_adam_`` call per group for a fused ``Adam``, ``None`` while its
+    state is not created yet (before the first step), ``optimizer.step`` itself for any other optimizer. Same
+    arithmetic on the optimizer's own state tensors, without ``Optimizer.step``'s Python bookkeeping (~0.14 ms)."""
     d = optimizer.defaults
     plain = (
         type(optimizer) is th.optim.Adam and d.get("fused") and not d.get("amsgrad") and not d.get("maximize")
@@ -46,17 +46,16 @@ def direct_adam_step(optimizer: th.optim.Optimizer) -> Callable[[], None]:
         and not optimizer._optimizer_step_pre_hooks and not optimizer._optimizer_step_post_hooks
         and not _optim._global_optimizer_pre_hooks and not _optim._global_optimizer_post_hooks
     )  # fmt: skip
+    if not plain:
+        return optimizer.step
     groups = []
     for group in optimizer.param_groups:
         params = [p for p in group["params"] if p.grad is not None]
         states = [optimizer.state.get(p, {}) for p in params]
         if not all("step" in st for st in states):
-            plain = False
-            break
+            return None
         groups.append((group, params, [p.grad for p in params], [st["exp_avg"] for st in states],
                        [st["exp_avg_sq"] for st in states], [st["step"] for st in states]))  # fmt: skip
-    if not plain:
-        return optimizer.step
 
     def step() -> None:
         for group, params, grads, exp_avgs, exp_avg_sqs, steps in groups:
@@ -295,7 +294,7 @@ class IQL(OfflineAlgorithm):
         self._loss_count = 0
         self._loss_fn = th.compile(self.losses) if self.compile else self.losses
         self._fused_update: FusedUpdate | None = None
-        self._adam_step: tuple[tuple[Any, ...], Callable[[], None]] | None = None
+        self._adam_step: tuple[tuple[Any, ...], Callable[[], None] | None] | None = None
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_loss_sums", "_loss_fn", "_fused_update", "_adam_step"]
@@ -358,18 +357,19 @@ class IQL(OfflineAlgorithm):
                     policy.fused_, sampler.batch_size, self.gamma, self.expectile, self.beta, self.max_exp_adv
                 )
             adam_step = policy.optimizer.step
-            if self.direct_adam:  # learn() calls train(1) per step: build the direct step once per optimizer
+            if self.direct_adam:  # learn() calls train(1) per step: build the direct step once per optimizer state
                 opt = policy.optimizer  # load_state_dict replaces state and param_groups: rebuild then
                 key = (opt, opt.state, opt.param_groups)
-                if self._adam_step is None or any(a is not b for a, b in zip(self._adam_step[0], key, strict=True)):
-                    self._adam_step = (key, direct_adam_step(opt))
-                adam_step = self._adam_step[1]
+                cached = self._adam_step
+                if cached is None or cached[1] is None or any(a is not b for a, b in zip(cached[0], key, strict=True)):
+                    cached = self._adam_step = (key, direct_adam_step(opt))
+                adam_step = cached[1] or policy.optimizer.step
             for _ in range(gradient_steps):
                 update(*sampler.sample(), self._loss_sums)  # overwrites the gradients: no zero_grad
                 adam_step()
-                if adam_step is policy.optimizer.step and self.direct_adam:
-                    adam_step = direct_adam_step(policy.optimizer)  # the first step created Adam's state
-                    self._adam_step = (key, adam_step)
+                if self.direct_adam and self._adam_step is not None and self._adam_step[1] is None:
+                    self._adam_step = (self._adam_step[0], direct_adam_step(policy.optimizer))  # state now exists
+                    adam_step = self._adam_step[1] or adam_step
                 policy.update_target(self.tau)
             self._n_updates += gradient_steps
             self._loss_count += gradient_steps
