@@ -38,7 +38,7 @@ LOSS_NAMES = ("value_loss", "critic_loss", "actor_loss")
 def direct_adam_step(optimizer: th.optim.Optimizer) -> Callable[[], None] | None:
     """``optimizer.step`` as a direct ``torch._fused_adam_`` call per group for a fused ``Adam``, ``None`` while its
     state is not created yet (before the first step), ``optimizer.step`` itself for any other optimizer. Same
-    arithmetic on the optimizer's own state tensors, without ``Optimizer.step``'s Python bookkeeping (~0.14 ms)."""
+    arithmetic on the optimizer's own state tensors, without ``Optimizer.step``'s Python bookkeeping."""
     d = optimizer.defaults
     plain = (
         type(optimizer) is th.optim.Adam and d.get("fused") and not d.get("amsgrad") and not d.get("maximize")
@@ -339,6 +339,16 @@ class IQL(OfflineAlgorithm):
         actor_loss = -(weights * policy.actor.log_prob(obs, actions)).mean()
         return value_loss, critic_loss, actor_loss
 
+    def _direct_adam_step(self) -> Callable[[], None] | None:
+        """``direct_adam_step`` of the optimizer, built once per optimizer state (``learn()`` calls ``train(1)`` per
+        step); rebuilt after ``load_state_dict``, which replaces ``state`` and ``param_groups``."""
+        opt = self.policy.optimizer
+        key = (opt, opt.state, opt.param_groups)
+        cached = self._adam_step
+        if cached is None or cached[1] is None or any(a is not b for a, b in zip(cached[0], key, strict=True)):
+            self._adam_step = cached = (key, direct_adam_step(opt))
+        return cached[1]
+
     def train(self, gradient_steps: int, batch_size: int = 256) -> None:
         sampler = self._prepare_data()
         if batch_size != sampler.batch_size:
@@ -356,20 +366,12 @@ class IQL(OfflineAlgorithm):
                 update = self._fused_update = FusedUpdate(
                     policy.fused_, sampler.batch_size, self.gamma, self.expectile, self.beta, self.max_exp_adv
                 )
-            adam_step = policy.optimizer.step
-            if self.direct_adam:  # learn() calls train(1) per step: build the direct step once per optimizer state
-                opt = policy.optimizer  # load_state_dict replaces state and param_groups: rebuild then
-                key = (opt, opt.state, opt.param_groups)
-                cached = self._adam_step
-                if cached is None or cached[1] is None or any(a is not b for a, b in zip(cached[0], key, strict=True)):
-                    cached = self._adam_step = (key, direct_adam_step(opt))
-                adam_step = cached[1] or policy.optimizer.step
+            adam_step = (self._direct_adam_step() if self.direct_adam else None) or policy.optimizer.step
             for _ in range(gradient_steps):
                 update(*sampler.sample(), self._loss_sums)  # overwrites the gradients: no zero_grad
                 adam_step()
-                if self.direct_adam and self._adam_step is not None and self._adam_step[1] is None:
-                    self._adam_step = (self._adam_step[0], direct_adam_step(policy.optimizer))  # state now exists
-                    adam_step = self._adam_step[1] or adam_step
+                if self.direct_adam and self._adam_step[1] is None:  # that first step created Adam's state
+                    adam_step = self._direct_adam_step() or adam_step
                 policy.update_target(self.tau)
             self._n_updates += gradient_steps
             self._loss_count += gradient_steps
