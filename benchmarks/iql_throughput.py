@@ -38,10 +38,10 @@ def iql_step_flops(batch: int, obs_dim: int, act_dim: int, hidden: int = 256) ->
     return 2 * q_f + 2 * v_f + v_b + 2 * (q_f + q_b) + pi_f + pi_b
 
 
-def sgemm_rate(n: int = 1024, seconds: float = 1.0) -> float:
-    """FLOP/s of a big float32 matmul (best of several timed blocks)."""
-    a, b = th.randn(n, n), th.randn(n, n)
-    out = th.empty(n, n)
+def sgemm_rate(n: int = 1024, seconds: float = 1.0, dtype: th.dtype = th.float32) -> float:
+    """FLOP/s of a big matmul in ``dtype`` (best of several timed blocks)."""
+    a, b = th.randn(n, n, dtype=dtype), th.randn(n, n, dtype=dtype)
+    out = th.empty(n, n, dtype=dtype)
     for _ in range(3):
         th.mm(a, b, out=out)
     best = 0.0
@@ -79,10 +79,12 @@ def time_reference(data: dict[str, np.ndarray], steps: int, batch: int) -> float
     return (time.perf_counter() - t0) / steps, (time.process_time() - c0) / steps
 
 
-def make_ours(data: dict[str, np.ndarray], batch: int, compile: bool = False, fused: bool = True):
+def make_ours(data: dict[str, np.ndarray], batch: int, compile: bool = False, fused: bool = True, precision: str = "fp32"):
     from sb3_pref import IQL
 
-    model = IQL("MlpPolicy", None, dataset=data, batch_size=batch, seed=0, device="cpu", compile=compile)
+    model = IQL(
+        "MlpPolicy", None, dataset=data, batch_size=batch, seed=0, device="cpu", compile=compile, precision=precision
+    )
     model.fused_update = fused
     model.learn(20, log_interval=0)
     return model
@@ -107,6 +109,10 @@ def main() -> None:
     parser.add_argument(
         "--compile", action="store_true", help="also time the autograd path under torch.compile (about a minute to compile)"
     )
+    parser.add_argument(
+        "--precision", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"],
+        help="precisions of sb3_pref.IQL to time (bf16: hidden-layer matmuls in bf16)",
+    )  # fmt: skip
     args = parser.parse_args()
     th.set_num_threads(args.threads)
     th.manual_seed(0)
@@ -115,12 +121,16 @@ def main() -> None:
 
     data = make_data(100_000, args.obs_dim, args.act_dim)
     rate = sgemm_rate()
+    rate_bf16 = sgemm_rate(dtype=th.bfloat16) if "bf16" in args.precision else None
     flops = iql_step_flops(args.batch, args.obs_dim, args.act_dim)
     floor = flops / rate
-    models = {"sb3_pref.IQL": make_ours(data, args.batch)}
+    models = {}
+    for precision in args.precision:
+        suffix = "" if precision == "fp32" else f" {precision}"
+        models[f"sb3_pref.IQL{suffix}"] = make_ours(data, args.batch, precision=precision)
+        if args.autograd:
+            models[f"sb3_pref.IQL (autograd){suffix}"] = make_ours(data, args.batch, fused=False, precision=precision)
     compile_s = 0.0
-    if args.autograd:
-        models["sb3_pref.IQL (autograd)"] = make_ours(data, args.batch, fused=False)
     if args.compile:
         t0 = time.perf_counter()
         models["sb3_pref.IQL (autograd, compiled)"] = make_ours(data, args.batch, compile=True, fused=False)
@@ -138,6 +148,9 @@ def main() -> None:
     print(f"sgemm rate                 {rate / 1e9:8.1f} GFLOP/s")
     print(f"FLOPs per step             {flops / 1e9:8.3f} GFLOP")
     print(f"compute floor              {floor * 1e3:8.2f} ms/step")
+    if rate_bf16 is not None:
+        print(f"bf16 matmul rate           {rate_bf16 / 1e9:8.1f} GFLOP/s")
+        print(f"compute floor, bf16        {flops / rate_bf16 * 1e3:8.2f} ms/step  (every matmul at the big-bf16 rate)")
 
     def row(name: str, block_times: list[tuple[float, float]], extra: str = "") -> None:
         wall = [t[0] for t in block_times]
@@ -147,6 +160,10 @@ def main() -> None:
             f"CPU {min(t[1] for t in block_times) * 1e3:.2f})  {min(wall) / floor:5.2f} x floor  "
             f"{ratio:5.2f} x straightforward{extra}"
         )
+        if " bf16" in name and name.replace(" bf16", "") in times:
+            base = times[name.replace(" bf16", "")]
+            speedup = np.median([b[0] / t[0] for t, b in zip(block_times, base, strict=True)])
+            print(f"{'':34s}bf16 speed-up over the fp32 step of the same path: {speedup:.2f}x (median over blocks)")
 
     print("wall ms/step: best of the timed blocks; CPU = process CPU time per step (all threads), best block;")
     print("x straightforward: median over blocks of the ratio to the straightforward block timed just before")

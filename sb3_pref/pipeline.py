@@ -65,6 +65,7 @@ class PipelineResult:
     diagnostics: dict[str, Any] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
     cache_hits: dict[str, bool] = field(default_factory=dict)
+    cache_keys: dict[str, str] = field(default_factory=dict)
     config: dict[str, Any] = field(default_factory=dict)
 
 
@@ -404,6 +405,25 @@ def _model_kwargs(reward: str, seed: int, overrides: dict[str, Any] | None) -> d
     return kwargs
 
 
+# Constructor arguments that change what is printed, not what is fitted: left out of the cache keys.
+_KEY_IGNORED = frozenset({"verbose", "progress", "progress_bar"})
+
+
+def _canonical_kwargs(cls: Any, kwargs: dict[str, Any]) -> dict[str, Any]:
+    """``kwargs`` with every other constructor argument of ``cls`` at its default, for a cache key: the same model
+    gets the same key whether a default was spelled out (``sb3-pref train``'s YAML lists ``learning_rate`` and
+    ``batch_size``) or left out (``sb3-pref augment`` does not)."""
+    params = inspect.signature(cls).parameters.values()
+    full = {p.name: p.default for p in params if p.default is not inspect.Parameter.empty}
+    full.update(kwargs)
+    if "precision" in full:  # what runs, not what was asked: "auto" is bf16 on one machine and fp32 on another
+        from sb3_pref.precision import resolve_precision
+        from sb3_pref.reward._common import resolve_device
+
+        full["precision"] = resolve_precision(full["precision"], resolve_device(full.get("device", "cpu")))
+    return {k: v for k, v in full.items() if k not in _KEY_IGNORED}
+
+
 def _fit_cached(
     stage: str,
     build: Any,
@@ -414,17 +434,33 @@ def _fit_cached(
     cache: bool,
     root: str | os.PathLike | None,
     note: dict[str, Any],
+    key_kwargs: dict[str, Any] | None = None,
 ) -> Any:
-    key = cache_key(stage, dataset_fp, fingerprint_preferences(preferences), kwargs, code_fingerprint("sb3_pref.reward"))
+    """Load the stage's model from the cache or fit it. ``note`` gets ``key``, ``hit``, ``path`` and
+    ``fit_seconds`` (the fit's time; on a hit the time of the fit that wrote the entry, read from the entry's
+    ``<key>.json``, or None for an entry written before that file existed)."""
+    params = kwargs if key_kwargs is None else key_kwargs
+    key = cache_key(stage, dataset_fp, fingerprint_preferences(preferences), params, code_fingerprint("sb3_pref.reward"))
     note["key"] = key
     path = cache_dir(root) / stage / f"{key}.pt"
+    meta_path = path.with_suffix(".json")
+    note["path"] = path
     if cache and path.exists():
         note["info"] = f"cache hit {path}"
         note["hit"] = True
+        try:
+            note["fit_seconds"] = json.loads(meta_path.read_text()).get("fit_seconds")
+        except (OSError, ValueError):
+            note["fit_seconds"] = None
         return load(path)
+    t0 = time.perf_counter()
     model = build(kwargs).fit(preferences)
+    note["fit_seconds"] = time.perf_counter() - t0
     note["hit"] = False
     if cache:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(meta_path) as tmp:  # before the model: the .pt file marks the entry complete
+            tmp.write_text(json.dumps({"fit_seconds": note["fit_seconds"], "n_pairs": len(preferences)}) + "\n")
         _save_model(model, path)
         note["info"] = f"saved {path}"
     return model
@@ -439,7 +475,12 @@ def fit_score_model(
     _note: dict[str, Any] | None = None,
     **score_kwargs: Any,
 ) -> Any:
-    """The score ensemble (default 7 x MR-exp, 200 epochs) fitted on the labeled pairs; cached by its inputs."""
+    """The score ensemble (default 7 x MR-exp, 200 epochs) fitted on the labeled pairs; cached by its inputs.
+
+    The key holds every ``RewardEnsemble`` argument (defaults filled in), so ``sb3-pref augment`` and
+    ``sb3-pref train`` share an entry whenever the dataset, the labels and the ensemble's settings agree.
+    ``_note`` (a dict) gets ``key``, ``hit``, ``path`` and ``fit_seconds``.
+    """
     from sb3_pref.reward.ensemble import RewardEnsemble
 
     kwargs = dict(SCORE_DEFAULTS)
@@ -448,7 +489,10 @@ def fit_score_model(
     dataset = _bound(preferences)
     fp = dataset_fp or fingerprint_dataset(dataset)
     note = {} if _note is None else _note
-    return _fit_cached("score", _make_ensemble, RewardEnsemble.load, kwargs, preferences, fp, cache, cache_root, note)
+    key_kwargs = _canonical_kwargs(RewardEnsemble, kwargs)
+    return _fit_cached(
+        "score", _make_ensemble, RewardEnsemble.load, kwargs, preferences, fp, cache, cache_root, note, key_kwargs
+    )
 
 
 def fit_reward_model(
@@ -470,12 +514,16 @@ def fit_reward_model(
     if reward == "pt":
         from sb3_pref.reward.pt import PTReward
 
+        key_kwargs = _canonical_kwargs(PTReward, kwargs)
         return _fit_cached(
-            "reward", lambda kw: PTReward(**kw), PTReward.load, kwargs, preferences, fp, cache, cache_root, note
+            "reward", lambda kw: PTReward(**kw), PTReward.load, kwargs, preferences, fp, cache, cache_root, note, key_kwargs
         )
     from sb3_pref.reward.ensemble import RewardEnsemble
 
-    return _fit_cached("reward", _make_ensemble, RewardEnsemble.load, kwargs, preferences, fp, cache, cache_root, note)
+    key_kwargs = _canonical_kwargs(RewardEnsemble, kwargs)
+    return _fit_cached(
+        "reward", _make_ensemble, RewardEnsemble.load, kwargs, preferences, fp, cache, cache_root, note, key_kwargs
+    )
 
 
 # ---------------------------------------------------------------------------------------------- stage 4: augmentation
@@ -491,6 +539,7 @@ def augment_preferences(
     cache_root: str | os.PathLike | None = None,
     dataset_fp: str | None = None,
     score_key: str | None = None,
+    heatmap_path: str | os.PathLike | None = None,
     _note: dict[str, Any] | None = None,
     **augment_kwargs: Any,
 ) -> tuple[Any, PreferenceDataset, PreferenceDataset, dict[str, Any]]:
@@ -499,7 +548,8 @@ def augment_preferences(
     ``lire`` and ``seqrank`` take no labeled pairs: they spend their own budget (``n_queries``) on scripted-teacher
     queries. ``diagnostics`` holds the ground-truth agreement and the KL to random pairs of F_aug
     (``sb3_pref.augment.diagnostics.diagnose``). On a cache hit the fitted augmenter is not rebuilt (``None`` is
-    returned in its place); its pairs and diagnostics are.
+    returned in its place); its pairs and diagnostics are. The heatmap goes into the cache entry; with
+    ``cache=False`` to ``heatmap_path`` (if given). ``_note`` gets ``hit`` and ``folder`` (the cache entry).
     """
     _check_choice("augment", method, AUGMENT_METHODS)
     uses_teacher = method in TEACHER_AUGMENTERS
@@ -522,13 +572,19 @@ def augment_preferences(
     labels_fp = None if preferences is None else fingerprint_preferences(preferences)
     # The teacher-driven methods depend on the teacher; the others on the score ensemble (through its key).
     source = [teacher_kwargs, code_fingerprint("sb3_pref.data")] if uses_teacher else score_key
-    key = cache_key("augment", method, fp, labels_fp, kwargs, source, code_fingerprint("sb3_pref.augment"))
+    # Every augmenter argument in the key (defaults filled in), so that a default spelled out or left out
+    # (sb3-pref augment passes tau, the zoo's YAML does not) gives the same entry.
+    key_kwargs = _canonical_kwargs(augmenter_classes()[method], kwargs)
+    key = cache_key("augment", method, fp, labels_fp, key_kwargs, source, code_fingerprint("sb3_pref.augment"))
     folder = cache_dir(cache_root) / "augment" / key
+    note["folder"], note["key"] = folder, key
     if cache and (folder / "diagnostics.json").exists() and (folder / "refined.csv").exists():
         note["info"] = f"cache hit {folder}"
         note["hit"] = True
         refined = PreferenceDataset.load(folder / "refined.csv", ds)
-        augmented = refined.subset(np.char.startswith(refined.source.astype(str), "aug:"))
+        # F_refined = F_l followed by F_aug (LiRE / SeqRank: F_aug alone; their pairs' source has no "aug:").
+        n_labeled = 0 if preferences is None else len(preferences)
+        augmented = refined.subset(np.arange(n_labeled, len(refined)))
         diagnostics = json.loads((folder / "diagnostics.json").read_text())
         return None, augmented, refined, diagnostics
 
@@ -545,9 +601,9 @@ def augment_preferences(
         augmenter.fit(preferences, score_model, dataset=ds)
     refined = augmenter.refined_.bind(ds)
     augmented = augmenter.pairs_.bind(ds)
-    heatmap = folder / "heatmap.png" if cache else None
+    heatmap = folder / "heatmap.png" if cache else heatmap_path
     if heatmap is not None:
-        folder.mkdir(parents=True, exist_ok=True)
+        Path(heatmap).parent.mkdir(parents=True, exist_ok=True)
     diagnostics = _json_ready(diagnose(augmenter, ds, teacher=ScriptedTeacher(**(teacher_kwargs or {})), heatmap_path=heatmap))
     if cache:
         refined.save(folder / "refined.csv")
@@ -555,6 +611,40 @@ def augment_preferences(
             tmp.write_text(json.dumps(diagnostics, indent=2))
         note["info"] = f"saved {folder}"
     return augmenter, augmented, refined, diagnostics
+
+
+def stage_seconds(
+    diagnostics: dict[str, Any],
+    score_note: dict[str, Any] | None,
+    score_seconds: float | None,
+    augment_note: dict[str, Any],
+    augment_seconds: float,
+) -> dict[str, Any]:
+    """The timing keys added to an augmentation's diagnostics (``sb3-pref augment`` and the pipeline's augment stage).
+
+    ``score_cache_hit`` (None: no score ensemble from the cache, e.g. LiRE / SeqRank or ``--score-model FILE``),
+    ``score_fit_seconds`` (the ensemble's fit; on a hit, the fit that wrote the cache entry), ``score_seconds`` (this
+    run's wall time getting the ensemble: the fit, or the load on a hit), ``augment_cache_hit``, ``augment_seconds``
+    (this run's wall time in the augmentation stage: augmenter, diagnostics, heatmap; the load on a hit) and
+    ``seconds_from_scratch`` (``score_fit_seconds`` + ``seconds``, the augmenter's own time: what the
+    augmentation costs without any cache; None when the fit time is unknown). ``seconds`` keeps its meaning.
+    """
+    hit = score_note.get("hit") if score_note else None
+    fit = score_note.get("fit_seconds") if score_note else None
+    own = diagnostics.get("seconds")
+    own = None if own is None or not np.isfinite(own) else float(own)
+    if not score_note:
+        from_scratch = own
+    else:
+        from_scratch = None if fit is None or own is None else float(fit) + own
+    return {
+        "score_cache_hit": hit,
+        "score_fit_seconds": None if fit is None else float(fit),
+        "score_seconds": None if score_seconds is None else float(score_seconds),
+        "augment_cache_hit": bool(augment_note.get("hit")),
+        "augment_seconds": float(augment_seconds),
+        "seconds_from_scratch": from_scratch,
+    }
 
 
 def augmenter_classes() -> dict[str, Any]:
@@ -687,13 +777,16 @@ def run_pipeline(
             note["info"] = f"{len(prefs)} pairs"
 
     score_key = None
+    score_note: dict[str, Any] = {}
     if augment != "none" and not teacher_augment:
         assert prefs is not None
-        skw = dict(score_kwargs or {})
+        skw = _with_progress(score_kwargs, verbose)
         with progress.stage("score", _describe_ensemble({**SCORE_DEFAULTS, **skw}, "score ensemble")) as note:
             result.score_model = fit_score_model(prefs, seed, _note=note, **common, **skw)
             result.cache_hits["score"] = note["hit"]
+            result.cache_keys["score"] = note.get("key")
             score_key = note["key"]
+        score_note = note
 
     akw = dict(augment_kwargs or {})
     if augment != "none":
@@ -707,6 +800,7 @@ def run_pipeline(
             score_key=score_key, _note=note, **common, **akw,
         )  # fmt: skip
         result.cache_hits["augment"] = note["hit"]
+        result.cache_keys["augment"] = note.get("key")
         summary = f"{len(augmented)} augmented, {len(refined)} in F_refined"
         if diagnostics.get("agreement") is not None:
             summary += f", agreement {diagnostics['agreement']:.3f}"
@@ -714,16 +808,20 @@ def run_pipeline(
             summary += f", KL {diagnostics['kl']:.4f}"
         note["info"] = summary + (f"; {note['info']}" if note.get("info") else "")
     result.preferences = refined if teacher_augment else prefs
+    if augment != "none":
+        timing = stage_seconds(diagnostics, score_note, progress.timings.get("score"), note, progress.timings["augment"])
+        diagnostics = {**diagnostics, **timing}
     result.augmenter, result.augmented, result.refined, result.diagnostics = aug, augmented, refined, diagnostics
     if query_summary is not None:
         result.diagnostics = {**diagnostics, "oprl": query_summary}
 
     if reward is None:
         return result
-    rkw = dict(reward_kwargs or {})
+    rkw = _with_progress(reward_kwargs, verbose)
     with progress.stage("reward", _describe_ensemble({**REWARD_DEFAULTS[reward], **rkw}, f"{reward} reward model")) as note:
         result.reward_model = fit_reward_model(refined, reward, seed, _note=note, **common, **rkw)
         result.cache_hits["reward"] = note["hit"]
+        result.cache_keys["reward"] = note.get("key")
 
     if not relabel_rewards:
         return result
@@ -810,6 +908,15 @@ def _check_choice(name: str, value: str, choices: Any) -> None:
         close = difflib.get_close_matches(str(value), list(choices), n=1)
         hint = f" (did you mean {close[0]!r}?)" if close else ""
         raise ValueError(f"unknown {name} {value!r}{hint}; choose one of {', '.join(choices)}")
+
+
+def _with_progress(kwargs: dict[str, Any] | None, verbose: int) -> dict[str, Any]:
+    """A model's kwargs with a progress bar over epochs when the pipeline is verbose (``verbose`` is not part of
+    the cache key)."""
+    out = dict(kwargs or {})
+    if verbose:
+        out.setdefault("verbose", 1)
+    return out
 
 
 def _describe_ensemble(kwargs: dict[str, Any], what: str) -> str:

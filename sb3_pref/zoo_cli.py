@@ -1,7 +1,7 @@
 """``sb3-pref train`` / ``python zoo/train.py``: the whole pipeline and a policy, rl-baselines3-zoo style.
 
 A run goes to ``<log-folder>/<algo>/<env>_<id>/`` (a new id every time; a folder is never overwritten) and holds the
-model zip, ``config.yml`` (the resolved hyperparameters), ``command.txt``, ``evaluations.npz`` (EvalCallback),
+model zip, ``config.yml`` (the resolved hyperparameters), ``command.txt``, ``evaluations.npz`` (EvalCallback's format),
 ``progress.csv`` (SB3 csv logger), the reward model, the labeled and augmented pairs, ``diagnostics.json`` and
 ``summary.json``. Every check of the input (algo, env, hyperparameter keys, dataset and feedback file) runs before
 the first long stage.
@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from sb3_pref.precision import PRECISIONS
 from sb3_pref.pipeline import AUGMENT_METHODS, QUERY_METHODS, REWARD_MODELS, augmenter_classes
 from sb3_pref.utils import DataError, atomic_path
 
@@ -46,7 +47,7 @@ _OWN_KEYS = {
     "augmentation": {"method"},
     "reward": {"model", "normalize", "pt"},
     "algo": {"n_timesteps", "policy", "policy_kwargs", "log_interval"},
-    "eval": {"eval_freq", "eval_episodes", "final_eval_episodes"},
+    "eval": {"eval_freq", "eval_episodes", "final_eval_episodes", "n_eval_envs"},
 }
 # Constructor arguments that the pipeline or the zoo sets itself.
 _RESERVED = {
@@ -105,11 +106,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-freq", type=int, default=None, help="evaluate every N gradient steps (-1: no evaluation)")
     parser.add_argument("--eval-episodes", type=int, default=None, help="episodes per evaluation")
     parser.add_argument(
+        "--n-eval-envs", type=_n_eval_envs_arg, default=None, metavar="N|auto",
+        help="evaluation worker processes (1: in this process; auto: 2 on MetaWorld/DMControl with >= 2 CPUs, else 1)",
+    )  # fmt: skip
+    parser.add_argument(
         "-params", "--hyperparams", type=str, nargs="+", default=[], metavar="KEY:VALUE",
         help="override hyperparameters, e.g. augmentation.z:2.5 n_timesteps:50000",
     )  # fmt: skip
     parser.add_argument("-conf", "--conf-file", type=str, default=None, help="custom hyperparameter yml file")
     parser.add_argument("--device", type=str, default="auto", help="torch device (cpu, cuda, auto)")
+    parser.add_argument(
+        "--precision", type=str, default=None, choices=PRECISIONS,
+        help="matmul precision of the score and reward models and the policy learner (sets score.precision, "
+        "reward.precision and <algo>.precision; auto: bf16 where the CPU/GPU has fast bf16, see docs/precision.md)",
+    )  # fmt: skip
     parser.add_argument("-P", "--progress", action="store_true", default=False, help="show progress bars")
     parser.add_argument("--verbose", type=int, default=1, help="0: quiet, 1: stage lines and training logs")
     pref = parser.add_argument_group("preferences")
@@ -335,6 +345,9 @@ def validate_config(config: dict[str, Any], algo: str = "iql") -> None:
             if key not in allowed:
                 raise ConfigError(f"unknown hyperparameter feedback.teacher.{key}{_suggest(key, allowed)}")
     _validate_query(config)
+    n_envs = config.get("eval", {}).get("n_eval_envs")
+    if n_envs is not None and n_envs != "auto" and (isinstance(n_envs, bool) or not isinstance(n_envs, int) or n_envs < 1):
+        raise ConfigError(f"eval.n_eval_envs must be a positive integer or 'auto', got {n_envs!r}")
     pt = config.get("reward", {}).get("pt") or {}
     if pt:
         from sb3_pref.reward.pt import PTReward
@@ -385,10 +398,14 @@ def resolve_config(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
         (args.algo, "n_timesteps"): args.n_timesteps,
         ("eval", "eval_freq"): args.eval_freq,
         ("eval", "eval_episodes"): args.eval_episodes,
+        ("eval", "n_eval_envs"): getattr(args, "n_eval_envs", None),
         ("augmentation", "method"): args.augment,
         ("reward", "model"): None if args.algo in REWARD_FREE_ALGOS else args.reward,
         ("feedback", "n_feedback"): args.n_feedback,
         ("feedback", "query"): getattr(args, "query", None),
+        ("score", "precision"): getattr(args, "precision", None),
+        ("reward", "precision"): None if args.algo in REWARD_FREE_ALGOS else getattr(args, "precision", None),
+        (args.algo, "precision"): getattr(args, "precision", None),
     }
     for (section, key), value in flags.items():
         if value is not None:
@@ -411,6 +428,31 @@ def stage_kwargs(config: dict[str, Any], section: str, target: Any = None) -> di
     if any(p.kind == p.VAR_KEYWORD for p in params.values()):
         return values
     return {k: v for k, v in values.items() if k in params}
+
+
+def _n_eval_envs_arg(text: str) -> int | str:
+    """``--n-eval-envs``: a positive integer or ``auto``."""
+    if text == "auto":
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer or 'auto', got {text!r}")
+    return value
+
+
+def n_eval_envs(value: Any, env: str) -> int:
+    """``eval.n_eval_envs`` as a number of worker processes (1: in-process); ``auto`` or null picks
+    ``sb3_pref.evaluation.default_n_envs(env)``."""
+    if value is None or value == "auto":
+        from sb3_pref.evaluation import default_n_envs
+
+        return default_n_envs(env)
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ConfigError(f"eval.n_eval_envs must be a positive integer or 'auto', got {value!r}")
+    return value
 
 
 def eval_policy_kwargs(value: Any) -> dict[str, Any]:
@@ -605,13 +647,12 @@ def _train(
     progress: Any,
 ) -> dict[str, Any]:
     import torch
-    from stable_baselines3.common.callbacks import EvalCallback
     from stable_baselines3.common.logger import configure
-    from stable_baselines3.common.monitor import Monitor
 
     from sb3_pref import pipeline as pl
     from sb3_pref.envs.make import make_env
-    from sb3_pref.evaluation import evaluate
+    from sb3_pref.envs.make import EnvRecipe
+    from sb3_pref.evaluation import BatchedEvalCallback, Evaluator
 
     seed = int(args.seed)
     reward_free = args.algo in REWARD_FREE_ALGOS
@@ -658,7 +699,8 @@ def _train(
         diagnostics["heatmap"] = "heatmap.png"
     diagnostics.update(_model_diagnostics(result))
     diagnostics.update(
-        {"augment": method, "reward": reward, "query": query, "cache_hits": result.cache_hits, "timings": timings}
+        {"augment": method, "reward": reward, "query": query, "cache_hits": result.cache_hits,
+         "cache_keys": result.cache_keys, "timings": timings}
     )  # fmt: skip
     write_json(run_dir / "diagnostics.json", diagnostics)
 
@@ -681,25 +723,31 @@ def _train(
     model.set_logger(configure(str(run_dir), ["stdout", "csv"] if args.verbose else ["csv"]))
     eval_cfg = config.get("eval", {})
     eval_freq = int(eval_cfg.get("eval_freq") or -1)
-    callback = None
-    if eval_freq > 0:
-        eval_env = Monitor(make_env(args.env, seed=seed + 1000))
-        callback = EvalCallback(
-            eval_env, n_eval_episodes=int(eval_cfg.get("eval_episodes", 10)), eval_freq=eval_freq,
-            log_path=str(run_dir), best_model_save_path=None, deterministic=True, verbose=args.verbose,
-        )  # fmt: skip
-    with progress.stage(args.algo, f"{n_timesteps} gradient steps"):
-        torch.manual_seed(seed)
-        log_interval = max(1, min(int(algo_cfg.get("log_interval") or 1000), n_timesteps))
-        model.learn(total_timesteps=n_timesteps, callback=callback, log_interval=log_interval, progress_bar=args.progress)
-    model.save(run_dir / f"{args.env}.zip")
-
     n_final = int(eval_cfg.get("final_eval_episodes") or eval_cfg.get("eval_episodes") or 10)
-    with progress.stage("evaluate", f"{n_final} episodes") as note:
-        final_env = make_env(args.env, seed=seed + 2000)
-        scores = evaluate(model, final_env, n_episodes=n_final, seed=seed + 2000)
-        final_env.close()
-        note["info"] = f"success_rate {scores.get('success_rate', float('nan')):.3f}, mean_return {scores['mean_return']:.2f}"
+    # One batched evaluator for the evaluations during training and the final one: its env copies (and worker
+    # processes, eval.n_eval_envs) are made once. Episode i of an evaluation is reset with seed + 1000 + i (the
+    # same episodes at every evaluation), of the final evaluation with seed + 2000 + i (docs/zoo.md#evaluation).
+    recipe = EnvRecipe(args.env, seed + 1000)  # make_env(args.env, seed=seed + 1000), made by the evaluator
+    evaluator = Evaluator(recipe, n_envs=n_eval_envs(eval_cfg.get("n_eval_envs"), args.env))
+    try:
+        callback = None
+        if eval_freq > 0:
+            callback = BatchedEvalCallback(
+                evaluator, n_eval_episodes=int(eval_cfg.get("eval_episodes", 10)), eval_freq=eval_freq,
+                log_path=str(run_dir), deterministic=True, seed=seed + 1000, verbose=args.verbose,
+            )  # fmt: skip
+        with progress.stage(args.algo, f"{n_timesteps} gradient steps"):
+            torch.manual_seed(seed)
+            log_interval = max(1, min(int(algo_cfg.get("log_interval") or 1000), n_timesteps))
+            model.learn(total_timesteps=n_timesteps, callback=callback, log_interval=log_interval, progress_bar=args.progress)
+        model.save(run_dir / f"{args.env}.zip")
+
+        with progress.stage("evaluate", f"{n_final} episodes") as note:
+            scores = evaluator.evaluate(model, n_episodes=n_final, seed=seed + 2000)
+            success = scores.get("success_rate", float("nan"))
+            note["info"] = f"success_rate {success:.3f}, mean_return {scores['mean_return']:.2f}"
+    finally:
+        evaluator.close()
     timings.update({k: progress.timings[k] for k in (args.algo, "evaluate")})
     success_rate = float(scores.get("success_rate", float("nan")))
     if _suite(args.env) == "dmc":  # DMControl defines no success; the paper reports returns
@@ -743,7 +791,10 @@ def _reward_kwargs(config: dict[str, Any], reward: str) -> dict[str, Any]:
     if reward == "gt":
         return {}
     if reward == "pt":
-        return dict(config["reward"].get("pt") or {})
+        kwargs = dict(config["reward"].get("pt") or {})
+        if "precision" in config["reward"]:  # reward.precision (--precision) applies to PT too
+            kwargs.setdefault("precision", config["reward"]["precision"])
+        return kwargs
     from sb3_pref.reward.ensemble import RewardEnsemble
 
     kwargs = stage_kwargs(config, "reward", RewardEnsemble)

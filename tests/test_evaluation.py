@@ -1,13 +1,26 @@
-"""sb3_pref.evaluate: success at any step, returns of the env's reward and of the ground truth, seeding."""
+"""sb3_pref.evaluate: success at any step, returns of the env's reward and of the ground truth, seeding, and the
+batched evaluator (episodes side by side, in worker processes, the training callback) giving exactly the results of
+the one-at-a-time loop."""
 
 from __future__ import annotations
 
+import functools
+import os
+
 import numpy as np
+import pandas as pd
 import pytest
+import torch as th
+from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from sb3_pref import LearnedRewardWrapper, evaluate
-from sb3_pref.envs.point import make_point_env
+import sb3_pref
+from sb3_pref import DPPO, IQL, LearnedRewardWrapper, RewardEnsemble, evaluate
+from sb3_pref.data.teacher import ScriptedTeacher
+from sb3_pref.envs.point import make_point_dataset, make_point_env
+from sb3_pref.evaluation import BatchedEvalCallback, Evaluator, env_recipe
+
+KEYS = ("episode_returns", "episode_lengths", "episode_successes", "episode_seeds")
 
 
 class Expert:
@@ -41,6 +54,39 @@ class Reward:
         return obs[:, 0] + 0.5 * actions[:, 1]
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    n = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def data():
+    return make_point_dataset(100, seed=0)
+
+
+@pytest.fixture(scope="module")
+def model(data):
+    """A small IQL policy that reaches the goal in some episodes and not in others."""
+    th.set_num_threads(1)
+    env = LearnedRewardWrapper(make_point_env(), None, dataset=data)
+    return IQL("MlpPolicy", env, seed=0, device="cpu", policy_kwargs={"net_arch": [64, 64]}).learn(600)
+
+
+@pytest.fixture(scope="module")
+def reward(data):
+    th.set_num_threads(1)
+    labels = ScriptedTeacher(segment_length=10).sample(data, n_pairs=60, segment_length=10, seed=0)
+    return RewardEnsemble(kind="linear", n_members=2, hidden_sizes=(16, 16), n_epochs=2, random_state=0).fit(labels)
+
+
+def point(**kwargs):
+    return sb3_pref.make_env("point-reach", seed=0, **kwargs)
+
+
+# ---------------------------------------------------------------------------------------------- the protocol
 def test_expert_succeeds_and_standing_still_does_not():
     good = evaluate(Expert(), make_point_env(), n_episodes=8, seed=0)
     bad = evaluate(Still(), make_point_env(), n_episodes=8, seed=0)
@@ -82,3 +128,141 @@ def test_seed_fixes_the_run_and_bad_input_fails_cleanly():
         evaluate(Expert(), DummyVecEnv([make_point_env]))
     with pytest.raises(ValueError, match="n_episodes must be >= 1, got 0"):
         evaluate(Expert(), make_point_env(), n_episodes=0)
+
+
+def test_each_episode_has_its_own_seed(model):
+    env = point()
+    out = evaluate(model, env, 4, seed=10)
+    assert out["episode_seeds"] == [10, 11, 12, 13]
+    for i in range(4):  # episode i is the first episode of a run seeded 10 + i
+        alone = evaluate(model, env, 1, seed=10 + i)
+        assert alone["episode_returns"][0] == out["episode_returns"][i]
+        assert alone["episode_lengths"][0] == out["episode_lengths"][i]
+    # seed=None: fresh seeds, one per episode, reported; replaying them gives the same episodes
+    a, b = evaluate(model, env, 6), evaluate(model, env, 6)
+    assert len(set(a["episode_seeds"])) == 6 and a["episode_seeds"] != b["episode_seeds"]
+    first = evaluate(model, env, 1, seed=a["episode_seeds"][2])
+    assert first["episode_returns"][0] == a["episode_returns"][2]
+
+
+# ---------------------------------------------------------------------------------------------- batched == sequential
+@pytest.mark.parametrize("make_policy", ["iql", "iql-metaworld-size", "dppo"])
+def test_deterministic_predict_is_batch_invariant(make_policy, data):
+    """A row's action does not depend on the batch it is predicted in (nn.Linear on B rows differs by ~1e-7)."""
+    rng = np.random.default_rng(0)
+    if make_policy == "iql":
+        policy, obs = IQL("MlpPolicy", None, dataset=data, device="cpu", seed=0), rng.uniform(-1, 1, (300, 4))
+    elif make_policy == "iql-metaworld-size":  # box-close: 39 -> 256 -> 256 -> 4
+        big = {
+            "observations": rng.standard_normal((64, 39)), "actions": rng.uniform(-1, 1, (64, 4)),
+            "rewards": np.zeros(64), "next_observations": rng.standard_normal((64, 39)), "terminals": np.zeros(64),
+        }  # fmt: skip
+        policy, obs = IQL("MlpPolicy", None, dataset=big, device="cpu", seed=0), rng.standard_normal((300, 39))
+    else:
+        prefs = ScriptedTeacher(segment_length=10).sample(data, 20, seed=0)
+        policy = DPPO("MlpPolicy", None, preferences=prefs, device="cpu", seed=0, policy_kwargs={"net_arch": [64, 64]})
+        obs = rng.uniform(-1, 1, (300, 4))
+    obs = obs.astype(np.float32)
+    rows = np.concatenate([policy.predict(o[None], deterministic=True)[0] for o in obs])
+    assert np.array_equal(np.concatenate([policy.predict(o, deterministic=True)[0][None] for o in obs[:5]]), rows[:5])
+    for batch in (2, 7, 50, 300):
+        batched = np.concatenate([policy.predict(obs[i : i + batch])[0] for i in range(0, len(obs), batch)])
+        assert np.array_equal(batched, rows), batch
+    th.set_num_threads(2)  # a one-row matmul on two threads rounds differently unless computed like the batched ones
+    for batch in (1, 2, 7, 60):
+        batched = np.concatenate([policy.predict(obs[i : min(i + batch, 60)])[0] for i in range(0, 60, batch)])
+        assert np.array_equal(batched, rows[:60]), (2, batch)
+
+
+def test_batched_evaluation_equals_the_sequential_loop_exactly(model):
+    env = point()
+    sequential = evaluate(model, env, 30, seed=1, max_parallel=1)
+    assert 0.2 < sequential["success_rate"] < 1.0  # episodes of different lengths: slots get reused
+    assert len(set(sequential["episode_lengths"])) > 3
+    for kwargs in ({}, {"max_parallel": 7}):
+        batched = evaluate(model, env, 30, seed=1, **kwargs)
+        for key in KEYS:
+            assert batched[key] == sequential[key], (kwargs, key)
+        assert batched["success_rate"] == sequential["success_rate"]
+
+
+def test_workers_equal_in_process_with_a_learned_reward(model, reward, data):
+    env = LearnedRewardWrapper(point(), reward, dataset=data, normalize="minmax")
+    in_process = evaluate(model, env, 12, seed=3)
+    with Evaluator(env, n_envs=2) as evaluator:
+        workers = evaluator.evaluate(model, 12, seed=3)
+        processes = [w.process for w in evaluator._workers]
+        again = evaluator.evaluate(model, 5, seed=3)  # the same workers serve the next call
+        assert [w.process for w in evaluator._workers] == processes and all(p.is_alive() for p in processes)
+    assert len(processes) == 2 and not any(p.is_alive() for p in processes)  # closed
+    for key in (*KEYS, "episode_gt_returns"):
+        assert workers[key] == in_process[key], key
+    assert again["episode_returns"] == in_process["episode_returns"][:5]
+    assert in_process["episode_returns"] != in_process["episode_gt_returns"]
+    # copies share the reward model and the scale, and carry no dataset (nothing is relabeled again)
+    copy = env_recipe(env)()
+    assert copy.reward_model is reward and copy._scale == env._scale and copy.dataset is None
+
+
+def test_worker_errors_name_the_worker():
+    broken = functools.partial(sb3_pref.make_env, "no-such-env")  # fails in the worker, at its first env
+    message = r"evaluation worker sb3-pref-eval-\d failed:(.|\n)*unknown environment 'no-such-env'"
+    with pytest.raises(RuntimeError, match=message):
+        evaluate(Expert(), broken, 2, seed=0, n_envs=2)
+
+
+def test_an_env_that_cannot_be_copied_runs_one_episode_at_a_time(model):
+    reference = evaluate(model, point(), 6, seed=2)
+    handmade = make_point_env()  # not made by make_env: no recipe
+    assert env_recipe(handmade) is None and not Evaluator(handmade).copyable
+    assert evaluate(model, handmade, 6, seed=2)["episode_returns"] == reference["episode_returns"]
+    with pytest.warns(UserWarning, match="cannot be copied"):
+        out = evaluate(model, handmade, 6, seed=2, n_envs=2)
+    assert out["episode_returns"] == reference["episode_returns"]
+    # a callable is a recipe: its envs are copied and run side by side
+    assert evaluate(model, lambda: make_point_env(), 6, seed=2)["episode_returns"] == reference["episode_returns"]
+
+
+def test_bad_arguments_fail_clearly(model):
+    env = point()
+    for bad in (0, -1):
+        with pytest.raises(ValueError, match=rf"n_envs must be >= 1, got {bad}"):
+            evaluate(model, env, 2, n_envs=bad)
+    for bad in (1.5, "2", True):
+        with pytest.raises(ValueError, match="n_envs must be an integer >= 1"):
+            evaluate(model, env, 2, n_envs=bad)
+    with pytest.raises(ValueError, match=r"n_episodes must be an integer >= 1, got 2\.5"):
+        evaluate(model, env, 2.5)
+    with pytest.raises(ValueError, match="max_parallel must be >= 1, got 0"):
+        evaluate(model, env, 2, max_parallel=0)
+    with pytest.raises(ValueError, match="start_method must be one of"):
+        evaluate(model, env, 2, start_method="fork")
+    with pytest.raises(TypeError, match="env must be a gymnasium env or a zero-argument callable"):
+        evaluate(model, 3, 2)
+    with pytest.raises(ValueError, match="needs a predict that takes a batch"):
+        evaluate(Expert(), env, 3, seed=0)  # Expert.predict handles one observation only
+    assert evaluate(Expert(), env, 3, seed=0, max_parallel=1)["success_rate"] == 1.0
+
+
+# ---------------------------------------------------------------------------------------------- the callback
+def test_callback_writes_evaluations_npz_like_eval_callback(tmp_path, data):
+    env = point()
+    model = IQL("MlpPolicy", LearnedRewardWrapper(env, None, dataset=data), seed=0, device="cpu",
+                policy_kwargs={"net_arch": [32, 32]})  # fmt: skip
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    callback = BatchedEvalCallback(point(), n_eval_episodes=3, eval_freq=10, log_path=tmp_path, seed=100, verbose=0)
+    model.learn(20, callback=callback, log_interval=10)
+    with np.load(tmp_path / "evaluations.npz") as npz:
+        assert sorted(npz.files) == ["ep_lengths", "results", "successes", "timesteps"]
+        np.testing.assert_array_equal(npz["timesteps"], [10, 20])
+        assert npz["results"].shape == npz["ep_lengths"].shape == npz["successes"].shape == (2, 3)
+        final = evaluate(model, point(), 3, seed=100)  # the last evaluation saw the final weights
+        assert npz["results"][-1].tolist() == final["episode_returns"]
+        assert npz["ep_lengths"][-1].tolist() == final["episode_lengths"]
+        assert npz["successes"][-1].tolist() == final["episode_successes"]
+    progress = pd.read_csv(tmp_path / "progress.csv")
+    rows = progress.dropna(subset=["eval/mean_reward"])
+    assert len(rows) == 2 and rows["eval/mean_reward"].iloc[-1] == pytest.approx(final["mean_return"])
+    assert rows["eval/success_rate"].iloc[-1] == final["success_rate"]
+    assert callback.evaluator._closed  # the callback made its evaluator, so it closed it at the end of training
+    assert os.path.exists(tmp_path / "evaluations.npz")

@@ -64,7 +64,7 @@ def test_iql_learns_point_reach(point_data):
 def test_train_matches_straightforward_iql():
     """Same weights, same batches: the fused update gives CORL's losses and parameters (cosine lr included)."""
     steps = 3
-    model = IQL("MlpPolicy", None, dataset=random_data(1000), seed=0, normalize_obs=False)
+    model = IQL("MlpPolicy", None, dataset=random_data(1000), seed=0, normalize_obs=False, precision="fp32")
     th.manual_seed(1)
     ref = ReferenceIQL(39, 4, max_steps=steps)
     ref.copy_to(model.policy)

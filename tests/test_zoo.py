@@ -185,7 +185,7 @@ def test_one_conf_file_serves_every_algorithm(tmp_path):
         args = zoo_cli.build_parser().parse_args(["--algo", algo, "--env", "box-close", "-conf", str(grid)])
         config, _ = zoo_cli.resolve_config(args)
         steps[algo] = config[algo]["n_timesteps"]
-        assert config["eval"] == {"eval_freq": 5000, "eval_episodes": 10, "final_eval_episodes": 10}
+        assert config["eval"] == {"eval_freq": 5000, "eval_episodes": 10, "final_eval_episodes": 10, "n_eval_envs": "auto"}
         assert not set(config) & (set(zoo_cli.ALGOS) - {algo})  # the other algorithms' sections are dropped
     assert steps == {"iql": 10000, "ipl": 10000, "dppo": 10000}
     # The IQL-only file does not silently give IPL the paper's 300k steps.

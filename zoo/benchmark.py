@@ -106,6 +106,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--out", type=str, default="benchmark", help="output folder")
     p.add_argument("-n", "--n-timesteps", type=int, default=None, help="IQL gradient steps per run (default: the yml's)")
+    p.add_argument("--precision", choices=("fp32", "bf16", "auto"), default=None,
+                   help="zoo/train.py --precision for every run (default: the yml's, auto)")
     p.add_argument("--n-jobs", type=int, default=1, help="runs in parallel (local backend)")
     p.add_argument("--threads", type=int, default=None, help="torch threads per run (default: cpu_count // n_jobs)")
     p.add_argument("--backend", choices=("local", "ray"), default="local")
@@ -149,6 +151,8 @@ def make_jobs(args: argparse.Namespace) -> list[Job]:
                 argv = [*flags[:2], "--env", env, "--seed", str(seed), "-f", str(folder), *flags[2:]]
                 if args.n_timesteps is not None:
                     argv += ["-n", str(args.n_timesteps)]
+                if getattr(args, "precision", None) is not None:
+                    argv += ["--precision", args.precision]
                 if args.dataset_dir is not None and (Path(args.dataset_dir) / f"{env}.npz").exists():
                     argv += ["--dataset", str(Path(args.dataset_dir) / f"{env}.npz")]
                 argv += list(args.train_args or [])

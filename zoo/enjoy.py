@@ -30,7 +30,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--exp-id", type=int, default=0, help="run id (0: the latest)")
     p.add_argument("--run", type=str, default=None, help="a run folder (instead of --env/-f/--exp-id)")
     p.add_argument("-n", "--n-episodes", type=int, default=5, help="evaluation episodes")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="episode i is reset with seed + i (evaluation and video)")
+    p.add_argument(
+        "--n-envs", type=int, default=1,
+        help="evaluation worker processes (1: in this process); the episodes run side by side either way",
+    )  # fmt: skip
     p.add_argument("--video", type=str, default=None, help="video path (.gif or .mp4); default <run>/videos/<env>.gif")
     p.add_argument("--video-episodes", type=int, default=1, help="episodes recorded in the video")
     p.add_argument("--fps", type=int, default=30)
@@ -140,8 +144,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     env_name = config["env"]
     env = make_env(env_name, seed=args.seed)
-    scores = evaluate(model, env, n_episodes=args.n_episodes)
-    env.close()
+    try:  # the same episodes as the video: episode i is reset with seed + i
+        scores = evaluate(model, env, n_episodes=args.n_episodes, seed=args.seed, n_envs=args.n_envs)
+    except ValueError as exc:  # a bad -n or --n-envs
+        print(f"zoo/enjoy.py: error: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        env.close()
     scores = {k: (float(v) if isinstance(v, (float, np.floating, int, np.integer)) else v) for k, v in scores.items()}
     print(json.dumps({"run": str(run), "env": env_name, **scores}, indent=2, default=str))
     if not args.no_render:

@@ -21,6 +21,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 
 from sb3_pref.data.dataset import OfflineDataset
+from sb3_pref.precision import DEFAULT_PRECISION, autocast, check_precision, resolve_precision
 from sb3_pref.utils import DataError, check_array
 
 OfflineData = OfflineDataset | Mapping | ReplayBuffer
@@ -201,6 +202,9 @@ class OfflineAlgorithm(BaseAlgorithm):
     :param n_steps: gradient steps run by ``learn()`` when ``total_timesteps`` is not given
     :param normalize_obs: standardise observations with the dataset's mean and std (fitted on the first
         ``learn()``, stored in the policy and saved with the model)
+    :param precision: ``"fp32"``, ``"bf16"`` (the networks' hidden-layer matmuls in bf16 during training; weights,
+        optimizer state, output layers and losses in fp32) or ``"auto"`` (bf16 where the device has fast bf16
+        matmuls, see ``sb3_pref.precision``); ``predict`` always runs in fp32
     """
 
     policy_aliases: dict[str, type] = {}
@@ -221,7 +225,9 @@ class OfflineAlgorithm(BaseAlgorithm):
         verbose: int = 0,
         device: th.device | str = "auto",
         seed: int | None = None,
+        precision: str = DEFAULT_PRECISION,
     ) -> None:
+        check_precision(precision, "precision")
         super().__init__(
             policy,
             env,
@@ -238,6 +244,7 @@ class OfflineAlgorithm(BaseAlgorithm):
         self.n_steps = int(n_steps)
         self.batch_size = int(batch_size)
         self.normalize_obs = bool(normalize_obs)
+        self.precision = precision
         self.dataset = dataset
         self._sampler: TransitionSampler | None = None
         self._obs_stats_fitted = False
@@ -248,6 +255,15 @@ class OfflineAlgorithm(BaseAlgorithm):
     def _excluded_save_params(self) -> list[str]:
         # user data is not ours to copy into every checkpoint
         return [*super()._excluded_save_params(), "dataset", "_sampler"]
+
+    @property
+    def precision_(self) -> str:
+        """The precision training runs in on this device: ``"fp32"`` or ``"bf16"``."""
+        return resolve_precision(getattr(self, "precision", "fp32"), self.device)
+
+    def _autocast(self) -> Any:
+        """The autocast context of the training losses (a no-op in fp32)."""
+        return autocast(self.precision_, self.device)
 
     # ------------------------------------------------------------------ data
     def set_dataset(self, dataset: OfflineData | None) -> None:

@@ -12,6 +12,7 @@ Three suites:
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import importlib
 import importlib.util
@@ -325,4 +326,26 @@ def make_env(
         env = _make_gym(canon, max_episode_steps, **kwargs)
     if seed is not None:
         env.action_space.seed(int(seed))
-    return SeedOnFirstReset(env, None if seed is None else int(seed))
+    out = SeedOnFirstReset(env, None if seed is None else int(seed))
+    # How this env was made, so that sb3_pref.evaluate can build more copies of it (in this process or in
+    # worker processes: a recipe pickles, a MetaWorld env does not).
+    options = {"obs_order": obs_order, "goals": goals, "max_episode_steps": max_episode_steps, **kwargs}
+    out.make_env_recipe = EnvRecipe(name, None if seed is None else int(seed), options)
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvRecipe:
+    """The arguments of one ``make_env`` call; calling it makes a fresh env the same way.
+
+    ``make_env`` stores one on the env it returns (``env.make_env_recipe``). ``reset(seed=s)`` of a
+    ``make_env`` env does not depend on the env's history, so a copy made from the recipe and reset with the same
+    seed plays the same episode as the original.
+    """
+
+    name: str
+    seed: int | None
+    kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    def __call__(self) -> gym.Env:
+        return make_env(self.name, self.seed, **self.kwargs)

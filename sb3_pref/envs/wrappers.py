@@ -7,6 +7,8 @@ reward inference.
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
@@ -155,6 +157,33 @@ class LearnedRewardWrapper(gym.Wrapper):
             reward = float(self._apply_scale(predict_rewards(self.reward_model, self._last_obs[None], act))[0])
         self._last_obs = np.asarray(obs, dtype=np.float32).copy()
         return obs, reward, terminated, truncated, info
+
+    # ------------------------------------------------------------------ copies
+    def copy_recipe(self, inner: Callable[[], gym.Env]) -> RewardEnvRecipe:
+        """A recipe (picklable if ``inner`` and the reward model are) for copies of this wrapper around ``inner()``.
+
+        The copies share the reward model and the normalisation constants and carry no dataset, so they never
+        relabel it; an unfitted ``"minmax"`` scale is fitted here first, as this wrapper's first ``step()`` would.
+        ``sb3_pref.evaluate`` uses it to step several episodes side by side.
+        """
+        if self.reward_model is not None and self.normalize is not None and self._scale is None:
+            self._fit_scale()
+        return RewardEnvRecipe(inner, self.reward_model, self.normalize, self._scale)
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardEnvRecipe:
+    """Makes ``LearnedRewardWrapper(inner(), reward_model)`` with fixed normalisation constants (see ``copy_recipe``)."""
+
+    inner: Callable[[], gym.Env]
+    reward_model: Any
+    normalize: str | None
+    scale: tuple[float, float] | None
+
+    def __call__(self) -> LearnedRewardWrapper:
+        env = LearnedRewardWrapper(self.inner(), self.reward_model)
+        env.normalize, env._scale = self.normalize, self.scale
+        return env
 
 
 class VecLearnedRewardWrapper(VecEnvWrapper):

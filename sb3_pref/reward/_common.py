@@ -99,6 +99,18 @@ def check_labels(mu: np.ndarray, owner: str) -> None:
         )
 
 
+def epoch_bar(n_epochs: int, desc: str, verbose: int) -> Any:
+    """A tqdm bar over ``range(n_epochs)``, shown when ``verbose >= 1`` (a line every 15 s when stderr is not a
+    terminal, so logs stay readable)."""
+    import sys
+
+    from tqdm.auto import tqdm
+
+    tty = hasattr(sys.stderr, "isatty") and sys.stderr.isatty()
+    return tqdm(range(n_epochs), desc=desc, unit="epoch", disable=verbose < 1, mininterval=0.5 if tty else 15.0,
+                dynamic_ncols=tty)  # fmt: skip
+
+
 def save_checkpoint(obj: dict[str, Any], path: str | os.PathLike, force: bool) -> Path:
     """``torch.save`` through a temporary file renamed into place."""
     path = Path(path)

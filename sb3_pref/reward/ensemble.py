@@ -17,6 +17,7 @@ from sklearn.base import BaseEstimator
 
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.data.preferences import PreferenceDataset
+from sb3_pref.precision import DEFAULT_PRECISION, autocast, check_precision, resolve_precision
 from sb3_pref.reward import _common
 from sb3_pref.reward.networks import KINDS, EnsembleMLP, preference_loss, preference_prob
 from sb3_pref.utils import check_array
@@ -34,6 +35,10 @@ class RewardEnsemble(BaseEstimator):
     :param n_members: ensemble size; ``None`` picks 7 for exp and 3 for linear.
     :param device: ``"cpu"``, ``"cuda"`` or ``"auto"``.
     :param predict_batch_size: rows per forward pass in ``predict`` (bounds memory).
+    :param precision: ``"fp32"``, ``"bf16"`` (hidden-layer matmuls of training in bf16; weights, Adam, the output
+        layer, segment sums and the loss in fp32) or ``"auto"`` (bf16 where the device has fast bf16 matmuls);
+        prediction always runs in fp32. The resolved choice is ``precision_``.
+    :param verbose: 0 silent, 1 a progress bar over epochs (loss and accuracy), 2 also a line every 10 epochs.
     """
 
     def __init__(
@@ -47,6 +52,7 @@ class RewardEnsemble(BaseEstimator):
         device: str = "cpu",
         random_state: int | None = None,
         predict_batch_size: int = 16384,
+        precision: str = DEFAULT_PRECISION,
         verbose: int = 0,
     ):
         self.kind = kind
@@ -58,6 +64,7 @@ class RewardEnsemble(BaseEstimator):
         self.device = device
         self.random_state = random_state
         self.predict_batch_size = predict_batch_size
+        self.precision = precision
         self.verbose = verbose
 
     # ------------------------------------------------------------------ fitting
@@ -72,6 +79,7 @@ class RewardEnsemble(BaseEstimator):
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
         if not self.learning_rate > 0:
             raise ValueError(f"learning_rate must be positive, got {self.learning_rate!r}")
+        check_precision(self.precision, "precision")
 
     def _build(self, in_features: int, generator: torch.Generator | None) -> EnsembleMLP:
         n = self.n_members if self.n_members is not None else DEFAULT_MEMBERS[self.kind]
@@ -88,34 +96,47 @@ class RewardEnsemble(BaseEstimator):
         _common.check_labels(mu_np, "RewardEnsemble.fit")
 
         device = _common.resolve_device(self.device)
+        precision = resolve_precision(self.precision, device)
         feats, rows = _pair_table(preferences, device)
         mu = torch.as_tensor(mu_np, device=device)
         val = _pair_table(val_preferences, device) if val_preferences is not None else None
         val_mu = torch.as_tensor(val_preferences.mu, device=device) if val_preferences is not None else None
+        # accuracy counts pairs with a hard label only (ties have no right side)
+        hard, want_second = mu != 0.5, mu > 0.5
 
         generator = torch.Generator().manual_seed(_common.torch_seed(self.random_state))
         net = self._build(feats.shape[1], generator).to(device)
         n_members, n_pairs, length = net.n_members, rows.shape[0], rows.shape[2]
-        optimizer = torch.optim.Adam(net.parameters(), lr=self.learning_rate)
+        # fp32 keeps the single-tensor Adam it always had (bit-identical results); the bf16 path takes the fused
+        # kernel, one call instead of ~10 small ops per parameter tensor
+        optimizer = torch.optim.Adam(net.parameters(), lr=self.learning_rate, fused=True if precision == "bf16" else None)
         best_loss = torch.full((n_members,), float("inf"), device=device)
         best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
         best_epoch = np.zeros(n_members, dtype=np.int64)
         train_loss = np.zeros((self.n_epochs, n_members))
         val_loss = np.zeros((self.n_epochs, n_members)) if val is not None else None
 
-        for epoch in range(self.n_epochs):
+        # bf16: gather the batches from a bf16 copy of the features (autocast would cast every batch anyway)
+        train_feats = feats.to(torch.bfloat16) if precision == "bf16" else feats
+        bar = _common.epoch_bar(self.n_epochs, f"MR-{self.kind} x {n_members}", self.verbose)
+        for epoch in bar:
             # one permutation of the pairs per member, drawn on the CPU generator (device-independent)
             perms = torch.argsort(torch.rand(n_members, n_pairs, generator=generator), dim=1).to(device)
             epoch_loss = torch.zeros(n_members, device=device)
+            epoch_correct = torch.zeros(n_members, device=device) if not bar.disable else None
             for lo in range(0, n_pairs, self.batch_size):
                 batch = perms[:, lo : lo + self.batch_size]  # (E, B)
-                x = feats[rows[batch].reshape(n_members, -1)]  # (E, B * 2 * L, F)
-                ret = net(x).reshape(n_members, batch.shape[1], 2, length).sum(-1)
+                x = train_feats[rows[batch].reshape(n_members, -1)]  # (E, B * 2 * L, F)
+                with autocast(precision, device):
+                    ret = net(x).reshape(n_members, batch.shape[1], 2, length).sum(-1)
                 losses = preference_loss(ret[..., 0], ret[..., 1], mu[batch], self.kind)  # (E, B)
                 optimizer.zero_grad(set_to_none=True)
                 losses.mean(1).sum().backward()  # sum over members: each member gets its own mean-loss gradient
                 optimizer.step()
                 epoch_loss += losses.detach().sum(1)
+                if epoch_correct is not None:
+                    right = (ret[..., 1] > ret[..., 0]) == want_second[batch]
+                    epoch_correct += (right & hard[batch]).sum(1)
             epoch_loss /= n_pairs
             train_loss[epoch] = epoch_loss.cpu().numpy()
             improved = epoch_loss < best_loss
@@ -128,16 +149,25 @@ class RewardEnsemble(BaseEstimator):
                         best_state[k] = torch.where(mask, v, best_state[k])
             if val is not None:
                 val_loss[epoch] = self._pair_losses(net, *val, val_mu).mean(1).cpu().numpy()
-            if self.verbose and (epoch % 10 == 0 or epoch == self.n_epochs - 1):
+            if epoch_correct is not None:
+                postfix = {"loss": f"{train_loss[epoch].mean():.4f}"}
+                if bool(hard.any()):
+                    postfix["acc"] = f"{float(epoch_correct.mean()) / int(hard.sum()):.3f}"
+                if val_loss is not None:
+                    postfix["val_loss"] = f"{val_loss[epoch].mean():.4f}"
+                bar.set_postfix(postfix, refresh=False)
+            if self.verbose >= 2 and (epoch % 10 == 0 or epoch == self.n_epochs - 1):
                 msg = f"epoch {epoch}: train loss {train_loss[epoch].mean():.4f}"
                 if val_loss is not None:
                     msg += f", val loss {val_loss[epoch].mean():.4f}"
-                print(msg)
+                bar.write(msg)
+        bar.close()
 
         net.load_state_dict(best_state)
         net.eval()
         self.net_ = net
         self.device_ = device
+        self.precision_ = precision
         self.n_members_ = n_members
         self.obs_dim_, self.act_dim_ = dataset.obs_dim, dataset.act_dim
         self.n_features_in_ = dataset.obs_dim + dataset.act_dim
@@ -233,6 +263,7 @@ class RewardEnsemble(BaseEstimator):
             "act_dim": self.act_dim_,
             "n_members": self.n_members_,
             "segment_length": self.segment_length_,
+            "precision_": self.precision_,
             "state_dict": {k: v.detach().cpu() for k, v in self.net_.state_dict().items()},
             "fit": {
                 "best_epoch": torch.as_tensor(self.best_epoch_),
@@ -253,6 +284,7 @@ class RewardEnsemble(BaseEstimator):
         params["device"] = _common.loaded_device(params["device"], device)
         model = cls(**params)
         model.device_ = _common.resolve_device(model.device)
+        model.precision_ = obj.get("precision_", "fp32")
         model.net_ = model._build(obj["obs_dim"] + obj["act_dim"], None)
         model.net_.load_state_dict(obj["state_dict"])
         model.net_.to(model.device_).eval()

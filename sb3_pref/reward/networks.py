@@ -14,6 +14,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from sb3_pref.precision import full_precision
+
 KINDS = ("exp", "linear")
 LINEAR_EPS = 1e-6  # the eps of P(2 > 1) = sum r2 / (sum r1 + sum r2 + eps)
 
@@ -65,9 +67,15 @@ class EnsembleMLP(nn.Module):
         return self.layers[0].n_members
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """(E, B, in) or (B, in) -> per-step rewards (E, B)."""
+        """(E, B, in) or (B, in) -> per-step rewards (E, B).
+
+        Under bf16 autocast the hidden layers run in bf16 and the output layer in fp32, so that per-step
+        rewards (summed over segments) carry fp32 precision."""
         for layer in self.layers[:-1]:
             x = F.relu(layer(x))
+        if torch.is_autocast_enabled(x.device.type):
+            with full_precision(x):
+                return output_activation(self.layers[-1](x.float()).squeeze(-1), self.kind)
         return output_activation(self.layers[-1](x).squeeze(-1), self.kind)
 
     def member(self, i: int) -> nn.Sequential:

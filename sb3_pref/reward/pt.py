@@ -21,6 +21,7 @@ from torch import nn
 
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.data.preferences import PreferenceDataset
+from sb3_pref.precision import DEFAULT_PRECISION, autocast, check_precision, full_precision, resolve_precision
 from sb3_pref.reward import _common
 from sb3_pref.utils import DataError, check_array
 
@@ -86,9 +87,15 @@ class PreferenceTransformer(nn.Module):
         for block in self.blocks:
             x = block(x, mask[:, None])
         h = self.ln_f(x)[:, 1::2]  # outputs at the a_t tokens (they see s_<=t and a_<=t)
-        d = self.pref_attn_dim
+        if torch.is_autocast_enabled(h.device.type):  # bf16: the reward head and the preference attention in fp32
+            with full_precision(h):
+                return self._head(h.float(), valid)
+        return self._head(h, valid)
+
+    def _head(self, h: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        d, t = self.pref_attn_dim, h.shape[1]
         q, k, r = self.pref(h).split([d, d, 1], dim=-1)
-        pmask = valid[:, None, :] | torch.eye(t, dtype=torch.bool, device=x.device)
+        pmask = valid[:, None, :] | torch.eye(t, dtype=torch.bool, device=h.device)
         z = F.scaled_dot_product_attention(q[:, None], k[:, None], r[:, None], attn_mask=pmask[:, None])[:, 0, :, 0]
         score = (z * valid).sum(1) / valid.sum(1).clamp_min(1)
         return score, r[..., 0]
@@ -100,6 +107,10 @@ class PTReward(BaseEstimator):
     Defaults follow the setting the CUDA/LiRE code used: 3 layers, 1 head, embedding 256, dropout 0.1,
     AdamW lr 1e-4, weight decay 0.01, relabeling window 25. The weights of the epoch with the lowest training loss
     are kept. Positions are window-local (1..T, 0 for padding), as in the PT code.
+
+    ``precision="bf16"`` trains the embeddings and transformer blocks under bf16 autocast, the reward head and the
+    preference attention in fp32; ``"auto"`` picks bf16 where the device has fast bf16 matmuls (``precision_``
+    holds the choice). Prediction runs in fp32. ``verbose=1`` shows a progress bar over epochs (loss, accuracy).
     """
 
     def __init__(
@@ -117,6 +128,7 @@ class PTReward(BaseEstimator):
         device: str = "cpu",
         random_state: int | None = None,
         predict_batch_size: int = 1024,
+        precision: str = DEFAULT_PRECISION,
         verbose: int = 0,
     ):
         self.n_layers = n_layers
@@ -132,6 +144,7 @@ class PTReward(BaseEstimator):
         self.device = device
         self.random_state = random_state
         self.predict_batch_size = predict_batch_size
+        self.precision = precision
         self.verbose = verbose
 
     def _build(self, obs_dim: int, act_dim: int, max_positions: int) -> PreferenceTransformer:
@@ -146,6 +159,7 @@ class PTReward(BaseEstimator):
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
         if not 0 <= self.dropout < 1:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout!r}")
+        check_precision(self.precision, "precision")
 
     def _rng_devices(self, device: torch.device) -> list[int]:
         return [device.index or 0] if device.type == "cuda" else []
@@ -160,6 +174,7 @@ class PTReward(BaseEstimator):
             _common.check_dataset_dims(val_ds, dataset.obs_dim, dataset.act_dim, "PTReward.fit (val_preferences)")
         _common.check_labels(preferences.mu, "PTReward.fit")
         device = _common.resolve_device(self.device)
+        precision = resolve_precision(self.precision, device)
         length = preferences.segment_length
         obs, act, rows = _segment_table(preferences, device)
         mu = torch.as_tensor(preferences.mu, device=device)
@@ -173,31 +188,42 @@ class PTReward(BaseEstimator):
             best_loss, best_epoch = float("inf"), 0
             best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
             train_loss = np.zeros(self.n_epochs)
-            for epoch in range(self.n_epochs):
+            hard, want_second = mu != 0.5, mu > 0.5
+            bar = _common.epoch_bar(self.n_epochs, "PT", self.verbose)
+            for epoch in bar:
                 net.train()
                 perm = torch.randperm(n_pairs).to(device)
-                total = 0.0
+                total, correct = 0.0, 0
                 for lo in range(0, n_pairs, self.batch_size):
                     batch = perm[lo : lo + self.batch_size]
                     seg = rows[batch].reshape(-1, length)  # (2B, L): first, second, first, ...
                     valid = torch.ones(seg.shape, dtype=torch.bool, device=device)
-                    score, _ = net(obs[seg], act[seg], steps.expand_as(seg), valid)
+                    with autocast(precision, device):
+                        score, _ = net(obs[seg], act[seg], steps.expand_as(seg), valid)
                     score = score.view(-1, 2)
                     loss = F.binary_cross_entropy_with_logits(score[:, 1] - score[:, 0], mu[batch])
                     optimizer.zero_grad(set_to_none=True)
                     loss.backward()
                     optimizer.step()
                     total += float(loss.detach()) * len(batch)
+                    if not bar.disable:
+                        correct += int((((score[:, 1] > score[:, 0]) == want_second[batch]) & hard[batch]).sum())
                 train_loss[epoch] = total / n_pairs
                 if train_loss[epoch] < best_loss:
                     best_loss, best_epoch = float(train_loss[epoch]), epoch
                     best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
-                if self.verbose and (epoch % 10 == 0 or epoch == self.n_epochs - 1):
-                    print(f"epoch {epoch}: train loss {train_loss[epoch]:.4f}")
+                if not bar.disable:
+                    postfix = {"loss": f"{train_loss[epoch]:.4f}"}
+                    if bool(hard.any()):
+                        postfix["acc"] = f"{correct / int(hard.sum()):.3f}"
+                    bar.set_postfix(postfix, refresh=False)
+                if self.verbose >= 2 and (epoch % 10 == 0 or epoch == self.n_epochs - 1):
+                    bar.write(f"epoch {epoch}: train loss {train_loss[epoch]:.4f}")
+            bar.close()
 
         net.load_state_dict(best_state)
         net.eval()
-        self.net_, self.device_ = net, device
+        self.net_, self.device_, self.precision_ = net, device, precision
         self.obs_dim_, self.act_dim_ = dataset.obs_dim, dataset.act_dim
         self.n_features_in_ = dataset.obs_dim + dataset.act_dim
         self.segment_length_ = length
@@ -293,6 +319,7 @@ class PTReward(BaseEstimator):
             "act_dim": self.act_dim_,
             "segment_length": self.segment_length_,
             "max_positions": self.max_positions_,
+            "precision_": self.precision_,
             "state_dict": {k: v.detach().cpu() for k, v in self.net_.state_dict().items()},
             "fit": {
                 "best_epoch": self.best_epoch_,
@@ -312,6 +339,7 @@ class PTReward(BaseEstimator):
         params["device"] = _common.loaded_device(params["device"], device)
         model = cls(**params)
         model.device_ = _common.resolve_device(model.device)
+        model.precision_ = obj.get("precision_", "fp32")
         model.net_ = model._build(obj["obs_dim"], obj["act_dim"], obj["max_positions"])
         model.net_.load_state_dict(obj["state_dict"])
         model.net_.to(model.device_).eval()

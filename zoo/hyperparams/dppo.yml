@@ -24,6 +24,7 @@ default: &default
     n_epochs: 200
     learning_rate: 1.0e-3
     batch_size: 32
+    precision: auto       # bf16 hidden-layer matmuls where the CPU/GPU has fast bf16, else fp32 (docs/precision.md)
   augmentation:
     method: none          # the paper's DPPO (An et al. 2023) row uses the 500 labeled pairs only; `--augment cuda` for Fig. 4b
     n_pairs: 10000
@@ -31,6 +32,7 @@ default: &default
     z: 3.1
     k_max: 20
   dppo:
+    precision: auto
     n_timesteps: 300000
     policy: MlpPolicy
     policy_kwargs: "dict(net_arch=[256, 256])"
@@ -39,6 +41,8 @@ default: &default
     eval_freq: 5000
     eval_episodes: 50
     final_eval_episodes: 50
+    n_eval_envs: auto     # worker processes stepping the eval envs (--n-eval-envs); auto: 2 on MetaWorld/DMControl
+                          # with >= 2 CPUs, 1 (in-process) otherwise; results do not depend on it (docs/zoo.md#evaluation)
 
 # ---- MetaWorld: the defaults apply unchanged.
 box-close:

@@ -35,6 +35,7 @@ default: &default
     n_epochs: 200
     learning_rate: 1.0e-3
     batch_size: 32
+    precision: auto       # bf16 hidden-layer matmuls where the CPU/GPU has fast bf16, else fp32 (docs/precision.md)
   augmentation:
     method: cuda
     n_pairs: 10000        # about 10k augmented pairs
@@ -47,6 +48,7 @@ default: &default
     n_epochs: 200
     learning_rate: 1.0e-3
     batch_size: 32
+    precision: auto       # as score.precision (PT: set under reward.pt, or here for every model)
     normalize: null       # the CUDA authors feed rewards in [0, 2] to IQL unscaled; "minmax" scales to [0, 1] (LiRE)
     pt: {}                # sb3_pref.PTReward kwargs when model is pt (its defaults are the paper's)
   iql:
@@ -59,11 +61,14 @@ default: &default
     tau: 0.005            # the reference code's 0.005 (Table 7 prints 0.05)
     beta: 3.0             # temperature
     expectile: 0.7
+    precision: auto       # the fused update's hidden-layer matmuls in bf16 where fast (docs/precision.md)
     log_interval: 1000    # gradient steps between progress.csv rows
   eval:
     eval_freq: 5000       # gradient steps between evaluations (LiRE)
     eval_episodes: 50     # LiRE evaluates 50 episodes
     final_eval_episodes: 50
+    n_eval_envs: auto     # worker processes stepping the eval envs (--n-eval-envs); auto: 2 on MetaWorld/DMControl
+                          # with >= 2 CPUs, 1 (in-process) otherwise; results do not depend on it (docs/zoo.md#evaluation)
 
 # ---- MetaWorld (500-step episodes; success = success at any step). The paper's values apply unchanged.
 box-close:

@@ -24,6 +24,7 @@ from sb3_pref.algos.dppo.policies import DPPOPolicy, MlpPolicy
 from sb3_pref.algos.ipl.ipl import SegmentSampler, check_preferences
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.data.preferences import PreferenceDataset
+from sb3_pref.precision import DEFAULT_PRECISION
 from sb3_pref.utils import DataError
 
 SelfDPPO = TypeVar("SelfDPPO", bound="DPPO")
@@ -101,6 +102,7 @@ class DPPO(OfflineAlgorithm):
         verbose: int = 0,
         seed: int | None = None,
         device: th.device | str = "auto",
+        precision: str = DEFAULT_PRECISION,
         _init_setup_model: bool = True,
     ) -> None:
         if preferences is not None:
@@ -121,6 +123,7 @@ class DPPO(OfflineAlgorithm):
             verbose=verbose,
             device=device,
             seed=seed,
+            precision=precision,
         )
         for name, value in (("predictor_epochs", predictor_epochs), ("predictor_batch_size", predictor_batch_size)):
             if int(value) != value or value < 1:
@@ -241,7 +244,8 @@ class DPPO(OfflineAlgorithm):
             sums = th.zeros(3, device=self.device)
             for lo in range(0, len(pairs), bs):
                 idx = perm[lo : lo + bs]
-                score = policy.predictor(feats[idx]).squeeze(-1).mean(-1)  # (B, 2): mean per-step output
+                with self._autocast():
+                    score = policy.predictor(feats[idx]).squeeze(-1).mean(-1)  # (B, 2): mean per-step output
                 logits = score[:, 1] - score[:, 0]
                 loss = F.binary_cross_entropy_with_logits(logits, target[idx])
                 smooth = th.zeros((), device=self.device)
@@ -251,7 +255,8 @@ class DPPO(OfflineAlgorithm):
                     offset = th.round(th.randn(len(idx), generator=gen, device=self.device) * self.smooth_sigma).long()
                     last = self._episode_last_row(ends, n_rows)
                     near = th.minimum(th.maximum(ends + offset, self._windows["start"][ends]), last)
-                    smooth = (self._window_scores(ends, length) - self._window_scores(near, length)).square().mean()
+                    with self._autocast():
+                        smooth = (self._window_scores(ends, length) - self._window_scores(near, length)).square().mean()
                 policy.predictor_optimizer.zero_grad(set_to_none=True)
                 (loss + self.smooth_weight * smooth).backward()
                 policy.predictor_optimizer.step()
@@ -320,7 +325,9 @@ class DPPO(OfflineAlgorithm):
             rows, mask = self._window_rows(ends, length)
             obs, actions = self._windows["obs"][rows], self._windows["actions"][rows]
             # normalised per-step action distance, averaged over each window's steps (DPPO's d(pi, sigma))
-            diff = (policy.actor(obs) - actions) / ACTION_RANGE
+            with self._autocast():  # bf16: the actor's hidden layers; its output and the loss stay fp32
+                mean_action = policy.actor(obs)
+            diff = (mean_action - actions) / ACTION_RANGE
             step_dist = diff.square().sum(-1).clamp_min(1e-12).sqrt()  # the clamp zeroes the norm's gradient at 0
             dist = (step_dist * mask).sum(1) / mask.sum(1)
             # windows in descending score order; pair (i, j), i < j, is "i preferred to j"

@@ -12,6 +12,9 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
+from sb3_pref.algos.iql.policies import rowwise_forward
+from sb3_pref.algos.torch_layers import MLP
+
 
 class Dropout(nn.Module):
     """Inverted dropout, equal in distribution to ``nn.Dropout`` (p rounded to a multiple of 2^-16), ~4x faster on CPU.
@@ -49,7 +52,7 @@ def mlp(in_dim: int, out_dim: int, net_arch: list[int], activation_fn: type[nn.M
         if dropout > 0:
             layers.append(Dropout(dropout))
     layers.append(nn.Linear(dims[-1], out_dim))
-    return nn.Sequential(*layers)
+    return MLP(*layers)
 
 
 class DPPOPolicy(BasePolicy):
@@ -137,8 +140,9 @@ class DPPOPolicy(BasePolicy):
         return self.predictor(th.cat([self.normalize_obs(obs), actions], -1)).squeeze(-1)
 
     def _predict(self, observation: th.Tensor, deterministic: bool = True) -> th.Tensor:
-        # the actor is deterministic; predict() runs in eval mode, so dropout is off
-        return self.actor(self.normalize_obs(observation.float().flatten(1)))
+        # the actor is deterministic; predict() runs in eval mode, so dropout is off. Row by row (batch-invariant):
+        # evaluating episodes side by side gives the actions of one-row calls, bit for bit
+        return rowwise_forward(self.actor, self.normalize_obs(observation.float().flatten(1)))
 
     def forward(self, obs: th.Tensor, deterministic: bool = True) -> th.Tensor:
         return self._predict(obs, deterministic)

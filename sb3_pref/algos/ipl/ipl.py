@@ -22,6 +22,7 @@ from sb3_pref.algos.common import OfflineData
 from sb3_pref.algos.iql.iql import IQL
 from sb3_pref.algos.ipl.policies import IPLPolicy, MlpPolicy
 from sb3_pref.data.preferences import PreferenceDataset
+from sb3_pref.precision import DEFAULT_PRECISION
 from sb3_pref.utils import DataError
 
 SelfIPL = TypeVar("SelfIPL", bound="IPL")
@@ -158,6 +159,7 @@ class IPL(IQL):
         verbose: int = 0,
         seed: int | None = None,
         device: th.device | str = "auto",
+        precision: str = DEFAULT_PRECISION,
         _init_setup_model: bool = True,
     ) -> None:
         if preferences is not None:
@@ -184,6 +186,7 @@ class IPL(IQL):
             verbose=verbose,
             seed=seed,
             device=device,
+            precision=precision,
             _init_setup_model=False,
         )
         if int(preference_batch_size) != preference_batch_size or preference_batch_size < 1:
@@ -269,30 +272,31 @@ class IPL(IQL):
             next_obs, not_done = th.cat([next_p, next_r]), th.cat([not_done_p, not_done_r])
             obs_actions = th.cat([obs, actions], 1)
 
-            with th.no_grad():
-                target_q = policy.critic_target(obs_actions).min(0).values
-                discount = self.gamma * not_done
-                next_v = policy.value_net(next_obs).squeeze(-1)
-                if self.target_clipping:
-                    q_lim = 1.0 / (self.chi2_coeff * (1.0 - discount))
-                    next_v = th.maximum(th.minimum(next_v, q_lim), -q_lim)
+            with self._autocast():  # bf16: hidden layers in bf16, outputs and losses in fp32
+                with th.no_grad():
+                    target_q = policy.critic_target(obs_actions).min(0).values
+                    discount = self.gamma * not_done
+                    next_v = policy.value_net(next_obs).squeeze(-1)
+                    if self.target_clipping:
+                        q_lim = 1.0 / (self.chi2_coeff * (1.0 - discount))
+                        next_v = th.maximum(th.minimum(next_v, q_lim), -q_lim)
 
-            # L_V: IQL's expectile regression of V(s) towards min_i Q_target_i(s, a)
-            v = policy.value_net(obs).squeeze(-1)
-            adv = target_q - v
-            value_loss = self._mix(th.where(adv < 0, 1.0 - self.expectile, self.expectile) * adv.square(), n_pref)
+                # L_V: IQL's expectile regression of V(s) towards min_i Q_target_i(s, a)
+                v = policy.value_net(obs).squeeze(-1)
+                adv = target_q - v
+                value_loss = self._mix(th.where(adv < 0, 1.0 - self.expectile, self.expectile) * adv.square(), n_pref)
 
-            # implicit reward r = Q(s, a) - gamma V(s') of each critic, (2, steps)  (IPL Eq. 5)
-            reward = policy.critic(obs_actions) - discount * next_v
-            r_pref = reward[:, :n_pref].view(2, -1, 2, length).sum(-1)  # (critics, pairs, side)
-            # Bradley-Terry on segment sums of r, mu = P(second preferred)  (IPL Eq. 6)
-            preference_loss = F.binary_cross_entropy_with_logits(r_pref[..., 1] - r_pref[..., 0], mu.expand(2, -1))
-            # chi-square regularisation c E[r^2] over preference and replay steps  (IPL Eq. 8)
-            chi2_loss = self.chi2_coeff * self._mix(reward.square().mean(0), n_pref)
+                # implicit reward r = Q(s, a) - gamma V(s') of each critic, (2, steps)  (IPL Eq. 5)
+                reward = policy.critic(obs_actions) - discount * next_v
+                r_pref = reward[:, :n_pref].view(2, -1, 2, length).sum(-1)  # (critics, pairs, side)
+                # Bradley-Terry on segment sums of r, mu = P(second preferred)  (IPL Eq. 6)
+                preference_loss = F.binary_cross_entropy_with_logits(r_pref[..., 1] - r_pref[..., 0], mu.expand(2, -1))
+                # chi-square regularisation c E[r^2] over preference and replay steps  (IPL Eq. 8)
+                chi2_loss = self.chi2_coeff * self._mix(reward.square().mean(0), n_pref)
 
-            # L_pi: IQL's advantage-weighted regression
-            weights = th.exp(self.beta * adv.detach()).clamp(max=self.max_exp_adv)
-            actor_loss = self._mix(-weights * policy.actor.log_prob(obs, actions), n_pref)
+                # L_pi: IQL's advantage-weighted regression
+                weights = th.exp(self.beta * adv.detach()).clamp(max=self.max_exp_adv)
+                actor_loss = self._mix(-weights * policy.actor.log_prob(obs, actions), n_pref)
 
             # disjoint parameters, detached targets: one backward and one Adam step update V, Q and pi
             policy.optimizer.zero_grad(set_to_none=False)  # grads are views of IQLPolicy's flat buffers: keep them

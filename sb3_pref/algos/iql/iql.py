@@ -18,6 +18,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 
 from sb3_pref.algos.common import OfflineAlgorithm, OfflineData
+from sb3_pref.precision import DEFAULT_PRECISION
 from sb3_pref.algos.iql.policies import (
     _HALF_LOG_2PI,
     ACTOR,
@@ -80,47 +81,74 @@ class FusedUpdate:
     """
 
     def __init__(
-        self, layout: FusedLayout, batch_size: int, gamma: float, expectile: float, beta: float, max_exp_adv: float
+        self,
+        layout: FusedLayout,
+        batch_size: int,
+        gamma: float,
+        expectile: float,
+        beta: float,
+        max_exp_adv: float,
+        precision: str = "fp32",
     ) -> None:
         self.batch_size, self.gamma, self.expectile = batch_size, gamma, expectile
-        self.beta, self.max_exp_adv = beta, max_exp_adv
+        self.beta, self.max_exp_adv, self.precision = beta, max_exp_adv, precision
         d, n, b = layout.obs_dim, ACTOR - VALUE + 1, batch_size
         data, dims = layout.data, layout.dims
+        # bf16: the hidden layers' matmuls read a bf16 copy of the weights (refreshed every step) and bf16
+        # activations; the output layer, its input, the losses and every gradient written to the layout stay fp32
+        self._w_low = th.empty_like(data, dtype=th.bfloat16) if precision == "bf16" else None
+        low = data.dtype if self._w_low is None else th.bfloat16
+        n_hidden = len(dims) - 2
 
-        def buf(*shape: int) -> th.Tensor:
-            return th.zeros(shape, device=data.device, dtype=data.dtype)
+        def buf(*shape: int, dtype: th.dtype = data.dtype) -> th.Tensor:
+            return th.zeros(shape, device=data.device, dtype=dtype)
 
-        def with_ones(members: int, width: int) -> th.Tensor:
-            x = buf(members, b, width + 1)
+        def with_ones(members: int, width: int, dtype: th.dtype) -> th.Tensor:
+            x = buf(members, b, width + 1, dtype=dtype)
             x[..., width] = 1.0  # the bias input
             return x
 
         # activations with their column of ones: [input, hidden 1, ...]; V and the actor read (s, 0)
-        self.acts_no_grad = [with_ones(3, w) for w in dims[:-1]]
-        self.acts = [with_ones(n, w) for w in dims[:-1]]
+        act_dtypes = [low if i < n_hidden else data.dtype for i in range(len(dims) - 1)]
+        self.acts_no_grad = [with_ones(3, w, dt) for w, dt in zip(dims[:-1], act_dtypes, strict=True)]
+        self.acts = [with_ones(n, w, dt) for w, dt in zip(dims[:-1], act_dtypes, strict=True)]
         x_ng, x = self.acts_no_grad[0], self.acts[0]
         self._sa_no_grad, self._next_s, self._sa, self._s = x_ng[:2, :, :-1], x_ng[2, :, :d], x[1:3, :, :-1], x[::3, :, :d]
         self.out_no_grad = buf(3, 1, b)  # transposed outputs (members, outputs, batch)
         self.out = buf(n, layout.act_dim, b)
         self.d_out = buf(n, layout.act_dim, b)  # V's and the critics' unused rows stay zero
-        self.d_h = [buf(n, b, w) for w in dims[1:-1]]
-        self._fwd_no_grad = self._forward_plan(layout.stacked(TARGET_Q, 3, out_rows=1), self.acts_no_grad, self.out_no_grad)
-        self._fwd = self._forward_plan(layout.stacked(VALUE, n), self.acts, self.out)
-        # backward, last layer first: (input, weight, weight grad, d_h or None, ReLU mask of the input)
-        weights, grads = layout.stacked(VALUE, n), layout.stacked(VALUE, n, grad=True)
+        # gradient w.r.t. each hidden layer's output; the last one comes from the fp32 output layer
+        self.d_h = [buf(n, b, w, dtype=act_dtypes[i + 1]) for i, w in enumerate(dims[1:-1])]
+        no_grad_weights = self._weights(layout, TARGET_Q, 3, out_rows=1)
+        self._fwd_no_grad = self._forward_plan(no_grad_weights, self.acts_no_grad, self.out_no_grad)
+        self._fwd = self._forward_plan(self._weights(layout, VALUE, n), self.acts, self.out)
+        # backward, last layer first: (input, weight, weight grad, d_h or None, ReLU mask of the input, low-precision
+        # copy of the incoming gradient or None)
+        weights, grads = self._weights(layout, VALUE, n), layout.stacked(VALUE, n, grad=True)
         self._bwd = []
         for i in range(len(weights) - 1, -1, -1):
             last, width = i == len(weights) - 1, dims[i]
             w = weights[i][..., :width] if last else weights[i][:, :width, :].transpose(1, 2)
             # the weight gradient goes through a contiguous buffer (bmm writing a strided view loops over members)
-            g_w = (grads[i], buf(*grads[i].shape))
-            self._bwd.append((self.acts[i], w, g_w, self.d_h[i - 1] if i else None, self.acts[i][..., :width]))
+            g_w = (grads[i], buf(*grads[i].shape, dtype=w.dtype))
+            d_h = self.d_h[i - 1] if i else None
+            incoming = self.d_h[i] if not last else None
+            grad_low = buf(*incoming.shape, dtype=low) if incoming is not None and incoming.dtype != low else None
+            self._bwd.append((self.acts[i], w, g_w, d_h, self.acts[i][..., :width], grad_low))
         # views of the outputs and output gradients used by the losses
         o, o_ng, g = self.out, self.out_no_grad, self.d_out
         self.v, self.q, self.pre_mean = o[0, 0], o[1:3, 0], o[-1]
         self.target_q1, self.target_q2, self.next_v = o_ng[0, 0], o_ng[1, 0], o_ng[2, 0]
         self.d_v, self.d_q, self.d_pre_mean = g[0, 0], g[1:3, 0], g[-1]
         self.log_std, self.log_std_grad = layout.log_std(), layout.log_std(grad=True)
+        self._data = data
+
+    def _weights(self, layout: FusedLayout, first: int, n: int, out_rows: int | None = None) -> list[th.Tensor]:
+        """Per-layer weight views: the hidden layers from the bf16 copy (if any), the output layer in fp32."""
+        full = layout.stacked(first, n, out_rows=out_rows)
+        if self._w_low is None:
+            return full
+        return [*layout.stacked(first, n, out_rows=out_rows, source=self._w_low)[:-1], full[-1]]
 
     @staticmethod
     def _forward_plan(layers: list[th.Tensor], acts: list[th.Tensor], out: th.Tensor) -> list[tuple[th.Tensor, ...]]:
@@ -129,15 +157,19 @@ class FusedUpdate:
         plan = []
         for i, w in enumerate(layers[:-1]):
             relu_out = acts[i + 1][..., :-1]
-            plan.append((acts[i], w, relu_out.new_empty(relu_out.shape), relu_out))
+            plan.append((acts[i], w, relu_out.new_empty(relu_out.shape, dtype=w.dtype), relu_out))
         return [*plan, (layers[-1], acts[-1].transpose(1, 2), out, None)]
 
     @staticmethod
     def _forward(plan: list[tuple[th.Tensor, ...]]) -> None:
         for a, b, out, relu_out in plan:
             th.bmm(a, b, out=out)
-            if relu_out is not None:
+            if relu_out is None:
+                continue
+            if relu_out.dtype == out.dtype:
                 th.clamp_min(out, 0.0, out=relu_out)  # the ones column stays 1
+            else:  # bf16 matmul, fp32 input of the output layer
+                relu_out.copy_(out.clamp_min_(0.0))
 
     def __call__(
         self,
@@ -151,6 +183,8 @@ class FusedUpdate:
     ) -> None:
         """Write the gradients of one batch into the layout's ``grad``; add the three losses to ``loss_sums``."""
         inv_b, e = 1.0 / self.batch_size, self.expectile
+        if self._w_low is not None:
+            self._w_low.copy_(self._data)
         self._sa_no_grad.copy_(obs_actions)
         self._next_s.copy_(next_obs)
         self._sa.copy_(obs_actions)
@@ -187,7 +221,9 @@ class FusedUpdate:
 
         # backward through the gradient members; bias gradients come with the weights (the ones column)
         grad = self.d_out
-        for i, (x, w, (g_w, g_tmp), d_h, mask) in enumerate(self._bwd):
+        for i, (x, w, (g_w, g_tmp), d_h, mask, grad_low) in enumerate(self._bwd):
+            if grad_low is not None:  # bf16: the fp32 gradient from the output layer, rounded for the bf16 matmuls
+                grad = grad_low.copy_(grad)
             if i == 0:  # the transposed output layer
                 th.bmm(grad, x, out=g_tmp)
                 if d_h is not None:
@@ -217,6 +253,9 @@ class IQL(OfflineAlgorithm):
     :param max_exp_adv: clip of the advantage weights exp(beta * A)
     :param actor_cosine_decay: cosine-anneal the actor's lr to 0 over each ``learn()`` call (CORL)
     :param normalize_obs: standardise observations with the dataset's mean and std (CORL, LiRE)
+    :param precision: ``"fp32"``, ``"bf16"`` or ``"auto"`` (see ``OfflineAlgorithm``); in bf16 the fused update
+        runs the hidden layers' matmuls on a bf16 copy of the weights, and the autograd path runs ``losses``
+        under autocast with the output layers in fp32
     :param compile: run ``losses`` through ``torch.compile`` when the autograd update is used (networks that
         cannot be fused, or ``fused_update = False``); the fused update is faster than compiled code and
         ignores it (see docs/iql.md)
@@ -255,6 +294,7 @@ class IQL(OfflineAlgorithm):
         verbose: int = 0,
         seed: int | None = None,
         device: th.device | str = "auto",
+        precision: str = DEFAULT_PRECISION,
         _init_setup_model: bool = True,
     ) -> None:
         super().__init__(
@@ -271,6 +311,7 @@ class IQL(OfflineAlgorithm):
             verbose=verbose,
             device=device,
             seed=seed,
+            precision=precision,
         )
         if not 0.0 < expectile < 1.0:
             raise ValueError(f"expectile must be in (0, 1), got {expectile}")
@@ -361,10 +402,10 @@ class IQL(OfflineAlgorithm):
         critic_group["lr"], actor_group["lr"] = critic_lr, actor_lr
 
         if policy.fused_ is not None and self.fused_update:
-            update = self._fused_update
-            if update is None or update.batch_size != sampler.batch_size:
+            update, precision = self._fused_update, self.precision_
+            if update is None or update.batch_size != sampler.batch_size or update.precision != precision:
                 update = self._fused_update = FusedUpdate(
-                    policy.fused_, sampler.batch_size, self.gamma, self.expectile, self.beta, self.max_exp_adv
+                    policy.fused_, sampler.batch_size, self.gamma, self.expectile, self.beta, self.max_exp_adv, precision
                 )
             adam_step = (self._direct_adam_step() if self.direct_adam else None) or policy.optimizer.step
             for _ in range(gradient_steps):
@@ -378,7 +419,8 @@ class IQL(OfflineAlgorithm):
             return
 
         for _ in range(gradient_steps):
-            value_loss, critic_loss, actor_loss = self._loss_fn(*sampler.sample())
+            with self._autocast():
+                value_loss, critic_loss, actor_loss = self._loss_fn(*sampler.sample())
             # the losses touch disjoint parameters (their targets are detached), so one backward and one Adam
             # step over all networks equal CORL's three separate updates
             policy.optimizer.zero_grad(set_to_none=False)  # grads are views of flat buffers: keep them

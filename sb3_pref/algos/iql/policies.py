@@ -16,6 +16,9 @@ from stable_baselines3.common.torch_layers import create_mlp
 from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
+from sb3_pref.algos.torch_layers import MLP
+from sb3_pref.precision import full_precision
+
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # CORL's clamp on the actor's log std
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
@@ -31,7 +34,7 @@ def _activation(activation_fn: type[nn.Module]) -> nn.Module:
 
 def _mlp(in_dim: int, out_dim: int, net_arch: list[int], activation_fn: type[nn.Module], squash: bool = False) -> nn.Module:
     layers = create_mlp(in_dim, out_dim, net_arch, activation_fn, squash_output=squash)
-    return nn.Sequential(*(_activation(activation_fn) if isinstance(m, activation_fn) else m for m in layers))
+    return MLP(*(_activation(activation_fn) if isinstance(m, activation_fn) else m for m in layers))
 
 
 class BatchedMLP(nn.Module):
@@ -54,10 +57,15 @@ class BatchedMLP(nn.Module):
         self.activation = _activation(activation_fn)
 
     def forward(self, x: th.Tensor) -> th.Tensor:
-        """``(B, in) -> (n_members, B, out)``."""
+        """``(B, in) -> (n_members, B, out)``; under bf16 autocast the output layer runs in fp32."""
         h = x.expand(self.n_members, *x.shape)
+        last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            h = th.baddbmm(b, self.activation(h) if i else h, w)
+            h = self.activation(h) if i else h
+            if i == last and th.is_autocast_enabled(h.device.type):
+                with full_precision(h):
+                    return th.baddbmm(b, h.float(), w)
+            h = th.baddbmm(b, h, w)
         return h
 
     @th.no_grad()
@@ -185,10 +193,14 @@ class FusedLayout:
     def log_std(self, grad: bool = False) -> th.Tensor:
         return (self.grad if grad else self.data)[N_MEMBERS * self.member_size :]
 
-    def stacked(self, first: int, n: int, grad: bool = False, out_rows: int | None = None) -> list[th.Tensor]:
+    def stacked(
+        self, first: int, n: int, grad: bool = False, out_rows: int | None = None, source: th.Tensor | None = None
+    ) -> list[th.Tensor]:
         """Per layer, ``n`` consecutive members: hidden layers ``(n, in + 1, out)``, the output layer
-        ``(n, out, in + 1)`` (its first ``out_rows`` outputs if given)."""
-        buf, base, last = (self.grad if grad else self.data), first * self.member_size, len(self.offsets) - 1
+        ``(n, out, in + 1)`` (its first ``out_rows`` outputs if given). ``source`` is a buffer laid out like
+        ``data`` to take the views of instead (a bf16 copy of the weights)."""
+        buf = source if source is not None else (self.grad if grad else self.data)
+        base, last = first * self.member_size, len(self.offsets) - 1
         layers = []
         for i, (off, (d_in, d_out)) in enumerate(zip(self.offsets, itertools.pairwise(self.dims), strict=True)):
             if i < last:
@@ -368,11 +380,45 @@ class IQLPolicy(BasePolicy):
 
     def _predict(self, observation: th.Tensor, deterministic: bool = True) -> th.Tensor:
         obs = self.normalize_obs(observation.float().flatten(1))
-        action = self.actor(obs) if deterministic else self.actor.sample(obs)
+        # the deterministic action row by row (batch-invariant): evaluating 50 episodes side by side gives the
+        # actions of 50 one-row calls, bit for bit
+        action = rowwise_forward(self.actor.mu, obs) if deterministic else self.actor.sample(obs)
         return action.clamp(-1.0, 1.0)
 
     def forward(self, obs: th.Tensor, deterministic: bool = True) -> th.Tensor:
         return self._predict(obs, deterministic)
+
+
+def _layers(net: nn.Module) -> list[nn.Module]:
+    if isinstance(net, nn.Sequential):
+        return [m for child in net for m in _layers(child)]
+    return [net]
+
+
+def rowwise_forward(net: nn.Module, x: th.Tensor) -> th.Tensor:
+    """``net(x)`` for ``x`` of shape ``(B, in)``, each row computed on its own, so its result does not depend on B.
+
+    ``nn.Linear`` on B rows is one ``(B, in) x (in, out)`` matmul whose kernel (and so the float32 rounding of each
+    row) changes with B: a row of a 50-row batch differs from the same row alone by ~1e-7, which a MuJoCo episode
+    amplifies. Here each linear layer is one ``baddbmm`` with the rows as its batch, a ``(1, in) x (in, out)``
+    product per row whatever B is. A single row is computed as a batch of two copies of it: a ``bmm`` of batch one
+    runs as one multi-threaded matmul, which (with the fused layout's strided weights and two threads) rounds
+    differently from the per-row products of a larger batch. ``net`` is an ``nn.Sequential`` (nested ones too) of
+    ``nn.Linear`` layers and elementwise modules (activations, tanh, dropout in eval mode); other modules are
+    applied as they are.
+    """
+    n = x.shape[0]
+    h = (x.repeat(2, 1) if n == 1 else x).unsqueeze(1)
+    for module in _layers(net):
+        if isinstance(module, nn.Linear):
+            weight = module.weight.t().unsqueeze(0).expand(h.shape[0], -1, -1)
+            if module.bias is None:
+                h = th.bmm(h, weight)
+            else:
+                h = th.baddbmm(module.bias.view(1, 1, -1).expand(h.shape[0], 1, -1), h, weight)
+        else:
+            h = module(h)
+    return h.squeeze(1)[:n]
 
 
 MlpPolicy = IQLPolicy

@@ -1,0 +1,73 @@
+"""Mixed precision: bf16 matmuls where the hardware runs them fast, fp32 for everything else.
+
+``precision="bf16"`` means the large matrix products of a model (its hidden layers) run in bfloat16 with fp32
+accumulation; weights, optimizer state, output layers, losses and reductions stay fp32. ``"auto"`` picks bf16 on
+a device with fast bf16 matmuls (a CPU with AMX or AVX-512 BF16 under oneDNN, a CUDA GPU that supports bf16) and
+fp32 elsewhere. ``"fp32"`` is plain float32, bit-identical to code that never heard of this module.
+See docs/precision.md for the parity study behind the defaults.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+from collections.abc import Iterator
+
+import torch
+
+PRECISIONS = ("fp32", "bf16", "auto")
+#: the default of every model's ``precision`` parameter (chosen from the parity study in docs/precision.md)
+DEFAULT_PRECISION = "auto"
+# /proc/cpuinfo flags of CPUs whose bf16 matmuls beat fp32 (Intel AMX; AVX-512 BF16 on Intel and AMD)
+_FAST_BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
+
+
+@functools.cache
+def _cpu_flags() -> frozenset[str]:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("flags"):
+                    return frozenset(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return frozenset()
+
+
+def fast_bf16(device: str | torch.device = "cpu") -> bool:
+    """Whether ``device`` runs bf16 matmuls faster than fp32 (the rule behind ``precision="auto"``)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported(including_emulation=False)
+    if device.type != "cpu":
+        return False
+    if not torch.backends.mkldnn.is_available():
+        return False
+    return any(flag in _cpu_flags() for flag in _FAST_BF16_CPU_FLAGS)
+
+
+def check_precision(precision: str, owner: str = "precision") -> None:
+    if precision not in PRECISIONS:
+        raise ValueError(f"{owner} must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+
+
+def resolve_precision(precision: str, device: str | torch.device = "cpu") -> str:
+    """``"fp32"`` or ``"bf16"``: ``precision`` itself, or for ``"auto"`` bf16 exactly when ``fast_bf16(device)``."""
+    check_precision(precision)
+    if precision == "auto":
+        return "bf16" if fast_bf16(device) else "fp32"
+    return precision
+
+
+def autocast(precision: str, device: str | torch.device) -> contextlib.AbstractContextManager:
+    """``torch.autocast`` to bf16 for a resolved ``"bf16"``, a no-op for ``"fp32"``."""
+    if precision == "fp32":
+        return contextlib.nullcontext()
+    return torch.autocast(torch.device(device).type, dtype=torch.bfloat16)
+
+
+@contextlib.contextmanager
+def full_precision(x: torch.Tensor) -> Iterator[None]:
+    """Turn autocast off for an fp32 output layer inside an autocast region."""
+    with torch.autocast(x.device.type, enabled=False):
+        yield
