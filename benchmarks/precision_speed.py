@@ -1,6 +1,7 @@
 """bf16 vs fp32, measured in one run: a reward-ensemble epoch, a PT epoch and an IQL gradient step.
 
-MetaWorld sizes (obs 39, act 4, 25-step segments, batch 32 pairs; IQL batch 256). Each model is timed in fp32 and
+MetaWorld sizes (obs 39, act 4, 25-step segments, batch 32 pairs; IQL batch 256). An epoch's time is the
+difference between a (1 + epochs)-epoch fit and a 1-epoch fit, divided by epochs. Each model is timed in fp32 and
 bf16 in interleaved blocks, so load from other processes hits both alike; the ratio fp32 / bf16 of each block
 pair is reported (median over blocks), with the best block's seconds. The issue's targets: >= 3x for the
 reward ensemble and PT epochs, >= 1.5x for the IQL step (against the fused fp32 step).
@@ -37,11 +38,15 @@ def synthetic_dataset(n_episodes: int = 100, length: int = 500, obs_dim: int = 3
 
 
 def time_fit(make, prefs, n_epochs: int) -> float:
-    """Seconds per epoch of ``make().fit(prefs)`` with ``n_epochs`` epochs (setup and accuracy included)."""
-    model = make(n_epochs)
-    t0 = time.perf_counter()
-    model.fit(prefs)
-    return (time.perf_counter() - t0) / n_epochs
+    """Seconds per epoch: a fit of ``1 + n_epochs`` epochs minus a fit of 1 epoch, over ``n_epochs``, so that the
+    once-per-fit work (the pair table, the final fp32 accuracy pass) is not counted as epoch time."""
+    times = []
+    for epochs in (1, 1 + n_epochs):
+        model = make(epochs)
+        t0 = time.perf_counter()
+        model.fit(prefs)
+        times.append(time.perf_counter() - t0)
+    return (times[1] - times[0]) / n_epochs
 
 
 def time_iql(model: IQL, steps: int) -> float:
@@ -55,7 +60,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3, help="interleaved timed blocks per model and precision")
     parser.add_argument("--pairs", type=int, default=2000, help="pairs per reward-ensemble epoch")
-    parser.add_argument("--epochs", type=int, default=2, help="epochs per timed reward-ensemble block")
+    parser.add_argument("--epochs", type=int, default=2, help="epochs timed per block (beyond a 1-epoch fit subtracted)")
     parser.add_argument("--pt-pairs", type=int, default=256, help="pairs per PT epoch (paper size: 3 layers x 256)")
     parser.add_argument("--iql-steps", type=int, default=300, help="IQL gradient steps per timed block")
     args = parser.parse_args()
@@ -86,7 +91,7 @@ def main() -> None:
             lambda p: time_fit(ensemble("linear", 3, p), prefs, args.epochs)),
         f"score ensemble epoch (7 x MR-exp, {args.pairs} pairs)": (
             lambda p: time_fit(ensemble("exp", 7, p), prefs, args.epochs)),
-        f"PT epoch (3 layers x 256, {args.pt_pairs} pairs)": lambda p: time_fit(pt(p), pt_prefs, 1),
+        f"PT epoch (3 layers x 256, {args.pt_pairs} pairs)": lambda p: time_fit(pt(p), pt_prefs, args.epochs),
         "IQL gradient step (fused, batch 256)": lambda p: time_iql(iql[p], args.iql_steps),
     }  # fmt: skip
     target = {"reward": 3.0, "score": 3.0, "PT": 3.0, "IQL": 1.5}

@@ -54,12 +54,7 @@ class Reward:
         return obs[:, 0] + 0.5 * actions[:, 1]
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

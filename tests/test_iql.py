@@ -19,6 +19,8 @@ from sb3_pref.algos.iql.reference import ReferenceIQL
 from sb3_pref.envs.point import make_point_dataset, make_point_env
 from sb3_pref.utils import DataError
 
+from conftest import random_transitions
+
 SMALL = {"net_arch": [32, 32]}
 
 
@@ -40,15 +42,7 @@ def point_env(point_data, reward_model=None):
     return LearnedRewardWrapper(make_point_env(), reward_model, dataset=point_data)
 
 
-def random_data(n: int, obs_dim: int = 39, act_dim: int = 4, seed: int = 0) -> dict[str, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    return {
-        "observations": rng.standard_normal((n, obs_dim)).astype(np.float32),
-        "actions": rng.uniform(-1, 1, (n, act_dim)).astype(np.float32),
-        "rewards": rng.uniform(0, 2, n).astype(np.float32),
-        "next_observations": rng.standard_normal((n, obs_dim)).astype(np.float32),
-        "terminals": (rng.random(n) < 0.1).astype(np.float32),
-    }
+random_data = random_transitions  # (n, obs_dim=39, act_dim=4, seed=0) -> D4RL-style dict
 
 
 def test_iql_learns_point_reach(point_data):

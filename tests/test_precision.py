@@ -19,29 +19,13 @@ from sb3_pref.algos.iql.policies import VALUE
 from sb3_pref.envs.point import make_point_dataset
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
 def labels():
     ds = make_point_dataset(n_episodes=60, seed=0, terminate_on_success=False)
     return ScriptedTeacher(segment_length=10).sample(ds, n_pairs=120, segment_length=10, seed=0)
-
-
-def random_data(n: int, obs_dim: int = 6, act_dim: int = 3, seed: int = 0) -> dict[str, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    return {
-        "observations": rng.standard_normal((n, obs_dim)).astype(np.float32),
-        "actions": rng.uniform(-1, 1, (n, act_dim)).astype(np.float32),
-        "rewards": rng.uniform(0, 2, n).astype(np.float32),
-        "next_observations": rng.standard_normal((n, obs_dim)).astype(np.float32),
-        "terminals": (rng.random(n) < 0.1).astype(np.float32),
-    }
 
 
 # ---------------------------------------------------------------------------------------------- "auto"
@@ -63,11 +47,11 @@ def test_auto_on_cuda_asks_the_gpu(monkeypatch):
         assert P.resolve_precision("auto", "cuda") == expected
 
 
-def test_unknown_precision_is_a_clear_error(labels):
+def test_unknown_precision_is_a_clear_error(labels, random_data):
     with pytest.raises(ValueError, match=r"precision must be one of fp32, bf16, auto, got 'fp16'"):
         RewardEnsemble(precision="fp16").fit(labels)
     with pytest.raises(ValueError, match=r"precision must be one of fp32, bf16, auto, got 'half'"):
-        IQL("MlpPolicy", None, dataset=random_data(50), precision="half")
+        IQL("MlpPolicy", None, dataset=random_data(50, 6, 3), precision="half")
 
 
 # ---------------------------------------------------------------------------------------------- reward models
@@ -121,8 +105,9 @@ def test_pt_bf16_trains_close_to_fp32(labels):
 
 
 # ---------------------------------------------------------------------------------------------- IQL
-def test_fused_bf16_update_matches_autograd_bf16_and_is_close_to_fp32():
-    model = IQL("MlpPolicy", None, dataset=random_data(500), seed=0, policy_kwargs={"net_arch": [64, 64]}, precision="fp32")
+def test_fused_bf16_update_matches_autograd_bf16_and_is_close_to_fp32(random_data):
+    small = {"net_arch": [64, 64]}
+    model = IQL("MlpPolicy", None, dataset=random_data(500, 6, 3), seed=0, policy_kwargs=small, precision="fp32")
     policy, layout = model.policy, model.policy.fused_
     batch = [x.clone() for x in model._prepare_data().sample()]
 
@@ -156,7 +141,7 @@ def test_fused_bf16_update_matches_autograd_bf16_and_is_close_to_fp32():
     assert th.isfinite(fgrad16[owned]).all()
 
 
-def test_iql_bf16_learns_like_fp32_on_the_same_seed():
+def test_iql_bf16_learns_like_fp32_on_the_same_seed(random_data):
     data = random_data(2000, obs_dim=8, act_dim=2)
     models = {p: IQL("MlpPolicy", None, dataset=data, seed=1, policy_kwargs={"net_arch": [64, 64]}, precision=p).learn(300)
               for p in ("fp32", "bf16")}  # fmt: skip
@@ -171,8 +156,9 @@ def test_iql_bf16_learns_like_fp32_on_the_same_seed():
     assert np.corrcoef(q32.flatten(), q16.flatten())[0, 1] > 0.98
 
 
-def test_iql_autograd_path_runs_in_bf16():
-    model = IQL("MlpPolicy", None, dataset=random_data(300), seed=0, policy_kwargs={"net_arch": [32, 32]}, precision="bf16")
+def test_iql_autograd_path_runs_in_bf16(random_data):
+    small = {"net_arch": [32, 32]}
+    model = IQL("MlpPolicy", None, dataset=random_data(300, 6, 3), seed=0, policy_kwargs=small, precision="bf16")
     model.fused_update = False
     before = model.policy.flat_["actor"].detach().clone()
     model.learn(10)
@@ -197,12 +183,12 @@ def test_ipl_and_dppo_accept_bf16(labels):
 
 # ---------------------------------------------------------------------------------------------- the GPU path
 @pytest.mark.skipif(not th.cuda.is_available(), reason="needs a CUDA GPU")
-def test_cuda_device_trains_in_both_precisions(labels):
+def test_cuda_device_trains_in_both_precisions(labels, random_data):
     for precision in ("fp32", "bf16"):
         model = RewardEnsemble(n_members=2, n_epochs=2, hidden_sizes=(32,), device="cuda", precision=precision,
                                random_state=0).fit(labels)  # fmt: skip
         assert model.precision_ == precision and next(model.net_.parameters()).is_cuda
         assert np.isfinite(model.predict(labels.dataset.observations[:10], labels.dataset.actions[:10])).all()
-        iql = IQL("MlpPolicy", None, dataset=random_data(500), seed=0, device="cuda", precision=precision,
+        iql = IQL("MlpPolicy", None, dataset=random_data(500, 6, 3), seed=0, device="cuda", precision=precision,
                   policy_kwargs={"net_arch": [32, 32]}).learn(20)  # fmt: skip
         assert iql.precision_ == precision and th.isfinite(iql.policy.flat_["actor"]).all()
