@@ -16,9 +16,9 @@ Rows:
 
 A batched evaluator builds one env copy per episode slot (8 per stepping process; MetaWorld: about 1.4 s each,
 it samples its 50 MT1 tasks) and starts its workers once; ``cold`` includes that, ``warm`` is a second evaluation
-with the same evaluator (the case of the evaluations during training, which reuse it). The batched rows must agree exactly with each other
-(checked) since every episode keeps its own seed; they play other episodes than the old loop, which seeded the
-first reset only.
+with the same evaluator (the case of the evaluations during training, which reuse it). The batched rows must
+agree exactly with each other (checked) since every episode keeps its own seed; they play other episodes than the
+old loop, which seeded the first reset only.
 """
 
 from __future__ import annotations
