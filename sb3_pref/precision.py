@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
-from collections.abc import Iterator
+from collections.abc import Callable
 
 import torch
 
@@ -66,8 +66,10 @@ def autocast(precision: str, device: str | torch.device) -> contextlib.AbstractC
     return torch.autocast(torch.device(device).type, dtype=torch.bfloat16)
 
 
-@contextlib.contextmanager
-def full_precision(x: torch.Tensor) -> Iterator[None]:
-    """Turn autocast off for an fp32 output layer inside an autocast region."""
+def in_fp32(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor) -> torch.Tensor:
+    """``fn(x)``; inside an autocast region, with autocast off and ``x`` cast to fp32 (an output layer of a bf16
+    network). Outside one, exactly ``fn(x)``."""
+    if not torch.is_autocast_enabled(x.device.type):
+        return fn(x)
     with torch.autocast(x.device.type, enabled=False):
-        yield
+        return fn(x.float())

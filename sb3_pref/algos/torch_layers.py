@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch as th
 from torch import nn
 
-from sb3_pref.precision import full_precision
+from sb3_pref.precision import in_fp32
 
 
 class MLP(nn.Sequential):
@@ -18,8 +18,4 @@ class MLP(nn.Sequential):
         last = max(i for i, m in enumerate(self) if isinstance(m, nn.Linear))
         for module in self[:last]:
             x = module(x)
-        with full_precision(x):
-            x = x.float()
-            for module in self[last:]:
-                x = module(x)
-        return x
+        return in_fp32(self[last:], x)  # autocast is off in there, so the slice runs as a plain Sequential

@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from sb3_pref.precision import full_precision
+from sb3_pref.precision import in_fp32
 
 KINDS = ("exp", "linear")
 LINEAR_EPS = 1e-6  # the eps of P(2 > 1) = sum r2 / (sum r1 + sum r2 + eps)
@@ -73,10 +73,7 @@ class EnsembleMLP(nn.Module):
         rewards (summed over segments) carry fp32 precision."""
         for layer in self.layers[:-1]:
             x = F.relu(layer(x))
-        if torch.is_autocast_enabled(x.device.type):
-            with full_precision(x):
-                return output_activation(self.layers[-1](x.float()).squeeze(-1), self.kind)
-        return output_activation(self.layers[-1](x).squeeze(-1), self.kind)
+        return output_activation(in_fp32(self.layers[-1], x).squeeze(-1), self.kind)
 
     def member(self, i: int) -> nn.Sequential:
         """Member ``i`` as a plain ``nn.Sequential`` of ``nn.Linear`` (a copy; the output activation is not included)."""

@@ -21,7 +21,7 @@ from torch import nn
 
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.data.preferences import PreferenceDataset
-from sb3_pref.precision import DEFAULT_PRECISION, autocast, check_precision, full_precision, resolve_precision
+from sb3_pref.precision import DEFAULT_PRECISION, autocast, check_precision, in_fp32, resolve_precision
 from sb3_pref.reward import _common
 from sb3_pref.utils import DataError, check_array
 
@@ -87,10 +87,8 @@ class PreferenceTransformer(nn.Module):
         for block in self.blocks:
             x = block(x, mask[:, None])
         h = self.ln_f(x)[:, 1::2]  # outputs at the a_t tokens (they see s_<=t and a_<=t)
-        if torch.is_autocast_enabled(h.device.type):  # bf16: the reward head and the preference attention in fp32
-            with full_precision(h):
-                return self._head(h.float(), valid)
-        return self._head(h, valid)
+        # bf16: the reward head and the preference attention in fp32
+        return in_fp32(lambda z: self._head(z, valid), h)
 
     def _head(self, h: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         d, t = self.pref_attn_dim, h.shape[1]

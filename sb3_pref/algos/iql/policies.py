@@ -17,7 +17,7 @@ from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
 from sb3_pref.algos.torch_layers import MLP
-from sb3_pref.precision import full_precision
+from sb3_pref.precision import in_fp32
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # CORL's clamp on the actor's log std
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
@@ -59,14 +59,11 @@ class BatchedMLP(nn.Module):
     def forward(self, x: th.Tensor) -> th.Tensor:
         """``(B, in) -> (n_members, B, out)``; under bf16 autocast the output layer runs in fp32."""
         h = x.expand(self.n_members, *x.shape)
-        last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            h = self.activation(h) if i else h
-            if i == last and th.is_autocast_enabled(h.device.type):
-                with full_precision(h):
-                    return th.baddbmm(b, h.float(), w)
-            h = th.baddbmm(b, h, w)
-        return h
+        *hidden, (w_out, b_out) = zip(self.weights, self.biases, strict=True)
+        for i, (w, b) in enumerate(hidden):
+            h = th.baddbmm(b, self.activation(h) if i else h, w)
+        h = self.activation(h) if hidden else h
+        return in_fp32(lambda z: th.baddbmm(b_out, z, w_out), h)
 
     @th.no_grad()
     def load_linear(self, member: int, layers: list[nn.Linear]) -> None:
