@@ -12,8 +12,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
-from sb3_pref.algos.iql.policies import rowwise_forward
-from sb3_pref.algos.torch_layers import MLP
+from sb3_pref.algos.torch_layers import MLP, rowwise_forward
 
 
 class Dropout(nn.Module):
