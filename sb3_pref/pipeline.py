@@ -392,12 +392,6 @@ def _oprl_ensemble_default(oprl_kwargs: dict[str, Any], score_kwargs: dict[str, 
 
 
 # ---------------------------------------------------------------------------------------------- stages 3 and 5: models
-def _make_ensemble(kwargs: dict[str, Any]) -> Any:
-    from sb3_pref.reward.ensemble import RewardEnsemble
-
-    return RewardEnsemble(**kwargs)
-
-
 def _model_kwargs(reward: str, seed: int, overrides: dict[str, Any] | None) -> dict[str, Any]:
     kwargs = dict(REWARD_DEFAULTS[reward])
     kwargs.update(overrides or {})
@@ -426,20 +420,19 @@ def _canonical_kwargs(cls: Any, kwargs: dict[str, Any]) -> dict[str, Any]:
 
 def _fit_cached(
     stage: str,
-    build: Any,
-    load: Any,
+    cls: Any,
     kwargs: dict[str, Any],
     preferences: PreferenceDataset,
     dataset_fp: str,
     cache: bool,
     root: str | os.PathLike | None,
     note: dict[str, Any],
-    key_kwargs: dict[str, Any] | None = None,
 ) -> Any:
-    """Load the stage's model from the cache or fit it. ``note`` gets ``key``, ``hit``, ``path`` and
-    ``fit_seconds`` (the fit's time; on a hit the time of the fit that wrote the entry, read from the entry's
-    ``<key>.json``, or None for an entry written before that file existed)."""
-    params = kwargs if key_kwargs is None else key_kwargs
+    """``cls(**kwargs).fit(preferences)``, or ``cls.load`` of the cache entry; the key holds every constructor
+    argument of ``cls`` (``_canonical_kwargs``). ``note`` gets ``key``, ``hit``, ``path`` and ``fit_seconds`` (the
+    fit's time; on a hit the time of the fit that wrote the entry, read from the entry's ``<key>.json``, or None for
+    an entry written before that file existed)."""
+    params = _canonical_kwargs(cls, kwargs)
     key = cache_key(stage, dataset_fp, fingerprint_preferences(preferences), params, code_fingerprint("sb3_pref.reward"))
     note["key"] = key
     path = cache_dir(root) / stage / f"{key}.pt"
@@ -452,9 +445,9 @@ def _fit_cached(
             note["fit_seconds"] = json.loads(meta_path.read_text()).get("fit_seconds")
         except (OSError, ValueError):
             note["fit_seconds"] = None
-        return load(path)
+        return cls.load(path)
     t0 = time.perf_counter()
-    model = build(kwargs).fit(preferences)
+    model = cls(**kwargs).fit(preferences)
     note["fit_seconds"] = time.perf_counter() - t0
     note["hit"] = False
     if cache:
@@ -489,10 +482,7 @@ def fit_score_model(
     dataset = _bound(preferences)
     fp = dataset_fp or fingerprint_dataset(dataset)
     note = {} if _note is None else _note
-    key_kwargs = _canonical_kwargs(RewardEnsemble, kwargs)
-    return _fit_cached(
-        "score", _make_ensemble, RewardEnsemble.load, kwargs, preferences, fp, cache, cache_root, note, key_kwargs
-    )
+    return _fit_cached("score", RewardEnsemble, kwargs, preferences, fp, cache, cache_root, note)
 
 
 def fit_reward_model(
@@ -512,18 +502,10 @@ def fit_reward_model(
     fp = dataset_fp or fingerprint_dataset(dataset)
     note = {} if _note is None else _note
     if reward == "pt":
-        from sb3_pref.reward.pt import PTReward
-
-        key_kwargs = _canonical_kwargs(PTReward, kwargs)
-        return _fit_cached(
-            "reward", lambda kw: PTReward(**kw), PTReward.load, kwargs, preferences, fp, cache, cache_root, note, key_kwargs
-        )
-    from sb3_pref.reward.ensemble import RewardEnsemble
-
-    key_kwargs = _canonical_kwargs(RewardEnsemble, kwargs)
-    return _fit_cached(
-        "reward", _make_ensemble, RewardEnsemble.load, kwargs, preferences, fp, cache, cache_root, note, key_kwargs
-    )
+        from sb3_pref.reward.pt import PTReward as cls
+    else:
+        from sb3_pref.reward.ensemble import RewardEnsemble as cls
+    return _fit_cached("reward", cls, kwargs, preferences, fp, cache, cache_root, note)
 
 
 # ---------------------------------------------------------------------------------------------- stage 4: augmentation
