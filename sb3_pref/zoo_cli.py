@@ -345,9 +345,7 @@ def validate_config(config: dict[str, Any], algo: str = "iql") -> None:
             if key not in allowed:
                 raise ConfigError(f"unknown hyperparameter feedback.teacher.{key}{_suggest(key, allowed)}")
     _validate_query(config)
-    n_envs = config.get("eval", {}).get("n_eval_envs")
-    if n_envs is not None and n_envs != "auto" and (isinstance(n_envs, bool) or not isinstance(n_envs, int) or n_envs < 1):
-        raise ConfigError(f"eval.n_eval_envs must be a positive integer or 'auto', got {n_envs!r}")
+    _check_n_eval_envs(config.get("eval", {}).get("n_eval_envs"))
     pt = config.get("reward", {}).get("pt") or {}
     if pt:
         from sb3_pref.reward.pt import PTReward
@@ -443,15 +441,19 @@ def _n_eval_envs_arg(text: str) -> int | str:
     return value
 
 
+def _check_n_eval_envs(value: Any) -> None:
+    if value is not None and value != "auto" and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+        raise ConfigError(f"eval.n_eval_envs must be a positive integer or 'auto', got {value!r}")
+
+
 def n_eval_envs(value: Any, env: str) -> int:
     """``eval.n_eval_envs`` as a number of worker processes (1: in-process); ``auto`` or null picks
     ``sb3_pref.evaluation.default_n_envs(env)``."""
+    _check_n_eval_envs(value)
     if value is None or value == "auto":
         from sb3_pref.evaluation import default_n_envs
 
         return default_n_envs(env)
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ConfigError(f"eval.n_eval_envs must be a positive integer or 'auto', got {value!r}")
     return value
 
 
