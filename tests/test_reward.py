@@ -284,3 +284,14 @@ def test_bad_params_and_unfitted():
         RewardEnsemble(batch_size=0)._check_params()
     with pytest.raises(RuntimeError, match="not fitted yet"):
         RewardEnsemble().predict(np.zeros((1, 6)), np.zeros((1, 2)))
+
+
+def test_progress_bar_reports_loss_accuracy_and_val_loss_without_changing_the_fit(data, capsys):
+    _, train, val = data
+    quiet = RewardEnsemble(kind="exp", n_epochs=3, precision="fp32", **SMALL).fit(train, val)
+    shown = RewardEnsemble(kind="exp", n_epochs=3, precision="fp32", verbose=1, **SMALL).fit(train, val)
+    last = capsys.readouterr().err.replace("\r", "\n").strip().splitlines()[-1]
+    assert "3/3" in last and f"val_loss={shown.history_['val_loss'][-1].mean():.4f}" in last
+    assert f"loss={shown.history_['train_loss'][-1].mean():.4f}" in last and "acc=" in last
+    for a, b in zip(quiet.net_.state_dict().values(), shown.net_.state_dict().values(), strict=True):
+        assert torch.equal(a, b)

@@ -111,6 +111,23 @@ def epoch_bar(n_epochs: int, desc: str, verbose: int) -> Any:
                 dynamic_ncols=tty)  # fmt: skip
 
 
+def n_ordered(ret_1: torch.Tensor, ret_2: torch.Tensor, mu: torch.Tensor) -> torch.Tensor:
+    """How many pairs with a hard label (``mu != 0.5``) the predicted segment returns order as the label does,
+    summed over the last axis (pairs); the running accuracy of the progress bars."""
+    return (((ret_2 > ret_1) == (mu > 0.5)) & (mu != 0.5)).sum(-1)
+
+
+def epoch_postfix(loss: float, n_correct: float, mu: torch.Tensor, val_loss: float | None = None) -> dict[str, str]:
+    """The progress bar's postfix: the epoch's loss, its accuracy over the hard labels of ``mu``, the validation loss."""
+    postfix = {"loss": f"{loss:.4f}"}
+    n_hard = int((mu != 0.5).sum())
+    if n_hard:
+        postfix["acc"] = f"{n_correct / n_hard:.3f}"
+    if val_loss is not None:
+        postfix["val_loss"] = f"{val_loss:.4f}"
+    return postfix
+
+
 def save_checkpoint(obj: dict[str, Any], path: str | os.PathLike, force: bool) -> Path:
     """``torch.save`` through a temporary file renamed into place."""
     path = Path(path)

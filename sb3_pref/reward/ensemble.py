@@ -101,8 +101,6 @@ class RewardEnsemble(BaseEstimator):
         mu = torch.as_tensor(mu_np, device=device)
         val = _pair_table(val_preferences, device) if val_preferences is not None else None
         val_mu = torch.as_tensor(val_preferences.mu, device=device) if val_preferences is not None else None
-        # accuracy counts pairs with a hard label only (ties have no right side)
-        hard, want_second = mu != 0.5, mu > 0.5
 
         generator = torch.Generator().manual_seed(_common.torch_seed(self.random_state))
         net = self._build(feats.shape[1], generator).to(device)
@@ -135,8 +133,7 @@ class RewardEnsemble(BaseEstimator):
                 optimizer.step()
                 epoch_loss += losses.detach().sum(1)
                 if epoch_correct is not None:
-                    right = (ret[..., 1] > ret[..., 0]) == want_second[batch]
-                    epoch_correct += (right & hard[batch]).sum(1)
+                    epoch_correct += _common.n_ordered(ret[..., 0], ret[..., 1], mu[batch])
             epoch_loss /= n_pairs
             train_loss[epoch] = epoch_loss.cpu().numpy()
             improved = epoch_loss < best_loss
@@ -150,11 +147,8 @@ class RewardEnsemble(BaseEstimator):
             if val is not None:
                 val_loss[epoch] = self._pair_losses(net, *val, val_mu).mean(1).cpu().numpy()
             if epoch_correct is not None:
-                postfix = {"loss": f"{train_loss[epoch].mean():.4f}"}
-                if bool(hard.any()):
-                    postfix["acc"] = f"{float(epoch_correct.mean()) / int(hard.sum()):.3f}"
-                if val_loss is not None:
-                    postfix["val_loss"] = f"{val_loss[epoch].mean():.4f}"
+                val_mean = None if val_loss is None else float(val_loss[epoch].mean())
+                postfix = _common.epoch_postfix(float(train_loss[epoch].mean()), float(epoch_correct.mean()), mu, val_mean)
                 bar.set_postfix(postfix, refresh=False)
             if self.verbose >= 2 and (epoch % 10 == 0 or epoch == self.n_epochs - 1):
                 msg = f"epoch {epoch}: train loss {train_loss[epoch].mean():.4f}"

@@ -186,7 +186,6 @@ class PTReward(BaseEstimator):
             best_loss, best_epoch = float("inf"), 0
             best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
             train_loss = np.zeros(self.n_epochs)
-            hard, want_second = mu != 0.5, mu > 0.5
             bar = _common.epoch_bar(self.n_epochs, "PT", self.verbose)
             for epoch in bar:
                 net.train()
@@ -205,16 +204,13 @@ class PTReward(BaseEstimator):
                     optimizer.step()
                     total += float(loss.detach()) * len(batch)
                     if not bar.disable:
-                        correct += int((((score[:, 1] > score[:, 0]) == want_second[batch]) & hard[batch]).sum())
+                        correct += int(_common.n_ordered(score[:, 0], score[:, 1], mu[batch]))
                 train_loss[epoch] = total / n_pairs
                 if train_loss[epoch] < best_loss:
                     best_loss, best_epoch = float(train_loss[epoch]), epoch
                     best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
                 if not bar.disable:
-                    postfix = {"loss": f"{train_loss[epoch]:.4f}"}
-                    if bool(hard.any()):
-                        postfix["acc"] = f"{correct / int(hard.sum()):.3f}"
-                    bar.set_postfix(postfix, refresh=False)
+                    bar.set_postfix(_common.epoch_postfix(float(train_loss[epoch]), correct, mu), refresh=False)
                 if self.verbose >= 2 and (epoch % 10 == 0 or epoch == self.n_epochs - 1):
                     bar.write(f"epoch {epoch}: train loss {train_loss[epoch]:.4f}")
             bar.close()
