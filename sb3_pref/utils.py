@@ -27,6 +27,28 @@ class DataError(ValueError):
         self.field = field
 
 
+def to_json(value: object) -> object:
+    """``value`` as plain JSON data: numpy scalars and arrays as numbers and lists, non-finite floats as None,
+    paths as strings, tuples as lists, and anything else as its ``repr``."""
+    if isinstance(value, dict):
+        return {str(k): to_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [to_json(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return to_json(value.tolist())
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return float(value) if np.isfinite(value) else None
+    if value is None or isinstance(value, str):
+        return value
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
+    return repr(value)
+
+
 def data_root() -> Path:
     """Cache folder for datasets and stage outputs (``$SB3_PREF_DATA``, default ``~/.cache/sb3_pref``)."""
     return Path(os.environ.get("SB3_PREF_DATA", Path.home() / ".cache" / "sb3_pref")).expanduser()

@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import difflib
-import inspect
 import json
 import os
 import re
@@ -26,52 +24,18 @@ from typing import Any
 import numpy as np
 import yaml
 
+from sb3_pref.algos import ALGOS, learns_from_preferences
+from sb3_pref.pipeline.config import RUN_KEYS, ConfigError, RunConfig, parameters, suggest
 from sb3_pref.precision import PRECISIONS
-from sb3_pref.pipeline import AUGMENT_METHODS, QUERY_METHODS, REWARD_MODELS, augmenter_classes
-from sb3_pref.utils import DataError, atomic_path
+from sb3_pref.registry import load_entry_points, load_plugins
+from sb3_pref.utils import DataError, atomic_path, to_json
 
-# algo -> (module, class); every class takes (policy, env, learning_rate, preferences=, dataset=, n_steps=, ...).
-ALGOS = {
-    "iql": ("sb3_pref.algos.iql.iql", "IQL"),
-    "ipl": ("sb3_pref.algos.ipl.ipl", "IPL"),
-    "dppo": ("sb3_pref.algos.dppo.dppo", "DPPO"),
-}
-# Learners that take the (augmented) preferences directly and train no reward model.
-REWARD_FREE_ALGOS = ("ipl", "dppo")
 DEFAULT_HYPERPARAMS = Path(__file__).resolve().parent.parent / "zoo" / "hyperparams"
-# Keys that are ours (not a constructor argument of the stage's class).
-_OWN_KEYS = {
-    "data": {"source", "n_episodes", "n_steps", "seed", "policy"},
-    "feedback": {"n_feedback", "segment_length", "seed", "teacher", "query", "oprl"},
-    "score": set(),
-    "augmentation": {"method"},
-    "reward": {"model", "normalize", "pt"},
-    "algo": {"n_timesteps", "policy", "policy_kwargs", "log_interval"},
-    "eval": {"eval_freq", "eval_episodes", "final_eval_episodes", "n_eval_envs"},
-}
-# Constructor arguments that the pipeline or the zoo sets itself.
-_RESERVED = {
-    "self",
-    "args",
-    "kwargs",
-    "random_state",
-    "seed",
-    "env",
-    "policy",
-    "verbose",
-    "device",
-    "dataset",
-    "_init_setup_model",
-}
-_RESERVED_IN = {
-    "data": {"env_name", "out", "force", "progress"},
-    "reward": {"kind"},  # set by reward.model
-    "algo": {"n_steps", "preferences"},  # set by <algo>.n_timesteps and by the pipeline
-}
 
 
-class ConfigError(DataError):
-    """Bad command-line or hyperparameter input."""
+def algo_class(algo: str) -> Any:
+    """The class registered as ``algo`` (``sb3_pref.algos.ALGOS``)."""
+    return ALGOS[algo]
 
 
 def sections(algo: str) -> tuple[str, ...]:
@@ -82,26 +46,17 @@ def sections(algo: str) -> tuple[str, ...]:
     return ("data", "feedback", "score", "augmentation", "reward", algo, "eval")
 
 
-def algo_class(algo: str) -> Any:
-    import importlib
-
-    module, name = ALGOS[algo]
-    return getattr(importlib.import_module(module), name)
-
-
-def _kind(section: str) -> str:
-    return "algo" if section in ALGOS else section
-
-
 # ---------------------------------------------------------------------------------------------- arguments
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The rl-zoo flags plus the preference flags."""
-    parser.add_argument("--algo", type=str, default="iql", help=f"RL algorithm ({', '.join(ALGOS)})")
+    parser.add_argument("--algo", type=str, default="iql", help=f"RL algorithm ({', '.join(ALGOS)}, or one you registered)")
     parser.add_argument(
         "--env", type=str, required=True, help="environment name (MetaWorld short name, DMC domain-task, gym id)"
     )
     parser.add_argument("-n", "--n-timesteps", type=int, default=None, help="gradient steps (overrides iql.n_timesteps)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the score/reward models, augmenter and policy")
+    parser.add_argument(
+        "--seed", type=int, default=None, help="seed of the score/reward models, augmenter and policy (default 0)"
+    )
     parser.add_argument("-f", "--log-folder", type=str, default="logs", help="log folder")
     parser.add_argument("--eval-freq", type=int, default=None, help="evaluate every N gradient steps (-1: no evaluation)")
     parser.add_argument("--eval-episodes", type=int, default=None, help="episodes per evaluation")
@@ -114,7 +69,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="override hyperparameters, e.g. augmentation.z:2.5 n_timesteps:50000",
     )  # fmt: skip
     parser.add_argument("-conf", "--conf-file", type=str, default=None, help="custom hyperparameter yml file")
-    parser.add_argument("--device", type=str, default="auto", help="torch device (cpu, cuda, auto)")
+    parser.add_argument("--device", type=str, default=None, help="torch device (auto, cpu, cuda, cuda:N, mps; default auto)")
     parser.add_argument(
         "--precision", type=str, default=None, choices=PRECISIONS,
         help="matmul precision of the score and reward models and the policy learner (sets score.precision, "
@@ -122,12 +77,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     parser.add_argument("-P", "--progress", action="store_true", default=False, help="show progress bars")
     parser.add_argument("--verbose", type=int, default=1, help="0: quiet, 1: stage lines and training logs")
+    add_import_argument(parser)
     pref = parser.add_argument_group("preferences")
-    pref.add_argument("--augment", type=str, default=None, choices=AUGMENT_METHODS, help="feedback augmentation method")
-    pref.add_argument("--reward", type=str, default=None, choices=REWARD_MODELS, help="reward model (gt: ground truth)")
+    pref.add_argument(
+        "--augment", type=str, default=None,
+        help="feedback augmentation method (sb3_pref.augment.augment_methods(): none, cuda, random, confidence, "
+        "uncertainty, bucket_confidence, lire, seqrank, lire+cuda, ..., or one you registered)",
+    )  # fmt: skip
+    pref.add_argument(
+        "--reward", type=str, default=None,
+        help="reward model (mr-linear, mr-exp, pt, gt: the ground truth, or one you registered)",
+    )  # fmt: skip
     pref.add_argument("--n-feedback", type=int, default=None, help="labeled pairs from the scripted teacher (default 500)")
     pref.add_argument(
-        "--query", type=str, default=None, choices=QUERY_METHODS,
+        "--query", type=str, default=None, choices=("random", "oprl"),
         help="how the labeled pairs are chosen: random training-split pairs, or OPRL's active selection (same budget)",
     )  # fmt: skip
     pref.add_argument(
@@ -138,6 +101,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     pref.add_argument(
         "--no-cache", action="store_true", default=False, help="recompute every stage (do not read or write the cache)"
     )
+
+
+def add_import_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--import", dest="imports", action="append", default=[], metavar="MODULE",
+        help="import MODULE first (repeatable): a module of yours that registers augmenters, reward models or "
+        "algorithms (docs/adding-an-augmenter.md); installed packages can use the sb3_pref.plugins entry point",
+    )  # fmt: skip
+
+
+def load_parts(imports: list[str] | None) -> None:
+    """The plugins: ``--import`` modules and the ``sb3_pref.plugins`` entry points."""
+    load_entry_points()
+    load_plugins(imports)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -196,11 +173,14 @@ def hyperparams_path(algo: str) -> Path:
     )
 
 
-def load_hyperparams(algo: str, env: str, conf_file: str | None = None) -> tuple[dict[str, Any], str]:
+def load_hyperparams(
+    algo: str, env: str, conf_file: str | None = None, run_keys: dict[str, Any] | None = None
+) -> tuple[dict[str, Any], str]:
     """``default`` updated with the env's entry of ``zoo/hyperparams/<algo>.yml``, then with ``conf_file``.
 
     Returns the config and where it came from. A conf file holds either env entries (and/or ``default``) or
-    sections directly.
+    sections directly; a run's ``config.yml`` also holds the run's own keys (``seed``, ``dataset``, ...), which go
+    into ``run_keys``.
     """
     try:
         path = hyperparams_path(algo)
@@ -219,6 +199,12 @@ def load_hyperparams(algo: str, env: str, conf_file: str | None = None) -> tuple
     if conf_file is not None:
         cpath = Path(conf_file)
         custom = _read_yaml(cpath)
+        if set(custom) & set(RUN_KEYS) and set(custom) - set(RUN_KEYS) <= set(sections(algo)) | set(ALGOS):
+            own = {k: custom.pop(k) for k in list(custom) if k in RUN_KEYS}
+            if own.get("algo") not in (None, algo):
+                raise ConfigError(f"is the config of an --algo {own['algo']} run, not {algo}", cpath)
+            if run_keys is not None:
+                run_keys.update(own)
         if set(custom) <= set(sections(algo)) | set(ALGOS):
             config = deep_update(config, _own_sections(custom, algo, cpath))
         else:
@@ -260,33 +246,37 @@ def parse_value(text: str) -> Any:
 
 
 def allowed_keys(section: str) -> set[str]:
-    """The keys a section accepts: ours plus the constructor arguments of the class(es) it configures."""
-    own = _OWN_KEYS[_kind(section)]
-    keys = set(own)
-    for cls in _section_classes(section):
-        keys |= {n for n, p in inspect.signature(cls).parameters.items() if p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)}
-    return keys - (_RESERVED - own) - _RESERVED_IN.get(_kind(section), set())
+    """The keys a section accepts (for bare ``-params key:value``): ours plus the arguments of the parts it
+    configures (every registered augmenter for ``augmentation``)."""
+    from sb3_pref.pipeline import config as cfg
 
-
-def _section_classes(section: str) -> list[Any]:
-    if section in ("score", "reward"):
-        from sb3_pref.reward.ensemble import RewardEnsemble
-
-        return [RewardEnsemble]
-    if section == "augmentation":
-        return list(augmenter_classes().values())
     if section in ALGOS:
-        return [algo_class(section)]
+        return set(cfg.AlgoConfig.OWN) | set(parameters(ALGOS[section])) - cfg.RESERVED - cfg.AlgoConfig.SET_BY_ZOO
+    if section == "eval":
+        return set(cfg.EvalConfig().to_dict())
+    if section == "feedback":
+        return set(cfg.FeedbackConfig().to_dict())
     if section == "data":
         from sb3_pref.data.collect import collect_dataset
 
-        return [collect_dataset]
-    return []
+        return set(parameters(collect_dataset)) - cfg.RESERVED - {"env_name", "out", "force", "progress"} | {"seed"}
+    from sb3_pref.reward.ensemble import RewardEnsemble
+
+    if section == "score":
+        return set(parameters(RewardEnsemble)) - cfg.RESERVED
+    if section == "reward":
+        from sb3_pref.reward import REWARD_MODELS
+
+        return {"model", "normalize", *REWARD_MODELS} | set(parameters(RewardEnsemble)) - cfg.RESERVED - {"kind"}
+    if section == "augmentation":
+        from sb3_pref.augment import AUGMENTERS
+
+        return {"method"}.union(*(set(parameters(c)) for c in AUGMENTERS.values())) - cfg.RESERVED
+    return set()
 
 
 def _suggest(key: str, choices: set[str]) -> str:
-    close = difflib.get_close_matches(key, sorted(choices), n=1, cutoff=0.5)
-    return f"; did you mean {close[0]!r}?" if close else ""
+    return suggest(key, choices)
 
 
 def apply_overrides(config: dict[str, Any], overrides: list[str], algo: str = "iql") -> dict[str, Any]:
@@ -322,110 +312,51 @@ def apply_overrides(config: dict[str, Any], overrides: list[str], algo: str = "i
     return config
 
 
-def validate_config(config: dict[str, Any], algo: str = "iql") -> None:
-    """Every section and key must be known; a typo names the closest key."""
-    names = sections(algo)
-    for section, values in config.items():
-        if section not in names:
-            raise ConfigError(f"unknown hyperparameter section {section!r}{_suggest(section, set(names))}")
-        if not isinstance(values, dict):
-            raise ConfigError(f"hyperparameter section {section!r} must be a mapping, got {values!r}")
-        allowed = allowed_keys(section)
-        if section == "data":
-            continue  # collect_dataset(**kw) takes source-specific keys and checks them itself
-        for key in values:
-            if key not in allowed:
-                raise ConfigError(f"unknown hyperparameter {section}.{key}{_suggest(key, allowed)}")
-    teacher = config.get("feedback", {}).get("teacher") or {}
-    if teacher:
-        from sb3_pref.data.teacher import ScriptedTeacher
-
-        allowed = set(inspect.signature(ScriptedTeacher).parameters) - {"self"}
-        for key in teacher:
-            if key not in allowed:
-                raise ConfigError(f"unknown hyperparameter feedback.teacher.{key}{_suggest(key, allowed)}")
-    _validate_query(config)
-    _check_n_eval_envs(config.get("eval", {}).get("n_eval_envs"))
-    pt = config.get("reward", {}).get("pt") or {}
-    if pt:
-        from sb3_pref.reward.pt import PTReward
-
-        allowed = set(inspect.signature(PTReward).parameters) - {"self"}
-        for key in pt:
-            if key not in allowed:
-                raise ConfigError(f"unknown hyperparameter reward.pt.{key}{_suggest(key, allowed)}")
-    method = config.get("augmentation", {}).get("method", "cuda")
-    if method not in AUGMENT_METHODS:
-        raise ConfigError(f"unknown augmentation.method {method!r}{_suggest(str(method), set(AUGMENT_METHODS))}")
-    model = config.get("reward", {}).get("model", "mr-linear")
-    if algo not in REWARD_FREE_ALGOS and model not in REWARD_MODELS:
-        raise ConfigError(f"unknown reward.model {model!r}{_suggest(str(model), set(REWARD_MODELS))}")
-
-
-def _validate_query(config: dict[str, Any]) -> None:
-    """``feedback.query`` and the ``feedback.oprl`` keys (OPRLQuerySelector's, its ensemble's RewardEnsemble's)."""
-    query = config.get("feedback", {}).get("query", "random")
-    if query not in QUERY_METHODS:
-        hint = _suggest(str(query), set(QUERY_METHODS))
-        raise ConfigError(f"unknown feedback.query {query!r}{hint}; choose one of {', '.join(QUERY_METHODS)}")
-    oprl = config.get("feedback", {}).get("oprl") or {}
-    if not isinstance(oprl, dict):
-        raise ConfigError(f"feedback.oprl must be a mapping of OPRLQuerySelector arguments, got {oprl!r}")
-    if not oprl:
-        return
-    from sb3_pref.reward.active import OPRLQuerySelector
-
-    allowed = set(inspect.signature(OPRLQuerySelector).parameters) - {"n_feedback", "segment_length", "random_state"}
-    for key in oprl:
-        if key not in allowed:
-            raise ConfigError(f"unknown hyperparameter feedback.oprl.{key}{_suggest(key, allowed)}")
-    ensemble = oprl.get("ensemble_kwargs") or {}
-    if not isinstance(ensemble, dict):
-        raise ConfigError(f"feedback.oprl.ensemble_kwargs must be a mapping or null, got {ensemble!r}")
-    allowed = allowed_keys("score")
-    for key in ensemble:
-        if key not in allowed:
-            raise ConfigError(f"unknown hyperparameter feedback.oprl.ensemble_kwargs.{key}{_suggest(key, allowed)}")
-
-
-def resolve_config(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
-    """Hyperparameters from the yml files, ``-params`` and the dedicated flags, validated."""
-    config, origin = load_hyperparams(args.algo, args.env, args.conf_file)
+def resolve_config(args: argparse.Namespace) -> tuple[RunConfig, str]:
+    """The run's typed config from the yml files, ``-params`` and the dedicated flags, checked in full (every key,
+    type and range; the device; the policy_kwargs) before anything is written or trained."""
+    run_keys: dict[str, Any] = {}
+    config, origin = load_hyperparams(args.algo, args.env, args.conf_file, run_keys)
     config = apply_overrides(config, list(args.hyperparams or []), args.algo)
+    reward_free = learns_from_preferences(args.algo)
     flags = {
         (args.algo, "n_timesteps"): args.n_timesteps,
         ("eval", "eval_freq"): args.eval_freq,
         ("eval", "eval_episodes"): args.eval_episodes,
         ("eval", "n_eval_envs"): getattr(args, "n_eval_envs", None),
         ("augmentation", "method"): args.augment,
-        ("reward", "model"): None if args.algo in REWARD_FREE_ALGOS else args.reward,
+        ("reward", "model"): None if reward_free else args.reward,
         ("feedback", "n_feedback"): args.n_feedback,
         ("feedback", "query"): getattr(args, "query", None),
         ("score", "precision"): getattr(args, "precision", None),
-        ("reward", "precision"): None if args.algo in REWARD_FREE_ALGOS else getattr(args, "precision", None),
+        ("reward", "precision"): None if reward_free else getattr(args, "precision", None),
         (args.algo, "precision"): getattr(args, "precision", None),
     }
     for (section, key), value in flags.items():
         if value is not None:
-            config.setdefault(section, {})[key] = value
-    if args.algo not in REWARD_FREE_ALGOS and config.get("reward", {}).get("model") == "gt":
-        config["augmentation"]["method"] = "none"  # the oracle trains no model: nothing to augment
-        config["feedback"]["query"] = "random"  # and uses no labels: nothing to select
-    if args.algo in REWARD_FREE_ALGOS and args.reward is not None:
+            if not isinstance(config.setdefault(section, {}), dict):
+                raise ConfigError(f"hyperparameter section {section!r} must be a mapping, got {config[section]!r}")
+            config[section][key] = value
+    if reward_free and args.reward is not None:
         raise ConfigError(f"--algo {args.algo} learns from the preferences directly; --reward does not apply")
-    validate_config(config, args.algo)
-    return config, origin
-
-
-def stage_kwargs(config: dict[str, Any], section: str, target: Any = None) -> dict[str, Any]:
-    """A section's constructor kwargs (our own keys removed), limited to what ``target`` accepts."""
-    values = {k: v for k, v in config.get(section, {}).items() if k not in _OWN_KEYS[_kind(section)]}
-    if target is None:
-        return values
-    params = inspect.signature(target).parameters
-    if any(p.kind == p.VAR_KEYWORD for p in params.values()):
-        return values
-    return {k: v for k, v in values.items() if k in params}
+    for section, values in config.items():
+        if section not in sections(args.algo) and section not in ALGOS:
+            raise ConfigError(f"unknown hyperparameter section {section!r}{_suggest(section, set(sections(args.algo)))}")
+        if not isinstance(values, dict) and values is not None:
+            raise ConfigError(f"hyperparameter section {section!r} must be a mapping, got {values!r}")
+    seed = args.seed if args.seed is not None else run_keys.get("seed", 0)
+    device = args.device if args.device is not None else run_keys.get("device", "auto")
+    if args.dataset is None and run_keys.get("dataset"):
+        args.dataset = run_keys["dataset"]
+    if args.feedback_file is None and run_keys.get("feedback_file"):
+        args.feedback_file = run_keys["feedback_file"]
+    args.seed, args.device = seed, device
+    run_config = RunConfig.from_dict(
+        args.algo, args.env, config, seed=seed, device=device, dataset=args.dataset, feedback_file=args.feedback_file,
+        cache=not args.no_cache,
+    ).validate()  # fmt: skip
+    eval_policy_kwargs(run_config.algo.policy_kwargs, args.algo)  # fails here, not after the reward model
+    return run_config, origin
 
 
 def _n_eval_envs_arg(text: str) -> int | str:
@@ -441,15 +372,9 @@ def _n_eval_envs_arg(text: str) -> int | str:
     return value
 
 
-def _check_n_eval_envs(value: Any) -> None:
-    if value is not None and value != "auto" and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
-        raise ConfigError(f"eval.n_eval_envs must be a positive integer or 'auto', got {value!r}")
-
-
 def n_eval_envs(value: Any, env: str) -> int:
     """``eval.n_eval_envs`` as a number of worker processes (1: in-process); ``auto`` or null picks
     ``sb3_pref.evaluation.default_n_envs(env)``."""
-    _check_n_eval_envs(value)
     if value is None or value == "auto":
         from sb3_pref.evaluation import default_n_envs
 
@@ -457,7 +382,7 @@ def n_eval_envs(value: Any, env: str) -> int:
     return value
 
 
-def eval_policy_kwargs(value: Any) -> dict[str, Any]:
+def eval_policy_kwargs(value: Any, algo: str = "iql") -> dict[str, Any]:
     """rl-zoo ``policy_kwargs``: a dict, or a string like ``"dict(net_arch=[256, 256], activation_fn=nn.ReLU)"``."""
     if value is None:
         return {}
@@ -468,9 +393,9 @@ def eval_policy_kwargs(value: Any) -> dict[str, Any]:
     try:
         result = eval(str(value), {"__builtins__": {}}, {"dict": dict, "nn": nn})  # rl-zoo evaluates this string too
     except Exception as exc:
-        raise ConfigError(f"iql.policy_kwargs {value!r} cannot be evaluated ({exc})") from exc
+        raise ConfigError(f"{algo}.policy_kwargs {value!r} cannot be evaluated ({exc})") from exc
     if not isinstance(result, dict):
-        raise ConfigError(f"iql.policy_kwargs must evaluate to a dict, got {type(result).__name__}")
+        raise ConfigError(f"{algo}.policy_kwargs must evaluate to a dict, got {type(result).__name__}")
     return result
 
 
@@ -498,7 +423,7 @@ def _suite(env: str) -> str:
 
 def check_algo(algo: str) -> None:
     if algo not in ALGOS:
-        raise ConfigError(f"unknown algo {algo!r}{_suggest(algo, set(ALGOS))}; available: {', '.join(ALGOS)}")
+        raise ConfigError(ALGOS.unknown_message(algo))
 
 
 def check_env(env: str) -> None:
@@ -537,24 +462,12 @@ def new_run_dir(log_folder: str | os.PathLike, algo: str, env: str) -> Path:
 
 def write_json(path: Path, data: dict[str, Any]) -> None:
     with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
+        tmp.write_text(json.dumps(to_json(data), indent=2) + "\n")
 
 
 def write_yaml(path: Path, data: dict[str, Any]) -> None:
     with atomic_path(path) as tmp:
-        tmp.write_text(yaml.safe_dump(json.loads(json.dumps(data, default=_json_default)), sort_keys=False))
-
-
-def _json_default(value: Any) -> Any:
-    if isinstance(value, (np.integer,)):
-        return int(value)
-    if isinstance(value, (np.floating,)):
-        return float(value)
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    return repr(value)
+        tmp.write_text(yaml.safe_dump(to_json(data), sort_keys=False))
 
 
 # ---------------------------------------------------------------------------------------------- the run
@@ -565,63 +478,42 @@ def _log(args: argparse.Namespace, text: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Validate everything, run the pipeline, train, evaluate; write the run folder."""
-    from sb3_pref import pipeline as pl
+    from sb3_pref.pipeline import Pipeline, detect_feedback_format
 
     t_start = time.perf_counter()
     # Every check of the input runs before the run folder is made and before any long stage.
+    load_parts(getattr(args, "imports", None))
     check_algo(args.algo)
     config, origin = resolve_config(args)
     check_env(args.env)
-    method = config["augmentation"].get("method", "cuda")
-    reward = None if args.algo in REWARD_FREE_ALGOS else config["reward"].get("model", "mr-linear")
+    pc = config.pipeline
     if args.dataset is not None and not Path(args.dataset).exists():
         raise DataError("dataset file not found", args.dataset)
-    query = config["feedback"].get("query", "random")
-    if query == "oprl":
-        if args.feedback_file is not None:
+    feedback_format = None
+    if args.feedback_file is not None:
+        if pc.feedback.query == "oprl" and not pc.ground_truth:
             raise ConfigError(
                 "--query oprl selects its own pairs and has the scripted teacher label them; it cannot use --feedback-file"
             )
-        if method in pl.TEACHER_AUGMENTERS:
-            raise ConfigError(f"--query oprl cannot be combined with --augment {method}, which spends the label budget itself")
-        try:
-            pl.check_oprl_kwargs(
-                int(config["feedback"].get("n_feedback", 500)), int(config["feedback"].get("segment_length", 25)),
-                **_oprl_kwargs(config),
-            )  # fmt: skip
-        except ValueError as exc:
-            raise ConfigError(f"feedback.oprl: {exc}") from exc
-    feedback_format = None
-    if args.feedback_file is not None:
-        feedback_format = pl.detect_feedback_format(args.feedback_file)
-        if method in pl.TEACHER_AUGMENTERS and reward != "gt":
+        if pc.uses_teacher and not pc.ground_truth:
             raise ConfigError(
-                f"--augment {method} spends the label budget on scripted-teacher queries; it cannot use --feedback-file"
+                f"--augment {pc.augmentation.method} spends the label budget on scripted-teacher queries; "
+                "it cannot use --feedback-file"
             )
-    progress = pl._Progress(args.verbose)
-    segment_length = int(config["feedback"].get("segment_length", 25))
-    what = "loading" if args.dataset else f"collecting or loading the cached {args.env} dataset"
-    with progress.stage("dataset", what) as note:
-        data_kwargs = {k: v for k, v in config.get("data", {}).items() if v is not None}
-        dataset = pl.load_dataset(args.env, args.dataset, **data_kwargs)
-        note["info"] = f"{dataset.n_episodes} episodes, {len(dataset)} transitions"
-    preferences = None
-    if args.feedback_file is not None:
-        with progress.stage("labels", f"reading {args.feedback_file} ({feedback_format})") as note:
-            preferences = pl.load_feedback(args.feedback_file, dataset, segment_length)
-            note["info"] = f"{len(preferences)} pairs"
-        if reward == "gt":
-            _log(args, "note: --reward gt uses ground-truth rewards; the feedback file is checked, not used")
+        feedback_format = detect_feedback_format(args.feedback_file)
+    pipeline = Pipeline(pc, args.dataset, args.feedback_file, verbose=args.verbose)
+    pipeline.dataset()
+    pipeline.labels()  # a feedback file is read and checked against the dataset here
+    if args.feedback_file is not None and pc.ground_truth:
+        _log(args, "note: --reward gt uses ground-truth rewards; the feedback file is checked, not used")
 
     run_dir = new_run_dir(args.log_folder, args.algo, args.env)
     _log(args, f"run folder {run_dir} (hyperparameters from {origin})")
     (run_dir / "command.txt").write_text(_command_line(args) + "\n")
-    resolved = {"algo": args.algo, "env": args.env, "seed": args.seed, "device": args.device,
-                "dataset": args.dataset, "feedback_file": args.feedback_file, "feedback_format": feedback_format,
-                "hyperparams_origin": origin, **config}  # fmt: skip
+    resolved = {**config.to_dict(), "feedback_format": feedback_format, "hyperparams_origin": origin}
     write_yaml(run_dir / "config.yml", resolved)
     try:
-        summary = _train(args, config, run_dir, dataset, preferences, progress)
+        summary = _train(args, config, run_dir, pipeline)
     except BaseException as exc:
         write_json(run_dir / "failed.json", {"error": f"{type(exc).__name__}: {exc}"})
         raise
@@ -640,52 +532,25 @@ def _command_line(args: argparse.Namespace) -> str:
     return shlex.join(["python", prog, *argv])
 
 
-def _train(
-    args: argparse.Namespace,
-    config: dict[str, Any],
-    run_dir: Path,
-    dataset: Any,
-    preferences: Any,
-    progress: Any,
-) -> dict[str, Any]:
+def _train(args: argparse.Namespace, config: RunConfig, run_dir: Path, pipeline: Any) -> dict[str, Any]:
     import torch
     from stable_baselines3.common.logger import configure
 
-    from sb3_pref import pipeline as pl
-    from sb3_pref.envs.make import make_env
-    from sb3_pref.envs.make import EnvRecipe
+    from sb3_pref.envs.make import EnvRecipe, make_env
     from sb3_pref.evaluation import BatchedEvalCallback, Evaluator
+    from sb3_pref.pipeline import StageResult, wrap_env
 
-    seed = int(args.seed)
-    reward_free = args.algo in REWARD_FREE_ALGOS
-    feedback, reward_cfg, aug_cfg = config["feedback"], config.get("reward", {}), config["augmentation"]
-    method = aug_cfg.get("method", "cuda")
-    reward = None if reward_free else reward_cfg.get("model", "mr-linear")
-    segment_length = int(feedback.get("segment_length", 25))
-    query = "random" if reward == "gt" else feedback.get("query", "random")
-
-    augment_kwargs = _augment_kwargs(config, method)
-    reward_kwargs = {} if reward is None else _reward_kwargs(config, reward)
-    score_kwargs = stage_kwargs(config, "score")
-    if args.device != "auto":
-        score_kwargs, reward_kwargs = (
-            _with_device(score_kwargs, args.device, "score"),
-            _with_device(reward_kwargs, args.device, reward or "gt"),
-        )
-    result = pl.run_pipeline(
-        args.env, dataset, preferences, method, reward, seed,
-        n_feedback=int(feedback.get("n_feedback", 500)), segment_length=segment_length,
-        feedback_seed=int(feedback.get("seed", 0)), teacher_kwargs=feedback.get("teacher") or {},
-        score_kwargs=score_kwargs, augment_kwargs=augment_kwargs, reward_kwargs=reward_kwargs,
-        normalize=reward_cfg.get("normalize"), cache=not args.no_cache, verbose=args.verbose, relabel_rewards=False,
-        query=query, oprl_kwargs=_oprl_kwargs(config) if query == "oprl" else None,
-    )  # fmt: skip
+    pc, algo_cfg, eval_cfg = config.pipeline, config.algo, config.eval
+    seed = pc.seed
+    reward_free = algo_cfg.learns_from_preferences
+    method = pc.augmentation.method
+    reward = None if pc.reward is None else pc.reward.model
+    query = pc.feedback.query
+    result = pipeline.run("augment" if reward_free else "reward")
     if reward_free:  # IPL / DPPO learn from the (augmented) pairs; the env carries no learned reward
         train_env = make_env(args.env, seed=seed)
     else:
-        train_env = pl.wrap_env(make_env(args.env, seed=seed), result, verbose=args.verbose)  # the relabel stage
-    timings = dict(progress.timings)
-    timings.update({k: v for k, v in result.timings.items() if k != "dataset"})
+        train_env = wrap_env(make_env(args.env, seed=seed), result, verbose=args.verbose)  # the relabel stage
 
     # Stage outputs.
     if result.preferences is not None:
@@ -693,7 +558,7 @@ def _train(
     if result.augmented is not None:
         result.augmented.save(run_dir / "augmented_preferences.csv")
     if result.reward_model is not None:
-        pl._save_model(result.reward_model, run_dir / "reward_model.pt")
+        result.reward_model.save(run_dir / "reward_model.pt")
     diagnostics = dict(result.diagnostics)
     heatmap = diagnostics.get("heatmap")
     if heatmap and Path(heatmap).exists():
@@ -702,55 +567,58 @@ def _train(
     diagnostics.update(_model_diagnostics(result))
     diagnostics.update(
         {"augment": method, "reward": reward, "query": query, "cache_hits": result.cache_hits,
-         "cache_keys": result.cache_keys, "timings": timings}
+         "cache_keys": result.cache_keys, "timings": result.timings}
     )  # fmt: skip
     write_json(run_dir / "diagnostics.json", diagnostics)
 
     # Policy.
-    algo_cls = algo_class(args.algo)
-    algo_cfg = config[args.algo]
-    n_timesteps = int(algo_cfg.get("n_timesteps", 300_000))
-    algo_kwargs = stage_kwargs(config, args.algo, algo_cls)
-    params = inspect.signature(algo_cls).parameters
+    algo_cls = algo_cfg.algo_class()
+    n_timesteps = algo_cfg.n_timesteps
+    algo_kwargs = algo_cfg.algo_kwargs()
+    params = parameters(algo_cls)
     if "n_steps" in params:
         algo_kwargs["n_steps"] = n_timesteps
     if reward_free:
         algo_kwargs.update(preferences=result.refined, dataset=result.dataset)
         if "segment_length" in params:
-            algo_kwargs.setdefault("segment_length", segment_length)
+            algo_kwargs.setdefault("segment_length", pc.feedback.segment_length)
     model = algo_cls(
-        algo_cfg.get("policy", "MlpPolicy"), train_env, seed=seed, device=args.device, verbose=args.verbose,
-        policy_kwargs=eval_policy_kwargs(algo_cfg.get("policy_kwargs")), **algo_kwargs,
+        algo_cfg.policy, train_env, seed=seed, device=pc.device, verbose=args.verbose,
+        policy_kwargs=eval_policy_kwargs(algo_cfg.policy_kwargs, args.algo), **algo_kwargs,
     )  # fmt: skip
     model.set_logger(configure(str(run_dir), ["stdout", "csv"] if args.verbose else ["csv"]))
-    eval_cfg = config.get("eval", {})
-    eval_freq = int(eval_cfg.get("eval_freq") or -1)
-    n_final = int(eval_cfg.get("final_eval_episodes") or eval_cfg.get("eval_episodes") or 10)
+    eval_freq = eval_cfg.eval_freq if eval_cfg.eval_freq > 0 else -1
+    n_final = eval_cfg.n_final
     # One batched evaluator for the evaluations during training and the final one: its env copies (and worker
     # processes, eval.n_eval_envs) are made once. Episode i of an evaluation is reset with seed + 1000 + i (the
     # same episodes at every evaluation), of the final evaluation with seed + 2000 + i (docs/zoo.md#evaluation).
     recipe = EnvRecipe(args.env, seed + 1000)  # make_env(args.env, seed=seed + 1000), made by the evaluator
-    evaluator = Evaluator(recipe, n_envs=n_eval_envs(eval_cfg.get("n_eval_envs"), args.env))
+    evaluator = Evaluator(recipe, n_envs=n_eval_envs(eval_cfg.n_eval_envs, args.env))
     try:
         callback = None
         if eval_freq > 0:
             callback = BatchedEvalCallback(
-                evaluator, n_eval_episodes=int(eval_cfg.get("eval_episodes", 10)), eval_freq=eval_freq,
+                evaluator, n_eval_episodes=eval_cfg.eval_episodes, eval_freq=eval_freq,
                 log_path=str(run_dir), deterministic=True, seed=seed + 1000, verbose=args.verbose,
             )  # fmt: skip
-        with progress.stage(args.algo, f"{n_timesteps} gradient steps"):
-            torch.manual_seed(seed)
-            log_interval = max(1, min(int(algo_cfg.get("log_interval") or 1000), n_timesteps))
-            model.learn(total_timesteps=n_timesteps, callback=callback, log_interval=log_interval, progress_bar=args.progress)
+        _log(args, f"{args.algo}: {n_timesteps} gradient steps ...")
+        t0 = time.perf_counter()
+        torch.manual_seed(seed)
+        log_interval = max(1, min(algo_cfg.log_interval, n_timesteps))
+        model.learn(total_timesteps=n_timesteps, callback=callback, log_interval=log_interval, progress_bar=args.progress)
+        pipeline.record(StageResult(args.algo, model, time.perf_counter() - t0))
+        _log(args, f"{args.algo}: done in {time.perf_counter() - t0:.1f} s")
         model.save(run_dir / f"{args.env}.zip")
 
-        with progress.stage("evaluate", f"{n_final} episodes") as note:
-            scores = evaluator.evaluate(model, n_episodes=n_final, seed=seed + 2000)
-            success = scores.get("success_rate", float("nan"))
-            note["info"] = f"success_rate {success:.3f}, mean_return {scores['mean_return']:.2f}"
+        _log(args, f"evaluate: {n_final} episodes ...")
+        t0 = time.perf_counter()
+        scores = evaluator.evaluate(model, n_episodes=n_final, seed=seed + 2000)
+        success = scores.get("success_rate", float("nan"))
+        pipeline.record(StageResult("evaluate", scores, time.perf_counter() - t0))
+        _log(args, f"evaluate: done in {time.perf_counter() - t0:.1f} s "
+                   f"(success_rate {success:.3f}, mean_return {scores['mean_return']:.2f})")  # fmt: skip
     finally:
         evaluator.close()
-    timings.update({k: progress.timings[k] for k in (args.algo, "evaluate")})
     success_rate = float(scores.get("success_rate", float("nan")))
     if _suite(args.env) == "dmc":  # DMControl defines no success; the paper reports returns
         success_rate = None
@@ -759,61 +627,8 @@ def _train(
         "n_timesteps": n_timesteps,
         "success_rate": success_rate, "mean_return": float(scores["mean_return"]),
         "std_return": float(scores.get("std_return", float("nan"))), "n_eval_episodes": n_final,
-        "agreement": diagnostics.get("agreement"), "kl": diagnostics.get("kl"), "timings": timings,
+        "agreement": diagnostics.get("agreement"), "kl": diagnostics.get("kl"), "timings": result.timings,
     }  # fmt: skip
-
-
-def _augment_kwargs(config: dict[str, Any], method: str) -> dict[str, Any]:
-    if method == "none":
-        return {}
-    target = augmenter_classes().get(method)
-    kwargs = stage_kwargs(config, "augmentation", target)
-    params = inspect.signature(target).parameters if target is not None else {}
-    if "segment_length" in params:
-        kwargs.setdefault("segment_length", int(config["feedback"].get("segment_length", 25)))
-    if method in ("lire", "seqrank"):
-        # LiRE and SeqRank spend the label budget on teacher queries.
-        for name in ("n_queries", "budget", "n_feedback", "label_budget"):
-            if name in params:
-                kwargs.setdefault(name, int(config["feedback"].get("n_feedback", 500)))
-                break
-    return kwargs
-
-
-def _oprl_kwargs(config: dict[str, Any]) -> dict[str, Any]:
-    """``OPRLQuerySelector`` arguments from ``feedback.oprl``; a null ``ensemble_kwargs`` means the score section's
-    ensemble (the pipeline fills it in)."""
-    kwargs = {k: v for k, v in (config["feedback"].get("oprl") or {}).items() if not (k == "ensemble_kwargs" and v is None)}
-    if kwargs.get("ensemble_kwargs") is not None:
-        kwargs["ensemble_kwargs"] = dict(kwargs["ensemble_kwargs"])
-    return kwargs
-
-
-def _reward_kwargs(config: dict[str, Any], reward: str) -> dict[str, Any]:
-    if reward == "gt":
-        return {}
-    if reward == "pt":
-        kwargs = dict(config["reward"].get("pt") or {})
-        if "precision" in config["reward"]:  # reward.precision (--precision) applies to PT too
-            kwargs.setdefault("precision", config["reward"]["precision"])
-        return kwargs
-    from sb3_pref.reward.ensemble import RewardEnsemble
-
-    kwargs = stage_kwargs(config, "reward", RewardEnsemble)
-    kwargs["kind"] = "linear" if reward == "mr-linear" else "exp"
-    return kwargs
-
-
-def _with_device(kwargs: dict[str, Any], device: str, which: str) -> dict[str, Any]:
-    if which == "gt":
-        return kwargs
-    if which == "pt":
-        from sb3_pref.reward.pt import PTReward as target
-    else:
-        from sb3_pref.reward.ensemble import RewardEnsemble as target
-    if "device" in inspect.signature(target).parameters:
-        return {**kwargs, "device": device}
-    return kwargs
 
 
 def _model_diagnostics(result: Any) -> dict[str, Any]:

@@ -1,22 +1,61 @@
-"""Fixtures shared by the test files (more of the per-file copies move here as files are touched)."""
+"""Fixtures and helpers shared by the test files.
+
+Fixtures:
+
+- ``one_thread``: one torch thread for a test, the previous count restored afterwards; a whole file takes it
+  with ``pytestmark = pytest.mark.usefixtures("one_thread")``.
+- ``one_thread_module``: the same for a whole module (``usefixtures("one_thread_module")``), so that
+  module-scoped fixtures that train models run on one thread too.
+- ``random_data``: ``random_transitions`` as a fixture, ``random_data(n, obs_dim=6, act_dim=3)``.
+
+Helpers (plain functions, ``from conftest import ...``; module-scoped fixtures can call them too):
+
+- ``random_transitions(n, obs_dim=39, act_dim=4, seed=0)``: a D4RL-style dict of random transitions.
+- ``linear_reward_dataset(n_episodes=20, length=50, obs_dim=6, act_dim=2, seed=0)``: random episodes whose
+  reward is a linear function of the observation (test_pt, test_reward).
+- ``return_prefs(ds, n, segment_length, split="train", seed=0, tie=0.0)``: random pairs labelled by their
+  ground-truth segment returns, a tie where the returns differ by less than ``tie`` (test_pt, test_reward).
+- ``mixed_quality_dataset(n_episodes=120, T=60, seed=0)``: episodes of mixed quality, feature 0 carries the
+  reward (test_augment, test_augment_cache).
+- ``random_walk_dataset(n_episodes=12, length=60, obs_dim=3, step=0.2, seed=0)``: random walks rewarded by
+  -|x| (test_labeling, test_label_browser).
+- ``reversed_labels(prefs)`` and ``without_dataset(prefs)``: the same pairs with mu -> 1 - mu, or not bound to
+  a dataset (test_ipl, test_dppo, test_pt, test_reward).
+"""
 
 from __future__ import annotations
+
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
 import torch
 
+from sb3_pref.data import OfflineDataset, PreferenceDataset
 
-@pytest.fixture
-def one_thread():
-    """One torch thread for the test: the test machines are shared, and at test sizes one thread is faster than
-    two contended ones."""
+
+# ---------------------------------------------------------------------- torch threads
+def _one_torch_thread() -> Iterator[None]:
     n = torch.get_num_threads()
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
 
 
+@pytest.fixture
+def one_thread():
+    """One torch thread for the test: the test machines are shared, and at test sizes one thread is faster than
+    two contended ones."""
+    yield from _one_torch_thread()
+
+
+@pytest.fixture(scope="module")
+def one_thread_module():
+    """``one_thread`` for a whole module, module-scoped fixtures included."""
+    yield from _one_torch_thread()
+
+
+# ---------------------------------------------------------------------- transitions
 def random_transitions(n: int, obs_dim: int = 39, act_dim: int = 4, seed: int = 0) -> dict[str, np.ndarray]:
     """A D4RL-style dict of ``n`` random transitions (MetaWorld widths by default)."""
     rng = np.random.default_rng(seed)
@@ -33,3 +72,84 @@ def random_transitions(n: int, obs_dim: int = 39, act_dim: int = 4, seed: int = 
 def random_data():
     """``random_transitions`` as a fixture: ``random_data(n, obs_dim=6, act_dim=3)``."""
     return random_transitions
+
+
+# ---------------------------------------------------------------------- offline datasets
+def linear_reward_dataset(
+    n_episodes: int = 20, length: int = 50, obs_dim: int = 6, act_dim: int = 2, seed: int = 0
+) -> OfflineDataset:
+    """Random episodes (no terminals or timeouts) whose reward is ``obs @ w`` for one random ``w``."""
+    rng = np.random.default_rng(seed)
+    w = rng.normal(size=obs_dim)
+    episodes = []
+    for _ in range(n_episodes):
+        obs = rng.normal(size=(length, obs_dim)).astype(np.float32)
+        act = rng.uniform(-1, 1, size=(length, act_dim)).astype(np.float32)
+        episodes.append(
+            dict(observations=obs, actions=act, rewards=obs @ w, next_observations=obs,
+                 terminals=np.zeros(length), timeouts=np.zeros(length))
+        )  # fmt: skip
+    return OfflineDataset.from_episodes(episodes)
+
+
+def mixed_quality_dataset(n_episodes: int = 120, T: int = 60, seed: int = 0) -> OfflineDataset:
+    """Episodes of ``T`` steps and mixed quality: feature 0 carries the GT reward (episode level plus a random
+    walk), feature 1 has a scale that differs between episodes."""
+    rng = np.random.default_rng(seed)
+    eps = []
+    for _ in range(n_episodes):
+        obs = rng.normal(size=(T, 4)).astype(np.float32)
+        obs[:, 0] = rng.uniform(-1, 1) + np.cumsum(rng.normal(0, 0.1, size=T))
+        obs[:, 1] *= rng.uniform(0.1, 3.0)  # episodes where the score model is unsure (and often wrong)
+        rew = 2.0 * (obs[:, 0] + 1.0)
+        eps.append(dict(observations=obs, actions=rng.normal(size=(T, 2)), rewards=rew, next_observations=obs,
+                        terminals=np.zeros(T), timeouts=np.zeros(T)))  # fmt: skip
+    return OfflineDataset.from_episodes(eps, metadata={"env": "synthetic"})
+
+
+def random_walk_dataset(
+    n_episodes: int = 12, length: int = 60, obs_dim: int = 3, step: float = 0.2, seed: int = 0
+) -> OfflineDataset:
+    """Random walks (steps of standard deviation ``step``); the reward is -|x|, so the ground truth prefers
+    segments near x = 0."""
+    rng = np.random.default_rng(seed)
+    episodes = []
+    for _ in range(n_episodes):
+        obs = np.cumsum(rng.normal(0, step, (length, obs_dim)), axis=0).astype(np.float32)
+        episodes.append(
+            {
+                "observations": obs,
+                "actions": rng.normal(size=(length, 2)),
+                "rewards": -np.abs(obs[:, 0]),
+                "next_observations": obs,
+                "terminals": np.zeros(length, bool),
+                "timeouts": np.zeros(length, bool),
+            }
+        )
+    return OfflineDataset.from_episodes(episodes, {"env": "random-walk"})
+
+
+# ---------------------------------------------------------------------- preferences
+def return_prefs(
+    ds: OfflineDataset, n: int, segment_length: int, split: str = "train", seed: int = 0, tie: float = 0.0
+) -> PreferenceDataset:
+    """``n`` random pairs of ``split`` labelled by their ground-truth segment returns; a tie (0.5) when the
+    returns differ by less than ``tie`` (never, by default)."""
+    rng = np.random.default_rng(seed)
+    e1, s1 = ds.sample_segments(n, segment_length, split, rng)
+    e2, s2 = ds.sample_segments(n, segment_length, split, rng)
+    d = ds.segment_returns(e2, s2, segment_length) - ds.segment_returns(e1, s1, segment_length)
+    mu = np.where(np.abs(d) < tie, 0.5, (d > 0).astype(np.float32))
+    return PreferenceDataset(e1, s1, e2, s2, mu, length_1=segment_length, dataset=ds)
+
+
+def reversed_labels(prefs: PreferenceDataset) -> PreferenceDataset:
+    """The same pairs, bound to the same dataset, with every label reversed (mu -> 1 - mu)."""
+    return PreferenceDataset(
+        prefs.episode_1, prefs.start_1, prefs.episode_2, prefs.start_2, 1.0 - prefs.mu, prefs.length_1, dataset=prefs.dataset
+    )
+
+
+def without_dataset(prefs: PreferenceDataset) -> PreferenceDataset:
+    """The same pairs and labels, bound to no dataset."""
+    return PreferenceDataset(prefs.episode_1, prefs.start_1, prefs.episode_2, prefs.start_2, prefs.mu, prefs.length_1)

@@ -15,21 +15,9 @@ from sb3_pref.data.preferences import PreferenceDataset
 from sb3_pref.data.teacher import ScriptedTeacher
 from sb3_pref.utils import DataError
 
+from conftest import mixed_quality_dataset
+
 L = 10  # segment length in these tests
-
-
-def make_dataset(n_episodes=120, T=60, seed=0):
-    """Episodes of mixed quality: feature 0 carries the GT reward (episode level plus a random walk)."""
-    rng = np.random.default_rng(seed)
-    eps = []
-    for _ in range(n_episodes):
-        obs = rng.normal(size=(T, 4)).astype(np.float32)
-        obs[:, 0] = rng.uniform(-1, 1) + np.cumsum(rng.normal(0, 0.1, size=T))
-        obs[:, 1] *= rng.uniform(0.1, 3.0)  # episodes where the score model is unsure (and often wrong)
-        rew = 2.0 * (obs[:, 0] + 1.0)
-        eps.append(dict(observations=obs, actions=rng.normal(size=(T, 2)), rewards=rew, next_observations=obs,
-                        terminals=np.zeros(T), timeouts=np.zeros(T)))
-    return OfflineDataset.from_episodes(eps, metadata={"env": "synthetic"})
 
 
 class NoisyScoreModel:
@@ -52,7 +40,7 @@ class ConstantModel:
 
 @pytest.fixture(scope="module")
 def ds():
-    return make_dataset()
+    return mixed_quality_dataset()
 
 
 @pytest.fixture(scope="module")
@@ -275,7 +263,7 @@ def test_empty_candidate_pool():
 
 
 def test_unknown_method_and_missing_teacher(ds):
-    with pytest.raises(KeyError, match=r"unknown augmenter 'cuda2'; expected one of"):
+    with pytest.raises(KeyError, match=r"unknown augmenter 'cuda2' \(did you mean 'cuda'\?\); choose one of none, cuda, "):
         make_augmenter("cuda2")
     with pytest.raises(DataError, match=r"LiREAugmenter needs teacher="):
         make_augmenter("lire").fit(dataset=ds)
@@ -285,7 +273,7 @@ def test_unknown_method_and_missing_teacher(ds):
 def test_cli_augment_writes_outputs_and_refuses_to_overwrite(tmp_path, capsys):
     from sb3_pref.cli import main
 
-    path = make_dataset(n_episodes=60, T=50).save(tmp_path / "ds.npz")
+    path = mixed_quality_dataset(n_episodes=60, T=50).save(tmp_path / "ds.npz")
     out = tmp_path / "aug"
     argv = ["augment", "--env", "synthetic", "--method", "cuda", "--dataset", str(path), "--out", str(out),
             "--n-feedback", "60", "--n-pairs", "400", "--n-candidates", "500", "--segment-length", str(L),

@@ -5,9 +5,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
-from sb3_pref import pipeline as pl
 from sb3_pref import zoo_cli
 from sb3_pref.cli import main
 from sb3_pref.data.preferences import PreferenceDataset
@@ -15,11 +13,12 @@ from sb3_pref.data.teacher import ScriptedTeacher
 from sb3_pref.envs.point import make_point_dataset
 from sb3_pref.reward.ensemble import RewardEnsemble
 
-from test_augment import L, make_dataset
+from conftest import mixed_quality_dataset as make_dataset
+from test_augment import L
 
 
 @pytest.fixture
-def fits(tmp_path, monkeypatch):
+def fits(tmp_path, monkeypatch, one_thread):
     """A fresh ``$SB3_PREF_DATA`` and a record of every ``RewardEnsemble.fit`` (its kind and data size)."""
     monkeypatch.setenv("SB3_PREF_DATA", str(tmp_path / "data"))
     calls = []
@@ -30,10 +29,7 @@ def fits(tmp_path, monkeypatch):
         return original(self, preferences, *args, **kwargs)
 
     monkeypatch.setattr(RewardEnsemble, "fit", counting_fit)
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
     yield calls
-    torch.set_num_threads(before)
 
 
 def score_fits(calls):
@@ -125,15 +121,21 @@ def test_lire_then_cuda_on_top_reuses_the_ranking(fits, synthetic, tmp_path):
 
 
 def test_score_key_ignores_spelled_out_defaults(fits):
+    from sb3_pref.pipeline.cache import fingerprint_dataset, fit_cached
+    from sb3_pref.reward.ensemble import RewardEnsemble
+
     ds = make_dataset(n_episodes=40, T=40)
     labeled = ScriptedTeacher(segment_length=L).sample(ds, 30, L, seed=0)
-    note_a, note_b = {}, {}
-    pl.fit_score_model(labeled, 0, _note=note_a, n_members=2, n_epochs=1)
-    pl.fit_score_model(labeled, 0, _note=note_b, n_members=2, n_epochs=1, learning_rate=1e-3, batch_size=32, verbose=0)
-    assert note_a["key"] == note_b["key"] and note_b["hit"] and len(score_fits(fits)) == 1
-    note_c = {}
-    pl.fit_score_model(labeled, 0, _note=note_c, n_members=2, n_epochs=1, batch_size=16)
-    assert note_c["key"] != note_a["key"] and not note_c["hit"]
+    fp = fingerprint_dataset(ds)
+
+    def fit(**kw):
+        return fit_cached("score", RewardEnsemble, {"kind": "exp", "random_state": 0, **kw}, labeled, fp)[1]
+
+    a = fit(n_members=2, n_epochs=1)
+    b = fit(n_members=2, n_epochs=1, learning_rate=1e-3, batch_size=32, verbose=0)
+    assert a.key == b.key and b.hit and len(score_fits(fits)) == 1
+    c = fit(n_members=2, n_epochs=1, batch_size=16)
+    assert c.key != a.key and not c.hit
 
 
 # ---------------------------------------------------------------------------------------------- with sb3-pref train

@@ -131,10 +131,7 @@ def test_interrupted_save_leaves_no_file(tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_sac_replay_buffer(data_root, tmp_path):
-    import torch
-
-    torch.set_num_threads(1)  # 2 shared cores: more threads only contend
+def test_sac_replay_buffer(data_root, tmp_path, one_thread):
     sac = {"learning_starts": 230, "batch_size": 32}
     ds = collect_dataset("Pendulum-v1", n_steps=260, seed=0, progress=False, sac_kwargs=sac)
     assert ds.metadata["source"] == "sac" and ds.metadata["suite"] == "gym"

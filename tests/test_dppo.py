@@ -8,21 +8,16 @@ import torch
 
 from sb3_pref.algos.dppo import DPPO
 from sb3_pref.algos.dppo.dppo import episode_starts_of_rows
-from sb3_pref.data.preferences import PreferenceDataset
 from sb3_pref.data.teacher import ScriptedTeacher
 from sb3_pref.envs.point import make_point_dataset, make_point_env
 from sb3_pref.evaluation import evaluate
 from sb3_pref.utils import DataError
 
+from conftest import reversed_labels, without_dataset
+
 SMALL = {"net_arch": [64, 64], "predictor_arch": [64, 64]}
 
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread_module")
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +64,7 @@ def test_dppo_learns_from_preferences(data):
     # the first reset seeded) gave -39.79 -> -33.38 on the same model
     assert after["mean_return"] > before["mean_return"] + 2.0, (before["mean_return"], after["mean_return"])
     # reversed labels: the policy is pushed towards the worst windows instead
-    flipped = PreferenceDataset(prefs.episode_1, prefs.start_1, prefs.episode_2, prefs.start_2, 1 - prefs.mu, 10, dataset=ds)
+    flipped = reversed_labels(prefs)
     worse = DPPO(
         "MlpPolicy",
         make_point_env(),
@@ -128,7 +123,7 @@ def test_dppo_save_load_and_determinism(data, tmp_path):
 
 def test_dppo_bad_input(data):
     ds, prefs = data
-    unbound = PreferenceDataset(prefs.episode_1, prefs.start_1, prefs.episode_2, prefs.start_2, prefs.mu, 10)
+    unbound = without_dataset(prefs)
     with pytest.raises(DataError, match="DPPO: preferences are not bound to an OfflineDataset"):
         DPPO("MlpPolicy", None, preferences=unbound, dataset=ds)
     with pytest.raises(ValueError, match="DPPO has no preferences"):

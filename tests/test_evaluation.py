@@ -63,16 +63,14 @@ def data():
 
 
 @pytest.fixture(scope="module")
-def model(data):
+def model(data, one_thread_module):
     """A small IQL policy that reaches the goal in some episodes and not in others."""
-    th.set_num_threads(1)
     env = LearnedRewardWrapper(make_point_env(), None, dataset=data)
     return IQL("MlpPolicy", env, seed=0, device="cpu", policy_kwargs={"net_arch": [64, 64]}).learn(600)
 
 
 @pytest.fixture(scope="module")
-def reward(data):
-    th.set_num_threads(1)
+def reward(data, one_thread_module):
     labels = ScriptedTeacher(segment_length=10).sample(data, n_pairs=60, segment_length=10, seed=0)
     return RewardEnsemble(kind="linear", n_members=2, hidden_sizes=(16, 16), n_epochs=2, random_state=0).fit(labels)
 

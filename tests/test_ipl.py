@@ -13,15 +13,11 @@ from sb3_pref.envs.point import make_point_dataset, make_point_env
 from sb3_pref.evaluation import evaluate
 from sb3_pref.utils import DataError
 
+from conftest import reversed_labels, without_dataset
+
 SMALL = {"net_arch": [64, 64]}
 
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread_module")
 
 
 @pytest.fixture(scope="module")
@@ -36,12 +32,6 @@ def fmt(result: dict) -> str:
     return f"{result['success_rate']:.2f} / {result['mean_return']:.1f}"
 
 
-def flip(prefs: PreferenceDataset) -> PreferenceDataset:
-    return PreferenceDataset(
-        prefs.episode_1, prefs.start_1, prefs.episode_2, prefs.start_2, 1.0 - prefs.mu, prefs.length_1, dataset=prefs.dataset
-    )
-
-
 def test_ipl_learns_from_preferences(data):
     ds, prefs = data
     model = IPL("MlpPolicy", make_point_env(), preferences=prefs, seed=0, device="cpu", policy_kwargs=SMALL)
@@ -49,7 +39,7 @@ def test_ipl_learns_from_preferences(data):
     model.learn(1500)
     after = evaluate(model, make_point_env(), 30, seed=1)
     # same data, same steps, labels reversed: the preferences (not behaviour cloning) drive the improvement
-    flipped = IPL("MlpPolicy", make_point_env(), preferences=flip(prefs), seed=0, device="cpu", policy_kwargs=SMALL)
+    flipped = IPL("MlpPolicy", make_point_env(), preferences=reversed_labels(prefs), seed=0, device="cpu", policy_kwargs=SMALL)
     flipped.learn(1500)
     worse = evaluate(flipped, make_point_env(), 30, seed=1)
     print(f"\nIPL point, success / return: untrained {fmt(before)}, trained {fmt(after)}, reversed labels {fmt(worse)}")
@@ -103,7 +93,7 @@ def test_ipl_save_load_and_determinism(data, tmp_path):
 
 def test_ipl_bad_input(data):
     ds, prefs = data
-    unbound = PreferenceDataset(prefs.episode_1, prefs.start_1, prefs.episode_2, prefs.start_2, prefs.mu, 10)
+    unbound = without_dataset(prefs)
     with pytest.raises(DataError, match="IPL: preferences are not bound to an OfflineDataset"):
         IPL("MlpPolicy", None, preferences=unbound, dataset=ds)
     with pytest.raises(TypeError, match="IPL: preferences must be a PreferenceDataset, got dict"):

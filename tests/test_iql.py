@@ -23,14 +23,7 @@ from conftest import random_transitions
 
 SMALL = {"net_arch": [32, 32]}
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    # the test machines are shared; one thread is faster than two contended ones at these sizes
-    n = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

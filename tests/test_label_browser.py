@@ -24,6 +24,8 @@ from PIL import Image
 from sb3_pref.data import OfflineDataset, PreferenceDataset
 from sb3_pref.label import log_path_for
 
+from conftest import random_walk_dataset
+
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = [
     "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
@@ -40,16 +42,6 @@ pytestmark = [
     pytest.mark.skipif(sync_playwright is None, reason="needs the playwright package (run .ci/browser-deps.sh)"),
     pytest.mark.skipif(not os.path.exists(CHROMIUM), reason=f"needs Debian's chromium at {CHROMIUM} (.ci/browser-deps.sh)"),
 ]
-
-
-def _random_walks(n_episodes: int = 10, length: int = 60) -> OfflineDataset:
-    rng = np.random.default_rng(0)
-    eps = []
-    for _ in range(n_episodes):
-        obs = np.cumsum(rng.normal(0, 0.3, (length, 2)), axis=0)
-        eps.append({"observations": obs, "actions": rng.normal(size=(length, 2)), "rewards": -np.abs(obs[:, 0]),
-                    "next_observations": obs, "terminals": np.zeros(length), "timeouts": np.zeros(length)})
-    return OfflineDataset.from_episodes(eps, {"env": "random-walk"})
 
 
 class LabelProcess:
@@ -136,7 +128,7 @@ def _assert_shows_a_segment(pane: np.ndarray) -> None:
 
 
 def test_label_by_keys_undo_kill_resume_and_check_the_file(browser, tmp_path):
-    ds = _random_walks()
+    ds = random_walk_dataset(n_episodes=10, obs_dim=2, step=0.3)
     ds_path = ds.save(tmp_path / "walks.npz")
     out = tmp_path / "labels.csv"
     args = ["--dataset", str(ds_path), "--out", str(out), "--n", "4", "--seed", "1", "--renderer", "plot"]

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from sb3_pref.algos.iql import IQL
 from sb3_pref.data.teacher import ScriptedTeacher
@@ -18,13 +17,7 @@ from sb3_pref.reward.relabel import pearson
 
 TINY_ENSEMBLE = {"n_members": 3, "n_epochs": 15, "hidden_sizes": (64, 64)}
 
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread_module")
 
 
 @pytest.fixture(scope="module")

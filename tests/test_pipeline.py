@@ -6,7 +6,6 @@ import pickle
 
 import numpy as np
 import pytest
-import torch
 
 from sb3_pref import IQL, make_pref_env
 from sb3_pref.data.preferences import PreferenceDataset
@@ -28,13 +27,8 @@ TINY = dict(
 )
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    # Tiny models: one thread avoids oversubscription on a shared 2-core machine. Restored afterwards.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+# Tiny models: one thread avoids oversubscription on a shared 2-core machine. Restored afterwards.
+pytestmark = pytest.mark.usefixtures("one_thread_module")
 
 
 @pytest.fixture(autouse=True)
@@ -145,9 +139,9 @@ def test_given_preferences_are_used_as_labels(ds):
 
 
 def test_bad_choices_fail_cleanly(ds):
-    with pytest.raises(ValueError, match=r"unknown augment 'cdua' \(did you mean 'cuda'\?\)"):
+    with pytest.raises(ValueError, match=r"unknown augmentation.method 'cdua' \(did you mean 'cuda'\?\)"):
         run_pipeline("point-reach", ds, augment="cdua")
-    with pytest.raises(ValueError, match=r"unknown reward 'mr-lin' \(did you mean 'mr-linear'\?\)"):
+    with pytest.raises(ValueError, match=r"unknown reward.model 'mr-lin' \(did you mean 'mr-linear'\?\)"):
         run_pipeline("point-reach", ds, reward="mr-lin")
 
 
@@ -198,7 +192,7 @@ def test_oprl_query_replaces_the_random_labels_and_is_cached(ds):
     assert result.refined is prefs  # the later stages take them unchanged
     assert result.diagnostics["oprl"]["pairs_per_round"] == [20, 20] and result.diagnostics["oprl"]["pool_sizes"] == [20, 100]
     # The disagreement ensemble takes the score ensemble's settings: 7 members, score_kwargs' 2 epochs.
-    assert result.config["oprl_kwargs"]["ensemble_kwargs"] == {"kind": "exp", "n_members": 7, "n_epochs": 2}
+    assert result.config.oprl_kwargs()["ensemble_kwargs"] == {"kind": "exp", "n_members": 7, "n_epochs": 2}
     assert result.cache_hits == {"labels": False, "augment": False, "reward": False}
     again = run_pipeline("point-reach", ds, augment="none", seed=0, relabel_rewards=False, query="oprl", **kw)
     assert again.cache_hits == {"labels": True, "augment": False, "reward": True}  # augment none: nothing cached
@@ -212,13 +206,13 @@ def test_oprl_query_bad_combinations_fail_cleanly(ds):
     prefs = ScriptedTeacher(segment_length=SEG).sample(ds, 10, SEG, seed=5)
     with pytest.raises(ValueError, match=r"query='oprl' selects and labels its own pairs; it cannot use given preferences"):
         run_pipeline("point-reach", ds, prefs, augment="none", query="oprl", **TINY)
-    with pytest.raises(ValueError, match=r"query='oprl' cannot be combined with augment='lire'"):
+    with pytest.raises(ValueError, match=r"feedback.query oprl cannot be combined with augmentation.method lire"):
         run_pipeline("point-reach", ds, augment="lire", query="oprl", **TINY)
     with pytest.raises(ValueError, match=r"n_rounds \(50\) cannot exceed n_feedback \(40\)"):
         run_pipeline("point-reach", ds, augment="none", query="oprl", oprl_kwargs=dict(n_rounds=50), **TINY)
-    with pytest.raises(ValueError, match=r"unknown OPRL setting\(s\) \['n_round'\]"):
+    with pytest.raises(ValueError, match=r"unknown hyperparameter feedback\.oprl\.n_round; did you mean 'n_rounds'\?"):
         run_pipeline("point-reach", ds, augment="none", query="oprl", oprl_kwargs=dict(n_round=2), **TINY)
     with pytest.raises(ValueError, match=r"oprl_kwargs apply only with query='oprl'"):
         run_pipeline("point-reach", ds, augment="none", oprl_kwargs=dict(n_rounds=2), **TINY)
-    with pytest.raises(ValueError, match=r"unknown query 'opr' \(did you mean 'oprl'\?\)"):
+    with pytest.raises(ValueError, match=r"unknown feedback.query 'opr' \(did you mean 'oprl'\?\)"):
         run_pipeline("point-reach", ds, augment="none", query="opr", **TINY)

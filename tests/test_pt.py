@@ -6,48 +6,22 @@ import numpy as np
 import pytest
 import torch
 
-from sb3_pref.data import OfflineDataset, PreferenceDataset
+from sb3_pref.data import OfflineDataset
 from sb3_pref.reward import PTReward, relabel
 from sb3_pref.utils import DataError
 
-OBS_DIM, ACT_DIM, SEG = 6, 2, 10
+from conftest import linear_reward_dataset, return_prefs, without_dataset
+
+SEG = 10
 TINY = dict(n_layers=1, embed_dim=32, pref_attn_dim=16, dropout=0.0, learning_rate=1e-3, random_state=0)
 
-
-def make_dataset(n_episodes: int = 20, length: int = 50, seed: int = 0) -> OfflineDataset:
-    rng = np.random.default_rng(seed)
-    w = rng.normal(size=OBS_DIM)
-    episodes = []
-    for _ in range(n_episodes):
-        obs = rng.normal(size=(length, OBS_DIM)).astype(np.float32)
-        act = rng.uniform(-1, 1, size=(length, ACT_DIM)).astype(np.float32)
-        episodes.append(
-            dict(observations=obs, actions=act, rewards=obs @ w, next_observations=obs,
-                 terminals=np.zeros(length), timeouts=np.zeros(length))
-        )
-    return OfflineDataset.from_episodes(episodes)
-
-
-def make_prefs(ds: OfflineDataset, n: int, split: str = "train", seed: int = 0) -> PreferenceDataset:
-    rng = np.random.default_rng(seed)
-    e1, s1 = ds.sample_segments(n, SEG, split, rng)
-    e2, s2 = ds.sample_segments(n, SEG, split, rng)
-    mu = (ds.segment_returns(e2, s2, SEG) > ds.segment_returns(e1, s1, SEG)).astype(np.float32)
-    return PreferenceDataset(e1, s1, e2, s2, mu, length_1=SEG, dataset=ds)
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread_module")
 
 
 @pytest.fixture(scope="module")
-def data(one_thread):
-    ds = make_dataset()
-    return ds, make_prefs(ds, 300), make_prefs(ds, 300, "val", seed=1)
+def data(one_thread_module):
+    ds = linear_reward_dataset()
+    return ds, return_prefs(ds, 300, SEG), return_prefs(ds, 300, SEG, "val", seed=1)
 
 
 @pytest.fixture(scope="module")
@@ -148,7 +122,7 @@ def test_determinism_and_save_load(tmp_path, data, fitted):
     np.testing.assert_array_equal(loaded.predict_dataset(ds), fitted.predict_dataset(ds))
     assert loaded.get_params() == fitted.get_params()
     assert loaded.val_accuracy_ == fitted.val_accuracy_ and loaded.best_epoch_ == fitted.best_epoch_
-    other = make_dataset(n_episodes=2)
+    other = linear_reward_dataset(n_episodes=2)
     other.actions = np.zeros((len(other), 3), np.float32)
     msg = r"dataset has obs_dim=6, act_dim=3, but the model was fitted with obs_dim=6, act_dim=2"
     with pytest.raises(ValueError, match=msg):
@@ -162,6 +136,6 @@ def test_determinism_and_save_load(tmp_path, data, fitted):
 
 def test_unbound_preferences_fail_cleanly(data):
     train = data[1]
-    unbound = PreferenceDataset(train.episode_1, train.start_1, train.episode_2, train.start_2, train.mu, length_1=SEG)
+    unbound = without_dataset(train)
     with pytest.raises(DataError, match=r"PTReward.fit: preferences are not bound to an OfflineDataset"):
         PTReward(**TINY).fit(unbound)

@@ -29,22 +29,15 @@ def test_cli_without_subcommand_prints_help(capsys):
     assert "collect" in capsys.readouterr().out
 
 
-def test_readme_point_example_runs_and_learns(capsys):
+def test_readme_point_example_runs_and_learns(capsys, one_thread):
     """The README's stage-by-stage example works as written, and its policy reaches the goal."""
     import re
-
-    import torch
 
     text = (ROOT / "README.md").read_text()
     blocks = re.findall(r"```python\n(.+?)```", text, re.S)
     example = next(b for b in blocks if "make_point_dataset" in b)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        namespace: dict = {}
-        exec(compile(example, "README.md", "exec"), namespace)
-    finally:
-        torch.set_num_threads(threads)
+    namespace: dict = {}
+    exec(compile(example, "README.md", "exec"), namespace)
     n_aug, success = capsys.readouterr().out.split()[-2:]
     assert int(n_aug) > 1000
     assert float(success) >= 0.5

@@ -6,52 +6,23 @@ import numpy as np
 import pytest
 import torch
 
-from sb3_pref.data import OfflineDataset, PreferenceDataset
 from sb3_pref.reward import RewardEnsemble, pearson, relabel
 from sb3_pref.reward.networks import EnsembleMLP, output_activation, preference_loss, preference_prob
 from sb3_pref.utils import DataError
 
+from conftest import linear_reward_dataset, return_prefs, without_dataset
+
 OBS_DIM, ACT_DIM, SEG = 6, 2, 10
 SMALL = dict(hidden_sizes=(32, 32), n_members=3, random_state=0)
 
-
-def make_dataset(n_episodes: int = 20, length: int = 50, seed: int = 0) -> OfflineDataset:
-    rng = np.random.default_rng(seed)
-    w = rng.normal(size=OBS_DIM)
-    episodes = []
-    for _ in range(n_episodes):
-        obs = rng.normal(size=(length, OBS_DIM)).astype(np.float32)
-        act = rng.uniform(-1, 1, size=(length, ACT_DIM)).astype(np.float32)
-        episodes.append(
-            dict(observations=obs, actions=act, rewards=obs @ w, next_observations=obs,
-                 terminals=np.zeros(length), timeouts=np.zeros(length))
-        )
-    return OfflineDataset.from_episodes(episodes)
-
-
-def make_prefs(ds: OfflineDataset, n: int, split: str = "train", seed: int = 0, tie: float = 0.0) -> PreferenceDataset:
-    """Labels from ground-truth segment returns; a tie (0.5) when |dR| < tie."""
-    rng = np.random.default_rng(seed)
-    e1, s1 = ds.sample_segments(n, SEG, split, rng)
-    e2, s2 = ds.sample_segments(n, SEG, split, rng)
-    d = ds.segment_returns(e2, s2, SEG) - ds.segment_returns(e1, s1, SEG)
-    mu = np.where(np.abs(d) < tie, 0.5, (d > 0).astype(np.float32))
-    return PreferenceDataset(e1, s1, e2, s2, mu, length_1=SEG, dataset=ds)
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    # tiny networks: a second OpenMP thread only adds contention on the shared 2-core machines
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+# tiny networks: a second OpenMP thread only adds contention on the shared 2-core machines
+pytestmark = pytest.mark.usefixtures("one_thread_module")
 
 
 @pytest.fixture(scope="module")
-def data(one_thread):
-    ds = make_dataset()
-    return ds, make_prefs(ds, 300), make_prefs(ds, 300, "val", seed=1)
+def data(one_thread_module):
+    ds = linear_reward_dataset(obs_dim=OBS_DIM, act_dim=ACT_DIM)
+    return ds, return_prefs(ds, 300, SEG), return_prefs(ds, 300, SEG, "val", seed=1)
 
 
 @pytest.fixture(scope="module")
@@ -109,7 +80,7 @@ def test_default_architecture_is_the_papers():
 # ---------------------------------------------------------------- ties
 def test_ties_are_trained_and_excluded_from_accuracy(data):
     ds = data[0]
-    prefs = make_prefs(ds, 200, tie=3.0)
+    prefs = return_prefs(ds, 200, SEG, tie=3.0)
     ties = prefs.mu == 0.5
     assert 10 < ties.sum() < 150
     model = RewardEnsemble(n_epochs=5, **SMALL).fit(prefs)
@@ -120,7 +91,7 @@ def test_ties_are_trained_and_excluded_from_accuracy(data):
 
 def test_all_ties_warn_and_learn_equal_returns(data):
     ds = data[0]
-    prefs = make_prefs(ds, 100)
+    prefs = return_prefs(ds, 100, SEG)
     prefs.mu[:] = 0.5
     with pytest.warns(UserWarning, match=r"all 100 preference labels are ties \(mu = 0.5\)"):
         model = RewardEnsemble(n_epochs=10, **SMALL).fit(prefs)
@@ -258,7 +229,7 @@ def test_save_load_round_trip(tmp_path, data, fitted):
 # ---------------------------------------------------------------- bad input
 def test_unbound_preferences_fail_cleanly(data):
     train = data[1]
-    unbound = PreferenceDataset(train.episode_1, train.start_1, train.episode_2, train.start_2, train.mu, length_1=SEG)
+    unbound = without_dataset(train)
     with pytest.raises(DataError, match=r"preferences are not bound to an OfflineDataset; call preferences.bind\(dataset\)"):
         RewardEnsemble(**SMALL).fit(unbound)
     with pytest.raises(DataError, match=r"val_preferences are not bound"):
@@ -266,8 +237,8 @@ def test_unbound_preferences_fail_cleanly(data):
 
 
 def test_nan_observations_fail_cleanly(data, fitted):
-    ds = make_dataset(n_episodes=10)
-    prefs = make_prefs(ds, 30)
+    ds = linear_reward_dataset(n_episodes=10)
+    prefs = return_prefs(ds, 30, SEG)
     ds.observations[prefs.indices()[0][0, 0], 2] = np.nan  # corrupt a row that a pair uses, after validation
     with pytest.raises(DataError, match=r"field 'observations': contains NaN or inf"):
         RewardEnsemble(n_epochs=1, **SMALL).fit(prefs)

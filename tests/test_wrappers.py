@@ -5,7 +5,6 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
-import torch as th
 from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3 import SAC
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
@@ -186,8 +185,7 @@ def test_vec_wrapper_rewards_use_obs_before_step_across_auto_resets():
         VecLearnedRewardWrapper(DummyVecEnv([make_point_env]), None)
 
 
-def test_sac_trains_online_on_the_learned_reward():
-    th.set_num_threads(1)
+def test_sac_trains_online_on_the_learned_reward(one_thread):
     model = LinearReward()
     env = LearnedRewardWrapper(make_point_env(), model)
     sac = SAC("MlpPolicy", env, learning_starts=50, batch_size=32, policy_kwargs={"net_arch": [32, 32]}, seed=0)

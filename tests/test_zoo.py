@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-import torch
 import yaml
 
 from sb3_pref import cli, zoo_cli
+from sb3_pref.pipeline.config import RunConfig
 from sb3_pref.data.preferences import PreferenceDataset
 from sb3_pref.envs.point import make_point_dataset
 from sb3_pref.reward.ensemble import RewardEnsemble
@@ -47,15 +47,12 @@ def tiny_args(dataset: Path, logs: Path, *extra_params: str) -> list[str]:
 
 
 @pytest.fixture(scope="module")
-def env_dirs(tmp_path_factory):
+def env_dirs(tmp_path_factory, one_thread_module):
     root = tmp_path_factory.mktemp("zoo")
     dataset = make_point_dataset(40, seed=0).save(root / "point.npz")
-    before = torch.get_num_threads()
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("SB3_PREF_DATA", str(root / "data"))
-        torch.set_num_threads(1)  # tiny models; restored afterwards
         yield root, dataset
-    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")
@@ -158,7 +155,8 @@ def test_query_oprl_spends_the_budget_on_oprl_pairs(env_dirs, first_run, tmp_pat
     [
         (["--feedback-file", "FEEDBACK"],
          r"--query oprl selects its own pairs and has the scripted teacher label them; it cannot use --feedback-file"),
-        (["--augment", "lire"], r"--query oprl cannot be combined with --augment lire, which spends the label budget itself"),
+        (["--augment", "lire"],
+         r"feedback\.query oprl cannot be combined with augmentation\.method lire, which spends the label budget itself"),
         (["-params", "feedback.oprl.n_round:3"], r"unknown hyperparameter feedback\.oprl\.n_round; did you mean 'n_rounds'\?"),
         (["-params", "feedback.oprl.n_rounds:31"], r"feedback\.oprl: n_rounds \(31\) cannot exceed n_feedback \(30\)"),
         (["-params", "feedback.oprl.ensemble_kwargs:{n_epoch: 2}"],
@@ -184,9 +182,10 @@ def test_one_conf_file_serves_every_algorithm(tmp_path):
     for algo in ("iql", "ipl", "dppo"):
         args = zoo_cli.build_parser().parse_args(["--algo", algo, "--env", "box-close", "-conf", str(grid)])
         config, _ = zoo_cli.resolve_config(args)
-        steps[algo] = config[algo]["n_timesteps"]
-        assert config["eval"] == {"eval_freq": 5000, "eval_episodes": 10, "final_eval_episodes": 10, "n_eval_envs": "auto"}
-        assert not set(config) & (set(zoo_cli.ALGOS) - {algo})  # the other algorithms' sections are dropped
+        resolved = config.to_dict()
+        steps[algo] = resolved[algo]["n_timesteps"]
+        assert resolved["eval"] == {"eval_freq": 5000, "eval_episodes": 10, "final_eval_episodes": 10, "n_eval_envs": "auto"}
+        assert not set(resolved) & (set(zoo_cli.ALGOS) - {algo})  # the other algorithms' sections are dropped
     assert steps == {"iql": 10000, "ipl": 10000, "dppo": 10000}
     # The IQL-only file does not silently give IPL the paper's 300k steps.
     iql_only = str(ZOO / "hyperparams" / "iql_cpu_grid.yml")
@@ -199,7 +198,7 @@ def test_one_conf_file_serves_every_algorithm(tmp_path):
     "change, message",
     [
         ({"--env": "point-rech"}, r"error: field 'env': unknown environment 'point-rech'; closest known names: point-reach"),
-        ({"--algo": "sac"}, r"unknown algo 'sac'; available: iql"),
+        ({"--algo": "sac"}, r"unknown algorithm 'sac'; choose one of iql, ipl, dppo"),
         ({"params": "augmentation.zz:2"}, r"unknown hyperparameter augmentation\.zz; did you mean 'z'\?"),
         ({"params": "n_timestep:5"}, r"unknown hyperparameter 'n_timestep'; did you mean 'n_timesteps'\?"),
         ({"params": "reward.n_epoch:5"}, r"unknown hyperparameter reward\.n_epoch; did you mean 'n_epochs'\?"),
@@ -365,7 +364,8 @@ def test_hyperparams_file_covers_the_papers_tasks():
     for algo in zoo_cli.ALGOS:
         for task in tasks:
             config, _ = zoo_cli.load_hyperparams(algo, task)
-            zoo_cli.validate_config(config, algo)  # every key is a real constructor argument or ours
+            run = RunConfig.from_dict(algo, task, config).validate()  # every key is a real constructor argument or ours
+            assert all(k.startswith("augmentation.") for k in run.ignored), run.ignored  # only other methods' keys
 
 
 def test_hyperparameter_resolution_order(tmp_path):
@@ -376,11 +376,17 @@ def test_hyperparameter_resolution_order(tmp_path):
         ["--env", "box-close-v3", "-conf", str(conf), "-n", "77", "--augment", "confidence",
          "-params", "augmentation.k_max:14", "policy_kwargs:dict(net_arch=[64, 64])", "reward.normalize:minmax"]
     )  # fmt: skip
-    config, origin = zoo_cli.resolve_config(args)
+    run, origin = zoo_cli.resolve_config(args)
     assert origin == f"iql.yml:box-close-v3 + {conf}"
-    assert config["augmentation"] == {"method": "confidence", "n_pairs": 10000, "n_candidates": 10000, "z": 2.0, "k_max": 14}
-    assert config["iql"]["n_timesteps"] == 77 and config["reward"]["normalize"] == "minmax"
-    assert zoo_cli.eval_policy_kwargs(config["iql"]["policy_kwargs"]) == {"net_arch": [64, 64]}
+    aug = run.pipeline.augmentation
+    assert aug.method == "confidence" and aug.kwargs == {"n_pairs": 10000, "n_candidates": 10000, "z": 2.0, "k_max": 14}
+    # z and k_max are CUDA's: confidence does not take them, and config.yml says so
+    why = "not an argument of confidence"
+    assert run.ignored == {"augmentation.z": why, "augmentation.k_max": why}
+    assert run.to_dict()["augmentation"]["tau"] == 0.999  # the resolved config holds the method's defaults
+    assert run.algo.n_timesteps == 77 and run.pipeline.reward.normalize == "minmax"
+    assert zoo_cli.eval_policy_kwargs(run.algo.policy_kwargs) == {"net_arch": [64, 64]}
+    config = run.to_dict()
     assert (
         zoo_cli.parse_value("1e-3") == 1e-3 and zoo_cli.parse_value("null") is None and zoo_cli.parse_value("[1, 2]") == [1, 2]
     )

@@ -37,30 +37,60 @@ class Method(NamedTuple):
     query: str = "random"  # --query (passed only when not random)
 
 
-# The one table from method names to zoo/train.py flags (docs/zoo.md repeats it), in Table 2's row order.
-# "X+cuda" is X trained on CUDA's F_refined (the 500 labeled pairs plus ~10k augmented ones) instead of the
-# labeled pairs alone; "cuda" itself is MR-linear + CUDA, the paper's method.
-METHODS: dict[str, Method] = {
-    "gt": Method("iql", "none", "gt"),
-    "mr-linear": Method("iql", "none", "mr-linear"),
-    "mr-exp": Method("iql", "none", "mr-exp"),
-    "mr-exp+cuda": Method("iql", "cuda", "mr-exp"),
-    "pt": Method("iql", "none", "pt"),
-    "pt+cuda": Method("iql", "cuda", "pt"),
-    "ipl": Method("ipl", "none", None),
-    "ipl+cuda": Method("ipl", "cuda", None),
-    "oprl": Method("iql", "none", "mr-linear", "oprl"),
-    "oprl+cuda": Method("iql", "cuda", "mr-linear", "oprl"),
-    "dppo": Method("dppo", "none", None),
-    "dppo+cuda": Method("dppo", "cuda", None),
-    "random": Method("iql", "random", "mr-linear"),
-    "confidence": Method("iql", "confidence", "mr-linear"),
-    "uncertainty": Method("iql", "uncertainty", "mr-linear"),
-    "bucket_confidence": Method("iql", "bucket_confidence", "mr-linear"),
-    "seqrank": Method("iql", "seqrank", "mr-linear"),
-    "lire": Method("iql", "lire", "mr-linear"),
-    "cuda": Method("iql", "cuda", "mr-linear"),
-}
+# Method names follow from the registries (sb3_pref.augment.AUGMENTERS, sb3_pref.reward.REWARD_MODELS,
+# sb3_pref.algos.ALGOS): "gt"; a reward model ("mr-exp": no augmentation); an augmentation method ("cuda",
+# "lire+cuda": MR-linear on its F_refined); a learner of preferences ("ipl", "dppo"); "oprl" (MR-linear on OPRL's
+# labels); and "X+Y" for X one of the last three kinds and Y an augmentation method ("pt+cuda", "ipl+cuda").
+# BUILTIN_ORDER is Table 2's row order; docs/zoo.md lists the flags of each.
+BUILTIN_ORDER = (
+    "gt", "mr-linear", "mr-exp", "mr-exp+cuda", "pt", "pt+cuda", "ipl", "ipl+cuda", "oprl", "oprl+cuda", "dppo",
+    "dppo+cuda", "random", "confidence", "uncertainty", "bucket_confidence", "seqrank", "lire", "cuda",
+)  # fmt: skip
+
+
+def parse_method(name: str) -> Method:
+    """The zoo/train.py flags of benchmark method ``name`` (raises ``BenchmarkError`` for an unknown one)."""
+    from sb3_pref.algos import ALGOS, learns_from_preferences
+    from sb3_pref.augment import augment_methods
+    from sb3_pref.reward import REWARD_MODELS
+
+    augments = augment_methods()
+    if name == "gt":
+        return Method("iql", "none", "gt")
+    if name in augments:
+        return Method("iql", name, "mr-linear")
+    head, _, tail = name.partition("+")
+    augment = tail or "none"
+    if augment in augments:
+        if head in REWARD_MODELS:
+            return Method("iql", augment, head)
+        if head in ALGOS and learns_from_preferences(head):
+            return Method(head, augment, None)
+        if head == "oprl":
+            return Method("iql", augment, "mr-linear", "oprl")
+    import difflib
+
+    close = difflib.get_close_matches(name, method_names(), 1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    raise BenchmarkError(
+        f"unknown method {name!r}{hint}; a method is gt, a reward model ({', '.join(REWARD_MODELS)}), an augmentation "
+        f"method ({', '.join(a for a in augments if '+' not in a)}, lire+cuda, ...), a preference learner "
+        f"({', '.join(a for a in ALGOS if learns_from_preferences(a))}), oprl, or X+<augmentation method>"
+    )
+
+
+def method_names() -> list[str]:
+    """The built-in methods in Table 2's order, then every other name the registries give (plugins included)."""
+    from sb3_pref.algos import ALGOS, learns_from_preferences
+    from sb3_pref.augment import augment_methods
+    from sb3_pref.reward import REWARD_MODELS
+
+    names = list(BUILTIN_ORDER)
+    heads = [*REWARD_MODELS, *(a for a in ALGOS if learns_from_preferences(a)), "oprl"]
+    extra = [*augment_methods(), *heads, *(f"{h}+{a}" for h in heads for a in augment_methods() if a != "none")]
+    return names + [n for n in extra if n not in names]
+
+
 LABELS = {
     "gt": "Ground Truth", "mr-linear": "MR-linear", "mr-exp": "MR-exp", "mr-exp+cuda": "MR-exp + CUDA", "pt": "PT",
     "pt+cuda": "PT + CUDA", "ipl": "IPL", "ipl+cuda": "IPL + CUDA", "oprl": "OPRL", "oprl+cuda": "OPRL + CUDA",
@@ -71,8 +101,8 @@ LABELS = {
 
 
 def method_flags(name: str) -> list[str]:
-    """The zoo/train.py flags that select method ``name`` (``METHODS[name]``)."""
-    m = METHODS[name]
+    """The zoo/train.py flags that select method ``name`` (``parse_method``)."""
+    m = parse_method(name)
     flags = ["--algo", m.algo, "--augment", m.augment]
     if m.reward is not None:
         flags += ["--reward", m.reward]
@@ -102,7 +132,14 @@ class Job:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="zoo/benchmark.py", description=__doc__.split("\n\n")[0])
     p.add_argument("--envs", nargs="+", required=True, help="tasks")
-    p.add_argument("--methods", nargs="+", default=["mr-linear", "cuda", "confidence", "gt"], help=f"of {', '.join(METHODS)}")
+    p.add_argument(
+        "--methods", nargs="+", default=["mr-linear", "cuda", "confidence", "gt"],
+        help=f"of {', '.join(BUILTIN_ORDER)}, or X+<augmentation method> (see parse_method)",
+    )  # fmt: skip
+    p.add_argument(
+        "--import", dest="imports", action="append", default=[], metavar="MODULE",
+        help="import MODULE (your augmenters, reward models, algorithms) here and in every run",
+    )  # fmt: skip
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--out", type=str, default="benchmark", help="output folder")
     p.add_argument("-n", "--n-timesteps", type=int, default=None, help="IQL gradient steps per run (default: the yml's)")
@@ -130,15 +167,12 @@ def make_jobs(args: argparse.Namespace) -> list[Job]:
         value = getattr(args, name)
         if value is not None and value < 1:
             raise BenchmarkError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
-    unknown = [m for m in args.methods if m not in METHODS]
-    if unknown:
-        import difflib
+    from sb3_pref.registry import load_entry_points, load_plugins
 
-        hints = [
-            f"{m!r}" + (f" (did you mean {c[0]!r}?)" if (c := difflib.get_close_matches(m, list(METHODS), 1)) else "")
-            for m in unknown
-        ]
-        raise BenchmarkError(f"unknown method {', '.join(hints)}; choose from {', '.join(METHODS)}")
+    load_entry_points()
+    load_plugins(getattr(args, "imports", None))
+    for method in args.methods:
+        parse_method(method)
     out = Path(args.out)
     jobs = []
     # Seed-major order: the first finished runs already fill a whole table row by row.
@@ -155,6 +189,8 @@ def make_jobs(args: argparse.Namespace) -> list[Job]:
                     argv += ["--precision", args.precision]
                 if args.dataset_dir is not None and (Path(args.dataset_dir) / f"{env}.npz").exists():
                     argv += ["--dataset", str(Path(args.dataset_dir) / f"{env}.npz")]
+                for module in getattr(args, "imports", None) or []:
+                    argv += ["--import", module]
                 argv += list(args.train_args or [])
                 jobs.append(Job(env, method, seed, folder, tuple(argv)))
     return jobs
@@ -491,7 +527,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"zoo/benchmark.py: error: {exc}", file=sys.stderr)
         return 2
     rows = collect_results(jobs)
-    methods = [m for m in METHODS if m in args.methods]  # the paper's row order, whatever order the jobs ran in
+    methods = [m for m in method_names() if m in args.methods]  # the paper's row order, whatever order the jobs ran in
+    methods += [m for m in args.methods if m not in methods]
     paths = write_outputs(Path(args.out), rows, list(args.envs), methods, args.metric)
     print(f"[benchmark] {len(rows)}/{len(jobs)} runs finished; table: {paths['table.md']}", flush=True)
     print(paths["table.md"].read_text(), flush=True)

@@ -22,9 +22,12 @@ class ScoreModel(Protocol):
 
 def resolve_dataset(preferences: PreferenceDataset | None, dataset: OfflineDataset | None) -> OfflineDataset:
     """The dataset the pairs point into: ``dataset=`` or the one ``preferences`` is bound to."""
-    ds = dataset if dataset is not None else (None if preferences is None else preferences.dataset)
-    if ds is None:
-        raise DataError("no OfflineDataset: bind the preferences (prefs.bind(dataset)) or pass dataset=", field="dataset")
+    if preferences is None:
+        if dataset is None:
+            raise DataError("no OfflineDataset: pass dataset=", field="dataset")
+        ds = dataset
+    else:
+        ds = preferences.require_dataset(dataset)
     if not isinstance(ds, OfflineDataset):
         raise DataError(f"expected an OfflineDataset, got {type(ds).__name__}", field="dataset")
     return ds
@@ -199,11 +202,18 @@ def empty_pairs(dataset: OfflineDataset | None, length: int, source: str) -> Pre
 class BaseAugmenter:
     """scikit-learn-style augmenter: hyper-parameters in ``__init__``, ``fit`` fills ``pairs_`` and ``refined_``.
 
-    Subclasses that use the score ensemble implement ``_augment(preferences, dataset, candidates, R, u, rng)``.
+    Subclasses that use the score ensemble implement ``_augment(n, R, u, rng)``: given the ``n`` candidate
+    segments' predicted returns ``R`` and uncertainties ``u`` (shape ``(n,)`` each) and a numpy ``Generator``,
+    return the candidate indices ``(lower, higher)`` of the new pairs (the higher side is labeled preferred).
+    ``fit`` does the rest (candidate pool, pair table, ``refined_``). Register one with
+    ``sb3_pref.augment.register_augmenter``; docs/adding-an-augmenter.md shows a whole example.
     """
 
     name = "base"
+    # What the pipeline runs before this augmenter: a score ensemble on the labeled pairs (uses_score_model), and
+    # the labeled pairs themselves unless the augmenter spends the label budget on teacher queries (uses_teacher).
     uses_score_model = True
+    uses_teacher = False
 
     n_pairs: int
     n_candidates: int

@@ -18,6 +18,7 @@ import numpy as np
 
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.data.preferences import PreferenceDataset
+from sb3_pref.reward.relabel import pearson
 from sb3_pref.utils import DataError, atomic_path
 
 __all__ = [
@@ -35,9 +36,7 @@ KL_EPS = 1e-6
 
 
 def _pair_returns(pairs: PreferenceDataset, dataset: OfflineDataset | None) -> tuple[np.ndarray, np.ndarray, OfflineDataset]:
-    ds = dataset if dataset is not None else pairs.dataset
-    if ds is None:
-        raise DataError("pairs are not bound to an OfflineDataset; pass dataset=", field="dataset")
+    ds = pairs.require_dataset(dataset, arg="pairs")
     r1 = ds.segment_returns(pairs.episode_1, pairs.start_1, pairs.segment_length) if len(pairs) else np.zeros(0)
     r2 = ds.segment_returns(pairs.episode_2, pairs.start_2, pairs.segment_length) if len(pairs) else np.zeros(0)
     return r1.astype(np.float64), r2.astype(np.float64), ds
@@ -194,18 +193,9 @@ def inter_bucket_accuracy(gt_returns: np.ndarray, buckets: np.ndarray, n_buckets
 def reward_correlation(
     model: Any, dataset: OfflineDataset, max_rows: int | None = 200_000, random_state: int | None = 0
 ) -> float:
-    """Pearson correlation between ``model``'s per-step reward and the GT reward (a random subset of rows)."""
-    n = len(dataset)
-    rows = np.arange(n)
-    if max_rows is not None and n > max_rows:
-        rows = np.sort(np.random.default_rng(random_state).choice(n, size=max_rows, replace=False))
-    obs, act = dataset.observations[rows], dataset.actions[rows]
-    pred = model.predict(obs, act) if hasattr(model, "predict") else np.mean(model.predict_members(obs, act), axis=0)
-    pred = np.asarray(pred, dtype=np.float64).reshape(-1)
-    gt = dataset.rewards[rows].astype(np.float64)
-    if pred.std() == 0 or gt.std() == 0:
-        return float("nan")
-    return float(np.corrcoef(pred, gt)[0, 1])
+    """Pearson correlation between ``model``'s per-step reward and the GT reward on a random subset of rows:
+    ``sb3_pref.reward.relabel.pearson(dataset, model, max_rows=max_rows, random_state=random_state)``."""
+    return pearson(dataset, model, max_rows=max_rows, random_state=random_state)
 
 
 def diagnose(

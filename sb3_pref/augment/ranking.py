@@ -39,6 +39,7 @@ def ranking_pairs(key: np.ndarray, group: np.ndarray, chain: np.ndarray) -> tupl
 
 class _RankingAugmenter(BaseAugmenter):
     uses_score_model = False
+    uses_teacher = True  # n_queries teacher comparisons replace the labeled pairs
 
     n_queries: int
 

@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from sb3_pref.data.dataset_readers import DatasetArrays, read_d4rl, read_lire, read_minari, read_replay_buffer
 from sb3_pref.utils import DataError, atomic_path, check_array
 
 # The paper's split by episode index (LiRE): i % 5 in {0,1,2,3} train, i % 10 == 4 val, i % 10 == 9 test.
@@ -296,38 +298,35 @@ class OfflineDataset:
                 raise DataError(f"missing keys {missing}; found {sorted(npz.files)}", path, missing[0])
             arrays = {k: npz[k] for k in (*_NPZ_FIELDS, "episode_starts")}
             meta = json.loads(str(npz["metadata"])) if "metadata" in npz.files else {}
+        return cls._from_arrays(DatasetArrays(arrays, meta, path))
+
+    @classmethod
+    def _from_arrays(cls, read: DatasetArrays) -> OfflineDataset:
+        """The dataset over arrays already in the stored layout (no copies), validated."""
         ds = cls.__new__(cls)
-        for k, v in arrays.items():
+        for k, v in read.arrays.items():
             setattr(ds, k, v)
-        ds.metadata = meta
-        ds.validate(path)
+        ds.metadata = read.metadata
+        ds.validate(read.path)
         return ds
 
-    # Importers live in sb3_pref.data.importers; these are the public entry points.
+    # Foreign formats: sb3_pref.data.dataset_readers parses them into arrays (arguments there, docs/formats.md).
     @classmethod
-    def from_lire(cls, path: str | os.PathLike, **kwargs: Any) -> OfflineDataset:
+    def from_lire(cls, path: str | os.PathLike | Sequence[str | os.PathLike], **kwargs: Any) -> OfflineDataset:
         """LiRE replay-buffer pickle (dict of observations, next_observations, actions, rewards, dones[, success])."""
-        from sb3_pref.data import importers
-
-        return importers.load_lire(path, **kwargs)
+        return cls._from_arrays(read_lire(path, **kwargs))
 
     @classmethod
-    def from_d4rl(cls, source: str | os.PathLike | dict, **kwargs: Any) -> OfflineDataset:
+    def from_d4rl(cls, source: str | os.PathLike | Mapping[str, Any], **kwargs: Any) -> OfflineDataset:
         """D4RL-style dict or HDF5 file (observations, actions, rewards, terminals, timeouts)."""
-        from sb3_pref.data import importers
-
-        return importers.load_d4rl(source, **kwargs)
+        return cls._from_arrays(read_d4rl(source, **kwargs))
 
     @classmethod
     def from_minari(cls, path: str | os.PathLike, **kwargs: Any) -> OfflineDataset:
         """A Minari dataset from a local folder."""
-        from sb3_pref.data import importers
-
-        return importers.load_minari(path, **kwargs)
+        return cls._from_arrays(read_minari(path, **kwargs))
 
     @classmethod
     def from_replay_buffer(cls, buffer: Any, **kwargs: Any) -> OfflineDataset:
         """An SB3 ``ReplayBuffer`` (episodes split at dones)."""
-        from sb3_pref.data import importers
-
-        return importers.load_replay_buffer(buffer, **kwargs)
+        return cls._from_arrays(read_replay_buffer(buffer, **kwargs))

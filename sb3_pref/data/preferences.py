@@ -9,6 +9,7 @@ page all produce and consume this one type.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -17,6 +18,7 @@ import numpy as np
 import pandas as pd
 
 from sb3_pref.data.dataset import OfflineDataset
+from sb3_pref.data.label_readers import read_lire_rlt, read_lire_txt, read_pt, read_uni_rlhf
 from sb3_pref.utils import DataError, atomic_path, check_array
 
 COLUMNS = ("episode_1", "start_1", "length_1", "episode_2", "start_2", "length_2", "mu", "source")
@@ -107,15 +109,22 @@ class PreferenceDataset:
         self.dataset = dataset
         return self
 
-    def _require_dataset(self, dataset: OfflineDataset | None) -> OfflineDataset:
+    def require_dataset(
+        self, dataset: OfflineDataset | None = None, owner: str | None = None, arg: str = "preferences"
+    ) -> OfflineDataset:
+        """The dataset the pairs point into: ``dataset`` if given, else the bound one. The one check of "are these
+        pairs bound to a dataset" that every stage uses; the error names ``owner`` and the argument."""
         ds = dataset if dataset is not None else self.dataset
         if ds is None:
-            raise DataError("these preferences are not bound to an OfflineDataset; call .bind(dataset) or pass dataset=")
+            where = f"{owner}: " if owner else ""
+            raise DataError(
+                f"{where}{arg} are not bound to an OfflineDataset; call {arg}.bind(dataset) or pass dataset=", field="dataset"
+            )
         return ds
 
     def indices(self, dataset: OfflineDataset | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Global row indices (M, L) of both sides of every pair."""
-        ds = self._require_dataset(dataset)
+        ds = self.require_dataset(dataset)
         length = self.segment_length
         return (
             ds.segment_indices(self.episode_1, self.start_1, length),
@@ -209,34 +218,28 @@ class PreferenceDataset:
             raise DataError(f"cannot be parsed ({exc})", path) from exc
         return cls.from_frame(frame, dataset, path)
 
-    # Importers for foreign label formats live in sb3_pref.data.label_formats.
+    # Foreign label formats: sb3_pref.data.label_readers parses them into columns (arguments there, docs/formats.md).
     @classmethod
     def from_lire_txt(cls, path: str | os.PathLike, dataset: OfflineDataset, **kwargs: Any) -> PreferenceDataset:
         """LiRE human-feedback text file: ``idx1 idx2 label`` (1 first better, 2 tie, 3 second better)."""
-        from sb3_pref.data import label_formats
-
-        return label_formats.load_lire_txt(path, dataset, **kwargs)
+        return cls(**read_lire_txt(path, dataset, **kwargs), dataset=dataset)
 
     @classmethod
-    def from_lire_rlt(cls, path: str | os.PathLike, dataset: OfflineDataset, **kwargs: Any) -> PreferenceDataset:
+    def from_lire_rlt(
+        cls, path: str | os.PathLike | Sequence[str | os.PathLike], dataset: OfflineDataset, **kwargs: Any
+    ) -> PreferenceDataset:
         """LiRE ranked-list file: lines ``g [start, ...]``, a lower group index is worse."""
-        from sb3_pref.data import label_formats
-
-        return label_formats.load_lire_rlt(path, dataset, **kwargs)
+        return cls(**read_lire_rlt(path, dataset, **kwargs), dataset=dataset)
 
     @classmethod
     def from_uni_rlhf(cls, path: str | os.PathLike, dataset: OfflineDataset, **kwargs: Any) -> PreferenceDataset:
         """Uni-RLHF / Clean-Offline-RLHF pickle: ``indices_1``, ``indices_2``, ``human_label`` (-1 equal)."""
-        from sb3_pref.data import label_formats
-
-        return label_formats.load_uni_rlhf(path, dataset, **kwargs)
+        return cls(**read_uni_rlhf(path, dataset, **kwargs), dataset=dataset)
 
     @classmethod
     def from_pt(cls, path: str | os.PathLike, dataset: OfflineDataset, **kwargs: Any) -> PreferenceDataset:
         """Preference Transformer label file: ``indices``, ``indices_2``, ``label_human``."""
-        from sb3_pref.data import label_formats
-
-        return label_formats.load_pt(path, dataset, **kwargs)
+        return cls(**read_pt(path, dataset, **kwargs), dataset=dataset)
 
 
 def _require_pyarrow(path: Path) -> None:

@@ -17,6 +17,7 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
 from sb3_pref.data.dataset import OfflineDataset
+from sb3_pref.reward.relabel import relabel
 from sb3_pref.utils import DataError
 
 NORMALIZE_MODES = (None, "minmax")
@@ -55,11 +56,7 @@ def predict_rewards(reward_model: Any, obs: np.ndarray, actions: np.ndarray, bat
 
 
 def _relabel(dataset: OfflineDataset, reward_model: Any) -> np.ndarray:
-    """Raw per-step r-hat over the dataset: ``sb3_pref.reward.relabel`` when the reward stage provides it."""
-    try:  # the reward stage comes after envs; import lazily and fall back to batched predict
-        from sb3_pref.reward.relabel import relabel
-    except ImportError:
-        return predict_rewards(reward_model, dataset.observations, dataset.actions)
+    """Raw per-step r-hat over the dataset (``sb3_pref.reward.relabel``)."""
     rewards = np.asarray(relabel(dataset, reward_model), dtype=np.float32)
     if rewards.shape != (len(dataset),):
         raise ValueError(f"relabel returned shape {rewards.shape}; expected ({len(dataset)},)")

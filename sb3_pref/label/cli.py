@@ -25,8 +25,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--n", type=int, default=50, help="labeling budget: number of pairs to answer (default 50)")
     parser.add_argument("--select", choices=SELECT_METHODS, default="random",
                         help="random: uniform random pairs (as the paper's labeled set); disagreement: the pairs the "
-                             "score ensemble (--score-model) is least sure about")
+                             "score ensemble (--score-model or --score-labels) is least sure about")
     parser.add_argument("--score-model", default=None, help="RewardEnsemble file, for --select disagreement")
+    parser.add_argument("--score-labels", default=None,
+                        help="labels (any importable format) to fit the score ensemble on, for --select disagreement: "
+                             "the pipeline's score stage (7 x MR-exp, 200 epochs; shared cache with sb3-pref train)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--segment-length", type=int, default=25)
     parser.add_argument("--split", default="train", choices=("train", "val", "test", "all"),
@@ -52,6 +55,17 @@ def _load_score_model(path: str) -> Any:
     return RewardEnsemble.load(path)
 
 
+def _fit_score_model(args: argparse.Namespace, dataset: Any) -> Any:
+    """The pipeline's score stage on ``--score-labels`` (cached like every score ensemble)."""
+    from sb3_pref.pipeline import FeedbackConfig, Pipeline, PipelineConfig
+
+    config = PipelineConfig(
+        env=args.env or str(dataset.metadata.get("env") or "dataset"), seed=args.seed,
+        feedback=FeedbackConfig(segment_length=args.segment_length), reward=None,
+    ).validate()  # fmt: skip
+    return Pipeline(config, dataset, args.score_labels).score().output
+
+
 def run(args: argparse.Namespace) -> int:
     from sb3_pref.label.server import LabelServer
     from sb3_pref.label.session import LabelSession
@@ -66,9 +80,13 @@ def run(args: argparse.Namespace) -> int:
     dataset = load_dataset(args.env or "", args.dataset)
     if args.env:
         dataset.metadata["env"] = args.env
+    if args.score_model and args.score_labels:
+        raise DataError("give --score-model or --score-labels, not both", field="--score-labels")
     score_model = _load_score_model(args.score_model) if args.score_model else None
+    if args.score_labels:
+        score_model = _fit_score_model(args, dataset)
     if args.select == "disagreement" and score_model is None:
-        raise DataError("--select disagreement needs --score-model PATH", field="--score-model")
+        raise DataError("--select disagreement needs --score-model PATH or --score-labels FILE", field="--score-model")
     session = LabelSession(
         dataset, args.out, n=args.n, select=args.select, seed=args.seed, segment_length=args.segment_length,
         score_model=score_model, renderer=args.renderer, prefetch=args.prefetch, split=args.split, force=args.force,

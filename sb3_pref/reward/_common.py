@@ -49,13 +49,10 @@ def bound_dataset(preferences: PreferenceDataset, owner: str, arg: str = "prefer
     """The ``OfflineDataset`` that ``preferences`` is bound to; a clear error if there is none."""
     if not isinstance(preferences, PreferenceDataset):
         raise TypeError(f"{owner}: {arg} must be a PreferenceDataset, got {type(preferences).__name__}")
-    if preferences.dataset is None:
-        raise DataError(
-            f"{owner}: {arg} are not bound to an OfflineDataset; call {arg}.bind(dataset) first", field="dataset"
-        )
+    dataset = preferences.require_dataset(owner=owner, arg=arg)
     if len(preferences) == 0:
         raise DataError(f"{owner}: {arg} hold no pairs", field="mu")
-    return preferences.dataset
+    return dataset
 
 
 def pair_rows(preferences: PreferenceDataset) -> np.ndarray:

@@ -28,21 +28,9 @@ def relabel(dataset: OfflineDataset, model: Any, normalize: str | None = None, b
     if int(batch_size) != batch_size or batch_size < 1:
         raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
     if hasattr(model, "predict_dataset"):
-        rewards = np.asarray(model.predict_dataset(dataset), dtype=np.float32)
-    elif hasattr(model, "predict"):
-        parts = [
-            np.asarray(model.predict(dataset.observations[lo : lo + batch_size], dataset.actions[lo : lo + batch_size]))
-            for lo in range(0, len(dataset), batch_size)
-        ]
-        rewards = np.concatenate(parts).astype(np.float32).reshape(-1)
+        rewards = _checked(np.asarray(model.predict_dataset(dataset), dtype=np.float32), len(dataset))
     else:
-        raise TypeError(
-            f"relabel: model must have predict(obs, actions) or predict_dataset(dataset); got {type(model).__name__}"
-        )
-    if rewards.shape != (len(dataset),):
-        raise DataError(f"the model returned shape {rewards.shape}, expected ({len(dataset)},)", field="rewards")
-    if not np.all(np.isfinite(rewards)):
-        raise DataError(f"the model returned NaN or inf at row {int(np.argmax(~np.isfinite(rewards)))}", field="rewards")
+        rewards = _predict_rows(model, dataset.observations, dataset.actions, batch_size)
     if normalize == "minmax":
         lo, hi = float(rewards.min()), float(rewards.max())
         if hi - lo <= 0:
@@ -52,13 +40,51 @@ def relabel(dataset: OfflineDataset, model: Any, normalize: str | None = None, b
     return rewards
 
 
-def pearson(dataset: OfflineDataset, model: Any, split: str = "all") -> float:
-    """Pearson correlation of the learned per-step reward with the ground-truth reward over the episodes of
-    ``split`` (a diagnostic, as in the paper's Table 12)."""
-    rewards = relabel(dataset, model)
+def _predict_rows(model: Any, observations: np.ndarray, actions: np.ndarray, batch_size: int) -> np.ndarray:
+    """``model.predict`` over the rows in batches of ``batch_size``: (N,) float32, checked."""
+    if not hasattr(model, "predict"):
+        raise TypeError(
+            f"relabel: model must have predict(obs, actions) or predict_dataset(dataset); got {type(model).__name__}"
+        )
+    parts = [
+        np.asarray(model.predict(observations[lo : lo + batch_size], actions[lo : lo + batch_size]))
+        for lo in range(0, len(observations), batch_size)
+    ]
+    return _checked(np.concatenate(parts).astype(np.float32).reshape(-1), len(observations))
+
+
+def _checked(rewards: np.ndarray, n: int) -> np.ndarray:
+    if rewards.shape != (n,):
+        raise DataError(f"the model returned shape {rewards.shape}, expected ({n},)", field="rewards")
+    if not np.all(np.isfinite(rewards)):
+        raise DataError(f"the model returned NaN or inf at row {int(np.argmax(~np.isfinite(rewards)))}", field="rewards")
+    return rewards
+
+
+def pearson(
+    dataset: OfflineDataset,
+    model: Any,
+    split: str = "all",
+    max_rows: int | None = None,
+    random_state: int | None = 0,
+) -> float:
+    """Pearson correlation of the learned per-step reward with the ground-truth reward over the rows of the
+    episodes of ``split`` (a diagnostic, as in the paper's Table 12); NaN when either is constant.
+
+    With ``max_rows``, only a random subset of that many of those rows (drawn with ``random_state``) is
+    scored: a model with ``predict(obs, actions)`` then predicts those rows only. A model with
+    ``predict_dataset`` (``PTReward``) always scores the whole dataset, as ``relabel`` does.
+    """
     eps = dataset.split_episodes(split)
     rows = np.concatenate([np.arange(dataset.episode_starts[e], dataset.episode_starts[e + 1]) for e in eps])
-    learned, truth = rewards[rows].astype(np.float64), dataset.rewards[rows].astype(np.float64)
+    subset = max_rows is not None and rows.size > max_rows
+    if subset:
+        rows = rows[np.sort(np.random.default_rng(random_state).choice(rows.size, size=max_rows, replace=False))]
+    if subset and not hasattr(model, "predict_dataset"):
+        learned = _predict_rows(model, dataset.observations[rows], dataset.actions[rows], batch_size=rows.size)
+    else:
+        learned = relabel(dataset, model)[rows]
+    learned, truth = learned.astype(np.float64), dataset.rewards[rows].astype(np.float64)
     if learned.std() == 0 or truth.std() == 0:
         return float("nan")
     return float(np.corrcoef(learned, truth)[0, 1])

@@ -21,7 +21,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 
 from sb3_pref.algos.common import OfflineAlgorithm, OfflineData, TransitionSampler
 from sb3_pref.algos.dppo.policies import DPPOPolicy, MlpPolicy
-from sb3_pref.algos.ipl.ipl import SegmentSampler, check_preferences
+from sb3_pref.algos.preference_common import SegmentSampler, check_preferences
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.data.preferences import PreferenceDataset
 from sb3_pref.precision import DEFAULT_PRECISION
@@ -76,6 +76,7 @@ class DPPO(OfflineAlgorithm):
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy}
+    learns_from_preferences: ClassVar[bool] = True  # takes preferences=, dataset=; no reward model
     policy: DPPOPolicy
 
     def __init__(

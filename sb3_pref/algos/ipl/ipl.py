@@ -21,6 +21,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from sb3_pref.algos.common import OfflineData
 from sb3_pref.algos.iql.iql import IQL
 from sb3_pref.algos.ipl.policies import IPLPolicy, MlpPolicy
+from sb3_pref.algos.preference_common import SegmentSampler, check_preferences
 from sb3_pref.data.preferences import PreferenceDataset
 from sb3_pref.precision import DEFAULT_PRECISION
 from sb3_pref.utils import DataError
@@ -28,79 +29,6 @@ from sb3_pref.utils import DataError
 SelfIPL = TypeVar("SelfIPL", bound="IPL")
 
 LOSS_NAMES = ("value_loss", "preference_loss", "chi2_loss", "actor_loss")
-
-
-def check_preferences(preferences: Any, owner: str) -> PreferenceDataset:
-    """A non-empty ``PreferenceDataset`` bound to its ``OfflineDataset``, with one segment length."""
-    if not isinstance(preferences, PreferenceDataset):
-        raise TypeError(f"{owner}: preferences must be a PreferenceDataset, got {type(preferences).__name__}")
-    if preferences.dataset is None:
-        raise DataError(
-            f"{owner}: preferences are not bound to an OfflineDataset; call preferences.bind(dataset)", field="dataset"
-        )
-    if len(preferences) == 0:
-        raise DataError(f"{owner}: preferences hold no pairs", field="mu")
-    _ = preferences.segment_length  # raises when pairs mix lengths
-    return preferences
-
-
-class SegmentSampler:
-    """Minibatches of preference pairs as flat step tensors, on the algorithm's device.
-
-    Observations are standardised like the transitions and actions scaled to [-1, 1] before they are stored.
-    ``sample()`` returns ``(obs, actions, next_obs, not_done)`` of shape ``(B * 2 * L, ...)`` ordered
-    pair, side, step, and ``mu (B,)``.
-    """
-
-    def __init__(
-        self,
-        preferences: PreferenceDataset,
-        obs_mean: np.ndarray,
-        obs_std: np.ndarray,
-        scale_action: Any,
-        batch_size: int,
-        subsample_size: int | None,
-        device: th.device | str,
-        seed: int,
-    ) -> None:
-        ds = preferences.dataset
-        assert ds is not None
-        rows = np.stack(preferences.indices(), axis=1)  # (M, 2, L)
-        length = rows.shape[-1]
-        if subsample_size is not None and not 1 <= subsample_size <= length:
-            raise ValueError(f"subsample_size must be in [1, {length}] (the segment length), got {subsample_size}")
-        self.length = length if subsample_size is None else int(subsample_size)
-        self.batch_size = int(batch_size)
-        self.n_pairs = len(rows)
-
-        def tensor(x: np.ndarray) -> th.Tensor:
-            return th.as_tensor(np.ascontiguousarray(x), dtype=th.float32, device=device)
-
-        actions = np.clip(scale_action(ds.actions[rows]), -1.0, 1.0)
-        self.obs = tensor((ds.observations[rows] - obs_mean) / obs_std)
-        self.next_obs = tensor((ds.next_observations[rows] - obs_mean) / obs_std)
-        self.actions = tensor(actions)
-        self.not_done = tensor(1.0 - ds.terminals[rows])
-        self.mu = tensor(preferences.mu)
-        self.generator = th.Generator(device=device)
-        self.generator.manual_seed(int(seed))
-        self._offsets = th.arange(self.length, device=device)
-        self._full = length
-
-    def __len__(self) -> int:
-        return self.n_pairs
-
-    def sample(self) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
-        b = self.batch_size
-        idx = th.randint(self.n_pairs, (b,), generator=self.generator, device=self.mu.device)
-        obs, act, nxt, nd = self.obs[idx], self.actions[idx], self.next_obs[idx], self.not_done[idx]
-        if self.length < self._full:
-            # one random window per pair, the same steps on both sides (the reference's subsampling)
-            start = th.randint(self._full - self.length + 1, (b,), generator=self.generator, device=idx.device)
-            steps = (start[:, None] + self._offsets)[:, None, :].expand(b, 2, self.length)
-            obs, act, nxt = (x.gather(2, steps[..., None].expand(*steps.shape, x.shape[-1])) for x in (obs, act, nxt))
-            nd = nd.gather(2, steps)
-        return obs.flatten(0, 2), act.flatten(0, 2), nxt.flatten(0, 2), nd.flatten(), self.mu[idx]
 
 
 class IPL(IQL):
@@ -129,6 +57,7 @@ class IPL(IQL):
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy}
+    learns_from_preferences: ClassVar[bool] = True  # takes preferences=, dataset=; no reward model
     loss_names: ClassVar[tuple[str, ...]] = LOSS_NAMES
     policy: IPLPolicy
 

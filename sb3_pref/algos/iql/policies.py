@@ -1,11 +1,14 @@
-"""IQL networks: Gaussian actor, twin Q critics fused into one batched MLP, state-value network."""
+"""IQL networks: Gaussian actor, twin Q critics fused into one batched MLP, state-value network.
+
+With ReLU networks of one shared ``net_arch`` the policy keeps all parameters in one ``FusedLayout`` (fused.py),
+which ``IQL`` trains with its hand-written update.
+"""
 
 from __future__ import annotations
 
 import inspect
 import itertools
 import math
-import warnings
 from typing import Any
 
 import numpy as np
@@ -16,15 +19,12 @@ from stable_baselines3.common.torch_layers import create_mlp
 from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
+from sb3_pref.algos.iql.fused import ACTOR, ONLINE_Q, TARGET_Q, VALUE, FusedLayout
 from sb3_pref.algos.torch_layers import MLP, rowwise_forward
 from sb3_pref.precision import in_fp32
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # CORL's clamp on the actor's log std
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
-
-# Parameters of the fused layout are strided views (a critic's output weights skip padding rows), so autograd's
-# once-per-process note that their .grad layout "may impair performance" is expected; it is only a hint.
-warnings.filterwarnings("ignore", message="grad and param do not obey the gradient layout contract")
 
 
 def _activation(activation_fn: type[nn.Module]) -> nn.Module:
@@ -136,106 +136,11 @@ def _flatten_(params: list[nn.Parameter], with_grad: bool) -> th.Tensor:
     return flat
 
 
-def _bind_(param: nn.Parameter, view: th.Tensor, grad_view: th.Tensor | None) -> None:
-    """Copy ``param`` into ``view`` and make it (and its ``.grad``) a view of the shared buffers."""
-    view.copy_(param.data)
-    param.data = view
-    if grad_view is not None:
-        param.grad = grad_view
-
-
 def _leaf(view: th.Tensor, grad_view: th.Tensor) -> th.Tensor:
     """A leaf that requires grad, shares ``view``'s memory and has ``grad_view`` as its ``.grad``."""
     flat = view.detach().requires_grad_(True)
     flat.grad = grad_view
     return flat
-
-
-# Members of the fused buffer, in this order so that each forward is one evenly strided run of members: the
-# no-grad forward takes members 0-2 (target critics on (s, a), V on s'), the gradient forward members 2-5
-# (V on s, critics on (s, a), actor mean on s). Optimizer groups: critic + value = members 2-4, actor = 5 +
-# log std; the target update is members 0-1 <- members 3-4.
-TARGET_Q, VALUE, ONLINE_Q, ACTOR = 0, 2, 3, 5
-N_MEMBERS = 6
-
-
-class FusedLayout:
-    """Six same-shape MLPs (target Q1, Q2, V, Q1, Q2, actor mean) and the log std in one buffer.
-
-    Every member has layers ``pairwise([obs + act, *hidden, act])`` and takes ``member_size`` floats. A hidden
-    layer is stored as its weight ``(in, out)`` with its bias as one more row, ``(in + 1, out)``; the output
-    layer transposed, ``(out, in + 1)`` (bias as the last column), so its forward ``W^T h^T`` is a wide matmul
-    instead of a 4-column one. Inputs then carry a column of ones and the bias is part of every matmul.
-    V and the actor keep their action-input weights at zero, V and the critics their outputs past the first
-    (zero gradients keep them there). ``data`` and ``grad`` share the layout; the networks' parameters (and
-    their ``.grad``) are views of them.
-    """
-
-    def __init__(self, obs_dim: int, act_dim: int, hidden: list[int], device: th.device, dtype: th.dtype):
-        self.obs_dim, self.act_dim = obs_dim, act_dim
-        self.dims = [obs_dim + act_dim, *hidden, act_dim]
-        self.offsets: list[int] = []
-        size = 0
-        for d_in, d_out in itertools.pairwise(self.dims):
-            self.offsets.append(size)
-            size += (d_in + 1) * d_out
-        self.member_size = size
-        self.data = th.zeros(N_MEMBERS * size + act_dim, device=device, dtype=dtype)
-        self.grad = th.zeros_like(self.data)
-
-    def members(self, first: int, n: int, grad: bool = False) -> th.Tensor:
-        """Members ``first .. first + n - 1`` as one flat slice."""
-        return (self.grad if grad else self.data)[first * self.member_size : (first + n) * self.member_size]
-
-    def log_std(self, grad: bool = False) -> th.Tensor:
-        return (self.grad if grad else self.data)[N_MEMBERS * self.member_size :]
-
-    def stacked(
-        self, first: int, n: int, grad: bool = False, out_rows: int | None = None, source: th.Tensor | None = None
-    ) -> list[th.Tensor]:
-        """Per layer, ``n`` consecutive members: hidden layers ``(n, in + 1, out)``, the output layer
-        ``(n, out, in + 1)`` (its first ``out_rows`` outputs if given). ``source`` is a buffer laid out like
-        ``data`` to take the views of instead (a bf16 copy of the weights)."""
-        buf = source if source is not None else (self.grad if grad else self.data)
-        base, last = first * self.member_size, len(self.offsets) - 1
-        layers = []
-        for i, (off, (d_in, d_out)) in enumerate(zip(self.offsets, itertools.pairwise(self.dims), strict=True)):
-            if i < last:
-                layers.append(buf.as_strided((n, d_in + 1, d_out), (self.member_size, d_out, 1), base + off))
-            else:
-                rows = d_out if out_rows is None else out_rows
-                layers.append(buf.as_strided((n, rows, d_in + 1), (self.member_size, d_in + 1, 1), base + off))
-        return layers
-
-    def _param_views(self, first: int, n: int, grad: bool, in_first: int, out_last: int) -> list[tuple[th.Tensor, th.Tensor]]:
-        """Per layer ``(W (n, in, out), b (n, out))`` views, the first layer reading ``in_first`` inputs and the
-        last one giving ``out_last`` outputs."""
-        layers = self.stacked(first, n, grad)
-        views = []
-        for i, (layer, d_in) in enumerate(zip(layers, self.dims[:-1], strict=True)):
-            rows = in_first if i == 0 else d_in
-            if i < len(layers) - 1:
-                views.append((layer[:, :rows, :], layer[:, d_in, :]))
-            else:
-                views.append((layer[:, :out_last, :rows].transpose(1, 2), layer[:, :out_last, d_in]))
-        return views
-
-    def bind_linear_(self, member: int, layers: list[nn.Linear]) -> None:
-        """Make a stack of ``nn.Linear`` (the first one reading the observation only) a view of ``member``."""
-        out = layers[-1].out_features
-        data = self._param_views(member, 1, False, self.obs_dim, out)
-        grad = self._param_views(member, 1, True, self.obs_dim, out)
-        for lin, (w, b), (g_w, g_b) in zip(layers, data, grad, strict=True):
-            _bind_(lin.weight, w[0].T, g_w[0].T)
-            _bind_(lin.bias, b[0], g_b[0])
-
-    def bind_batched_(self, first: int, net: BatchedMLP, with_grad: bool = True) -> None:
-        """Make a ``BatchedMLP`` with one output a view of members ``first, first + 1, ...``."""
-        data = self._param_views(first, net.n_members, False, self.dims[0], 1)
-        grad = self._param_views(first, net.n_members, True, self.dims[0], 1)
-        for (w, b), (g_w, g_b), p_w, p_b in zip(data, grad, net.weights, net.biases, strict=True):
-            _bind_(p_w, w, g_w if with_grad else None)
-            _bind_(p_b, b[:, None, :], g_b[:, None, :] if with_grad else None)
 
 
 class IQLPolicy(BasePolicy):
@@ -330,11 +235,11 @@ class IQLPolicy(BasePolicy):
     def _fuse(self, hidden: list[int]) -> None:
         ref = self.actor.log_std
         obs_dim, act_dim = int(self.observation_space.shape[0]), int(self.action_space.shape[0])
-        layout = FusedLayout(obs_dim, act_dim, hidden, ref.device, ref.dtype)
+        layout = FusedLayout(obs_dim, act_dim, hidden, ref.device, ref.dtype, (LOG_STD_MIN, LOG_STD_MAX))
         linears = [m for m in self.value_net if isinstance(m, nn.Linear)]
         layout.bind_linear_(VALUE, linears)
         layout.bind_linear_(ACTOR, [m for m in self.actor.mu if isinstance(m, nn.Linear)])
-        _bind_(self.actor.log_std, layout.log_std(), layout.log_std(grad=True))
+        layout.bind_log_std_(self.actor.log_std)
         layout.bind_batched_(ONLINE_Q, self.critic.net)
         layout.bind_batched_(TARGET_Q, self.critic_target.net, with_grad=False)
         self.fused_ = layout

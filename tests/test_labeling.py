@@ -27,31 +27,14 @@ from sb3_pref.label import (
 from sb3_pref.label.render import metaworld_env_name
 from sb3_pref.utils import DataError
 
+from conftest import random_walk_dataset
+
 EP_LEN = 60
-
-
-def _dataset(n_episodes: int = 12, seed: int = 0) -> OfflineDataset:
-    """Random walks in 3-d; the reward is -|x|, so the ground truth prefers segments near x = 0."""
-    rng = np.random.default_rng(seed)
-    episodes = []
-    for _ in range(n_episodes):
-        obs = np.cumsum(rng.normal(0, 0.2, (EP_LEN, 3)), axis=0).astype(np.float32)
-        episodes.append(
-            {
-                "observations": obs,
-                "actions": rng.normal(size=(EP_LEN, 2)),
-                "rewards": -np.abs(obs[:, 0]),
-                "next_observations": obs,
-                "terminals": np.zeros(EP_LEN, bool),
-                "timeouts": np.zeros(EP_LEN, bool),
-            }
-        )
-    return OfflineDataset.from_episodes(episodes, {"env": "random-walk"})
 
 
 @pytest.fixture(scope="module")
 def ds() -> OfflineDataset:
-    return _dataset()
+    return random_walk_dataset(length=EP_LEN)
 
 
 def _state_of_disk(out: Path) -> tuple[bytes, bytes]:
@@ -109,7 +92,7 @@ def test_store_refuses_another_dataset_and_unlogged_out(ds, tmp_path):
     with LabelStore(out, ds) as store:
         store.start_session(n=1)
     with pytest.raises(DataError, match="the log was written for another dataset"):
-        LabelStore(out, _dataset(seed=1))
+        LabelStore(out, random_walk_dataset(length=EP_LEN, seed=1))
     with pytest.raises(DataError, match="segments of 25 steps, not 10"):
         LabelStore(out, ds, segment_length=10)
     user = tmp_path / "mine.csv"
