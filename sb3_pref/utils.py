@@ -51,7 +51,46 @@ def to_json(value: object) -> object:
 
 def data_root() -> Path:
     """Cache folder for datasets and stage outputs (``$SB3_PREF_DATA``, default ``~/.cache/sb3_pref``)."""
-    return Path(os.environ.get("SB3_PREF_DATA", Path.home() / ".cache" / "sb3_pref")).expanduser()
+    root = Path(os.environ.get("SB3_PREF_DATA", Path.home() / ".cache" / "sb3_pref")).expanduser()
+    if root.exists() and not root.is_dir():
+        raise DataError("is not a folder (set SB3_PREF_DATA to a folder for the dataset cache)", root, "SB3_PREF_DATA")
+    return root
+
+
+def make_dirs(path: str | os.PathLike) -> Path:
+    """``mkdir -p`` that fails with one ``DataError`` naming the folder (read-only, a file in the way, ...)."""
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise DataError(f"cannot create this folder ({exc.strerror or exc})", path) from exc
+    return path
+
+
+# Temporary files of atomic_path: ".<name>.<random>.tmp<suffix>" beside the target.
+TMP_SUFFIX = ".tmp"
+STALE_SECONDS = 3600.0
+
+
+def remove_stale_temps(folder: str | os.PathLike, older_than: float = STALE_SECONDS) -> list[Path]:
+    """Delete what a killed writer left: ``atomic_path`` temp files in ``folder`` older than ``older_than`` seconds
+    (a live writer's file is younger). Returns the removed paths."""
+    import re
+    import time
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    pattern = re.compile(r"^\..+\.[A-Za-z0-9_]{8}" + re.escape(TMP_SUFFIX) + r"(\.[^.]+)?$")
+    now, removed = time.time(), []
+    for path in folder.iterdir():
+        try:
+            if pattern.match(path.name) and path.is_file() and now - path.stat().st_mtime > older_than:
+                path.unlink()
+                removed.append(path)
+        except OSError:
+            continue
+    return removed
 
 
 @contextlib.contextmanager
@@ -63,8 +102,12 @@ def atomic_path(path: str | os.PathLike, force: bool = True) -> Iterator[Path]:
     path = Path(path)
     if path.exists() and not force:
         raise FileExistsError(f"{path} already exists; pass force=True (--force on the command line) to overwrite it")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp" + "".join(path.suffixes[-1:]), dir=path.parent)
+    make_dirs(path.parent)
+    try:
+        suffix = TMP_SUFFIX + "".join(path.suffixes[-1:])
+        fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=suffix, dir=path.parent)
+    except OSError as exc:
+        raise DataError(f"cannot write here ({exc.strerror or exc})", path) from exc
     os.close(fd)
     tmp_path = Path(tmp)
     # mkstemp creates files 0600; give the result the permissions a plain open() would have.
@@ -91,7 +134,8 @@ def check_array(
 ) -> np.ndarray:
     """Convert ``value`` to an array and check its rank, length and finiteness, naming ``field`` on failure."""
     try:
-        arr = np.asarray(value) if dtype is None else np.asarray(value, dtype=dtype)
+        with np.errstate(over="ignore", invalid="ignore"):  # an overflowing cast becomes inf, refused below
+            arr = np.asarray(value) if dtype is None else np.asarray(value, dtype=dtype)
     except (TypeError, ValueError) as exc:
         raise DataError(f"cannot convert to a numeric array ({exc})", path, field) from exc
     if arr.dtype == object:
@@ -106,13 +150,49 @@ def check_array(
     return arr
 
 
-def read_pickle(path: str | os.PathLike) -> object:
-    """Unpickle ``path``; a missing or unreadable file raises ``DataError`` naming it."""
+# What an untrusted pickle may hold: numpy arrays and scalars, builtin containers and scalars. Everything else
+# (functions, arbitrary classes: the way a pickle runs code) is refused unless the caller trusts the file.
+_SAFE_GLOBALS = {
+    ("numpy", "ndarray"), ("numpy", "dtype"), ("numpy.core.multiarray", "_reconstruct"),
+    ("numpy._core.multiarray", "_reconstruct"), ("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"),
+    ("numpy.core.numeric", "_frombuffer"), ("numpy._core.numeric", "_frombuffer"),
+    ("builtins", "dict"), ("builtins", "list"), ("builtins", "tuple"), ("builtins", "set"), ("builtins", "frozenset"),
+    ("builtins", "int"), ("builtins", "float"), ("builtins", "complex"), ("builtins", "bool"), ("builtins", "str"),
+    ("builtins", "bytes"), ("builtins", "bytearray"), ("builtins", "slice"), ("builtins", "range"),
+    ("collections", "OrderedDict"), ("_codecs", "encode"), ("copyreg", "_reconstructor"),
+}  # fmt: skip
+
+
+class _RestrictedUnpickler(pickle.Unpickler):
+    def find_class(self, module: str, name: str) -> object:
+        if (module, name) in _SAFE_GLOBALS:
+            return super().find_class(module, name)
+        if module == "numpy.dtypes" and name.endswith("DType"):
+            return super().find_class(module, name)
+        raise pickle.UnpicklingError(f"refusing to load {module}.{name}")
+
+
+def read_pickle(path: str | os.PathLike, trust: bool = False) -> object:
+    """Unpickle ``path``. Unless ``trust``, through a restricted unpickler that builds only numpy arrays, numpy
+    scalars and builtin containers: a pickle that names any other class or function (which is how a pickle runs
+    code) fails with a ``DataError`` naming it. ``trust=True`` (``--trust-pickle``) loads anything: only for files
+    you made or trust."""
     path = Path(path)
     if not path.exists():
         raise DataError("file not found", path)
     try:
         with open(path, "rb") as fh:
-            return pickle.load(fh)
+            return pickle.load(fh) if trust else _RestrictedUnpickler(fh).load()
+    except pickle.UnpicklingError as exc:
+        if str(exc).startswith("refusing to load "):
+            raise DataError(
+                f"the pickle holds {str(exc)[len('refusing to load '):]}, which an untrusted pickle may not "
+                "(only numpy arrays and builtin containers load by default); if you trust this file, pass "
+                "trust_pickle=True (--trust-pickle on the command line)",
+                path,
+            ) from exc
+        raise DataError(f"not a readable pickle file (UnpicklingError: {exc})", path) from exc
     except Exception as exc:
         raise DataError(f"not a readable pickle file ({type(exc).__name__}: {exc})", path) from exc
+
+

@@ -101,6 +101,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     pref.add_argument(
         "--no-cache", action="store_true", default=False, help="recompute every stage (do not read or write the cache)"
     )
+    add_trust_arguments(pref)
 
 
 def add_import_argument(parser: argparse.ArgumentParser) -> None:
@@ -109,6 +110,19 @@ def add_import_argument(parser: argparse.ArgumentParser) -> None:
         help="import MODULE first (repeatable): a module of yours that registers augmenters, reward models or "
         "algorithms (docs/adding-an-augmenter.md); installed packages can use the sb3_pref.plugins entry point",
     )  # fmt: skip
+
+
+def add_trust_arguments(parser: Any, mismatch: bool = True) -> None:
+    parser.add_argument(
+        "--trust-pickle", action="store_true", default=False,
+        help="load pickled inputs (LiRE .pkl datasets, Uni-RLHF/PT label pickles) in full; by default only numpy "
+        "arrays and builtin containers load, because a pickle can run code (docs/formats.md#pickles)",
+    )  # fmt: skip
+    if mismatch:
+        parser.add_argument(
+            "--allow-mismatch", action="store_true", default=False,
+            help="use a labels file although it records another dataset's fingerprint",
+        )  # fmt: skip
 
 
 def load_parts(imports: list[str] | None) -> None:
@@ -383,20 +397,11 @@ def n_eval_envs(value: Any, env: str) -> int:
 
 
 def eval_policy_kwargs(value: Any, algo: str = "iql") -> dict[str, Any]:
-    """rl-zoo ``policy_kwargs``: a dict, or a string like ``"dict(net_arch=[256, 256], activation_fn=nn.ReLU)"``."""
-    if value is None:
-        return {}
-    if isinstance(value, dict):
-        return value
-    import torch.nn as nn
+    """rl-zoo ``policy_kwargs``: a dict, or a string like ``"dict(net_arch=[256, 256], activation_fn=nn.ReLU)"``,
+    parsed (never evaluated) by ``sb3_pref.pipeline.config.parse_policy_kwargs``."""
+    from sb3_pref.pipeline.config import parse_policy_kwargs
 
-    try:
-        result = eval(str(value), {"__builtins__": {}}, {"dict": dict, "nn": nn})  # rl-zoo evaluates this string too
-    except Exception as exc:
-        raise ConfigError(f"{algo}.policy_kwargs {value!r} cannot be evaluated ({exc})") from exc
-    if not isinstance(result, dict):
-        raise ConfigError(f"{algo}.policy_kwargs must evaluate to a dict, got {type(result).__name__}")
-    return result
+    return parse_policy_kwargs(value, f"{algo}.policy_kwargs")
 
 
 # ---------------------------------------------------------------------------------------------- checks and folders
@@ -446,8 +451,9 @@ def check_env(env: str) -> None:
 
 def new_run_dir(log_folder: str | os.PathLike, algo: str, env: str) -> Path:
     """``<log_folder>/<algo>/<env>_<id>`` with id = 1 + the largest existing id; created, never reused."""
-    base = Path(log_folder) / algo
-    base.mkdir(parents=True, exist_ok=True)
+    from sb3_pref.utils import make_dirs
+
+    base = make_dirs(Path(log_folder) / algo)
     pattern = re.compile(rf"^{re.escape(env)}_(\d+)$")
     ids = [int(m.group(1)) for p in base.iterdir() if (m := pattern.match(p.name))]
     run_id = max(ids, default=0) + 1
@@ -458,6 +464,36 @@ def new_run_dir(log_folder: str | os.PathLike, algo: str, env: str) -> Path:
             return path
         except FileExistsError:
             run_id += 1
+        except OSError as exc:
+            raise DataError(f"cannot create the run folder ({exc.strerror or exc})", path) from exc
+
+
+# A run folder holds this from its start until summary.json or failed.json is written: left behind, it marks a run
+# that was killed (run_state tells which).
+RUNNING = "running.json"
+
+
+def run_state(run_dir: str | os.PathLike) -> str:
+    """``finished`` (summary.json), ``failed`` (failed.json), ``running`` (a live process on this host holds it),
+    or ``incomplete`` (killed: neither file, and no live owner)."""
+    import socket
+
+    run_dir = Path(run_dir)
+    if (run_dir / "summary.json").exists():
+        return "finished"
+    if (run_dir / "failed.json").exists():
+        return "failed"
+    try:
+        owner = json.loads((run_dir / RUNNING).read_text())
+    except (OSError, ValueError):
+        return "incomplete"
+    if owner.get("host") == socket.gethostname():
+        try:
+            os.kill(int(owner["pid"]), 0)
+            return "running"
+        except (OSError, KeyError, ValueError):
+            return "incomplete"
+    return "running"  # another host's run: assume alive
 
 
 def write_json(path: Path, data: dict[str, Any]) -> None:
@@ -485,6 +521,9 @@ def run(args: argparse.Namespace) -> int:
     load_parts(getattr(args, "imports", None))
     check_algo(args.algo)
     config, origin = resolve_config(args)
+    from sb3_pref.utils import data_root
+
+    data_root()  # $SB3_PREF_DATA must be a folder (the dataset and stage cache)
     check_env(args.env)
     pc = config.pipeline
     if args.dataset is not None and not Path(args.dataset).exists():
@@ -500,14 +539,20 @@ def run(args: argparse.Namespace) -> int:
                 f"--augment {pc.augmentation.method} spends the label budget on scripted-teacher queries; "
                 "it cannot use --feedback-file"
             )
-        feedback_format = detect_feedback_format(args.feedback_file)
-    pipeline = Pipeline(pc, args.dataset, args.feedback_file, verbose=args.verbose)
+        feedback_format = detect_feedback_format(args.feedback_file, args.trust_pickle)
+    pipeline = Pipeline(
+        pc, args.dataset, args.feedback_file, trust_pickle=args.trust_pickle, allow_mismatch=args.allow_mismatch,
+        verbose=args.verbose,
+    )  # fmt: skip
     pipeline.dataset()
     pipeline.labels()  # a feedback file is read and checked against the dataset here
     if args.feedback_file is not None and pc.ground_truth:
         _log(args, "note: --reward gt uses ground-truth rewards; the feedback file is checked, not used")
 
+    import socket
+
     run_dir = new_run_dir(args.log_folder, args.algo, args.env)
+    write_json(run_dir / RUNNING, {"pid": os.getpid(), "host": socket.gethostname()})
     _log(args, f"run folder {run_dir} (hyperparameters from {origin})")
     (run_dir / "command.txt").write_text(_command_line(args) + "\n")
     resolved = {**config.to_dict(), "feedback_format": feedback_format, "hyperparams_origin": origin}
@@ -516,9 +561,11 @@ def run(args: argparse.Namespace) -> int:
         summary = _train(args, config, run_dir, pipeline)
     except BaseException as exc:
         write_json(run_dir / "failed.json", {"error": f"{type(exc).__name__}: {exc}"})
+        (run_dir / RUNNING).unlink(missing_ok=True)
         raise
     summary["total_seconds"] = time.perf_counter() - t_start
     write_json(run_dir / "summary.json", summary)
+    (run_dir / RUNNING).unlink(missing_ok=True)
     success = "n/a" if summary["success_rate"] is None else f"{summary['success_rate']:.3f}"
     _log(args, f"success_rate {success}, mean_return {summary['mean_return']:.2f} -> {run_dir}")
     return 0

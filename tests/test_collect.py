@@ -124,7 +124,7 @@ def test_interrupted_save_leaves_no_file(tmp_path, monkeypatch):
     def boom(*args, **kwargs):
         raise KeyboardInterrupt("simulated interruption mid-save")
 
-    monkeypatch.setattr(np, "savez_compressed", boom)
+    monkeypatch.setattr(np.lib.format, "write_array", boom)  # mid-way through the .npz
     out = tmp_path / "x.npz"
     with pytest.raises(KeyboardInterrupt, match="simulated interruption"):
         collect_dataset("Pendulum-v1", source="policy", policy="random", n_episodes=1, out=out, progress=False)

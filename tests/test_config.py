@@ -50,7 +50,7 @@ def args_for(dataset: Path, logs: Path, *extra: str, params: tuple[str, ...] = (
         ((), ("feedback.n_feedback:0",), r"feedback\.n_feedback must be a positive integer, got 0"),
         ((), ("feedback.teacher.noise:1",), r"unknown hyperparameter feedback\.teacher\.noise"),
         ((), ("score.n_member:3",), r"unknown hyperparameter score\.n_member; did you mean 'n_members'\?"),
-        ((), ("iql.policy_kwargs:dict(net_arch=[64,",), r"iql\.policy_kwargs .* cannot be evaluated"),
+        ((), ("iql.policy_kwargs:dict(net_arch=[64,",), r"iql\.policy_kwargs .* cannot be parsed \(\S+ was never closed\)"),
         (("--device", "tpu9"), (), r"unknown --device 'tpu9'; choose auto, cpu, cuda, cuda:N or mps"),
         (("--augment", "cdua"), (), r"unknown augmentation\.method 'cdua' \(did you mean 'cuda'\?\)"),
         (("--reward", "mr-lin"), (), r"unknown reward\.model 'mr-lin' \(did you mean 'mr-linear'\?\)"),

@@ -121,7 +121,8 @@ def test_user_augmenter_runs_through_train_augment_and_benchmark(plugin, dataset
     assert config["augmentation"] == {"method": "extremes", "n_pairs": 40, "n_candidates": 100, "z": 3.1, "k_max": 20}
     why = "not an argument of extremes"
     assert config["ignored"] == {"augmentation.z": why, "augmentation.k_max": why}
-    assert len((run / "augmented_preferences.csv").read_text().splitlines()) == 41
+    lines = (run / "augmented_preferences.csv").read_text().splitlines()
+    assert lines[0].startswith("# sb3-pref dataset=") and len(lines) == 2 + 40  # the dataset line, the header, 40 pairs
 
     out = tmp_path / "aug"
     argv = ["augment", "--import", plugin, "--env", "point-reach", "--dataset", str(dataset_file), "--method", "extremes",

@@ -124,9 +124,20 @@ class Job:
     argv: tuple[str, ...]
 
     def finished_run(self) -> Path | None:
-        """The run folder holding a summary.json, if this job has finished before."""
-        done = sorted(self.folder.glob("*/*/summary.json"))
+        """The latest run folder (by run number: _10 after _2) holding a summary.json, if this job has finished."""
+        done = sorted(self.folder.glob("*/*/summary.json"), key=lambda p: _run_number(p.parent))
         return done[-1].parent if done else None
+
+    def incomplete_runs(self) -> list[Path]:
+        """Run folders of this job that a killed process left (no summary.json, no failed.json, no live owner)."""
+        from sb3_pref.zoo_cli import run_state
+
+        return [p for p in sorted(self.folder.glob("*/*_*"), key=_run_number) if p.is_dir() and run_state(p) == "incomplete"]
+
+
+def _run_number(run_dir: Path) -> int:
+    tail = run_dir.name.rsplit("_", 1)[-1]
+    return int(tail) if tail.isdigit() else -1
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -205,6 +216,9 @@ def run_job(job: Job, threads: int = 1) -> dict[str, Any]:
     status = {"env": job.env, "method": job.method, "seed": job.seed, "rc": 0, "seconds": 0.0}
     if job.finished_run() is not None:
         return {**status, "skipped": "finished by another benchmark process"}
+    for killed in job.incomplete_runs():  # a killed run's folder: kept for inspection, never aggregated
+        print(f"[benchmark] {killed} is incomplete (its run was killed); running {job.env} {job.method} seed {job.seed} "
+              "again", flush=True)  # fmt: skip
     job.folder.mkdir(parents=True, exist_ok=True)
     if not _claim(job.folder / "claim.json"):
         return {**status, "skipped": f"running in another benchmark process ({job.folder / 'claim.json'})"}
@@ -512,7 +526,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.dry_run:
             for job in jobs:
                 state = "done" if job.finished_run() is not None else "pending"
-                print(f"[{state}] {sys.executable} {TRAIN_SCRIPT} {' '.join(job.argv)}")
+                killed = job.incomplete_runs() if state == "pending" else []
+                note = f"  (rerun: {len(killed)} killed run folder(s), e.g. {killed[-1]})" if killed else ""
+                print(f"[{state}] {sys.executable} {TRAIN_SCRIPT} {' '.join(job.argv)}{note}")
             return 0
         if args.backend == "ray" and not args.aggregate_only:
             _require_ray()

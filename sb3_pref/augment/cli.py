@@ -89,9 +89,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="recompute the score ensemble and the augmentation (do not read or write the cache)",
     )
     parser.add_argument("--force", action="store_true", help="overwrite an existing output folder")
-    from sb3_pref.zoo_cli import add_import_argument
+    from sb3_pref.zoo_cli import add_import_argument, add_trust_arguments
 
     add_import_argument(parser)
+    add_trust_arguments(parser, mismatch=False)
 
 
 def _augment_flags(args: argparse.Namespace) -> dict[str, Any]:
@@ -148,6 +149,9 @@ def run(args: argparse.Namespace) -> int:
     if args.dataset is not None and not Path(args.dataset).exists():
         raise DataError("dataset file not found", Path(args.dataset))
     config = build_config(args)
+    from sb3_pref.utils import data_root
+
+    data_root()  # $SB3_PREF_DATA must be a folder (the dataset and stage cache)
     for key, why in config.ignored.items():
         print(f"note: {key} ignored ({why})")
 
@@ -160,7 +164,10 @@ def run(args: argparse.Namespace) -> int:
         score_key = "file:" + _file_sha256(args.score_model)  # the augmentation's cache key names the file
         print(f"Loaded score models from {args.score_model}")
     heatmap = None if config.cache else out / "heatmap.png"
-    pipeline = Pipeline(config, args.dataset, score_model=score_model, score_key=score_key, heatmap_path=heatmap)
+    pipeline = Pipeline(
+        config, args.dataset, score_model=score_model, score_key=score_key, heatmap_path=heatmap,
+        trust_pickle=args.trust_pickle,
+    )  # fmt: skip
     result = pipeline.run(until="augment")
     dataset, labeled, augmented, refined = result.dataset, result.preferences, result.augmented, result.refined
     assert labeled is not None and augmented is not None and refined is not None

@@ -381,10 +381,12 @@ def dataset_card(dataset: OfflineDataset) -> dict[str, Any]:
     return {**dataset.summary(), **meta, "params": params}
 
 
-def write_card(dataset: OfflineDataset, npz_path: str | os.PathLike) -> Path:
+def write_card(dataset: OfflineDataset, npz_path: str | os.PathLike, **extra: Any) -> Path:
+    """The dataset's card (``<name>.json`` beside the ``.npz``): its summary, plus ``extra`` (e.g. the collection
+    time, which stays out of the ``.npz`` so that the same seed gives the same bytes)."""
     path = card_path(npz_path)
     with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(dataset_card(dataset), indent=2, default=str) + "\n")
+        tmp.write_text(json.dumps({**dataset_card(dataset), **extra}, indent=2, default=str) + "\n")
     return path
 
 
@@ -511,7 +513,6 @@ def collect_dataset(
         "max_episode_steps": episode_steps,
         "env_kwargs": env_kwargs,
         "params": params,
-        "collect_seconds": round(time.perf_counter() - start, 1),
         "sb3_pref_version": sb3_pref.__version__,
     }
     if flattened:
@@ -521,7 +522,8 @@ def collect_dataset(
         metadata["obs_keys"] = [[k, n] for k, n in obs_keys]
     dataset = OfflineDataset.from_episodes(episodes, metadata=metadata)
     dataset.save(path, force=True)
-    write_card(dataset, path)
+    # The time goes into the card, not the .npz: the same seed gives the same bytes.
+    write_card(dataset, path, collect_seconds=round(time.perf_counter() - start, 1))
     if verbose:
         print(f"Saved dataset {path}")
         print(format_card(dataset_card(dataset)))

@@ -35,6 +35,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="DMControl observation key order (default dm_control, as dmc2gym and LiRE's files)",
     )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    parser.add_argument(
+        "--trust-pickle", action="store_true",
+        help="load the --policy zip: an SB3 zip holds cloudpickled objects (schedules, spaces) whose loading runs code "
+        "from the file, so only for models you made or trust",
+    )  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
@@ -54,6 +59,22 @@ def run(args: argparse.Namespace) -> int:
         policy = "random"
     if source != "policy" and policy is not None:
         raise DataError(f"--policy is only used with --source policy, not --source {source}", field="policy")
+    sizes = {"--episodes": args.episodes, "--steps": args.steps, "--max-episode-steps": args.max_episode_steps}
+    for flag, value in sizes.items():
+        if value is not None and value < 1:
+            raise DataError(f"must be a positive integer, got {value}", field=flag)
+    if policy not in (None, "random"):
+        from pathlib import Path
+
+        if not Path(policy).exists():
+            raise DataError("policy file not found", policy, "--policy")
+        if not args.trust_pickle:
+            raise DataError(
+                "an SB3 model zip holds cloudpickled objects, and loading it runs code from the file; pass "
+                "--trust-pickle if you made this model or trust it",
+                policy,
+                "--policy",
+            )
     collect_dataset(
         args.env,
         source=source,

@@ -79,12 +79,12 @@ class OfflineDataset:
 
     def validate(self, path: str | os.PathLike | None = None) -> None:
         """Check shapes, dtypes and finiteness; raise ``DataError`` naming the field."""
-        self.observations = check_array(self.observations, "observations", ndim=2, path=path).astype(np.float32, copy=False)
+        self.observations = check_array(self.observations, "observations", ndim=2, path=path, dtype=np.float32)
         n = self.observations.shape[0]
         if n == 0:
             raise DataError("dataset has no transitions", path, "observations")
-        self.actions = check_array(self.actions, "actions", ndim=2, length=n, path=path).astype(np.float32, copy=False)
-        self.rewards = check_array(self.rewards, "rewards", ndim=1, length=n, path=path).astype(np.float32, copy=False)
+        self.actions = check_array(self.actions, "actions", ndim=2, length=n, path=path, dtype=np.float32)
+        self.rewards = check_array(self.rewards, "rewards", ndim=1, length=n, path=path, dtype=np.float32)
         self.next_observations = check_array(self.next_observations, "next_observations", ndim=2, length=n, path=path).astype(
             np.float32, copy=False
         )
@@ -267,19 +267,28 @@ class OfflineDataset:
         }
 
     # ------------------------------------------------------------------ persistence
+    def fingerprint(self) -> str:
+        """A hash of every row of every array (ground-truth rewards included: the teacher's labels depend on them).
+        Label files written by ``PreferenceDataset.save`` record it, and the stage cache keys on it."""
+        import hashlib
+
+        h = hashlib.sha256()
+        for name in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts", "episode_starts"):
+            arr = np.ascontiguousarray(getattr(self, name))
+            h.update(f"{name}{arr.dtype}{arr.shape}".encode())
+            h.update(arr.data)
+        return h.hexdigest()[:20]
+
     def save(self, path: str | os.PathLike, force: bool = True) -> Path:
         """Write a compressed ``.npz`` atomically (a temp file renamed into place)."""
         path = Path(path)
         if path.suffix != ".npz":
             path = path.with_suffix(path.suffix + ".npz") if path.suffix else path.with_suffix(".npz")
+        arrays = {k: getattr(self, k) for k in _NPZ_FIELDS}
+        arrays["episode_starts"] = self.episode_starts
+        arrays["metadata"] = np.asarray(json.dumps(self.metadata, default=str))
         with atomic_path(path, force=force) as tmp:
-            with open(tmp, "wb") as fh:
-                np.savez_compressed(
-                    fh,
-                    **{k: getattr(self, k) for k in _NPZ_FIELDS},
-                    episode_starts=self.episode_starts,
-                    metadata=np.asarray(json.dumps(self.metadata, default=str)),
-                )
+            _write_npz(tmp, arrays)
         return path
 
     @classmethod
@@ -296,8 +305,26 @@ class OfflineDataset:
             missing = [k for k in (*_NPZ_FIELDS, "episode_starts") if k not in npz.files]
             if missing:
                 raise DataError(f"missing keys {missing}; found {sorted(npz.files)}", path, missing[0])
-            arrays = {k: npz[k] for k in (*_NPZ_FIELDS, "episode_starts")}
-            meta = json.loads(str(npz["metadata"])) if "metadata" in npz.files else {}
+            arrays = {}
+            for key in (*_NPZ_FIELDS, "episode_starts", "metadata"):
+                if key not in npz.files:
+                    continue
+                try:
+                    arrays[key] = npz[key]
+                except ValueError as exc:
+                    if "allow_pickle" in str(exc):  # an object array: it would need pickle
+                        raise DataError("holds a non-numeric (object) array, which needs pickle to load", path, key) from exc
+                    raise DataError(f"cannot be read ({exc})", path, key) from exc
+                except Exception as exc:  # a damaged member (bad CRC, truncated)
+                    raise DataError(f"cannot be read ({type(exc).__name__}: {exc})", path, key) from exc
+        meta: Any = {}
+        if "metadata" in arrays:
+            try:
+                meta = json.loads(str(arrays.pop("metadata")))
+            except ValueError as exc:
+                raise DataError(f"is not valid JSON ({exc})", path, "metadata") from exc
+            if not isinstance(meta, dict):
+                raise DataError(f"must be a JSON object, got {type(meta).__name__}", path, "metadata")
         return cls._from_arrays(DatasetArrays(arrays, meta, path))
 
     @classmethod
@@ -330,3 +357,18 @@ class OfflineDataset:
     def from_replay_buffer(cls, buffer: Any, **kwargs: Any) -> OfflineDataset:
         """An SB3 ``ReplayBuffer`` (episodes split at dones)."""
         return cls._from_arrays(read_replay_buffer(buffer, **kwargs))
+
+
+def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """``np.savez_compressed`` with a fixed timestamp on every member (numpy stamps the current time), so that the
+    same arrays give the same bytes; ``np.load`` reads it as usual."""
+    import io
+    import zipfile
+
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for name, value in arrays.items():
+            buffer = io.BytesIO()
+            np.lib.format.write_array(buffer, np.asanyarray(value), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            zf.writestr(info, buffer.getvalue())

@@ -157,9 +157,11 @@ def read_lire(
     episode_length: int | None = None,
     dones_are_timeouts: bool = True,
     max_transitions: int | None = None,
+    trust_pickle: bool = False,
     **metadata: Any,
 ) -> DatasetArrays:
-    """A LiRE replay-buffer pickle: a dict of ``observations``, ``next_observations``, ``actions``, ``rewards``,
+    """A LiRE replay-buffer pickle (read with ``sb3_pref.utils.read_pickle``: numpy arrays and builtin containers
+    only, unless ``trust_pickle``): a dict of ``observations``, ``next_observations``, ``actions``, ``rewards``,
     ``dones`` and (optional) ``success``.
 
     Episodes: with ``episode_length`` (500 for MetaWorld, 1000 for DMControl) rows are cut by position
@@ -177,7 +179,7 @@ def read_lire(
         raise DataError("no LiRE file given", field="path")
     if max_transitions is not None and int(max_transitions) <= 0:
         raise DataError(f"must be positive, got {max_transitions}", paths[0], "max_transitions")
-    parts = [_lire_file(p, episode_length, dones_are_timeouts, max_transitions) for p in paths]
+    parts = [_lire_file(p, episode_length, dones_are_timeouts, max_transitions, trust_pickle) for p in paths]
     for key in ("observations", "actions"):
         widths = [part[key].shape[1] for part in parts]
         if len(set(widths)) > 1:
@@ -212,10 +214,10 @@ def read_lire(
 
 
 def _lire_file(
-    path: Path, episode_length: int | None, dones_are_timeouts: bool, max_transitions: int | None
+    path: Path, episode_length: int | None, dones_are_timeouts: bool, max_transitions: int | None, trust_pickle: bool
 ) -> dict[str, Any]:
     """One LiRE pickle, checked, with its episode offsets."""
-    data = read_pickle(path)
+    data = read_pickle(path, trust=trust_pickle)
     if not isinstance(data, Mapping):
         raise DataError(f"expected a pickled dict of arrays, got {type(data).__name__}", path)
     if max_transitions is not None:
@@ -298,7 +300,9 @@ def _read_hdf5(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
-def read_d4rl(source: str | os.PathLike | Mapping[str, Any], **metadata: Any) -> DatasetArrays:
+def read_d4rl(
+    source: str | os.PathLike | Mapping[str, Any], trust_pickle: bool = False, **metadata: Any
+) -> DatasetArrays:
     """A D4RL-style dict (``env.get_dataset()``) or HDF5 file with ``observations``, ``actions``, ``rewards``,
     ``terminals`` and ``timeouts`` (``next_observations`` and ``successes`` optional).
 
@@ -312,7 +316,7 @@ def read_d4rl(source: str | os.PathLike | Mapping[str, Any], **metadata: Any) ->
     else:
         path = Path(source)
         if path.suffix in (".pkl", ".pickle"):
-            data = read_pickle(path)
+            data = read_pickle(path, trust=trust_pickle)
             if not isinstance(data, Mapping):
                 raise DataError(f"expected a pickled dict of arrays, got {type(data).__name__}", path)
         elif path.suffix == ".npz":

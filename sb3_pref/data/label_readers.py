@@ -175,7 +175,9 @@ def _last_n(n_queries: int | None, columns: dict[str, np.ndarray], path: Path, l
     return {k: v[n - int(n_queries) :] for k, v in columns.items()}
 
 
-def _three_files(path: Path, wanted: dict[str, tuple[str, ...]], exclude: dict[str, tuple[str, ...]]) -> dict[str, Any]:
+def _three_files(
+    path: Path, wanted: dict[str, tuple[str, ...]], exclude: dict[str, tuple[str, ...]], trust_pickle: bool = False
+) -> dict[str, Any]:
     """Load one pickle per role from a folder, each found by file-name prefix."""
     names = sorted(p.name for p in path.iterdir() if p.is_file())
     out: dict[str, Any] = {}
@@ -185,12 +187,26 @@ def _three_files(path: Path, wanted: dict[str, tuple[str, ...]], exclude: dict[s
             raise DataError(f"no file starting with {' or '.join(prefixes)!r}; found {names}", path, role)
         if len(hits) > 1:
             raise DataError(f"several files could hold '{role}': {hits}; keep one set per folder", path, role)
-        out[role] = (read_pickle(path / hits[0]), path / hits[0])
+        out[role] = (read_pickle(path / hits[0], trust=trust_pickle), path / hits[0])
     return out
 
 
 # ---------------------------------------------------------------------- LiRE
 _LIRE_TXT_MU = {1: 0.0, 2: 0.5, 3: 1.0}
+
+
+_INT_LIMIT = 2**62  # far beyond any dataset; keeps every index inside int64
+
+
+def _int_token(token: str, where: str, path: Path, field: str, noun: str = "an integer") -> int:
+    """One integer field of a text label file; a value outside int64 is an error, not an overflow."""
+    try:
+        value = int(token)
+    except ValueError:
+        raise DataError(f"{where}: {token!r} is not {noun}", path, field) from None
+    if abs(value) >= _INT_LIMIT:
+        raise DataError(f"{where}: {token} is out of range (far beyond any dataset's rows)", path, field)
+    return value
 
 
 def read_lire_txt(path: str | os.PathLike, dataset: OfflineDataset, segment_length: int = 25) -> Columns:
@@ -210,12 +226,10 @@ def read_lire_txt(path: str | os.PathLike, dataset: OfflineDataset, segment_leng
         parts = [p for p in re.split(r"[\s,]+", line) if p]
         if len(parts) != 3:
             raise DataError(f"line {lineno}: expected 'idx1 idx2 label', got {raw.strip()!r}", path, "line")
-        values = []
-        for name, token in zip(("idx1", "idx2", "label"), parts, strict=True):
-            try:
-                values.append(int(token))
-            except ValueError:
-                raise DataError(f"line {lineno}: {token!r} is not an integer", path, name) from None
+        values = [
+            _int_token(token, f"line {lineno}", path, name)
+            for name, token in zip(("idx1", "idx2", "label"), parts, strict=True)
+        ]
         if values[2] not in _LIRE_TXT_MU:
             raise DataError(
                 f"line {lineno}: label {values[2]} is not 1 (first better), 2 (tie) or 3 (second better)", path, "label"
@@ -250,12 +264,7 @@ def _parse_rlt(path: Path) -> list[tuple[int, list[int]]]:
                     "group",
                 )
             last_g = g
-        starts = []
-        for token in (t for t in re.split(r"[\s,]+", m.group(2)) if t):
-            try:
-                starts.append(int(token))
-            except ValueError:
-                raise DataError(f"line {lineno}: {token!r} is not an integer start row", path, "start") from None
+        starts = [_int_token(t, f"line {lineno}", path, "start", "an integer start row") for t in re.split(r"[\s,]+", m.group(2)) if t]
         if starts:
             groups.append((lineno, starts))
     return groups
@@ -304,7 +313,11 @@ def read_lire_rlt(
 
 # ---------------------------------------------------------------------- Uni-RLHF / Clean-Offline-RLHF
 def read_uni_rlhf(
-    path: str | os.PathLike, dataset: OfflineDataset, segment_length: int = 25, n_queries: int | None = None
+    path: str | os.PathLike,
+    dataset: OfflineDataset,
+    segment_length: int = 25,
+    n_queries: int | None = None,
+    trust_pickle: bool = False,
 ) -> Columns:
     """Uni-RLHF / Clean-Offline-RLHF labels: ``indices_1``, ``indices_2`` (flat segment starts) and ``human_label``.
 
@@ -323,11 +336,12 @@ def read_uni_rlhf(
             path,
             {"indices_1": ("indices_1",), "indices_2": ("indices_2",), "human_label": ("human_label", "fake_label")},
             {},
+            trust_pickle,
         )
         raw = {k: v[0] for k, v in found.items()}
         files = {k: v[1] for k, v in found.items()}
     else:
-        data = read_pickle(path)
+        data = read_pickle(path, trust=trust_pickle)
         if not isinstance(data, Mapping):
             raise DataError(f"expected a pickled dict with indices_1, indices_2, human_label; got {type(data).__name__}", path)
         label_key = next((k for k in ("human_label", "fake_label", "labels") if k in data), "human_label")
@@ -356,7 +370,11 @@ def read_uni_rlhf(
 
 # ---------------------------------------------------------------------- Preference Transformer
 def read_pt(
-    path: str | os.PathLike, dataset: OfflineDataset, segment_length: int = 25, n_queries: int | None = None
+    path: str | os.PathLike,
+    dataset: OfflineDataset,
+    segment_length: int = 25,
+    n_queries: int | None = None,
+    trust_pickle: bool = False,
 ) -> Columns:
     """Preference Transformer labels: ``indices``, ``indices_2`` (flat segment starts), ``label_human``.
 
@@ -374,11 +392,12 @@ def read_pt(
             path,
             {"indices": ("indices",), "indices_2": ("indices_2",), "label_human": ("label_human",)},
             {"indices": ("indices_2",)},
+            trust_pickle,
         )
         raw = {k: v[0] for k, v in found.items()}
         files = {k: v[1] for k, v in found.items()}
     else:
-        data = read_pickle(path)
+        data = read_pickle(path, trust=trust_pickle)
         if not isinstance(data, Mapping):
             raise DataError(f"expected a pickled dict with indices, indices_2, label_human; got {type(data).__name__}", path)
         for key in ("indices", "indices_2", "label_human"):

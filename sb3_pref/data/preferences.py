@@ -25,6 +25,11 @@ COLUMNS = ("episode_1", "start_1", "length_1", "episode_2", "start_2", "length_2
 _INT_COLUMNS = COLUMNS[:6]
 
 
+# How a label file records the dataset it was made on.
+CSV_HEADER = "# sb3-pref dataset="
+FINGERPRINT_KEY = "sb3_pref_dataset"
+
+
 @dataclass
 class PreferenceDataset:
     """Columns of labeled pairs. ``dataset`` (optional) is the ``OfflineDataset`` the pairs point into."""
@@ -187,36 +192,66 @@ class PreferenceDataset:
 
     # ------------------------------------------------------------------ persistence
     def save(self, path: str | os.PathLike, force: bool = True) -> Path:
-        """Write CSV (``.csv``) or Parquet (``.parquet``, needs pyarrow), one human-readable row per pair, atomically."""
+        """Write CSV (``.csv``) or Parquet (``.parquet``, needs pyarrow), one human-readable row per pair, atomically.
+
+        Pairs bound to a dataset record its fingerprint (``OfflineDataset.fingerprint``): a first CSV line
+        ``# sb3-pref dataset=<fingerprint>``, or the Parquet file's metadata; ``load`` checks it.
+        """
         path = Path(path)
         frame = self.to_frame()
+        fp = None if self.dataset is None else self.dataset.fingerprint()
         with atomic_path(path, force=force) as tmp:
             if path.suffix == ".parquet":
                 _require_pyarrow(path)
+                if fp is not None:
+                    frame.attrs[FINGERPRINT_KEY] = fp
                 frame.to_parquet(tmp, index=False)
             elif path.suffix in (".csv", ".txt", ""):
-                frame.to_csv(tmp, index=False)
+                with open(tmp, "w", newline="") as fh:
+                    if fp is not None:
+                        fh.write(f"{CSV_HEADER}{fp}\n")
+                    frame.to_csv(fh, index=False)
             else:
                 raise DataError(f"unknown preference file type {path.suffix!r}; use .csv or .parquet", path)
         return path
 
     @classmethod
-    def load(cls, path: str | os.PathLike, dataset: OfflineDataset | None = None) -> PreferenceDataset:
-        """Read a file written by ``save`` (CSV or Parquet); with ``dataset``, check every index against it."""
+    def load(
+        cls, path: str | os.PathLike, dataset: OfflineDataset | None = None, allow_mismatch: bool = False
+    ) -> PreferenceDataset:
+        """Read a file written by ``save`` (CSV or Parquet); with ``dataset``, check every index against it, and that
+        the file was written for this dataset (its recorded fingerprint) unless ``allow_mismatch``."""
         path = Path(path)
         if not path.exists():
             raise DataError("file not found", path)
+        recorded = None
         try:
             if path.suffix == ".parquet":
                 _require_pyarrow(path)
                 frame = pd.read_parquet(path)
+                recorded = frame.attrs.get(FINGERPRINT_KEY)
             else:
-                frame = pd.read_csv(path)
+                with open(path, newline="") as fh:
+                    first = fh.readline()
+                    if first.startswith(CSV_HEADER):
+                        recorded = first[len(CSV_HEADER) :].strip()
+                    else:
+                        fh.seek(0)
+                    frame = pd.read_csv(fh)
         except DataError:
             raise
         except Exception as exc:
             raise DataError(f"cannot be parsed ({exc})", path) from exc
-        return cls.from_frame(frame, dataset, path)
+        if dataset is not None and recorded and not allow_mismatch and recorded != dataset.fingerprint():
+            raise DataError(
+                f"these labels were made on another dataset (fingerprint {recorded}; this one is "
+                f"{dataset.fingerprint()}); pass allow_mismatch=True (--allow-mismatch) to use them anyway",
+                path,
+                "dataset",
+            )
+        prefs = cls.from_frame(frame, dataset, path)
+        prefs.metadata["dataset_fingerprint"] = recorded
+        return prefs
 
     # Foreign label formats: sb3_pref.data.label_readers parses them into columns (arguments there, docs/formats.md).
     @classmethod

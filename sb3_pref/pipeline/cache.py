@@ -12,6 +12,7 @@ import inspect
 import json
 import os
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,7 +21,7 @@ import numpy as np
 
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.data.preferences import PreferenceDataset
-from sb3_pref.utils import atomic_path, data_root
+from sb3_pref.utils import DataError, atomic_path, data_root, remove_stale_temps
 
 # Bump when a stage's cached output format or meaning changes.
 CACHE_VERSION = 1
@@ -40,13 +41,8 @@ class CacheInfo:
 
 
 def fingerprint_dataset(dataset: OfflineDataset) -> str:
-    """Hash of the dataset's arrays (ground-truth rewards included: the teacher's labels depend on them)."""
-    h = hashlib.sha256()
-    for name in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts", "episode_starts"):
-        arr = np.ascontiguousarray(getattr(dataset, name))
-        h.update(f"{name}{arr.dtype}{arr.shape}".encode())
-        h.update(arr.data)
-    return h.hexdigest()[:20]
+    """``dataset.fingerprint()``: a hash of every row of every array."""
+    return dataset.fingerprint()
 
 
 def fingerprint_preferences(preferences: PreferenceDataset) -> str:
@@ -116,6 +112,55 @@ def canonical_kwargs(cls: Any, kwargs: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in full.items() if k not in KEY_IGNORED}
 
 
+# ---------------------------------------------------------------------------------------------- entry cards
+def file_sha256(path: str | os.PathLike) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_card(card: Path, files: list[Path], **extra: Any) -> None:
+    """Write an entry's card last: the checksums of its files (and ``extra``). The card marks the entry complete."""
+    sums = {f.name: file_sha256(f) for f in files if f.exists()}
+    with atomic_path(card) as tmp:
+        tmp.write_text(json.dumps({**extra, "sha256": sums}, indent=2) + "\n")
+
+
+def read_card(card: Path, files: list[Path]) -> dict[str, Any] | None:
+    """The card of a complete, undamaged entry; None when the entry is missing or half-written (no card, or a file
+    missing). A file whose checksum differs from its card's (a damaged entry) warns and gives None: recompute."""
+    if not card.exists() or not all(f.exists() for f in files):
+        return None
+    try:
+        meta = json.loads(card.read_text())
+    except (OSError, ValueError):
+        warnings.warn(f"damaged cache entry {card} (unreadable card); recomputing it", stacklevel=3)
+        return None
+    sums = meta.get("sha256") if isinstance(meta, dict) else None
+    if not isinstance(sums, dict):
+        return None  # written before entries had cards: recompute once
+    for f in files:
+        if sums.get(f.name) != file_sha256(f):
+            warnings.warn(f"damaged cache entry: {f} does not match its checksum; recomputing it", stacklevel=3)
+            return None
+    return meta
+
+
+def clean_cache(root: str | os.PathLike | None = None) -> None:
+    """Remove the temp files a killed run left in the cache and dataset folders."""
+    base = cache_dir(root)
+    folders = [data_root() / "datasets"] if root is None else []
+    if base.is_dir():
+        for stage in base.iterdir():
+            if stage.is_dir():
+                folders.append(stage)
+                folders += [entry for entry in stage.iterdir() if entry.is_dir()]
+    for folder in folders:
+        remove_stale_temps(folder)
+
+
 def fit_cached(
     stage: str,
     cls: Any,
@@ -130,19 +175,19 @@ def fit_cached(
     params = canonical_kwargs(cls, kwargs)
     key = cache_key(stage, dataset_fp, fingerprint_preferences(preferences), params, class_fingerprint(cls))
     path = cache_dir(root) / stage / f"{key}.pt"
-    meta_path = path.with_suffix(".json")
-    if cache and path.exists():
-        try:
-            fit_seconds = json.loads(meta_path.read_text()).get("fit_seconds")
-        except (OSError, ValueError):
-            fit_seconds = None
-        return cls.load(path), CacheInfo(key, True, path, fit_seconds)
+    card = path.with_suffix(".json")
+    if cache:
+        meta = read_card(card, [path])
+        if meta is not None:
+            try:
+                return cls.load(path), CacheInfo(key, True, path, meta.get("fit_seconds"))
+            except (DataError, OSError, RuntimeError, ValueError, KeyError) as exc:
+                warnings.warn(f"damaged cache entry {path} ({exc}); recomputing it", stacklevel=2)
     t0 = time.perf_counter()
     model = cls(**kwargs).fit(preferences)
     info = CacheInfo(key, False, path if cache else None, time.perf_counter() - t0)
     if cache:
         path.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_path(meta_path) as tmp:  # before the model: the .pt file marks the entry complete
-            tmp.write_text(json.dumps({"fit_seconds": info.fit_seconds, "n_pairs": len(preferences)}) + "\n")
         model.save(path)  # the models' save() writes atomically (a temp file renamed into place)
+        write_card(card, [path], fit_seconds=info.fit_seconds, n_pairs=len(preferences))
     return model, info

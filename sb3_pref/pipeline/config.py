@@ -815,3 +815,79 @@ class RunConfig:
         out["eval"] = self.eval.to_dict()
         out["ignored"] = self.ignored
         return out
+
+
+# ---------------------------------------------------------------------------------------------- policy_kwargs
+_ACTIVATIONS = ("ReLU", "Tanh", "ELU", "LeakyReLU", "GELU", "SiLU", "Sigmoid", "Softplus", "Mish", "SELU", "Identity")
+_OPTIMIZERS = ("Adam", "AdamW", "SGD", "RMSprop")
+# The names a policy_kwargs string may use, as rl-zoo writes them (nn.ReLU, th.nn.Tanh, torch.optim.Adam, ...).
+POLICY_NAMES = tuple(
+    [f"{p}.{n}" for p in ("nn", "th.nn", "torch.nn") for n in _ACTIVATIONS]
+    + [f"{p}.{n}" for p in ("optim", "th.optim", "torch.optim") for n in _OPTIMIZERS]
+)
+
+
+def parse_policy_kwargs(value: Any, where: str = "policy_kwargs") -> dict[str, Any]:
+    """rl-zoo's ``policy_kwargs``: a mapping, or a string such as ``"dict(net_arch=[256, 256], activation_fn=nn.ReLU)"``.
+
+    The string is parsed, never evaluated: literals (numbers, strings, True/False/None, lists, tuples, dicts),
+    ``dict(key=...)`` and the names in ``POLICY_NAMES``. Anything else fails naming the token.
+    """
+    import ast
+
+    if value is None:
+        return {}
+    if isinstance(value, dict):
+        return dict(value)
+    if not isinstance(value, str):
+        raise ConfigError(f"{where} must be a mapping or a dict(...) string, got {value!r}")
+    try:
+        tree = ast.parse(value.strip(), mode="eval")
+    except SyntaxError as exc:
+        raise ConfigError(f"{where} {value!r} cannot be parsed ({exc.msg})") from exc
+
+    def name_of(node: ast.AST) -> str | None:
+        if isinstance(node, ast.Name):
+            return node.id
+        if isinstance(node, ast.Attribute):
+            base = name_of(node.value)
+            return None if base is None else f"{base}.{node.attr}"
+        return None
+
+    def resolve(dotted: str) -> Any:
+        import torch
+
+        kind, _, attr = dotted.rpartition(".")
+        return getattr(torch.optim if kind.endswith("optim") else torch.nn, attr)
+
+    def build(node: ast.AST) -> Any:
+        if isinstance(node, ast.Constant) and isinstance(node.value, (int, float, str, bool, type(None))):
+            return node.value
+        if isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.USub, ast.UAdd)):
+            inner = build(node.operand)
+            if isinstance(inner, (int, float)) and not isinstance(inner, bool):
+                return -inner if isinstance(node.op, ast.USub) else inner
+        if isinstance(node, ast.List):
+            return [build(e) for e in node.elts]
+        if isinstance(node, ast.Tuple):
+            return tuple(build(e) for e in node.elts)
+        if isinstance(node, ast.Dict) and all(k is not None for k in node.keys):
+            return {build(k): build(v) for k, v in zip(node.keys, node.values, strict=True)}
+        if isinstance(node, ast.Call) and name_of(node.func) == "dict" and not node.args:
+            if any(k.arg is None for k in node.keywords):
+                raise ConfigError(f"{where}: '**' is not allowed in {value!r}")
+            return {k.arg: build(k.value) for k in node.keywords}
+        dotted = name_of(node)
+        if dotted is not None and dotted in POLICY_NAMES:
+            return resolve(dotted)
+        culprit = node.func if isinstance(node, ast.Call) else node
+        token = ast.get_source_segment(value.strip(), culprit) or type(culprit).__name__
+        raise ConfigError(
+            f"{where}: {token!r} is not allowed in {value!r}; use literals, dict(...), nn.<activation> and "
+            "torch.optim.<optimizer> (the names in sb3_pref.pipeline.config.POLICY_NAMES)"
+        )
+
+    result = build(tree.body)
+    if not isinstance(result, dict):
+        raise ConfigError(f"{where} must describe a dict, got {type(result).__name__}")
+    return result

@@ -74,9 +74,13 @@ class Pipeline:
         score_model: Any = None,
         score_key: str | None = None,
         heatmap_path: str | os.PathLike | None = None,
+        trust_pickle: bool = False,
+        allow_mismatch: bool = False,
         verbose: int = 1,
     ):
         self.config = config
+        self.trust_pickle = trust_pickle  # pickled inputs load in full (else numpy arrays and containers only)
+        self.allow_mismatch = allow_mismatch  # labels made on another dataset are accepted
         self.verbose = verbose
         self.heatmap_path = heatmap_path
         self._given_dataset = dataset
@@ -88,6 +92,10 @@ class Pipeline:
     def run(self, until: str = "relabel") -> PipelineResult:
         """Every stage up to ``until`` (``augment`` stops before the reward model); returns the result."""
         cfg, result = self.config, self.result
+        if cfg.cache:
+            from sb3_pref.pipeline.cache import clean_cache
+
+            clean_cache(cfg.cache_root)  # what a killed run left behind
         self.dataset()
         self.labels()
         if cfg.ground_truth:
@@ -111,7 +119,7 @@ class Pipeline:
                 self._record(StageResult("dataset", given, info="given"), quiet=True)
             else:
                 what = "loading" if given is not None else f"collecting or loading the cached {self.config.env} dataset"
-                self._run("dataset", what, stages.dataset_stage, self.config, given)
+                self._run("dataset", what, stages.dataset_stage, self.config, given, self.trust_pickle)
             self.result.dataset = self.result.stages["dataset"].output
         return self.result.dataset
 
@@ -129,7 +137,7 @@ class Pipeline:
             else:
                 what = f"scripted teacher labels {fb.n_feedback} pairs of {fb.segment_length} steps"
             res = self._run("labels", what, stages.labels_stage, cfg, self.dataset(), given, self.dataset_fp,
-                            quiet=not what)  # fmt: skip
+                            self.trust_pickle, self.allow_mismatch, quiet=not what)  # fmt: skip
             self.result.preferences = res.output
         return self.result.preferences
 

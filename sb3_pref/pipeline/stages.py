@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import os
-import pickle
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,9 +31,11 @@ from sb3_pref.pipeline.cache import (
     fingerprint_dataset,
     fingerprint_preferences,
     fit_cached,
+    read_card,
+    write_card,
 )
 from sb3_pref.pipeline.config import SCORE_DEFAULTS, PipelineConfig
-from sb3_pref.utils import DataError, atomic_path, to_json
+from sb3_pref.utils import DataError, atomic_path, read_pickle, to_json
 
 if TYPE_CHECKING:
     from sb3_pref.augment.base import BaseAugmenter
@@ -75,7 +76,7 @@ def _timed(fn: Any, *args: Any, **kwargs: Any) -> tuple[Any, float]:
 
 # ---------------------------------------------------------------------------------------------- readers
 def load_dataset(
-    env_name: str, dataset: OfflineDataset | str | os.PathLike | None = None, **data_kwargs: Any
+    env_name: str, dataset: OfflineDataset | str | os.PathLike | None = None, trust_pickle: bool = False, **data_kwargs: Any
 ) -> OfflineDataset:
     """The offline dataset: given, read from a file (.npz native, .pkl LiRE, .hdf5/.h5 D4RL, a Minari folder),
     or collected (and cached) by ``collect_dataset(env_name, **data_kwargs)``."""
@@ -95,7 +96,7 @@ def load_dataset(
     if suffix == ".npz":
         return OfflineDataset.load(path)
     if suffix in (".pkl", ".pickle"):
-        return OfflineDataset.from_lire(path)
+        return OfflineDataset.from_lire(path, trust_pickle=trust_pickle)
     if suffix in (".hdf5", ".h5"):
         return OfflineDataset.from_d4rl(path)
     raise DataError(
@@ -104,10 +105,12 @@ def load_dataset(
 
 
 # ---------------------------------------------------------------------------------------------- stage 2: labels
-def detect_feedback_format(path: str | os.PathLike) -> str:
+def detect_feedback_format(path: str | os.PathLike, trust_pickle: bool = False) -> str:
     """The label format of a feedback file: ``native`` (.csv/.parquet), ``lire_txt``, ``lire_rlt``, ``uni_rlhf`` or ``pt``.
 
     Decided by extension, then by content (a CSV header, ``idx idx label`` lines, ``g [..]`` lines, pickle keys).
+    A pickle is read with the restricted unpickler (``sb3_pref.utils.read_pickle``) unless ``trust_pickle``; a
+    file named ``.csv`` / ``.txt`` / ``.parquet`` is never unpickled.
     """
     path = Path(path)
     if not path.exists():
@@ -116,11 +119,13 @@ def detect_feedback_format(path: str | os.PathLike) -> str:
     if suffix == ".parquet":
         return "native"
     if suffix in (".pkl", ".pickle"):
-        return _pickle_label_format(path)
+        return _pickle_label_format(path, trust_pickle)
     with open(path, "rb") as fh:
         head = fh.read(4096)
-    if head.startswith(b"\x80"):  # a pickle, whatever its name
-        return _pickle_label_format(path)
+    if head.startswith(b"\x80"):
+        if suffix in (".csv", ".txt", ".tsv"):
+            raise DataError(f"is named {suffix} but holds a pickle; rename it to .pkl if it is a label pickle", path)
+        return _pickle_label_format(path, trust_pickle)
     try:
         text = head.decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -143,12 +148,8 @@ def detect_feedback_format(path: str | os.PathLike) -> str:
     )
 
 
-def _pickle_label_format(path: Path) -> str:
-    try:
-        with open(path, "rb") as fh:
-            obj = pickle.load(fh)
-    except Exception as exc:
-        raise DataError(f"not a readable pickle ({exc})", path) from exc
+def _pickle_label_format(path: Path, trust_pickle: bool = False) -> str:
+    obj = read_pickle(path, trust=trust_pickle)
     keys = set(obj) if isinstance(obj, dict) else set()
     if {"indices_1", "indices_2", "human_label"} <= keys:
         return "uni_rlhf"
@@ -161,19 +162,29 @@ def _pickle_label_format(path: Path) -> str:
     )
 
 
-def load_feedback(path: str | os.PathLike, dataset: OfflineDataset, segment_length: int = 25) -> PreferenceDataset:
-    """Read human (or any) labels in an importable format, checked against ``dataset`` and bound to it."""
-    fmt = detect_feedback_format(path)
+def load_feedback(
+    path: str | os.PathLike,
+    dataset: OfflineDataset,
+    segment_length: int = 25,
+    trust_pickle: bool = False,
+    allow_mismatch: bool = False,
+) -> PreferenceDataset:
+    """Read human (or any) labels in an importable format, checked against ``dataset`` and bound to it.
+
+    Pickles (Uni-RLHF, PT) load through the restricted unpickler unless ``trust_pickle``. Our own CSV/Parquet files
+    record the dataset they were made on; another dataset is refused unless ``allow_mismatch``.
+    """
+    fmt = detect_feedback_format(path, trust_pickle)
     if fmt == "native":
-        prefs = PreferenceDataset.load(path, dataset)
+        prefs = PreferenceDataset.load(path, dataset, allow_mismatch=allow_mismatch)
     elif fmt == "lire_txt":
         prefs = PreferenceDataset.from_lire_txt(path, dataset, segment_length=segment_length)
     elif fmt == "lire_rlt":
         prefs = PreferenceDataset.from_lire_rlt(path, dataset, segment_length=segment_length)
     elif fmt == "uni_rlhf":
-        prefs = PreferenceDataset.from_uni_rlhf(path, dataset, segment_length=segment_length)
+        prefs = PreferenceDataset.from_uni_rlhf(path, dataset, segment_length=segment_length, trust_pickle=trust_pickle)
     else:
-        prefs = PreferenceDataset.from_pt(path, dataset, segment_length=segment_length)
+        prefs = PreferenceDataset.from_pt(path, dataset, segment_length=segment_length, trust_pickle=trust_pickle)
     if len(prefs) == 0:
         raise DataError("feedback file holds no pairs", path)
     prefs.validate(dataset, path)
@@ -220,7 +231,8 @@ def select_oprl_preferences(
     code = [code_fingerprint("sb3_pref.reward"), code_fingerprint("sb3_pref.data")]
     key = cache_key("labels", "oprl", fp, params.get_params(), teacher_kwargs, code)
     folder = cache_dir(config.cache_root) / "labels" / key
-    if config.cache and (folder / "summary.json").exists() and (folder / "feedback.csv").exists():
+    entry = [folder / "feedback.csv", folder / "summary.json"]
+    if config.cache and read_card(folder / "card.json", entry) is not None:
         prefs = PreferenceDataset.load(folder / "feedback.csv", dataset)
         return prefs, json.loads((folder / "summary.json").read_text()), CacheInfo(key, True, folder)
     selector = params.fit(dataset, ScriptedTeacher(**teacher_kwargs))
@@ -242,8 +254,9 @@ def select_oprl_preferences(
     )
     if config.cache:
         prefs.save(folder / "feedback.csv")
-        with atomic_path(folder / "summary.json") as tmp:  # written last: it marks the entry complete
+        with atomic_path(folder / "summary.json") as tmp:
             tmp.write_text(json.dumps(summary, indent=2))
+        write_card(folder / "card.json", entry)  # last: it marks the entry complete
     return prefs, summary, CacheInfo(key, False, folder if config.cache else None)  # type: ignore[return-value]
 
 
@@ -353,7 +366,8 @@ def augment_cached(
     source = [teacher_kwargs, code_fingerprint("sb3_pref.data")] if cls.uses_teacher else score_key
     key = cache_key("augment", method, fp, labels_fp, canonical_kwargs(cls, kwargs), source, class_fingerprint(cls))
     folder = cache_dir(cache_root) / "augment" / key
-    if cache and (folder / "diagnostics.json").exists() and (folder / "refined.csv").exists():
+    entry = [folder / "refined.csv", folder / "diagnostics.json"]
+    if cache and read_card(folder / "card.json", entry) is not None:
         refined = PreferenceDataset.load(folder / "refined.csv", ds)
         # F_refined = F_l followed by F_aug (LiRE / SeqRank: F_aug alone; their pairs' source has no "aug:").
         n_labeled = 0 if preferences is None else len(preferences)
@@ -380,8 +394,9 @@ def augment_cached(
     diagnostics = to_json(diagnose(augmenter, ds, teacher=teacher, heatmap_path=heatmap))
     if cache:
         refined.save(folder / "refined.csv")
-        with atomic_path(folder / "diagnostics.json") as tmp:  # written last: it marks the entry complete
+        with atomic_path(folder / "diagnostics.json") as tmp:
             tmp.write_text(json.dumps(diagnostics, indent=2))
+        write_card(folder / "card.json", entry)  # last: it marks the entry complete
     return Augmentation(augmenter, augmented, refined, diagnostics), CacheInfo(key, False, folder if cache else None)  # type: ignore[arg-type]
 
 
@@ -391,10 +406,10 @@ def bound_dataset(preferences: PreferenceDataset) -> OfflineDataset:
 
 # ---------------------------------------------------------------------------------------------- the stages
 def dataset_stage(
-    config: PipelineConfig, dataset: OfflineDataset | str | os.PathLike | None = None
+    config: PipelineConfig, dataset: OfflineDataset | str | os.PathLike | None = None, trust_pickle: bool = False
 ) -> StageResult[OfflineDataset]:
     """The offline dataset: given, read from a file, or collected (and cached) with the ``data`` section."""
-    ds, seconds = _timed(load_dataset, config.env, dataset, **config.data.collect_kwargs())
+    ds, seconds = _timed(load_dataset, config.env, dataset, trust_pickle, **config.data.collect_kwargs())
     return StageResult("dataset", ds, seconds, info=f"{ds.n_episodes} episodes, {len(ds)} transitions")
 
 
@@ -403,13 +418,15 @@ def labels_stage(
     dataset: OfflineDataset,
     preferences: PreferenceDataset | str | os.PathLike | None = None,
     dataset_fp: str | None = None,
+    trust_pickle: bool = False,
+    allow_mismatch: bool = False,
 ) -> StageResult[PreferenceDataset | None]:
     """F_l: given pairs (bound to the dataset), a feedback file, OPRL's selection, or the scripted teacher's random
     pairs. None for the ground-truth reward (no labels needed) and for methods that spend the budget themselves."""
     fb = config.feedback
     t0 = time.perf_counter()
     if isinstance(preferences, (str, os.PathLike)):
-        prefs = load_feedback(preferences, dataset, fb.segment_length)
+        prefs = load_feedback(preferences, dataset, fb.segment_length, trust_pickle, allow_mismatch)
         return StageResult("labels", prefs, time.perf_counter() - t0,
                            info=f"{len(prefs)} pairs ({prefs.metadata.get('format')})")  # fmt: skip
     if isinstance(preferences, PreferenceDataset):

@@ -126,10 +126,15 @@ def epoch_postfix(loss: float, n_correct: float, mu: torch.Tensor, val_loss: flo
 
 
 def save_checkpoint(obj: dict[str, Any], path: str | os.PathLike, force: bool) -> Path:
-    """``torch.save`` through a temporary file renamed into place."""
+    """``torch.save`` through a temporary file renamed into place. Saved to memory first: ``torch.save`` to a path
+    names the archive inside the file after it, and the temporary name would make the bytes differ run to run."""
+    import io
+
     path = Path(path)
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
     with atomic_path(path, force=force) as tmp:
-        torch.save(obj, tmp)
+        tmp.write_bytes(buffer.getvalue())
     return path
 
 

@@ -1,0 +1,174 @@
+"""Bad input, one table: each case runs a CLI, asserts exit code 2 and the exact message (no traceback), and that
+no file in its folder changed or appeared (checksums before and after). The label server's cases are in
+tests/test_label_server.py."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import pickle
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sb3_pref.cli import main
+from sb3_pref.data.teacher import ScriptedTeacher
+from sb3_pref.envs.point import make_point_dataset
+
+SEG = 10
+
+
+class Marker:
+    """An ordinary class: a pickle of it needs trust."""
+
+
+class _Evil:
+    """A pickle that would run a command when loaded."""
+
+    def __reduce__(self):
+        return (os.system, ("touch PWNED",))
+
+
+def _make_inputs(folder: Path) -> None:
+    ds = make_point_dataset(20, seed=0)
+    ds.save(folder / "point.npz")
+    other = make_point_dataset(20, seed=1)
+    ScriptedTeacher(segment_length=SEG).sample(other, 5, SEG, seed=0).save(folder / "labels_other.csv")
+    with open(folder / "evil.pkl", "wb") as fh:
+        pickle.dump({"observations": _Evil()}, fh)
+    with open(folder / "evil_labels.pkl", "wb") as fh:
+        pickle.dump({"indices_1": _Evil(), "indices_2": [0], "human_label": [1]}, fh)
+    shutil.copy(folder / "evil_labels.pkl", folder / "labels.csv")  # a pickle named like a CSV
+    arrays = dict(np.load(folder / "point.npz"))
+    np.savez(folder / "object.npz", **{**arrays, "actions": np.array([object()] * len(arrays["actions"]), dtype=object)})
+    np.savez(folder / "badmeta.npz", **{**arrays, "metadata": np.array("{not json")})
+    huge = arrays["rewards"].astype(np.float64)
+    huge[3] = 1e300  # finite as float64, inf as float32
+    np.savez(folder / "huge.npz", **{**arrays, "rewards": huge})
+    (folder / "lire.txt").write_text(f"{10**30} 5 1\n")
+    (folder / "ranked.txt").write_text(f"0 [3, {10**30}]\n1 [7]\n")
+    (folder / "empty.hdf5").write_bytes(b"")
+    (folder / "garbage.hdf5").write_bytes(b"garbage" * 10)
+    (folder / "afile").write_text("x")
+
+
+TRAIN = ["train", "--env", "point-reach", "-n", "5", "--eval-freq", "-1", "--n-feedback", "10", "-f", "logs",
+         "-params", f"feedback.segment_length:{SEG}"]  # fmt: skip
+AUGMENT = ["augment", "--env", "point-reach", "--dataset", "point.npz", "--segment-length", str(SEG), "--out", "aug"]
+PWN = "iql.policy_kwargs:dict(a=__import__('os').system('touch PWNED'))"
+
+CASES = [
+    # code never runs from a config or a data file
+    (TRAIN + ["--dataset", "point.npz", "-params", PWN],
+     """iql.policy_kwargs: "__import__('os').system" is not allowed in"""),
+    (TRAIN + ["--dataset", "evil.pkl"],
+     "evil.pkl: the pickle holds posix.system, which an untrusted pickle may not"),
+    (TRAIN + ["--dataset", "point.npz", "--feedback-file", "evil_labels.pkl"],
+     "evil_labels.pkl: the pickle holds posix.system, which an untrusted pickle may not"),
+    (TRAIN + ["--dataset", "point.npz", "--feedback-file", "labels.csv"],
+     "labels.csv: is named .csv but holds a pickle; rename it to .pkl if it is a label pickle"),
+    (AUGMENT[:4] + ["evil.pkl"] + AUGMENT[5:], "evil.pkl: the pickle holds posix.system"),
+    (["collect", "--env", "point-reach", "--policy", "point.npz", "--out", "c.npz"],
+     "point.npz: field '--policy': an SB3 model zip holds cloudpickled objects, and loading it runs code"),
+    # broken or foreign data files
+    (TRAIN + ["--dataset", "object.npz"],
+     "object.npz: field 'actions': holds a non-numeric (object) array, which needs pickle to load"),
+    (TRAIN + ["--dataset", "badmeta.npz"], "badmeta.npz: field 'metadata': is not valid JSON"),
+    (TRAIN + ["--dataset", "huge.npz"], "huge.npz: field 'rewards': contains NaN or inf (first at index (3,))"),
+    (TRAIN + ["--dataset", "empty.hdf5"], "empty.hdf5: not a readable HDF5 file"),
+    (TRAIN + ["--dataset", "garbage.hdf5"], "garbage.hdf5: not a readable HDF5 file"),
+    (TRAIN + ["--dataset", "point.npz", "--feedback-file", "lire.txt"],
+     f"lire.txt: field 'idx1': line 1: {10**30} is out of range"),
+    (TRAIN + ["--dataset", "point.npz", "--feedback-file", "ranked.txt"],
+     f"ranked.txt: field 'start': line 1: {10**30} is out of range"),
+    # labels tied to their dataset
+    (TRAIN + ["--dataset", "point.npz", "--feedback-file", "labels_other.csv"],
+     "labels_other.csv: field 'dataset': these labels were made on another dataset"),
+    # folders
+    (["train", "--env", "point-reach", "--dataset", "point.npz", "-f", "afile", "-n", "5", "--eval-freq", "-1",
+      "--n-feedback", "10", "-params", f"feedback.segment_length:{SEG}"],
+     "afile/iql: cannot create this folder (Not a directory)"),
+    # ranges, before anything runs
+    (["collect", "--env", "point-reach", "--max-episode-steps", "0", "--out", "c.npz"],
+     "field '--max-episode-steps': must be a positive integer, got 0"),
+    (AUGMENT + ["--method", "confidence", "--tau", "2"], "augmentation.tau must lie in [0, 1], got 2.0"),
+    (AUGMENT + ["--n-members", "0"], "score.n_members must be a positive integer, got 0"),
+    (AUGMENT + ["--n-pairs", "-1"], "augmentation.n_pairs must be a positive integer, got -1"),
+    (AUGMENT + ["--z", "nan"], "augmentation.z must be a finite number, got nan"),
+    (AUGMENT + ["--n-feedback", "0"], "feedback.n_feedback must be a positive integer, got 0"),
+    (AUGMENT + ["--method", "cdua"], "unknown augmentation.method 'cdua' (did you mean 'cuda'?)"),
+]  # fmt: skip
+
+
+def _snapshot(folder: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "dir"
+        for p in sorted(folder.rglob("*"))
+    }
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("bad_input_files")
+    _make_inputs(folder)
+    return folder
+
+
+@pytest.mark.parametrize("argv, message", CASES, ids=[" ".join(c[0][:1] + c[0][-2:])[:60] for c in CASES])
+def test_bad_input_fails_cleanly_and_writes_nothing(inputs, tmp_path, monkeypatch, capsys, argv, message):
+    work = tmp_path / "work"
+    shutil.copytree(inputs, work)
+    monkeypatch.chdir(work)
+    monkeypatch.setenv("SB3_PREF_DATA", str(tmp_path / "cache"))
+    before = _snapshot(work)
+    assert main(list(argv)) == 2
+    err = capsys.readouterr().err
+    assert message in err, err
+    assert err.count("\n") == 1 and "Traceback" not in err  # one line
+    assert _snapshot(work) == before  # nothing written, nothing changed (and no PWNED)
+    assert not (tmp_path / "cache").exists()  # no stage started
+
+
+def test_cache_folder_that_is_a_file(inputs, tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("SB3_PREF_DATA", str(inputs / "afile"))
+    monkeypatch.chdir(tmp_path)
+    assert main(["train", "--env", "point-reach", "-n", "5", "--eval-freq", "-1"]) == 2
+    captured = capsys.readouterr()
+    assert "afile: field 'SB3_PREF_DATA': is not a folder" in captured.err and "[sb3-pref]" not in captured.out
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_trust_pickle_opts_in(inputs, tmp_path):
+    from sb3_pref.utils import DataError, read_pickle
+
+    with open(tmp_path / "arrays.pkl", "wb") as fh:  # what LiRE writes: a dict of arrays loads without trust
+        pickle.dump({"observations": np.zeros((2, 3), np.float32), "dones": np.array([0.0, 1.0])}, fh)
+    data = read_pickle(tmp_path / "arrays.pkl")
+    assert data["observations"].shape == (2, 3) and data["dones"][1] == 1.0
+
+    with open(tmp_path / "object.pkl", "wb") as fh:  # any other class needs trust
+        pickle.dump({"p": Marker()}, fh)
+    with pytest.raises(DataError, match=r"the pickle holds .*Marker, which an untrusted pickle may not"):
+        read_pickle(tmp_path / "object.pkl")
+    assert isinstance(read_pickle(tmp_path / "object.pkl", trust=True)["p"], Marker)  # trusted: in full
+    assert not Path("PWNED").exists()
+
+
+def test_same_seed_same_bytes(tmp_path, monkeypatch):
+    """The dataset .npz holds no timing and a saved model no temp-file name: the same seed gives the same bytes."""
+    from sb3_pref import collect_dataset
+    from sb3_pref.reward.ensemble import RewardEnsemble
+
+    monkeypatch.setenv("SB3_PREF_DATA", str(tmp_path / "cache"))
+    kw = {"source": "policy", "policy": "random", "n_episodes": 5, "seed": 0, "progress": False, "verbose": False}
+    a = collect_dataset("point-reach", out=tmp_path / "a" / "d.npz", **kw)
+    collect_dataset("point-reach", out=tmp_path / "b" / "d.npz", **kw)
+    assert (tmp_path / "a" / "d.npz").read_bytes() == (tmp_path / "b" / "d.npz").read_bytes()
+    assert "collect_seconds" in (tmp_path / "a" / "d.card.json").read_text()  # the time is in the card
+    prefs = ScriptedTeacher(segment_length=5).sample(a, 10, 5, seed=0)
+    model = RewardEnsemble(n_members=2, n_epochs=1).fit(prefs)
+    model.save(tmp_path / "m1.pt")
+    model.save(tmp_path / "m2.pt")
+    assert (tmp_path / "m1.pt").read_bytes() == (tmp_path / "m2.pt").read_bytes()
