@@ -38,6 +38,9 @@ import numpy as np
 
 START_METHODS = ("spawn", "forkserver")
 
+# Seconds between two progress lines when stderr is not a terminal (as sb3_pref.reward._common.epoch_bar).
+PROGRESS_INTERVAL_S = 15.0
+
 EnvSource = gym.Env | Callable[[], gym.Env]
 
 
@@ -82,6 +85,31 @@ def _check_count(name: str, value: Any, allow_none: bool = False) -> None:
 def _is_vec_env(env: Any) -> bool:
     vec = sys.modules.get("stable_baselines3.common.vec_env")
     return vec is not None and isinstance(env, vec.VecEnv)
+
+
+class _NoBar:
+    """What ``_progress_bar`` returns when no bar is wanted: tqdm is not even imported."""
+
+    def update(self, n: int = 1) -> None:
+        pass
+
+    def set_postfix(self, **kwargs: Any) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def _progress_bar(n_episodes: int, enabled: bool) -> Any:
+    """Episodes finished out of ``n_episodes`` on stderr: a tqdm bar on a terminal, else a line every
+    ``PROGRESS_INTERVAL_S`` seconds and one at the end."""
+    if not enabled:
+        return _NoBar()
+    from tqdm.auto import tqdm
+
+    tty = hasattr(sys.stderr, "isatty") and sys.stderr.isatty()
+    return tqdm(total=n_episodes, desc="evaluate", unit="ep", leave=not tty,
+                mininterval=0.5 if tty else PROGRESS_INTERVAL_S, dynamic_ncols=tty)  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------- stepping
@@ -298,11 +326,17 @@ class Evaluator:
 
     # ------------------------------------------------------------------ evaluation
     def evaluate(
-        self, model: Any, n_episodes: int = 10, deterministic: bool = True, seed: int | None = None
+        self,
+        model: Any,
+        n_episodes: int = 10,
+        deterministic: bool = True,
+        seed: int | None = None,
+        *,
+        progress: bool = False,
     ) -> dict[str, Any]:
         """Run ``n_episodes`` episodes of ``model.predict``; episode ``i`` is reset with seed ``seed + i``.
 
-        See ``sb3_pref.evaluate`` for the result.
+        See ``sb3_pref.evaluate`` for the result and ``progress``.
         """
         _check_count("n_episodes", n_episodes)
         if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))):
@@ -316,13 +350,17 @@ class Evaluator:
         if threads is not None and threads != self.torch_threads:
             torch.set_num_threads(self.torch_threads)  # type: ignore[union-attr]
         try:
-            return self._evaluate(model, n_episodes, deterministic, seeds, n_slots)
+            bar = _progress_bar(n_episodes, progress)
+            try:
+                return self._evaluate(model, n_episodes, deterministic, seeds, n_slots, bar)
+            finally:
+                bar.close()
         finally:
             if threads is not None and threads != self.torch_threads:
                 torch.set_num_threads(threads)  # type: ignore[union-attr]
 
     def _evaluate(
-        self, model: Any, n_episodes: int, deterministic: bool, seeds: list[int], n_slots: int
+        self, model: Any, n_episodes: int, deterministic: bool, seeds: list[int], n_slots: int, bar: Any
     ) -> dict[str, Any]:
         returns = [0.0] * n_episodes
         gt_returns = [0.0] * n_episodes
@@ -331,6 +369,7 @@ class Evaluator:
         has_gt = True
         episode_of = list(range(n_slots))  # the episode each slot plays
         next_episode = n_slots
+        n_done = n_success = 0
         commands: list[tuple[int, int | None, np.ndarray | None]] = [(s, seeds[s], None) for s in range(n_slots)]
         while commands:
             results = self._run(commands)
@@ -348,6 +387,10 @@ class Evaluator:
                         gt_returns[ep] += gt
                     lengths[ep] += 1
                     if done:
+                        n_done += 1
+                        n_success += successes[ep]
+                        bar.set_postfix(success=f"{n_success / n_done:.2f}", refresh=False)
+                        bar.update(1)
                         if next_episode < n_episodes:
                             episode_of[slot] = next_episode
                             resets.append((slot, seeds[next_episode], None))
@@ -427,6 +470,7 @@ def evaluate(
     n_envs: int = 1,
     max_parallel: int | None = None,
     start_method: str = "spawn",
+    progress: bool = False,
 ) -> dict[str, Any]:
     """Run ``n_episodes`` episodes of ``model.predict`` in copies of ``env``, side by side.
 
@@ -441,18 +485,20 @@ def evaluate(
     :param n_envs: 1: step the envs in this process; ``n > 1``: in ``n`` worker processes (spawned, then closed;
         keep an ``Evaluator`` to reuse them)
     :param max_parallel: at most this many episodes side by side (None: 8 per stepping process, see ``Evaluator``)
+    :param progress: show the episodes finished out of ``n_episodes`` (and their success fraction) on stderr: a bar
+        on a terminal, else a line every ``PROGRESS_INTERVAL_S`` (15) seconds and one at the end; no effect on results
     Returns ``success_rate``, ``mean_return``, ``std_return`` (of the reward ``env`` returns),
     ``episode_returns``, ``episode_lengths``, ``episode_successes``, ``episode_seeds``; when the env reports
     ``info["gt_reward"]`` (a ``LearnedRewardWrapper``) also ``mean_gt_return``, ``std_gt_return`` and
     ``episode_gt_returns``.
     """
     if isinstance(env, Evaluator):
-        return env.evaluate(model, n_episodes, deterministic, seed)
+        return env.evaluate(model, n_episodes, deterministic, seed, progress=progress)
     if _is_vec_env(env):
         raise TypeError("evaluate takes a single gymnasium env, not a VecEnv (SB3's evaluate_policy handles VecEnvs)")
     _check_count("n_episodes", n_episodes)
     with Evaluator(env, n_envs=n_envs, max_parallel=max_parallel, start_method=start_method) as evaluator:
-        return evaluator.evaluate(model, n_episodes, deterministic, seed)
+        return evaluator.evaluate(model, n_episodes, deterministic, seed, progress=progress)
 
 
 def default_n_envs(env_name: str | None = None) -> int:
@@ -483,8 +529,13 @@ def _make_callback_class() -> type:
         learning curve then differ by the policy only.
 
         :param eval_env: an env or recipe as ``evaluate`` takes, or an ``Evaluator`` (then it is not closed here)
+        :param verbose: 1: print each evaluation's results; 2: also a bar of the episodes finished during it
         :param n_envs, max_parallel: as ``evaluate``; the workers start at the first evaluation and stay up until
             the end of training (``on_training_end`` closes an evaluator this callback made)
+        :param best_model_save_path: save the model as ``<path>/best_model.zip`` whenever an evaluation beats the
+            best mean return so far (``EvalCallback``'s rule)
+        :param after_eval: called as ``after_eval(num_timesteps, scores)`` after every evaluation; returning False
+            stops training (a hyperparameter search's pruner)
         """
 
         def __init__(
@@ -498,8 +549,13 @@ def _make_callback_class() -> type:
             n_envs: int = 1,
             max_parallel: int | None = None,
             verbose: int = 1,
+            best_model_save_path: str | os.PathLike | None = None,
+            after_eval: Any = None,
         ) -> None:
             super().__init__(verbose=verbose)
+            self.after_eval = after_eval
+            self.stopped = False
+            self.best_model_save_path = None if best_model_save_path is None else os.fspath(best_model_save_path)
             _check_count("n_eval_episodes", n_eval_episodes)
             self.owns_evaluator = not isinstance(eval_env, Evaluator)
             self.evaluator = Evaluator(eval_env, n_envs, max_parallel) if self.owns_evaluator else eval_env
@@ -522,12 +578,17 @@ def _make_callback_class() -> type:
 
         def _on_step(self) -> bool:
             if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
-                self.evaluate_now()
+                scores = self.evaluate_now()
+                if self.after_eval is not None and self.after_eval(self.num_timesteps, scores) is False:
+                    self.stopped = True
+                    return False
             return True
 
         def evaluate_now(self) -> dict[str, Any]:
             """One evaluation of the current model: recorded, saved and logged."""
-            scores = self.evaluator.evaluate(self.model, self.n_eval_episodes, self.deterministic, self.seed)
+            scores = self.evaluator.evaluate(
+                self.model, self.n_eval_episodes, self.deterministic, self.seed, progress=self.verbose >= 2
+            )
             self.last_scores = scores
             self.evaluations_timesteps.append(self.num_timesteps)
             self.evaluations_results.append(scores["episode_returns"])
@@ -555,6 +616,10 @@ def _make_callback_class() -> type:
             self.logger.dump(self.num_timesteps)
             if mean_reward > self.best_mean_reward:
                 self.best_mean_reward = mean_reward
+                if self.best_model_save_path is not None:
+                    if self.verbose >= 1:
+                        print("New best mean reward!")
+                    self.model.save(os.path.join(self.best_model_save_path, "best_model"))
             return scores
 
         def _on_training_end(self) -> None:

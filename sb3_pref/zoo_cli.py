@@ -30,7 +30,6 @@ from sb3_pref.precision import PRECISIONS
 from sb3_pref.registry import load_entry_points, load_plugins
 from sb3_pref.utils import DataError, atomic_path, to_json
 
-DEFAULT_HYPERPARAMS = Path(__file__).resolve().parent.parent / "zoo" / "hyperparams"
 
 
 def algo_class(algo: str) -> Any:
@@ -76,6 +75,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "reward.precision and <algo>.precision; auto: bf16 where the CPU/GPU has fast bf16, see docs/precision.md)",
     )  # fmt: skip
     parser.add_argument("-P", "--progress", action="store_true", default=False, help="show progress bars")
+    parser.add_argument(
+        "--save-freq", type=int, default=-1, help="save a checkpoint (rl_model_<N>_steps.zip) every N gradient steps"
+    )
+    parser.add_argument(
+        "-tb", "--tensorboard-log", type=str, default="", help="TensorBoard log folder (<dir>/<env>/<algo>_<id>)"
+    )
+    parser.add_argument(
+        "--env-kwargs", type=str, nargs="+", default=[], metavar="KEY:VALUE",
+        help="keyword arguments of make_env for the training and evaluation envs, e.g. max_episode_steps:200",
+    )  # fmt: skip
+    opt = parser.add_argument_group("hyperparameter search (Optuna; docs/zoo.md#tuning)")
+    opt.add_argument("-optimize", "--optimize-hyperparameters", action="store_true", default=False,
+                     help="search the space of sb3_pref.zoo.optimize.SEARCH_SPACE instead of one run")  # fmt: skip
+    opt.add_argument("--n-trials", type=int, default=10, help="trials of the search (in this process)")
+    opt.add_argument("--n-jobs", type=int, default=1, help="trials run in parallel threads")
+    opt.add_argument("--sampler", type=str, default="tpe", choices=("tpe", "random"), help="Optuna sampler")
+    opt.add_argument("--pruner", type=str, default="median", choices=("median", "none"), help="Optuna pruner")
+    opt.add_argument("--n-startup-trials", type=int, default=3, help="trials before the sampler and pruner act")
+    opt.add_argument("--storage", type=str, default=None,
+                     help="Optuna storage URL (e.g. sqlite:///study.db): processes sharing it work on one study")  # fmt: skip
+    opt.add_argument("--study-name", type=str, default=None, help="study name (default <algo>_<env>_<augment>)")
     parser.add_argument("--verbose", type=int, default=1, help="0: quiet, 1: stage lines and training logs")
     add_import_argument(parser)
     pref = parser.add_argument_group("preferences")
@@ -175,16 +195,29 @@ def _env_entry(table: dict[str, Any], env: str, path: Path) -> dict[str, Any] | 
     return None
 
 
+def packaged_hyperparams(name: str) -> Path | None:
+    """``sb3_pref/hyperparams/<name>`` (package data; ``zoo/hyperparams`` in a checkout links to it), or None."""
+    from importlib.resources import files
+
+    resource = files("sb3_pref").joinpath("hyperparams", name)
+    return Path(str(resource)) if resource.is_file() else None
+
+
 def hyperparams_path(algo: str) -> Path:
-    """``<algo>.yml``: next to the package in a source checkout, else under ``./zoo/hyperparams`` or
-    ``./hyperparams`` (a wheel does not ship the zoo folder)."""
-    candidates = [DEFAULT_HYPERPARAMS, Path("zoo") / "hyperparams", Path("hyperparams")]
-    for folder in candidates:
-        if (folder / f"{algo}.yml").exists():
-            return folder / f"{algo}.yml"
-    raise ConfigError(
-        f"no {algo}.yml found in {', '.join(str(c) for c in candidates)}; pass -conf FILE or run from the repo root"
-    )
+    """``<algo>.yml`` of the installed package: the paper's defaults, found from any directory."""
+    path = packaged_hyperparams(f"{algo}.yml")
+    if path is None:
+        raise ConfigError(f"no {algo}.yml among the packaged hyperparameter files (sb3_pref/hyperparams); pass -conf FILE")
+    return path
+
+
+def conf_path(conf_file: str) -> Path:
+    """A ``-conf`` file: a path, or the name of a packaged file (``-conf cpu_grid`` or ``cpu_grid.yml``)."""
+    path = Path(conf_file)
+    if path.exists() or path.parent != Path("."):
+        return path
+    packaged = packaged_hyperparams(path.name if path.suffix else f"{path.name}.yml")
+    return packaged if packaged is not None else path
 
 
 def load_hyperparams(
@@ -211,7 +244,7 @@ def load_hyperparams(
     if entry is not None:
         config = deep_update(config, entry)
     if conf_file is not None:
-        cpath = Path(conf_file)
+        cpath = conf_path(conf_file)
         custom = _read_yaml(cpath)
         if set(custom) & set(RUN_KEYS) and set(custom) - set(RUN_KEYS) <= set(sections(algo)) | set(ALGOS):
             own = {k: custom.pop(k) for k in list(custom) if k in RUN_KEYS}
@@ -308,6 +341,8 @@ def apply_overrides(config: dict[str, Any], overrides: list[str], algo: str = "i
                 raise ConfigError(f"unknown hyperparameter section {section!r} in {item!r}{_suggest(section, set(names))}")
         else:
             owners = [s for s in names if key in config.get(s, {})] or [s for s in names if key in allowed_keys(s)]
+            if algo in owners:  # as in rl-zoo, a bare key is the algorithm's (learning_rate, batch_size, ...)
+                owners = [algo]
             if len(owners) > 1:
                 raise ConfigError(
                     f"hyperparameter {key!r} is in several sections {owners}; write e.g. {owners[0]}.{key}:{text}"
@@ -431,14 +466,16 @@ def check_algo(algo: str) -> None:
         raise ConfigError(ALGOS.unknown_message(algo))
 
 
-def check_env(env: str) -> None:
-    """Build the env once (cheap) so an unknown name fails before any long stage."""
+def check_env(env: str, env_kwargs: dict[str, Any] | None = None) -> None:
+    """Build the env once (cheap) so an unknown name (or a bad --env-kwargs) fails before any long stage."""
     from sb3_pref.envs.make import make_env
 
     try:
-        e = make_env(env)
+        e = make_env(env, **(env_kwargs or {}))
     except DataError:
         raise  # already names the env and the closest known names
+    except TypeError as exc:
+        raise ConfigError(f"--env-kwargs {env_kwargs}: {exc}") from exc
     except (KeyError, ValueError) as exc:
         msg = exc.args[0] if exc.args else str(exc)
         raise ConfigError(f"unknown env {env!r}: {msg}") from exc
@@ -512,19 +549,29 @@ def _log(args: argparse.Namespace, text: str) -> None:
         print(f"[sb3-pref] {text}", flush=True)
 
 
-def run(args: argparse.Namespace) -> int:
-    """Validate everything, run the pipeline, train, evaluate; write the run folder."""
+def run(args: argparse.Namespace, after_eval: Any = None) -> int:
+    """Validate everything, run the pipeline, train, evaluate; write the run folder. ``-optimize`` runs a search
+    instead (``sb3_pref.zoo.optimize``). ``after_eval(step, scores)`` is called after every evaluation (False stops)."""
     from sb3_pref.pipeline import Pipeline, detect_feedback_format
 
     t_start = time.perf_counter()
     # Every check of the input runs before the run folder is made and before any long stage.
     load_parts(getattr(args, "imports", None))
+    if getattr(args, "optimize_hyperparameters", False):
+        from sb3_pref.zoo.optimize import optimize
+
+        return optimize(args, resolve_config, run)
+    env_kwargs = parse_env_kwargs(getattr(args, "env_kwargs", None))
+    for flag in ("save_freq",):
+        value = getattr(args, flag, -1)
+        if value is not None and value != -1 and value < 1:
+            raise ConfigError(f"--{flag.replace('_', '-')} must be a positive integer or -1 (none), got {value}")
     check_algo(args.algo)
     config, origin = resolve_config(args)
     from sb3_pref.utils import data_root
 
     data_root()  # $SB3_PREF_DATA must be a folder (the dataset and stage cache)
-    check_env(args.env)
+    check_env(args.env, env_kwargs)
     pc = config.pipeline
     if args.dataset is not None and not Path(args.dataset).exists():
         raise DataError("dataset file not found", args.dataset)
@@ -556,9 +603,12 @@ def run(args: argparse.Namespace) -> int:
     _log(args, f"run folder {run_dir} (hyperparameters from {origin})")
     (run_dir / "command.txt").write_text(_command_line(args) + "\n")
     resolved = {**config.to_dict(), "feedback_format": feedback_format, "hyperparams_origin": origin}
+    if env_kwargs:
+        resolved["env_kwargs"] = env_kwargs
     write_yaml(run_dir / "config.yml", resolved)
+    write_zoo_params(run_dir / args.env, resolved[args.algo], args)
     try:
-        summary = _train(args, config, run_dir, pipeline)
+        summary = _train(args, config, run_dir, pipeline, env_kwargs, after_eval)
     except BaseException as exc:
         write_json(run_dir / "failed.json", {"error": f"{type(exc).__name__}: {exc}"})
         (run_dir / RUNNING).unlink(missing_ok=True)
@@ -579,9 +629,56 @@ def _command_line(args: argparse.Namespace) -> str:
     return shlex.join(["python", prog, *argv])
 
 
-def _train(args: argparse.Namespace, config: RunConfig, run_dir: Path, pipeline: Any) -> dict[str, Any]:
+def parse_env_kwargs(items: list[str] | None) -> dict[str, Any]:
+    """``--env-kwargs key:value ...`` (values as in -params: numbers, booleans, null, YAML lists and dicts)."""
+    out: dict[str, Any] = {}
+    for item in items or []:
+        if ":" not in item:
+            raise ConfigError(f"--env-kwargs {item!r} must look like key:value (e.g. max_episode_steps:200)")
+        key, text = item.split(":", 1)
+        out[key] = parse_value(text)
+    return out
+
+
+def write_zoo_params(folder: Path, algo_section: dict[str, Any], args: argparse.Namespace) -> None:
+    """rl-zoo's ``<env>/config.yml`` (the algorithm's hyperparameters, sorted) and ``<env>/args.yml`` (the command
+    line's arguments, sorted), written as rl-zoo writes them, so its enjoy and push tools can read the run."""
+    from collections import OrderedDict
+
+    from sb3_pref.utils import make_dirs
+
+    make_dirs(folder)
+    hyperparams = OrderedDict((k, to_json(algo_section[k])) for k in sorted(algo_section))
+    arguments = {k: v for k, v in vars(args).items() if not k.startswith("_")}
+    ordered = OrderedDict((k, to_json(arguments[k])) for k in sorted(arguments))
+    for name, data in (("config.yml", hyperparams), ("args.yml", ordered)):
+        with atomic_path(folder / name) as tmp:
+            tmp.write_text(yaml.dump(data))
+
+
+def _logger(args: argparse.Namespace, run_dir: Path) -> Any:
+    """SB3's logger: stdout (when verbose) and progress.csv in the run folder, TensorBoard under -tb."""
+    from stable_baselines3.common.logger import Logger, make_output_format
+
+    formats = [make_output_format("csv", str(run_dir))]
+    if args.verbose:
+        formats.insert(0, make_output_format("stdout", str(run_dir)))
+    if args.tensorboard_log:
+        tb = Path(args.tensorboard_log) / args.env / f"{args.algo}_{run_dir.name.rsplit('_', 1)[-1]}"
+        formats.append(make_output_format("tensorboard", str(tb)))
+    return Logger(str(run_dir), formats)
+
+
+def _train(
+    args: argparse.Namespace,
+    config: RunConfig,
+    run_dir: Path,
+    pipeline: Any,
+    env_kwargs: dict[str, Any] | None = None,
+    after_eval: Any = None,
+) -> dict[str, Any]:
     import torch
-    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
 
     from sb3_pref.envs.make import EnvRecipe, make_env
     from sb3_pref.evaluation import BatchedEvalCallback, Evaluator
@@ -594,10 +691,11 @@ def _train(args: argparse.Namespace, config: RunConfig, run_dir: Path, pipeline:
     reward = None if pc.reward is None else pc.reward.model
     query = pc.feedback.query
     result = pipeline.run("augment" if reward_free else "reward")
+    env_kwargs = dict(env_kwargs or {})
     if reward_free:  # IPL / DPPO learn from the (augmented) pairs; the env carries no learned reward
-        train_env = make_env(args.env, seed=seed)
+        train_env = make_env(args.env, seed=seed, **env_kwargs)
     else:
-        train_env = wrap_env(make_env(args.env, seed=seed), result, verbose=args.verbose)  # the relabel stage
+        train_env = wrap_env(make_env(args.env, seed=seed, **env_kwargs), result, verbose=args.verbose)  # relabel stage
 
     # Stage outputs.
     if result.preferences is not None:
@@ -633,26 +731,34 @@ def _train(args: argparse.Namespace, config: RunConfig, run_dir: Path, pipeline:
         algo_cfg.policy, train_env, seed=seed, device=pc.device, verbose=args.verbose,
         policy_kwargs=eval_policy_kwargs(algo_cfg.policy_kwargs, args.algo), **algo_kwargs,
     )  # fmt: skip
-    model.set_logger(configure(str(run_dir), ["stdout", "csv"] if args.verbose else ["csv"]))
+    model.set_logger(_logger(args, run_dir))
     eval_freq = eval_cfg.eval_freq if eval_cfg.eval_freq > 0 else -1
     n_final = eval_cfg.n_final
     # One batched evaluator for the evaluations during training and the final one: its env copies (and worker
     # processes, eval.n_eval_envs) are made once. Episode i of an evaluation is reset with seed + 1000 + i (the
     # same episodes at every evaluation), of the final evaluation with seed + 2000 + i (docs/zoo.md#evaluation).
-    recipe = EnvRecipe(args.env, seed + 1000)  # make_env(args.env, seed=seed + 1000), made by the evaluator
+    recipe = EnvRecipe(args.env, seed + 1000, env_kwargs)  # make_env(args.env, seed + 1000, ...), by the evaluator
     evaluator = Evaluator(recipe, n_envs=n_eval_envs(eval_cfg.n_eval_envs, args.env))
     try:
-        callback = None
+        callbacks: list[Any] = []
+        eval_callback = None
         if eval_freq > 0:
-            callback = BatchedEvalCallback(
+            eval_callback = BatchedEvalCallback(
                 evaluator, n_eval_episodes=eval_cfg.eval_episodes, eval_freq=eval_freq,
                 log_path=str(run_dir), deterministic=True, seed=seed + 1000, verbose=args.verbose,
+                best_model_save_path=str(run_dir), after_eval=after_eval,
             )  # fmt: skip
+            callbacks.append(eval_callback)
+        if getattr(args, "save_freq", -1) and args.save_freq > 0:
+            callbacks.append(CheckpointCallback(args.save_freq, str(run_dir), name_prefix="rl_model", verbose=args.verbose))
+        callback = CallbackList(callbacks) if callbacks else None
         _log(args, f"{args.algo}: {n_timesteps} gradient steps ...")
         t0 = time.perf_counter()
         torch.manual_seed(seed)
         log_interval = max(1, min(algo_cfg.log_interval, n_timesteps))
         model.learn(total_timesteps=n_timesteps, callback=callback, log_interval=log_interval, progress_bar=args.progress)
+        if eval_callback is not None and eval_callback.stopped:
+            _log(args, f"{args.algo}: stopped after {model.num_timesteps} steps (the search pruned this trial)")
         pipeline.record(StageResult(args.algo, model, time.perf_counter() - t0))
         _log(args, f"{args.algo}: done in {time.perf_counter() - t0:.1f} s")
         model.save(run_dir / f"{args.env}.zip")

@@ -37,7 +37,8 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     # command lines and the labeling app: may import anything
     (
         "interfaces",
-        ("sb3_pref.cli", "sb3_pref.zoo_cli", "sb3_pref.augment.cli", "sb3_pref.data.collect_cli", "sb3_pref.label"),
+        ("sb3_pref.cli", "sb3_pref.zoo_cli", "sb3_pref.zoo", "sb3_pref.augment.cli", "sb3_pref.data.collect_cli",
+         "sb3_pref.label"),
     ),
 ]
 

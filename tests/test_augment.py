@@ -85,6 +85,62 @@ def test_cuda_pairs_follow_algorithm_1(ds, labeled):
     np.testing.assert_array_equal(aug.refined_.mu[: len(labeled)], labeled.mu)
 
 
+class MembersOnly:
+    """A score model with ``predict_members`` only (no ``segment_stats``): member n's per-step reward is
+    f0 * w_n + noise_n(row), the noise fixed per row, so members disagree differently at every step."""
+
+    def __init__(self, dataset, n_members=5, seed=0):
+        rng = np.random.default_rng(seed)
+        self.w = rng.normal(1.0, 0.3, size=n_members)
+        self.noise = rng.normal(0.0, 0.5, size=(n_members, len(dataset)))
+        self.rows = {obs.tobytes(): i for i, obs in enumerate(dataset.observations)}
+
+    def predict_members(self, obs, act):
+        rows = np.array([self.rows[o.tobytes()] for o in obs])
+        return self.w[:, None] * obs[None, :, 0] + self.noise[:, rows]
+
+
+def eq_4_and_5(model, ds, episodes, starts):
+    """R (Eq. 4) and u (Eq. 5) of each segment, written out with loops over steps t and members n."""
+    R, u = [], []
+    for e, s0 in zip(episodes, starts, strict=True):
+        a = ds.episode_starts[e] + s0
+        r = model.predict_members(ds.observations[a : a + L], ds.actions[a : a + L])  # (N, L)
+        n_members = r.shape[0]
+        ret, var_sum = 0.0, 0.0
+        for t in range(L):
+            mean_t = sum(r[n, t] for n in range(n_members)) / n_members
+            ret += mean_t
+            var_sum += sum((r[n, t] - mean_t) ** 2 for n in range(n_members)) / n_members
+        R.append(ret)
+        u.append(var_sum**0.5)
+    return np.array(R), np.array(u)
+
+
+def test_u_on_the_predict_members_path_is_eq_5(ds, labeled):
+    """Eq. 5: u = (sum_t (1/N) sum_n (r_n(s_t, a_t) - mean_n r_n(s_t, a_t))^2)^(1/2), the per-step population variance
+    over members summed over the segment (and Eq. 4's R = sum_t mean_n r_n), for a model that only has
+    predict_members: sb3_pref.augment.base.segment_stats and what CUDA stores as R_ / u_."""
+    from sb3_pref.augment.base import segment_stats
+
+    model = MembersOnly(ds)
+    assert not hasattr(model, "segment_stats")
+    ep, st = ds.sample_segments(30, L, "all", np.random.default_rng(1))
+    R, u = segment_stats(model, ds, ep, st, L)
+    R_naive, u_naive = eq_4_and_5(model, ds, ep, st)
+    np.testing.assert_allclose(R, R_naive, rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(u, u_naive, rtol=1e-10, atol=1e-10)
+    # not the std over members of the segment return (steps' disagreements would cancel or add up)
+    idx = ds.segment_indices(ep, st, L)  # (M, L) rows
+    u_of_returns = np.array([np.std(model.predict_members(ds.observations[i], ds.actions[i]).sum(1)) for i in idx])
+    assert u.min() > 0 and np.abs(u - u_of_returns).max() > 0.1
+    # CUDA's candidates go through the same path
+    aug = cuda(n_candidates=200, n_pairs=100, k_max=6).fit(labeled, model)
+    R_c, u_c = eq_4_and_5(model, ds, *aug.candidates_)
+    np.testing.assert_allclose(aug.R_, R_c, rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(aug.u_, u_c, rtol=1e-10, atol=1e-10)
+
+
 def test_allocation_formula():
     alloc = allocate(np.array([1, 2, 3]), 100)
     # |B1||B2| = 2, |B1||B3| = 3, |B2||B3| = 6 out of 11
@@ -270,9 +326,10 @@ def test_unknown_method_and_missing_teacher(ds):
 
 
 # ---------------------------------------------------------------------------------------------- CLI
-def test_cli_augment_writes_outputs_and_refuses_to_overwrite(tmp_path, capsys):
+def test_cli_augment_writes_outputs_and_refuses_to_overwrite(tmp_path, capsys, monkeypatch):
     from sb3_pref.cli import main
 
+    monkeypatch.setenv("SB3_PREF_DATA", str(tmp_path / "data"))  # a fresh stage cache: the first run computes
     path = mixed_quality_dataset(n_episodes=60, T=50).save(tmp_path / "ds.npz")
     out = tmp_path / "aug"
     argv = ["augment", "--env", "synthetic", "--method", "cuda", "--dataset", str(path), "--out", str(out),
@@ -285,10 +342,58 @@ def test_cli_augment_writes_outputs_and_refuses_to_overwrite(tmp_path, capsys):
     for key in ("n_pairs", "agreement", "kl", "k", "seconds"):
         assert key in stats
     pairs = PreferenceDataset.load(out / "pairs.csv")
-    assert len(pairs) == stats["n_pairs"] > 0 and 3 <= stats["k"] <= 6
+    assert len(pairs) == stats["n_pairs"] > 0
+    # The k of the silhouette search, recomputed independently: the same 500 candidates (the augmenter's draw with
+    # random_state = --seed 0), R-hat from the saved score ensemble, scikit-learn's KMeans + silhouette_score for
+    # every k in [K/2, K] = [3, 6].
+    from sklearn.cluster import KMeans
+    from sklearn.metrics import silhouette_score
+
+    from sb3_pref.reward.ensemble import RewardEnsemble
+
+    ds = OfflineDataset.load(path)
+    labeled = PreferenceDataset.load(out / "labeled.csv", ds)
+    ep, st = sample_candidates(ds, 500, L, exclude=labeled, rng=np.random.default_rng(0))
+    candidates = set(zip(ep.tolist(), st.tolist(), strict=True))
+    pair_segments = set(zip(pairs.episode_1.tolist(), pairs.start_1.tolist(), strict=True))
+    pair_segments |= set(zip(pairs.episode_2.tolist(), pairs.start_2.tolist(), strict=True))
+    assert pair_segments <= candidates  # the same candidate pool
+    R, _ = RewardEnsemble.load(out / "score_model.pt").segment_stats(ds, ep, st, L)
+    sk_scores = {}
+    for k in range(3, 7):
+        labels = KMeans(n_clusters=k, init="k-means++", n_init=1, random_state=0).fit(R[:, None]).labels_
+        sk_scores[k] = silhouette_score(R[:, None], labels)
+    best = max(sk_scores, key=sk_scores.get)
+    assert stats["k"] == best, (stats["k"], sk_scores)
+    assert set(stats["silhouette"]) == {"3", "4", "5", "6"}
+    for k, score in sk_scores.items():
+        assert stats["silhouette"][str(k)] == pytest.approx(score, abs=2e-6), (k, stats["silhouette"], sk_scores)
     assert (out / "heatmap.png").read_bytes()[:4] == b"\x89PNG"
     before = (out / "pairs.csv").read_bytes()
     assert main(argv) == 2
     assert "already holds" in capsys.readouterr().err and (out / "pairs.csv").read_bytes() == before
     assert main([*argv, "--force"]) == 0
     assert (out / "pairs.csv").read_bytes() == before  # same seed, same pairs
+
+
+def test_save_bucket_accuracy_draws_both_matrices(tmp_path):
+    """The inter-bucket accuracy PNG (Fig. 7a), alone and beside the augmented pairs' agreement per bucket pair."""
+    import matplotlib.image
+
+    from sb3_pref.augment.diagnostics import inter_bucket_accuracy, save_bucket_accuracy
+
+    rng = np.random.default_rng(0)
+    buckets = np.repeat(np.arange(6), 20)
+    gt = buckets + rng.normal(0.0, 0.8, len(buckets))
+    acc = inter_bucket_accuracy(gt, buckets)
+    pair_acc, counts = np.where(np.triu(np.ones((6, 6)), 1) > 0, 0.9, np.nan), np.triu(np.full((6, 6), 7), 1)
+    one = save_bucket_accuracy(acc, tmp_path / "one.png", title="six buckets")
+    two = save_bucket_accuracy(acc, tmp_path / "two.png", pair_acc=pair_acc, pair_counts=counts)
+    h1, w1 = matplotlib.image.imread(one).shape[:2]
+    h2, w2 = matplotlib.image.imread(two).shape[:2]
+    assert h1 == h2 == 420 and w2 > 1.5 * w1  # 100 dpi, a second panel
+    assert two.stat().st_size < 200_000 and not list(tmp_path.glob(".*"))  # written atomically, nothing left over
+    with pytest.raises(FileExistsError):
+        save_bucket_accuracy(acc, one, force=False)
+    with pytest.raises(ValueError, match="K >= 2"):
+        save_bucket_accuracy(acc, tmp_path / "bad.png", pair_acc=pair_acc[:3, :3])

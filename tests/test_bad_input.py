@@ -61,30 +61,30 @@ PWN = "iql.policy_kwargs:dict(a=__import__('os').system('touch PWNED'))"
 
 CASES = [
     # code never runs from a config or a data file
-    (TRAIN + ["--dataset", "point.npz", "-params", PWN],
+    ([*TRAIN, "--dataset", "point.npz", "-params", PWN],
      """iql.policy_kwargs: "__import__('os').system" is not allowed in"""),
-    (TRAIN + ["--dataset", "evil.pkl"],
+    ([*TRAIN, "--dataset", "evil.pkl"],
      "evil.pkl: the pickle holds posix.system, which an untrusted pickle may not"),
-    (TRAIN + ["--dataset", "point.npz", "--feedback-file", "evil_labels.pkl"],
+    ([*TRAIN, "--dataset", "point.npz", "--feedback-file", "evil_labels.pkl"],
      "evil_labels.pkl: the pickle holds posix.system, which an untrusted pickle may not"),
-    (TRAIN + ["--dataset", "point.npz", "--feedback-file", "labels.csv"],
+    ([*TRAIN, "--dataset", "point.npz", "--feedback-file", "labels.csv"],
      "labels.csv: is named .csv but holds a pickle; rename it to .pkl if it is a label pickle"),
-    (AUGMENT[:4] + ["evil.pkl"] + AUGMENT[5:], "evil.pkl: the pickle holds posix.system"),
+    ([*AUGMENT[:4], "evil.pkl", *AUGMENT[5:]], "evil.pkl: the pickle holds posix.system"),
     (["collect", "--env", "point-reach", "--policy", "point.npz", "--out", "c.npz"],
      "point.npz: field '--policy': an SB3 model zip holds cloudpickled objects, and loading it runs code"),
     # broken or foreign data files
-    (TRAIN + ["--dataset", "object.npz"],
+    ([*TRAIN, "--dataset", "object.npz"],
      "object.npz: field 'actions': holds a non-numeric (object) array, which needs pickle to load"),
-    (TRAIN + ["--dataset", "badmeta.npz"], "badmeta.npz: field 'metadata': is not valid JSON"),
-    (TRAIN + ["--dataset", "huge.npz"], "huge.npz: field 'rewards': contains NaN or inf (first at index (3,))"),
-    (TRAIN + ["--dataset", "empty.hdf5"], "empty.hdf5: not a readable HDF5 file"),
-    (TRAIN + ["--dataset", "garbage.hdf5"], "garbage.hdf5: not a readable HDF5 file"),
-    (TRAIN + ["--dataset", "point.npz", "--feedback-file", "lire.txt"],
+    ([*TRAIN, "--dataset", "badmeta.npz"], "badmeta.npz: field 'metadata': is not valid JSON"),
+    ([*TRAIN, "--dataset", "huge.npz"], "huge.npz: field 'rewards': contains NaN or inf (first at index (3,))"),
+    ([*TRAIN, "--dataset", "empty.hdf5"], "empty.hdf5: not a readable HDF5 file"),
+    ([*TRAIN, "--dataset", "garbage.hdf5"], "garbage.hdf5: not a readable HDF5 file"),
+    ([*TRAIN, "--dataset", "point.npz", "--feedback-file", "lire.txt"],
      f"lire.txt: field 'idx1': line 1: {10**30} is out of range"),
-    (TRAIN + ["--dataset", "point.npz", "--feedback-file", "ranked.txt"],
+    ([*TRAIN, "--dataset", "point.npz", "--feedback-file", "ranked.txt"],
      f"ranked.txt: field 'start': line 1: {10**30} is out of range"),
     # labels tied to their dataset
-    (TRAIN + ["--dataset", "point.npz", "--feedback-file", "labels_other.csv"],
+    ([*TRAIN, "--dataset", "point.npz", "--feedback-file", "labels_other.csv"],
      "labels_other.csv: field 'dataset': these labels were made on another dataset"),
     # folders
     (["train", "--env", "point-reach", "--dataset", "point.npz", "-f", "afile", "-n", "5", "--eval-freq", "-1",
@@ -93,12 +93,12 @@ CASES = [
     # ranges, before anything runs
     (["collect", "--env", "point-reach", "--max-episode-steps", "0", "--out", "c.npz"],
      "field '--max-episode-steps': must be a positive integer, got 0"),
-    (AUGMENT + ["--method", "confidence", "--tau", "2"], "augmentation.tau must lie in [0, 1], got 2.0"),
-    (AUGMENT + ["--n-members", "0"], "score.n_members must be a positive integer, got 0"),
-    (AUGMENT + ["--n-pairs", "-1"], "augmentation.n_pairs must be a positive integer, got -1"),
-    (AUGMENT + ["--z", "nan"], "augmentation.z must be a finite number, got nan"),
-    (AUGMENT + ["--n-feedback", "0"], "feedback.n_feedback must be a positive integer, got 0"),
-    (AUGMENT + ["--method", "cdua"], "unknown augmentation.method 'cdua' (did you mean 'cuda'?)"),
+    ([*AUGMENT, "--method", "confidence", "--tau", "2"], "augmentation.tau must lie in [0, 1], got 2.0"),
+    ([*AUGMENT, "--n-members", "0"], "score.n_members must be a positive integer, got 0"),
+    ([*AUGMENT, "--n-pairs", "-1"], "augmentation.n_pairs must be a positive integer, got -1"),
+    ([*AUGMENT, "--z", "nan"], "augmentation.z must be a finite number, got nan"),
+    ([*AUGMENT, "--n-feedback", "0"], "feedback.n_feedback must be a positive integer, got 0"),
+    ([*AUGMENT, "--method", "cdua"], "unknown augmentation.method 'cdua' (did you mean 'cuda'?)"),
 ]  # fmt: skip
 
 

@@ -151,6 +151,48 @@ def test_sac_replay_buffer(data_root, tmp_path, one_thread):
     assert_same(ds, again)
 
 
+def _lines(stream) -> list[str]:
+    """The progress lines a tqdm bar wrote to a non-terminal stream (each redraw starts with a carriage return)."""
+    return [line.strip() for line in stream.getvalue().replace("\n", "\r").split("\r") if line.strip()]
+
+
+def test_progress_prints_lines_when_stderr_is_not_a_terminal(tmp_path, monkeypatch, one_thread):
+    """SAC and policy collection: not on a terminal, the bar is a line per interval (patched small here) plus a last
+    one with the totals; the collected arrays do not depend on the bar."""
+    import io
+
+    from sb3_pref.data import collect
+
+    sac = {"learning_starts": 230, "batch_size": 32}
+    quiet = collect_dataset("Pendulum-v1", n_steps=260, seed=0, progress=False, verbose=False, sac_kwargs=sac,
+                            out=tmp_path / "quiet.npz")  # fmt: skip
+    policy_quiet = collect_dataset("Pendulum-v1", source="policy", policy="random", n_episodes=3, seed=0, progress=False,
+                                   verbose=False, out=tmp_path / "pq.npz")  # fmt: skip
+
+    # the default interval: a first line and a last one, nothing between
+    stream = io.StringIO()
+    monkeypatch.setattr("sys.stderr", stream)
+    collect_dataset("Pendulum-v1", source="policy", policy="random", n_episodes=3, seed=0, verbose=False,
+                    out=tmp_path / "p0.npz")  # fmt: skip
+    lines = _lines(stream)
+    assert len(lines) == 2 and "3/3" in lines[-1] and "success=0.00" in lines[-1]
+
+    monkeypatch.setattr(collect, "PROGRESS_INTERVAL_S", 0.0)
+    stream = io.StringIO()
+    monkeypatch.setattr("sys.stderr", stream)
+    shown = collect_dataset("Pendulum-v1", n_steps=260, seed=0, verbose=False, sac_kwargs=sac, out=tmp_path / "shown.npz")
+    policy_shown = collect_dataset("Pendulum-v1", source="policy", policy="random", n_episodes=3, seed=0, verbose=False,
+                                   out=tmp_path / "ps.npz")  # fmt: skip
+    lines = _lines(stream)
+    sac_lines = [line for line in lines if line.startswith("sac Pendulum-v1")]
+    policy_lines = [line for line in lines if line.startswith("policy Pendulum-v1")]
+    assert len(sac_lines) > 10 and "260/260" in sac_lines[-1] and "episodes=1" in sac_lines[-1]
+    assert all(any(f" {k}/3 " in line for line in policy_lines) for k in range(4))
+    assert "3/3" in policy_lines[-1] and "steps=600" in policy_lines[-1]
+    assert_same(quiet, shown)
+    assert_same(policy_quiet, policy_shown)
+
+
 def test_policy_random_and_zip(tmp_path):
     a = collect_dataset("Pendulum-v1", source="policy", policy="random", n_episodes=2, seed=0, progress=False)
     b = collect_dataset(

@@ -121,6 +121,48 @@ def test_dppo_save_load_and_determinism(data, tmp_path):
     assert loaded.num_timesteps == 3
 
 
+def _state(model) -> dict[str, torch.Tensor]:
+    """The policy's tensors (actor, predictor, obs stats) and both Adams' states."""
+    out = {f"policy.{k}": v.detach().clone() for k, v in model.policy.state_dict().items()}
+    for name in ("optimizer", "predictor_optimizer"):
+        for i, state in enumerate(getattr(model.policy, name).state.values()):
+            out.update({f"{name}{i}.{k}": torch.as_tensor(v).clone() for k, v in state.items()})
+    return out
+
+
+def test_dppo_resume_after_save_load_equals_uninterrupted_training(data, tmp_path):
+    """save -> load -> learn(k) ends bit for bit where learn(30) then learn(20, reset_num_timesteps=False) without the
+    save ends (CPU, fp32), dropout included: the window sampler's generator and the global generator (dropout's)
+    are saved and put back. Each run goes start to end before the next starts: models built in between would
+    draw from the same global generator."""
+    ds, prefs = data
+    kw = dict(preferences=prefs, seed=4, device="cpu", batch_size=32, predictor_epochs=2, policy_kwargs=SMALL,
+              precision="fp32")  # fmt: skip
+    ref = DPPO("MlpPolicy", None, **kw).learn(30)
+    at_save = _state(ref)
+    ref.learn(20, reset_num_timesteps=False)
+    expected = _state(ref)
+
+    model = DPPO("MlpPolicy", None, **kw).learn(30)
+    model.save(tmp_path / "dppo.zip")
+    del model
+    loaded = DPPO.load(tmp_path / "dppo.zip", device="cpu")
+    assert loaded.policy.dropout == 0.25
+    loaded.set_dataset(ds)
+    loaded.learn(20, reset_num_timesteps=False)
+    assert loaded.num_timesteps == 50
+    resumed = _state(loaded)
+    assert resumed.keys() == expected.keys() and any(k.startswith("optimizer") for k in resumed)
+    assert [k for k in expected if not torch.equal(resumed[k], expected[k])] == []
+    actor = [k for k in expected if k.startswith("policy.actor.")]
+    assert actor and all(not torch.equal(resumed[k], at_save[k]) for k in actor)  # the resumed steps trained the actor
+    # another seed: another predictor and actor
+    other = DPPO("MlpPolicy", None, **{**kw, "seed": 5}).learn(30)
+    theirs = _state(other.learn(20, reset_num_timesteps=False))
+    networks = [k for k in expected if k.startswith(("policy.actor.", "policy.predictor."))]
+    assert all(not torch.allclose(theirs[k], expected[k], atol=1e-4) for k in networks)
+
+
 def test_dppo_bad_input(data):
     ds, prefs = data
     unbound = without_dataset(prefs)

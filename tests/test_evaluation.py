@@ -112,6 +112,31 @@ def test_learned_reward_env_reports_gt_return_too():
     assert not np.allclose(wrapped["episode_returns"], plain["episode_returns"])
 
 
+def test_progress_prints_episodes_finished_when_stderr_is_not_a_terminal(model, monkeypatch):
+    """``progress=True``: episodes finished out of the total on stderr, a line per interval (patched small) when it is
+    not a terminal; off by default; the results do not change (episodes side by side, slots reused)."""
+    import io
+
+    from sb3_pref import evaluation
+
+    env = point()
+    quiet = evaluate(model, env, n_episodes=8, seed=1, max_parallel=3)
+    stream = io.StringIO()
+    monkeypatch.setattr("sys.stderr", stream)
+    assert evaluate(model, env, n_episodes=8, seed=1, max_parallel=3) == quiet
+    assert stream.getvalue() == ""  # no bar unless asked
+    monkeypatch.setattr(evaluation, "PROGRESS_INTERVAL_S", 0.0)
+    shown = evaluate(model, env, n_episodes=8, seed=1, max_parallel=3, progress=True)
+    with Evaluator(env, max_parallel=1) as evaluator:
+        again = evaluator.evaluate(model, 8, seed=1, progress=True)
+    assert shown == quiet and again == quiet
+    lines = [line.strip() for line in stream.getvalue().replace("\n", "\r").split("\r") if line.strip()]
+    for k in range(9):  # 0/8 .. 8/8, by both
+        assert sum(f" {k}/8 " in line for line in lines) >= 2, k
+    assert lines[0].startswith("evaluate:")
+    assert "8/8" in lines[-1] and f"success={quiet['success_rate']:.2f}" in lines[-1]
+
+
 def test_seed_fixes_the_run_and_bad_input_fails_cleanly():
     a = evaluate(Expert(), make_point_env(goal=None), n_episodes=4, seed=7)
     b = evaluate(Expert(), make_point_env(goal=None), n_episodes=4, seed=7)

@@ -91,6 +91,44 @@ def test_ipl_save_load_and_determinism(data, tmp_path):
     assert loaded.num_timesteps == 5
 
 
+def _state(model) -> dict[str, torch.Tensor]:
+    """The policy's tensors (weights, targets, obs stats) and Adam's state."""
+    out = {f"policy.{k}": v.detach().clone() for k, v in model.policy.state_dict().items()}
+    for i, state in enumerate(model.policy.optimizer.state.values()):
+        out.update({f"adam{i}.{k}": torch.as_tensor(v).clone() for k, v in state.items()})
+    return out
+
+
+def test_ipl_resume_after_save_load_equals_uninterrupted_training(data, tmp_path):
+    """save -> load -> learn(k) ends bit for bit where learn(40) then learn(25, reset_num_timesteps=False) without the
+    save ends (CPU, fp32): both batch streams (replay transitions and preference pairs) continue where they were."""
+    ds, prefs = data
+    kw = dict(preferences=prefs, seed=3, device="cpu", policy_kwargs=SMALL, batch_size=64, precision="fp32")
+    ref = IPL("MlpPolicy", None, **kw).learn(40)
+    at_save = _state(ref)
+    ref.learn(25, reset_num_timesteps=False)
+    expected = _state(ref)
+
+    model = IPL("MlpPolicy", None, **kw).learn(40)
+    model.save(tmp_path / "ipl.zip")
+    del model
+    loaded = IPL.load(tmp_path / "ipl.zip", device="cpu")
+    loaded.set_dataset(ds)
+    loaded.set_preferences(prefs)
+    loaded.learn(25, reset_num_timesteps=False)
+    assert loaded.num_timesteps == 65
+    resumed = _state(loaded)
+    assert resumed.keys() == expected.keys() and any(k.startswith("adam") for k in resumed)
+    assert [k for k in expected if not torch.equal(resumed[k], expected[k])] == []
+    weights = [k for k in expected if k.startswith("policy.") and ".obs_" not in k]
+    assert all(not torch.equal(resumed[k], at_save[k]) for k in weights)  # the resumed steps trained every network
+    assert torch.equal(loaded._segments.sample()[-1], ref._segments.sample()[-1])  # the streams are still in step
+    # another seed: other weights
+    other = IPL("MlpPolicy", None, **{**kw, "seed": 4}).learn(40)
+    theirs = _state(other.learn(25, reset_num_timesteps=False))
+    assert all(not torch.allclose(theirs[k], expected[k], atol=1e-4) for k in weights)
+
+
 def test_ipl_bad_input(data):
     ds, prefs = data
     unbound = without_dataset(prefs)

@@ -183,6 +183,48 @@ def test_save_load_identical_actions_then_set_env(point_data, tmp_path):
     np.testing.assert_array_equal(again.predict(obs)[0], model.predict(obs)[0])
 
 
+def _state(model) -> dict[str, th.Tensor]:
+    """Every tensor training changes: the policy's weights (targets and obs stats included) and Adam's state."""
+    out = {f"policy.{k}": v.detach().clone() for k, v in model.policy.state_dict().items()}
+    for i, state in enumerate(model.policy.optimizer.state.values()):
+        out.update({f"adam{i}.{k}": th.as_tensor(v).clone() for k, v in state.items()})
+    return out
+
+
+def test_resume_after_save_load_equals_uninterrupted_training(point_data, tmp_path):
+    """save -> load -> learn(k) ends bit for bit where the same learn() calls without the save end (CPU, fp32).
+
+    Uninterrupted means learn(40) then learn(25, reset_num_timesteps=False) in one process: the lr schedules span
+    each learn() call, so learn(65) is another run. Before the batch sampler's generator was saved with the model,
+    the resumed run replayed the first 25 batches (load reseeds the global RNG from ``seed``) and ended elsewhere."""
+    kw = dict(dataset=point_data, seed=0, policy_kwargs=SMALL, batch_size=64, device="cpu", precision="fp32")
+    ref = IQL("MlpPolicy", None, **kw).learn(40)
+    at_save = _state(ref)
+    ref.learn(25, reset_num_timesteps=False)
+    expected = _state(ref)
+
+    model = IQL("MlpPolicy", None, **kw).learn(40)
+    model.save(tmp_path / "iql.zip")
+    del model
+    loaded = IQL.load(tmp_path / "iql.zip", device="cpu")
+    assert all(th.equal(v, at_save[k]) for k, v in _state(loaded).items())
+    loaded.set_dataset(point_data)
+    loaded.learn(25, reset_num_timesteps=False)
+    assert loaded.num_timesteps == ref.num_timesteps == 65 and loaded._n_updates == 65
+    resumed = _state(loaded)
+    assert resumed.keys() == expected.keys() and any(k.startswith("adam") for k in resumed)
+    assert [k for k in expected if not th.equal(resumed[k], expected[k])] == []
+    weights = [k for k in expected if k.startswith("policy.") and ".obs_" not in k]
+    assert all(not th.equal(resumed[k], at_save[k]) for k in weights)  # the 25 resumed steps moved every network
+    # the streams stay in step: the next batch is the same too
+    assert th.equal(loaded._sampler.sample()[0], ref._sampler.sample()[0])
+    # another seed trains other weights
+    other = IQL("MlpPolicy", None, **{**kw, "seed": 1}).learn(40)
+    other.learn(25, reset_num_timesteps=False)
+    theirs = _state(other)
+    assert all(not th.allclose(theirs[k], expected[k], atol=1e-4) for k in weights)
+
+
 def test_eval_callback_reports_success_rate_per_gradient_steps(point_data, tmp_path):
     eval_cb = EvalCallback(make_point_env(), n_eval_episodes=3, eval_freq=40, log_path=str(tmp_path), verbose=0)
     model = IQL("MlpPolicy", point_env(point_data), seed=0, policy_kwargs=SMALL)

@@ -109,15 +109,48 @@ def test_store_rejects_invalid_events_without_writing(ds, tmp_path):
     store = LabelStore(out, ds)
     store.start_session(n=1)
     store.add_plan(np.array([[0, 0, 1, 5]]))
-    before = log_path_for(out).read_bytes()
-    with pytest.raises(DataError, match="not in the plan"):
-        store.answer(7, "left")
-    with pytest.raises(DataError, match="label 'up' is not one of"):
-        store.answer(0, "up")
+    log = log_path_for(out)
+
+    def refused(call, match):
+        before, lines, events = log.read_bytes(), log.read_bytes().count(b"\n"), store.n_events_
+        with pytest.raises(DataError, match=match):
+            call()
+        assert log.read_bytes() == before and log.read_bytes().count(b"\n") == lines and store.n_events_ == events
+
+    refused(lambda: store.answer(7, "left"), "not in the plan")
+    refused(lambda: store.answer(0, "up"), "label 'up' is not one of")
+    refused(lambda: store.skip(-1), "not in the plan")
+    for bad in (float("nan"), float("inf"), -1.0, "1"):
+        refused(lambda bad=bad: store.answer(0, "left", bad), r"field 'seconds': seconds must be a finite number >= 0")
+    refused(lambda: store.append({"event": "skip", "pair_id": 0, "x": object()}), "event is not JSON data")
+    refused(lambda: store.append({"event": "plan", "first_id": 5, "pairs": [[0, 0, 1, 5]]}), "starting at id 1")
+    refused(lambda: store.append({"event": "undo", "pair_id": 0, "undoes": "answer"}), "does not match the last action")
+    size = len(log.read_bytes())
     store.answer(0, "left")
-    with pytest.raises(DataError, match="pair 0 is already answered"):
-        store.answer(0, "right")
-    assert log_path_for(out).read_bytes().startswith(before) and store.n_answered == 1
+    after = log.read_bytes()
+    assert after.count(b"\n") == 3 and json.loads(after[size:])["event"] == "answer"  # exactly one line was added
+    refused(lambda: store.answer(0, "right"), "pair 0 is already answered")
+    refused(lambda: store.skip(0), "pair 0 is already answered")
+    assert store.n_answered == 1
+    store.close()
+    again = LabelStore(out, ds)
+    assert list(again.answers_) == [0] and again.n_events_ == 3
+    again.close()
+
+
+def test_a_new_store_creates_no_file_until_the_first_event(ds, tmp_path):
+    out = tmp_path / "sub" / "labels.csv"
+    store = LabelStore(out, ds)
+    assert not out.parent.exists()  # nothing is created by opening: a session that fails to start leaves no trace
+    store.close()
+    with pytest.raises(DataError, match="read-only or closed"):
+        store.start_session(n=1)
+    assert not out.parent.exists()
+    store = LabelStore(out, ds)
+    store.start_session(n=1)
+    assert log_path_for(out).exists() and out.exists()
+    with pytest.raises(DataError, match="another labeling session is writing this log"):
+        LabelStore(out, ds)
     store.close()
 
 
@@ -290,25 +323,52 @@ def test_malformed_requests_get_4xx_and_change_nothing(served):
     assert client.server.errors == []
 
 
-def test_answers_are_on_disk_before_the_reply_and_a_restart_resumes(ds, tmp_path):
+def test_answers_are_on_disk_before_the_reply_and_a_restart_resumes(ds, tmp_path, monkeypatch):
+    import os
+
+    from sb3_pref.label import server as server_module
+
     out = tmp_path / "labels.csv"
     session = LabelSession(ds, out, n=4, seed=5, renderer="plot", prefetch=1)
     server = LabelServer(session).start()
     client = Client(server)
+    order: list[tuple] = []
+    real_fsync, real_send = os.fsync, server_module._Handler.send_response
+
+    def spy_fsync(fd):
+        real_fsync(fd)
+        if session.store._fh is not None and fd == session.store._fh.fileno():
+            last = log_path_for(out).read_bytes().splitlines()[-1]
+            order.append(("fsync", json.loads(last)["event"]))
+
+    def spy_send(handler, code, message=None):
+        order.append(("reply", urllib.parse.urlsplit(handler.path).path, int(code)))
+        real_send(handler, code, message)
+
+    monkeypatch.setattr(os, "fsync", spy_fsync)
+    monkeypatch.setattr(server_module._Handler, "send_response", spy_send)
     asked = []
     for label in ("left", "right", "equal"):
         state = client.request("GET", "/api/state")[1]
         pid = state["pair"]["id"]
         status, img = client.request("GET", "/api/segment", query={"pair": pid, "side": 1})
         assert status == 200 and Image.open(__import__("io").BytesIO(img)).size == (160 * 25, 160)
+        order.clear()
         status, state = client.request("POST", "/api/answer", {"pair_id": pid, "label": label, "seconds": 1.25})
         assert status == 200 and state["answered"] == len(asked) + 1
+        # the answer line was fsync'd on the log before the reply was sent
+        assert order.index(("fsync", "answer")) < order.index(("reply", "/api/answer", 200)), order
         asked.append(pid)
-        assert len(PreferenceDataset.load(out, ds)) == len(asked)  # saved before the reply
+        assert len(PreferenceDataset.load(out, ds)) == len(asked)
+    order.clear()
     status, state = client.request("POST", "/api/undo", {"pair_id": asked[-1]})
     assert status == 200 and state["answered"] == 2 and state["pair"]["id"] == asked[-1]
+    assert order.index(("fsync", "undo")) < order.index(("reply", "/api/undo", 200)), order
+    order.clear()
     status, state = client.request("POST", "/api/skip", {"pair_id": asked[-1]})
     assert status == 200 and state["skipped"] == 1 and state["mean_seconds"] == pytest.approx(1.25)
+    assert order.index(("fsync", "skip")) < order.index(("reply", "/api/skip", 200)), order
+    monkeypatch.undo()
     server.close()  # a hard stop writes nothing more: everything is already on disk
 
     session = LabelSession(ds, out, n=4, seed=5, renderer="plot", prefetch=1)
@@ -332,6 +392,58 @@ def test_answers_are_on_disk_before_the_reply_and_a_restart_resumes(ds, tmp_path
     np.testing.assert_array_equal(pairs[:2], plan[asked[:2]])
     events = [json.loads(x)["event"] for x in log_path_for(out).read_text().splitlines()]
     assert events.count("undo") == 1 and events.count("session") == 2 and events.count("answer") == 5
+
+
+@pytest.mark.parametrize("failure", ["fsync", "short write"])
+def test_a_failed_write_is_a_5xx_that_changes_nothing_and_can_be_retried(ds, tmp_path, monkeypatch, failure):
+    import errno
+    import hashlib
+    import os
+
+    out = tmp_path / "labels.csv"
+    session = LabelSession(ds, out, n=3, seed=1, renderer="plot", prefetch=0)
+    server = LabelServer(session).start()
+    client = Client(server)
+    try:
+        state = client.request("GET", "/api/state")[1]
+        pid = state["pair"]["id"]
+        log_fd = session.store._fh.fileno()
+        files = {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in (out, log_path_for(out))}
+        real_fsync, real_write = os.fsync, os.write
+        if failure == "fsync":
+            def broken(fd):
+                if fd == log_fd:
+                    raise OSError(errno.EIO, "Input/output error")
+                real_fsync(fd)
+
+            monkeypatch.setattr(os, "fsync", broken)
+            expected, error = "OSError: [Errno 5] Input/output error", "OSError(5, 'Input/output error')"
+        else:
+            def broken(fd, data):
+                if fd == log_fd:  # half the line reaches the file, then the disk is full
+                    real_write(fd, bytes(data)[: len(data) // 2])
+                    raise OSError(errno.ENOSPC, "No space left on device")
+                return real_write(fd, data)
+
+            monkeypatch.setattr(os, "write", broken)
+            expected, error = "OSError: [Errno 28] No space left on device", "OSError(28, 'No space left on device')"
+        status, reply = client.request("POST", "/api/answer", {"pair_id": pid, "label": "right", "seconds": 2.0})
+        assert status == 500 and reply == {"error": expected}
+        assert server.errors == [error]
+        monkeypatch.undo()
+        assert {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in files} == files  # no byte changed
+        state = client.request("GET", "/api/state")[1]
+        assert state["answered"] == 0 and state["pair"]["id"] == pid and not state["can_undo"]  # memory rolled back
+        status, state = client.request("POST", "/api/answer", {"pair_id": pid, "label": "right", "seconds": 2.0})
+        assert status == 200 and state["answered"] == 1  # the same answer, given again
+    finally:
+        server.close()
+    lines = [json.loads(x) for x in log_path_for(out).read_text().splitlines()]
+    assert [e["pair_id"] for e in lines if e["event"] == "answer"] == [pid]
+    again = LabelStore(out, ds)
+    assert list(again.answers_) == [pid] and again.answers_[pid]["label"] == "right"
+    again.close()
+    assert len(PreferenceDataset.load(out, ds)) == 1
 
 
 def test_parquet_export_round_trips(ds, tmp_path):

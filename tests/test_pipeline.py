@@ -7,10 +7,10 @@ import pickle
 import numpy as np
 import pytest
 
-from sb3_pref import IQL, make_pref_env
+from sb3_pref import IQL, evaluate, make_pref_env
 from sb3_pref.data.preferences import PreferenceDataset
 from sb3_pref.data.teacher import ScriptedTeacher
-from sb3_pref.envs.point import make_point_dataset
+from sb3_pref.envs.point import make_point_dataset, make_point_env
 from sb3_pref.pipeline import PipelineResult, detect_feedback_format, load_feedback, run_pipeline
 from sb3_pref.reward.ensemble import RewardEnsemble
 from sb3_pref.utils import DataError
@@ -78,9 +78,20 @@ def test_cuda_pipeline_wrapper_carries_relabeled_dataset(cuda_env, ds):
 
 
 def test_iql_learns_from_pref_env(cuda_env):
-    model = IQL("MlpPolicy", cuda_env, n_steps=5, batch_size=32, seed=0)
+    """IQL trained on the pipeline's env (its dataset relabeled by the learned reward) beats the untrained policy on
+    the task's ground-truth return, same 20 episodes (seeds 100-119).
+
+    Measured over IQL seeds 0-7 at 300 steps: untrained -39 to -56, trained -23 to -28 (gain +14.6 to +32.9; seed 0,
+    used here: -41.9 -> -27.3). Success (within 0.1 of the goal) is too noisy at this budget (0.0 to 0.3)."""
+    model = IQL("MlpPolicy", cuda_env, n_steps=300, batch_size=64, seed=0, policy_kwargs={"net_arch": [32, 32]})
+    before = evaluate(model, make_point_env(), n_episodes=20, seed=100)
     model.learn()
-    assert model.num_timesteps == 5
+    after = evaluate(model, make_point_env(), n_episodes=20, seed=100)
+    assert model.num_timesteps == 300
+    # it trained on the learned rewards (the wrapper's get_dataset()), not on the ground truth
+    learned = cuda_env.get_wrapper_attr("get_dataset")()["rewards"]
+    np.testing.assert_array_equal(model._sampler.table[:, -2].numpy(), learned)
+    assert after["mean_return"] > before["mean_return"] + 8.0, (before["mean_return"], after["mean_return"])
     action, _ = model.predict(cuda_env.observation_space.sample(), deterministic=True)
     assert action.shape == cuda_env.action_space.shape
 

@@ -11,7 +11,7 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from sb3_pref import LearnedRewardWrapper, VecLearnedRewardWrapper
+from sb3_pref import LearnedRewardWrapper, VecLearnedRewardWrapper, evaluate
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.envs.point import ENV_ID, PointReach, make_point_dataset, make_point_env
 from sb3_pref.utils import DataError
@@ -185,14 +185,38 @@ def test_vec_wrapper_rewards_use_obs_before_step_across_auto_resets():
         VecLearnedRewardWrapper(DummyVecEnv([make_point_env]), None)
 
 
+class AwayReward(LinearReward):
+    """A learned reward that disagrees with the task: r(s, a) = s . w - (a_x + a_y) pays for moving towards the
+    corner (-1, -1), away from the env's goal (0.5, 0.5); the s . w term makes it depend on the observation."""
+
+    def predict(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        self.calls += 1
+        return (obs @ self.w - actions.sum(1)).astype(np.float32)
+
+
 def test_sac_trains_online_on_the_learned_reward(one_thread):
-    model = LinearReward()
+    """SAC's buffer holds r-hat(s, a) of the stored (obs before the step, action), and SAC maximises it: the learned
+    return rises and the env's own return falls. Over SAC seeds 0-5 at 500 steps: learned return 9.4..20.8 ->
+    56.8..75.3 (gain >= +41.4), ground-truth return -32..-38 -> -76..-85 (drop >= 40.7); seed 0: 9.4 -> 56.8,
+    -34.9 -> -75.6. At 300 steps (with 0.1 s . w) one seed in six had not moved yet."""
+    model = AwayReward()
     env = LearnedRewardWrapper(make_point_env(), model)
     sac = SAC("MlpPolicy", env, learning_starts=50, batch_size=32, policy_kwargs={"net_arch": [32, 32]}, seed=0)
-    sac.learn(300)
+
+    def returns() -> tuple[float, float]:
+        scores = evaluate(sac, LearnedRewardWrapper(make_point_env(), model), n_episodes=10, seed=100)
+        return scores["mean_return"], scores["mean_gt_return"]
+
+    before = returns()
+    sac.learn(500)
+    after = returns()
     buf = sac.replay_buffer
     obs, actions = buf.observations[: buf.pos, 0], buf.actions[: buf.pos, 0]
-    assert buf.pos == 300
+    assert buf.pos == 500
     np.testing.assert_allclose(buf.rewards[: buf.pos, 0], model.predict(obs, actions), rtol=1e-5, atol=1e-5)
+    # obs is the observation before the step: r-hat of the next observations is another sequence
+    assert not np.allclose(buf.rewards[: buf.pos, 0], model.predict(buf.next_observations[: buf.pos, 0], actions), atol=1e-2)
     gt = -np.linalg.norm(buf.next_observations[: buf.pos, 0, :2] - buf.next_observations[: buf.pos, 0, 2:], axis=1)
     assert not np.allclose(buf.rewards[: buf.pos, 0], gt, atol=1e-2)  # not the env's own reward
+    assert after[0] > before[0] + 20.0, (before, after)  # the learned return, which SAC maximises
+    assert after[1] < before[1] - 20.0, (before, after)  # the task's return, which it does not

@@ -102,11 +102,118 @@ def test_existing_run_is_never_overwritten_and_stages_come_from_the_cache(env_di
 
 def test_enjoy_evaluates_a_run(first_run, capsys):
     enjoy = _load_zoo("enjoy")
-    assert enjoy.main(["--run", str(first_run), "-n", "2", "--no-render"]) == 0
+    assert enjoy.main(["--run", str(first_run), "--n-episodes", "2", "--no-render"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["env"] == "point-reach" and 0 <= out["success_rate"] <= 1 and len(out["episode_lengths"]) == 2
     found = enjoy.find_run(first_run.parent.parent, "iql", "point-reach", exp_id=1)
     assert found == first_run
+
+
+TIMING_KEYS = ("timings", "total_seconds")  # summary.json keys that measure time, not results
+
+
+def _results(run: Path) -> dict:
+    summary = json.loads((run / "summary.json").read_text())
+    return {k: v for k, v in summary.items() if k not in TIMING_KEYS}
+
+
+def _weights(run: Path) -> dict:
+    from sb3_pref import IQL
+
+    model = IQL.load(run / "point-reach.zip", device="cpu")
+    return {k: v.clone() for k, v in model.policy.state_dict().items()}
+
+
+def test_enjoy_with_the_final_evaluation_seeds_reproduces_the_summary(first_run, capsys):
+    """The run's final evaluation plays episodes seed + 2000 + i (docs/zoo.md#evaluation): enjoy.py with
+    --seed 2000 and the same number of episodes gives the summary's success rate and returns exactly."""
+    enjoy = _load_zoo("enjoy")
+    summary = json.loads((first_run / "summary.json").read_text())
+    n = summary["n_eval_episodes"]
+    assert summary["seed"] == 0 and n == 2
+    capsys.readouterr()
+    assert enjoy.main(["--run", str(first_run), "--n-episodes", str(n), "--seed", "2000", "--no-render"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["episode_seeds"] == [2000, 2001]
+    assert out["success_rate"] == summary["success_rate"]
+    assert out["mean_return"] == summary["mean_return"] and out["std_return"] == summary["std_return"]
+    # other seeds are other episodes: the comparison above is not vacuous
+    assert enjoy.main(["--run", str(first_run), "--n-episodes", str(n), "--seed", "0", "--no-render"]) == 0
+    assert json.loads(capsys.readouterr().out)["mean_return"] != summary["mean_return"]
+
+
+def test_the_latest_run_is_the_largest_number(tmp_path, capsys):
+    """Run folders _2 and _10: everything that picks "the latest run" compares the numbers, not the names."""
+    enjoy, bench = _load_zoo("enjoy"), _load_zoo("benchmark")
+    logs = tmp_path / "logs"
+    for n in (2, 10, 9):
+        (logs / "iql" / f"point-reach_{n}").mkdir(parents=True)
+    (logs / "iql" / "point-reach_x").mkdir()  # not a run folder
+    assert enjoy.find_run(logs, "iql", "point-reach").name == "point-reach_10"  # --exp-id 0: the latest
+    assert enjoy.find_run(logs, "iql", "point-reach", exp_id=2).name == "point-reach_2"
+    assert enjoy.main(["--env", "point-reach", "-f", str(logs), "--no-render"]) == 2
+    assert "point-reach_10 is not a zoo run folder" in capsys.readouterr().err  # it looked at _10
+    assert zoo_cli.new_run_dir(logs, "iql", "point-reach").name == "point-reach_11"
+    # the benchmark's finished run of a job is its latest run with a summary.json
+    folder = tmp_path / "bench" / "seed_0"
+    for n in (2, 10):
+        (folder / "iql" / f"point-reach_{n}").mkdir(parents=True)
+        (folder / "iql" / f"point-reach_{n}" / "summary.json").write_text("{}")
+    assert bench.Job("point-reach", "gt", 0, folder, ()).finished_run().name == "point-reach_10"
+
+
+def test_a_run_repeated_with_no_cache_gives_the_same_results_and_weights(env_dirs, first_run, tmp_path):
+    """Same seed, --no-cache: every stage is recomputed, and the summary (timings aside), the diagnostics and the
+    policy's weights are those of the first run (which computed every stage too, into the cache)."""
+    _, dataset = env_dirs
+    logs = tmp_path / "logs"
+    for _ in range(2):
+        assert zoo_cli.main([*tiny_args(dataset, logs), "--no-cache"]) == 0
+    runs = [logs / "iql" / "point-reach_1", logs / "iql" / "point-reach_2"]
+    for run in runs:
+        hits = json.loads((run / "diagnostics.json").read_text())["cache_hits"]
+        assert hits == {"score": False, "augment": False, "reward": False}
+    assert _results(runs[0]) == _results(runs[1]) == _results(first_run)
+    reference = _weights(first_run)
+    for run in runs:
+        weights = _weights(run)
+        assert weights.keys() == reference.keys()
+        assert [k for k in reference if not weights[k].equal(reference[k])] == []
+    for name in ("feedback.csv", "augmented_preferences.csv"):
+        assert (runs[0] / name).read_bytes() == (runs[1] / name).read_bytes() == (first_run / name).read_bytes()
+    # another seed is another run
+    assert zoo_cli.main([*tiny_args(dataset, logs), "--no-cache", "--seed", "1"]) == 0
+    other = _weights(logs / "iql" / "point-reach_3")
+    assert any(not other[k].equal(reference[k]) for k in reference if k not in ("obs_mean", "obs_std"))
+
+
+def test_half_written_cache_entries_are_recomputed_by_the_next_run(env_dirs, first_run, tmp_path, monkeypatch):
+    """A copy of the first run's cache, damaged as a killed or out-of-space run leaves it: the score model's .pt
+    truncated (its .json card present) and the augmentation's folder without diagnostics.json (refined.csv
+    present). The next run recomputes both (with a warning for the damaged file), reuses the intact reward entry,
+    repairs the cache and ends with the first run's results."""
+    root, dataset = env_dirs
+    cache = tmp_path / "data"
+    shutil.copytree(root / "data", cache)
+    monkeypatch.setenv("SB3_PREF_DATA", str(cache))
+    keys = json.loads((first_run / "diagnostics.json").read_text())["cache_keys"]
+    score = cache / "cache" / "score" / f"{keys['score']}.pt"
+    augment = cache / "cache" / "augment" / keys["augment"]
+    assert score.with_suffix(".json").exists() and (augment / "refined.csv").exists()
+    whole = score.read_bytes()
+    score.write_bytes(whole[: len(whole) // 2])
+    (augment / "diagnostics.json").unlink()
+    with pytest.warns(UserWarning, match=r"damaged cache entry: .*\.pt does not match its checksum; recomputing it"):
+        assert zoo_cli.main(tiny_args(dataset, tmp_path / "logs")) == 0
+    run = tmp_path / "logs" / "iql" / "point-reach_1"
+    diagnostics = json.loads((run / "diagnostics.json").read_text())
+    assert diagnostics["cache_hits"] == {"score": False, "augment": False, "reward": True}
+    assert diagnostics["cache_keys"] == keys
+    assert _results(run) == _results(first_run)
+    assert score.read_bytes() == whole and (augment / "diagnostics.json").exists()  # the entries are whole again
+    assert zoo_cli.main(tiny_args(dataset, tmp_path / "logs")) == 0
+    hits = json.loads((tmp_path / "logs" / "iql" / "point-reach_2" / "diagnostics.json").read_text())["cache_hits"]
+    assert hits == {"score": True, "augment": True, "reward": True}
 
 
 @pytest.mark.parametrize("algo", ["ipl", "dppo"])
@@ -269,6 +376,44 @@ def test_benchmark_aggregates_finished_runs_and_resumes(env_dirs, first_run, tmp
     assert not (run.parent / "point-reach_2").exists()
 
 
+def test_benchmark_curves_mark_every_evaluation(tmp_path, monkeypatch):
+    """curves.png: a marker at every evaluation step any seed reached (seeds cut short are not truncated away), the
+    mean and std over the seeds that evaluated there, one colour per method in both figures, the final evaluation."""
+    import matplotlib.pyplot as plt
+
+    bench = _load_zoo("benchmark")
+    figures = []
+    close = plt.close
+    monkeypatch.setattr(plt, "close", lambda fig=None: (figures.append(fig), close(fig)))
+    rows = [
+        {"env": "point-reach", "method": "cuda", "seed": 0, "success_rate": 0.5, "mean_return": 1.0, "n_timesteps": 400,
+         "curve_steps": [100, 200, 300, 400], "curve_success": [0.0, 0.2, 0.4, 0.6], "curve_return": [1, 2, 3, 4]},
+        {"env": "point-reach", "method": "cuda", "seed": 1, "success_rate": 0.7, "mean_return": 2.0, "n_timesteps": 200,
+         "curve_steps": [100, 200], "curve_success": [0.2, 0.4], "curve_return": [1, 2]},
+        {"env": "point-reach", "method": "gt", "seed": 0, "success_rate": 1.0, "mean_return": 3.0, "n_timesteps": 400,
+         "curve_steps": [200, 400], "curve_success": [1.0, 1.0], "curve_return": [5, 6]},
+    ]  # fmt: skip
+    for row in rows:
+        row.update(agreement=None, kl=None)
+    methods = ["gt", "cuda"]
+    bench._plot_curves(rows, ["point-reach"], methods, tmp_path / "curves.png")
+    bench._plot_bars(bench.aggregate(rows, ["point-reach"], methods), ["point-reach"], methods, tmp_path / "bars.png")
+    ax = figures[0].axes[0]
+    curves = {line.get_label(): line for line in ax.lines if line.get_linestyle() != "None"}
+    finals = [line for line in ax.lines if line.get_marker() == "D"]
+    cuda = curves["CUDA"]
+    assert cuda.get_marker() == "o" and cuda.get_xdata().tolist() == [100, 200, 300, 400]
+    np.testing.assert_allclose(cuda.get_ydata(), [0.1, 0.3, 0.4, 0.6])
+    assert curves["Ground Truth"].get_xdata().tolist() == [200, 400]
+    assert sorted((f.get_xdata()[0], f.get_ydata()[0]) for f in finals) == [(400, 0.6), (400, 1.0)]
+    import matplotlib.colors
+
+    assert figures[1].axes[0].get_ylabel() == "final success rate"
+    gt_bar = figures[1].axes[0].patches[0].get_facecolor()  # the first method's bar
+    assert matplotlib.colors.same_color(gt_bar, curves["Ground Truth"].get_color())
+    assert (tmp_path / "curves.png").stat().st_size < 200_000
+
+
 def test_benchmark_runs_on_a_local_ray(env_dirs, tmp_path, capsys):
     pytest.importorskip("ray", reason="the ray extra is not installed (CI installs it)")
     bench = _load_zoo("benchmark")
@@ -390,10 +535,12 @@ def test_hyperparameter_resolution_order(tmp_path):
     assert (
         zoo_cli.parse_value("1e-3") == 1e-3 and zoo_cli.parse_value("null") is None and zoo_cli.parse_value("[1, 2]") == [1, 2]
     )
-    with pytest.raises(
-        zoo_cli.ConfigError, match=r"hyperparameter 'batch_size' is in several sections \['score', 'reward', 'iql'\]"
-    ):
-        zoo_cli.apply_overrides(config, ["batch_size:64"])
+    # As in rl-zoo, a bare key the algorithm has is the algorithm's; one only the models share is ambiguous.
+    bare = zoo_cli.apply_overrides(config, ["batch_size:64", "learning_rate:1e-3"])
+    assert bare["iql"]["batch_size"] == 64 and bare["iql"]["learning_rate"] == 1e-3
+    assert bare["score"]["batch_size"] == config["score"]["batch_size"] == 32
+    with pytest.raises(zoo_cli.ConfigError, match=r"hyperparameter 'n_members' is in several sections \['score', 'reward'\]"):
+        zoo_cli.apply_overrides(config, ["n_members:5"])
     with pytest.raises(
         zoo_cli.ConfigError, match=r"unknown hyperparameter section 'augmentaton' in 'augmentaton\.z:1'; did you mean"
     ):

@@ -455,40 +455,80 @@ def write_outputs(
     return paths
 
 
+def _curve_stats(curves: list[dict[str, Any]], key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(steps, mean, std) over the runs in ``curves`` at every evaluation step any of them reached: each step's
+    statistics are over the runs that evaluated there (runs cut short, or with other steps, are not truncated)."""
+    by_step: dict[int, list[float]] = {}
+    for r in curves:
+        for step, value in zip(r["curve_steps"], r[key], strict=False):
+            if value is not None and np.isfinite(value):
+                by_step.setdefault(int(step), []).append(float(value))
+    steps = np.array(sorted(by_step), dtype=np.int64)
+    mean = np.array([np.mean(by_step[s]) for s in steps])
+    std = np.array([np.std(by_step[s]) for s in steps])
+    return steps, mean, std
+
+
+def _method_colors(methods: list[str]) -> dict[str, Any]:
+    """One colour per method, the same in curves.png and bars.png (matplotlib's default cycle, in table order)."""
+    import matplotlib.pyplot as plt
+
+    cycle = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    return {m: cycle[i % len(cycle)] for i, m in enumerate(methods)}
+
+
 def _plot_curves(rows: list[dict[str, Any]], envs: list[str], methods: list[str], path: Path) -> None:
+    """Per task: the mean over seeds of the evaluation curve (a marker at every evaluation), +/- one std over seeds
+    (shaded), and the final evaluation's mean (a hollow diamond at the run's last step; other episodes)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
     from sb3_pref.utils import atomic_path
 
+    colors = _method_colors(methods)
     fig, axes = plt.subplots(1, len(envs), figsize=(4.2 * len(envs), 3.4), squeeze=False)
+    shown: list[str] = []
+    any_final = False
     for ax, env in zip(axes[0], envs, strict=True):
-        key = "curve_success" if _metric(rows, env, "auto") == "success_rate" else "curve_return"
+        metric = _metric(rows, env, "auto")
+        key = "curve_success" if metric == "success_rate" else "curve_return"
         for method in methods:
-            curves = [r for r in rows if r["env"] == env and r["method"] == method and r.get(key)]
-            if not curves:
-                continue
-            n = min(len(r[key]) for r in curves)
-            steps = np.asarray(curves[0]["curve_steps"][:n])
-            values = np.asarray([r[key][:n] for r in curves])
-            mean, std = values.mean(0), values.std(0)
-            ax.plot(steps, mean, marker="o", label=LABELS.get(method, method))
-            ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+            mrows = [r for r in rows if r["env"] == env and r["method"] == method]
+            curves = [r for r in mrows if r.get(key) and r.get("curve_steps")]
+            color = colors[method]
+            if curves:
+                steps, mean, std = _curve_stats(curves, key)
+                ax.plot(steps, mean, marker="o", markersize=4, color=color, label=LABELS.get(method, method))
+                ax.fill_between(steps, mean - std, mean + std, color=color, alpha=0.2, lw=0)
+                if method not in shown:
+                    shown.append(method)
+            finals = [(r["n_timesteps"], r[metric]) for r in mrows if r.get("n_timesteps") and r.get(metric) is not None]
+            finals = [(t, v) for t, v in finals if np.isfinite(v)]
+            if finals and curves:
+                ax.plot(max(t for t, _ in finals), np.mean([v for _, v in finals]), marker="D", markersize=6,
+                        markerfacecolor="none", markeredgecolor=color, linestyle="none")  # fmt: skip
+                any_final = True
         ax.set_title(env)
         ax.set_xlabel("gradient steps")
         ax.set_ylabel("success rate" if key == "curve_success" else "return")
-    handles, labels = axes[0][0].get_legend_handles_labels()
+        ax.tick_params(labelsize=8)
+    handles = [Line2D([], [], color=colors[m], marker="o", markersize=4, label=LABELS.get(m, m)) for m in shown]
+    if any_final:
+        handles.append(Line2D([], [], color="grey", marker="D", markerfacecolor="none", linestyle="none",
+                              label="final evaluation (mean over seeds)"))  # fmt: skip
     if handles:
-        fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 6), fontsize=8)
-    fig.tight_layout(rect=(0, 0.1, 1, 1))
+        fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 5), fontsize=8)
+    fig.tight_layout(rect=(0, 0.12, 1, 1))
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
+        fig.savefig(tmp, format="png", dpi=100)
     plt.close(fig)
 
 
 def _plot_bars(table: list[dict[str, Any]], envs: list[str], methods: list[str], path: Path) -> None:
+    """Per task and method: the final evaluation's mean over seeds, +/- one std over seeds."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -496,6 +536,7 @@ def _plot_bars(table: list[dict[str, Any]], envs: list[str], methods: list[str],
 
     from sb3_pref.utils import atomic_path
 
+    colors = _method_colors([e["method"] for e in table])
     fig, ax = plt.subplots(figsize=(max(5.0, 1.6 * len(envs) * max(1, len(methods)) / 2), 3.6))
     width = 0.8 / max(1, len(table))
     x = np.arange(len(envs))
@@ -508,14 +549,17 @@ def _plot_bars(table: list[dict[str, Any]], envs: list[str], methods: list[str],
             width,
             yerr=stds,
             capsize=2,
+            color=colors[e["method"]],
             label=LABELS.get(e["method"], e["method"]),
         )
+    metrics = {e[f"{env}_metric"] for e in table for env in envs}
+    names = {"success_rate": "final success rate", "mean_return": "final return"}
     ax.set_xticks(x, envs)
-    ax.set_ylabel("final success rate / return")
+    ax.set_ylabel(" / ".join(names.get(m, m) for m in sorted(metrics, reverse=True)) or "final success rate / return")
     ax.legend(fontsize=8)
     fig.tight_layout()
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
+        fig.savefig(tmp, format="png", dpi=100)
     plt.close(fig)
 
 

@@ -256,6 +256,61 @@ class OfflineAlgorithm(BaseAlgorithm):
         # user data is not ours to copy into every checkpoint
         return [*super()._excluded_save_params(), "dataset", "_sampler"]
 
+    # ------------------------------------------------------------------ resuming: the random streams
+    #: RNG states written by ``save`` and put back by ``load`` / the first sampler built after it, so that
+    #: save -> load -> learn draws the batches (and DPPO's dropout masks) that training without the save would have
+    #: drawn, instead of replaying the first ones (SB3's load reseeds the global RNG from ``seed``)
+    _resume_rng: dict[str, Any] | None = None
+
+    def _samplers(self) -> dict[str, Any]:
+        """The batch samplers whose generators a resumed run continues (subclasses add theirs)."""
+        return {"sampler": self._sampler}
+
+    def _rng_state(self) -> dict[str, Any]:
+        state = dict(self._resume_rng or {})  # states not yet taken by a sampler since load() carry over
+        state["torch"] = th.random.get_rng_state()
+        if self.device.type == "cuda":
+            state["torch_cuda"] = th.cuda.get_rng_state(self.device)
+        for name, sampler in self._samplers().items():
+            if sampler is not None:
+                state[name] = (sampler.generator.device.type, sampler.generator.get_state())
+        return state
+
+    def _take_sampler_state(self, name: str) -> th.Tensor | None:
+        """The saved generator state of sampler ``name`` (used once), if it was saved on this kind of device."""
+        if not self._resume_rng or self._resume_rng.get(name) is None:
+            return None
+        device_type, state = self._resume_rng.pop(name)
+        return state if device_type == th.device(self.device).type else None
+
+    def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
+        pending = self._resume_rng
+        self._resume_rng = self._rng_state()
+        try:
+            super().save(path, exclude, include)
+        finally:
+            self._resume_rng = pending
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls,
+        path: Any,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> Any:
+        model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+        state = model._resume_rng
+        if state and model.seed is not None:  # where SB3's load reseeded the global RNG from seed
+            th.random.set_rng_state(state.pop("torch"))
+            cuda_state = state.pop("torch_cuda", None)
+            if cuda_state is not None and model.device.type == "cuda":
+                th.cuda.set_rng_state(cuda_state, model.device)
+        return model
+
     @property
     def precision_(self) -> str:
         """The precision training runs in on this device: ``"fp32"`` or ``"bf16"``."""
@@ -315,8 +370,13 @@ class OfflineAlgorithm(BaseAlgorithm):
                 stacklevel=3,
             )
         tr["actions"] = np.clip(actions, -1.0, 1.0).astype(np.float32)
-        seed = int(th.randint(0, 2**62, (1,)).item())  # from the global RNG, which set_random_seed(seed) fixed
+        saved = self._take_sampler_state("sampler")  # resuming after load(): continue the saved stream
+        # else a seed from the global RNG, which set_random_seed(seed) fixed (on resume nothing is drawn from it, so
+        # its stream continues as it would have without the save)
+        seed = 0 if saved is not None else int(th.randint(0, 2**62, (1,)).item())
         self._sampler = TransitionSampler(tr, self.batch_size, self.device, seed)
+        if saved is not None:
+            self._sampler.generator.set_state(saved)
         return self._sampler
 
     # ------------------------------------------------------------------ learning

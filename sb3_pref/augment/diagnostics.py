@@ -4,7 +4,8 @@
 - ``kl_to_random``: KL(P_aug || P_random) between 2-D histograms of the pairs' (lower, higher) GT segment
   returns and the histogram of uniformly random pairs of the same candidate pool (Table 8, Fig. 3).
 - ``save_heatmap``: P_aug / P_random as a PNG (Fig. 6).
-- ``inter_bucket_accuracy``: GT ordering accuracy between CUDA's buckets (Fig. 7a).
+- ``inter_bucket_accuracy``: GT ordering accuracy between CUDA's buckets (Fig. 7a); ``save_bucket_accuracy``
+  draws it (and, beside it, the same matrix for the augmented pairs alone) as a PNG.
 - ``reward_correlation``: Pearson correlation of a learned per-step reward with the GT reward (Table 12).
 """
 
@@ -29,6 +30,7 @@ __all__ = [
     "pair_histogram",
     "random_pair_histogram",
     "reward_correlation",
+    "save_bucket_accuracy",
     "save_heatmap",
 ]
 
@@ -160,6 +162,67 @@ def save_heatmap(
         ax.set_ylabel("GT return of the higher segment")
         ax.set_title(title)
         fig.tight_layout()
+        with atomic_path(path, force=force) as tmp:
+            fig.savefig(tmp, format="png", dpi=100)
+    finally:
+        plt.close(fig)
+    return path
+
+
+def save_bucket_accuracy(
+    acc: np.ndarray,
+    path: str | os.PathLike,
+    title: str = "",
+    pair_acc: np.ndarray | None = None,
+    pair_counts: np.ndarray | None = None,
+    force: bool = True,
+) -> Path:
+    """PNG of a (K, K) inter-bucket accuracy matrix (``inter_bucket_accuracy``), cell (i, j) for buckets i < j
+    (row: the lower bucket, column: the higher one), colour from 0.5 (chance) to 1; written atomically.
+
+    With ``pair_acc`` (K, K), a second panel beside it: the GT agreement of the augmented pairs per bucket pair
+    (NaN where none were drawn), with ``pair_counts`` (K, K) the number of pairs, printed in the cells when K <= 13.
+    Values are printed in the cells when K <= 17. Needs K >= 2.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [(np.asarray(acc, dtype=np.float64), "all cross-bucket pairs")]
+    if pair_acc is not None:
+        label = "augmented pairs (after the filter)" + (": agreement, count" if pair_counts is not None else "")
+        panels.append((np.asarray(pair_acc, dtype=np.float64), label))
+    k = panels[0][0].shape[0]
+    if k < 2 or any(m.shape != (k, k) for m, _ in panels):
+        raise ValueError(f"save_bucket_accuracy needs (K, K) matrices with K >= 2, got {[m.shape for m, _ in panels]}")
+    # rows i = 0..K-2, columns j = 1..K-1: the cells i < j, nothing else
+    upper = np.triu(np.ones((k - 1, k - 1), dtype=bool))
+    path = Path(path)
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels) + 1.0, 4.2), squeeze=False, layout="constrained")
+    try:
+        im = None
+        for n, (ax, (matrix, label)) in enumerate(zip(axes[0], panels, strict=True)):
+            shown = np.where(upper, matrix[:-1, 1:], np.nan)
+            im = ax.imshow(shown, origin="upper", cmap="viridis", vmin=0.5, vmax=1.0, interpolation="nearest")
+            if k <= 17:
+                size = 7 if k <= 11 else 5
+                for i, j in zip(*np.nonzero(upper & np.isfinite(shown)), strict=True):
+                    text = f"{shown[i, j]:.2f}"
+                    if n == 1 and pair_counts is not None and k <= 13:
+                        text += f"\n{int(pair_counts[i, j + 1])}"
+                    colour = "black" if shown[i, j] > 0.8 else "white"
+                    ax.text(j, i, text, ha="center", va="center", fontsize=size, color=colour)
+            ticks = np.arange(k - 1) if k <= 21 else np.arange(0, k - 1, max(1, k // 10))
+            ax.set_xticks(ticks, [str(t + 1) for t in ticks])
+            ax.set_yticks(ticks, [str(t) for t in ticks])
+            ax.tick_params(labelsize=7)
+            ax.set_xlabel("bucket j (higher predicted return)")
+            ax.set_ylabel("bucket i (lower)")
+            ax.set_title(label, fontsize=9)
+        fig.colorbar(im, ax=list(axes[0]), label="fraction ordered as the buckets (GT)", shrink=0.8)
+        if title:
+            fig.suptitle(title, fontsize=10)
         with atomic_path(path, force=force) as tmp:
             fig.savefig(tmp, format="png", dpi=100)
     finally:

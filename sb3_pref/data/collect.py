@@ -122,10 +122,21 @@ class ScriptedMixture:
 
 
 # ---------------------------------------------------------------------------------------------- rollouts
-def _progress_bar(total: int, desc: str, enabled: bool) -> Any:
+# Seconds between two progress lines when stderr is not a terminal (a log file, a pipe, CI): one line each
+# PROGRESS_INTERVAL_S instead of a bar redrawn in place (as sb3_pref.reward._common.epoch_bar does).
+PROGRESS_INTERVAL_S = 15.0
+
+
+def _progress_bar(total: int | None, desc: str, enabled: bool, unit: str = "ep") -> Any:
+    """A tqdm bar on stderr, shown when ``enabled``: redrawn in place on a terminal (and erased at the end), else a
+    line every ``PROGRESS_INTERVAL_S`` seconds plus a last one at the end, so that logs stay readable."""
+    import sys
+
     from tqdm.auto import tqdm
 
-    return tqdm(total=total, desc=desc, unit="ep", disable=not enabled, leave=False)
+    tty = hasattr(sys.stderr, "isatty") and sys.stderr.isatty()
+    return tqdm(total=total or None, desc=desc, unit=unit, disable=not enabled, leave=not tty,
+                mininterval=0.5 if tty else PROGRESS_INTERVAL_S, dynamic_ncols=tty)  # fmt: skip
 
 
 def rollout(
@@ -144,8 +155,8 @@ def rollout(
     if (n_episodes is None) == (n_steps is None):
         raise ValueError("give exactly one of n_episodes and n_steps")
     episodes: list[dict[str, np.ndarray]] = []
-    total = 0
-    bar = _progress_bar(n_episodes or 0, desc, progress)
+    total = n_success = 0
+    bar = _progress_bar(n_episodes, desc, progress)
     try:
         while (n_episodes is not None and len(episodes) < n_episodes) or (n_steps is not None and total < n_steps):
             if begin_episode is not None:
@@ -172,8 +183,10 @@ def rollout(
             ep["actions"] = ep["actions"].reshape(len(ep["rewards"]), -1)
             episodes.append(ep)
             total += len(ep["rewards"])
+            n_success += bool(ep["successes"].any())
+            # the postfix is drawn by the update (a refresh of its own would ignore the bar's interval)
+            bar.set_postfix(steps=total, success=f"{n_success / len(episodes):.2f}", refresh=False)
             bar.update(1)
-            bar.set_postfix(steps=total, success=f"{np.mean([e['successes'].any() for e in episodes]):.2f}")
     finally:
         bar.close()
     return episodes
@@ -267,9 +280,44 @@ def _collect_sac(
     sac_kw.setdefault("device", "cpu")
     recorder = _Recorder(env)
     model = SAC("MlpPolicy", recorder, seed=seed, verbose=0, **sac_kw)
-    model.learn(total_timesteps=n_steps, progress_bar=progress)
+    # Our own bar, not SB3's progress_bar=True (rich, which shows nothing when stderr is not a terminal).
+    bar = _progress_bar(n_steps, f"sac {_env_id(env)}", progress, unit="step")
+    try:
+        model.learn(total_timesteps=n_steps, callback=_sac_progress_callback(bar, recorder) if progress else None)
+    finally:
+        bar.close()
     params = {"sac": {k: (v if isinstance(v, (int, float, str, bool)) or v is None else str(v)) for k, v in sac_kw.items()}}
     return recorder.finished_episodes(), params
+
+
+def _env_id(env: gym.Env) -> str:
+    return env.spec.id if env.spec is not None else type(env.unwrapped).__name__
+
+
+def _sac_progress_callback(bar: Any, recorder: _Recorder) -> Any:
+    """An SB3 callback that moves ``bar`` one step per environment step, with the number of finished episodes and
+    their success fraction as its postfix. It reads what the recorder holds and draws no random numbers, so the
+    collected dataset does not depend on whether the bar is shown."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class SACProgress(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__(verbose=0)
+            self.n_episodes = self.n_success = 0
+
+        def _on_step(self) -> bool:
+            dones = self.locals.get("dones")
+            if dones is not None and np.any(dones):
+                # SB3's VecEnv has already reset the env: the recorder's last episode is the new one
+                ended = recorder.episodes[self.n_episodes : len(recorder.episodes) - 1]
+                self.n_episodes += len(ended)
+                self.n_success += sum(any(ep["successes"]) for ep in ended)
+                bar.set_postfix(episodes=self.n_episodes, success=f"{self.n_success / self.n_episodes:.2f}",
+                                refresh=False)  # fmt: skip
+            bar.update(self.training_env.num_envs if self.training_env is not None else 1)
+            return True
+
+    return SACProgress()
 
 
 def _load_policy(policy: Any, env: gym.Env, seed: int, deterministic: bool) -> tuple[Policy, str]:

@@ -15,7 +15,14 @@ from typing import Any
 
 import numpy as np
 
-from sb3_pref.data.dataset_readers import DatasetArrays, read_d4rl, read_lire, read_minari, read_replay_buffer
+from sb3_pref.data.dataset_readers import (
+    DatasetArrays,
+    read_d4rl,
+    read_lire,
+    read_minari,
+    read_replay_buffer,
+    write_minari,
+)
 from sb3_pref.utils import DataError, atomic_path, check_array
 
 # The paper's split by episode index (LiRE): i % 5 in {0,1,2,3} train, i % 10 == 4 val, i % 10 == 9 test.
@@ -349,9 +356,20 @@ class OfflineDataset:
         return cls._from_arrays(read_d4rl(source, **kwargs))
 
     @classmethod
-    def from_minari(cls, path: str | os.PathLike, **kwargs: Any) -> OfflineDataset:
-        """A Minari dataset from a local folder."""
-        return cls._from_arrays(read_minari(path, **kwargs))
+    def from_minari(cls, dataset: str | os.PathLike, **kwargs: Any) -> OfflineDataset:
+        """A Minari dataset: a local folder (or its ``data`` folder, or ``main_data.hdf5``), or a dataset id
+        (``"pointmaze/random-v0"``, ``"minari:pointmaze/random-v0"``) looked up in the local Minari root
+        (``$MINARI_DATASETS_PATH``, default ``~/.minari/datasets``); see ``dataset_readers.read_minari``."""
+        return cls._from_arrays(read_minari(dataset, **kwargs))
+
+    def to_minari(self, dataset_id: str, env: Any = None, **kwargs: Any) -> Path:
+        """Write this dataset as the Minari dataset ``dataset_id`` in the local Minari root; return its folder.
+
+        ``from_minari(dataset_id)`` reads it back: the same arrays, episodes, successes and metadata. ``env`` (default:
+        the one named in ``metadata["env"]``) gives the spec and spaces recorded; see ``dataset_readers.write_minari``
+        for the other keyword arguments (``author``, ``description``, ...).
+        """
+        return write_minari(self, dataset_id, env, **kwargs)
 
     @classmethod
     def from_replay_buffer(cls, buffer: Any, **kwargs: Any) -> OfflineDataset:

@@ -264,7 +264,8 @@ def _parse_rlt(path: Path) -> list[tuple[int, list[int]]]:
                     "group",
                 )
             last_g = g
-        starts = [_int_token(t, f"line {lineno}", path, "start", "an integer start row") for t in re.split(r"[\s,]+", m.group(2)) if t]
+        tokens = [t for t in re.split(r"[\s,]+", m.group(2)) if t]
+        starts = [_int_token(t, f"line {lineno}", path, "start", "an integer start row") for t in tokens]
         if starts:
             groups.append((lineno, starts))
     return groups

@@ -8,6 +8,15 @@ Three suites:
   flat float32 observations, 1000-step episodes ending in truncation.
 - ``gym``: any registered gymnasium id (``Hopper-v5``, gymnasium-robotics ids), untouched apart from
   ``info["is_success"]`` copied from ``info["success"]`` where the env reports one.
+
+gymnasium conventions: every wrapper here records its constructor arguments (``RecordConstructorArgs``), and the
+MetaWorld, DMControl and local tasks are registered with gymnasium as ``sb3_pref/<name>-v0``
+(``sb3_pref/box-close-v0``, ``sb3_pref/walker-walk-v0``, ``sb3_pref/point-reach-v0``; see ``register_envs``).
+The env ``make_env`` returns for such a task reports that id as its ``spec``, with the ``make_env`` arguments as
+kwargs, so ``gym.make(env.spec)`` (and ``env.spec.make(render_mode=...)``) builds the same env again; for a plain
+gymnasium id the spec is the id's own plus the wrappers' recorded arguments. ``metadata["render_modes"]`` lists
+the offscreen modes (``rgb_array``, ``depth_array``...; ``"human"`` needs a display and is not advertised, though
+``render_mode="human"`` is still passed through).
 """
 
 from __future__ import annotations
@@ -16,11 +25,14 @@ import dataclasses
 import difflib
 import importlib
 import importlib.util
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from copy import deepcopy
 from typing import Any, Literal
 
 import gymnasium as gym
 import numpy as np
+from gymnasium.envs.registration import EnvSpec
+from gymnasium.utils import RecordConstructorArgs
 
 from sb3_pref.utils import DataError
 
@@ -89,6 +101,16 @@ def _resolve(name: str) -> tuple[str, str]:
     """(suite, canonical name) of ``name``; raise ``DataError`` listing close names if unknown."""
     if not isinstance(name, str) or not name:
         raise DataError(f"environment name must be a non-empty string, got {name!r}", field="env")
+    if name.startswith(f"{ENV_NAMESPACE}/") and name.endswith("-v0"):  # one of our registered ids
+        inner = name[len(ENV_NAMESPACE) + 1 : -len("-v0")]
+        spec = gym.registry.get(name)
+        if spec is None or spec.entry_point == _ENTRY_POINT:
+            try:
+                suite, canon = _resolve(inner)
+            except DataError:
+                suite, canon = "gym", ""
+            if canon and _registrable(suite, canon):
+                return suite, canon
     if _local_env(name) is not None:
         return "gym", name
     mw = _metaworld_names()
@@ -123,7 +145,11 @@ def known_names() -> list[str]:
     names = [n[: -len("-v3")] for n in mw] + mw
     names += [f"{d}-{t}" for d, t in _dmc_tasks()]
     names += [n for n in _LOCAL_ENVS if _local_env(n) is not None]
-    names += [n for n in gym.registry if not n.startswith(("dm_control/", "Meta-World/"))]
+    names += [
+        n
+        for n, spec in gym.registry.items()
+        if not n.startswith(("dm_control/", "Meta-World/")) and spec.entry_point != _ENTRY_POINT
+    ]
     return names
 
 
@@ -149,7 +175,14 @@ def canonical_name(name: str) -> str:
 
 
 # ---------------------------------------------------------------------------------------------- wrappers
-class SuccessInfo(gym.Wrapper):
+def _offscreen_metadata(env: gym.Env) -> dict[str, Any]:
+    """``env.metadata`` with ``render_modes`` limited to the modes that render without a display."""
+    meta = dict(env.metadata)
+    meta["render_modes"] = [m for m in meta.get("render_modes", []) if m != "human"]
+    return meta
+
+
+class SuccessInfo(gym.Wrapper, RecordConstructorArgs):
     """Report ``info["is_success"]`` (the key SB3's ``EvalCallback`` reads) from the task's ``key`` flag.
 
     ``is_success`` stays true for the rest of an episode once the task succeeds: the paper counts an episode
@@ -158,7 +191,8 @@ class SuccessInfo(gym.Wrapper):
     """
 
     def __init__(self, env: gym.Env, key: str = "success"):
-        super().__init__(env)
+        RecordConstructorArgs.__init__(self, key=key)
+        gym.Wrapper.__init__(self, env)
         self.key = key
         self._succeeded = False
 
@@ -174,13 +208,26 @@ class SuccessInfo(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
-class SeedOnFirstReset(gym.Wrapper):
+class SeedOnFirstReset(gym.Wrapper, RecordConstructorArgs):
     """Apply ``seed`` at the first ``reset()`` that gives none, so ``make_env(name, seed=s)`` then ``reset()``
-    starts the same episode sequence as ``reset(seed=s)``."""
+    starts the same episode sequence as ``reset(seed=s)``.
 
-    def __init__(self, env: gym.Env, seed: int | None):
-        super().__init__(env)
+    ``make_env`` puts it outermost and, for a registered task, gives it the ``sb3_pref/<name>-v0`` spec (with the
+    ``make_env`` arguments) that ``spec`` then reports instead of the inner env's spec plus its wrappers: building
+    that spec calls ``make_env`` again, which makes the whole stack.
+    """
+
+    def __init__(self, env: gym.Env, seed: int | None, make_env_spec: EnvSpec | None = None):
+        RecordConstructorArgs.__init__(self, _disable_deepcopy=True, seed=seed, make_env_spec=make_env_spec)
+        gym.Wrapper.__init__(self, env)
         self._pending_seed = seed
+        self._make_env_spec = make_env_spec
+
+    @property
+    def spec(self) -> EnvSpec | None:
+        if self._make_env_spec is not None:
+            return self._make_env_spec
+        return super().spec
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
         if seed is None:
@@ -189,7 +236,7 @@ class SeedOnFirstReset(gym.Wrapper):
         return self.env.reset(seed=seed, options=options)
 
 
-class MetaWorldAdapter(gym.Wrapper):
+class MetaWorldAdapter(gym.Wrapper, RecordConstructorArgs):
     """float32 observations and seeding that works: ``reset(seed=s)`` reseeds MetaWorld's own RNGs.
 
     MetaWorld ignores ``reset(seed=...)``; this wrapper calls ``unwrapped.seed(s)`` instead, which reseeds the
@@ -197,7 +244,9 @@ class MetaWorldAdapter(gym.Wrapper):
     """
 
     def __init__(self, env: gym.Env, goals: Goals = "random"):
-        super().__init__(env)
+        RecordConstructorArgs.__init__(self, goals=goals)
+        gym.Wrapper.__init__(self, env)
+        self.metadata = _offscreen_metadata(env)
         if goals not in ("random", "mt1"):
             raise ValueError(f"goals must be 'random' or 'mt1', got {goals!r}")
         self.goals = goals
@@ -223,7 +272,7 @@ class MetaWorldAdapter(gym.Wrapper):
         return obs.astype(np.float32), float(reward), terminated, truncated, info
 
 
-class DMCAdapter(gym.Wrapper):
+class DMCAdapter(gym.Wrapper, RecordConstructorArgs):
     """Flatten shimmy's Dict observation to float32, in dm_control's order (as dmc2gym) or alphabetically.
 
     ``obs_keys`` lists ``(key, size)`` in the flattened order. Actions are float32; ``reset(seed=s)`` reseeds the
@@ -231,7 +280,9 @@ class DMCAdapter(gym.Wrapper):
     """
 
     def __init__(self, env: gym.Env, obs_order: ObsOrder = "dm_control"):
-        super().__init__(env)
+        RecordConstructorArgs.__init__(self, obs_order=obs_order)
+        gym.Wrapper.__init__(self, env)
+        self.metadata = _offscreen_metadata(env)
         if obs_order not in ("dm_control", "alphabetical"):
             raise ValueError(f"obs_order must be 'dm_control' or 'alphabetical', got {obs_order!r}")
         self.obs_order = obs_order
@@ -326,12 +377,66 @@ def make_env(
         env = _make_gym(canon, max_episode_steps, **kwargs)
     if seed is not None:
         env.action_space.seed(int(seed))
-    out = SeedOnFirstReset(env, None if seed is None else int(seed))
+    seed = None if seed is None else int(seed)
+    options = {"obs_order": obs_order, "goals": goals, "max_episode_steps": max_episode_steps, **kwargs}
+    spec = None
+    if _registrable(suite, canon):
+        # The registered id with these arguments: gym.make(env.spec) calls make_env(canon, seed, **options) again.
+        spec = deepcopy(gym.spec(register_envs([canon])[0]))
+        spec.kwargs = {**spec.kwargs, "seed": seed, **options}
+    out = SeedOnFirstReset(env, seed, spec)
     # How this env was made, so that sb3_pref.evaluate can build more copies of it (in this process or in
     # worker processes: a recipe pickles, a MetaWorld env does not).
-    options = {"obs_order": obs_order, "goals": goals, "max_episode_steps": max_episode_steps, **kwargs}
-    out.make_env_recipe = EnvRecipe(name, None if seed is None else int(seed), options)
+    out.make_env_recipe = EnvRecipe(name, seed, options)
     return out
+
+
+# ---------------------------------------------------------------------------------------------- registration
+ENV_NAMESPACE = "sb3_pref"
+_ENTRY_POINT = "sb3_pref.envs.make:make_registered_env"
+
+
+def env_id(name: str) -> str:
+    """The gymnasium id of one of our tasks: ``sb3_pref/<canonical name>-v0`` (``sb3_pref/box-close-v0``).
+
+    Only MetaWorld, DMControl and local (``point-reach``) tasks have one; a gymnasium id is already one itself.
+    """
+    suite, canon = _resolve(name)
+    if not _registrable(suite, canon):
+        raise DataError(f"{name!r} is a gymnasium id already; make it with gym.make({name!r})", field="env")
+    return f"{ENV_NAMESPACE}/{canon}-v0"
+
+
+def _registrable(suite: str, canon: str) -> bool:
+    return suite != "gym" or canon in _LOCAL_ENVS
+
+
+def make_registered_env(task: str, **kwargs: Any) -> gym.Env:
+    """The entry point of every ``sb3_pref/<task>-v0`` id: ``make_env(task, **kwargs)``."""
+    return make_env(task, **kwargs)
+
+
+def register_envs(names: Sequence[str] | None = None, *, all_tasks: bool = False) -> list[str]:
+    """Register ``sb3_pref/<name>-v0`` with gymnasium for ``names``; return their ids. Idempotent and cheap.
+
+    With ``names=None``: ``point-reach`` and the paper's MetaWorld and DMControl tasks; ``all_tasks=True`` adds
+    every installed MetaWorld v3 task and dm_control suite task (this imports MetaWorld and dm_control). The names
+    are not checked here (``sb3_pref/box-close-v0`` is registered without MetaWorld; making it then fails as
+    ``make_env("box-close")`` does). ``import sb3_pref.envs`` registers the default names; ``make_env``
+    registers the name it makes. Each id's entry point is ``make_registered_env`` (``make_env``) with
+    ``kwargs={"task": name}``; ``gym.make(id, seed=..., render_mode=...)`` passes the rest to ``make_env``.
+    """
+    if names is None:
+        names = [*_LOCAL_ENVS, *PAPER_METAWORLD_TASKS, *PAPER_DMC_TASKS]
+        if all_tasks:
+            names += [n[: -len("-v3")] for n in _metaworld_names()] + [f"{d}-{t}" for d, t in _dmc_tasks()]
+    ids = []
+    for name in dict.fromkeys(names):
+        env_id_ = f"{ENV_NAMESPACE}/{name}-v0"
+        if env_id_ not in gym.registry:
+            gym.register(id=env_id_, entry_point=_ENTRY_POINT, kwargs={"task": name})
+        ids.append(env_id_)
+    return ids
 
 
 @dataclasses.dataclass(frozen=True)

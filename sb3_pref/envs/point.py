@@ -14,6 +14,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from gymnasium.utils import EzPickle
 from gymnasium.wrappers import TimeLimit
 
 from sb3_pref.data.dataset import OfflineDataset
@@ -22,10 +23,15 @@ ENV_ID = "sb3_pref/PointReach-v0"
 MAX_EPISODE_STEPS = 50
 
 
-class PointReach(gym.Env):
-    """2-D point reaching a goal (fixed, or drawn at each reset when ``goal=None``)."""
+class PointReach(gym.Env, EzPickle):
+    """2-D point reaching a goal (fixed, or drawn at each reset when ``goal=None``).
 
-    metadata = {"render_modes": []}
+    ``render_mode="rgb_array"``: ``render()`` draws the arena (``render_size`` pixels square, uint8 RGB), the goal
+    with its success radius (green) and the point (red; blue once it is inside the success radius).
+    Pickles by its constructor arguments (``EzPickle``), as gymnasium's own envs.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
 
     def __init__(
         self,
@@ -34,7 +40,16 @@ class PointReach(gym.Env):
         success_radius: float = 0.1,
         success_bonus: float = 1.0,
         terminate_on_success: bool = True,
+        render_mode: str | None = None,
+        render_size: int = 240,
     ) -> None:
+        EzPickle.__init__(self, goal, step_size, success_radius, success_bonus, terminate_on_success, render_mode, render_size)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        if int(render_size) < 16:
+            raise ValueError(f"render_size must be >= 16 pixels, got {render_size}")
+        self.render_mode = render_mode
+        self.render_size = int(render_size)
         self.goal = None if goal is None else np.asarray(goal, dtype=np.float64)
         if self.goal is not None and (self.goal.shape != (2,) or np.any(np.abs(self.goal) > 1)):
             raise ValueError(f"goal must be two numbers in [-1, 1], got {goal!r}")
@@ -62,6 +77,30 @@ class PointReach(gym.Env):
         success_now = bool(success[0])
         terminated = success_now and self.terminate_on_success
         return self._obs(), float(reward[0]), terminated, False, {"is_success": success_now}
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode is None:
+            gym.logger.warn("PointReach.render() was called without a render_mode; pass render_mode='rgb_array'")
+            return None
+        return _draw(self._pos, self._goal, self.success_radius, self.render_size)
+
+
+def _draw(pos: np.ndarray, goal: np.ndarray, success_radius: float, size: int) -> np.ndarray:
+    """An RGB frame of the arena [-1, 1]^2 (y up): border, goal disc of ``success_radius``, the point."""
+    frame = np.full((size, size, 3), 245, dtype=np.uint8)
+    frame[[0, -1], :] = frame[:, [0, -1]] = 120
+    scale = (size - 1) / 2.0
+    yy, xx = np.mgrid[0:size, 0:size]
+
+    def disc(center: np.ndarray, radius_px: float) -> np.ndarray:
+        cx, cy = (center[0] + 1.0) * scale, (1.0 - center[1]) * scale
+        return (xx - cx) ** 2 + (yy - cy) ** 2 <= radius_px**2
+
+    frame[disc(goal, max(success_radius * scale, 2.0))] = (120, 200, 120)
+    frame[disc(goal, 2.0)] = (30, 120, 30)
+    inside = np.linalg.norm(np.asarray(pos) - np.asarray(goal)) <= success_radius
+    frame[disc(pos, max(size / 40.0, 2.0))] = (40, 80, 220) if inside else (220, 50, 50)
+    return frame
 
 
 def _initial_state(rng: np.random.Generator, n: int, goal: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:

@@ -14,6 +14,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from gymnasium.utils import RecordConstructorArgs
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
 from sb3_pref.data.dataset import OfflineDataset
@@ -63,7 +64,7 @@ def _relabel(dataset: OfflineDataset, reward_model: Any) -> np.ndarray:
     return rewards
 
 
-class LearnedRewardWrapper(gym.Wrapper):
+class LearnedRewardWrapper(gym.Wrapper, RecordConstructorArgs):
     """Replace the env's reward by ``reward_model.predict(obs_before_step, action)``; keep the original in
     ``info["gt_reward"]``.
 
@@ -73,12 +74,19 @@ class LearnedRewardWrapper(gym.Wrapper):
     :param dataset: the offline data (``OfflineDataset``) that ``get_dataset()`` returns relabeled
     :param normalize: ``None`` (raw r-hat) or ``"minmax"``: scale r-hat to [0, 1] by its min and max over the
         dataset; the same affine map is applied to the rewards ``step()`` returns
+
+    The constructor arguments are recorded (``RecordConstructorArgs``, by reference: the model and the dataset are
+    not copied), so ``env.spec`` of a wrapper around a ``make_env`` env rebuilds it (``gym.make(env.spec)``: the same
+    reward model and dataset, the ``"minmax"`` scale fitted again from the dataset).
     """
 
     def __init__(
         self, env: gym.Env, reward_model: Any, dataset: OfflineDataset | None = None, normalize: str | None = None
     ) -> None:
-        super().__init__(env)
+        RecordConstructorArgs.__init__(
+            self, _disable_deepcopy=True, reward_model=reward_model, dataset=dataset, normalize=normalize
+        )
+        gym.Wrapper.__init__(self, env)
         obs_dim = _check_box(env.observation_space, "observation")
         act_dim = _check_box(env.action_space, "action")
         _check_reward_model(reward_model)
@@ -183,7 +191,7 @@ class RewardEnvRecipe:
         return env
 
 
-class VecLearnedRewardWrapper(VecEnvWrapper):
+class VecLearnedRewardWrapper(VecEnvWrapper, RecordConstructorArgs):
     """SB3 ``VecEnv`` wrapper: rewards ``reward_model.predict(obs_before_step, actions)`` for all envs in one
     batched call; the original rewards go to ``info["gt_reward"]``.
 
@@ -194,7 +202,8 @@ class VecLearnedRewardWrapper(VecEnvWrapper):
     """
 
     def __init__(self, venv: VecEnv, reward_model: Any) -> None:
-        super().__init__(venv)
+        VecEnvWrapper.__init__(self, venv)  # first: VecEnvWrapper's attribute lookup needs self.venv
+        RecordConstructorArgs.__init__(self, _disable_deepcopy=True, reward_model=reward_model)
         _check_box(venv.observation_space, "observation")
         _check_box(venv.action_space, "action")
         if reward_model is None:

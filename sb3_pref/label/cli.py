@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import signal
 import sys
@@ -43,10 +44,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--render-quality", choices=("fast", "full"), default="fast",
                         help="fast: no shadows/reflections/multisampling (7-12x faster on a CPU); full: MuJoCo defaults")
     parser.add_argument("--frame-size", type=int, default=160, help="frame width and height in pixels (default 160)")
-    parser.add_argument("--prefetch", type=int, default=3, help="pairs to render ahead of the person (default 3)")
+    parser.add_argument("--prefetch", type=int, default=3, help="pairs to render ahead of the person (default 3, at most 16)")
     parser.add_argument("--exit-when-done", action="store_true", help="stop the server once the budget is answered")
     parser.add_argument("--force", action="store_true", help="start over even if --out exists without a label log")
     parser.add_argument("--verbose", action="store_true", help="log every request")
+    parser.add_argument("--trust-pickle", action="store_true",
+                        help="load a pickled --dataset (LiRE .pkl) in full; by default only numpy arrays and builtin "
+                             "containers load, because a pickle can run code (docs/formats.md#pickles-and-trust)")
+    parser.add_argument("--max-threads", type=int, default=16,
+                        help="connections served at once (default 16); one more gets HTTP 503")
+    parser.add_argument("--timeout", type=float, default=30.0,
+                        help="seconds a connection may stay idle or stall mid-request (default 30)")
 
 
 def _load_score_model(path: str) -> Any:
@@ -66,34 +74,86 @@ def _fit_score_model(args: argparse.Namespace, dataset: Any) -> Any:
     return Pipeline(config, dataset, args.score_labels).score().output
 
 
-def run(args: argparse.Namespace) -> int:
-    from sb3_pref.label.server import LabelServer
-    from sb3_pref.label.session import LabelSession
+def check_arguments(args: argparse.Namespace) -> None:
+    """The checks that need no dataset, before anything is read or written (``DataError`` naming the flag)."""
+    from sb3_pref.label.session import FRAME_SIZES, MAX_BUDGET, MAX_PREFETCH
 
-    if not 1 <= args.frame_size <= 1024:
-        raise DataError(f"must be in [1, 1024], got {args.frame_size}", field="--frame-size")
-    if args.host not in ("127.0.0.1", "localhost"):
-        print(f"warning: binding to {args.host}: other machines can reach the page (the token still guards writes)",
-              file=sys.stderr)
-    from sb3_pref.pipeline import load_dataset  # the same reader as zoo/train.py --dataset, so the indices agree
-
-    dataset = load_dataset(args.env or "", args.dataset)
-    if args.env:
-        dataset.metadata["env"] = args.env
+    if args.n < 1:
+        raise DataError(f"the labeling budget must be positive, got {args.n}", field="--n")
+    if args.n > MAX_BUDGET:
+        raise DataError(f"the labeling budget must be at most {MAX_BUDGET}, got {args.n}", field="--n")
+    if args.segment_length < 1:
+        raise DataError(f"must be a positive number of steps, got {args.segment_length}", field="--segment-length")
+    if not 0 <= args.port <= 65535:
+        raise DataError(f"must be in [0, 65535], got {args.port}", field="--port")
+    lo, hi = FRAME_SIZES
+    if not lo <= args.frame_size <= hi:
+        raise DataError(f"must be in [{lo}, {hi}], got {args.frame_size}", field="--frame-size")
+    if not 0 <= args.prefetch <= MAX_PREFETCH:
+        raise DataError(f"must be in [0, {MAX_PREFETCH}], got {args.prefetch}", field="--prefetch")
+    if not 1 <= args.max_threads <= 1024:
+        raise DataError(f"must be in [1, 1024], got {args.max_threads}", field="--max-threads")
+    if not (math.isfinite(args.timeout) and 0 < args.timeout <= 3600):
+        raise DataError(f"must be a number of seconds in (0, 3600], got {args.timeout}", field="--timeout")
+    if Path(args.out).suffix not in (".csv", ".parquet"):
+        raise DataError(f"unknown labels file type {Path(args.out).suffix!r}; use .csv or .parquet", field="--out")
     if args.score_model and args.score_labels:
         raise DataError("give --score-model or --score-labels, not both", field="--score-labels")
+    if args.select == "disagreement" and not (args.score_model or args.score_labels):
+        raise DataError("--select disagreement needs --score-model PATH or --score-labels FILE", field="--score-model")
+
+
+def _serve_until_stopped(server: Any, session: Any, args: argparse.Namespace) -> None:
+    """Block until Ctrl-C, SIGTERM or (with --exit-when-done) the budget is answered."""
+    try:
+        while True:
+            time.sleep(0.25)
+            if args.exit_when_done and session.done:
+                break
+    except KeyboardInterrupt:
+        pass
+
+
+def run(args: argparse.Namespace) -> int:
+    """Validate every input, then bind the socket, then open the session (the first write): a start that fails
+    leaves no file behind, and a resumed session's files unchanged."""
+    from sb3_pref.label.render import metaworld_env_name
+    from sb3_pref.label.server import LabelServer, _loopback, resolve_bind_address
+    from sb3_pref.label.session import LabelSession, validate_options
+
+    check_arguments(args)
+    _, address = resolve_bind_address(args.host)
+    from sb3_pref.pipeline import load_dataset  # the same reader as zoo/train.py --dataset, so the indices agree
+
+    dataset = load_dataset(args.env or "", args.dataset, trust_pickle=args.trust_pickle)
+    if args.env:
+        dataset.metadata["env"] = args.env
+    validate_options(dataset, args.n, args.segment_length, args.split, args.prefetch, args.frame_size, flags=True)
+    if args.renderer == "mujoco" and metaworld_env_name(dataset.metadata.get("env"), dataset.metadata.get("suite")) is None:
+        raise DataError(
+            f"mujoco renders MetaWorld tasks only, and this dataset's env is {dataset.metadata.get('env')!r}; "
+            "use --renderer plot (or auto), or name the task with --env", field="--renderer",
+        )
     score_model = _load_score_model(args.score_model) if args.score_model else None
     if args.score_labels:
         score_model = _fit_score_model(args, dataset)
-    if args.select == "disagreement" and score_model is None:
-        raise DataError("--select disagreement needs --score-model PATH or --score-labels FILE", field="--score-model")
-    session = LabelSession(
-        dataset, args.out, n=args.n, select=args.select, seed=args.seed, segment_length=args.segment_length,
-        score_model=score_model, renderer=args.renderer, prefetch=args.prefetch, split=args.split, force=args.force,
-        frame_size=args.frame_size, dataset_path=args.dataset,
-        render_options={"camera": args.camera, "quality": args.render_quality},
-    )
-    server = LabelServer(session, args.host, args.port, verbose=args.verbose)
+    server = LabelServer(None, args.host, args.port, verbose=args.verbose, max_threads=args.max_threads,
+                         timeout=args.timeout)
+    if not _loopback(address):
+        where = "every IPv4 address" if address == "0.0.0.0" else "every address" if address == "::" else args.host
+        print(f"warning: listening on {where}: other machines can reach the page (the token still guards it)",
+              file=sys.stderr, flush=True)
+    try:
+        session = LabelSession(
+            dataset, args.out, n=args.n, select=args.select, seed=args.seed, segment_length=args.segment_length,
+            score_model=score_model, renderer=args.renderer, prefetch=args.prefetch, split=args.split,
+            force=args.force, frame_size=args.frame_size, dataset_path=args.dataset,
+            render_options={"camera": args.camera, "quality": args.render_quality},
+        )
+    except BaseException:
+        server.close(close_session=False)
+        raise
+    server.attach(session)
     if session.resumed_answers_:
         print(f"Resuming {session.out}: {session.resumed_answers_} of {session.n} pairs already answered.", flush=True)
     if session.renderer.note:
@@ -104,18 +164,15 @@ def run(args: argparse.Namespace) -> int:
     def _stop(signum: int, frame: Any) -> None:
         raise KeyboardInterrupt
 
-    signal.signal(signal.SIGTERM, _stop)
-    server.start()
-    if not args.no_browser:
-        webbrowser.open(server.url)
+    previous = signal.signal(signal.SIGTERM, _stop)
     try:
-        while True:
-            time.sleep(0.25)
-            if args.exit_when_done and session.done:
-                break
-    except KeyboardInterrupt:
-        pass
+        server.start()
+        if not args.no_browser:
+            webbrowser.open(server.url)
+        _serve_until_stopped(server, session, args)
     finally:
         server.close()
+        if previous is not None:  # None: a handler not installed from Python, which cannot be restored
+            signal.signal(signal.SIGTERM, previous)
     print(f"{session.store.n_answered} of {session.n} pairs answered; saved to {os.fspath(session.out)}", flush=True)
     return 0

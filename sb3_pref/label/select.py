@@ -10,6 +10,19 @@ from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.utils import DataError
 
 SELECT_METHODS = ("random", "disagreement")
+ENUMERATE_MAX_PAIRS = 1_000_000  # when random draws cannot find enough pairs, list them all if there are at most this many
+
+
+def count_segments(dataset: OfflineDataset, segment_length: int, split: str = "train") -> int:
+    """How many windows of ``segment_length`` steps fit in the episodes of ``split``."""
+    eps = dataset.split_episodes(split)
+    return int(np.maximum(dataset.episode_lengths[eps] - int(segment_length) + 1, 0).sum())
+
+
+def count_pairs(dataset: OfflineDataset, segment_length: int, split: str = "train") -> int:
+    """How many distinct pairs (either order, never a segment with itself) of such windows there are."""
+    s = count_segments(dataset, segment_length, split)
+    return s * (s - 1) // 2
 
 
 def pair_keys(dataset: OfflineDataset, pairs: np.ndarray) -> np.ndarray:
@@ -46,6 +59,15 @@ def random_pairs(
         keep &= ~np.all(cand[:, :2] == cand[:, 2:], axis=1) & ~np.isin(keys, seen)
         out = np.concatenate([out, cand[keep]], axis=0)
         seen = np.concatenate([seen, keys[keep]])
+        if len(out) >= n:
+            return out[:n]
+    if count_pairs(dataset, segment_length, split) <= ENUMERATE_MAX_PAIRS:  # few pairs left: list them all
+        ep, st = dataset.valid_starts(segment_length, split)
+        i, j = np.triu_indices(len(ep), k=1)
+        cand = np.stack([ep[i], st[i], ep[j], st[j]], axis=1).astype(np.int64)
+        cand = cand[~np.isin(pair_keys(dataset, cand), seen)]
+        cand = cand[rng.permutation(len(cand))[: n - len(out)]]
+        out = np.concatenate([out, cand], axis=0)
         if len(out) >= n:
             return out[:n]
     raise DataError(f"the {split!r} split has fewer than {n} distinct unlabeled pairs of {segment_length} steps", field="n")

@@ -1,5 +1,9 @@
 """``LabelServer``: the labeling page on a standard-library ``ThreadingHTTPServer``, bound to 127.0.0.1.
 
+IPv4 and IPv6 addresses (``::1``, ``::``) and host names are accepted as ``host``; ``0.0.0.0`` / ``::`` listen on
+every address. At most ``max_threads`` connections are served at once (one more gets a 503 and is closed), and
+each connection's socket has a ``timeout`` (seconds), so idle or slow clients cannot hold the server.
+
 Every request must carry the session token (``?token=...``; compared in constant time). Requests are
 validated before anything changes: the Host header, the path, the query parameters, the body size,
 its content type, its JSON shape, the pair id and the label. A malformed request gets a 4xx answer
@@ -12,10 +16,14 @@ segment's frames), ``POST /api/answer`` ``{"pair_id", "label", "seconds"}``, ``P
 
 from __future__ import annotations
 
+import errno
 import hmac
+import ipaddress
 import json
 import math
+import operator
 import secrets
+import socket
 import threading
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -30,6 +38,8 @@ from sb3_pref.utils import DataError
 MAX_BODY = 1024
 MAX_PAIR_ID = 2**31 - 1
 MAX_SECONDS = 24 * 3600.0
+MAX_THREADS = 16  # connections served at once (a browser opens about 6)
+TIMEOUT = 30.0  # seconds a connection may sit idle or stall mid-request
 # route -> (method, allowed query keys besides token, body schema {key: required})
 ROUTES: dict[str, tuple[str, frozenset[str], dict[str, bool] | None]] = {
     "/": ("GET", frozenset(), None),
@@ -43,6 +53,9 @@ SECURITY_HEADERS = {
     "X-Content-Type-Options": "nosniff",
     "Referrer-Policy": "no-referrer",
     "X-Frame-Options": "DENY",
+    "Cross-Origin-Opener-Policy": "same-origin",
+    "Cross-Origin-Resource-Policy": "same-origin",
+    "Permissions-Policy": "camera=(), microphone=(), geolocation=()",
     "Content-Security-Policy": (
         "default-src 'none'; script-src 'unsafe-inline'; style-src 'unsafe-inline'; img-src 'self'; "
         "connect-src 'self'; frame-ancestors 'none'; base-uri 'none'; form-action 'none'"
@@ -56,6 +69,14 @@ class BadRequest(Exception):
     def __init__(self, status: HTTPStatus, message: str) -> None:
         super().__init__(message)
         self.status = status
+
+
+def _is_ip(text: str) -> bool:
+    try:
+        ipaddress.ip_address(text)
+    except ValueError:
+        return False
+    return True
 
 
 def _pair_id(value: Any, name: str = "pair_id", from_query: bool = False) -> int:
@@ -73,9 +94,22 @@ class _Handler(BaseHTTPRequestHandler):
     server: _Server
     protocol_version = "HTTP/1.1"
     server_version = "sb3-pref-label"
+    disable_nagle_algorithm = True  # headers and body go out as two writes: do not hold the second for an ACK
     sys_version = ""
 
     # ------------------------------------------------------------------ plumbing
+    def setup(self) -> None:
+        self.timeout = self.server.request_timeout  # StreamRequestHandler applies it to the socket
+        super().setup()
+
+    def send_error(self, code: int, message: str | None = None, explain: str | None = None) -> None:
+        """http.server's own refusals (bad request line, headers too long...) as JSON, with the same headers."""
+        try:
+            status = HTTPStatus(code)
+        except ValueError:
+            status = HTTPStatus.BAD_REQUEST
+        self._refuse(status, message or status.phrase)
+
     def log_message(self, format: str, *args: Any) -> None:  # http.server's signature
         if self.server.verbose:
             super().log_message(format, *args)
@@ -85,10 +119,12 @@ class _Handler(BaseHTTPRequestHandler):
         self.send_header("Content-Type", content_type)
         self.send_header("Content-Length", str(len(body)))
         self.send_header("Cache-Control", cache)
+        if self.close_connection:
+            self.send_header("Connection", "close")
         for k, v in SECURITY_HEADERS.items():
             self.send_header(k, v)
         self.end_headers()
-        if self.command != "HEAD":
+        if getattr(self, "command", None) != "HEAD":
             self.wfile.write(body)
 
     def _json(self, status: HTTPStatus, obj: Any) -> None:
@@ -109,6 +145,13 @@ class _Handler(BaseHTTPRequestHandler):
             self._refuse(HTTPStatus.BAD_REQUEST, str(exc.args[0] if exc.args else exc))
         except (BrokenPipeError, ConnectionResetError):
             pass
+        except TimeoutError:  # the body did not arrive (or the reply was not read) within the connection timeout
+            self.close_connection = True
+            try:
+                waited = f"{self.server.request_timeout:g}"
+                self._refuse(HTTPStatus.REQUEST_TIMEOUT, f"the request did not arrive within {waited} s")
+            except OSError:
+                pass
         except Exception as exc:  # a bug or a failed render: say so, keep serving
             self.server.errors.append(repr(exc))
             self._refuse(HTTPStatus.INTERNAL_SERVER_ERROR, f"{type(exc).__name__}: {exc}")
@@ -122,9 +165,21 @@ class _Handler(BaseHTTPRequestHandler):
 
     # ------------------------------------------------------------------ validation
     def _check_host(self) -> None:
+        """The Host header must name this server (against DNS rebinding). On a wildcard address (0.0.0.0, ::) any
+        IP literal is accepted too: a rebinding attack needs a domain name."""
         host = self.headers.get("Host", "")
-        if host not in self.server.allowed_hosts:
-            raise BadRequest(HTTPStatus.MISDIRECTED_REQUEST, f"Host {host[:60]!r} is not this server")
+        if host in self.server.allowed_hosts:
+            return
+        if self.server.wildcard:
+            name, _, port = host.rpartition(":")
+            try:
+                ipaddress.ip_address(name[1:-1] if name.startswith("[") and name.endswith("]") else name)
+            except ValueError:
+                pass
+            else:
+                if port == str(self.server.server_address[1]):
+                    return
+        raise BadRequest(HTTPStatus.MISDIRECTED_REQUEST, f"Host {host[:60]!r} is not this server")
 
     def _query(self, allowed: frozenset[str]) -> dict[str, str]:
         parts = urlsplit(self.path)
@@ -155,7 +210,7 @@ class _Handler(BaseHTTPRequestHandler):
             raise BadRequest(HTTPStatus.UNSUPPORTED_MEDIA_TYPE, f"Content-Type must be application/json, got {ctype!r}")
         raw = self.rfile.read(int(length))
         try:
-            body = json.loads(raw.decode("utf-8"), parse_constant=lambda c: None)
+            body = json.loads(raw.decode("utf-8"), parse_constant=float)  # NaN, Infinity: refused by the field checks
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise BadRequest(HTTPStatus.BAD_REQUEST, f"body is not valid JSON ({exc})") from exc
         if not isinstance(body, dict):
@@ -179,6 +234,8 @@ class _Handler(BaseHTTPRequestHandler):
             raise BadRequest(HTTPStatus.METHOD_NOT_ALLOWED, f"{route} takes {method}, not {self.command}")
         query = self._query(allowed)
         session = self.server.session
+        if session is None:
+            raise BadRequest(HTTPStatus.SERVICE_UNAVAILABLE, "the labeling session is still starting")
         if route == "/":
             self._send(HTTPStatus.OK, PAGE.encode(), "text/html; charset=utf-8")
         elif route == "/api/state":
@@ -208,7 +265,9 @@ class _Handler(BaseHTTPRequestHandler):
                 if seconds is not None:
                     ok = isinstance(seconds, (int, float)) and not isinstance(seconds, bool)
                     if not ok or not math.isfinite(seconds) or not 0 <= seconds <= MAX_SECONDS:
-                        raise BadRequest(HTTPStatus.BAD_REQUEST, f"seconds must be a number in [0, {MAX_SECONDS:.0f}]")
+                        got = str(seconds)[:20]
+                        raise BadRequest(HTTPStatus.BAD_REQUEST,
+                                         f"seconds must be a finite number in [0, {MAX_SECONDS:.0f}], got {got!r}")
                 session.answer(pid, label, seconds)
             elif route == "/api/skip":
                 session.skip(pid)
@@ -218,40 +277,195 @@ class _Handler(BaseHTTPRequestHandler):
 
 
 class _Server(ThreadingHTTPServer):
+    """A ``ThreadingHTTPServer`` with at most ``max_threads`` handler threads (a connection over the cap gets a
+    503 from the accepting thread and is closed) and a socket timeout per connection."""
+
     daemon_threads = True
     allow_reuse_address = True
 
-    session: LabelSession
+    session: LabelSession | None
     token: str
     allowed_hosts: set[str]
+    wildcard: bool
     verbose: bool
     errors: list[str]
+
+    def __init__(self, address: tuple[Any, ...], family: socket.AddressFamily, max_threads: int, timeout: float) -> None:
+        self.address_family = family
+        self.max_threads = int(max_threads)
+        self.request_timeout = float(timeout)
+        self._slots = threading.BoundedSemaphore(self.max_threads)
+        self._count_lock = threading.Lock()
+        self.active_threads = 0
+        self.peak_threads = 0
+        self.busy_refusals = 0
+        super().__init__(address, _Handler)
+
+    def process_request(self, request: Any, client_address: Any) -> None:
+        if not self._slots.acquire(blocking=False):
+            self.busy_refusals += 1
+            self._refuse_busy(request)
+            self.shutdown_request(request)
+            return
+        with self._count_lock:
+            self.active_threads += 1
+            self.peak_threads = max(self.peak_threads, self.active_threads)
+        try:
+            super().process_request(request, client_address)
+        except BaseException:
+            self._release()
+            raise
+
+    def process_request_thread(self, request: Any, client_address: Any) -> None:
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self._release()
+
+    def _release(self) -> None:
+        with self._count_lock:
+            self.active_threads -= 1
+        self._slots.release()
+
+    def _refuse_busy(self, request: socket.socket) -> None:
+        body = json.dumps({"error": f"the server is busy ({self.max_threads} connections open); try again"}).encode()
+        head = ["HTTP/1.1 503 Service Unavailable", "Content-Type: application/json; charset=utf-8",
+                f"Content-Length: {len(body)}", "Cache-Control: no-store", "Connection: close", "Retry-After: 1"]
+        head += [f"{k}: {v}" for k, v in SECURITY_HEADERS.items()]
+        try:
+            request.settimeout(1.0)
+            request.sendall(("\r\n".join(head) + "\r\n\r\n").encode() + body)
+            request.shutdown(socket.SHUT_WR)
+            # read what the client already sent, briefly: closing with unread data would reset the connection
+            # and could destroy the 503 before the client reads it
+            request.settimeout(0.05)
+            for _ in range(16):
+                if not request.recv(4096):
+                    break
+        except OSError:
+            pass
+
+
+def _loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def resolve_bind_address(host: str) -> tuple[socket.AddressFamily, str]:
+    """The address family and address to bind for ``host`` (an IPv4/IPv6 literal, ``[::1]`` or a name)."""
+    if not isinstance(host, str) or not host.strip():
+        raise DataError(f"must be an IP address or a host name, got {host!r}", field="--host")
+    name = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    if name == "localhost":
+        return socket.AF_INET, "127.0.0.1"
+    try:
+        ip = ipaddress.ip_address(name)
+    except ValueError:
+        try:
+            infos = socket.getaddrinfo(name, None, type=socket.SOCK_STREAM)
+        except (socket.gaierror, UnicodeError) as exc:
+            raise DataError(f"cannot resolve {host!r} ({getattr(exc, 'strerror', None) or exc})", field="--host") from exc
+        family, _, _, _, sockaddr = infos[0]
+        return socket.AddressFamily(family), str(sockaddr[0])
+    return (socket.AF_INET6 if ip.version == 6 else socket.AF_INET), str(ip)
 
 
 class LabelServer:
     """Serves a ``LabelSession`` on ``host:port`` (port 0 = a free port) with a random session token.
 
     ``url`` is the address to open (it holds the token). ``start()`` serves on a background thread,
-    ``serve_forever()`` on this one; ``close()`` stops serving and the renderer.
+    ``serve_forever()`` on this one; ``close()`` stops serving and the renderer. The socket is bound here, so
+    ``session`` may be ``None`` and ``attach``-ed later: ``sb3-pref label`` binds before it writes anything.
+    A failure to bind is a ``DataError`` naming ``--host`` or ``--port``.
+
+    :param max_threads: connections served at once; one more gets a 503 and is closed
+    :param timeout: seconds a connection may be idle (keep-alive) or stall in the middle of a request
     """
 
-    def __init__(self, session: LabelSession, host: str = "127.0.0.1", port: int = 0, token: str | None = None,
-                 verbose: bool = False) -> None:
+    def __init__(self, session: LabelSession | None, host: str = "127.0.0.1", port: int = 0, token: str | None = None,
+                 verbose: bool = False, max_threads: int = MAX_THREADS, timeout: float = TIMEOUT) -> None:
+        try:
+            ok = not isinstance(port, bool) and 0 <= operator.index(port) <= 65535  # an int (numpy's too)
+        except TypeError:
+            ok = False
+        if not ok:
+            raise DataError(f"must be in [0, 65535], got {port!r}", field="--port")
+        port = operator.index(port)
+        if not (isinstance(max_threads, int) and max_threads >= 1):
+            raise DataError(f"must be a positive integer, got {max_threads!r}", field="max_threads")
+        if not (isinstance(timeout, (int, float)) and math.isfinite(timeout) and timeout > 0):
+            raise DataError(f"must be a positive number of seconds, got {timeout!r}", field="timeout")
+        family, address = resolve_bind_address(host)
+        try:
+            self._httpd = _Server((address, port), family, max_threads, timeout)
+        except OSError as exc:
+            shown = f"[{address}]:{port}" if family == socket.AF_INET6 else f"{address}:{port}"
+            reason = exc.strerror or str(exc)
+            if exc.errno == errno.EADDRINUSE:
+                raise DataError(f"port {port} is in use on {address} ({reason}); choose another --port, or 0 for "
+                                "any free port", field="--port") from exc
+            if exc.errno == errno.EACCES:
+                raise DataError(f"not allowed to listen on {shown} ({reason}); ports below 1024 need privileges",
+                                field="--port") from exc
+            hint = " (is IPv6 enabled on this machine?)" if family == socket.AF_INET6 else ""
+            raise DataError(f"cannot listen on {shown} ({reason}){hint}", field="--host") from exc
         self.session = session
         self.token = token or secrets.token_urlsafe(24)
-        self._httpd = _Server((host, int(port)), _Handler)
         self._httpd.session = session
         self._httpd.token = self.token
         self._httpd.verbose = verbose
         self._httpd.errors = []
         self.host, self.port = host, int(self._httpd.server_address[1])
-        names = {host, "localhost", "127.0.0.1"} if host in ("127.0.0.1", "localhost") else {host}
+        self.address, self.family = address, family
+        self.wildcard = ipaddress.ip_address(address).is_unspecified if _is_ip(address) else False
+        self._httpd.wildcard = self.wildcard
+        if family == socket.AF_INET6:
+            names = {f"[{address}]"}
+        else:
+            names = {address}
+        if _loopback(address) or self.wildcard:
+            names |= {"localhost", "127.0.0.1", "[::1]"}
+        if self.wildcard:
+            names |= {socket.gethostname(), socket.getfqdn()}
+        if not _is_ip(host.strip("[]")):
+            names.add(host)
         self._httpd.allowed_hosts = {f"{h}:{self.port}" for h in names}
         self._thread: threading.Thread | None = None
 
+    def attach(self, session: LabelSession) -> LabelServer:
+        """Serve ``session`` (for a server made with ``session=None``)."""
+        self.session = session
+        self._httpd.session = session
+        return self
+
+    @property
+    def max_threads(self) -> int:
+        return self._httpd.max_threads
+
+    @property
+    def timeout(self) -> float:
+        return self._httpd.request_timeout
+
+    @property
+    def threads(self) -> dict[str, int]:
+        """Handler threads now (``active``), the most at once (``peak``), connections refused at the cap (``refused``)."""
+        return {"active": self._httpd.active_threads, "peak": self._httpd.peak_threads,
+                "refused": self._httpd.busy_refusals}
+
     @property
     def url(self) -> str:
-        return f"http://{self.host}:{self.port}/?token={self.token}"
+        """The page's address on this machine (for a wildcard bind: its loopback address)."""
+        if self.wildcard:
+            shown = "[::1]" if self.family == socket.AF_INET6 else "127.0.0.1"
+        elif _is_ip(self.host.strip("[]")):
+            shown = f"[{self.address}]" if self.family == socket.AF_INET6 else self.address
+        else:
+            shown = self.host
+        return f"http://{shown}:{self.port}/?token={self.token}"
 
     @property
     def errors(self) -> list[str]:
@@ -271,7 +485,7 @@ class LabelServer:
             self._httpd.shutdown()
             self._thread.join(timeout=10)
         self._httpd.server_close()
-        if close_session:
+        if close_session and self.session is not None:
             self.session.close()
 
     def __enter__(self) -> LabelServer:

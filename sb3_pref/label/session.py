@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import threading
 import time
+import warnings
 from collections import OrderedDict
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
@@ -17,12 +18,68 @@ from typing import Any
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.data.preferences import PreferenceDataset
 from sb3_pref.label.render import MetaWorldRenderer, TrajectoryRenderer, make_renderer, sprite_jpeg
-from sb3_pref.label.select import SELECT_METHODS, select_pairs
+from sb3_pref.label.select import SELECT_METHODS, count_pairs, select_pairs
 from sb3_pref.label.store import LABELS, LabelStore
 from sb3_pref.utils import DataError
 
 Renderer = TrajectoryRenderer | MetaWorldRenderer
 SegmentKey = tuple[int, int, int]  # (episode, start, length)
+MAX_BUDGET = 100_000  # answers per session: ~80 hours at 3 s a label; keeps the plan (one log line) small
+MAX_PREFETCH = 16
+FRAME_SIZES = (16, 1024)
+MAX_SPRITE_WIDTH = 65_500  # a segment's frames side by side in one JPEG: JPEG's size limit
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def validate_options(
+    dataset: OfflineDataset,
+    n: int = 50,
+    segment_length: int = 25,
+    split: str = "train",
+    prefetch: int = 3,
+    frame_size: int = 160,
+    flags: bool = False,
+) -> None:
+    """Check a session's options against ``dataset`` before anything is written; raises ``DataError``.
+
+    With ``flags=True`` the errors name the ``sb3-pref label`` flags (``--n``) rather than the arguments (``n``).
+    """
+
+    def field(name: str) -> str:
+        return "--" + name.replace("_", "-") if flags else name
+
+    if not _is_int(segment_length) or segment_length < 1:
+        raise DataError(f"must be a positive number of steps, got {segment_length!r}", field=field("segment_length"))
+    if not _is_int(n) or n < 1:
+        raise DataError(f"the labeling budget must be positive, got {n!r}", field=field("n"))
+    if n > MAX_BUDGET:
+        raise DataError(f"the labeling budget must be at most {MAX_BUDGET}, got {n}", field=field("n"))
+    if not _is_int(prefetch) or prefetch > MAX_PREFETCH or (flags and prefetch < 0):
+        raise DataError(f"must be in [{0 if flags else -1}, {MAX_PREFETCH}], got {prefetch!r}", field=field("prefetch"))
+    lo, hi = FRAME_SIZES
+    if not _is_int(frame_size) or not lo <= frame_size <= hi:
+        raise DataError(f"must be in [{lo}, {hi}], got {frame_size!r}", field=field("frame_size"))
+    eps = dataset.split_episodes(split)
+    longest = int(dataset.episode_lengths[eps].max()) if eps.size else 0
+    if segment_length > longest:
+        raise DataError(
+            f"no episode in split {split!r} is at least {segment_length} steps long (the longest has {longest})",
+            field=field("segment_length"),
+        )
+    if frame_size * segment_length > MAX_SPRITE_WIDTH:
+        raise DataError(
+            f"{segment_length} frames of {frame_size} px make a {frame_size * segment_length} px wide image, over "
+            f"the {MAX_SPRITE_WIDTH} px JPEG limit; use a smaller --frame-size", field=field("frame_size"),
+        )
+    available = count_pairs(dataset, segment_length, split)
+    if n > available:
+        raise DataError(
+            f"the {split!r} split has only {available} distinct pairs of {segment_length}-step segments, "
+            f"fewer than the budget {n}", field=field("n"),
+        )
 
 
 class RenderQueue:
@@ -102,8 +159,8 @@ class LabelSession:
     ) -> None:
         if select not in SELECT_METHODS:
             raise DataError(f"unknown selection {select!r}; expected one of {SELECT_METHODS}", field="select")
-        if n <= 0:
-            raise DataError(f"the labeling budget must be positive, got {n}", field="n")
+        validate_options(dataset, n, segment_length, split, prefetch,
+                         frame_size if isinstance(renderer, str) else FRAME_SIZES[0])
         if select == "disagreement" and score_model is None:
             raise DataError("--select disagreement needs a score ensemble (--score-model PATH)", field="score_model")
         self.dataset = dataset
@@ -126,34 +183,63 @@ class LabelSession:
         self, renderer: Renderer | str, frame_size: int, dataset_path: str | os.PathLike | None,
         render_options: dict[str, Any] | None,
     ) -> None:
+        """Everything that can fail (the first plan, the renderer) happens before the first line is written."""
         resumed = len(self.store.plan_) > 0
-        self.store.start_session(
-            n=self.n, select=self.select, seed=self.seed, split=self.split, resumed=resumed,
-            dataset_path=None if dataset_path is None else os.fspath(dataset_path),
-        )
-        self.resumed_answers_ = self.store.n_answered
-        self._ensure_plan()
+        self.exhausted_: str | None = None
+        pairs = self._pairs_to_plan()
         if isinstance(renderer, str):
             self.renderer = make_renderer(self.dataset, renderer, frame_size, frame_size, **(render_options or {}))
         else:
             self.renderer = renderer
+        try:
+            self.store.start_session(
+                n=self.n, select=self.select, seed=self.seed, split=self.split, resumed=resumed,
+                dataset_path=None if dataset_path is None else os.fspath(dataset_path),
+            )
+            if pairs is not None:
+                self.store.add_plan(pairs)
+        except BaseException:
+            close = getattr(self.renderer, "close", None) if isinstance(renderer, str) else None
+            if close is not None:
+                close()
+            raise
+        self.resumed_answers_ = self.store.n_answered
         self.render_queue = RenderQueue(self.renderer)
         self._shown_at: dict[int, float] = {}
         self.warm()
 
     # ------------------------------------------------------------------ queue
-    def _ensure_plan(self) -> None:
-        """Plan enough pairs that the budget can be met even after skips (new batches never repeat a planned pair)."""
+    def _pairs_to_plan(self) -> Any:
+        """The pairs to add so that the budget can be met even after skips (``None``: enough are planned).
+        New batches never repeat a planned pair."""
         need = self.n - self.store.n_answered
         pending = len(self.store.pending())
         if need <= 0 or pending >= need:
-            return
-        batch = max(need - pending, min(self.n, 50))
-        pairs = select_pairs(
+            return None
+        available = count_pairs(self.dataset, self.segment_length, self.split) - len(self.store.plan_)
+        batch = min(max(need - pending, min(self.n, 50)), available)  # planned pairs are distinct: what is left
+        if batch < need - pending:
+            self.exhausted_ = f"every distinct pair of {self.segment_length}-step segments in {self.split!r} is planned"
+        if batch <= 0:
+            return None
+        return select_pairs(
             self.dataset, batch, self.select, self.segment_length, self.split,
             seed=self.seed + len(self.store.plan_), score_model=self.score_model, exclude=self.store.plan_,
         )
-        self.store.add_plan(pairs)
+
+    def _ensure_plan(self) -> None:
+        """Plan more pairs after an answer or skip. That answer is already on disk, so running out of distinct
+        pairs (after many skips) does not fail it: the session ends early instead (``exhausted_``)."""
+        try:
+            pairs = self._pairs_to_plan()
+        except DataError as exc:
+            self.exhausted_ = str(exc)
+            return
+        if pairs is not None:
+            try:
+                self.store.add_plan(pairs)
+            except OSError as exc:  # rolled back in memory and on disk; the next answer or skip plans again
+                warnings.warn(f"could not add pairs to the plan ({exc}); will retry")
 
     def _keys(self, pair_id: int) -> tuple[SegmentKey, SegmentKey]:
         e1, s1, e2, s2 = (int(x) for x in self.store.plan_[pair_id])
@@ -161,7 +247,10 @@ class LabelSession:
 
     @property
     def done(self) -> bool:
-        return self.store.n_answered >= self.n
+        """The budget is answered (or every distinct pair of the split has been asked)."""
+        if self.store.n_answered >= self.n:
+            return True
+        return self.exhausted_ is not None and len(self.store.pending()) == 0
 
     def upcoming(self, k: int | None = None) -> list[int]:
         """Ids of the next pairs to ask, current first (empty when the budget is spent)."""
@@ -266,7 +355,10 @@ class LabelSession:
                 "last_seconds": None if last_answer is None else last_answer.get("seconds"),
                 "mean_seconds": float(secs.mean()) if secs.size else None,
                 "renderer": self.renderer.name,
-                "note": getattr(self.renderer, "note", ""),
+                "note": "; ".join(x for x in (
+                    getattr(self.renderer, "note", ""), self.store.export_error_,
+                    None if self.exhausted_ is None else f"no more pairs to ask ({self.exhausted_})",
+                ) if x),
                 "out": os.fspath(self.store.out),
             }
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import time
 import warnings
@@ -43,7 +44,19 @@ def log_path_for(out: str | os.PathLike) -> Path:
 
 
 def dataset_fingerprint(dataset: OfflineDataset) -> dict[str, Any]:
-    """A cheap identity of a dataset: sizes plus a hash of episode offsets and a strided sample of observations."""
+    """The dataset's identity: sizes and ``OfflineDataset.fingerprint()`` (every row of every array, rewards
+    included), the same one label files record."""
+    return {
+        "transitions": len(dataset),
+        "episodes": dataset.n_episodes,
+        "obs_dim": dataset.obs_dim,
+        "act_dim": dataset.act_dim,
+        "sha256": dataset.fingerprint(),
+    }
+
+
+def _legacy_fingerprint(dataset: OfflineDataset) -> dict[str, Any]:
+    """The fingerprint of logs written before the full one (a strided sample, no rewards): read, never written."""
     h = hashlib.sha1()
     h.update(np.ascontiguousarray(dataset.episode_starts, dtype=np.int64).tobytes())
     step = max(1, len(dataset) // 4096)
@@ -106,7 +119,10 @@ class LabelStore:
         self.sessions_: list[dict[str, Any]] = []
         self.n_events_ = 0
         self.read_only = read_only
+        self.export_error_: str | None = None  # the last failed re-export of ``out`` (the log still has the event)
         self._fh: Any = None
+        self._closed = False
+        self._broken: str | None = None  # set when a failed write could not be undone on disk
         if read_only:
             if not self.log_path.exists():
                 raise DataError("label log not found", self.log_path)
@@ -117,17 +133,26 @@ class LabelStore:
                 f"{self.out} already exists but has no label log {self.log_path.name}; "
                 "pass force=True (--force) to start over, or choose another --out"
             )
-        self.log_path.parent.mkdir(parents=True, exist_ok=True)
-        new_file = not self.log_path.exists()
-        self._fh = open(self.log_path, "ab")  # held open, with the lock, until close()
+        if not self.log_path.exists():
+            return  # a new log is created by the first append, so a session that fails to start leaves no file
+        self._fh = open(self.log_path, "ab", buffering=0)  # held open, with the lock, until close()
         self._lock()
-        if new_file:
-            _fsync_dir(self.log_path.parent)
         try:
             self._replay(repair=True)
         except BaseException:
             self.close()
             raise
+
+    def _create(self) -> None:
+        """Create the log (first append of a new session): exclusively, so two new sessions cannot both own it."""
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            fd = os.open(self.log_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_EXCL, 0o666)
+        except FileExistsError as exc:
+            raise DataError("another labeling session is writing this log; stop it first", self.log_path) from exc
+        self._fh = open(fd, "ab", buffering=0)
+        self._lock()
+        _fsync_dir(self.log_path.parent)
 
     def _lock(self) -> None:
         try:
@@ -143,6 +168,7 @@ class LabelStore:
 
     def close(self) -> None:
         """Release the log (and its lock)."""
+        self._closed = True
         if self._fh is not None:
             self._fh.close()
             self._fh = None
@@ -176,7 +202,8 @@ class LabelStore:
             try:
                 self._apply(event, check_header=True)
             except DataError as exc:
-                raise DataError(f"line {number}: {exc}", self.log_path, exc.field) from exc
+                message = str(exc).removeprefix(f"field '{exc.field}': ") if exc.field else str(exc)
+                raise DataError(f"line {number}: {message}", self.log_path, exc.field) from exc
 
     def _check_pair_id(self, pair_id: Any) -> int:
         if isinstance(pair_id, bool) or not isinstance(pair_id, int) or not 0 <= pair_id < len(self.plan_):
@@ -201,6 +228,10 @@ class LabelStore:
             pid = self._check_pair_id(event.get("pair_id"))
             if event.get("label") not in LABELS:
                 raise DataError(f"label {event.get('label')!r} is not one of {sorted(LABELS)}", field="label")
+            seconds = event.get("seconds")
+            if seconds is not None and (isinstance(seconds, bool) or not isinstance(seconds, (int, float))
+                                        or not math.isfinite(seconds) or seconds < 0):
+                raise DataError(f"seconds must be a finite number >= 0 or null, got {seconds!r}", field="seconds")
             if pid in self.answers_ or pid in self.skipped_:
                 raise DataError(f"pair {pid} is already answered", field="pair_id")
             self.answers_[pid] = event
@@ -224,7 +255,8 @@ class LabelStore:
 
     def _check_session(self, event: dict[str, Any]) -> None:
         fp = event.get("dataset")
-        if fp != self.fingerprint:
+        mine = self.fingerprint if not (isinstance(fp, dict) and "sha1" in fp) else _legacy_fingerprint(self.dataset)
+        if fp != mine:
             raise DataError(
                 f"the log was written for another dataset ({fp}); this one is {self.fingerprint}", field="dataset"
             )
@@ -239,27 +271,60 @@ class LabelStore:
         """Validate ``event`` against the state, write it with fsync, apply it, and re-export ``out``."""
         event = dict(event)
         event.setdefault("t", round(time.time(), 3))
-        line = (json.dumps(event, separators=(",", ":"), allow_nan=False) + "\n").encode()
-        if len(line) > MAX_LINE_BYTES:
-            raise DataError(f"event of {len(line)} bytes is too large", field="event")
-        if self._fh is None:
+        if self.read_only or self._closed:
             raise DataError("this store is read-only or closed", self.log_path)
-        # _apply validates: it raises before anything is written; if the write fails, the state is rolled back.
+        if self._broken is not None:
+            raise DataError(f"a failed write could not be undone ({self._broken}); restart to resume from the log",
+                            self.log_path)
+        # _apply validates: it raises before anything is written; if the write fails, the state and the file are
+        # rolled back, so the same event can be appended again.
         snapshot = (self.plan_, dict(self.answers_), set(self.skipped_), list(self.actions_), len(self.sessions_))
         n_events = self.n_events_
         self._apply(event)
         try:
-            self._fh.write(line)
-            self._fh.flush()
-            os.fsync(self._fh.fileno())
+            try:
+                line = (json.dumps(event, separators=(",", ":"), allow_nan=False) + "\n").encode()
+            except (TypeError, ValueError) as exc:
+                raise DataError(f"event is not JSON data ({exc})", field="event") from exc
+            if len(line) > MAX_LINE_BYTES:
+                raise DataError(f"event of {len(line)} bytes is too large", field="event")
+            if self._fh is None:
+                self._create()
+            fd = self._fh.fileno()
+            size = os.fstat(fd).st_size
         except BaseException:
-            self.plan_, self.answers_, self.skipped_, self.actions_, n_sessions = snapshot
-            self.n_events_ = n_events
-            del self.sessions_[n_sessions:]
+            self._rollback(snapshot, n_events)
+            raise
+        try:
+            view = memoryview(line)
+            while view:
+                view = view[os.write(fd, view):]
+            os.fsync(fd)
+        except BaseException as exc:
+            self._rollback(snapshot, n_events)
+            try:
+                os.ftruncate(fd, size)  # drop whatever part of the line got in
+            except OSError as undo_exc:
+                self._broken = f"{type(exc).__name__}: {exc}; then {type(undo_exc).__name__}: {undo_exc}"
+                raise exc from None
+            try:
+                os.fsync(fd)
+            except OSError:
+                pass  # the next successful fsync of this file makes the truncation durable along with its own line
             raise
         if event["event"] in ("session", "answer", "undo"):
-            self.export()
+            try:
+                self.export()
+                self.export_error_ = None
+            except Exception as exc:  # the event is on disk (the log is the record); out is rebuilt at the next one
+                self.export_error_ = f"could not write {self.out} ({type(exc).__name__}: {exc}); the log has every answer"
+                warnings.warn(self.export_error_)
         return event
+
+    def _rollback(self, snapshot: tuple[Any, ...], n_events: int) -> None:
+        self.plan_, self.answers_, self.skipped_, self.actions_, n_sessions = snapshot
+        self.n_events_ = n_events
+        del self.sessions_[n_sessions:]
 
     def start_session(self, **info: Any) -> dict[str, Any]:
         """Record that a (new or resumed) session starts, with the dataset fingerprint."""

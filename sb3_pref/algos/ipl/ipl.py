@@ -141,6 +141,9 @@ class IPL(IQL):
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "preferences", "_segments"]
 
+    def _samplers(self) -> dict[str, Any]:
+        return {**super()._samplers(), "segments": self._segments}
+
     # ------------------------------------------------------------------ data
     def set_preferences(self, preferences: PreferenceDataset) -> None:
         """Train on ``preferences`` from the next ``learn()``."""
@@ -160,7 +163,8 @@ class IPL(IQL):
                 f"but the spaces have shapes {self.observation_space.shape}, {self.action_space.shape}",
                 field="dataset",
             )
-        seed = int(th.randint(0, 2**62, (1,)).item())
+        saved = self._take_sampler_state("segments")  # resuming after load(): continue the saved stream
+        seed = 0 if saved is not None else int(th.randint(0, 2**62, (1,)).item())
         self._segments = SegmentSampler(
             prefs,
             self.policy.obs_mean.cpu().numpy(),
@@ -171,6 +175,8 @@ class IPL(IQL):
             self.device,
             seed,
         )
+        if saved is not None:
+            self._segments.generator.set_state(saved)
         return self._segments
 
     def _mix(self, per_step: th.Tensor, n_pref: int) -> th.Tensor:

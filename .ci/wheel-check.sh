@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# The wheel works on its own: build it, install it (core dependencies only) into a fresh venv, and run a tiny
+# `sb3-pref train` from a directory outside the repository (the paper's defaults come from the packaged YAMLs).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+repo="$(pwd)"
+work="$(mktemp -d)"
+python -m pip wheel -q --no-deps -w "$work/dist" .
+python3 -m venv "$work/venv"
+"$work/venv/bin/python" -m pip install -q --upgrade pip
+"$work/venv/bin/pip" install -q "torch==2.13.0" "$work"/dist/sb3_pref-*.whl
+cd "$work"
+export SB3_PREF_DATA="$work/cache"
+"$work/venv/bin/python" - <<'PY'
+from importlib.resources import files
+import sb3_pref
+assert "site-packages" in sb3_pref.__file__, sb3_pref.__file__  # the wheel, not the checkout
+assert files("sb3_pref").joinpath("hyperparams", "iql.yml").is_file()
+PY
+"$work/venv/bin/sb3-pref" train --algo iql --env point-reach -n 50 --eval-freq -1 --n-feedback 30 -f logs --verbose 0 \
+  -params data.source:policy data.policy:random data.n_episodes:20 feedback.segment_length:10 score.n_epochs:1 score.n_members:2 reward.n_epochs:1 \
+  augmentation.n_pairs:50 augmentation.n_candidates:100 augmentation.k_max:6 final_eval_episodes:2
+test -f logs/iql/point-reach_1/summary.json
+grep -q "n_timesteps: 50" logs/iql/point-reach_1/config.yml
+grep -q "iql.yml:default" logs/iql/point-reach_1/config.yml   # the packaged paper defaults were read
+echo "wheel check: ok ($work)"
+cd "$repo"
+rm -rf "$work"

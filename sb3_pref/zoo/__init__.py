@@ -1,0 +1,1 @@
+"""The zoo: rl-baselines3-zoo-style training (``sb3_pref.zoo_cli``), hyperparameter search (``optimize``)."""

@@ -1,0 +1,105 @@
+"""The figure scripts of benchmarks/ (plot_benchmark, plot_speed, plot_cuda_heatmap) and the figures they committed."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+FIGURES = ROOT / "docs" / "figures"
+
+
+def _load(name: str):
+    spec = importlib.util.spec_from_file_location(f"benchmarks_{name}", ROOT / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_committed_figures_are_small_pngs_and_named_in_the_docs():
+    pages = {p.name: p.read_text() for p in (ROOT / "docs").glob("*.md")}
+    for figure, page, script in [
+        ("figures/cuda_heatmap.png", "augmentation.md", "benchmarks/plot_cuda_heatmap.py"),
+        ("figures/bucket_accuracy.png", "augmentation.md", "benchmarks/plot_cuda_heatmap.py"),
+        ("figures/speed.png", "precision.md", "benchmarks/plot_speed.py"),
+        ("benchmark/curves.png", "benchmark.md", "benchmarks/plot_benchmark.py"),
+        ("benchmark/bars.png", "benchmark.md", "benchmarks/plot_benchmark.py"),
+    ]:
+        path = ROOT / "docs" / figure
+        assert path.read_bytes()[:4] == b"\x89PNG" and path.stat().st_size < 200_000, figure
+        assert f"]({figure})" in pages[page] and script in pages[page], (figure, page)
+
+
+def test_plot_benchmark_from_runs_then_from_curves_csv(tmp_path, capsys):
+    """Bars from results.csv alone; curves from the runs' evaluations.npz, which also writes curves.csv; then, the runs
+    gone, the same curves from curves.csv; and with neither, curves.png is left alone."""
+    script = _load("plot_benchmark")
+    committed = pd.read_csv(ROOT / "docs" / "benchmark" / "results.csv")
+    folder = tmp_path / "bench"
+    folder.mkdir()
+    committed.to_csv(folder / "results.csv", index=False)
+    assert script.main(["--dir", str(folder)]) == 0
+    assert "curves.png left as it is" in capsys.readouterr().out
+    assert (folder / "bars.png").exists() and not (folder / "curves.png").exists()
+
+    rng = np.random.default_rng(0)
+    for run in committed["run"]:
+        (folder / run).mkdir(parents=True)
+        np.savez(folder / run / "evaluations", timesteps=[5000, 10000], results=rng.normal(size=(2, 4)),
+                 ep_lengths=np.full((2, 4), 500), successes=rng.random((2, 4)) < 0.5)  # fmt: skip
+    assert script.main(["--dir", str(folder)]) == 0
+    from_runs, _ = script.read_rows(folder, folder)
+    curves = pd.read_csv(folder / "curves.csv")
+    assert len(curves) == 2 * len(committed) and list(curves.columns) == script.CURVE_COLUMNS
+    assert (folder / "curves.png").stat().st_size > 0
+    for run in committed["run"]:
+        (folder / run / "evaluations.npz").unlink()
+    from_csv, source = script.read_rows(folder, folder)
+    assert source.endswith(f"({len(committed)} runs)")
+    for a, b in zip(from_runs, from_csv, strict=True):
+        assert a["curve_steps"] == b["curve_steps"]
+        np.testing.assert_allclose(a["curve_return"], b["curve_return"])
+        np.testing.assert_allclose(a["curve_success"], b["curve_success"])
+    assert script.main(["--dir", str(tmp_path / "missing")]) == 2
+
+
+def test_plot_speed_reads_the_tables_of_the_docs(tmp_path, capsys):
+    script = _load("plot_speed")
+    assert script.seconds("4.04 ms") == pytest.approx(0.00404)
+    assert script.seconds("~2,460 s") == 2460.0 and script.seconds("21.48") == 21.48 and script.seconds("-") is None
+    assert script.main(["--out", str(tmp_path / "speed.png")]) == 0
+    out = capsys.readouterr().out
+    lines = dict(line.split(": ", 1) for line in out.splitlines() if not line.startswith("wrote"))
+    assert set(lines) == {"precision", "stages", "main", "eval"}  # the four tables, found in the two pages
+    assert "IQL gradient step" in lines["precision"] and "batched, 2 workers" in lines["eval"]
+    assert (tmp_path / "speed.png").stat().st_size < 200_000
+    docs = tmp_path / "docs"
+    docs.mkdir()
+    (docs / "precision.md").write_text("# no tables\n")
+    (docs / "zoo.md").write_text("")
+    with pytest.raises(SystemExit, match="no table whose header starts with"):
+        script.main(["--docs", str(docs), "--out", str(tmp_path / "x.png")])
+
+
+def test_plot_cuda_heatmap_small_run(tmp_path, one_thread):
+    script = _load("plot_cuda_heatmap")
+    gt = np.array([0.0, 1.0, 2.0, 3.0])
+    buckets = np.array([0, 0, 1, 1])
+    acc, counts = script.bucket_pair_agreement(gt, buckets, np.array([0, 1, 3]), np.array([2, 3, 1]), 2)
+    assert counts.tolist() == [[0, 2], [1, 0]]
+    assert acc[0, 1] == 1.0 and acc[1, 0] == 0.0 and np.isnan(acc[0, 0])
+    argv = ["--episodes", "60", "--n-feedback", "60", "--epochs", "10", "--n-pairs", "300", "--n-candidates", "500",
+            "--out", str(tmp_path)]  # fmt: skip
+    assert script.main(argv) == 0
+    summary = json.loads((tmp_path / "cuda_figures.json").read_text())
+    assert summary["dataset"] == "point-reach" and summary["k"] >= 10 and len(summary["inter_bucket_accuracy"]) == summary["k"]
+    first = {p: (tmp_path / p).read_bytes() for p in ("cuda_heatmap.png", "bucket_accuracy.png", "cuda_figures.json")}
+    assert script.main(argv) == 0  # fixed seeds: the same bytes
+    assert all((tmp_path / p).read_bytes() == data for p, data in first.items())

@@ -1,0 +1,224 @@
+"""gymnasium conventions of sb3_pref.envs: recorded constructor arguments, specs that rebuild the env, check_env
+without skip flags (render check included), rgb_array rendering, and the sb3_pref/<name>-v0 registrations.
+
+MuJoCo renders offscreen with MUJOCO_GL=osmesa (libosmesa6); where it cannot, the MetaWorld and DMControl tests
+that render skip with the reason (the point env renders with numpy and never skips).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "osmesa")  # before anything imports mujoco
+
+import pickle
+import subprocess
+import sys
+import warnings
+from functools import cache
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from conftest import linear_reward_dataset, return_prefs
+from gymnasium.utils.env_checker import check_env
+
+from sb3_pref import LearnedRewardWrapper
+from sb3_pref.envs import ENV_NAMESPACE, canonical_name, env_id, env_suite, known_names, make_env, register_envs
+from sb3_pref.envs.make import DMCAdapter, MetaWorldAdapter, SeedOnFirstReset, SuccessInfo
+from sb3_pref.envs.point import PointReach
+from sb3_pref.reward.ensemble import RewardEnsemble
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+# Small frames: offscreen rendering on CPU is slow, and check_env renders once per render mode.
+SMALL = {"box-close": {"width": 48, "height": 48}, "walker-walk": {"render_kwargs": {"width": 48, "height": 48}}}
+DIMS = {"point-reach": (4, 2), "box-close": (39, 4), "walker-walk": (24, 6)}
+
+
+RENDER_PROBE = (
+    "import mujoco\n"
+    "model = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size=\"0.1\"/></worldbody></mujoco>')\n"
+    "renderer = mujoco.Renderer(model, 16, 16)\n"
+    "renderer.update_scene(mujoco.MjData(model))\n"
+    "assert renderer.render().shape == (16, 16, 3)\n"
+)
+
+
+@cache
+def mujoco_render_problem() -> str | None:
+    """Why MuJoCo cannot render offscreen here (MUJOCO_GL as set), or None if it can. Probed in a subprocess: a
+    missing GL backend can abort the process instead of raising."""
+    backend = os.environ.get("MUJOCO_GL", "")
+    if backend == "osmesa":
+        import ctypes.util
+
+        if ctypes.util.find_library("OSMesa") is None:
+            return "MUJOCO_GL=osmesa but libOSMesa is missing (apt-get install -y libosmesa6)"
+    loaded = sys.modules.get("mujoco")
+    if loaded is not None and backend and loaded.GLContext.__module__ != f"mujoco.{backend}":
+        return f"mujoco was imported with the {loaded.GLContext.__module__} backend before MUJOCO_GL={backend} was set"
+    try:
+        probe = subprocess.run([sys.executable, "-c", RENDER_PROBE], capture_output=True, text=True, timeout=120)
+    except subprocess.TimeoutExpired:
+        return f"MuJoCo offscreen rendering (MUJOCO_GL={backend!r}) did not answer within 120 s"
+    if probe.returncode != 0:
+        tail = (probe.stderr.split("Exception ignored")[0].strip().splitlines() or ["no output"])[-1]
+        return f"MuJoCo cannot render offscreen here (MUJOCO_GL={backend!r}: {tail})"
+    return None
+
+
+def needs_render(name: str) -> None:
+    if name != "point-reach" and (problem := mujoco_render_problem()) is not None:
+        pytest.skip(problem)
+
+
+@cache
+def reward_model(name: str) -> RewardEnsemble:
+    """A tiny fitted RewardEnsemble with the env's observation and action widths."""
+    obs_dim, act_dim = DIMS[name]
+    ds = linear_reward_dataset(n_episodes=10, length=20, obs_dim=obs_dim, act_dim=act_dim, seed=0)
+    prefs = return_prefs(ds, 20, segment_length=5, seed=0)
+    return RewardEnsemble(kind="linear", n_members=2, hidden_sizes=(8, 8), n_epochs=1, random_state=0).fit(prefs)
+
+
+def _check(env: gym.Env) -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # check_env's advisory warnings (unbounded Boxes, wrapped env) are not failures
+        check_env(env)
+    env.close()
+
+
+# ---------------------------------------------------------------------- check_env, no skip flags
+@pytest.mark.parametrize("name", ["point-reach", "walker-walk", "box-close"])
+def test_check_env_passes_with_render_check(name):
+    needs_render(name)
+    env = make_env(name, **SMALL.get(name, {}))
+    assert env.spec is not None and env.spec.id == f"sb3_pref/{name}-v0"
+    assert "rgb_array" in env.metadata["render_modes"] and "human" not in env.metadata["render_modes"]
+    _check(env)
+
+
+@pytest.mark.parametrize("name", ["point-reach", "walker-walk", "box-close"])
+def test_check_env_passes_around_learned_reward_wrapper(name):
+    needs_render(name)
+    model = reward_model(name)
+    env = LearnedRewardWrapper(make_env(name, **SMALL.get(name, {})), model)
+    _check(env)
+    # The spec rebuilds the wrapper with the same (not a copied) reward model.
+    assert env.spec.additional_wrappers[-1].name == "LearnedRewardWrapper"
+    assert env.spec.additional_wrappers[-1].kwargs["reward_model"] is model
+
+
+# ---------------------------------------------------------------------- rendering
+@pytest.mark.parametrize("name", ["point-reach", "walker-walk", "box-close"])
+def test_rgb_array_rendering(name):
+    needs_render(name)
+    env = make_env(name, seed=0, render_mode="rgb_array", **SMALL.get(name, {}))
+    assert env.render_mode == "rgb_array" and "rgb_array" in env.metadata["render_modes"]
+    assert env.metadata["render_fps"] > 0
+    env.reset()
+    frame = env.render()
+    assert isinstance(frame, np.ndarray) and frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
+    if name != "point-reach":
+        assert frame.shape[:2] == (48, 48)
+    env.close()
+
+
+def test_point_env_draws_the_point_and_the_goal():
+    env = make_env("point-reach", seed=0, render_mode="rgb_array", render_size=64)
+    env.reset()
+    first = env.render()
+    assert first.shape == (64, 64, 3) and len(np.unique(first.reshape(-1, 3), axis=0)) >= 4
+    env.step(np.ones(2, dtype=np.float32))
+    assert not np.array_equal(first, env.render()), "the point moved"
+    with pytest.raises(ValueError, match="render_mode must be None or one of"):
+        PointReach(render_mode="human")
+
+
+# ---------------------------------------------------------------------- registration and specs
+def test_registered_ids_make_the_same_env_as_make_env():
+    ids = register_envs()
+    assert {"sb3_pref/point-reach-v0", "sb3_pref/box-close-v0", "sb3_pref/walker-walk-v0"} <= set(ids)
+    n = len(gym.registry)
+    assert register_envs() == ids and len(gym.registry) == n, "idempotent"
+    env = gym.make("sb3_pref/point-reach-v0", seed=3)
+    ref = make_env("point-reach", seed=3)
+    np.testing.assert_array_equal(env.reset()[0], ref.reset()[0])
+    a = np.array([0.3, -0.2], dtype=np.float32)
+    np.testing.assert_array_equal(env.step(a)[0], ref.step(a)[0])
+    assert env.spec.id == "sb3_pref/point-reach-v0" and env.spec.kwargs["seed"] == 3
+    # The other gymnasium id syntax: import the module, then make.
+    assert gym.make("sb3_pref.envs:sb3_pref/point-reach-v0").spec.id == "sb3_pref/point-reach-v0"
+    # Our ids are names make_env accepts too, and not listed twice among the known names.
+    assert canonical_name("sb3_pref/box-close-v0") == "box-close" and env_suite("sb3_pref/walker-walk-v0") == "dmc"
+    assert env_id("box-close-v3") == "sb3_pref/box-close-v0" and ENV_NAMESPACE == "sb3_pref"
+    assert not any(n.startswith("sb3_pref/box-close") for n in known_names())
+
+
+def test_registered_metaworld_id():
+    env = gym.make("sb3_pref/box-close-v0", seed=5)
+    ref = make_env("box-close", seed=5)
+    np.testing.assert_array_equal(env.reset()[0], ref.reset()[0])
+    a = np.full(4, 0.5, dtype=np.float32)
+    np.testing.assert_array_equal(env.step(a)[0], ref.step(a)[0])
+
+
+def test_spec_rebuilds_make_env_with_its_arguments():
+    env = make_env("point-reach", seed=7, max_episode_steps=12, goal=None)
+    spec = env.spec
+    assert spec.kwargs == {
+        "task": "point-reach", "seed": 7, "obs_order": "dm_control", "goals": "random", "max_episode_steps": 12, "goal": None,
+    }  # fmt: skip
+    assert spec.additional_wrappers == ()
+    copy = gym.make(spec)
+    obs, obs_copy = env.reset()[0], copy.reset()[0]
+    np.testing.assert_array_equal(obs, obs_copy)
+    steps = 0
+    while True:
+        steps += 1
+        if copy.step(np.zeros(2, dtype=np.float32))[3]:
+            break
+    assert steps == 12
+    # A plain gymnasium id keeps its own spec, plus the wrappers' recorded arguments.
+    pend = make_env("Pendulum-v1", seed=5)
+    names = [w.name for w in pend.spec.additional_wrappers]
+    assert pend.spec.id == "Pendulum-v1" and names[-2:] == ["SuccessInfo", "SeedOnFirstReset"]
+    assert pend.spec.additional_wrappers[-1].kwargs == {"seed": 5, "make_env_spec": None}
+    np.testing.assert_array_equal(gym.make(pend.spec).reset()[0], make_env("Pendulum-v1", seed=5).reset()[0])
+
+
+def test_learned_reward_wrapper_spec_rebuilds_it():
+    model = reward_model("point-reach")
+    ds = linear_reward_dataset(n_episodes=4, length=10, obs_dim=4, act_dim=2, seed=1)
+    env = LearnedRewardWrapper(make_env("point-reach", seed=0), model, dataset=ds, normalize="minmax")
+    assert env._saved_kwargs["dataset"] is ds and env._saved_kwargs["normalize"] == "minmax"
+    copy = gym.make(env.spec)
+    assert isinstance(copy, LearnedRewardWrapper) and copy.reward_model is model and copy.dataset is ds
+    env.reset(seed=1)
+    copy.reset(seed=1)
+    a = np.array([0.5, 0.5], dtype=np.float32)
+    assert env.step(a)[1] == copy.step(a)[1]
+
+
+def test_every_wrapper_records_its_constructor_arguments():
+    base = make_env("point-reach").unwrapped
+    assert SuccessInfo(gym.wrappers.TimeLimit(base, 5), key="goal_reached")._saved_kwargs == {"key": "goal_reached"}
+    assert SeedOnFirstReset(base, 3)._saved_kwargs == {"seed": 3, "make_env_spec": None}
+    for cls in (MetaWorldAdapter, DMCAdapter, LearnedRewardWrapper):
+        assert issubclass(cls, gym.utils.RecordConstructorArgs), cls
+    # PointReach follows EzPickle: it pickles as its constructor arguments.
+    env = pickle.loads(pickle.dumps(PointReach(goal=None, step_size=0.2, render_mode="rgb_array", render_size=32)))
+    assert (env.goal, env.step_size, env.render_mode, env.render_size) == (None, 0.2, "rgb_array", 32)
+
+
+def test_import_stays_cheap():
+    """``import sb3_pref`` does not import sb3_pref.envs; ``import sb3_pref.envs`` registers without simulators."""
+    code = (
+        "import sys, sb3_pref; assert 'sb3_pref.envs' not in sys.modules and 'gymnasium' not in sys.modules\n"
+        "import gymnasium as gym, sb3_pref.envs\n"
+        "assert 'sb3_pref/box-close-v0' in gym.registry and 'sb3_pref/walker-walk-v0' in gym.registry\n"
+        "heavy = [m for m in ('metaworld', 'dm_control', 'mujoco', 'shimmy', 'torch') if m in sys.modules]\n"
+        "assert not heavy, heavy\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
