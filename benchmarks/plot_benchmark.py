@@ -30,11 +30,8 @@ CURVE_COLUMNS = ["env", "method", "seed", "step", "return", "success"]
 
 
 def load_benchmark() -> Any:
-    spec = importlib.util.spec_from_file_location("zoo_benchmark", ROOT / "zoo" / "benchmark.py")
-    module = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
-    sys.modules["zoo_benchmark"] = module  # its dataclass looks its module up there
-    spec.loader.exec_module(module)  # type: ignore[union-attr]
-    return module
+    """The benchmark module (``sb3_pref.zoo.benchmark``, behind ``zoo/benchmark.py``)."""
+    return importlib.import_module("sb3_pref.zoo.benchmark")
 
 
 def _value(x: Any) -> Any:

@@ -1,4 +1,4 @@
-"""``sb3-pref`` command line: collect | augment | train | label.
+"""``sb3-pref`` command line: collect | augment | train | label | enjoy | benchmark.
 
 Each subcommand's arguments and behaviour live next to the stage they drive; this file only
 wires them together, importing a stage's module when its subcommand is chosen.
@@ -16,6 +16,8 @@ SUBCOMMANDS = {
     "augment": ("sb3_pref.augment.cli", "train the score ensemble and augment preference pairs (CUDA and baselines)"),
     "train": ("sb3_pref.zoo_cli", "run the whole pipeline and train a policy (same as zoo/train.py)"),
     "label": ("sb3_pref.label.cli", "label segment pairs by hand in a local web page"),
+    "enjoy": ("sb3_pref.zoo.enjoy", "evaluate a trained run and record a video (same as zoo/enjoy.py)"),
+    "benchmark": ("sb3_pref.zoo.benchmark", "run a grid of tasks x methods x seeds and aggregate it (zoo/benchmark.py)"),
 }
 
 

@@ -573,7 +573,7 @@ def run(args: argparse.Namespace, after_eval: Any = None) -> int:
     data_root()  # $SB3_PREF_DATA must be a folder (the dataset and stage cache)
     check_env(args.env, env_kwargs)
     pc = config.pipeline
-    if args.dataset is not None and not Path(args.dataset).exists():
+    if args.dataset is not None and not args.dataset.startswith("minari:") and not Path(args.dataset).exists():
         raise DataError("dataset file not found", args.dataset)
     feedback_format = None
     if args.feedback_file is not None:

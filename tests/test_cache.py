@@ -9,7 +9,6 @@ import socket
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -98,12 +97,8 @@ def test_killed_run_is_marked_incomplete(tmp_path):
 
 
 def test_benchmark_sorts_runs_by_number_and_sees_killed_ones(tmp_path):
-    import importlib.util
+    from sb3_pref.zoo import benchmark as bench
 
-    spec = importlib.util.spec_from_file_location("zoo_benchmark_cache", Path(__file__).parents[1] / "zoo" / "benchmark.py")
-    bench = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = bench
-    spec.loader.exec_module(bench)
     folder = tmp_path / "runs" / "point-reach" / "cuda" / "seed_0"
     for n in (2, 10):
         (folder / "iql" / f"point-reach_{n}").mkdir(parents=True)

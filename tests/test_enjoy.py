@@ -35,11 +35,7 @@ TINY = [
 
 
 def _load_enjoy():
-    spec = importlib.util.spec_from_file_location("zoo_enjoy_t", ZOO / "enjoy.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    return importlib.import_module("sb3_pref.zoo.enjoy")
 
 
 enjoy = _load_enjoy()

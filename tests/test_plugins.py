@@ -3,11 +3,9 @@ sb3-pref augment and the benchmark (docs/adding-an-augmenter.md shows this modul
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import sys
 import textwrap
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -132,11 +130,8 @@ def test_user_augmenter_runs_through_train_augment_and_benchmark(plugin, dataset
     stats = json.loads((out / "diagnostics.json").read_text())
     assert stats["method"] == "extremes" and stats["n_pairs"] == 25 and stats["score_cache_hit"] is True  # train's fit
 
-    script = Path(zoo_cli.__file__).parents[1] / "zoo" / "benchmark.py"
-    spec = importlib.util.spec_from_file_location("zoo_benchmark_plugin", script)
-    bench = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = bench
-    spec.loader.exec_module(bench)
+    from sb3_pref.zoo import benchmark as bench
+
     capsys.readouterr()
     argv = ["--envs", "point-reach", "--methods", "extremes", "mr-exp+extremes", "--seeds", "0", "--out",
             str(tmp_path / "bench"), "--import", plugin, "--dry-run", "--no-prepare"]  # fmt: skip

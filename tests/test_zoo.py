@@ -26,11 +26,8 @@ RUN_FILES = ("point-reach.zip", "config.yml", "command.txt", "evaluations.npz", 
 
 
 def _load_zoo(name: str):
-    spec = importlib.util.spec_from_file_location(f"zoo_{name}", ZOO / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
+    """``sb3_pref.zoo.<name>``, the code behind ``zoo/<name>.py`` and ``sb3-pref <name>``."""
+    return importlib.import_module(f"sb3_pref.zoo.{name}")
 
 
 TINY_PARAMS = [

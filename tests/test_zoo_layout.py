@@ -56,3 +56,34 @@ def test_bare_params_go_to_the_algorithm_first(item, section):
     config, _ = zoo_cli.load_hyperparams("iql", "point-reach")
     key, value = item.split(":")
     assert zoo_cli.apply_overrides(config, [item])[section][key] == float(value)
+
+
+def test_enjoy_and_benchmark_are_subcommands_and_scripts(tmp_path, capsys):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from sb3_pref.cli import main
+
+    argv = ["benchmark", "--envs", "point-reach", "--methods", "cuda", "gt", "--seeds", "0", "--out", str(tmp_path),
+            "--dry-run"]  # fmt: skip
+    assert main(argv) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 2 and all("-m sb3_pref.zoo_cli --algo iql" in line for line in lines)
+    assert main(["enjoy", "--run", str(tmp_path / "missing")]) == 2
+    root = Path(__file__).resolve().parents[1]
+    for script in ("train", "enjoy", "benchmark"):  # rl-zoo's entry points still run
+        out = subprocess.run([sys.executable, str(root / "zoo" / f"{script}.py"), "--help"], capture_output=True, text=True)
+        assert out.returncode == 0 and "usage:" in out.stdout
+
+
+def test_dataset_by_minari_id(tmp_path, monkeypatch, one_thread):
+    pytest.importorskip("minari")
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    monkeypatch.setenv("SB3_PREF_DATA", str(tmp_path / "cache"))
+    make_point_dataset(30, seed=0).to_minari("sb3pref/point-reach-v0")
+    argv = ["--env", "point-reach", "--dataset", "minari:sb3pref/point-reach-v0", "-n", "10", "--eval-freq", "-1",
+            "--n-feedback", "20", "-f", str(tmp_path / "logs"), "--verbose", "0", "-params", *TINY]  # fmt: skip
+    assert zoo_cli.main(argv) == 0
+    config = yaml.safe_load((tmp_path / "logs" / "iql" / "point-reach_1" / "config.yml").read_text())
+    assert config["dataset"] == "minari:sb3pref/point-reach-v0"

@@ -146,7 +146,7 @@ def run(args: argparse.Namespace) -> int:
         raise FileExistsError(f"{out} already holds {', '.join(existing)}; pass --force to overwrite")
     if args.score_model is not None and not Path(args.score_model).exists():
         raise DataError("score model file not found", Path(args.score_model))
-    if args.dataset is not None and not Path(args.dataset).exists():
+    if args.dataset is not None and not args.dataset.startswith("minari:") and not Path(args.dataset).exists():
         raise DataError("dataset file not found", Path(args.dataset))
     config = build_config(args)
     from sb3_pref.utils import data_root

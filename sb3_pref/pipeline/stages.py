@@ -78,7 +78,8 @@ def _timed(fn: Any, *args: Any, **kwargs: Any) -> tuple[Any, float]:
 def load_dataset(
     env_name: str, dataset: OfflineDataset | str | os.PathLike | None = None, trust_pickle: bool = False, **data_kwargs: Any
 ) -> OfflineDataset:
-    """The offline dataset: given, read from a file (.npz native, .pkl LiRE, .hdf5/.h5 D4RL, a Minari folder),
+    """The offline dataset: given, read from a file (.npz native, .pkl LiRE, .hdf5/.h5 D4RL, a Minari folder or
+    ``minari:<dataset id>``),
     or collected (and cached) by ``collect_dataset(env_name, **data_kwargs)``."""
     if isinstance(dataset, OfflineDataset):
         return dataset
@@ -87,6 +88,8 @@ def load_dataset(
 
         kwargs = {k: v for k, v in data_kwargs.items() if v is not None}
         return collect_dataset(env_name, **kwargs)
+    if isinstance(dataset, str) and dataset.startswith("minari:"):  # a Minari dataset by id, from the local root
+        return OfflineDataset.from_minari(dataset)
     path = Path(dataset)
     if not path.exists():
         raise DataError("dataset file not found", path)
