@@ -52,6 +52,8 @@ def args_for(dataset: Path, logs: Path, *extra: str, params: tuple[str, ...] = (
         ((), ("score.n_member:3",), r"unknown hyperparameter score\.n_member; did you mean 'n_members'\?"),
         ((), ("iql.policy_kwargs:dict(net_arch=[64,",), r"iql\.policy_kwargs .* cannot be parsed \(\S+ was never closed\)"),
         (("--device", "tpu9"), (), r"unknown --device 'tpu9'; choose auto, cpu, cuda, cuda:N or mps"),
+        ((), ("data.foo:1",), r"unknown hyperparameter data\.foo for source 'sac' \(it takes sac_kwargs\)"),
+        ((), ("data.source:scriptd",), r"unknown data\.source 'scriptd' \(did you mean 'scripted'\?\)"),
         (("--augment", "cdua"), (), r"unknown augmentation\.method 'cdua' \(did you mean 'cuda'\?\)"),
         (("--reward", "mr-lin"), (), r"unknown reward\.model 'mr-lin' \(did you mean 'mr-linear'\?\)"),
     ],
@@ -117,3 +119,22 @@ def test_config_yml_is_complete_and_reproduces_the_run(dataset_file, tmp_path, m
     assert (first / "augmented_preferences.csv").read_bytes() == (second / "augmented_preferences.csv").read_bytes()
     assert _weights_hash(first / "point-reach.zip") == _weights_hash(second / "point-reach.zip")
     assert yaml.safe_load((second / "config.yml").read_text())["augmentation"] == config["augmentation"]
+
+
+def test_lire_plus_cuda_runs_through_the_pipeline(tmp_path, monkeypatch, one_thread):
+    """X+Y exists in every entry point: LiRE spends the label budget, CUDA augments LiRE's pairs."""
+    from sb3_pref.envs.point import make_point_dataset
+    from sb3_pref.pipeline import run_pipeline
+
+    monkeypatch.setenv("SB3_PREF_DATA", str(tmp_path / "cache"))
+    ds = make_point_dataset(30, seed=0)
+    kw = {"n_feedback": 30, "segment_length": SEG, "score_kwargs": {"n_members": 2, "n_epochs": 2},
+          "augment_kwargs": {"n_pairs": 40, "n_candidates": 100, "k_max": 6}, "relabel_rewards": False, "verbose": 0}  # fmt: skip
+    result = run_pipeline("point-reach", ds, augment="lire+cuda", reward=None, seed=0, **kw)
+    assert list(result.stages) == ["dataset", "labels", "ranking", "score", "augment"]
+    ranked = result.stages["ranking"].output.refined
+    assert result.preferences is ranked and set(ranked.source) == {"lire"}  # the ranking's pairs are the labels
+    assert set(result.augmented.source) == {"aug:cuda"} and len(result.refined) == len(ranked) + len(result.augmented)
+    assert result.diagnostics["ranking_cache_hit"] is False and result.diagnostics["method"] == "cuda"
+    again = run_pipeline("point-reach", ds, augment="lire+cuda", reward=None, seed=0, **kw)
+    assert again.cache_hits == {"ranking": True, "score": True, "augment": True}

@@ -233,6 +233,126 @@ class _Recorder(gym.Wrapper):
         return out
 
 
+# ---------------------------------------------------------------------------------------------- physics states
+class PhysicsAccess:
+    """Read and restore the MuJoCo state of a DMControl env (through shimmy's ``DmControlCompatibilityV0``) or of a
+    gymnasium MuJoCo env (``env.unwrapped.model`` / ``.data``); made by ``physics_access``.
+
+    - ``kind="dm_control"``: the state is dm_control's ``physics.get_state()`` (qpos, qvel, act, plugin state);
+    - ``kind="mujoco"``: qpos, qvel, act, then mocap_pos and mocap_quat (flat) where the model has mocap bodies.
+
+    ``set_state`` also runs ``mj_forward``, so positions (bodies, cameras) are those of the state.
+    """
+
+    def __init__(self, env: gym.Env, kind: str) -> None:
+        self.env, self.kind = env, kind
+
+    @property
+    def physics(self) -> Any:
+        return self.env.unwrapped._env.physics  # looked up each time: a dm_control task may rebuild its physics
+
+    @property
+    def model(self) -> Any:
+        return self.physics.model.ptr if self.kind == "dm_control" else self.env.unwrapped.model
+
+    @property
+    def data(self) -> Any:
+        return self.physics.data.ptr if self.kind == "dm_control" else self.env.unwrapped.data
+
+    def layout(self) -> list[tuple[str, int]]:
+        """``(part, width)`` of each part of the state vector, in order."""
+        m = self.model
+        parts = [("qpos", m.nq), ("qvel", m.nv), ("act", m.na)]
+        if self.kind == "dm_control":
+            if m.nplugin > 0:
+                parts.append(("plugin_state", int(self.data.plugin_state.size)))
+        elif m.nmocap > 0:
+            parts += [("mocap_pos", 3 * m.nmocap), ("mocap_quat", 4 * m.nmocap)]
+        return [(k, int(n)) for k, n in parts]
+
+    def describe(self) -> dict[str, Any]:
+        """What the dataset's ``metadata["physics_state"]`` records."""
+        parts = self.layout()
+        return {"kind": self.kind, "layout": [[k, n] for k, n in parts], "dim": sum(n for _, n in parts)}
+
+    def get_state(self) -> np.ndarray:
+        if self.kind == "dm_control":
+            return np.array(self.physics.get_state(), dtype=np.float64)
+        d = self.data
+        parts = [d.qpos, d.qvel, d.act]
+        if self.model.nmocap > 0:
+            parts += [d.mocap_pos.reshape(-1), d.mocap_quat.reshape(-1)]
+        return np.concatenate(parts).astype(np.float64)
+
+    def set_state(self, state: np.ndarray) -> None:
+        state = np.asarray(state, dtype=np.float64).reshape(-1)
+        if self.kind == "dm_control":
+            physics = self.physics
+            physics.set_state(state)
+            physics.forward()
+            return
+        import mujoco
+
+        parts = self.layout()
+        if sum(n for _, n in parts) != state.size:
+            raise ValueError(f"physics state has {state.size} values, this env's has {sum(n for _, n in parts)}")
+        d, k = self.data, 0
+        for name, width in parts:
+            target = getattr(d, name)
+            target[...] = state[k : k + width].reshape(target.shape)
+            k += width
+        mujoco.mj_forward(self.model, d)
+
+
+def physics_access(env: gym.Env, suite: str | None = None) -> PhysicsAccess | None:
+    """A ``PhysicsAccess`` for a DMControl or gymnasium MuJoCo env, else ``None`` (MetaWorld, whose replay rebuilds
+    scenes from observations, and envs that do not run on MuJoCo)."""
+    if suite == "metaworld":
+        return None
+    u = env.unwrapped
+    physics = getattr(getattr(u, "_env", None), "physics", None)
+    if physics is not None and hasattr(physics, "get_state") and hasattr(physics, "set_state"):
+        return PhysicsAccess(env, "dm_control")
+    model, data = getattr(u, "model", None), getattr(u, "data", None)
+    is_mujoco = all(type(x).__module__.split(".")[0] == "mujoco" for x in (model, data))
+    if is_mujoco and type(model).__name__ == "MjModel" and type(data).__name__ == "MjData":
+        return PhysicsAccess(env, "mujoco")
+    return None
+
+
+class _PhysicsStateRecorder(gym.Wrapper):
+    """Record the physics state at every observation the agent sees (after each reset and each step), with no
+    random draws of its own: the other arrays are those collected without it."""
+
+    def __init__(self, env: gym.Env, access: PhysicsAccess):
+        super().__init__(env)
+        self.access = access
+        self.episodes: list[list[np.ndarray]] = []
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        out = self.env.reset(**kwargs)
+        self.episodes.append([self.access.get_state()])
+        return out
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        out = self.env.step(action)
+        self.episodes[-1].append(self.access.get_state())
+        return out
+
+    def attach(self, episodes: list[dict[str, np.ndarray]]) -> bool:
+        """Add ``physics_states`` (the state at each row's observation) to the collected ``episodes``; returns
+        False (and adds nothing) if the recorded episodes do not line up with them."""
+        states = [np.stack(ep[:-1]) for ep in self.episodes if len(ep) > 1]  # the state after the last step: unused
+        if [len(s) for s in states] != [len(ep["rewards"]) for ep in episodes]:
+            import warnings
+
+            warnings.warn("physics states do not line up with the collected episodes; not storing them", stacklevel=2)
+            return False
+        for ep, st in zip(episodes, states, strict=True):
+            ep["physics_states"] = st
+        return True
+
+
 # ---------------------------------------------------------------------------------------------- sources
 def _collect_scripted(
     env_name: str, env: gym.Env, n_episodes: int | None, n_steps: int | None, seed: int, progress: bool, kw: dict[str, Any]
@@ -389,6 +509,14 @@ def _policy_cache_key(policy: Any) -> str | None:
     return None
 
 
+# The source-specific keywords of collect_dataset (**kw), per source: the config checks them before any stage.
+SOURCE_KEYWORDS: dict[str, tuple[str, ...]] = {
+    "scripted": ("jitter", "power", "bias", "novice", "chunk", "noise_min", "noise_max", "correlation"),
+    "sac": ("sac_kwargs",),
+    "policy": (),
+}
+
+
 def _no_unknown(kw: dict[str, Any], source: str) -> None:
     if kw:
         raise TypeError(f"collect_dataset(source={source!r}) got unexpected keyword arguments {sorted(kw)}")
@@ -530,6 +658,10 @@ def collect_dataset(
     if flattened:
         # Dict observations (e.g. gymnasium-robotics goal envs) are stored flat, in gymnasium's key order.
         env = gym.wrappers.FlattenObservation(env)
+    access = physics_access(env, suite)
+    state_recorder = _PhysicsStateRecorder(env, access) if access is not None else None
+    if state_recorder is not None:
+        env = state_recorder
     try:
         if source == "scripted":
             episodes, params = _collect_scripted(env_name_c, env, n_episodes, n_steps, seed, progress, kw)
@@ -545,6 +677,7 @@ def collect_dataset(
             params = {"policy": name, "deterministic": deterministic}
         obs_keys = env.get_wrapper_attr("obs_keys") if env.has_wrapper_attr("obs_keys") else None
         episode_steps = _episode_steps(env)
+        physics_state = access.describe() if state_recorder is not None and state_recorder.attach(episodes) else None
     finally:
         env.close()
 
@@ -565,6 +698,8 @@ def collect_dataset(
     }
     if flattened:
         metadata["obs_flattened"] = True
+    if physics_state is not None:
+        metadata["physics_state"] = physics_state
     if obs_keys is not None:
         metadata["obs_order"] = env_kwargs.get("obs_order", "dm_control")
         metadata["obs_keys"] = [[k, n] for k, n in obs_keys]

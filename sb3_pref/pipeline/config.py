@@ -175,8 +175,8 @@ class DataConfig:
                "policy": self.policy}  # fmt: skip
         return {k: v for k, v in {**own, **self.kwargs}.items() if v is not None}
 
-    def validate(self) -> None:
-        from sb3_pref.data.collect import collect_dataset
+    def validate(self, env: str | None = None) -> None:
+        from sb3_pref.data.collect import SOURCE_KEYWORDS, SOURCES, collect_dataset
 
         reserved = (RESERVED - {"seed"}) | {"env_name", "out", "force", "progress"}
         params = parameters(collect_dataset)
@@ -184,7 +184,24 @@ class DataConfig:
             if key in reserved:
                 raise ConfigError(f"data.{key} is set by the pipeline, not by the config")
             check_value("data", key, value, params.get(key))
-        # collect_dataset takes source-specific keywords (**kw) and checks them itself.
+        if self.source is not None and self.source not in SOURCES:
+            check_choice("data.source", self.source, SOURCES)
+        source = self.source
+        if source is None and env is not None:
+            from sb3_pref.envs.make import env_suite
+
+            try:
+                source = "scripted" if env_suite(env) == "metaworld" else "sac"
+            except Exception:  # an unknown env fails with its own message elsewhere
+                source = None
+        extra = [k for k in self.kwargs if k not in params]
+        if source is not None and extra:
+            allowed = SOURCE_KEYWORDS.get(source, ())
+            for key in extra:
+                if key not in allowed:
+                    taken = ", ".join(allowed) or "nothing else"
+                    raise ConfigError(f"unknown hyperparameter data.{key} for source {source!r} (it takes {taken})"
+                                      f"{suggest(key, allowed)}")  # fmt: skip
 
     def to_dict(self) -> dict[str, Any]:
         return {"source": self.source, "n_episodes": self.n_episodes, "n_steps": self.n_steps, "seed": self.seed,
@@ -499,7 +516,7 @@ class PipelineConfig:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise ConfigError(f"seed must be an integer, got {self.seed!r}")
         check_device(self.device)
-        self.data.validate()
+        self.data.validate(self.env)
         self.feedback.validate()
         self.score.validate()
         self.augmentation.validate(self.feedback.segment_length, self.feedback.n_feedback)
