@@ -21,10 +21,15 @@ Helpers (plain functions, ``from conftest import ...``; module-scoped fixtures c
   -|x| (test_labeling, test_label_browser).
 - ``reversed_labels(prefs)`` and ``without_dataset(prefs)``: the same pairs with mu -> 1 - mu, or not bound to
   a dataset (test_ipl, test_dppo, test_pt, test_reward).
+- ``mujoco_render_problem()``: why MuJoCo cannot render offscreen here, or None (test_enjoy, test_gym_conventions).
 """
 
 from __future__ import annotations
 
+import functools
+import os
+import subprocess
+import sys
 from collections.abc import Iterator
 
 import numpy as np
@@ -153,3 +158,36 @@ def reversed_labels(prefs: PreferenceDataset) -> PreferenceDataset:
 def without_dataset(prefs: PreferenceDataset) -> PreferenceDataset:
     """The same pairs and labels, bound to no dataset."""
     return PreferenceDataset(prefs.episode_1, prefs.start_1, prefs.episode_2, prefs.start_2, prefs.mu, prefs.length_1)
+
+
+# ---------------------------------------------------------------------- rendering
+RENDER_PROBE = (
+    "import mujoco\n"
+    "model = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size=\"0.1\"/></worldbody></mujoco>')\n"
+    "renderer = mujoco.Renderer(model, 16, 16)\n"
+    "renderer.update_scene(mujoco.MjData(model))\n"
+    "assert renderer.render().shape == (16, 16, 3)\n"
+)
+
+
+@functools.cache
+def mujoco_render_problem() -> str | None:
+    """Why MuJoCo cannot render offscreen here (MUJOCO_GL as set), or None if it can. Probed in a subprocess: a
+    missing GL backend can abort the process instead of raising."""
+    backend = os.environ.get("MUJOCO_GL", "")
+    if backend == "osmesa":
+        import ctypes.util
+
+        if ctypes.util.find_library("OSMesa") is None:
+            return "MUJOCO_GL=osmesa but libOSMesa is missing (apt-get install -y libosmesa6)"
+    loaded = sys.modules.get("mujoco")
+    if loaded is not None and backend and loaded.GLContext.__module__ != f"mujoco.{backend}":
+        return f"mujoco was imported with the {loaded.GLContext.__module__} backend before MUJOCO_GL={backend} was set"
+    try:
+        probe = subprocess.run([sys.executable, "-c", RENDER_PROBE], capture_output=True, text=True, timeout=120)
+    except subprocess.TimeoutExpired:
+        return f"MuJoCo offscreen rendering (MUJOCO_GL={backend!r}) did not answer within 120 s"
+    if probe.returncode != 0:
+        tail = (probe.stderr.split("Exception ignored")[0].strip().splitlines() or ["no output"])[-1]
+        return f"MuJoCo cannot render offscreen here (MUJOCO_GL={backend!r}: {tail})"
+    return None

@@ -129,7 +129,8 @@ def test_lire_plus_cuda_runs_through_the_pipeline(tmp_path, monkeypatch, one_thr
     monkeypatch.setenv("SB3_PREF_DATA", str(tmp_path / "cache"))
     ds = make_point_dataset(30, seed=0)
     kw = {"n_feedback": 30, "segment_length": SEG, "score_kwargs": {"n_members": 2, "n_epochs": 2},
-          "augment_kwargs": {"n_pairs": 40, "n_candidates": 100, "k_max": 6}, "relabel_rewards": False, "verbose": 0}  # fmt: skip
+          "augment_kwargs": {"n_pairs": 40, "n_candidates": 100, "k_max": 6}, "relabel_rewards": False,
+          "verbose": 0}  # fmt: skip
     result = run_pipeline("point-reach", ds, augment="lire+cuda", reward=None, seed=0, **kw)
     assert list(result.stages) == ["dataset", "labels", "ranking", "score", "augment"]
     ranked = result.stages["ranking"].output.refined

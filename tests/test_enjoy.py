@@ -15,14 +15,13 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")  # before anything imports mujoco
 import importlib.util
 import json
 import shutil
-import subprocess
-import sys
-from functools import cache
 from pathlib import Path
 
 import numpy as np
 import pytest
 from PIL import Image
+
+from conftest import mujoco_render_problem
 
 from sb3_pref import zoo_cli
 from sb3_pref.envs.point import make_point_dataset
@@ -41,36 +40,6 @@ def _load_enjoy():
 enjoy = _load_enjoy()
 
 
-RENDER_PROBE = (
-    "import mujoco\n"
-    "model = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size=\"0.1\"/></worldbody></mujoco>')\n"
-    "renderer = mujoco.Renderer(model, 16, 16)\n"
-    "renderer.update_scene(mujoco.MjData(model))\n"
-    "assert renderer.render().shape == (16, 16, 3)\n"
-)
-
-
-@cache
-def mujoco_render_problem() -> str | None:
-    """Why MuJoCo cannot render offscreen here (MUJOCO_GL as set), or None if it can. Probed in a subprocess: a
-    missing GL backend can abort the process instead of raising."""
-    backend = os.environ.get("MUJOCO_GL", "")
-    if backend == "osmesa":
-        import ctypes.util
-
-        if ctypes.util.find_library("OSMesa") is None:
-            return "MUJOCO_GL=osmesa but libOSMesa is missing (apt-get install -y libosmesa6)"
-    loaded = sys.modules.get("mujoco")
-    if loaded is not None and backend and loaded.GLContext.__module__ != f"mujoco.{backend}":
-        return f"mujoco was imported with the {loaded.GLContext.__module__} backend before MUJOCO_GL={backend} was set"
-    try:
-        probe = subprocess.run([sys.executable, "-c", RENDER_PROBE], capture_output=True, text=True, timeout=120)
-    except subprocess.TimeoutExpired:
-        return f"MuJoCo offscreen rendering (MUJOCO_GL={backend!r}) did not answer within 120 s"
-    if probe.returncode != 0:
-        tail = (probe.stderr.split("Exception ignored")[0].strip().splitlines() or ["no output"])[-1]
-        return f"MuJoCo cannot render offscreen here (MUJOCO_GL={backend!r}: {tail})"
-    return None
 
 
 @pytest.fixture(scope="module")

@@ -23,6 +23,8 @@ import pytest
 from conftest import linear_reward_dataset, return_prefs
 from gymnasium.utils.env_checker import check_env
 
+from conftest import mujoco_render_problem
+
 from sb3_pref import LearnedRewardWrapper
 from sb3_pref.envs import ENV_NAMESPACE, canonical_name, env_id, env_suite, known_names, make_env, register_envs
 from sb3_pref.envs.make import DMCAdapter, MetaWorldAdapter, SeedOnFirstReset, SuccessInfo
@@ -36,36 +38,6 @@ SMALL = {"box-close": {"width": 48, "height": 48}, "walker-walk": {"render_kwarg
 DIMS = {"point-reach": (4, 2), "box-close": (39, 4), "walker-walk": (24, 6)}
 
 
-RENDER_PROBE = (
-    "import mujoco\n"
-    "model = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size=\"0.1\"/></worldbody></mujoco>')\n"
-    "renderer = mujoco.Renderer(model, 16, 16)\n"
-    "renderer.update_scene(mujoco.MjData(model))\n"
-    "assert renderer.render().shape == (16, 16, 3)\n"
-)
-
-
-@cache
-def mujoco_render_problem() -> str | None:
-    """Why MuJoCo cannot render offscreen here (MUJOCO_GL as set), or None if it can. Probed in a subprocess: a
-    missing GL backend can abort the process instead of raising."""
-    backend = os.environ.get("MUJOCO_GL", "")
-    if backend == "osmesa":
-        import ctypes.util
-
-        if ctypes.util.find_library("OSMesa") is None:
-            return "MUJOCO_GL=osmesa but libOSMesa is missing (apt-get install -y libosmesa6)"
-    loaded = sys.modules.get("mujoco")
-    if loaded is not None and backend and loaded.GLContext.__module__ != f"mujoco.{backend}":
-        return f"mujoco was imported with the {loaded.GLContext.__module__} backend before MUJOCO_GL={backend} was set"
-    try:
-        probe = subprocess.run([sys.executable, "-c", RENDER_PROBE], capture_output=True, text=True, timeout=120)
-    except subprocess.TimeoutExpired:
-        return f"MuJoCo offscreen rendering (MUJOCO_GL={backend!r}) did not answer within 120 s"
-    if probe.returncode != 0:
-        tail = (probe.stderr.split("Exception ignored")[0].strip().splitlines() or ["no output"])[-1]
-        return f"MuJoCo cannot render offscreen here (MUJOCO_GL={backend!r}: {tail})"
-    return None
 
 
 def needs_render(name: str) -> None:
