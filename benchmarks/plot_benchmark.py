@@ -3,6 +3,7 @@
     python benchmarks/plot_benchmark.py                          # docs/benchmark/: bars.png, and curves.png if it can
     python benchmarks/plot_benchmark.py --dir docs/benchmark/other
     python benchmarks/plot_benchmark.py --runs /tmp/bench        # the folder the benchmark wrote its runs/ into
+    python benchmarks/plot_benchmark.py --stats                  # also stats.json, stats.md and their figures
 
 Reads ``<dir>/results.csv`` (one row per run, as ``zoo/benchmark.py`` writes it). The bars (final evaluation, mean
 +/- std over seeds) need nothing else. The learning curves need every run's evaluations: ``<runs>/<run>/evaluations.npz``
@@ -10,6 +11,9 @@ Reads ``<dir>/results.csv`` (one row per run, as ``zoo/benchmark.py`` writes it)
 per run and evaluation: env, method, seed, step, return, success), which this script writes whenever it read the
 curves from the runs, so that a results folder copied without its runs/ can still be redrawn. With neither, curves.png
 is left as it is (and the script says so).
+
+``--stats`` also writes the statistics of ``zoo/benchmark.py`` (``sb3_pref.zoo.stats``, rliable: stats.json,
+stats.md, aggregate.png, improvement.png, profiles.png) from results.csv, as ``zoo/benchmark.py --results`` does.
 
 Tasks keep their results.csv order; methods follow the paper's row order (as ``zoo/benchmark.py`` orders them).
 """
@@ -94,6 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dir", default=str(ROOT / "docs" / "benchmark"), help="the folder of results.csv")
     parser.add_argument("--runs", default=None, help="the folder the 'run' paths are relative to (default: --dir)")
     parser.add_argument("--metric", default="auto", help="as zoo/benchmark.py --metric")
+    parser.add_argument("--stats", action="store_true", help="also the statistics (stats.md; needs rliable)")
+    parser.add_argument("--bootstrap-reps", type=int, default=None, help="as zoo/benchmark.py --bootstrap-reps")
     args = parser.parse_args(argv)
     folder = Path(args.dir)
     runs = Path(args.runs) if args.runs else folder
@@ -108,6 +114,17 @@ def main(argv: list[str] | None = None) -> int:
     table = bench.aggregate(rows, envs, methods, args.metric)
     bench._plot_bars(table, envs, methods, folder / "bars.png")
     print(f"wrote {folder / 'bars.png'} ({len(rows)} runs, {len(envs)} tasks, {len(methods)} methods)")
+    if args.stats:
+        from sb3_pref.zoo import stats
+
+        metric_of = {env: bench._metric(rows, env, args.metric) for env in envs}
+        reps = args.bootstrap_reps or stats.DEFAULT_REPS
+        try:
+            written = stats.write(folder, rows, envs, methods, metric_of, reps, bench.LABELS, bench._method_colors(methods))
+        except stats.StatsUnavailable as exc:
+            print(f"plot_benchmark.py: error: {exc}", file=sys.stderr)
+            return 2
+        print(f"wrote {', '.join(str(p) for p in written.values())} ({reps} bootstrap repetitions)")
     if not source:
         print(f"no learning curves: neither the runs' evaluations.npz (under {runs}) nor {folder / 'curves.csv'} "
               f"exist; {folder / 'curves.png'} left as it is")  # fmt: skip

@@ -234,18 +234,14 @@ def test_lire_ranked_list_within_budget(ds):
     teacher = ScriptedTeacher(segment_length=L)
     lire = make_augmenter("lire", n_queries=150, segment_length=L, random_state=0).fit(dataset=ds, teacher=teacher)
     assert lire.n_queries_used_ <= 150 and teacher.n_queries_ == lire.n_queries_used_
-    groups = lire.ranked_lists_[0]
-    ep, st = lire.segments_
-    ret = ds.segment_returns(ep, st, L)
-    # binary insertion: the representatives of consecutive groups rise in GT return
-    reps = np.array([ret[g[0]] for g in groups])
-    assert np.all(np.diff(reps) > 0)
-    n = lire.n_ranked_
-    assert len(lire.pairs_) == n * (n - 1) // 2 and n > 20
+    # pairs within each ranked list only (LiRE's learn_reward.py), none across lists
+    sizes = [sum(len(g) for g in groups) for groups in lire.ranked_lists_]
+    assert len(lire.ranked_lists_) == 2 and sum(sizes) == lire.n_ranked_ and min(sizes) > 20
+    assert len(lire.pairs_) == sum(n * (n - 1) // 2 for n in sizes)
     assert set(np.unique(lire.pairs_.mu)) <= {0.0, 0.5, 1.0}
     assert agreement(lire.pairs_, ds)["agreement"] > 0.95
     # ties inside a group are labeled 0.5
-    tie_groups = [g for g in groups if len(g) > 1]
+    tie_groups = [g for groups in lire.ranked_lists_ for g in groups if len(g) > 1]
     assert (lire.pairs_.mu == 0.5).sum() == sum(len(g) * (len(g) - 1) // 2 for g in tie_groups)
 
 
@@ -397,3 +393,70 @@ def test_save_bucket_accuracy_draws_both_matrices(tmp_path):
         save_bucket_accuracy(acc, one, force=False)
     with pytest.raises(ValueError, match="K >= 2"):
         save_bucket_accuracy(acc, tmp_path / "bad.png", pair_acc=pair_acc[:3, :3])
+
+
+# ---------------------------------------------------------------------------------------------- LiRE as the reference
+class RecordingTeacher(ScriptedTeacher):
+    """A ScriptedTeacher that records every comparison it is asked for, as (window a, window b)."""
+
+    def compare(self, dataset, ep_a, st_a, ep_b, st_b, segment_length=None):
+        self.asked_ = [*getattr(self, "asked_", []), (int(ep_a), int(st_a), int(ep_b), int(st_b))]
+        return super().compare(dataset, ep_a, st_a, ep_b, st_b, segment_length=segment_length)
+
+
+def test_lire_lists_are_sorted_by_a_noiseless_teacher(ds):
+    """tie_ratio=0: no ties, so binary insertion sorts each list, and every derived pair agrees with the GT returns."""
+    teacher = ScriptedTeacher(segment_length=L, tie_ratio=0.0)
+    lire = make_augmenter("lire", n_queries=120, q_budget=40, segment_length=L, random_state=1)
+    lire.fit(dataset=ds, teacher=teacher)
+    ep, st = lire.segments_
+    ret = ds.segment_returns(ep, st, L)
+    for groups in lire.ranked_lists_:  # worst to best, strictly
+        assert np.all(np.diff([ret[g].max() for g in groups]) > 0) and np.all(np.diff([ret[g].min() for g in groups]) > 0)
+    p = lire.pairs_
+    r1, r2 = ds.segment_returns(p.episode_1, p.start_1, L), ds.segment_returns(p.episode_2, p.start_2, L)
+    hard = p.mu != 0.5
+    assert hard.all() or np.all(r1[~hard] == r2[~hard])  # a tie only for a window drawn twice
+    assert np.all(np.where(p.mu[hard] == 1.0, r2[hard] > r1[hard], r1[hard] > r2[hard]))
+    assert agreement(p, ds)["agreement"] == 1.0
+
+
+@pytest.mark.parametrize(("n_queries", "q_budget"), [(500, 100), (120, 40), (150, 50), (37, 10), (30, 1)])
+def test_lire_starts_a_list_every_q_budget_queries(ds, n_queries, q_budget):
+    teacher = ScriptedTeacher(segment_length=L)
+    lire = make_augmenter("lire", n_queries=n_queries, q_budget=q_budget, segment_length=L).fit(dataset=ds, teacher=teacher)
+    # the budget is spent exactly and never exceeded; every list but the last closed once it had used q_budget
+    assert lire.n_queries_used_ == teacher.n_queries_ == n_queries == lire.list_queries_.sum()
+    assert len(lire.ranked_lists_) == len(lire.list_queries_) == -(-n_queries // q_budget)
+    assert np.all(lire.list_queries_[:-1] >= q_budget) and lire.list_queries_[-1] >= 1
+    # a list overruns q_budget only to finish its last insertion: at most one binary search, log2(groups) + 1 queries
+    for groups, used in zip(lire.ranked_lists_[:-1], lire.list_queries_[:-1], strict=True):
+        assert used < q_budget + np.log2(len(groups)) + 1
+    if q_budget == 1:  # independent pairwise feedback: each list is one labeled pair
+        assert len(lire.pairs_) == n_queries and all(sum(len(g) for g in groups) == 2 for groups in lire.ranked_lists_)
+    # q_budget=None: one list for the whole budget
+    one = make_augmenter("lire", n_queries=n_queries, q_budget=None, segment_length=L).fit(dataset=ds, teacher=teacher.reset())
+    assert len(one.ranked_lists_) == 1 and one.n_queries_used_ == n_queries
+
+
+def test_lire_compares_with_a_random_member_deterministically(ds):
+    """The middle group's member is drawn with the augmenter's generator: the same seed asks the same questions."""
+    cand = ds.sample_segments(200, L, "train", np.random.default_rng(7))
+
+    def run(seed):
+        teacher = RecordingTeacher(segment_length=L)
+        aug = make_augmenter("lire", n_queries=150, segment_length=L, random_state=seed)
+        aug.fit(dataset=ds, teacher=teacher, candidates=cand)
+        return aug, teacher.asked_
+
+    a, asked_a = run(0)
+    b, asked_b = run(0)
+    _, asked_c = run(1)
+    assert asked_a == asked_b and a.pairs_.to_frame().equals(b.pairs_.to_frame())
+    assert asked_a != asked_c  # same segments, another seed: other members of the tie groups are asked
+    assert len(asked_a) == len(asked_c) == 150
+    # members other than a group's first one are asked (the old rule compared with the first member only)
+    ep, st = a.segments_
+    window = {(int(e), int(s)): i for i, (e, s) in enumerate(zip(ep, st, strict=True))}
+    first = {int(g[0]) for groups in a.ranked_lists_ for g in groups}
+    assert any(window[(e, s)] not in first for e, s, _, _ in asked_a)

@@ -43,8 +43,8 @@ def test_ipl_learns_from_preferences(data):
     flipped.learn(1500)
     worse = evaluate(flipped, make_point_env(), 30, seed=1)
     print(f"\nIPL point, success / return: untrained {fmt(before)}, trained {fmt(after)}, reversed labels {fmt(worse)}")
-    # return is the robust signal (trained -9.6 to -12.1 over seeds 0-2 against -39.8 untrained); success
-    # within 0.1 of the goal is stricter (0.30 to 0.53)
+    # return is the robust signal (trained -8.7 to -11.2 over seeds 0-2 against -42.7 untrained); success
+    # within 0.1 of the goal is stricter (0.40 to 0.63)
     assert after["mean_return"] > before["mean_return"] + 20.0, (before["mean_return"], after["mean_return"])
     assert after["success_rate"] >= before["success_rate"] + 0.15, (before["success_rate"], after["success_rate"])
     assert after["mean_return"] > worse["mean_return"] + 10.0, (worse["mean_return"], after["mean_return"])
@@ -164,3 +164,91 @@ def test_ipl_subsample_runs(data):
     model.learn(20)
     assert model._segments is not None and model._segments.length == 4
     assert np.isfinite(model._loss_sums.numpy()).all()
+
+
+def test_ipl_steps_v_first_and_uses_the_updated_v(data):
+    """The reference IPL_IQL.train_step updates V, then computes the Q (preference + chi2) and actor losses with
+    the updated V. One train(1) step on a tiny batch: the losses it records equal a computation with V after its
+    Adam step, and differ from one with V before it."""
+    _, prefs = data
+    kw = dict(preferences=prefs, seed=0, device="cpu", policy_kwargs=SMALL, batch_size=16, preference_batch_size=2)
+    kw.update(learning_rate=1e-2, precision="fp32")  # a large step, so that V before and after differ clearly
+    model = IPL("MlpPolicy", None, **kw)
+    ref = IPL("MlpPolicy", None, **kw)  # same seed: the weights model starts from
+    batches = []
+    for smp in (model._prepare_data(), model._prepare_preferences()):
+
+        def record(sample=smp.sample):
+            batches.append(tuple(t.clone() for t in sample()))  # the replay sampler's views are overwritten
+            return batches[-1]
+
+        smp.sample = record
+    model.train(1, batch_size=16)
+    assert len(batches) == 2 and model.policy.optimizer.param_groups[0]["name"] == "value"
+
+    (obs_r, act_r, _, next_r, _, not_done_r), (obs_p, act_p, next_p, not_done_p, mu) = batches
+    obs, actions = torch.cat([obs_p, obs_r]), torch.cat([act_p, act_r])
+    next_obs, discount = torch.cat([next_p, next_r]), model.gamma * torch.cat([not_done_p, not_done_r])
+    n_pref, length, c = len(obs_p), model._segments.length, model.chi2_coeff
+    pol = ref.policy
+
+    @torch.no_grad()
+    def losses() -> torch.Tensor:
+        """(value, preference, chi2, actor) losses from ref's networks: Q, target Q and actor from before the step."""
+        obs_act = torch.cat([obs, actions], 1)
+        target_q = pol.critic_target(obs_act).min(0).values
+        adv = target_q - pol.value_net(obs).squeeze(-1)
+        value = model._mix(torch.where(adv < 0, 1 - model.expectile, model.expectile) * adv.square(), n_pref)
+        q_lim = 1.0 / (c * (1.0 - discount))
+        next_v = torch.maximum(torch.minimum(pol.value_net(next_obs).squeeze(-1), q_lim), -q_lim)
+        reward = pol.critic(obs_act) - discount * next_v
+        r = reward[:, :n_pref].view(2, -1, 2, length).sum(-1)
+        pref = torch.nn.functional.binary_cross_entropy_with_logits(r[..., 1] - r[..., 0], mu.expand(2, -1))
+        chi2 = c * model._mix(reward.square().mean(0), n_pref)
+        weights = torch.exp(model.beta * adv).clamp(max=model.max_exp_adv)
+        actor = model._mix(-weights * pol.actor.log_prob(obs, actions), n_pref)
+        return torch.stack([value, pref, chi2, actor])
+
+    got = model._loss_sums
+    with_v_before = losses()
+    pol.value_net.load_state_dict(model.policy.value_net.state_dict())  # V after model's optimizer step
+    with_v_after = losses()
+    # the value loss is V's own (before its step); Q, chi2 and actor losses see the updated V
+    torch.testing.assert_close(got[0], with_v_before[0], rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close(got[1:], with_v_after[1:], rtol=1e-5, atol=1e-6)
+    assert ((got[1:] - with_v_before[1:]).abs() > 1e-4 * with_v_before[1:].abs()).all(), (got, with_v_before)
+    # V moved by one Adam step of its loss alone; Q and the actor moved too (their own step)
+    start = IPL("MlpPolicy", None, **kw).policy.state_dict()
+    moved = {k for k, v in model.policy.state_dict().items() if not torch.equal(v, start[k])}
+    assert {k.split(".")[0] for k in moved} >= {"value_net", "critic", "actor"}
+
+
+@pytest.mark.parametrize("activation", ["relu", "tanh"])  # fused layout (V before the critics) and flat buffers (after)
+def test_ipl_loads_the_optimizer_state_of_models_saved_with_v_in_the_critics_group(data, activation):
+    """IPL models saved before V had its own optimizer group hold IQL's two groups (critics + V in one buffer,
+    actor); loading splits Adam's moments where the buffer splits."""
+    _, prefs = data
+    policy_kwargs = {**SMALL, "activation_fn": torch.nn.ReLU if activation == "relu" else torch.nn.Tanh}
+    kw = dict(preferences=prefs, seed=3, device="cpu", policy_kwargs=policy_kwargs, batch_size=64, precision="fp32")
+    a = IPL("MlpPolicy", None, **kw).learn(5)
+    assert (a.policy.fused_ is not None) == (activation == "relu")
+    new = a.policy.optimizer.state_dict()
+    (value, critic, actor), state = new["param_groups"], new["state"]
+    value_first = a.policy.fused_ is not None
+    legacy_state = {
+        0: {
+            k: v if v.dim() == 0 else torch.cat([v, state[1][k]] if value_first else [state[1][k], v])
+            for k, v in state[0].items()
+        },
+        1: state[2],
+    }
+    legacy = {"state": legacy_state, "param_groups": [{**critic, "params": [0]}, {**actor, "params": [1]}]}
+    b = IPL("MlpPolicy", None, **{**kw, "seed": 4})
+    b.set_parameters({"policy": a.policy.state_dict(), "policy.optimizer": legacy})
+    loaded = b.policy.optimizer.state_dict()
+    assert [g["name"] for g in loaded["param_groups"]] == ["value", "critic", "actor"]
+    assert [g["lr"] for g in loaded["param_groups"]] == [g["lr"] for g in new["param_groups"]]
+    for i in range(3):
+        assert state[i].keys() == loaded["state"][i].keys()
+        assert all(torch.equal(state[i][k], loaded["state"][i][k]) for k in state[i])
+    assert value["params"] == [0]

@@ -248,3 +248,64 @@ def test_metaworld_page_screenshot(browser, tmp_path):
     finally:
         page.close()
         server.stop()
+
+
+@pytest.mark.skipif(ctypes.util.find_library("OSMesa") is None, reason="MuJoCo offscreen rendering needs libosmesa6")
+def test_dmc_page_shows_the_scene_and_skips_by_key(browser, tmp_path):
+    pytest.importorskip("dm_control", reason="DMControl datasets need dm_control")
+    pytest.importorskip("shimmy", reason="DMControl envs come through shimmy")
+    import sb3_pref
+    from sb3_pref.label.render import PhysicsRenderer, make_renderer
+
+    ds = sb3_pref.collect_dataset("walker-walk", source="policy", policy="random", n_episodes=2, seed=3,
+                                  env_kwargs={"max_episode_steps": 20}, out=tmp_path / "walker.npz", progress=False,
+                                  verbose=False)
+    out = tmp_path / "dmc.csv"
+    length, size = 6, 96
+    server = LabelProcess("--dataset", str(tmp_path / "walker.npz"), "--out", str(out), "--n", "2", "--split", "all",
+                          "--segment-length", str(length), "--frame-size", str(size))  # --renderer auto
+    page = browser.new_page(viewport={"width": 1000, "height": 700})
+    local = make_renderer(ds, "auto", size, size)
+    try:
+        assert isinstance(local, PhysicsRenderer)
+        page.goto(server.url)
+        first = _wait_ready(page)
+        token = server.url.split("token=", 1)[1]
+        state = page.evaluate("async (u) => (await fetch(u)).json()", server.url.split("?", 1)[0] + "api/state?token=" + token)
+        assert state["renderer"] == "mujoco" and state["note"] == ""
+        assert page.locator("#note").inner_text() == ""
+        _wait_frame(page, length - 2, length - 1)
+        late = {side: _pane(page.locator("#" + side).screenshot()) for side in ("left", "right")}
+        shot = tmp_path / "label_page_dmc.png"
+        page.screenshot(path=str(shot))
+        _keep(shot)
+        _wait_frame(page, 0, 1)
+        for side in ("left", "right"):
+            pane = _pane(page.locator("#" + side).screenshot())[3:-3, 3:-3]  # inside the canvas' 3 px border
+            assert pane.std() > 20
+            plot_paper = (np.abs(pane - np.array([250, 250, 247])).sum(axis=2) < 12).mean()
+            assert plot_paper < 0.2  # not the trajectory plot's blank paper
+            assert not np.array_equal(pane, late[side][3:-3, 3:-3])  # it animates
+            # the canvas shows one of the segment's own frames (JPEG-compressed, scaled up pixelated by the CSS)
+            seg = state["pair"][side]
+            frames = local.render(seg["episode"], seg["start"], length)
+            up = [np.asarray(Image.fromarray(f).resize(pane.shape[1::-1], Image.NEAREST)).astype(int) for f in frames]
+            err = [float(np.abs(pane - f).mean()) for f in up]
+            other = local.render(0, 12, 1)[0]  # a frame of another segment, for scale
+            far = float(np.abs(pane - np.asarray(Image.fromarray(other).resize(pane.shape[1::-1], Image.NEAREST))).mean())
+            assert min(err) < 8 and min(err) < 0.4 * far, (err, far)  # measured: about 4.4 against 23
+        page.keyboard.press("s")
+        current = _wait_ready(page, first)
+        assert current != first
+        assert page.locator("#count").inner_text() == "0 / 2 (1 skipped)"  # a skip is not an answer
+        events = [e for e in map(json.loads, log_path_for(out).read_text().splitlines()) if e["event"] != "plan"]
+        assert [e["event"] for e in events] == ["session", "skip"] and events[-1]["pair_id"] == int(first)
+        page.keyboard.press("ArrowLeft")
+        _wait_ready(page, current)
+        assert page.locator("#count").inner_text() == "1 / 2 (1 skipped)"
+    finally:
+        local.close()
+        page.close()
+        server.stop()
+    prefs = PreferenceDataset.load(out, ds)
+    assert len(prefs) == 1 and prefs.mu[0] == 0.0

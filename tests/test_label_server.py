@@ -125,8 +125,9 @@ BAD_STARTS = [
      "field '--port': port {busy} is in use on 127.0.0.1 (Address already in use); choose another --port, or 0 for "
      "any free port"),
     (["--renderer", "mujoco"],
-     "field '--renderer': mujoco renders MetaWorld tasks only, and this dataset's env is 'sb3_pref/PointReach-v0'; "
-     "use --renderer plot (or auto), or name the task with --env"),
+     "field '--renderer': mujoco renders MetaWorld tasks and datasets with recorded physics states (DMControl, "
+     "gymnasium MuJoCo collected by sb3_pref.collect_dataset), and this dataset's env is 'sb3_pref/PointReach-v0' "
+     "without them; use --renderer plot (or auto), or name the task with --env"),
     (["--frame-size", "0"], "field '--frame-size': must be in [16, 1024], got 0"),
     (["--frame-size", "100000"], "field '--frame-size': must be in [16, 1024], got 100000"),
     (["--prefetch", "-1"], "field '--prefetch': must be in [0, 16], got -1"),

@@ -653,3 +653,153 @@ def test_metaworld_replay_with_a_fresh_goal_each_reset():
     renderer.render(0, 100, 5)
     assert renderer.fit_error_ < 5e-4 and renderer.drift_[(0, 100)] < 1e-3, (renderer.fit_error_, renderer.drift_)
     renderer.close()
+
+
+# ---------------------------------------------------------------------- recorded physics states (DMControl, gym MuJoCo)
+DMC_TASK, DMC_STEPS, DMC_SEED = "walker-walk", 30, 3
+
+
+def _needs_dm_control() -> None:
+    pytest.importorskip("dm_control", reason="DMControl datasets need dm_control")
+    pytest.importorskip("shimmy", reason="DMControl envs come through shimmy")
+
+
+@pytest.fixture(scope="module")
+def dmc_ds(tmp_path_factory) -> OfflineDataset:
+    """Two 30-step random-action walker-walk episodes, collected as a user would (with their physics states)."""
+    _needs_dm_control()
+    import sb3_pref
+
+    out = tmp_path_factory.mktemp("dmc") / "walker.npz"
+    return sb3_pref.collect_dataset(DMC_TASK, source="policy", policy="random", n_episodes=2, seed=DMC_SEED,
+                                    env_kwargs={"max_episode_steps": DMC_STEPS}, out=out, progress=False, verbose=False)
+
+
+def test_dmc_collection_records_physics_states_that_a_fresh_replay_reproduces(dmc_ds, tmp_path):
+    from sb3_pref.data.collect import physics_access
+    from sb3_pref.envs.make import make_env
+
+    ds = dmc_ds
+    meta = ds.metadata["physics_state"]
+    assert meta["kind"] == "dm_control" and meta["layout"][:2] == [["qpos", 9], ["qvel", 9]] and meta["dim"] == 18
+    assert ds.physics_states.shape == (2 * DMC_STEPS, 18) and ds.physics_states.dtype == np.float64
+    again = OfflineDataset.load(ds.save(tmp_path / "again.npz"))
+    np.testing.assert_array_equal(again.physics_states, ds.physics_states)
+    np.testing.assert_array_equal(ds.subset(np.array([1])).physics_states, ds.physics_states[DMC_STEPS:])
+    # a fresh env with the collection's seed, stepped with the recorded actions, passes through the stored states
+    env = make_env(DMC_TASK, seed=DMC_SEED, max_episode_steps=DMC_STEPS)
+    access = physics_access(env, "dmc")
+    for ep in range(2):
+        obs, _ = env.reset()
+        first = int(ds.episode_starts[ep])
+        for t in range(DMC_STEPS):
+            np.testing.assert_array_equal(access.get_state(), ds.physics_states[first + t])
+            np.testing.assert_allclose(obs, ds.observations[first + t], atol=1e-6)
+            obs, *_ = env.step(ds.actions[first + t])
+    env.close()
+
+
+def test_a_dataset_without_physics_states_saves_and_loads_as_before(ds, tmp_path):
+    import zipfile
+
+    path = ds.save(tmp_path / "plain.npz")
+    with zipfile.ZipFile(path) as zf:
+        assert "physics_states.npy" not in zf.namelist()
+    loaded = OfflineDataset.load(path)
+    assert loaded.physics_states is None
+    assert loaded.save(tmp_path / "plain2.npz").read_bytes() == path.read_bytes()
+    with pytest.raises(DataError, match="physics_states"):
+        OfflineDataset(**{k: getattr(ds, k) for k in ("observations", "actions", "rewards", "next_observations",
+                                                      "terminals", "timeouts", "successes", "episode_starts")},
+                       physics_states=np.zeros((3, 2)))
+
+
+@pytest.mark.skipif(not _osmesa_available(), reason="MuJoCo offscreen rendering needs libosmesa6 (apt-get install libosmesa6)")
+def test_dmc_segments_render_from_the_recorded_states(dmc_ds):
+    from sb3_pref.data.collect import physics_access
+    from sb3_pref.envs.make import make_env
+    from sb3_pref.label.render import PhysicsRenderer
+
+    renderer = make_renderer(dmc_ds, "auto", 64, 64, camera="corner", quality="fast")  # corner: the CLI's default
+    try:
+        assert isinstance(renderer, PhysicsRenderer) and renderer.note == "" and renderer.camera_ == 0
+        frames = renderer.render(1, 0, DMC_STEPS)
+        assert frames.shape == (DMC_STEPS, 64, 64, 3) and frames.std() > 20
+        change = np.abs(frames[1:].astype(int) - frames[:-1].astype(int)).mean(axis=(1, 2, 3))
+        assert np.all(change > 0) and np.abs(frames[-1].astype(int) - frames[0].astype(int)).mean() > 2  # it moves
+        # a fresh replay (new env, the recorded actions) renders the same frames
+        env = make_env(DMC_TASK, seed=DMC_SEED, max_episode_steps=DMC_STEPS)
+        access = physics_access(env, "dmc")
+        env.reset()
+        for t in range(DMC_STEPS):
+            env.step(dmc_ds.actions[t])  # episode 0
+        env.reset()
+        first = int(dmc_ds.episode_starts[1])
+        for t in range(DMC_STEPS):
+            np.testing.assert_array_equal(renderer.render_state(access.get_state()), frames[t])
+            env.step(dmc_ds.actions[first + t])
+        # dm_control's own renderer (camera 0, MuJoCo's full quality) shows the same scene
+        full = PhysicsRenderer(dmc_ds, DMC_TASK, 64, 64, quality="full")
+        own = access.physics.render(64, 64, camera_id=0)
+        mine = full.render_state(access.get_state())
+        assert np.abs(own.astype(int) - mine.astype(int)).mean() < 1  # measured: identical pixels
+        full.close()
+        env.close()
+    finally:
+        renderer.close()
+
+
+@pytest.mark.skipif(not _osmesa_available(), reason="MuJoCo offscreen rendering needs libosmesa6 (apt-get install libosmesa6)")
+def test_physics_renderer_choice_and_fallbacks(dmc_ds, monkeypatch):
+    import mujoco
+
+    from sb3_pref.label.render import PhysicsRenderer
+
+    stripped = dmc_ds.subset(np.arange(2))
+    stripped.physics_states = None  # as collected before the states were recorded: the plot, no note
+    assert make_renderer(stripped).name == "plot" and make_renderer(stripped).note == ""
+    with pytest.raises(DataError, match="no MuJoCo scene renderer for env 'walker-walk'"):
+        make_renderer(stripped, "mujoco")
+    with pytest.raises(DataError, match="unknown camera 'nope'"):
+        make_renderer(dmc_ds, "mujoco", 32, 32, camera="nope")
+    r = make_renderer(dmc_ds, "mujoco", 32, 32, camera="back")
+    assert isinstance(r, PhysicsRenderer) and r.camera_ == 1
+    r.close()
+    wrong = dmc_ds.subset(np.arange(2))
+    wrong.physics_states = wrong.physics_states[:, :10]  # states of another model
+    fallback = make_renderer(wrong)
+    assert fallback.name == "plot" and "do not fit this env" in fallback.note
+
+    def no_gl(*args, **kwargs):
+        raise RuntimeError("no GL here")
+
+    monkeypatch.setattr(mujoco, "Renderer", no_gl)
+    fallback = make_renderer(dmc_ds)
+    assert fallback.name == "plot" and fallback.note.startswith("MuJoCo rendering unavailable (RuntimeError: no GL here)")
+    with pytest.raises(DataError, match="MuJoCo offscreen rendering failed"):
+        make_renderer(dmc_ds, "mujoco")
+
+
+@pytest.mark.skipif(not _osmesa_available(), reason="MuJoCo offscreen rendering needs libosmesa6 (apt-get install libosmesa6)")
+def test_gym_mujoco_collection_and_replay(tmp_path):
+    import gymnasium as gym
+
+    import sb3_pref
+    from sb3_pref.label.render import PhysicsRenderer
+    from sb3_pref.label.replay_check import physics_replay_drift
+
+    try:
+        gym.make("Hopper-v5").close()
+    except Exception as exc:  # pragma: no cover - depends on the machine
+        pytest.skip(f"gymnasium's MuJoCo envs do not load here ({exc})")
+    ds = sb3_pref.collect_dataset("Hopper-v5", source="policy", policy="random", n_episodes=1, seed=0,
+                                  env_kwargs={"max_episode_steps": 20}, out=tmp_path / "hopper.npz", progress=False,
+                                  verbose=False)
+    assert ds.metadata["physics_state"] == {"kind": "mujoco", "layout": [["qpos", 6], ["qvel", 6], ["act", 0]], "dim": 12}
+    np.testing.assert_allclose(ds.physics_states[:, 1:6], ds.observations[:, :5], atol=1e-6)  # Hopper's obs: qpos[1:], qvel
+    assert physics_replay_drift(ds, 0) < 1e-8
+    renderer = make_renderer(ds, "auto", 48, 48)
+    assert isinstance(renderer, PhysicsRenderer)
+    frames = renderer.render(0, 0, int(ds.episode_lengths[0]))
+    assert frames.std() > 10 and np.abs(frames[-1].astype(int) - frames[0].astype(int)).mean() > 0.5
+    renderer.close()

@@ -1,8 +1,9 @@
 """Feedback from rankings built with the teacher: LiRE (binary-insertion ranked list) and SeqRank (sequential chains).
 
-Both spend the label budget (``n_queries`` teacher comparisons) instead of using a score model, and turn the
-ranking into every pair it implies: a lower group is worse, the same group is a tie (mu 0.5). CUDA can run on
-top: ``CUDAAugmenter().fit(lire.refined_, score_model=ensemble_trained_on_lire)`` (the paper's Fig. 4b).
+Both spend the label budget (``n_queries`` teacher comparisons) instead of using a score model, and turn each
+ranked list (chain) into every pair within it, as LiRE's ``Reward_learning/learn_reward.py`` (``train``) builds
+its pairs: a lower group is worse, the same group is a tie (mu 0.5); segments of different lists are not paired.
+CUDA can run on top: ``CUDAAugmenter().fit(lire.refined_, score_model=ensemble_trained_on_lire)`` (the paper's Fig. 4b).
 """
 
 from __future__ import annotations
@@ -43,10 +44,19 @@ class _RankingAugmenter(BaseAugmenter):
 
     n_queries: int
 
+    def _n_segments(self) -> int:
+        """How many random segments ``fit`` draws: enough for ``n_queries`` comparisons."""
+        return int(self.n_queries) + 1
+
     def _rank(
-        self, compare: Callable[[int, int], float], n_segments: int, queries_left: Callable[[], int]
+        self,
+        compare: Callable[[int, int], float],
+        n_segments: int,
+        queries_left: Callable[[], int],
+        rng: np.random.Generator,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Rank segments 0..n_segments-1; returns (segment, group rank in its chain, chain) of every entry."""
+        """Rank segments 0..n_segments-1 (in that order); returns (segment, group rank in its chain, chain) of
+        every entry. ``rng`` is the augmenter's generator (seeded by ``random_state``)."""
         raise NotImplementedError
 
     def fit(
@@ -70,7 +80,7 @@ class _RankingAugmenter(BaseAugmenter):
             preferences.validate(ds)
         rng = np.random.default_rng(self.random_state)
         if candidates is None:
-            ep, st = ds.sample_segments(int(self.n_queries) + 1, self.segment_length, "train", rng)
+            ep, st = ds.sample_segments(self._n_segments(), self.segment_length, "train", rng)
         else:
             ep = np.asarray(candidates[0], dtype=np.int64).reshape(-1)
             st = np.asarray(candidates[1], dtype=np.int64).reshape(-1)
@@ -87,7 +97,7 @@ class _RankingAugmenter(BaseAugmenter):
             used += 1
             return float(teacher.compare(ds, int(ep[a]), int(st[a]), int(ep[b]), int(st[b]), segment_length=length))
 
-        seg, group, chain = self._rank(compare, len(ep), lambda: int(self.n_queries) - used)
+        seg, group, chain = self._rank(compare, len(ep), lambda: int(self.n_queries) - used, rng)
         self.n_queries_used_ = used
         self.n_ranked_ = len(np.unique(seg))
         key = ds.episode_starts[ep[seg]] + st[seg]  # equal windows drawn twice are one segment
@@ -102,34 +112,67 @@ class _RankingAugmenter(BaseAugmenter):
 
 class LiREAugmenter(_RankingAugmenter):
     """LiRE: insert segments one at a time into a ranked list by binary search with the teacher (ties join a
-    group), until ``n_queries`` comparisons are spent; a segment whose insertion runs out of budget is dropped.
+    group), until ``n_queries`` comparisons are spent; a new list starts every ``q_budget`` comparisons.
 
-    :param max_list_size: start a new list when one holds this many segments (``None``: a single list).
+    As LiRE's ``collect_feedback`` (``feedback_type="RLT"``, ``Reward_learning/reward_utils.py``):
+
+    - the binary search compares the new segment with a *random* member of the middle group (drawn with the
+      augmenter's generator, so the same ``random_state`` gives the same queries);
+    - before each new segment, a list that has used ``q_budget`` or more comparisons is closed and the segment
+      starts the next list (so a list can run a few comparisons past ``q_budget``, to finish an insertion, and
+      500 queries with ``q_budget=100`` make 5 lists); ``q_budget=1`` is independent pairwise feedback;
+    - a segment whose insertion runs out of budget is dropped (LiRE finishes the search, then discards it: the
+      same lists, without the queries past the budget).
+
+    Pairs come from each list separately (``ranking_pairs``). The first segment of a list costs no query: the
+    second one is compared with it, as LiRE starts a list with one comparison of two new segments.
+
+    :param q_budget: comparisons per ranked list (LiRE's ``q_budget``; 100 in its scripts); ``None``: one list
+        for the whole budget (this class's behaviour before lists were split).
     Fitted: ``ranked_lists_`` (per list, the groups worst to best, as indices into ``segments_``),
-    ``n_queries_used_``, ``n_ranked_``, ``pairs_``, ``refined_``.
+    ``list_queries_`` (comparisons spent on each list), ``n_queries_used_``, ``n_ranked_``, ``pairs_``,
+    ``refined_``.
     """
 
     name = "lire"
 
     def __init__(
-        self, n_queries: int = 500, segment_length: int = 25, max_list_size: int | None = None, random_state: int | None = 0
+        self, n_queries: int = 500, segment_length: int = 25, q_budget: int | None = 100, random_state: int | None = 0
     ):
         self.n_queries = n_queries
         self.segment_length = segment_length
-        self.max_list_size = max_list_size
+        self.q_budget = q_budget
         self.random_state = random_state
 
+    def _max_lists(self) -> int:
+        if self.q_budget is None:
+            return 1
+        if int(self.q_budget) != self.q_budget or int(self.q_budget) < 1:
+            raise ValueError(f"q_budget must be a positive integer or None, got {self.q_budget!r}")
+        # every list but the last has used >= q_budget comparisons when the next one starts
+        return -(-int(self.n_queries) // int(self.q_budget))
+
+    def _n_segments(self) -> int:
+        # each list's first segment is free, every other one costs at least one comparison
+        return int(self.n_queries) + self._max_lists()
+
     def _rank(
-        self, compare: Callable[[int, int], float], n_segments: int, queries_left: Callable[[], int]
+        self,
+        compare: Callable[[int, int], float],
+        n_segments: int,
+        queries_left: Callable[[], int],
+        rng: np.random.Generator,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        q_budget = None if self.q_budget is None else int(self.q_budget)
+        self._max_lists()  # validates q_budget
         lists: list[list[list[int]]] = [[[0]]]
-        size = 1
+        list_queries = [0]
         for s in range(1, n_segments):  # inherently sequential: each query depends on the previous answer
             if queries_left() <= 0:
                 break
-            if self.max_list_size is not None and size >= self.max_list_size:
+            if q_budget is not None and list_queries[-1] >= q_budget:
                 lists.append([[s]])
-                size = 1
+                list_queries.append(0)
                 continue
             groups = lists[-1]
             lo, hi, placed, skipped = 0, len(groups), False, False
@@ -138,12 +181,14 @@ class LiREAugmenter(_RankingAugmenter):
                     skipped = True
                     break
                 mid = (lo + hi) // 2
-                mu = compare(groups[mid][0], s)
+                members = groups[mid]
+                mu = compare(members[int(rng.integers(len(members)))], s)  # a random member of the middle group
+                list_queries[-1] += 1
                 if np.isnan(mu):
                     skipped = True
                     break
                 if mu == 0.5:
-                    groups[mid].append(s)
+                    members.append(s)
                     placed = True
                     break
                 if mu > 0.5:
@@ -154,8 +199,8 @@ class LiREAugmenter(_RankingAugmenter):
                 continue
             if not placed:
                 groups.insert(lo, [s])
-            size += 1
         self.ranked_lists_ = [[np.asarray(g) for g in groups] for groups in lists]
+        self.list_queries_ = np.asarray(list_queries)
         seg, group, chain = [], [], []
         for c, groups in enumerate(lists):
             for g, members in enumerate(groups):
@@ -181,7 +226,11 @@ class SeqRankAugmenter(_RankingAugmenter):
         self.random_state = random_state
 
     def _rank(
-        self, compare: Callable[[int, int], float], n_segments: int, queries_left: Callable[[], int]
+        self,
+        compare: Callable[[int, int], float],
+        n_segments: int,
+        queries_left: Callable[[], int],
+        rng: np.random.Generator,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         chains: list[tuple[list[list[int]], int]] = []  # (groups in sequence order, direction +1 up / -1 down / 0)
         groups: list[list[int]] = [[0]]

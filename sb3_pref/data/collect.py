@@ -339,18 +339,31 @@ class _PhysicsStateRecorder(gym.Wrapper):
         self.episodes[-1].append(self.access.get_state())
         return out
 
-    def attach(self, episodes: list[dict[str, np.ndarray]]) -> bool:
-        """Add ``physics_states`` (the state at each row's observation) to the collected ``episodes``; returns
-        False (and adds nothing) if the recorded episodes do not line up with them."""
-        states = [np.stack(ep[:-1]) for ep in self.episodes if len(ep) > 1]  # the state after the last step: unused
+    @classmethod
+    def wrap(cls, env: gym.Env, suite: str) -> tuple[gym.Env, _PhysicsStateRecorder | None]:
+        """``env`` wrapped in a recorder if it runs on MuJoCo (not MetaWorld), with the recorder (else None)."""
+        access = physics_access(env, suite)
+        if access is None:
+            return env, None
+        recorder = cls(env, access)
+        return recorder, recorder
+
+    @staticmethod
+    def attach_to(recorder: _PhysicsStateRecorder | None, episodes: list[dict[str, np.ndarray]]) -> dict[str, Any]:
+        """Add ``physics_states`` (the state at each row's observation) to the collected ``episodes``; returns the
+        metadata to add, ``{"physics_state": layout}``, or ``{}`` (and adds nothing) without a recorder or if the
+        recorded episodes do not line up with the collected ones."""
+        if recorder is None:
+            return {}
+        states = [np.stack(ep[:-1]) for ep in recorder.episodes if len(ep) > 1]  # the state after the last step: unused
         if [len(s) for s in states] != [len(ep["rewards"]) for ep in episodes]:
             import warnings
 
             warnings.warn("physics states do not line up with the collected episodes; not storing them", stacklevel=2)
-            return False
+            return {}
         for ep, st in zip(episodes, states, strict=True):
             ep["physics_states"] = st
-        return True
+        return {"physics_state": recorder.access.describe()}
 
 
 # ---------------------------------------------------------------------------------------------- sources
@@ -658,10 +671,7 @@ def collect_dataset(
     if flattened:
         # Dict observations (e.g. gymnasium-robotics goal envs) are stored flat, in gymnasium's key order.
         env = gym.wrappers.FlattenObservation(env)
-    access = physics_access(env, suite)
-    state_recorder = _PhysicsStateRecorder(env, access) if access is not None else None
-    if state_recorder is not None:
-        env = state_recorder
+    env, state_recorder = _PhysicsStateRecorder.wrap(env, suite)
     try:
         if source == "scripted":
             episodes, params = _collect_scripted(env_name_c, env, n_episodes, n_steps, seed, progress, kw)
@@ -677,7 +687,7 @@ def collect_dataset(
             params = {"policy": name, "deterministic": deterministic}
         obs_keys = env.get_wrapper_attr("obs_keys") if env.has_wrapper_attr("obs_keys") else None
         episode_steps = _episode_steps(env)
-        physics_state = access.describe() if state_recorder is not None and state_recorder.attach(episodes) else None
+        physics_meta = _PhysicsStateRecorder.attach_to(state_recorder, episodes)
     finally:
         env.close()
 
@@ -698,8 +708,7 @@ def collect_dataset(
     }
     if flattened:
         metadata["obs_flattened"] = True
-    if physics_state is not None:
-        metadata["physics_state"] = physics_state
+    metadata.update(physics_meta)  # {"physics_state": layout} where the states were recorded
     if obs_keys is not None:
         metadata["obs_order"] = env_kwargs.get("obs_order", "dm_control")
         metadata["obs_keys"] = [[k, n] for k, n in obs_keys]

@@ -35,7 +35,9 @@ _NPZ_FIELDS = ("observations", "actions", "rewards", "next_observations", "termi
 class OfflineDataset:
     """Episodes of (s, a, r, s', terminal, timeout, success), stored flat.
 
-    Episode ``i`` occupies rows ``episode_starts[i]:episode_starts[i + 1]``.
+    Episode ``i`` occupies rows ``episode_starts[i]:episode_starts[i + 1]``. ``physics_states`` (optional, float64
+    ``(N, state_dim)``) is the simulator's state at each row's observation, recorded by ``collect_dataset`` for
+    DMControl and gymnasium MuJoCo envs (layout in ``metadata["physics_state"]``); the labeling page replays it.
     """
 
     observations: np.ndarray
@@ -47,6 +49,7 @@ class OfflineDataset:
     successes: np.ndarray
     episode_starts: np.ndarray
     metadata: dict[str, Any] = field(default_factory=dict)
+    physics_states: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.validate()
@@ -55,7 +58,8 @@ class OfflineDataset:
     @classmethod
     def from_episodes(cls, episodes: list[dict[str, np.ndarray]], metadata: dict[str, Any] | None = None) -> OfflineDataset:
         """Build from a list of per-episode dicts with keys observations, actions, rewards,
-        next_observations, terminals, timeouts and (optional) successes."""
+        next_observations, terminals, timeouts and (optional) successes and physics_states (kept if every episode
+        has them)."""
         if not episodes:
             raise DataError("no episodes given", field="episodes")
         lengths = [len(ep["actions"]) for ep in episodes]
@@ -82,6 +86,7 @@ class OfflineDataset:
             successes=cat("successes", bool, False),
             episode_starts=starts,
             metadata=dict(metadata or {}),
+            physics_states=cat("physics_states", np.float64) if all("physics_states" in ep for ep in episodes) else None,
         )
 
     def validate(self, path: str | os.PathLike | None = None) -> None:
@@ -115,6 +120,9 @@ class OfflineDataset:
         if len(starts) < 2 or starts[0] != 0 or starts[-1] != n or np.any(np.diff(starts) <= 0):
             raise DataError(f"must rise strictly from 0 to {n} (the number of transitions)", path, "episode_starts")
         self.episode_starts = starts
+        if self.physics_states is not None:
+            self.physics_states = check_array(self.physics_states, "physics_states", ndim=2, length=n, path=path,
+                                              dtype=np.float64)
 
     # ------------------------------------------------------------------ shape
     def __len__(self) -> int:
@@ -258,6 +266,7 @@ class OfflineDataset:
             **{k: getattr(self, k)[idx] for k in _NPZ_FIELDS},
             episode_starts=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
             metadata=dict(self.metadata, subset_of=self.metadata.get("name")),
+            physics_states=None if self.physics_states is None else self.physics_states[idx],
         )
 
     def summary(self) -> dict[str, Any]:
@@ -294,6 +303,8 @@ class OfflineDataset:
         arrays = {k: getattr(self, k) for k in _NPZ_FIELDS}
         arrays["episode_starts"] = self.episode_starts
         arrays["metadata"] = np.asarray(json.dumps(self.metadata, default=str))
+        if self.physics_states is not None:  # optional: a dataset without it saves the same bytes as before
+            arrays["physics_states"] = self.physics_states
         with atomic_path(path, force=force) as tmp:
             _write_npz(tmp, arrays)
         return path
@@ -313,7 +324,7 @@ class OfflineDataset:
             if missing:
                 raise DataError(f"missing keys {missing}; found {sorted(npz.files)}", path, missing[0])
             arrays = {}
-            for key in (*_NPZ_FIELDS, "episode_starts", "metadata"):
+            for key in (*_NPZ_FIELDS, "episode_starts", "metadata", "physics_states"):
                 if key not in npz.files:
                     continue
                 try:

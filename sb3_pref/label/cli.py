@@ -117,7 +117,7 @@ def _serve_until_stopped(server: Any, session: Any, args: argparse.Namespace) ->
 def run(args: argparse.Namespace) -> int:
     """Validate every input, then bind the socket, then open the session (the first write): a start that fails
     leaves no file behind, and a resumed session's files unchanged."""
-    from sb3_pref.label.render import metaworld_env_name
+    from sb3_pref.label.render import metaworld_env_name, physics_env_name
     from sb3_pref.label.server import LabelServer, _loopback, resolve_bind_address
     from sb3_pref.label.session import LabelSession, validate_options
 
@@ -129,10 +129,12 @@ def run(args: argparse.Namespace) -> int:
     if args.env:
         dataset.metadata["env"] = args.env
     validate_options(dataset, args.n, args.segment_length, args.split, args.prefetch, args.frame_size, flags=True)
-    if args.renderer == "mujoco" and metaworld_env_name(dataset.metadata.get("env"), dataset.metadata.get("suite")) is None:
+    mujoco_scene = metaworld_env_name(dataset.metadata.get("env"), dataset.metadata.get("suite")) is not None
+    if args.renderer == "mujoco" and not (mujoco_scene or physics_env_name(dataset) is not None):
         raise DataError(
-            f"mujoco renders MetaWorld tasks only, and this dataset's env is {dataset.metadata.get('env')!r}; "
-            "use --renderer plot (or auto), or name the task with --env", field="--renderer",
+            f"mujoco renders MetaWorld tasks and datasets with recorded physics states (DMControl, gymnasium MuJoCo "
+            f"collected by sb3_pref.collect_dataset), and this dataset's env is {dataset.metadata.get('env')!r} without "
+            "them; use --renderer plot (or auto), or name the task with --env", field="--renderer",
         )
     score_model = _load_score_model(args.score_model) if args.score_model else None
     if args.score_labels:

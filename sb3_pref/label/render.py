@@ -1,4 +1,5 @@
-"""Segment renderers: MetaWorld scenes replayed in MuJoCo offscreen, or a trajectory plot for any dataset.
+"""Segment renderers: MuJoCo scenes rendered offscreen (MetaWorld replays, recorded DMControl / gymnasium MuJoCo
+physics states), or a trajectory plot for any dataset.
 
 A renderer maps a segment ``(episode, start, length)`` of a bound ``OfflineDataset`` to frames
 ``(length, height, width, 3) uint8``. ``render_pair`` writes a pair side by side to a GIF or MP4.
@@ -8,6 +9,10 @@ scene: it recovers the task's random vector (object and goal positions) from the
 observation by Gauss-Newton on the env's own reset, then replays the recorded actions from the episode
 start (MuJoCo is deterministic). It checks the replayed hand and object positions against the recorded
 observations; a segment whose replay drifts more than ``max_drift`` falls back to the trajectory plot.
+
+DMControl and gymnasium MuJoCo datasets collected by ``collect_dataset`` store the physics state at every step
+(``physics_states``, layout in ``metadata["physics_state"]``), so ``PhysicsRenderer`` needs no fit and no replay of
+actions: it restores each step's state in a fresh env of the same task and renders it.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
     os.environ.setdefault("MUJOCO_GL", "osmesa")
 
 RENDERERS = ("auto", "plot", "mujoco")
+METAWORLD_DEFAULT_CAMERA = "corner"  # the CLI's --camera default; other suites use their own default view
 
 
 def _ensure_offscreen_gl() -> None:
@@ -328,30 +334,188 @@ class MetaWorldRenderer:
             self._env.close()
 
 
+class PhysicsRenderer:
+    """DMControl and gymnasium MuJoCo scenes rendered from the dataset's recorded physics states.
+
+    It makes the dataset's env (``make_env(metadata["env"], **metadata["env_kwargs"])``), and for each step of a
+    segment restores that step's state (then ``mj_forward``) and renders it: the frames are the recorded states
+    themselves, not a re-simulation, so they cannot drift.
+
+    :param camera: a camera of the model, by name or index; default: camera 0 for DMControl (the view DMControl
+        papers show), the env's own default view for gymnasium MuJoCo (its ``default_camera_config``; a
+        ``trackbodyid`` there makes the camera follow that body)
+    :param quality: ``fast`` (no shadows, reflections or multisampling) or ``full`` (MuJoCo's defaults)
+    """
+
+    name = "mujoco"
+
+    def __init__(
+        self,
+        dataset: OfflineDataset,
+        env_name: str,
+        width: int = 160,
+        height: int = 160,
+        camera: str | int | None = None,
+        quality: str = "fast",
+    ) -> None:
+        import mujoco
+
+        from sb3_pref.data.collect import physics_access
+        from sb3_pref.envs.make import make_env
+
+        if quality not in ("fast", "full"):
+            raise DataError(f"unknown quality {quality!r}; expected 'fast' or 'full'", field="quality")
+        recorded = dataset.metadata.get("physics_state")
+        if dataset.physics_states is None or not isinstance(recorded, dict):
+            raise DataError("the dataset has no recorded physics states", field="physics_states")
+        self.dataset = dataset
+        self.width, self.height, self.quality = int(width), int(height), quality
+        env_kwargs = dataset.metadata.get("env_kwargs")
+        self._env = make_env(env_name, **(env_kwargs if isinstance(env_kwargs, dict) else {}))
+        try:
+            self._env.reset(seed=0)
+            access = physics_access(self._env, dataset.metadata.get("suite"))
+            if access is None:
+                raise DataError(f"env {env_name!r} does not run on MuJoCo here", field="env")
+            mine = access.describe()
+            if recorded.get("kind") != mine["kind"] or dataset.physics_states.shape[1] != mine["dim"]:
+                raise DataError(
+                    f"the recorded states ({recorded.get('kind')}, {dataset.physics_states.shape[1]} values) do not fit "
+                    f"this env's ({mine['kind']}, {mine['dim']} values): another version of the env?",
+                    field="physics_states",
+                )
+            self._access = access
+            model = access.model
+            _ensure_offscreen_gl()
+            if quality == "fast":
+                model.vis.quality.offsamples = 0  # read when the GL context is made, so set it first
+            model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), self.width)
+            model.vis.global_.offheight = max(int(model.vis.global_.offheight), self.height)
+            self.camera_ = self._camera(camera)
+            self._renderer = mujoco.Renderer(model, self.height, self.width)
+        except BaseException:
+            self._env.close()
+            raise
+        self._flags = (
+            {mujoco.mjtRndFlag.mjRND_SHADOW: False, mujoco.mjtRndFlag.mjRND_REFLECTION: False} if quality == "fast" else {}
+        )
+        self.note = ""
+        self._lock = threading.Lock()
+
+    def _camera(self, camera: str | int | None) -> Any:
+        """A camera index of the model, or an ``MjvCamera`` (the gymnasium env's default free/tracking view)."""
+        import mujoco
+
+        model, data = self._access.model, self._access.data
+        names = [model.camera(i).name for i in range(model.ncam)]
+        if isinstance(camera, str) and camera.lstrip("-").isdigit():
+            camera = int(camera)
+        if isinstance(camera, int) and not isinstance(camera, bool):
+            if not -1 <= camera < model.ncam:
+                raise DataError(f"camera {camera} is out of range [-1, {model.ncam}); the cameras are {names}",
+                                field="camera")
+            return camera
+        if isinstance(camera, str) and camera in names:
+            return names.index(camera)
+        if camera not in (None, METAWORLD_DEFAULT_CAMERA):
+            raise DataError(f"unknown camera {camera!r}; this model has {names} (or an index, -1: free camera)",
+                            field="camera")
+        if self._access.kind == "dm_control":
+            return 0 if model.ncam > 0 else -1
+        r = getattr(self._env.unwrapped, "mujoco_renderer", None)
+        cam_id = getattr(r, "camera_id", None)
+        if isinstance(cam_id, (int, np.integer)) and cam_id >= 0:
+            return int(cam_id)
+        # as gymnasium's offscreen viewer: a free camera at the geoms' median, then the env's default_camera_config
+        cam = mujoco.MjvCamera()
+        mujoco.mjv_defaultFreeCamera(model, cam)
+        cam.lookat[:] = np.median(data.geom_xpos, axis=0)
+        cam.distance = model.stat.extent
+        config = getattr(r, "default_cam_config", None) or {}
+        for key, value in config.items():
+            if isinstance(value, np.ndarray):
+                getattr(cam, key)[:] = value
+            else:
+                setattr(cam, key, value)
+        if cam.trackbodyid >= 0 and "type" not in config:
+            cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING  # keep a moving robot in view
+        return cam
+
+    def _frame(self) -> np.ndarray:
+        self._renderer.update_scene(self._access.data, camera=self.camera_)
+        for flag, value in self._flags.items():
+            self._renderer.scene.flags[flag] = value
+        return self._renderer.render().copy()
+
+    def render_state(self, state: np.ndarray) -> np.ndarray:
+        """One frame ``(height, width, 3)`` of a physics state (as stored in ``physics_states``)."""
+        with self._lock:
+            self._access.set_state(state)
+            return self._frame()
+
+    def render(self, episode: int, start: int, length: int) -> np.ndarray:
+        rows = self.dataset.segment_indices(np.array([episode]), np.array([start]), length)[0]
+        assert self.dataset.physics_states is not None
+        frames = np.empty((length, self.height, self.width, 3), dtype=np.uint8)
+        with self._lock:
+            for k, row in enumerate(rows):
+                self._access.set_state(self.dataset.physics_states[row])
+                frames[k] = self._frame()
+        return frames
+
+    def close(self) -> None:
+        with self._lock:
+            self._renderer.close()
+            self._env.close()
+
+
+def physics_env_name(dataset: OfflineDataset) -> str | None:
+    """The env to restore the dataset's recorded physics states in (``metadata["env"]``), or ``None`` when the
+    dataset has none (collected before they were recorded, MetaWorld, a non-MuJoCo env, imported)."""
+    name = dataset.metadata.get("env")
+    if dataset.physics_states is None or not isinstance(dataset.metadata.get("physics_state"), dict):
+        return None
+    return name if isinstance(name, str) and name else None
+
+
 def make_renderer(
     dataset: OfflineDataset, kind: str = "auto", width: int = 160, height: int = 160, **kwargs: Any
-) -> TrajectoryRenderer | MetaWorldRenderer:
-    """``mujoco`` (MetaWorld replay), ``plot`` (trajectory plot), or ``auto``: MuJoCo when the dataset's env is a
-    MetaWorld task and offscreen rendering works here, else the plot."""
+) -> TrajectoryRenderer | MetaWorldRenderer | PhysicsRenderer:
+    """``mujoco`` (a MuJoCo scene), ``plot`` (trajectory plot), or ``auto``: MuJoCo when offscreen rendering works
+    here and the dataset is a MetaWorld task (replayed) or has recorded physics states (DMControl, gymnasium MuJoCo),
+    else the plot.
+
+    ``kwargs`` go to the MuJoCo renderer: ``camera``, ``quality`` (both), ``max_drift``, ``seed`` (MetaWorld only).
+    """
     if kind not in RENDERERS:
         raise DataError(f"unknown renderer {kind!r}; expected one of {RENDERERS}", field="renderer")
     if kind == "plot":
         return TrajectoryRenderer(dataset, width, height)
     env_name = metaworld_env_name(dataset.metadata.get("env"), dataset.metadata.get("suite"))
-    if env_name is None:
+    physics_env = physics_env_name(dataset) if env_name is None else None
+    if env_name is None and physics_env is None:
         if kind == "mujoco":
             raise DataError(
-                f"no MuJoCo scene renderer for env {dataset.metadata.get('env')!r} (MetaWorld tasks only); "
+                f"no MuJoCo scene renderer for env {dataset.metadata.get('env')!r} (MetaWorld tasks, or datasets with "
+                "recorded physics states: DMControl and gymnasium MuJoCo collected by sb3_pref.collect_dataset); "
                 "use --renderer plot",
                 field="env",
             )
         return TrajectoryRenderer(dataset, width, height)
     try:
-        renderer = MetaWorldRenderer(dataset, env_name, width, height, **kwargs)
+        renderer: MetaWorldRenderer | PhysicsRenderer
+        if env_name is not None:
+            renderer = MetaWorldRenderer(dataset, env_name, width, height, **kwargs)
+        else:
+            assert physics_env is not None
+            own = {k: v for k, v in kwargs.items() if k in ("camera", "quality")}
+            renderer = PhysicsRenderer(dataset, physics_env, width, height, **own)
         renderer._frame()  # fails here, not in the worker, when there is no usable GL (e.g. libosmesa6 missing)
         return renderer
     except Exception as exc:
         if kind == "mujoco":
+            if isinstance(exc, DataError) and exc.field in ("camera", "quality", "physics_states", "env"):
+                raise
             raise DataError(
                 f"MuJoCo offscreen rendering failed ({exc}); on CPU machines install libosmesa6 and set MUJOCO_GL=osmesa",
                 field="renderer",
@@ -377,7 +541,7 @@ def render_pair(
     pair: tuple[int, int, int, int] | np.ndarray,
     path: str | os.PathLike,
     segment_length: int = 25,
-    renderer: TrajectoryRenderer | MetaWorldRenderer | str = "auto",
+    renderer: TrajectoryRenderer | MetaWorldRenderer | PhysicsRenderer | str = "auto",
     fps: int = 10,
     width: int = 160,
     height: int = 160,

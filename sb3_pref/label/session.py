@@ -17,12 +17,12 @@ from typing import Any
 
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.data.preferences import PreferenceDataset
-from sb3_pref.label.render import MetaWorldRenderer, TrajectoryRenderer, make_renderer, sprite_jpeg
+from sb3_pref.label.render import MetaWorldRenderer, PhysicsRenderer, TrajectoryRenderer, make_renderer, sprite_jpeg
 from sb3_pref.label.select import SELECT_METHODS, count_pairs, select_pairs
 from sb3_pref.label.store import LABELS, LabelStore
 from sb3_pref.utils import DataError
 
-Renderer = TrajectoryRenderer | MetaWorldRenderer
+Renderer = TrajectoryRenderer | MetaWorldRenderer | PhysicsRenderer
 SegmentKey = tuple[int, int, int]  # (episode, start, length)
 MAX_BUDGET = 100_000  # answers per session: ~80 hours at 3 s a label; keeps the plan (one log line) small
 MAX_PREFETCH = 16
@@ -137,7 +137,7 @@ class LabelSession:
     :param select: ``random`` or ``disagreement`` (needs ``score_model`` with ``predict_members``)
     :param prefetch: how many upcoming pairs to render ahead (negative: render nothing in the background)
     :param renderer: ``auto``, ``plot``, ``mujoco`` or a renderer object
-    :param render_options: passed to the MuJoCo renderer (``camera``, ``quality``, ``max_drift``)
+    :param render_options: passed to the MuJoCo renderer (``camera``, ``quality``; ``max_drift`` for MetaWorld)
     """
 
     def __init__(

@@ -41,7 +41,7 @@ RESERVED = frozenset({"self", "random_state", "seed", "verbose", "env", "dataset
 POSITIVE_INT = frozenset(
     {"n_members", "n_epochs", "batch_size", "predict_batch_size", "n_pairs", "n_candidates", "n_queries", "k_max",
      "n_timesteps", "n_feedback", "segment_length", "eval_episodes", "final_eval_episodes", "log_interval",
-     "n_rounds", "n_episodes", "n_steps", "n_init", "n_layers", "n_heads", "embed_dim", "max_list_size"}
+     "n_rounds", "n_episodes", "n_steps", "n_init", "n_layers", "n_heads", "embed_dim", "q_budget"}
 )  # fmt: skip
 POSITIVE = frozenset({"learning_rate", "beta", "max_exp_adv", "temperature"})
 UNIT_INTERVAL = frozenset({"gamma", "tau", "expectile", "dropout", "tie_ratio", "eps_mistake", "flip_rate"})

@@ -5,10 +5,18 @@ a_t token it forms a query q_t, key k_t and scalar value r_t (the per-step rewar
 softmax_j(q_i . k_j / sqrt(d)) r_j is non-causal over the segment, and the segment score is the mean of z (a weighted
 sum of the r_t). P(2 > 1) = sigmoid(score_2 - score_1), trained with BCE against mu.
 Relabeling reads r_t at the last position of a left-padded causal window of the ``context_length`` latest steps.
+
+Training follows the authors' code (csmile-1006/PreferenceTransformer): ReLU in the GPT MLP
+(``flaxmodels/gpt2/trajectory_gpt2.py``, ``activation=FLAGS.activations='relu'``), AdamW (optax's default weight decay
+1e-4 on every parameter) with a warm-up then cosine schedule from ``lr`` to ``10 lr`` and back
+(``JaxPref/PrefTransformer.py``, warm-up 10 % of the steps in ``JaxPref/new_preference_reward_main.py``), and the
+weights of the epoch with the lowest evaluation loss are kept (``new_preference_reward_main.py``). docs/reward.md has
+the details and the differences.
 """
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -27,7 +35,9 @@ from sb3_pref.utils import DataError, check_array
 
 
 class _Block(nn.Module):
-    """GPT-2 block: pre-LayerNorm causal self-attention and a 4x MLP, both residual."""
+    """GPT-2 block: pre-LayerNorm causal self-attention and a 4x MLP, both residual. The MLP's activation is ReLU, as
+    in the PT code (its ``TransRewardModel`` sets the GPT config's ``activation_function`` to ``FLAGS.activations``,
+    ``'relu'``), not GPT-2's tanh GELU."""
 
     def __init__(self, dim: int, n_heads: int, dropout: float):
         super().__init__()
@@ -37,7 +47,7 @@ class _Block(nn.Module):
         self.ln_1, self.ln_2 = nn.LayerNorm(dim), nn.LayerNorm(dim)
         self.qkv = nn.Linear(dim, 3 * dim)
         self.proj = nn.Linear(dim, dim)
-        self.mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
+        self.mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.ReLU(), nn.Linear(4 * dim, dim))
         self.drop = nn.Dropout(dropout)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -99,16 +109,52 @@ class PreferenceTransformer(nn.Module):
         return score, r[..., 0]
 
 
+#: the learning-rate schedules of ``PTReward``: the PT code's ``scheduler_type`` ``'CosineDecay'``, ``'OnlyWarmup'``
+#: and ``'none'`` (``JaxPref/PrefTransformer.py``)
+LR_SCHEDULES = ("cosine", "warmup", "constant")
+#: the cosine schedule's peak, in units of the base learning rate (``peak_value=trans_lr * 10`` in the PT code)
+PEAK_LR_FACTOR = 10.0
+
+
+def learning_rate_at(step: int, base_lr: float, total_steps: int, warmup_steps: int, schedule: str = "cosine") -> float:
+    """The learning rate of optimizer update ``step`` (0-based), as optax's schedules give it in the PT code.
+
+    ``"cosine"`` (``optax.warmup_cosine_decay_schedule(init_value=lr, peak_value=10 lr, warmup_steps, decay_steps=
+    total_steps, end_value=lr)``): linear from ``lr`` to ``10 lr`` over the ``warmup_steps`` first updates, then
+    ``lr + (10 lr - lr) (1 + cos(pi t / (total_steps - warmup_steps))) / 2`` with ``t = step - warmup_steps``, held
+    at ``lr`` past the end. ``"warmup"`` (``'OnlyWarmup'``): linear from 0 to ``lr``, then constant. ``"constant"``:
+    ``lr``.
+    """
+    if schedule == "constant":
+        return float(base_lr)
+    if schedule == "warmup":
+        return float(base_lr) * step / warmup_steps if step < warmup_steps else float(base_lr)
+    if schedule != "cosine":
+        raise ValueError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {schedule!r}")
+    peak = PEAK_LR_FACTOR * base_lr
+    if step < warmup_steps:
+        return float(base_lr + (peak - base_lr) * step / warmup_steps)
+    decay = total_steps - warmup_steps
+    t = min(step - warmup_steps, decay)
+    return float(base_lr + (peak - base_lr) * 0.5 * (1.0 + math.cos(math.pi * t / decay)))
+
+
 class PTReward(BaseEstimator):
     """Preference Transformer reward model with the ``RewardEnsemble`` interface (one model, no ensemble).
 
-    Defaults follow the setting the CUDA/LiRE code used: 3 layers, 1 head, embedding 256, dropout 0.1,
-    AdamW lr 1e-4, weight decay 0.01, relabeling window 25. The weights of the epoch with the lowest training loss
-    are kept. Positions are window-local (1..T, 0 for padding), as in the PT code.
+    Architecture defaults follow the setting the CUDA/LiRE code used (also the PT code's config defaults): 3 layers,
+    1 head, embedding 256, dropout 0.1, relabeling window 25. Training follows the PT code: AdamW with base learning
+    rate 1e-4 and weight decay 1e-4 on every parameter, the learning rate warmed up over the first
+    ``warmup_fraction`` of the updates to 10x and decayed back on a cosine (``lr_schedule``), and the weights of the
+    epoch with the lowest evaluation loss are kept. The evaluation pairs are ``val_preferences`` when ``fit`` gets
+    them, else a random ``val_fraction`` of the training pairs (seeded from ``random_state``), which stay in the
+    training set as in the PT code unless ``val_holdout=True``; ``val_fraction=0`` selects on the training loss.
+    Positions are window-local (1..T, 0 for padding), as in the PT code.
 
     ``precision="bf16"`` trains the embeddings and transformer blocks under bf16 autocast, the reward head and the
     preference attention in fp32; ``"auto"`` picks bf16 where the device has fast bf16 matmuls (``precision_``
-    holds the choice). Prediction runs in fp32. ``verbose=1`` shows a progress bar over epochs (loss, accuracy).
+    holds the choice). Prediction and the evaluation loss run in fp32. ``verbose=1`` shows a progress bar over
+    epochs (loss, accuracy, evaluation loss).
     """
 
     def __init__(
@@ -119,7 +165,11 @@ class PTReward(BaseEstimator):
         pref_attn_dim: int = 256,
         dropout: float = 0.1,
         learning_rate: float = 1e-4,
-        weight_decay: float = 0.01,
+        weight_decay: float = 1e-4,
+        lr_schedule: str = "cosine",
+        warmup_fraction: float = 0.1,
+        val_fraction: float = 0.1,
+        val_holdout: bool = False,
         batch_size: int = 32,
         n_epochs: int = 200,
         context_length: int = 25,
@@ -136,6 +186,10 @@ class PTReward(BaseEstimator):
         self.dropout = dropout
         self.learning_rate = learning_rate
         self.weight_decay = weight_decay
+        self.lr_schedule = lr_schedule
+        self.warmup_fraction = warmup_fraction
+        self.val_fraction = val_fraction
+        self.val_holdout = val_holdout
         self.batch_size = batch_size
         self.n_epochs = n_epochs
         self.context_length = context_length
@@ -157,14 +211,41 @@ class PTReward(BaseEstimator):
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
         if not 0 <= self.dropout < 1:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout!r}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"learning_rate must be positive, got {self.learning_rate!r}")
+        if not self.weight_decay >= 0:
+            raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay!r}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}")
+        if not 0 <= self.warmup_fraction < 1:
+            raise ValueError(f"warmup_fraction must be in [0, 1), got {self.warmup_fraction!r}")
+        if not 0 <= self.val_fraction < 1:
+            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction!r}")
         check_precision(self.precision, "precision")
 
     def _rng_devices(self, device: torch.device) -> list[int]:
         return [device.index or 0] if device.type == "cuda" else []
 
+    def _optimizer(self, net: nn.Module) -> torch.optim.AdamW:
+        """AdamW over every parameter of ``net`` in one group (weights, biases, LayerNorm and embeddings alike), as
+        the PT code's ``optax.adamw`` with no mask; torch's decoupled decay ``p -= lr_t * wd * p`` is optax's
+        ``add_decayed_weights`` followed by the scheduled learning rate."""
+        return torch.optim.AdamW(net.parameters(), lr=self.learning_rate, weight_decay=self.weight_decay)
+
+    def _schedule_steps(self, n_train: int) -> tuple[int, int]:
+        """(total updates, warm-up updates): ``n_epochs * ceil(n_train / batch_size)`` and, as the PT code computes
+        it, ``int(n_epochs * warmup_fraction * steps_per_epoch)``."""
+        per_epoch = -(-n_train // self.batch_size)
+        return self.n_epochs * per_epoch, int(self.n_epochs * self.warmup_fraction * per_epoch)
+
+    def _epoch_end(self, epoch: int, net: nn.Module) -> None:
+        """Called after each epoch's evaluation with the current network (a no-op; tests snapshot weights here)."""
+
     # ------------------------------------------------------------------ fitting
     def fit(self, preferences: PreferenceDataset, val_preferences: PreferenceDataset | None = None) -> PTReward:
-        """Train on ``preferences`` (bound to an ``OfflineDataset``); returns ``self``."""
+        """Train on ``preferences`` (bound to an ``OfflineDataset``); returns ``self``. The weights kept are those of
+        the epoch with the lowest evaluation loss: on ``val_preferences`` if given, else on a ``val_fraction`` of
+        ``preferences`` (see the class docstring)."""
         self._check_params()
         dataset = _common.bound_dataset(preferences, "PTReward.fit")
         if val_preferences is not None:
@@ -174,24 +255,56 @@ class PTReward(BaseEstimator):
         device = _common.resolve_device(self.device)
         precision = resolve_precision(self.precision, device)
         length = preferences.segment_length
+        max_positions = max(length, self.context_length)
         obs, act, rows = _segment_table(preferences, device)
         mu = torch.as_tensor(preferences.mu, device=device)
         n_pairs = rows.shape[0]
         steps = torch.arange(1, length + 1, device=device)
+        seed = _common.torch_seed(self.random_state)
+
+        # the evaluation pairs: (obs, act, rows, mu) of the pairs whose loss picks the epoch, or None
+        train_idx, val_idx, selection = np.arange(n_pairs), None, "train_loss"
+        evaluation = None
+        if val_preferences is not None:
+            if val_preferences.segment_length > max_positions:
+                raise ValueError(
+                    f"PTReward.fit: val_preferences segments of {val_preferences.segment_length} steps exceed the "
+                    f"model's {max_positions} positions"
+                )
+            v_obs, v_act, v_rows = _segment_table(val_preferences, device)
+            evaluation = (v_obs, v_act, v_rows, torch.as_tensor(val_preferences.mu, device=device))
+            selection = "val_preferences"
+        elif self.val_fraction > 0:
+            n_val = max(1, int(n_pairs * self.val_fraction))  # the PT code: int(num_query * 0.1) pairs
+            if self.val_holdout and n_val >= n_pairs:
+                raise ValueError(f"PTReward.fit: val_holdout with {n_pairs} pairs leaves no pair to train on")
+            val_idx = np.sort(np.random.default_rng([seed, 1]).choice(n_pairs, n_val, replace=False))
+            if self.val_holdout:
+                train_idx = np.setdiff1d(train_idx, val_idx)
+            sel = torch.as_tensor(val_idx, device=device)
+            evaluation = (obs, act, rows[sel], mu[sel])
+            selection = "holdout" if self.val_holdout else "train_subset"
+        n_train = len(train_idx)
+        train_idx_t = torch.as_tensor(train_idx, device=device)
+        mu_train = mu[train_idx_t]
+        total_steps, warmup_steps = self._schedule_steps(n_train)
 
         with torch.random.fork_rng(devices=self._rng_devices(device)):
-            torch.manual_seed(_common.torch_seed(self.random_state))
-            net = self._build(dataset.obs_dim, dataset.act_dim, max(length, self.context_length)).to(device)
-            optimizer = torch.optim.AdamW(net.parameters(), lr=self.learning_rate, weight_decay=self.weight_decay)
+            torch.manual_seed(seed)
+            net = self._build(dataset.obs_dim, dataset.act_dim, max_positions).to(device)
+            optimizer = self._optimizer(net)
             best_loss, best_epoch = float("inf"), 0
             best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
             train_loss = np.zeros(self.n_epochs)
+            val_loss = np.full(self.n_epochs, np.nan) if evaluation is not None else None
+            lrs = np.zeros(total_steps)
+            step = 0
             bar = _common.epoch_bar(self.n_epochs, "PT", self.verbose)
             for epoch in bar:
                 net.train()
-                perm = torch.randperm(n_pairs).to(device)
+                perm = train_idx_t[torch.randperm(n_train).to(device)]
                 total, correct = 0.0, 0
-                for lo in range(0, n_pairs, self.batch_size):
+                for lo in range(0, n_train, self.batch_size):
                     batch = perm[lo : lo + self.batch_size]
                     seg = rows[batch].reshape(-1, length)  # (2B, L): first, second, first, ...
                     valid = torch.ones(seg.shape, dtype=torch.bool, device=device)
@@ -199,20 +312,31 @@ class PTReward(BaseEstimator):
                         score, _ = net(obs[seg], act[seg], steps.expand_as(seg), valid)
                     score = score.view(-1, 2)
                     loss = F.binary_cross_entropy_with_logits(score[:, 1] - score[:, 0], mu[batch])
+                    lrs[step] = learning_rate_at(step, self.learning_rate, total_steps, warmup_steps, self.lr_schedule)
+                    for group in optimizer.param_groups:
+                        group["lr"] = float(lrs[step])
                     optimizer.zero_grad(set_to_none=True)
                     loss.backward()
                     optimizer.step()
+                    step += 1
                     total += float(loss.detach()) * len(batch)
                     if not bar.disable:
                         correct += int(_common.n_ordered(score[:, 0], score[:, 1], mu[batch]))
-                train_loss[epoch] = total / n_pairs
-                if train_loss[epoch] < best_loss:
-                    best_loss, best_epoch = float(train_loss[epoch]), epoch
+                train_loss[epoch] = total / n_train
+                criterion = float(train_loss[epoch])
+                if evaluation is not None:
+                    val_loss[epoch] = criterion = _pair_loss(net, *evaluation, self.predict_batch_size)
+                if criterion < best_loss:  # strictly lower: a tie keeps the earlier epoch
+                    best_loss, best_epoch = criterion, epoch
                     best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+                self._epoch_end(epoch, net)
+                current_val = None if val_loss is None else float(val_loss[epoch])
                 if not bar.disable:
-                    bar.set_postfix(_common.epoch_postfix(float(train_loss[epoch]), correct, mu), refresh=False)
+                    bar.set_postfix(_common.epoch_postfix(float(train_loss[epoch]), correct, mu_train, current_val),
+                                    refresh=False)  # fmt: skip
                 if self.verbose >= 2 and (epoch % 10 == 0 or epoch == self.n_epochs - 1):
-                    bar.write(f"epoch {epoch}: train loss {train_loss[epoch]:.4f}")
+                    extra = "" if current_val is None else f", eval loss {current_val:.4f}"
+                    bar.write(f"epoch {epoch}: train loss {train_loss[epoch]:.4f}{extra}")
             bar.close()
 
         net.load_state_dict(best_state)
@@ -221,10 +345,15 @@ class PTReward(BaseEstimator):
         self.obs_dim_, self.act_dim_ = dataset.obs_dim, dataset.act_dim
         self.n_features_in_ = dataset.obs_dim + dataset.act_dim
         self.segment_length_ = length
-        self.max_positions_ = max(length, self.context_length)
+        self.max_positions_ = max_positions
         self.best_epoch_, self.best_loss_ = best_epoch, best_loss
-        self.history_ = {"train_loss": train_loss}
-        self.train_accuracy_ = self.score(preferences)
+        self.selection_, self.val_indices_ = selection, val_idx
+        self.history_ = {"train_loss": train_loss, "lr": lrs}
+        if val_loss is not None:
+            self.history_["val_loss"] = val_loss
+        self.val_loss_ = val_loss
+        trained = preferences if n_train == n_pairs else preferences.subset(train_idx)
+        self.train_accuracy_ = self.score(trained)
         self.val_accuracy_ = self.score(val_preferences) if val_preferences is not None else None
         return self
 
@@ -318,9 +447,13 @@ class PTReward(BaseEstimator):
             "fit": {
                 "best_epoch": self.best_epoch_,
                 "best_loss": self.best_loss_,
+                "selection": self.selection_,
+                "val_indices": None if self.val_indices_ is None else torch.as_tensor(self.val_indices_),
                 "train_accuracy": self.train_accuracy_,
                 "val_accuracy": self.val_accuracy_,
                 "history_train_loss": torch.as_tensor(self.history_["train_loss"]),
+                "history_val_loss": None if self.val_loss_ is None else torch.as_tensor(self.val_loss_),
+                "history_lr": torch.as_tensor(self.history_["lr"]),
             },
         }
         return _common.save_checkpoint(obj, path, force)
@@ -344,7 +477,37 @@ class PTReward(BaseEstimator):
         model.best_epoch_, model.best_loss_ = fit["best_epoch"], fit["best_loss"]
         model.train_accuracy_, model.val_accuracy_ = fit["train_accuracy"], fit["val_accuracy"]
         model.history_ = {"train_loss": fit["history_train_loss"].numpy()}
+        # files written before the PT schedule and evaluation-loss selection lack these entries
+        model.selection_ = fit.get("selection", "train_loss")
+        val_indices = fit.get("val_indices")
+        model.val_indices_ = None if val_indices is None else val_indices.numpy()
+        val_loss = fit.get("history_val_loss")
+        model.val_loss_ = None if val_loss is None else val_loss.numpy()
+        if model.val_loss_ is not None:
+            model.history_["val_loss"] = model.val_loss_
+        if fit.get("history_lr") is not None:
+            model.history_["lr"] = fit["history_lr"].numpy()
         return model
+
+
+@torch.no_grad()
+def _pair_loss(
+    net: PreferenceTransformer, obs: torch.Tensor, act: torch.Tensor, rows: torch.Tensor, mu: torch.Tensor, batch: int
+) -> float:
+    """Mean BCE over the pairs ``rows`` (M, 2, L) with labels ``mu``: eval mode (no dropout), fp32, as the PT code's
+    ``_eval_pref_step`` (``training=False``); restores the training mode it found."""
+    was_training = net.training
+    net.eval()
+    length = rows.shape[-1]
+    seg = rows.reshape(-1, length)
+    steps = torch.arange(1, length + 1, device=seg.device).expand_as(seg)
+    valid = torch.ones(seg.shape, dtype=torch.bool, device=seg.device)
+    scores = [net(obs[seg[lo : lo + batch]], act[seg[lo : lo + batch]], steps[lo : lo + batch], valid[lo : lo + batch])[0]
+              for lo in range(0, len(seg), batch)]  # fmt: skip
+    score = torch.cat(scores).view(-1, 2)
+    loss = F.binary_cross_entropy_with_logits(score[:, 1] - score[:, 0], mu, reduction="sum") / len(mu)
+    net.train(was_training)
+    return float(loss)
 
 
 def _segment_table(preferences: PreferenceDataset, device: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -6,7 +6,10 @@
 Each run goes to ``<out>/runs/<env>/<method>/seed_<s>/`` (a normal zoo log folder). A run whose folder already holds
 a ``summary.json`` is skipped, so an interrupted benchmark resumes where it stopped. Results: ``<out>/results.csv``
 (one row per run), ``<out>/table.csv`` and ``<out>/table.md`` (mean +/- std per method and task, plus agreement and
-KL of the augmented pairs), ``<out>/curves.png`` (learning curves) and ``<out>/bars.png``.
+KL of the augmented pairs), ``<out>/curves.png`` (learning curves) and ``<out>/bars.png``; with rliable installed,
+the statistics of ``sb3_pref.zoo.stats`` (``stats.json``, ``stats.md``, ``aggregate.png``, ``improvement.png``,
+``profiles.png``). ``--results CSV`` aggregates a results.csv without its runs; ``--publish DIR [--git-commit]`` copies
+(and commits) each run's summary as it finishes, and skips the runs published there.
 """
 
 from __future__ import annotations
@@ -24,6 +27,8 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
+
+from sb3_pref.zoo.stats import DEFAULT_REPS as DEFAULT_BOOTSTRAP_REPS
 
 # Each run is one `sb3-pref train` process (the same code as zoo/train.py), so it works from an installed wheel.
 TRAIN_COMMAND = (sys.executable, "-m", "sb3_pref.zoo_cli")
@@ -176,6 +181,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     p.add_argument("--metric", choices=("auto", "success_rate", "mean_return"), default="auto",
                    help="auto: success_rate where the task defines success, else mean_return")  # fmt: skip
+    p.add_argument("--bootstrap-reps", type=int, default=None, metavar="N",
+                   help=f"bootstrap repetitions of the statistics (stats.md; default {DEFAULT_BOOTSTRAP_REPS})")  # fmt: skip
+    p.add_argument("--results", type=str, default=None, metavar="CSV",
+                   help="aggregate the rows of this results.csv (e.g. a committed one) instead of the runs; implies "
+                        "--aggregate-only")  # fmt: skip
+    p.add_argument("--publish", type=str, default=None, metavar="DIR",
+                   help="as each run finishes, copy its summary.json (and a small evaluations.npz) to "
+                        "DIR/runs/<env>/<method>/seed_<s>/ and add its row to DIR/results.csv; runs published there "
+                        "are skipped")  # fmt: skip
+    p.add_argument("--git-commit", action="store_true",
+                   help="with --publish: git add and commit each published run (one commit per run)")  # fmt: skip
     p.add_argument("--train-args", nargs=argparse.REMAINDER, default=[], help="further zoo/train.py arguments (put last)")
 
 
@@ -354,24 +370,75 @@ def _report(status: dict[str, Any]) -> None:
 
 
 # ---------------------------------------------------------------------------------------------- aggregation
-def collect_results(jobs: list[Job]) -> list[dict[str, Any]]:
-    """One row per finished run: summary.json figures plus its learning curve."""
+RESULT_COLUMNS = [
+    "env", "method", "seed", "success_rate", "mean_return", "std_return", "agreement", "kl", "n_timesteps", "run",
+]  # fmt: skip
+
+
+def collect_results(jobs: list[Job], published: Path | None = None) -> list[dict[str, Any]]:
+    """One row per finished run: summary.json figures plus its learning curve. With ``published`` (a ``--publish``
+    folder), a job with no finished run under ``--out`` takes its published copy (``Publisher.folder``) if any."""
     rows = []
     for job in jobs:
         run = job.finished_run()
+        if run is None and published is not None:
+            copy = Publisher.folder_of(published, job)
+            run = copy if (copy / "summary.json").exists() else None
         if run is None:
             continue
-        summary = json.loads((run / "summary.json").read_text())
-        row = {"env": job.env, "method": job.method, "seed": job.seed, "run": str(run)}
-        for key in ("success_rate", "mean_return", "std_return", "agreement", "kl", "n_timesteps"):
-            row[key] = summary.get(key)
-        evals = run / "evaluations.npz"
-        if evals.exists():
-            with np.load(evals) as npz:
-                row["curve_steps"] = npz["timesteps"].tolist()
-                row["curve_return"] = npz["results"].mean(axis=1).tolist()
-                if "successes" in npz.files and npz["successes"].size:
-                    row["curve_success"] = npz["successes"].mean(axis=1).tolist()
+        rows.append(run_row(job.env, job.method, job.seed, run))
+    return rows
+
+
+def run_row(env: str, method: str, seed: int, run: Path, name: str | None = None) -> dict[str, Any]:
+    """The results row of the run in folder ``run`` (its summary.json, and its curve from evaluations.npz if there);
+    ``name``: the "run" column (default: the folder)."""
+    summary = json.loads((run / "summary.json").read_text())
+    row = {"env": env, "method": method, "seed": seed, "run": str(run) if name is None else name}
+    for key in ("success_rate", "mean_return", "std_return", "agreement", "kl", "n_timesteps"):
+        row[key] = summary.get(key)
+    row.update(_curve(run / "evaluations.npz"))
+    return row
+
+
+def _curve(evals: Path) -> dict[str, list[Any]]:
+    """``curve_steps``, ``curve_return`` (and ``curve_success``) of an EvalCallback's evaluations.npz, if it exists."""
+    out: dict[str, list[Any]] = {}
+    if evals.exists():
+        with np.load(evals) as npz:
+            out["curve_steps"] = npz["timesteps"].tolist()
+            out["curve_return"] = npz["results"].mean(axis=1).tolist()
+            if "successes" in npz.files and npz["successes"].size:
+                out["curve_success"] = npz["successes"].mean(axis=1).tolist()
+    return out
+
+
+def read_results(path: Path, envs: list[str] | None = None, methods: list[str] | None = None,
+                 seeds: list[int] | None = None) -> list[dict[str, Any]]:  # fmt: skip
+    """The rows of a results.csv (``--results``) on ``envs`` x ``methods`` x ``seeds`` (None: all), in file order;
+    empty cells are None. A row whose "run" folder (relative to the CSV's folder, as ``--publish`` writes it) holds an
+    evaluations.npz gets its learning curve."""
+    import math
+
+    import pandas as pd
+
+    if not path.is_file():
+        raise BenchmarkError(f"--results {path}: no such file")
+    frame = pd.read_csv(path)
+    missing = [c for c in ("env", "method", "seed") if c not in frame.columns]
+    if missing:
+        raise BenchmarkError(
+            f"--results {path}: no column {', '.join(missing)} (zoo/benchmark.py writes {', '.join(RESULT_COLUMNS)})"
+        )
+    rows = []
+    for record in frame.to_dict("records"):
+        row = {k: None if isinstance(v, float) and math.isnan(v) else v for k, v in record.items()}
+        row["seed"] = int(row["seed"])
+        wanted = [(envs, row["env"]), (methods, row["method"]), (seeds, row["seed"])]
+        if any(among and value not in among for among, value in wanted):
+            continue
+        if isinstance(row.get("run"), str) and row["run"]:
+            row.update(_curve(path.parent / row["run"] / "evaluations.npz"))
         rows.append(row)
     return rows
 
@@ -438,26 +505,38 @@ def to_markdown(table: list[dict[str, Any]], envs: list[str]) -> str:
 
 
 def write_outputs(
-    out: Path, rows: list[dict[str, Any]], envs: list[str], methods: list[str], metric: str = "auto"
+    out: Path, rows: list[dict[str, Any]], envs: list[str], methods: list[str], metric: str = "auto",
+    bootstrap_reps: int | None = None,
 ) -> dict[str, Path]:
-    """results.csv, table.csv, table.md, curves.png and bars.png under ``out``."""
+    """results.csv, table.csv, table.md, curves.png (when some run has its learning curve) and bars.png under
+    ``out``; and the statistics of ``sb3_pref.zoo.stats`` (stats.json, stats.md, aggregate.png, improvement.png,
+    profiles.png; ``bootstrap_reps`` repetitions, default 2000) when rliable is installed."""
     import pandas as pd
 
     from sb3_pref.utils import atomic_path
+    from sb3_pref.zoo import stats
 
     out.mkdir(parents=True, exist_ok=True)
     table = aggregate(rows, envs, methods, metric)
     paths = {name: out / name for name in ("results.csv", "table.csv", "table.md", "curves.png", "bars.png")}
     flat = [{k: v for k, v in r.items() if not k.startswith("curve_")} for r in rows]
-    columns = ["env", "method", "seed", "success_rate", "mean_return", "std_return", "agreement", "kl", "n_timesteps", "run"]
     with atomic_path(paths["results.csv"]) as tmp:
-        pd.DataFrame(flat, columns=columns).to_csv(tmp, index=False)
+        pd.DataFrame(flat, columns=RESULT_COLUMNS).to_csv(tmp, index=False)
     with atomic_path(paths["table.csv"]) as tmp:
         pd.DataFrame(table).to_csv(tmp, index=False)
     with atomic_path(paths["table.md"]) as tmp:
         tmp.write_text(to_markdown(table, envs))
-    _plot_curves(rows, envs, methods, paths["curves.png"])
+    if any(r.get("curve_steps") for r in rows):
+        _plot_curves(rows, envs, methods, paths["curves.png"])
+    else:  # e.g. --results: a results.csv has no curves; an earlier curves.png is left as it is
+        del paths["curves.png"]
     _plot_bars(table, envs, methods, paths["bars.png"])
+    metric_of = {env: _metric(rows, env, metric) for env in envs}
+    reps = DEFAULT_BOOTSTRAP_REPS if bootstrap_reps is None else bootstrap_reps
+    try:
+        paths.update(stats.write(out, rows, envs, methods, metric_of, reps, LABELS, _method_colors(methods)))
+    except stats.StatsUnavailable as exc:
+        print(f"[benchmark] no stats.md: {exc}", flush=True)
     return paths
 
 
@@ -569,37 +648,247 @@ def _plot_bars(table: list[dict[str, Any]], envs: list[str], methods: list[str],
     plt.close(fig)
 
 
+# ------------------------------------------------------------------------------------------------ publishing
+PUBLISH_NPZ_MAX_BYTES = 1_000_000  # a larger evaluations.npz stays in the run folder only
+
+
+class Publisher:
+    """``--publish DIR [--git-commit]``: each finished run's summary.json (and its evaluations.npz up to
+    ``PUBLISH_NPZ_MAX_BYTES``) copied to ``DIR/runs/<env>/<method>/seed_<s>/``, its row appended to
+    ``DIR/results.csv`` and, with ``git_commit``, those files committed (``git add`` then ``git commit -- <paths>``, so
+    nothing else staged goes into the commit; one commit per run). A job whose summary.json is in DIR is done: a
+    grid restarted on any machine from a checkout of DIR skips it.
+
+    ``publish`` runs in the benchmark's own process as each job completes; a thread lock and a file lock (per DIR, in
+    the temporary folder) serialize it across the threads and the benchmark processes of this host.
+    """
+
+    def __init__(self, root: Path, git_commit: bool = False, npz_max_bytes: int = PUBLISH_NPZ_MAX_BYTES):
+        import threading
+
+        self.root, self.git_commit, self.npz_max_bytes = Path(root), git_commit, npz_max_bytes
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def folder_of(root: Path, job: Job) -> Path:
+        return Path(root) / "runs" / job.env / job.method / f"seed_{job.seed}"
+
+    def folder(self, job: Job) -> Path:
+        return self.folder_of(self.root, job)
+
+    def published(self, job: Job) -> bool:
+        return (self.folder(job) / "summary.json").is_file()
+
+    def start(self, jobs: list[Job]) -> list[Job]:
+        """Check git (with ``git_commit``), publish what finished but is not published yet (runs of an interrupted
+        grid, or of one without --publish), commit what an interrupted benchmark published but did not commit; the
+        jobs still to run."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        dirty = False
+        if self.git_commit:
+            if self._git("rev-parse", "--is-inside-work-tree").returncode != 0:
+                raise BenchmarkError(f"--git-commit: {self.root} is not in a git working tree")
+            if self._git("var", "GIT_COMMITTER_IDENT").returncode != 0:
+                raise BenchmarkError("--git-commit: git has no user.name / user.email (git config user.email ...)")
+            status = self._git("status", "--porcelain", "--untracked-files=all", "--", "runs", "results.csv")
+            dirty = bool(status.stdout.strip())
+        for job in jobs:
+            if job.finished_run() is not None and not self.published(job):
+                self.publish(job)
+            elif dirty and self.published(job):
+                self.publish(job)  # published before an interruption, perhaps not committed: commits what is not
+        return [j for j in jobs if not self.published(j)]
+
+    def publish(self, job: Job) -> bool:
+        """Publish ``job``'s finished run (a published one: only its missing row and commit); False if it has none."""
+        import shutil
+
+        from sb3_pref.utils import atomic_path
+
+        with self._lock, self._file_lock():
+            dest = self.folder(job)
+            if not self.published(job):
+                run = job.finished_run()
+                if run is None:
+                    return False
+                dest.mkdir(parents=True, exist_ok=True)
+                evals = run / "evaluations.npz"
+                if evals.is_file() and evals.stat().st_size <= self.npz_max_bytes:
+                    with atomic_path(dest / "evaluations.npz") as tmp:
+                        shutil.copyfile(evals, tmp)
+                with atomic_path(dest / "summary.json") as tmp:  # last: it marks the run published
+                    shutil.copyfile(run / "summary.json", tmp)
+            relative = dest.relative_to(self.root).as_posix()
+            self._add_row(run_row(job.env, job.method, job.seed, dest, name=relative))
+            if self.git_commit:
+                self._commit(job, [relative, "results.csv"])
+        print(f"[benchmark] {job.env} {job.method} seed {job.seed}: published in {dest}", flush=True)
+        return True
+
+    def _add_row(self, row: dict[str, Any]) -> None:
+        """Append ``row`` to DIR/results.csv unless a row of its env, method and seed is there."""
+        import csv
+        import io
+
+        import pandas as pd
+
+        from sb3_pref.utils import atomic_path
+
+        path = self.root / "results.csv"
+        text = path.read_text() if path.is_file() else ""
+        have = {(r.get("env"), r.get("method"), r.get("seed")) for r in csv.DictReader(io.StringIO(text))}
+        if (row["env"], row["method"], str(row["seed"])) in have:
+            return
+        flat = {k: v for k, v in row.items() if not k.startswith("curve_")}
+        line = pd.DataFrame([flat], columns=RESULT_COLUMNS).to_csv(index=False, header=not text, lineterminator="\n")
+        if text and not text.endswith("\n"):
+            text += "\n"
+        with atomic_path(path) as tmp:
+            tmp.write_text(text + line)
+
+    def _git(self, *args: str) -> subprocess.CompletedProcess:
+        return subprocess.run(["git", *args], cwd=self.root, capture_output=True, text=True)
+
+    def _commit(self, job: Job, paths: list[str]) -> None:
+        add = self._git("add", "--", *paths)
+        if add.returncode == 0 and self._git("diff", "--cached", "--quiet", "--", *paths).returncode == 0:
+            return  # committed before
+        done = add if add.returncode else self._git(
+            "commit", "-q", "-m", f"benchmark: {job.env} {job.method} seed {job.seed}", "--", *paths
+        )  # fmt: skip
+        if done.returncode:
+            print(f"[benchmark] WARNING: git could not commit {job.env} {job.method} seed {job.seed} "
+                  f"({(done.stderr or done.stdout).strip()}); the next start commits it", flush=True)  # fmt: skip
+
+    def _file_lock(self) -> Any:
+        import contextlib
+        import hashlib
+        import tempfile
+
+        try:
+            import fcntl
+        except ImportError:  # not POSIX: the thread lock only
+            return contextlib.nullcontext()
+        key = hashlib.sha1(str(self.root.resolve()).encode()).hexdigest()[:16]
+        path = Path(tempfile.gettempdir()) / f"sb3-pref-publish-{key}.lock"
+
+        @contextlib.contextmanager
+        def locked() -> Any:
+            with open(path, "a") as f:
+                fcntl.flock(f, fcntl.LOCK_EX)
+                try:
+                    yield
+                finally:
+                    fcntl.flock(f, fcntl.LOCK_UN)
+
+        return locked()
+
+
+def run_jobs_published(
+    jobs: list[Job], publisher: Publisher, n_jobs: int = 1, backend: str = "local", ray_address: str | None = None,
+    threads: int | None = None,
+) -> list[dict[str, Any]]:
+    """``run_jobs`` for ``--publish``: the same runs, each published (``Publisher.publish``) in this process as soon as
+    it finishes, in the order the runs finish; returns one status dict per job run."""
+    todo = [j for j in jobs if j.finished_run() is None]
+    print(f"[benchmark] {len(todo)} runs to run ({backend}, {n_jobs} at a time), each published in {publisher.root} "
+          "as it finishes", flush=True)  # fmt: skip
+    if not todo:
+        return []
+    threads = threads or max(1, (os.cpu_count() or 1) // max(1, n_jobs))
+    statuses: list[dict[str, Any]] = []
+
+    def finished(job: Job, status: dict[str, Any]) -> None:
+        _report(status)
+        statuses.append(status)
+        if status["rc"] == 0:  # also a run another benchmark process finished
+            try:
+                publisher.publish(job)
+            except (OSError, ValueError, subprocess.SubprocessError) as exc:
+                print(f"[benchmark] WARNING: publishing {job.env} {job.method} seed {job.seed} failed ({exc}); the "
+                      "next start publishes it", flush=True)  # fmt: skip
+
+    if backend == "ray":
+        ray = _require_ray()
+        started = not ray.is_initialized()
+        if started:  # as run_jobs does
+            os.environ.setdefault("RAY_worker_niceness", "0")
+            ray.init(address=ray_address, include_dashboard=False, log_to_driver=False)
+        ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+        try:
+            remote = ray.remote(num_cpus=threads)(run_job)
+            pending = {remote.remote(j, threads): j for j in todo}
+            while pending:
+                ready, _ = ray.wait(list(pending), num_returns=1)
+                for ref in ready:
+                    finished(pending.pop(ref), ray.get(ref))
+        finally:
+            if started:
+                ray.shutdown()
+        return statuses
+    with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, n_jobs)) as pool:
+        futures = {pool.submit(run_job, j, threads): j for j in todo}
+        for future in concurrent.futures.as_completed(futures):
+            finished(futures[future], future.result())
+    return statuses
+
+
 def main(argv: list[str] | None = None) -> int:
     return run(build_parser().parse_args(argv))
 
 
 def run(args: argparse.Namespace) -> int:
+    results = getattr(args, "results", None)
+    publisher = Publisher(Path(args.publish), args.git_commit) if getattr(args, "publish", None) else None
+    reps = getattr(args, "bootstrap_reps", None)
+    rows: list[dict[str, Any]] | None = None
     try:
+        if getattr(args, "git_commit", False) and publisher is None:
+            raise BenchmarkError("--git-commit needs --publish DIR")
+        if reps is not None and reps < 1:
+            raise BenchmarkError(f"--bootstrap-reps must be >= 1, got {reps}")
         jobs = make_jobs(args)
-        if args.dry_run:
+        if results is not None:  # --results CSV: aggregate its rows; no run is started
+            rows = read_results(Path(results), list(args.envs), list(args.methods), list(args.seeds))
+            others = len(read_results(Path(results))) - len(rows)
+            note = f" ({others} other rows left out: not in --envs, --methods, --seeds)" if others else ""
+            print(f"[benchmark] {len(rows)} rows of {results}{note}", flush=True)
+        elif args.dry_run:
             for job in jobs:
-                state = "done" if job.finished_run() is not None else "pending"
+                done = job.finished_run() is not None or (publisher is not None and publisher.published(job))
+                state = "done" if done else "pending"
                 killed = job.incomplete_runs() if state == "pending" else []
                 note = f"  (rerun: {len(killed)} killed run folder(s), e.g. {killed[-1]})" if killed else ""
                 print(f"[{state}] {' '.join(TRAIN_COMMAND)} {' '.join(job.argv)}{note}")
             return 0
-        if args.backend == "ray" and not args.aggregate_only:
+        elif args.backend == "ray" and not args.aggregate_only:
             _require_ray()
-        if not args.aggregate_only:
+        if results is None and not args.aggregate_only:
+            if publisher is not None:
+                todo = publisher.start(jobs)
+                print(f"[benchmark] {len(jobs)} runs: {len(jobs) - len(todo)} published in {publisher.root}", flush=True)
+            else:
+                todo = jobs
             if not args.no_prepare:
-                prepare_datasets(jobs, Path(args.out))
-            statuses = run_jobs(jobs, args.n_jobs, args.backend, args.ray_address, args.threads)
+                prepare_datasets(todo, Path(args.out))
+            if publisher is not None:
+                statuses = run_jobs_published(todo, publisher, args.n_jobs, args.backend, args.ray_address, args.threads)
+            else:
+                statuses = run_jobs(jobs, args.n_jobs, args.backend, args.ray_address, args.threads)
             failed = [s for s in statuses if s["rc"] != 0]
             if failed:
                 print(f"[benchmark] {len(failed)} run(s) failed; rerun the same command to retry them", flush=True)
     except BenchmarkError as exc:
         print(f"zoo/benchmark.py: error: {exc}", file=sys.stderr)
         return 2
-    rows = collect_results(jobs)
+    if rows is None:
+        rows = collect_results(jobs, publisher.root if publisher is not None else None)
     methods = [m for m in method_names() if m in args.methods]  # the paper's row order, whatever order the jobs ran in
     methods += [m for m in args.methods if m not in methods]
-    paths = write_outputs(Path(args.out), rows, list(args.envs), methods, args.metric)
+    paths = write_outputs(Path(args.out), rows, list(args.envs), methods, args.metric, reps)
     print(f"[benchmark] {len(rows)}/{len(jobs)} runs finished; table: {paths['table.md']}", flush=True)
+    if "stats.md" in paths:
+        print(f"[benchmark] statistics: {paths['stats.md']}", flush=True)
     print(paths["table.md"].read_text(), flush=True)
     return 0
 

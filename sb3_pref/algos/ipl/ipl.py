@@ -3,9 +3,11 @@
 IPL learns no reward model: the implicit reward r(s, a) = Q(s, a) - gamma V(s') of the Q and V networks is fit
 to the preferences (Bradley-Terry on segment sums of r) and kept small by a chi-square penalty E[r^2] on
 preference and replay data alike; V follows IQL's expectile regression and the actor IQL's advantage-weighted
-regression. Defaults follow the reference ``IPL_IQL`` (gym-locomotion config): preference batch 8, replay batch
-256, chi2 coefficient 0.5, expectile 0.7, beta 3 (their 1 / 0.333), replay weight 0.5, target clipping,
-2x256 networks with twin critics, Adam 3e-4, tau 0.005.
+regression. Each gradient step updates V first and then computes the Q and actor losses with the updated V, in
+the order of the reference ``IPL_IQL.train_step`` (research/algs/ipl_iql.py). Defaults follow the reference
+``IPL_IQL`` (gym-locomotion config): preference batch 8, replay batch 256, chi2 coefficient 0.5, expectile 0.7,
+beta 3 (their 1 / 0.333), replay weight 0.5, target clipping, 2x256 networks with twin critics, Adam 3e-4,
+tau 0.005.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import numpy as np
 import torch as th
 import torch.nn.functional as F
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 
 from sb3_pref.algos.common import OfflineData
@@ -29,6 +32,16 @@ from sb3_pref.utils import DataError
 SelfIPL = TypeVar("SelfIPL", bound="IPL")
 
 LOSS_NAMES = ("value_loss", "preference_loss", "chi2_loss", "actor_loss")
+
+
+def _step_groups(optimizer: th.optim.Optimizer, groups: list[dict[str, Any]]) -> None:
+    """One ``optimizer.step()`` over ``groups`` only: the other groups keep their weights, moments and step count."""
+    every = optimizer.param_groups
+    optimizer.param_groups = groups
+    try:
+        optimizer.step()
+    finally:
+        optimizer.param_groups = every
 
 
 class IPL(IQL):
@@ -141,6 +154,15 @@ class IPL(IQL):
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "preferences", "_segments"]
 
+    def set_parameters(self, load_path_or_dict: Any, exact_match: bool = True, device: th.device | str = "auto") -> None:
+        """SB3's, and it also loads the optimizer state of IPL models saved when V shared the critics' group."""
+        if not isinstance(load_path_or_dict, dict):
+            _, load_path_or_dict, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
+        params = dict(load_path_or_dict)
+        if "policy.optimizer" in params:
+            params["policy.optimizer"] = self.policy.upgrade_optimizer_state(params["policy.optimizer"])
+        super().set_parameters(params, exact_match=exact_match, device=device)
+
     def _samplers(self) -> dict[str, Any]:
         return {**super()._samplers(), "segments": self._segments}
 
@@ -196,8 +218,9 @@ class IPL(IQL):
         segments = self._prepare_preferences()
         policy = self.policy
         critic_lr, actor_lr = self._learning_rates()
-        critic_group, actor_group = policy.optimizer.param_groups
-        critic_group["lr"], actor_group["lr"] = critic_lr, actor_lr
+        optimizer = policy.optimizer
+        value_group, critic_group, actor_group = optimizer.param_groups
+        value_group["lr"], critic_group["lr"], actor_group["lr"] = critic_lr, critic_lr, actor_lr
         n_pref, length = 2 * segments.batch_size * segments.length, segments.length
 
         for _ in range(gradient_steps):
@@ -206,20 +229,28 @@ class IPL(IQL):
             obs, actions = th.cat([obs_p, obs_r]), th.cat([act_p, act_r])
             next_obs, not_done = th.cat([next_p, next_r]), th.cat([not_done_p, not_done_r])
             obs_actions = th.cat([obs, actions], 1)
+            n = len(obs)
 
+            # 1. V first, as the reference IPL_IQL.train_step: IQL's expectile regression of V(s) towards
+            # min_i Q_target_i(s, a), one Adam step of V alone
             with self._autocast():  # bf16: hidden layers in bf16, outputs and losses in fp32
                 with th.no_grad():
                     target_q = policy.critic_target(obs_actions).min(0).values
+                adv = target_q - policy.value_net(obs).squeeze(-1)
+                value_loss = self._mix(th.where(adv < 0, 1.0 - self.expectile, self.expectile) * adv.square(), n_pref)
+            optimizer.zero_grad(set_to_none=False)  # grads are views of IQLPolicy's flat buffers: keep them
+            value_loss.backward()
+            _step_groups(optimizer, [value_group])
+
+            # 2. the Q and actor losses with the UPDATED V (V(s') in the implicit reward, V(s) in the advantage)
+            with self._autocast():
+                with th.no_grad():
+                    v_new = policy.value_net(th.cat([obs, next_obs])).squeeze(-1)
+                    adv, next_v = target_q - v_new[:n], v_new[n:]
                     discount = self.gamma * not_done
-                    next_v = policy.value_net(next_obs).squeeze(-1)
                     if self.target_clipping:
                         q_lim = 1.0 / (self.chi2_coeff * (1.0 - discount))
                         next_v = th.maximum(th.minimum(next_v, q_lim), -q_lim)
-
-                # L_V: IQL's expectile regression of V(s) towards min_i Q_target_i(s, a)
-                v = policy.value_net(obs).squeeze(-1)
-                adv = target_q - v
-                value_loss = self._mix(th.where(adv < 0, 1.0 - self.expectile, self.expectile) * adv.square(), n_pref)
 
                 # implicit reward r = Q(s, a) - gamma V(s') of each critic, (2, steps)  (IPL Eq. 5)
                 reward = policy.critic(obs_actions) - discount * next_v
@@ -230,13 +261,13 @@ class IPL(IQL):
                 chi2_loss = self.chi2_coeff * self._mix(reward.square().mean(0), n_pref)
 
                 # L_pi: IQL's advantage-weighted regression
-                weights = th.exp(self.beta * adv.detach()).clamp(max=self.max_exp_adv)
+                weights = th.exp(self.beta * adv).clamp(max=self.max_exp_adv)
                 actor_loss = self._mix(-weights * policy.actor.log_prob(obs, actions), n_pref)
 
-            # disjoint parameters, detached targets: one backward and one Adam step update V, Q and pi
-            policy.optimizer.zero_grad(set_to_none=False)  # grads are views of IQLPolicy's flat buffers: keep them
-            (value_loss + preference_loss + chi2_loss + actor_loss).backward()
-            policy.optimizer.step()
+            # Q and pi have disjoint parameters and detached targets: one backward, one Adam step of both groups
+            # (V's gradient from step 1 is left in its buffer, but V's group is not stepped again)
+            (preference_loss + chi2_loss + actor_loss).backward()
+            _step_groups(optimizer, [critic_group, actor_group])
 
             with th.no_grad():
                 policy.update_target(self.tau)

@@ -1,0 +1,387 @@
+"""zoo/benchmark.py's statistics (sb3_pref.zoo.stats: rliable IQM / mean / probability of improvement / profiles,
+per-task paired differences), --results, and --publish [--git-commit] on fake runs in a temporary git repository."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from sb3_pref.zoo import benchmark as bench
+from sb3_pref.zoo import stats
+
+ROOT = Path(__file__).resolve().parent.parent
+REPS = 200  # small: the intervals' values are not checked against a table, only their properties
+
+needs_rliable = pytest.mark.skipif(
+    __import__("importlib").util.find_spec("rliable") is None, reason="rliable is not installed (the stats extra)"
+)
+
+
+def _rows(table: dict[tuple[str, str], list[float | None]], key: str = "success_rate") -> list[dict]:
+    """Results rows from {(env, method): [score of seed 0, seed 1, ...]} (None: that seed did not finish)."""
+    rows = []
+    for (env, method), values in table.items():
+        for seed, v in enumerate(values):
+            if v is None:
+                continue
+            rows.append({"env": env, "method": method, "seed": seed, "success_rate": None, "mean_return": None,
+                         key: v, "agreement": None, "kl": None})  # fmt: skip
+    return rows
+
+
+GRID = {
+    ("a", "mr-linear"): [0.0, 0.2, 0.1, 0.3], ("b", "mr-linear"): [0.5, 0.4, 0.6, 0.5],
+    ("a", "cuda"): [0.3, 0.4, 0.2, 0.5], ("b", "cuda"): [0.7, 0.6, 0.9, None],  # seed 3 missing on b
+    ("a", "gt"): [1.0, 0.9, 1.0, 1.0], ("b", "gt"): [1.0, 1.0, 1.0, 1.0],
+}  # fmt: skip
+METRIC = {"a": "success_rate", "b": "success_rate"}
+
+
+@needs_rliable
+def test_stats_values_missing_seeds_and_determinism():
+    rows = _rows(GRID)
+    methods = ["gt", "mr-linear", "cuda"]
+    s = stats.compute(rows, ["a", "b"], methods, METRIC, reps=REPS)
+    assert s == stats.compute(rows, ["a", "b"], methods, METRIC, reps=REPS)  # fixed bootstrap seed
+    assert s != stats.compute(rows, ["a", "b"], methods, METRIC, reps=REPS, seed=1)
+    (group,) = s["aggregate"]
+    assert group["envs"] == ["a", "b"] and list(group["methods"]) == methods
+    cuda = group["methods"]["cuda"]
+    # cuda: seed 3 missing on b -> its aggregate uses seeds 0-2 on both tasks (equal runs per task)
+    assert cuda["seeds"] == [0, 1, 2] and cuda["n_runs"] == 6 and group["left_out"] == {"cuda": {"a": [3]}}
+    scores = np.array([[0.3, 0.7], [0.4, 0.6], [0.2, 0.9]])
+    from scipy.stats import trim_mean
+
+    assert cuda["mean"]["value"] == pytest.approx(scores.mean())
+    assert cuda["iqm"]["value"] == pytest.approx(trim_mean(scores.ravel(), 0.25))
+    for e in group["methods"].values():
+        for k in ("iqm", "mean"):
+            lo, hi = e[k]["ci"]
+            assert lo <= e[k]["value"] <= hi
+    assert group["methods"]["gt"]["mean"]["ci"][1] <= 1.0 and group["methods"]["mr-linear"]["seeds"] == [0, 1, 2, 3]
+    # P(cuda > X) over the seeds both completed (0-2): Mann-Whitney per task, ties one half, averaged over tasks
+    poi = group["probability_of_improvement"]
+    assert poi["of"] == "cuda" and set(poi["over"]) == {"gt", "mr-linear"}
+    mr = np.array([[0.0, 0.5], [0.2, 0.4], [0.1, 0.6]])
+    x, y = scores[:, None, :], mr[None, :, :]  # every pair of runs of a task
+    wins = np.mean(x > y, axis=(0, 1)) + 0.5 * np.mean(x == y, axis=(0, 1))
+    expected = np.mean(wins)
+    assert poi["over"]["mr-linear"]["value"] == pytest.approx(expected) and poi["over"]["mr-linear"]["seeds"] == [0, 1, 2]
+    lo, hi = poi["over"]["gt"]["ci"]
+    assert poi["over"]["gt"]["value"] < 0.5 and 0.0 <= lo <= hi <= 0.5
+    # profiles: fraction of runs above tau, from 1 at tau=0 (no zero score) down to 0 at tau=1
+    prof = group["profiles"]
+    assert prof["tau"][0] == 0.0 and prof["tau"][-1] == 1.0 and len(prof["tau"]) == stats.PROFILE_POINTS
+    assert prof["cuda"]["fraction"][0] == 1.0 and prof["cuda"]["fraction"][-1] == 0.0
+    c = prof["cuda"]
+    assert all(lo <= f <= hi for lo, f, hi in zip(c["ci_low"], c["fraction"], c["ci_high"], strict=True))
+    # per task: mean +/- std of every finished seed; paired difference to mr-linear with a t-interval
+    b = s["per_task"]["b"]
+    assert b["methods"]["cuda"]["seeds"] == [0, 1, 2] and b["methods"]["cuda"]["std"] == pytest.approx(np.std([0.7, 0.6, 0.9]))
+    d = np.array([0.7, 0.6, 0.9]) - np.array([0.5, 0.4, 0.6])
+    from scipy import stats as st
+
+    half = st.t.ppf(0.975, 2) * d.std(ddof=1) / np.sqrt(3)
+    paired = b["paired"]["cuda"]
+    assert paired["seeds"] == [0, 1, 2] and paired["mean"] == pytest.approx(d.mean())
+    assert paired["ci"] == pytest.approx([d.mean() - half, d.mean() + half])
+    assert "mr-linear" not in b["paired"]
+    md = stats.to_markdown(s, bench.LABELS)
+    assert "| CUDA | 6 | 0, 1, 2 |" in md and "| MR-linear | 8 | 0, 1, 2, 3 |" in md
+    assert "P(CUDA > X)" in md and "## Per task: paired difference to MR-linear" in md
+    assert "cuda: its aggregate over the success rate tasks uses seeds [0, 1, 2]" in md and "seed 3 on a" in md
+    json.dumps(s, allow_nan=False)
+
+
+RLIABLE_CHECK = textwrap.dedent(
+    """
+    import json
+    import numpy as np
+    try:
+        from rliable import library, metrics
+    except TypeError:  # rliable pins arch<8; arch 7 calls pandas 2's deprecate_kwarg, which pandas 3 changed
+        import pandas.util._decorators as d
+        old = d.deprecate_kwarg
+        d.deprecate_kwarg = lambda name, new=None, *a, **k: old(FutureWarning, name, new, *a, **k)
+        from rliable import library, metrics
+    from sb3_pref.zoo.stats import stratified_bootstrap
+
+    rng = np.random.RandomState(5)
+    x, y = rng.rand(4, 3), rng.rand(4, 3)
+    taus = np.linspace(0, 1, 11)
+    cases = {
+        "iqm_mean": (lambda a: np.array([metrics.aggregate_iqm(a), metrics.aggregate_mean(a)]), (x,)),
+        "poi": (lambda a, b: np.array([metrics.probability_of_improvement(a, b)]), (x, y)),
+        "profile": (lambda a: library.score_distributions(a, taus), (x,)),
+    }
+    out = {}
+    for name, (func, arrays) in cases.items():
+        np.random.seed(3)  # rliable draws from the global random state
+        if name == "profile":
+            points, cis = library.create_performance_profile({"k": x}, taus, reps=150)
+        else:
+            points, cis = library.get_interval_estimates({"k": arrays if len(arrays) > 1 else x}, func, reps=150)
+        mine = stratified_bootstrap(func, arrays, 150, seed=3)
+        out[name] = [np.asarray(points["k"]).tolist(), np.asarray(cis["k"]).tolist(), mine[0].tolist(), mine[1].tolist()]
+    print(json.dumps(out))
+    """
+)
+
+
+@needs_rliable
+def test_the_bootstrap_gives_rliables_numbers():
+    """stratified_bootstrap == rliable.library.get_interval_estimates / create_performance_profile, draw for draw
+    (in a subprocess: where arch does not import under pandas 3, it patches pandas there for the comparison)."""
+    if __import__("importlib").util.find_spec("arch") is None:
+        pytest.skip("rliable.library needs arch")
+    done = subprocess.run([sys.executable, "-c", RLIABLE_CHECK], capture_output=True, text=True, cwd=ROOT)
+    assert done.returncode == 0, done.stderr
+    for name, (points, cis, my_points, my_cis) in json.loads(done.stdout).items():
+        np.testing.assert_array_equal(np.ravel(points), my_points, err_msg=name)
+        np.testing.assert_array_equal(cis, my_cis, err_msg=name)
+
+
+@needs_rliable
+def test_stats_leave_out_a_method_without_a_complete_seed_and_group_by_metric():
+    grid = {("a", "cuda"): [0.5, None], ("b", "cuda"): [None, 0.5], ("a", "mr-linear"): [0.1, 0.2],
+            ("b", "mr-linear"): [0.3, 0.2]}  # fmt: skip
+    rows = _rows(grid) + _rows({("walker", "cuda"): [400.0, 500.0], ("walker", "mr-linear"): [300.0, 200.0]}, "mean_return")
+    metric = {"a": "success_rate", "b": "success_rate", "walker": "mean_return"}
+    s = stats.compute(rows, ["a", "b", "walker"], ["mr-linear", "cuda"], metric, reps=50)
+    succ, ret = s["aggregate"]
+    assert succ["envs"] == ["a", "b"] and ret["envs"] == ["walker"] and ret["metric"] == "mean_return"
+    assert "cuda" in succ["excluded"] and list(succ["methods"]) == ["mr-linear"]
+    assert not succ["probability_of_improvement"]["over"]
+    assert ret["probability_of_improvement"]["over"]["mr-linear"]["value"] == 1.0
+    assert ret["profiles"]["tau"][-1] == 500.0
+    assert s["per_task"]["walker"]["paired"]["cuda"]["mean"] == pytest.approx(200.0)
+    assert s["per_task"]["a"]["paired"]["cuda"]["n"] == 1 and s["per_task"]["a"]["paired"]["cuda"]["ci"] == [None, None]
+    md = stats.to_markdown(s)
+    assert "cuda: left out of the success rate aggregate, no seed finished on every task (a: [0], b: [1])" in md
+    assert "+0.40 - (n=1)" in md
+    with pytest.raises(ValueError, match="repetitions"):
+        stats.compute(rows, ["a"], ["cuda"], metric, reps=0)
+
+
+@needs_rliable
+def test_write_outputs_writes_the_statistics(tmp_path):
+    rows = _rows(GRID)
+    methods = ["gt", "mr-linear", "cuda"]
+    paths = bench.write_outputs(tmp_path, rows, ["a", "b"], methods, bootstrap_reps=REPS)
+    for name in stats.FILES:
+        assert paths[name] == tmp_path / name and paths[name].stat().st_size > 0
+    for name in ("aggregate.png", "improvement.png", "profiles.png"):
+        data = (tmp_path / name).read_bytes()
+        assert data[:4] == b"\x89PNG" and len(data) < 200_000
+    assert "curves.png" not in paths and not (tmp_path / "curves.png").exists()  # no run has a learning curve
+    first = {n: (tmp_path / n).read_bytes() for n in ("stats.json", "stats.md")}
+    bench.write_outputs(tmp_path, rows, ["a", "b"], methods, bootstrap_reps=REPS)
+    assert {n: (tmp_path / n).read_bytes() for n in first} == first
+    saved = json.loads((tmp_path / "stats.json").read_text())
+    assert saved["bootstrap"]["reps"] == REPS and saved["bootstrap"]["seed"] == stats.BOOTSTRAP_SEED
+    # no CUDA: no probability of improvement, no improvement.png
+    paths = bench.write_outputs(tmp_path / "nocuda", [r for r in rows if r["method"] != "cuda"], ["a", "b"],
+                                ["gt", "mr-linear"], bootstrap_reps=20)  # fmt: skip
+    assert "improvement.png" not in paths and not (tmp_path / "nocuda" / "improvement.png").exists()
+
+
+@needs_rliable
+def test_aggregate_the_committed_results_csv(tmp_path, capsys):
+    """--results CSV: the committed grid, aggregated without its runs; results.csv comes back byte for byte."""
+    committed = ROOT / "docs" / "benchmark" / "results.csv"
+    out = tmp_path / "agg"
+    argv = ["--envs", "box-close", "button-press-topdown", "dial-turn", "--methods", "mr-linear", "cuda", "confidence",
+            "gt", "--seeds", "0", "1", "2", "--out", str(out), "--results", str(committed),
+            "--bootstrap-reps", "100"]  # fmt: skip
+    assert bench.main(argv) == 0
+    assert "36 rows of" in capsys.readouterr().out
+    assert (out / "results.csv").read_bytes() == committed.read_bytes()
+    assert (out / "table.md").read_text() == (ROOT / "docs" / "benchmark" / "table.md").read_text()
+    assert not (out / "curves.png").exists() and (out / "bars.png").exists()
+    s = json.loads((out / "stats.json").read_text())
+    assert s["bootstrap"]["reps"] == 100 and not s["notes"]
+    assert s["aggregate"][0]["methods"]["cuda"]["mean"]["value"] == pytest.approx(0.8 / 3, abs=1e-9)
+    assert bench.main([*argv[:-2], "--bootstrap-reps", "0"]) == 2
+    assert bench.main([*argv[:-4], "--results", str(tmp_path / "none.csv")]) == 2
+    assert "no such file" in capsys.readouterr().err
+
+
+@needs_rliable
+def test_plot_benchmark_stats_match_the_benchmarks(tmp_path, capsys):
+    """benchmarks/plot_benchmark.py --stats writes the statistics zoo/benchmark.py --results does, byte for byte."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("plot_benchmark_stats", ROOT / "benchmarks" / "plot_benchmark.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    folder = tmp_path / "bench"
+    folder.mkdir()
+    shutil.copy(ROOT / "docs" / "benchmark" / "results.csv", folder)
+    assert script.main(["--dir", str(folder), "--stats", "--bootstrap-reps", "50"]) == 0
+    assert "(50 bootstrap repetitions)" in capsys.readouterr().out
+    out = tmp_path / "agg"
+    assert bench.main(["--envs", "box-close", "button-press-topdown", "dial-turn", "--methods", "mr-linear", "cuda",
+                       "confidence", "gt", "--out", str(out), "--results", str(folder / "results.csv"),
+                       "--bootstrap-reps", "50"]) == 0  # fmt: skip
+    for name in stats.FILES:
+        assert (folder / name).read_bytes() == (out / name).read_bytes(), name
+
+
+# ------------------------------------------------------------------------------------------------- --publish
+FAKE_TRAIN = textwrap.dedent(
+    """
+    import argparse, json, os, sys, time
+    from pathlib import Path
+
+    import numpy as np
+
+    p = argparse.ArgumentParser()
+    p.add_argument("--env"); p.add_argument("--seed", type=int); p.add_argument("-f")
+    p.add_argument("--augment", default="none"); p.add_argument("--reward", default=None)
+    a, _ = p.parse_known_args()
+    fail = os.environ.get("FAKE_FAIL")
+    if fail and Path(fail).read_text().strip() == f"{a.env}/{a.augment}/{a.seed}":
+        sys.exit(3)
+    method = "gt" if a.reward == "gt" else ("cuda" if a.augment == "cuda" else "mr-linear")
+    time.sleep({"gt": 0.6, "mr-linear": 0.3, "cuda": 0.0}[method] if a.seed == 0 else 0.0)  # finish out of order
+    run = Path(a.f) / "iql" / f"{a.env}_1"
+    run.mkdir(parents=True)
+    score = {"gt": 0.9, "mr-linear": 0.2, "cuda": 0.5}[method] + 0.01 * a.seed
+    np.savez(run / "evaluations.npz", timesteps=[5, 10], results=np.ones((2, 2)) * score,
+             successes=np.full((2, 2), score > 0.4))
+    (run / "summary.json").write_text(json.dumps({"success_rate": score, "mean_return": 10 * score,
+                                                  "std_return": 1.0, "n_timesteps": 10}))
+    """
+)
+
+
+def _git(repo: Path, *args: str) -> str:
+    return subprocess.run(["git", *args], cwd=repo, check=True, capture_output=True, text=True).stdout
+
+
+@pytest.fixture
+def fake_grid(tmp_path, monkeypatch):
+    """A git repository (publish folder repo/docs/grid) and a fake zoo/train.py (instant runs, known scores)."""
+    if shutil.which("git") is None:
+        pytest.skip("git is not installed")
+    repo = tmp_path / "repo"
+    repo.mkdir()
+    _git(repo, "init", "-q")
+    _git(repo, "config", "user.email", "bench@example.com")
+    _git(repo, "config", "user.name", "bench")
+    (repo / "README").write_text("grid\n")
+    _git(repo, "add", "README")
+    _git(repo, "commit", "-q", "-m", "start")
+    script = tmp_path / "fake_train.py"
+    script.write_text(FAKE_TRAIN)
+    fail = tmp_path / "fail.txt"
+    fail.write_text("")
+    monkeypatch.setenv("FAKE_FAIL", str(fail))
+    monkeypatch.setattr(bench, "TRAIN_COMMAND", (sys.executable, str(script)))
+    return repo, fail
+
+
+def _argv(out: Path, publish: Path, *extra: str) -> list[str]:
+    return ["--envs", "ea", "eb", "--methods", "gt", "mr-linear", "cuda", "--seeds", "0", "1", "--out", str(out),
+            "--publish", str(publish), "--git-commit", "--no-prepare", "--bootstrap-reps", "20", *extra]  # fmt: skip
+
+
+def test_publish_commits_each_run_and_resumes_from_the_commits(fake_grid, tmp_path, capsys):
+    repo, fail = fake_grid
+    publish = repo / "docs" / "grid"
+    (repo / "staged.txt").write_text("the user's own staged change\n")
+    _git(repo, "add", "staged.txt")
+    fail.write_text("eb/cuda/1")  # one run fails
+    assert bench.main(_argv(tmp_path / "out", publish, "--n-jobs", "3")) == 0
+    log = capsys.readouterr().out
+    assert "1 run(s) failed" in log and "eb cuda seed 1: FAILED" in log
+    subjects = _git(repo, "log", "--format=%s").splitlines()[:-1]
+    assert len(subjects) == 11 and len(set(subjects)) == 11  # one commit per finished run
+    assert "benchmark: eb cuda seed 1" not in subjects and "benchmark: ea gt seed 0" in subjects
+    # the seed-0 runs finished out of order (cuda first, gt last): each commit holds its own run's files only
+    for sha in _git(repo, "log", "--format=%H", "-11").split():
+        _, env, method, _, seed = _git(repo, "log", "-1", "--format=%s", sha).split()
+        files = set(_git(repo, "show", "--name-only", "--format=", sha).split())
+        folder = f"docs/grid/runs/{env}/{method}/seed_{seed}"
+        assert files == {f"{folder}/summary.json", f"{folder}/evaluations.npz", "docs/grid/results.csv"}, sha
+    assert _git(repo, "diff", "--cached", "--name-only").split() == ["staged.txt"]  # not swept into a commit
+    assert _git(repo, "status", "--porcelain", "--", "docs").strip() == ""
+    table = pd.read_csv(publish / "results.csv")
+    assert len(table) == 11 and not table.duplicated(["env", "method", "seed"]).any()
+    row = table[(table.env == "ea") & (table.method == "cuda") & (table.seed == 1)].iloc[0]
+    assert row["success_rate"] == pytest.approx(0.51) and row["run"] == "runs/ea/cuda/seed_1"
+
+    # another machine: a clone of the repository, an empty --out: nothing but the failed run runs again
+    clone = tmp_path / "clone"
+    subprocess.run(["git", "clone", "-q", str(repo), str(clone)], check=True)
+    _git(clone, "config", "user.email", "other@example.com")
+    _git(clone, "config", "user.name", "other")
+    fail.write_text("")
+    out2 = tmp_path / "out2"
+    assert bench.main(_argv(out2, clone / "docs" / "grid")) == 0
+    log = capsys.readouterr().out
+    assert "12 runs: 11 published in" in log and "1 runs to run" in log and "eb cuda seed 1: done" in log
+    assert _git(clone, "log", "-1", "--format=%s").strip() == "benchmark: eb cuda seed 1"
+    assert sorted(p.parts[-4] for p in (out2 / "runs").glob("*/*/*/iql")) == ["eb"]  # only that run trained here
+    results = pd.read_csv(out2 / "results.csv")  # the aggregate takes the published runs
+    assert len(results) == 12
+    s = json.loads((out2 / "stats.json").read_text())
+    assert s["aggregate"][0]["methods"]["cuda"]["seeds"] == [0, 1]
+    assert s["aggregate"][0]["probability_of_improvement"]["over"]["mr-linear"]["value"] == 1.0
+    assert (out2 / "curves.png").exists()  # from the published evaluations.npz
+    # and a dry run there lists every run as done
+    assert bench.main([*_argv(tmp_path / "out3", clone / "docs" / "grid"), "--dry-run"]) == 0
+    assert {line.split()[0] for line in capsys.readouterr().out.splitlines()} == {"[done]"}
+
+
+def test_publish_after_an_interruption(fake_grid, tmp_path, capsys):
+    """Killed after a run finished, before it was published or committed: the next start publishes and commits it."""
+    repo, _ = fake_grid
+    publish = repo / "grid"
+    out = tmp_path / "out"
+    argv = ["--envs", "ea", "--methods", "cuda", "gt", "--seeds", "0", "--no-prepare", "--bootstrap-reps", "20",
+            "--out", str(out)]  # fmt: skip
+    assert bench.main(argv) == 0  # a grid run without --publish
+    capsys.readouterr()
+    # half-published by hand: gt's summary copied, no row, no commit
+    (publish / "runs" / "ea" / "gt" / "seed_0").mkdir(parents=True)
+    shutil.copy(next((out / "runs" / "ea" / "gt").glob("seed_0/iql/*/summary.json")), publish / "runs/ea/gt/seed_0")
+    assert bench.main([*argv, "--publish", str(publish), "--git-commit"]) == 0
+    log = capsys.readouterr().out
+    assert "2 runs: 2 published in" in log and "0 runs to run" in log
+    assert sorted(_git(repo, "log", "--format=%s").splitlines()[:-1]) == ["benchmark: ea cuda seed 0",
+                                                                          "benchmark: ea gt seed 0"]  # fmt: skip
+    assert sorted(pd.read_csv(publish / "results.csv")["method"]) == ["cuda", "gt"]
+    assert _git(repo, "status", "--porcelain").strip() == ""
+    assert bench.main([*argv, "--publish", str(publish), "--git-commit"]) == 0  # nothing new: no commit
+    assert len(_git(repo, "log", "--format=%s").splitlines()) == 3
+    # --results on the published folder: its rows and (from the published evaluations.npz) the curves
+    agg = tmp_path / "agg"
+    assert bench.main([*argv, "--out", str(agg), "--results", str(publish / "results.csv")]) == 0
+    assert (agg / "curves.png").exists() and len(pd.read_csv(agg / "results.csv")) == 2
+    # errors: --git-commit without --publish, or outside a git repository
+    capsys.readouterr()
+    assert bench.main([*argv, "--git-commit"]) == 2
+    assert "--git-commit needs --publish" in capsys.readouterr().err
+    assert bench.main([*argv, "--publish", str(tmp_path / "no-git"), "--git-commit"]) == 2
+    assert "not in a git working tree" in capsys.readouterr().err
+
+
+def test_publish_on_a_local_ray(fake_grid, tmp_path, capsys):
+    pytest.importorskip("ray", reason="the ray extra is not installed (CI installs it)")
+    repo, _ = fake_grid
+    publish = repo / "grid"
+    argv = ["--envs", "ea", "--methods", "gt", "cuda", "--seeds", "0", "--out", str(tmp_path / "out"), "--no-prepare",
+            "--publish", str(publish), "--git-commit", "--backend", "ray", "--bootstrap-reps", "20"]  # fmt: skip
+    assert bench.main(argv) == 0
+    assert "gt seed 0: done" in capsys.readouterr().out
+    assert sorted(_git(repo, "log", "--format=%s").splitlines()[:-1]) == ["benchmark: ea cuda seed 0",
+                                                                          "benchmark: ea gt seed 0"]  # fmt: skip
