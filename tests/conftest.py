@@ -22,14 +22,19 @@ Helpers (plain functions, ``from conftest import ...``; module-scoped fixtures c
 - ``reversed_labels(prefs)`` and ``without_dataset(prefs)``: the same pairs with mu -> 1 - mu, or not bound to
   a dataset (test_ipl, test_dppo, test_pt, test_reward).
 - ``mujoco_render_problem()``: why MuJoCo cannot render offscreen here, or None (test_enjoy, test_gym_conventions).
+- ``http_request(port, method, path, token=None, ...)``: one request to the labeling server, ``(status, payload,
+  headers)`` (test_labeling, test_label_server).
 """
 
 from __future__ import annotations
 
 import functools
+import http.client
+import json
 import os
 import subprocess
 import sys
+import urllib.parse
 from collections.abc import Iterator
 
 import numpy as np
@@ -191,3 +196,23 @@ def mujoco_render_problem() -> str | None:
         tail = (probe.stderr.split("Exception ignored")[0].strip().splitlines() or ["no output"])[-1]
         return f"MuJoCo cannot render offscreen here (MUJOCO_GL={backend!r}: {tail})"
     return None
+
+
+# ---------------------------------------------------------------------- the labeling server over HTTP
+def http_request(port, method, path, token=None, body=None, raw_body=None, headers=None, host="127.0.0.1", query=None):
+    """One HTTP request to the labeling server: ``(status, payload (JSON decoded), headers (lower-case))``."""
+    params = dict(query or {})
+    if token:
+        params["token"] = token
+    url = path + ("?" + urllib.parse.urlencode(params) if params else "")
+    conn = http.client.HTTPConnection(host, port, timeout=30)
+    hdrs = {"Content-Type": "application/json"} if method == "POST" else {}
+    hdrs.update(headers or {})
+    data = raw_body if raw_body is not None else (None if body is None else json.dumps(body).encode())
+    conn.request(method, url, body=data, headers=hdrs)
+    resp = conn.getresponse()
+    payload = resp.read()
+    conn.close()
+    if resp.getheader("Content-Type", "").startswith("application/json"):
+        payload = json.loads(payload)
+    return resp.status, payload, {k.lower(): v for k, v in resp.getheaders()}

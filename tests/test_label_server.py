@@ -26,7 +26,7 @@ from sb3_pref.label import LabelServer, LabelSession, LabelStore, log_path_for
 from sb3_pref.label import cli as label_cli
 from sb3_pref.utils import DataError
 
-from conftest import random_walk_dataset
+from conftest import http_request as request, random_walk_dataset
 
 
 # ---------------------------------------------------------------------- helpers
@@ -52,22 +52,6 @@ def events(out: Path) -> list[dict]:
     return [json.loads(x) for x in log_path_for(out).read_text().splitlines()]
 
 
-def request(port, method, path, token=None, body=None, raw_body=None, headers=None, host="127.0.0.1", query=None):
-    params = dict(query or {})
-    if token:
-        params["token"] = token
-    url = path + ("?" + urllib.parse.urlencode(params) if params else "")
-    conn = http.client.HTTPConnection(host, port, timeout=30)
-    hdrs = {"Content-Type": "application/json"} if method == "POST" else {}
-    hdrs.update(headers or {})
-    data = raw_body if raw_body is not None else (None if body is None else json.dumps(body).encode())
-    conn.request(method, url, body=data, headers=hdrs)
-    resp = conn.getresponse()
-    payload = resp.read()
-    conn.close()
-    if resp.getheader("Content-Type", "").startswith("application/json"):
-        payload = json.loads(payload)
-    return resp.status, payload, {k.lower(): v for k, v in resp.getheaders()}
 
 
 @pytest.fixture()

@@ -27,7 +27,7 @@ from sb3_pref.label import (
 from sb3_pref.label.render import metaworld_env_name
 from sb3_pref.utils import DataError
 
-from conftest import random_walk_dataset
+from conftest import http_request, random_walk_dataset
 
 EP_LEN = 60
 
@@ -211,23 +211,9 @@ class Client:
         self.server = server
 
     def request(self, method, path, body=None, token=True, headers=None, raw_body=None, query=None):
-        params = dict(query or {})
-        if token is True:
-            params["token"] = self.server.token
-        elif token:
-            params["token"] = token
-        url = path + ("?" + urllib.parse.urlencode(params) if params else "")
-        conn = http.client.HTTPConnection("127.0.0.1", self.server.port, timeout=30)
-        hdrs = {"Content-Type": "application/json"} if method == "POST" else {}
-        hdrs.update(headers or {})
-        data = raw_body if raw_body is not None else (None if body is None else json.dumps(body).encode())
-        conn.request(method, url, body=data, headers=hdrs)
-        resp = conn.getresponse()
-        payload = resp.read()
-        conn.close()
-        if resp.getheader("Content-Type", "").startswith("application/json"):
-            return resp.status, json.loads(payload)
-        return resp.status, payload
+        token = self.server.token if token is True else token
+        status, payload, _ = http_request(self.server.port, method, path, token, body, raw_body, headers, query=query)
+        return status, payload
 
 
 @pytest.fixture()
