@@ -23,7 +23,8 @@ Helpers (plain functions, ``from conftest import ...``; module-scoped fixtures c
   a dataset (test_ipl, test_dppo, test_pt, test_reward).
 - ``mujoco_render_problem()``: why MuJoCo cannot render offscreen here, or None (test_enjoy, test_gym_conventions).
 - ``http_request(port, method, path, token=None, ...)``: one request to the labeling server, ``(status, payload,
-  headers)`` (test_labeling, test_label_server).
+  headers)`` (test_labeling, test_label_server); ``LabelProcess(*args)``: ``sb3-pref label`` in a subprocess
+  (test_label_server, test_label_browser).
 """
 
 from __future__ import annotations
@@ -32,8 +33,10 @@ import functools
 import http.client
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 import urllib.parse
 from collections.abc import Iterator
 
@@ -216,3 +219,52 @@ def http_request(port, method, path, token=None, body=None, raw_body=None, heade
     if resp.getheader("Content-Type", "").startswith("application/json"):
         payload = json.loads(payload)
     return resp.status, payload, {k.lower(): v for k, v in resp.getheaders()}
+
+
+class LabelProcess:
+    """``sb3-pref label`` in a subprocess, as a person starts it: ``url`` (with the token), ``port``, ``token``.
+
+    ``timeout``: seconds to wait for the URL line; ``threads``: OMP_NUM_THREADS of the process (None: inherited).
+    """
+
+    def __init__(self, *args: str, timeout: float = 60, threads: int | None = None) -> None:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        if threads is not None:
+            env["OMP_NUM_THREADS"] = str(threads)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "sb3_pref.cli", "label", "--no-browser", *args],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+        )  # fmt: skip
+        self.lines: list[str] = []
+        deadline = time.monotonic() + timeout
+        assert self.proc.stdout is not None
+        while time.monotonic() < deadline:
+            line = self.proc.stdout.readline()
+            if not line:
+                break
+            self.lines.append(line.rstrip())
+            if line.startswith("Labeling page: "):
+                self.url = line.split(": ", 1)[1].strip()
+                parts = urllib.parse.urlsplit(self.url)
+                self.port, self.token = parts.port, urllib.parse.parse_qs(parts.query)["token"][0]
+                return
+        self.proc.kill()
+        raise AssertionError("sb3-pref label did not print its URL:\n" + "\n".join(self.lines))
+
+    def call(self, method: str, path: str, body: object = None) -> tuple[int, object]:
+        status, payload, _ = http_request(self.port, method, path, self.token, body=body)
+        return status, payload
+
+    def kill(self) -> None:
+        """A hard stop (SIGKILL): nothing gets a chance to flush or clean up."""
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(timeout=10)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=10)

@@ -11,9 +11,6 @@ import io
 import json
 import os
 import shutil
-import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -24,7 +21,7 @@ from PIL import Image
 from sb3_pref.data import OfflineDataset, PreferenceDataset
 from sb3_pref.label import log_path_for
 
-from conftest import random_walk_dataset
+from conftest import LabelProcess, random_walk_dataset
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = [
@@ -42,44 +39,6 @@ pytestmark = [
     pytest.mark.skipif(sync_playwright is None, reason="needs the playwright package (run .ci/browser-deps.sh)"),
     pytest.mark.skipif(not os.path.exists(CHROMIUM), reason=f"needs Debian's chromium at {CHROMIUM} (.ci/browser-deps.sh)"),
 ]
-
-
-class LabelProcess:
-    """``sb3-pref label`` in a subprocess, as a person starts it."""
-
-    def __init__(self, *args: str) -> None:
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "sb3_pref.cli", "label", "--no-browser", *args],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
-        )
-        self.lines: list[str] = []
-        deadline = time.monotonic() + 60
-        assert self.proc.stdout is not None
-        while time.monotonic() < deadline:
-            line = self.proc.stdout.readline()
-            if not line:
-                break
-            self.lines.append(line.rstrip())
-            if line.startswith("Labeling page: "):
-                self.url = line.split(": ", 1)[1].strip()
-                return
-        self.proc.kill()
-        raise AssertionError("sb3-pref label did not print its URL:\n" + "\n".join(self.lines))
-
-    def kill(self) -> None:
-        """A hard stop (SIGKILL): nothing gets a chance to flush or clean up."""
-        self.proc.send_signal(signal.SIGKILL)
-        self.proc.wait(timeout=10)
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=10)
 
 
 @pytest.fixture(scope="module")

@@ -11,8 +11,6 @@ import os
 import re
 import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
 import urllib.parse
@@ -26,7 +24,7 @@ from sb3_pref.label import LabelServer, LabelSession, LabelStore, log_path_for
 from sb3_pref.label import cli as label_cli
 from sb3_pref.utils import DataError
 
-from conftest import http_request as request, random_walk_dataset
+from conftest import LabelProcess, http_request as request, random_walk_dataset
 
 
 # ---------------------------------------------------------------------- helpers
@@ -464,50 +462,12 @@ def test_security_headers_on_every_response(served):
 
 
 # ---------------------------------------------------------------------- a real SIGKILL
-class LabelProcess:
-    """``sb3-pref label`` in a subprocess, as a person starts it."""
-
-    def __init__(self, *args: str) -> None:
-        env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "sb3_pref.cli", "label", "--no-browser", *args],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
-        )
-        self.lines: list[str] = []
-        deadline = time.monotonic() + 120
-        assert self.proc.stdout is not None
-        while time.monotonic() < deadline:
-            line = self.proc.stdout.readline()
-            if not line:
-                break
-            self.lines.append(line.rstrip())
-            if line.startswith("Labeling page: "):
-                url = urllib.parse.urlsplit(line.split(": ", 1)[1].strip())
-                self.port, self.token = url.port, urllib.parse.parse_qs(url.query)["token"][0]
-                return
-        self.proc.kill()
-        raise AssertionError("sb3-pref label did not print its URL:\n" + "\n".join(self.lines))
-
-    def call(self, method, path, body=None):
-        status, payload, _ = request(self.port, method, path, self.token, body=body)
-        return status, payload
-
-    def kill(self) -> None:
-        self.proc.send_signal(signal.SIGKILL)
-        self.proc.wait(timeout=10)
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(timeout=10)
-
-
 def test_sigkill_then_restart_resumes_with_no_duplicates(point, tmp_path):
     path, ds = point
     out = tmp_path / "labels.csv"
     args = ["--dataset", str(path), "--out", str(out), "--n", "6", "--seed", "3", "--renderer", "plot",
             "--prefetch", "0"]
-    proc = LabelProcess(*args)
+    proc = LabelProcess(*args, timeout=120, threads=1)
     answered = {}
     try:
         for label in ("left", "right", "equal"):
@@ -521,7 +481,7 @@ def test_sigkill_then_restart_resumes_with_no_duplicates(point, tmp_path):
         proc.stop()
     plan_before = LabelStore(out, ds, read_only=True).plan_.copy()
 
-    proc = LabelProcess(*args)
+    proc = LabelProcess(*args, timeout=120, threads=1)
     try:
         assert f"Resuming {out}: 3 of 6 pairs already answered." in proc.lines
         status, state = proc.call("GET", "/api/state")
