@@ -122,6 +122,12 @@ def atomic_path(path: str | os.PathLike, force: bool = True) -> Iterator[Path]:
             tmp_path.unlink()
 
 
+def obs_stats(observations: np.ndarray, eps: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """Per-dimension mean and std (+ ``eps``, as CORL) for standardising observations."""
+    obs = np.asarray(observations, dtype=np.float64)
+    return obs.mean(0).astype(np.float32), (obs.std(0) + eps).astype(np.float32)
+
+
 def check_array(
     value: object,
     field: str,

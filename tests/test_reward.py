@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import copy
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -226,6 +229,42 @@ def test_save_load_round_trip(tmp_path, data, fitted):
         assert on_cpu.device_ == torch.device("cpu")
 
 
+def test_normalize_obs_makes_the_fit_independent_of_the_observations_units(tmp_path, data):
+    ds, train, _ = data
+    # the same episodes with observations in other units (x -> 1000 x + 50), same pairs and labels
+    moved = dataclasses.replace(ds, observations=ds.observations * 1000 + 50, next_observations=ds.next_observations)
+    fit = lambda d, **kw: RewardEnsemble(kind="exp", n_epochs=5, **SMALL, **kw).fit(copy.copy(train).bind(d))  # noqa: E731
+    plain, plain_moved = fit(ds), fit(moved)
+    std, std_moved = fit(ds, normalize_obs=True), fit(moved, normalize_obs=True)
+    r_std = std.predict(ds.observations, ds.actions)
+    # equal up to the std's eps (1e-3 against std ~1)
+    np.testing.assert_allclose(std_moved.predict(moved.observations, moved.actions), r_std, atol=1e-2)
+    # without it, the units change what is learned: the model of the moved data saturates
+    r_plain_moved = plain_moved.predict(moved.observations, moved.actions)
+    assert np.abs(r_plain_moved - plain.predict(ds.observations, ds.actions)).max() > 0.1
+    assert pearson(moved, std_moved) > pearson(moved, plain_moved) + 0.1
+    np.testing.assert_allclose(std.obs_mean_, ds.observations.mean(0), atol=1e-5)
+    np.testing.assert_allclose(std.obs_std_, ds.observations.std(0) + 1e-3, atol=1e-5)
+    assert plain.obs_mean_ is None and plain.obs_std_ is None
+    # predict takes raw observations: the statistics are part of the model and survive save / load
+    loaded = RewardEnsemble.load(std.save(tmp_path / "std.pt"))
+    np.testing.assert_array_equal(loaded.obs_mean_, std.obs_mean_)
+    np.testing.assert_array_equal(loaded.predict(ds.observations, ds.actions), r_std)
+    assert loaded.get_params()["normalize_obs"] is True
+
+
+def test_max_steps_caps_the_gradient_steps_in_whole_epochs(data):
+    _, train, _ = data  # 300 pairs: 10 batches of 32 per epoch
+    capped = RewardEnsemble(n_epochs=15, max_steps=25, **SMALL).fit(train)
+    assert capped.n_epochs_ == 3 and capped.history_["train_loss"].shape == (3, 3)
+    # the same run as asking for 3 epochs
+    three = RewardEnsemble(n_epochs=3, **SMALL).fit(train)
+    for k, v in three.net_.state_dict().items():
+        torch.testing.assert_close(capped.net_.state_dict()[k], v, rtol=0, atol=0)
+    # a cap above n_epochs' steps changes nothing
+    assert RewardEnsemble(n_epochs=2, max_steps=10_000, **SMALL).fit(train).n_epochs_ == 2
+
+
 # ---------------------------------------------------------------- bad input
 def test_unbound_preferences_fail_cleanly(data):
     train = data[1]
@@ -253,6 +292,10 @@ def test_bad_params_and_unfitted():
         RewardEnsemble(kind="sigmoid")._check_params()
     with pytest.raises(ValueError, match="batch_size must be a positive integer, got 0"):
         RewardEnsemble(batch_size=0)._check_params()
+    with pytest.raises(ValueError, match="max_steps must be a positive integer or None, got 0"):
+        RewardEnsemble(max_steps=0)._check_params()
+    with pytest.raises(ValueError, match="normalize_obs must be true or false, got 'yes'"):
+        RewardEnsemble(normalize_obs="yes")._check_params()
     with pytest.raises(RuntimeError, match="not fitted yet"):
         RewardEnsemble().predict(np.zeros((1, 6)), np.zeros((1, 2)))
 

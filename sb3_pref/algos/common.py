@@ -22,7 +22,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.precision import DEFAULT_PRECISION, autocast, check_precision, resolve_precision
-from sb3_pref.utils import DataError, check_array
+from sb3_pref.utils import DataError, check_array, obs_stats
 
 OfflineData = OfflineDataset | Mapping | ReplayBuffer
 SelfOfflineAlgorithm = TypeVar("SelfOfflineAlgorithm", bound="OfflineAlgorithm")
@@ -140,12 +140,6 @@ def spaces_from_data(transitions: dict[str, np.ndarray]) -> tuple[spaces.Box, sp
         spaces.Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float32),
         spaces.Box(-1.0, 1.0, shape=(act_dim,), dtype=np.float32),
     )
-
-
-def obs_stats(observations: np.ndarray, eps: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
-    """Per-dimension mean and std (+ ``eps``, as CORL) for standardising observations."""
-    obs = np.asarray(observations, dtype=np.float64)
-    return obs.mean(0).astype(np.float32), (obs.std(0) + eps).astype(np.float32)
 
 
 class TransitionSampler:

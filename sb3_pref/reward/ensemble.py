@@ -20,7 +20,7 @@ from sb3_pref.data.preferences import PreferenceDataset
 from sb3_pref.precision import DEFAULT_PRECISION, autocast, check_precision, resolve_precision
 from sb3_pref.reward import _common
 from sb3_pref.reward.networks import KINDS, EnsembleMLP, preference_loss, preference_prob
-from sb3_pref.utils import check_array
+from sb3_pref.utils import check_array, obs_stats
 
 DEFAULT_MEMBERS = {"exp": 7, "linear": 3}  # Table 7: 7 score models on labeled pairs, 3 reward models on augmented
 
@@ -33,7 +33,14 @@ class RewardEnsemble(BaseEstimator):
 
     :param kind: ``"exp"`` (score function, outputs in [-1, 1]) or ``"linear"`` (reward function, in [0, 2]).
     :param n_members: ensemble size; ``None`` picks 7 for exp and 3 for linear.
+    :param max_steps: at most this many gradient steps per member: training stops after the first whole epoch
+        that reaches it (``n_epochs_`` holds the epochs run). ``None`` runs ``n_epochs``. It gives the
+        reward models of different methods the same budget: with ``max_steps=3200``, 200 epochs on 500 labeled
+        pairs and 10 on ~10,500 augmented ones.
     :param device: ``"cpu"``, ``"cuda"`` or ``"auto"``.
+    :param normalize_obs: standardise the observations the models see with the per-dimension mean and std of the
+        dataset's observations (as LiRE's reward models do); the statistics are fitted in ``fit`` and kept
+        (``obs_mean_``, ``obs_std_``), so ``predict`` takes raw observations either way.
     :param predict_batch_size: rows per forward pass in ``predict`` (bounds memory).
     :param precision: ``"fp32"``, ``"bf16"`` (hidden-layer matmuls of training in bf16; weights, Adam, the output
         layer, segment sums and the loss in fp32) or ``"auto"`` (bf16 where the device has fast bf16 matmuls);
@@ -49,8 +56,10 @@ class RewardEnsemble(BaseEstimator):
         learning_rate: float = 1e-3,
         batch_size: int = 32,
         n_epochs: int = 200,
+        max_steps: int | None = None,
         device: str = "cpu",
         random_state: int | None = None,
+        normalize_obs: bool = False,
         predict_batch_size: int = 16384,
         precision: str = DEFAULT_PRECISION,
         verbose: int = 0,
@@ -61,8 +70,10 @@ class RewardEnsemble(BaseEstimator):
         self.learning_rate = learning_rate
         self.batch_size = batch_size
         self.n_epochs = n_epochs
+        self.max_steps = max_steps
         self.device = device
         self.random_state = random_state
+        self.normalize_obs = normalize_obs
         self.predict_batch_size = predict_batch_size
         self.precision = precision
         self.verbose = verbose
@@ -77,9 +88,20 @@ class RewardEnsemble(BaseEstimator):
             value = getattr(self, name)
             if int(value) != value or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if self.max_steps is not None and (int(self.max_steps) != self.max_steps or self.max_steps < 1):
+            raise ValueError(f"max_steps must be a positive integer or None, got {self.max_steps!r}")
         if not self.learning_rate > 0:
             raise ValueError(f"learning_rate must be positive, got {self.learning_rate!r}")
         check_precision(self.precision, "precision")
+        if not isinstance(self.normalize_obs, (bool, np.bool_)):
+            raise ValueError(f"normalize_obs must be true or false, got {self.normalize_obs!r}")
+
+    def _n_epochs_for(self, n_pairs: int) -> int:
+        """``n_epochs``, or fewer whole epochs when ``max_steps`` gradient steps are reached sooner."""
+        if self.max_steps is None:
+            return int(self.n_epochs)
+        per_epoch = -(-n_pairs // self.batch_size)
+        return int(min(self.n_epochs, -(-self.max_steps // per_epoch)))
 
     def _build(self, in_features: int, generator: torch.Generator | None) -> EnsembleMLP:
         n = self.n_members if self.n_members is not None else DEFAULT_MEMBERS[self.kind]
@@ -97,9 +119,13 @@ class RewardEnsemble(BaseEstimator):
 
         device = _common.resolve_device(self.device)
         precision = resolve_precision(self.precision, device)
-        feats, rows = _pair_table(preferences, device)
+        if self.normalize_obs:
+            self.obs_mean_, self.obs_std_ = obs_stats(check_array(dataset.observations, "observations"))
+        else:
+            self.obs_mean_ = self.obs_std_ = None
+        feats, rows = self._pair_table(preferences, device)
         mu = torch.as_tensor(mu_np, device=device)
-        val = _pair_table(val_preferences, device) if val_preferences is not None else None
+        val = self._pair_table(val_preferences, device) if val_preferences is not None else None
         val_mu = torch.as_tensor(val_preferences.mu, device=device) if val_preferences is not None else None
 
         generator = torch.Generator().manual_seed(_common.torch_seed(self.random_state))
@@ -111,12 +137,13 @@ class RewardEnsemble(BaseEstimator):
         best_loss = torch.full((n_members,), float("inf"), device=device)
         best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
         best_epoch = np.zeros(n_members, dtype=np.int64)
-        train_loss = np.zeros((self.n_epochs, n_members))
-        val_loss = np.zeros((self.n_epochs, n_members)) if val is not None else None
+        n_epochs = self._n_epochs_for(n_pairs)
+        train_loss = np.zeros((n_epochs, n_members))
+        val_loss = np.zeros((n_epochs, n_members)) if val is not None else None
 
         # bf16: gather the batches from a bf16 copy of the features (autocast would cast every batch anyway)
         train_feats = feats.to(torch.bfloat16) if precision == "bf16" else feats
-        bar = _common.epoch_bar(self.n_epochs, f"MR-{self.kind} x {n_members}", self.verbose)
+        bar = _common.epoch_bar(n_epochs, f"MR-{self.kind} x {n_members}", self.verbose)
         for epoch in bar:
             # one permutation of the pairs per member, drawn on the CPU generator (device-independent)
             perms = torch.argsort(torch.rand(n_members, n_pairs, generator=generator), dim=1).to(device)
@@ -150,7 +177,7 @@ class RewardEnsemble(BaseEstimator):
                 val_mean = None if val_loss is None else float(val_loss[epoch].mean())
                 postfix = _common.epoch_postfix(float(train_loss[epoch].mean()), float(epoch_correct.mean()), mu, val_mean)
                 bar.set_postfix(postfix, refresh=False)
-            if self.verbose >= 2 and (epoch % 10 == 0 or epoch == self.n_epochs - 1):
+            if self.verbose >= 2 and (epoch % 10 == 0 or epoch == n_epochs - 1):
                 msg = f"epoch {epoch}: train loss {train_loss[epoch].mean():.4f}"
                 if val_loss is not None:
                     msg += f", val loss {val_loss[epoch].mean():.4f}"
@@ -163,6 +190,7 @@ class RewardEnsemble(BaseEstimator):
         self.device_ = device
         self.precision_ = precision
         self.n_members_ = n_members
+        self.n_epochs_ = n_epochs
         self.obs_dim_, self.act_dim_ = dataset.obs_dim, dataset.act_dim
         self.n_features_in_ = dataset.obs_dim + dataset.act_dim
         self.segment_length_ = length
@@ -200,7 +228,7 @@ class RewardEnsemble(BaseEstimator):
         out = np.empty((self.n_members_, obs.shape[0]), dtype=np.float32)
         for lo in range(0, obs.shape[0], self.predict_batch_size):
             hi = lo + self.predict_batch_size
-            x = torch.as_tensor(np.concatenate([obs[lo:hi], act[lo:hi]], axis=1), device=self.device_)
+            x = torch.as_tensor(self._features(obs[lo:hi], act[lo:hi]), device=self.device_)
             out[:, lo:hi] = self.net_(x).cpu().numpy()
         return out
 
@@ -228,7 +256,7 @@ class RewardEnsemble(BaseEstimator):
         self._check_fitted()
         ds = _common.bound_dataset(preferences, "RewardEnsemble.prob_second")
         _common.check_dataset_dims(ds, self.obs_dim_, self.act_dim_, "RewardEnsemble.prob_second")
-        feats, rows = _pair_table(preferences, self.device_)
+        feats, rows = self._pair_table(preferences, self.device_)
         ret = self._pair_returns(self.net_, feats, rows)
         return preference_prob(ret[..., 0], ret[..., 1], self.kind).cpu().numpy()
 
@@ -241,9 +269,24 @@ class RewardEnsemble(BaseEstimator):
         self._check_fitted()
         ds = _common.bound_dataset(preferences, "RewardEnsemble.score")
         _common.check_dataset_dims(ds, self.obs_dim_, self.act_dim_, "RewardEnsemble.score")
-        feats, rows = _pair_table(preferences, self.device_)
+        feats, rows = self._pair_table(preferences, self.device_)
         ret = self._pair_returns(self.net_, feats, rows).mean(0)
         return float(_common.accuracy(preferences.mu, preference_prob(ret[:, 0], ret[:, 1], self.kind).cpu().numpy()))
+
+    def _features(self, observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """The models' input rows ``[obs | act]``, float32, observations standardised if ``normalize_obs``."""
+        obs = observations if self.obs_mean_ is None else (observations - self.obs_mean_) / self.obs_std_
+        return np.concatenate([obs, actions], axis=1).astype(np.float32, copy=False)
+
+    def _pair_table(self, preferences: PreferenceDataset, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+        """Features (U, obs + act) of the U distinct rows the pairs use, and each pair's rows into them (M, 2, L)."""
+        dataset = preferences.dataset
+        rows = _common.pair_rows(preferences)
+        unique, inverse = np.unique(rows, return_inverse=True)
+        obs = check_array(dataset.observations[unique], "observations")
+        act = check_array(dataset.actions[unique], "actions")
+        feats = torch.as_tensor(self._features(obs, act), dtype=torch.float32, device=device)
+        return feats, torch.as_tensor(inverse.reshape(rows.shape), dtype=torch.long, device=device)
 
     # ------------------------------------------------------------------ persistence
     def save(self, path: str | os.PathLike, force: bool = True) -> Path:
@@ -258,6 +301,8 @@ class RewardEnsemble(BaseEstimator):
             "n_members": self.n_members_,
             "segment_length": self.segment_length_,
             "precision_": self.precision_,
+            "obs_mean": None if self.obs_mean_ is None else torch.as_tensor(self.obs_mean_),
+            "obs_std": None if self.obs_std_ is None else torch.as_tensor(self.obs_std_),
             "state_dict": {k: v.detach().cpu() for k, v in self.net_.state_dict().items()},
             "fit": {
                 "best_epoch": torch.as_tensor(self.best_epoch_),
@@ -279,6 +324,8 @@ class RewardEnsemble(BaseEstimator):
         model = cls(**params)
         model.device_ = _common.resolve_device(model.device)
         model.precision_ = obj.get("precision_", "fp32")
+        stats = obj.get("obs_mean"), obj.get("obs_std")
+        model.obs_mean_, model.obs_std_ = (None, None) if stats[0] is None else (stats[0].numpy(), stats[1].numpy())
         model.net_ = model._build(obj["obs_dim"] + obj["act_dim"], None)
         model.net_.load_state_dict(obj["state_dict"])
         model.net_.to(model.device_).eval()
@@ -294,15 +341,7 @@ class RewardEnsemble(BaseEstimator):
         model.val_accuracy_ = None if fit["val_accuracy"] is None else fit["val_accuracy"].numpy()
         model.val_accuracy_mean_ = None if model.val_accuracy_ is None else float(np.mean(model.val_accuracy_))
         model.history_ = {k[len("history_") :]: v.numpy() for k, v in fit.items() if k.startswith("history_")}
+        model.n_epochs_ = len(model.history_["train_loss"])
         return model
 
 
-def _pair_table(preferences: PreferenceDataset, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-    """Features (U, obs + act) of the U distinct rows the pairs use, and each pair's rows into them (M, 2, L)."""
-    dataset = preferences.dataset
-    rows = _common.pair_rows(preferences)
-    unique, inverse = np.unique(rows, return_inverse=True)
-    obs = check_array(dataset.observations[unique], "observations")
-    act = check_array(dataset.actions[unique], "actions")
-    feats = torch.as_tensor(np.concatenate([obs, act], axis=1), dtype=torch.float32, device=device)
-    return feats, torch.as_tensor(inverse.reshape(rows.shape), dtype=torch.long, device=device)
