@@ -103,3 +103,39 @@ def test_plot_cuda_heatmap_small_run(tmp_path, one_thread):
     first = {p: (tmp_path / p).read_bytes() for p in ("cuda_heatmap.png", "bucket_accuracy.png", "cuda_figures.json")}
     assert script.main(argv) == 0  # fixed seeds: the same bytes
     assert all((tmp_path / p).read_bytes() == data for p, data in first.items())
+
+
+def test_plot_part1_tables_and_figures_from_small_inputs(tmp_path):
+    part1 = _load("plot_part1")
+    base = tmp_path / "mr_linear"
+    for variant, values in {"e10-raw": [0.1, 0.2, 0.3], "e200-raw": [0.3, 0.5, 0.4]}.items():
+        (base / variant).mkdir(parents=True)
+        rows = [{"env": "dial-turn", "method": "mr-linear", "seed": s, "success_rate": v} for s, v in enumerate(values)]
+        pd.DataFrame(rows).to_csv(base / variant / "results.csv", index=False)
+    table = part1.mr_linear_table(base, tmp_path / "variants.png")
+    # differences 0.2, 0.3, 0.1 over the same seeds: mean 0.2, t(0.975, 2) * 0.1 / sqrt(3) = 0.248
+    assert "| 200 epochs, raw [0, 2] | 0.40 ± 0.08 (n=3) | +0.20 [-0.05, +0.45] |" in table
+    assert "| 10 epochs, min-max [0, 1] | - | - |" in table
+    assert (tmp_path / "variants.png").read_bytes()[:4] == b"\x89PNG"
+
+    budget = tmp_path / "budget"
+    for seed, level in enumerate((0.2, 0.4)):
+        run = budget / "runs" / "box-close" / "gt" / f"seed_{seed}"
+        run.mkdir(parents=True)
+        steps = np.arange(1, 7) * 50_000
+        np.savez(run / "evaluations.npz", timesteps=steps, successes=np.full((6, 4), level) * (steps[:, None] / 300_000))
+    table = part1.budget_figure(budget, tmp_path / "budget.png")
+    assert "| box-close | 2 | 0.05 | 0.10 | 0.15 | 0.20 | 0.25 | 0.30 |" in table
+
+    surf = tmp_path / "surf.csv"
+    cols = ["env", "seed", "method", "tau", "n_pairs", "shortfall", "agreement", "kl"]
+    rows = [("box-close", 0, "cuda", None, 9000, 0, 0.9, 0.03), ("box-close", 0, "confidence", 0.9, 10000, 0, 0.95, 0.2),
+            ("box-close", 0, "bucket_confidence", 0.9, 8000, 2000, 0.93, 0.05)]  # fmt: skip
+    pd.DataFrame(rows, columns=cols).to_csv(surf, index=False)
+    table = part1.surf_figure(surf, tmp_path / "surf.png")
+    assert table.splitlines()[2:] == [
+        "| box-close | cuda | - | 9000 | 0 | 0.900 | 0.0300 |",
+        "| box-close | confidence | 0.9 | 10000 | 0 | 0.950 | 0.2000 |",
+        "| box-close | bucket_confidence | 0.9 | 8000 | 2000 | 0.930 | 0.0500 |",
+    ]
+    assert (tmp_path / "surf.png").read_bytes()[:4] == b"\x89PNG"

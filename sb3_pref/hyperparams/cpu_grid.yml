@@ -7,7 +7,9 @@
 score:
   n_epochs: 50          # paper 200 (as iql_cpu_grid.yml); OPRL's disagreement ensembles use these settings too
 reward:
-  n_epochs: 10          # paper 200 (as iql_cpu_grid.yml)
+  n_epochs: 200         # the paper's 200, capped at the gradient steps of 200 epochs on the 500 labeled pairs:
+  max_steps: 3200       # 200 epochs without augmentation, 10 on CUDA's ~10.5k pairs (docs/benchmark.md, Part 1;
+                        # until 17 Dec this was n_epochs: 10 for every method, 160 steps without augmentation)
   pt:                   # PT: paper 3 layers, embedding 256, 200 epochs (~125 s per epoch on 500 pairs on our CPUs)
     n_layers: 1
     embed_dim: 64

@@ -6,7 +6,9 @@
 score:
   n_epochs: 50          # paper 200 (as cpu_grid.yml; the score ensembles and CUDA pairs come from the same cache)
 reward:
-  n_epochs: 10          # paper 200 (as cpu_grid.yml)
+  n_epochs: 200         # the paper's 200, capped at the gradient steps of 200 epochs on the 500 labeled pairs:
+  max_steps: 3200       # 200 epochs without augmentation, 10 on CUDA's ~10.5k pairs (docs/benchmark.md, Part 1;
+                        # until 17 Dec this was n_epochs: 10 for every method, 160 steps without augmentation)
   pt:                   # PT: paper 3 layers, embedding 256, 200 epochs
     n_layers: 1
     embed_dim: 64
