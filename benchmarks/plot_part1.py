@@ -125,6 +125,7 @@ def budget_figure(base: Path, fig: Path) -> str:
     for path in runs:
         d = np.load(path)
         by_env.setdefault(path.parts[-4], []).append((d["timesteps"], d["successes"].mean(1)))
+        n_episodes = d["successes"].shape[1]
     f, ax = plt.subplots(figsize=(6.5, 3.8))
     lines = ["| task | seeds | " + " | ".join(f"{k}k" for k in (50, 100, 150, 200, 250, 300)) + " |", "|---|---|" + "---|" * 6]
     for i, (env, curves) in enumerate(sorted(by_env.items())):
@@ -132,8 +133,9 @@ def budget_figure(base: Path, fig: Path) -> str:
         steps = curves[0][0][:n]
         ys = np.stack([y[:n] for _, y in curves])
         ax.plot(steps, ys.mean(0), marker="o", ms=3, color=f"C{i}", label=f"{env} (n={len(curves)})")
-        if len(curves) > 1:
-            ax.fill_between(steps, ys.mean(0) - ys.std(0), ys.mean(0) + ys.std(0), color=f"C{i}", alpha=0.2)
+        # a band of ± 1 std over seeds; with one seed, ± 1 binomial standard error of the evaluation itself
+        band = ys.std(0) if len(curves) > 1 else np.sqrt(ys[0] * (1 - ys[0]) / n_episodes)
+        ax.fill_between(steps, ys.mean(0) - band, ys.mean(0) + band, color=f"C{i}", alpha=0.2)
         cells = []
         for k in (50, 100, 150, 200, 250, 300):
             j = np.where(steps == k * 1000)[0]
@@ -142,7 +144,7 @@ def budget_figure(base: Path, fig: Path) -> str:
     ax.set_xlabel("IQL gradient steps")
     ax.set_ylabel("success rate (25 episodes)")
     ax.set_ylim(0, 1.05)
-    ax.set_title("Ground-truth reward: success vs IQL budget")
+    ax.set_title("GT reward: success vs IQL steps (band: ± 1 std over seeds; one seed: binomial s.e.)", fontsize=9)
     ax.legend(fontsize=8)
     f.tight_layout()
     f.savefig(fig, dpi=110)

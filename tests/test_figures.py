@@ -31,6 +31,9 @@ def test_committed_figures_are_small_pngs_and_named_in_the_docs():
         ("figures/speed.png", "precision.md", "benchmarks/plot_speed.py"),
         ("benchmark/curves.png", "benchmark.md", "benchmarks/plot_benchmark.py"),
         ("benchmark/bars.png", "benchmark.md", "benchmarks/plot_benchmark.py"),
+        ("figures/mr_linear_variants.png", "benchmark.md", "benchmarks/plot_part1.py"),
+        ("figures/gt_budget.png", "benchmark.md", "benchmarks/plot_part1.py"),
+        ("figures/surf_threshold.png", "benchmark.md", "benchmarks/plot_part1.py"),
     ]:
         path = ROOT / "docs" / figure
         assert path.read_bytes()[:4] == b"\x89PNG" and path.stat().st_size < 200_000, figure
