@@ -29,6 +29,16 @@ from sb3_pref.pipeline.config import RUN_KEYS, ConfigError, RunConfig, parameter
 from sb3_pref.precision import PRECISIONS
 from sb3_pref.registry import load_entry_points, load_plugins
 from sb3_pref.utils import DataError, atomic_path, to_json
+from sb3_pref.zoo.resume import (
+    RESUME_JSON,
+    ResumePoint,
+    cut_progress,
+    make_resume_callback,
+    open_progress,
+    read_resume_point,
+    remove_resume_points,
+    restore_evaluations,
+)
 
 
 
@@ -50,7 +60,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The rl-zoo flags plus the preference flags."""
     parser.add_argument("--algo", type=str, default="iql", help=f"RL algorithm ({', '.join(ALGOS)}, or one you registered)")
     parser.add_argument(
-        "--env", type=str, required=True, help="environment name (MetaWorld short name, DMC domain-task, gym id)"
+        "--env", type=str, default=None,
+        help="environment name (MetaWorld short name, DMC domain-task, gym id); required unless --resume",
     )
     parser.add_argument("-n", "--n-timesteps", type=int, default=None, help="gradient steps (overrides iql.n_timesteps)")
     parser.add_argument(
@@ -77,6 +88,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-P", "--progress", action="store_true", default=False, help="show progress bars")
     parser.add_argument(
         "--save-freq", type=int, default=-1, help="save a checkpoint (rl_model_<N>_steps.zip) every N gradient steps"
+    )
+    parser.add_argument(
+        "--resume-freq", type=int, default=None,
+        help="write a resume point every N gradient steps (default: at every evaluation; -1: none); docs/zoo.md#resuming",
+    )
+    parser.add_argument(
+        "--resume", type=str, default=None, metavar="RUN_DIR",
+        help="continue a killed run from its last resume point, with the run's own command line (no other flags "
+        "but --verbose)",
     )
     parser.add_argument(
         "-tb", "--tensorboard-log", type=str, default="", help="TensorBoard log folder (<dir>/<env>/<algo>_<id>)"
@@ -555,6 +575,11 @@ def run(args: argparse.Namespace, after_eval: Any = None) -> int:
     from sb3_pref.pipeline import Pipeline, detect_feedback_format
 
     t_start = time.perf_counter()
+    point = None
+    if getattr(args, "resume", None) is not None:
+        args, point = resume_arguments(args)
+    elif args.env is None:
+        raise ConfigError("the following arguments are required: --env (or --resume RUN_DIR)")
     # Every check of the input runs before the run folder is made and before any long stage.
     load_parts(getattr(args, "imports", None))
     if getattr(args, "optimize_hyperparameters", False):
@@ -562,7 +587,7 @@ def run(args: argparse.Namespace, after_eval: Any = None) -> int:
 
         return optimize(args, resolve_config, run)
     env_kwargs = parse_env_kwargs(getattr(args, "env_kwargs", None))
-    for flag in ("save_freq",):
+    for flag in ("save_freq", "resume_freq"):
         value = getattr(args, flag, -1)
         if value is not None and value != -1 and value < 1:
             raise ConfigError(f"--{flag.replace('_', '-')} must be a positive integer or -1 (none), got {value}")
@@ -598,17 +623,23 @@ def run(args: argparse.Namespace, after_eval: Any = None) -> int:
 
     import socket
 
-    run_dir = new_run_dir(args.log_folder, args.algo, args.env)
-    write_json(run_dir / RUNNING, {"pid": os.getpid(), "host": socket.gethostname()})
-    _log(args, f"run folder {run_dir} (hyperparameters from {origin})")
-    (run_dir / "command.txt").write_text(_command_line(args) + "\n")
-    resolved = {**config.to_dict(), "feedback_format": feedback_format, "hyperparams_origin": origin}
-    if env_kwargs:
-        resolved["env_kwargs"] = env_kwargs
-    write_yaml(run_dir / "config.yml", resolved)
-    write_zoo_params(run_dir / args.env, resolved[args.algo], args)
+    if point is not None:  # the run's folder, command and config stay as they are
+        run_dir = point.run_dir
+        (run_dir / "failed.json").unlink(missing_ok=True)
+        write_json(run_dir / RUNNING, {"pid": os.getpid(), "host": socket.gethostname()})
+        _log(args, f"resuming {run_dir} at step {point.step}")
+    else:
+        run_dir = new_run_dir(args.log_folder, args.algo, args.env)
+        write_json(run_dir / RUNNING, {"pid": os.getpid(), "host": socket.gethostname()})
+        _log(args, f"run folder {run_dir} (hyperparameters from {origin})")
+        (run_dir / "command.txt").write_text(_command_line(args) + "\n")
+        resolved = {**config.to_dict(), "feedback_format": feedback_format, "hyperparams_origin": origin}
+        if env_kwargs:
+            resolved["env_kwargs"] = env_kwargs
+        write_yaml(run_dir / "config.yml", resolved)
+        write_zoo_params(run_dir / args.env, resolved[args.algo], args)
     try:
-        summary = _train(args, config, run_dir, pipeline, env_kwargs, after_eval)
+        summary = _train(args, config, run_dir, pipeline, env_kwargs, after_eval, point)
     except BaseException as exc:
         write_json(run_dir / "failed.json", {"error": f"{type(exc).__name__}: {exc}"})
         (run_dir / RUNNING).unlink(missing_ok=True)
@@ -616,13 +647,59 @@ def run(args: argparse.Namespace, after_eval: Any = None) -> int:
     summary["total_seconds"] = time.perf_counter() - t_start
     write_json(run_dir / "summary.json", summary)
     (run_dir / RUNNING).unlink(missing_ok=True)
+    remove_resume_points(run_dir)
     success = "n/a" if summary["success_rate"] is None else f"{summary['success_rate']:.3f}"
     _log(args, f"success_rate {success}, mean_return {summary['mean_return']:.2f} -> {run_dir}")
     return 0
 
 
+def _run_argv(args: argparse.Namespace) -> list[str]:
+    """The run's own arguments (what ``command.txt`` shows after the program name)."""
+    return list(getattr(args, "_argv", None) or sys.argv[1:])
+
+
+def resume_arguments(args: argparse.Namespace) -> tuple[argparse.Namespace, ResumePoint]:
+    """``--resume RUN_DIR``: the arguments of the run's own command line (its ``resume.json``), with relative paths
+    taken from the directory it started in and the run's ``config.yml`` as ``-conf``; checked before any work."""
+    run_dir = Path(args.resume)
+    if not run_dir.is_dir():
+        raise DataError("run folder not found (--resume)", run_dir)
+    given = {k: v for k, v in vars(args).items() if not k.startswith("_") and k not in ("resume", "verbose", "command")}
+    defaults = vars(build_parser().parse_args([]))
+    extra = sorted(k for k, v in given.items() if k in defaults and v != defaults[k])
+    if extra:
+        flags = ", ".join("--" + k.replace("_", "-") for k in extra)
+        raise ConfigError(f"--resume continues the run with its own command line; it takes no other flags ({flags})")
+    state = run_state(run_dir)
+    if state == "finished":
+        raise DataError("the run has finished (summary.json); there is nothing to resume", run_dir)
+    if state == "running":
+        owner = json.loads((run_dir / RUNNING).read_text())
+        raise DataError(f"the run is still running (pid {owner.get('pid')} on {owner.get('host')})", run_dir)
+    point = read_resume_point(run_dir)
+    if point is None:
+        raise DataError(
+            "has no resume point (resume.json): the run was stopped before its first one (written at every "
+            "evaluation, --resume-freq); start it again instead", run_dir,
+        )  # fmt: skip
+    try:
+        resumed = build_parser().parse_args(point.argv)
+    except SystemExit as exc:
+        raise DataError(f"the run's command line in {RESUME_JSON} does not parse: {shlex.join(point.argv)}", run_dir) from exc
+    for name in ("dataset", "feedback_file", "tensorboard_log"):
+        value = getattr(resumed, name, None)
+        if value and not value.startswith("minari:") and not Path(value).is_absolute():
+            setattr(resumed, name, str(Path(point.cwd) / value))
+    resumed.conf_file = str(run_dir / "config.yml")
+    resumed.log_folder = str(run_dir.parent.parent)
+    resumed.verbose = args.verbose
+    resumed.resume = str(run_dir)
+    resumed._argv = point.argv
+    return resumed, point
+
+
 def _command_line(args: argparse.Namespace) -> str:
-    argv = list(getattr(args, "_argv", None) or sys.argv[1:])
+    argv = _run_argv(args)
     prog = sys.argv[0] if sys.argv and sys.argv[0] else "zoo/train.py"
     if Path(prog).name == "sb3-pref":
         return shlex.join(["sb3-pref", *argv])
@@ -656,11 +733,12 @@ def write_zoo_params(folder: Path, algo_section: dict[str, Any], args: argparse.
             tmp.write_text(yaml.dump(data))
 
 
-def _logger(args: argparse.Namespace, run_dir: Path) -> Any:
-    """SB3's logger: stdout (when verbose) and progress.csv in the run folder, TensorBoard under -tb."""
+def _logger(args: argparse.Namespace, run_dir: Path, resumed: bool = False) -> Any:
+    """SB3's logger: stdout (when verbose) and progress.csv in the run folder (continued when ``resumed``),
+    TensorBoard under -tb."""
     from stable_baselines3.common.logger import Logger, make_output_format
 
-    formats = [make_output_format("csv", str(run_dir))]
+    formats = [open_progress(run_dir / "progress.csv") if resumed else make_output_format("csv", str(run_dir))]
     if args.verbose:
         formats.insert(0, make_output_format("stdout", str(run_dir)))
     if args.tensorboard_log:
@@ -676,6 +754,7 @@ def _train(
     pipeline: Any,
     env_kwargs: dict[str, Any] | None = None,
     after_eval: Any = None,
+    point: ResumePoint | None = None,
 ) -> dict[str, Any]:
     import torch
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
@@ -727,11 +806,16 @@ def _train(
         algo_kwargs.update(preferences=result.refined, dataset=result.dataset)
         if "segment_length" in params:
             algo_kwargs.setdefault("segment_length", pc.feedback.segment_length)
-    model = algo_cls(
-        algo_cfg.policy, train_env, seed=seed, device=pc.device, verbose=args.verbose,
-        policy_kwargs=eval_policy_kwargs(algo_cfg.policy_kwargs, args.algo), **algo_kwargs,
-    )  # fmt: skip
-    model.set_logger(_logger(args, run_dir))
+    if point is None:
+        model = algo_cls(
+            algo_cfg.policy, train_env, seed=seed, device=pc.device, verbose=args.verbose,
+            policy_kwargs=eval_policy_kwargs(algo_cfg.policy_kwargs, args.algo), **algo_kwargs,
+        )  # fmt: skip
+    else:  # weights, optimizer and random streams as at the resume point (OfflineAlgorithm.load)
+        data = {k: algo_kwargs[k] for k in ("preferences", "dataset") if k in algo_kwargs}
+        model = algo_cls.load(point.model, env=train_env, device=pc.device, **data)
+        _restore_losses(model, point, cut_progress(run_dir, point.step))
+    model.set_logger(_logger(args, run_dir, resumed=point is not None))
     eval_freq = eval_cfg.eval_freq if eval_cfg.eval_freq > 0 else -1
     n_final = eval_cfg.n_final
     # One batched evaluator for the evaluations during training and the final one: its env copies (and worker
@@ -749,14 +833,28 @@ def _train(
                 best_model_save_path=str(run_dir), after_eval=after_eval,
             )  # fmt: skip
             callbacks.append(eval_callback)
+        resume_freq = eval_freq if getattr(args, "resume_freq", None) is None else args.resume_freq
+        if resume_freq > 0:  # after the evaluation, so that a point taken at an evaluation step holds it
+            callbacks.append(make_resume_callback(run_dir, resume_freq, _run_argv(args), _start_dir(args, point),
+                                                  eval_callback))  # fmt: skip
         if getattr(args, "save_freq", -1) and args.save_freq > 0:
             callbacks.append(CheckpointCallback(args.save_freq, str(run_dir), name_prefix="rl_model", verbose=args.verbose))
+        done = 0 if point is None else point.step
+        if point is not None:
+            if eval_callback is not None:
+                for name, values in restore_evaluations(run_dir, done).items():
+                    setattr(eval_callback, name, values)
+                eval_callback.best_mean_reward = point.best_mean_reward
+            for cb in callbacks:  # their every-N-steps counters continue from the point
+                cb.n_calls = done
         callback = CallbackList(callbacks) if callbacks else None
-        _log(args, f"{args.algo}: {n_timesteps} gradient steps ...")
+        _log(args, f"{args.algo}: {n_timesteps - done} gradient steps ...")
         t0 = time.perf_counter()
-        torch.manual_seed(seed)
+        if point is None:
+            torch.manual_seed(seed)
         log_interval = max(1, min(algo_cfg.log_interval, n_timesteps))
-        model.learn(total_timesteps=n_timesteps, callback=callback, log_interval=log_interval, progress_bar=args.progress)
+        model.learn(total_timesteps=n_timesteps - done, callback=callback, log_interval=log_interval,
+                    progress_bar=args.progress, reset_num_timesteps=point is None)  # fmt: skip
         if eval_callback is not None and eval_callback.stopped:
             _log(args, f"{args.algo}: stopped after {model.num_timesteps} steps (the search pruned this trial)")
         pipeline.record(StageResult(args.algo, model, time.perf_counter() - t0))
@@ -777,11 +875,32 @@ def _train(
         success_rate = None
     return {
         "env": args.env, "algo": args.algo, "augment": method, "reward": reward, "query": query, "seed": seed,
-        "n_timesteps": n_timesteps,
+        "n_timesteps": n_timesteps, "resumed_at_step": None if point is None else point.step,
         "success_rate": success_rate, "mean_return": float(scores["mean_return"]),
         "std_return": float(scores.get("std_return", float("nan"))), "n_eval_episodes": n_final,
         "agreement": diagnostics.get("agreement"), "kl": diagnostics.get("kl"), "timings": result.timings,
     }  # fmt: skip
+
+
+def _start_dir(args: argparse.Namespace, point: ResumePoint | None) -> str:
+    """The directory the run's command line was given in (its relative paths are relative to it)."""
+    return point.cwd if point is not None else os.getcwd()
+
+
+def _restore_losses(model: Any, point: ResumePoint, logged_at_point: bool) -> None:
+    """The training losses summed since the last log line, as at the point (the zip leaves them out); zero if that
+    line was logged after the point was written."""
+    import torch
+
+    sums = getattr(model, "_loss_sums", None)
+    if sums is None or point.loss_sums is None or len(point.loss_sums) != len(sums):
+        return
+    if logged_at_point:
+        sums.zero_()
+        model._loss_count = 0
+    else:
+        sums.copy_(torch.tensor(point.loss_sums, dtype=sums.dtype))
+        model._loss_count = point.loss_count
 
 
 def _model_diagnostics(result: Any) -> dict[str, Any]:

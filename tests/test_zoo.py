@@ -542,3 +542,174 @@ def test_hyperparameter_resolution_order(tmp_path):
         zoo_cli.ConfigError, match=r"unknown hyperparameter section 'augmentaton' in 'augmentaton\.z:1'; did you mean"
     ):
         zoo_cli.apply_overrides(config, ["augmentaton.z:1"])
+
+
+# ---------------------------------------------------------------------------------------------- resuming
+class _Killed(RuntimeError):
+    """Stands for the end of a session: training stops in the middle of an evaluation."""
+
+
+def _kill_at(step: int):
+    def after_eval(num_timesteps, scores):
+        if num_timesteps == step:
+            raise _Killed(f"killed at step {num_timesteps}")
+
+    return after_eval
+
+
+def _mark_killed(run: Path) -> None:
+    """Make ``run`` look like a SIGKILL'd run: running.json of a dead process, no failed.json."""
+    import socket
+    import subprocess
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    (run / "failed.json").unlink()
+    (run / "running.json").write_text(json.dumps({"pid": dead.pid, "host": socket.gethostname()}))
+    assert zoo_cli.run_state(run) == "incomplete"
+
+
+RESUME_PARAMS = ["-n", "45", "--eval-freq", "15"]  # resume points at 15 and 30; log lines every 10 steps
+
+
+def _resume_args(dataset: Path, logs: Path) -> list[str]:
+    return [*tiny_args(dataset, logs, "log_interval:10"), *RESUME_PARAMS]
+
+
+@pytest.fixture(scope="module")
+def killed_and_whole(env_dirs):
+    """The same run twice: once uninterrupted, once killed in its second evaluation (step 30, before the resume
+    point of that step; the last point is step 15's, in the middle of a log window) and resumed with ``--resume``."""
+    root, dataset = env_dirs
+    assert zoo_cli.main(_resume_args(dataset, root / "whole")) == 0
+    argv = _resume_args(dataset, root / "killed")
+    args = zoo_cli.build_parser().parse_args(argv)
+    args._argv = argv
+    with pytest.raises(_Killed):
+        zoo_cli.run(args, after_eval=_kill_at(30))
+    killed = root / "killed" / "iql" / "point-reach_1"
+    shutil.copytree(killed, root / "killed-copy")  # as the kill left it, for the benchmark's test
+    return root / "whole" / "iql" / "point-reach_1", killed
+
+
+def test_a_killed_run_writes_its_last_resume_point(killed_and_whole):
+    _, killed = killed_and_whole
+    point = json.loads((killed / "resume.json").read_text())
+    assert point["step"] == 15 and point["model"] == "resume_15.zip" and point["loss_count"] == 5  # steps 11-15
+    assert sorted(p.name for p in killed.glob("resume_*.zip")) == ["resume_15.zip"]
+    assert point["argv"][:2] == ["--env", "point-reach"] and point["cwd"] == os.getcwd()
+    with np.load(killed / "evaluations.npz") as npz:
+        np.testing.assert_array_equal(npz["timesteps"], [15, 30])  # the evaluation at 30 ran, then the kill
+
+
+def test_resume_ends_with_the_weights_evaluations_and_log_of_the_uninterrupted_run(killed_and_whole, capsys):
+    import torch as th
+
+    from sb3_pref import IQL
+
+    whole, killed = killed_and_whole
+    _mark_killed(killed)
+    assert cli.main(["train", "--resume", str(killed), "--verbose", "1"]) == 0
+    assert f"resuming {killed} at step 15" in capsys.readouterr().out
+    assert zoo_cli.run_state(killed) == "finished"
+    assert not (killed / "resume.json").exists() and not list(killed.glob("resume_*.zip"))
+    a, b = IQL.load(whole / "point-reach.zip"), IQL.load(killed / "point-reach.zip")
+    assert a.num_timesteps == b.num_timesteps == 45
+    sa, sb = a.policy.state_dict(), b.policy.state_dict()
+    assert [k for k in sa if not th.equal(sa[k], sb[k])] == []
+    oa, ob = a.policy.optimizer.state_dict()["state"], b.policy.optimizer.state_dict()["state"]
+    assert all(th.equal(oa[i]["exp_avg_sq"], ob[i]["exp_avg_sq"]) for i in oa)
+    with np.load(whole / "evaluations.npz") as x, np.load(killed / "evaluations.npz") as y:
+        assert sorted(x.files) == sorted(y.files)
+        for key in x.files:
+            np.testing.assert_array_equal(x[key], y[key])
+            assert x[key].dtype == y[key].dtype
+    # progress.csv: the same rows and losses (times differ), the rows before the point kept as they were
+    pa, pb = pd.read_csv(whole / "progress.csv"), pd.read_csv(killed / "progress.csv")
+    losses = ["time/total_timesteps", "train/n_updates", "train/value_loss", "train/critic_loss", "train/actor_loss",
+              "eval/mean_reward", "train/actor_learning_rate"]  # fmt: skip
+    pd.testing.assert_frame_equal(pa[losses], pb[losses])
+    assert list(pb["time/total_timesteps"]) == [10, 15, 20, 30, 30, 40, 45]
+    sa, sb = (json.loads((run / "summary.json").read_text()) for run in (whole, killed))
+    assert (sb["success_rate"], sb["mean_return"]) == (sa["success_rate"], sa["mean_return"])
+    assert sa["resumed_at_step"] is None and sb["resumed_at_step"] == 15
+
+
+@pytest.mark.parametrize(
+    "case, message",
+    [
+        ("finished", "the run has finished (summary.json); there is nothing to resume"),
+        ("no-point", "has no resume point (resume.json): the run was stopped before its first one"),
+        ("bad-step", "resume.json: field 'step': must be a positive integer, got -3"),
+        ("lost-zip", "resume.json: field 'model': names resume_9.zip, which is not in"),
+        ("extra-flag", "--resume continues the run with its own command line; it takes no other flags (--seed)"),
+        ("missing", "run folder not found (--resume)"),
+    ],
+)
+def test_resume_bad_input(env_dirs, first_run, tmp_path, capsys, case, message):
+    run = tmp_path / "iql" / "point-reach_1"
+    if case == "finished":
+        run = first_run
+    elif case != "missing":
+        shutil.copytree(first_run, run)
+        (run / "summary.json").unlink()
+        (run / "failed.json").write_text("{}")
+        if case in ("bad-step", "lost-zip"):
+            (run / "resume_15.zip").write_bytes((run / "point-reach.zip").read_bytes())
+            point = {"step": 15, "model": "resume_15.zip", "argv": ["--env", "point-reach"], "cwd": "/",
+                     "loss_sums": None, "loss_count": 0, "best_mean_reward": None}  # fmt: skip
+            point.update({"bad-step": {"step": -3}, "lost-zip": {"model": "resume_9.zip"}}[case])
+            (run / "resume.json").write_text(json.dumps(point))
+    before = sorted(p.name for p in run.iterdir()) if run.exists() else None
+    extra = ["--seed", "3"] if case == "extra-flag" else []
+    assert zoo_cli.main(["--resume", str(run), *extra]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err and err.count("\n") == 1
+    assert (sorted(p.name for p in run.iterdir()) if run.exists() else None) == before  # nothing written
+
+
+def test_benchmark_resumes_a_killed_run_from_its_resume_point(env_dirs, killed_and_whole, tmp_path, capsys):
+    bench = _load_zoo("benchmark")
+    root, dataset = env_dirs
+    whole, _ = killed_and_whole
+    folder = tmp_path / "runs" / "point-reach" / "cuda" / "seed_0"
+    run = folder / "iql" / "point-reach_1"
+    shutil.copytree(root / "killed-copy", run)
+    point = json.loads((run / "resume.json").read_text())
+    point["argv"][point["argv"].index("-f") + 1] = str(folder)
+    (run / "resume.json").write_text(json.dumps(point))
+    _mark_killed(run)
+    job = bench.Job("point-reach", "cuda", 0, folder, tuple(_resume_args(dataset, folder)))
+    status = bench.run_job(job)
+    assert status["rc"] == 0 and capsys.readouterr().out.startswith(f"[benchmark] {run} was killed; resuming it")
+    assert "--resume" in (folder / "train.log").read_text() and not (run.parent / "point-reach_2").exists()
+    assert json.loads((run / "summary.json").read_text())["resumed_at_step"] == 15
+    with np.load(whole / "evaluations.npz") as x, np.load(run / "evaluations.npz") as y:
+        np.testing.assert_array_equal(x["results"], y["results"])
+
+
+@pytest.mark.parametrize("algo", ["ipl", "dppo"])
+def test_reward_free_algorithms_resume_to_the_uninterrupted_weights(env_dirs, tmp_path, algo):
+    import torch as th
+
+    from sb3_pref.algos import ALGOS
+
+    _, dataset = env_dirs
+    runs = {}
+    for name in ("whole", "killed"):
+        argv = ["--algo", algo, *_resume_args(dataset, tmp_path / name)]
+        args = zoo_cli.build_parser().parse_args(argv)
+        args._argv = argv
+        if name == "whole":
+            assert zoo_cli.run(args) == 0
+        else:
+            with pytest.raises(_Killed):
+                zoo_cli.run(args, after_eval=_kill_at(30))
+        runs[name] = tmp_path / name / algo / "point-reach_1"
+    assert zoo_cli.main(["--resume", str(runs["killed"]), "--verbose", "0"]) == 0
+    a, b = (ALGOS[algo].load(runs[name] / "point-reach.zip") for name in ("whole", "killed"))
+    sa, sb = a.policy.state_dict(), b.policy.state_dict()
+    assert [k for k in sa if not th.equal(sa[k], sb[k])] == []
+    with np.load(runs["whole"] / "evaluations.npz") as x, np.load(runs["killed"] / "evaluations.npz") as y:
+        np.testing.assert_array_equal(x["results"], y["results"])
+        np.testing.assert_array_equal(x["timesteps"], [15, 30, 45])

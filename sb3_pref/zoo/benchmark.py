@@ -238,24 +238,37 @@ def run_job(job: Job, threads: int = 1) -> dict[str, Any]:
     status = {"env": job.env, "method": job.method, "seed": job.seed, "rc": 0, "seconds": 0.0}
     if job.finished_run() is not None:
         return {**status, "skipped": "finished by another benchmark process"}
-    for killed in job.incomplete_runs():  # a killed run's folder: kept for inspection, never aggregated
-        print(f"[benchmark] {killed} is incomplete (its run was killed); running {job.env} {job.method} seed {job.seed} "
-              "again", flush=True)  # fmt: skip
     job.folder.mkdir(parents=True, exist_ok=True)
     if not _claim(job.folder / "claim.json"):
         return {**status, "skipped": f"running in another benchmark process ({job.folder / 'claim.json'})"}
+    argv = list(job.argv)
+    killed = job.incomplete_runs()
+    if killed and _resumable(killed[-1]):  # the latest killed run continues from its last resume point
+        argv = ["--resume", str(killed[-1])]
+        if "--verbose" in job.argv[:-1]:
+            argv += ["--verbose", job.argv[job.argv.index("--verbose") + 1]]
+        print(f"[benchmark] {killed[-1]} was killed; resuming it", flush=True)
+    else:
+        for run in killed:  # a killed run's folder without a resume point: kept for inspection, never aggregated
+            print(f"[benchmark] {run} is incomplete (its run was killed); running {job.env} {job.method} "
+                  f"seed {job.seed} again", flush=True)  # fmt: skip
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
     t0 = time.perf_counter()
     try:
         with open(job.folder / "train.log", "a") as log:
-            log.write(f"$ {' '.join(TRAIN_COMMAND)} {' '.join(job.argv)}\n")
+            log.write(f"$ {' '.join(TRAIN_COMMAND)} {' '.join(argv)}\n")
             log.flush()
-            rc = subprocess.run(
-                [*TRAIN_COMMAND, *job.argv], stdout=log, stderr=subprocess.STDOUT, env=env
-            ).returncode
+            rc = subprocess.run([*TRAIN_COMMAND, *argv], stdout=log, stderr=subprocess.STDOUT, env=env).returncode
     finally:
         (job.folder / "claim.json").unlink(missing_ok=True)
     return {**status, "rc": rc, "seconds": time.perf_counter() - t0}
+
+
+def _resumable(run_dir: Path) -> bool:
+    """Whether a killed run left a resume point (``zoo/train.py --resume`` continues it)."""
+    from sb3_pref.zoo.resume import RESUME_JSON
+
+    return (run_dir / RESUME_JSON).is_file()
 
 
 def _claim(path: Path) -> bool:
@@ -858,7 +871,10 @@ def run(args: argparse.Namespace) -> int:
                 done = job.finished_run() is not None or (publisher is not None and publisher.published(job))
                 state = "done" if done else "pending"
                 killed = job.incomplete_runs() if state == "pending" else []
-                note = f"  (rerun: {len(killed)} killed run folder(s), e.g. {killed[-1]})" if killed else ""
+                if killed and _resumable(killed[-1]):
+                    note = f"  (resumes the killed run {killed[-1]})"
+                else:
+                    note = f"  (rerun: {len(killed)} killed run folder(s), e.g. {killed[-1]})" if killed else ""
                 print(f"[{state}] {' '.join(TRAIN_COMMAND)} {' '.join(job.argv)}{note}")
             return 0
         elif args.backend == "ray" and not args.aggregate_only:
