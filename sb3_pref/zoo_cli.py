@@ -789,6 +789,7 @@ def _train(
         shutil.copyfile(heatmap, run_dir / "heatmap.png")
         diagnostics["heatmap"] = "heatmap.png"
     diagnostics.update(_model_diagnostics(result))
+    diagnostics["reward_pearson"] = reward_pearson(result)
     diagnostics.update(
         {"augment": method, "reward": reward, "query": query, "cache_hits": result.cache_hits,
          "cache_keys": result.cache_keys, "timings": result.timings}
@@ -878,8 +879,21 @@ def _train(
         "n_timesteps": n_timesteps, "resumed_at_step": None if point is None else point.step,
         "success_rate": success_rate, "mean_return": float(scores["mean_return"]),
         "std_return": float(scores.get("std_return", float("nan"))), "n_eval_episodes": n_final,
-        "agreement": diagnostics.get("agreement"), "kl": diagnostics.get("kl"), "timings": result.timings,
+        "agreement": diagnostics.get("agreement"), "kl": diagnostics.get("kl"),
+        "reward_pearson": diagnostics["reward_pearson"], "timings": result.timings,
     }  # fmt: skip
+
+
+def reward_pearson(result: Any) -> float | None:
+    """Pearson correlation of the learned per-step reward (the relabeled dataset) with the ground-truth reward, the
+    paper's Table 12 measure; None without a learned reward (``gt``, IPL, DPPO) or when either is constant."""
+    if result.reward_model is None or result.rewards is None:
+        return None
+    learned = np.asarray(result.rewards, dtype=np.float64)
+    truth = np.asarray(result.dataset.rewards, dtype=np.float64)
+    if learned.shape != truth.shape or learned.std() == 0 or truth.std() == 0:
+        return None
+    return float(np.corrcoef(learned, truth)[0, 1])
 
 
 def _start_dir(args: argparse.Namespace, point: ResumePoint | None) -> str:

@@ -385,3 +385,54 @@ def test_publish_on_a_local_ray(fake_grid, tmp_path, capsys):
     assert "gt seed 0: done" in capsys.readouterr().out
     assert sorted(_git(repo, "log", "--format=%s").splitlines()[:-1]) == ["benchmark: ea cuda seed 0",
                                                                           "benchmark: ea gt seed 0"]  # fmt: skip
+
+
+def test_paper_md_puts_our_runs_next_to_the_papers_tables():
+    from sb3_pref.zoo import paper
+    from sb3_pref.zoo.benchmark import LABELS
+
+    keys = ("env", "method", "seed", "success_rate", "agreement", "kl", "reward_pearson")
+    rows = [dict(zip(keys, values, strict=True)) for values in [
+        ("box-close", "cuda", 0, 0.5, 0.9, 0.02, 0.8),
+        ("box-close", "cuda", 1, 0.7, 0.8, 0.04, 0.6),
+        ("dial-turn", "cuda", 0, 0.1, None, None, None),
+        ("box-close", "gt", 0, 0.25, None, None, None),
+        ("walker-walk", "cuda", 0, None, 0.9, 0.1, 0.5),
+    ]]  # fmt: skip
+    text = paper.to_markdown(rows, ["box-close", "dial-turn", "walker-walk"], ["gt", "cuda", "confidence"], LABELS)
+    lines = text.splitlines()
+    assert "| method |  | box-close | dial-turn | avg |" in lines  # walker-walk is not one of the paper's tasks
+    # Table 2: our mean ± population std, then the paper's row with its average over the same tasks
+    i = lines.index("| CUDA | ours | 0.60 ± 0.10 (n=2) | 0.10 ± 0.00 (n=1) | 0.35 |")
+    assert lines[i + 1] == "|  | paper | 0.64 ± 0.23 | 0.90 ± 0.06 | 0.77 |"
+    assert "| Ground Truth | ours | 0.25 ± 0.00 (n=1) | - | - |" in lines  # no dial-turn run: no average
+    # Tables 8 and 10: a method without runs still shows the paper's row
+    assert "| CUDA | ours | 0.0300 (n=2) | - | - |" in lines
+    assert "|  | paper (BS+UF) | 0.0124 | 0.0138 | 0.0131 |" in lines
+    assert "| Confidence (SURF offline) | paper (CS) | 0.9853 | 0.9621 | 0.9737 |" in lines
+    assert "| CUDA | ours | 0.8500 (n=2) | - | - |" in lines
+    # Table 12: ours per task, the paper's box-close values in the note
+    assert "| CUDA | ours | 0.70 ± 0.10 (n=2) | - |" in lines
+    assert "500 labels 0.75" in text and "10,000 labels 0.95" in text
+    assert paper.paper_value(paper.TABLE2, "lire", "lever-pull") == (0.82, 0.28)
+    assert paper.paper_value(paper.TABLE2, "cuda", "walker-walk") is None
+    assert len(paper.TASKS) == 8 and all(len(v) == 8 for t in (paper.TABLE2, paper.TABLE8, paper.TABLE10) for v in t.values())
+
+
+def test_the_transcribed_paper_tables_reproduce_the_papers_averages():
+    """The paper's avg columns, against the means of the transcribed rows (a typo in a cell moves its row's mean)."""
+    from sb3_pref.zoo import paper
+
+    avg2 = {"gt": 0.48, "mr-linear": 0.40, "mr-exp": 0.33, "pt": 0.26, "ipl": 0.09, "oprl": 0.42, "dppo": 0.15,
+            "random": 0.53, "confidence": 0.36, "seqrank": 0.20, "lire": 0.54, "cuda": 0.56}  # fmt: skip
+    # cells are rounded to 0.01, so their mean and the rounded avg can differ by up to 0.01; MR-exp's printed avg
+    # (0.33) does not match its own cells (mean 0.3625): the paper's inconsistency, kept as printed
+    assert abs(np.mean([m for m, _ in paper.TABLE2["mr-exp"]]) - 0.3625) < 1e-9
+    for method, avg in avg2.items():
+        if method != "mr-exp":
+            assert abs(np.mean([m for m, _ in paper.TABLE2[method]]) - avg) <= 0.01, method
+    avg8 = {"confidence": 0.2997, "uncertainty": 0.0414, "bucket_confidence": 0.0234, "cuda": 0.0236}
+    avg10 = {"confidence": 0.9830, "uncertainty": 0.9262, "bucket_confidence": 0.9062, "cuda": 0.9064}
+    for table, avgs in ((paper.TABLE8, avg8), (paper.TABLE10, avg10)):
+        for method, avg in avgs.items():
+            assert abs(np.mean(table[method]) - avg) <= 6e-5, method

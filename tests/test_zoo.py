@@ -80,6 +80,16 @@ def test_train_writes_every_file_of_the_run_folder(first_run):
     assert len(labels) == 30 and len(augmented) > 0 and set(augmented.source) == {"aug:cuda"}
     reward = RewardEnsemble.load(first_run / "reward_model.pt")
     assert reward.kind == "linear" and reward.n_members_ == 3
+    # Table 12's measure: the learned per-step reward of the relabeled dataset against the ground truth
+    from sb3_pref.data.dataset import OfflineDataset
+    from sb3_pref.envs.make import make_env
+    from sb3_pref.envs.wrappers import LearnedRewardWrapper
+
+    data = OfflineDataset.load(first_run.parents[2] / "point.npz")
+    learned = LearnedRewardWrapper(make_env("point-reach"), reward, dataset=data).get_dataset()["rewards"]
+    expected = np.corrcoef(learned.astype(np.float64), data.rewards.astype(np.float64))[0, 1]
+    assert summary["reward_pearson"] == pytest.approx(expected, abs=1e-9)
+    assert diagnostics["reward_pearson"] == summary["reward_pearson"]
 
 
 def test_existing_run_is_never_overwritten_and_stages_come_from_the_cache(env_dirs, first_run, capsys):
@@ -365,6 +375,7 @@ def test_benchmark_aggregates_finished_runs_and_resumes(env_dirs, first_run, tmp
     assert "1 runs: 0 finished before, 1 to run" in log and "gt seed 0: done" in log
     run = out / "runs" / "point-reach" / "gt" / "seed_0" / "iql" / "point-reach_1"
     assert json.loads((run / "summary.json").read_text())["reward"] == "gt"
+    assert json.loads((run / "summary.json").read_text())["reward_pearson"] is None  # no learned reward
     assert bench.main(gt) == 0
     assert "1 runs: 1 finished before, 0 to run" in capsys.readouterr().out
     assert bench.main([*gt[: gt.index("--train-args")], "--seeds", "0", "1", "--dry-run"]) == 0

@@ -385,6 +385,7 @@ def _report(status: dict[str, Any]) -> None:
 # ---------------------------------------------------------------------------------------------- aggregation
 RESULT_COLUMNS = [
     "env", "method", "seed", "success_rate", "mean_return", "std_return", "agreement", "kl", "n_timesteps", "run",
+    "reward_pearson",
 ]  # fmt: skip
 
 
@@ -408,7 +409,7 @@ def run_row(env: str, method: str, seed: int, run: Path, name: str | None = None
     ``name``: the "run" column (default: the folder)."""
     summary = json.loads((run / "summary.json").read_text())
     row = {"env": env, "method": method, "seed": seed, "run": str(run) if name is None else name}
-    for key in ("success_rate", "mean_return", "std_return", "agreement", "kl", "n_timesteps"):
+    for key in ("success_rate", "mean_return", "std_return", "agreement", "kl", "n_timesteps", "reward_pearson"):
         row[key] = summary.get(key)
     row.update(_curve(run / "evaluations.npz"))
     return row
@@ -521,17 +522,18 @@ def write_outputs(
     out: Path, rows: list[dict[str, Any]], envs: list[str], methods: list[str], metric: str = "auto",
     bootstrap_reps: int | None = None,
 ) -> dict[str, Path]:
-    """results.csv, table.csv, table.md, curves.png (when some run has its learning curve) and bars.png under
+    """results.csv, table.csv, table.md, paper.md (side by side with the paper's tables, ``sb3_pref.zoo.paper``),
+    curves.png (when some run has its learning curve) and bars.png under
     ``out``; and the statistics of ``sb3_pref.zoo.stats`` (stats.json, stats.md, aggregate.png, improvement.png,
     profiles.png; ``bootstrap_reps`` repetitions, default 2000) when rliable is installed."""
     import pandas as pd
 
     from sb3_pref.utils import atomic_path
-    from sb3_pref.zoo import stats
+    from sb3_pref.zoo import paper, stats
 
     out.mkdir(parents=True, exist_ok=True)
     table = aggregate(rows, envs, methods, metric)
-    paths = {name: out / name for name in ("results.csv", "table.csv", "table.md", "curves.png", "bars.png")}
+    paths = {name: out / name for name in ("results.csv", "table.csv", "table.md", "paper.md", "curves.png", "bars.png")}
     flat = [{k: v for k, v in r.items() if not k.startswith("curve_")} for r in rows]
     with atomic_path(paths["results.csv"]) as tmp:
         pd.DataFrame(flat, columns=RESULT_COLUMNS).to_csv(tmp, index=False)
@@ -539,6 +541,8 @@ def write_outputs(
         pd.DataFrame(table).to_csv(tmp, index=False)
     with atomic_path(paths["table.md"]) as tmp:
         tmp.write_text(to_markdown(table, envs))
+    with atomic_path(paths["paper.md"]) as tmp:
+        tmp.write_text(paper.to_markdown(rows, envs, methods, LABELS))
     if any(r.get("curve_steps") for r in rows):
         _plot_curves(rows, envs, methods, paths["curves.png"])
     else:  # e.g. --results: a results.csv has no curves; an earlier curves.png is left as it is
@@ -752,6 +756,9 @@ class Publisher:
         have = {(r.get("env"), r.get("method"), r.get("seed")) for r in csv.DictReader(io.StringIO(text))}
         if (row["env"], row["method"], str(row["seed"])) in have:
             return
+        if text and next(csv.reader([text.splitlines()[0]])) != RESULT_COLUMNS:  # written with older columns
+            old = pd.read_csv(io.StringIO(text), dtype=str, keep_default_na=False)
+            text = old.reindex(columns=RESULT_COLUMNS, fill_value="").to_csv(index=False, lineterminator="\n")
         flat = {k: v for k, v in row.items() if not k.startswith("curve_")}
         line = pd.DataFrame([flat], columns=RESULT_COLUMNS).to_csv(index=False, header=not text, lineterminator="\n")
         if text and not text.endswith("\n"):
