@@ -151,6 +151,63 @@ def test_sac_replay_buffer(data_root, tmp_path, one_thread):
     assert_same(ds, again)
 
 
+def _last_window_success(ds, end: int, window: int) -> float:
+    """Success fraction of the ``window`` episodes before episode ``end``."""
+    hits = [ds.successes[a:b].any() for a, b in zip(ds.episode_starts[:-1], ds.episode_starts[1:], strict=True)]
+    return float(np.mean(hits[end - window : end]))
+
+
+def test_sac_until_success_stops_at_the_first_window_that_reaches_the_target(data_root, tmp_path, one_thread):
+    """LiRE's data: SAC's replay buffer up to a success rate. SAC acts at random here (learning never starts), so
+    the stop depends on the episodes alone."""
+    sac = {"learning_starts": 10_000}
+    ds = collect_dataset("point-reach", source="sac", n_steps=3000, seed=0, progress=False, verbose=False,
+                         until_success=0.2, success_window=5, sac_kwargs=sac)  # fmt: skip
+    info = ds.metadata["params"]["until_success"]
+    assert info["reached"] and info["stopped_at_step"] == len(ds) < 3000
+    assert_consistent_episodes(ds)
+    n = ds.n_episodes
+    assert _last_window_success(ds, n, 5) >= 0.2  # the window that stopped it
+    assert all(_last_window_success(ds, end, 5) < 0.2 for end in range(5, n))  # no earlier window reached it
+    # Not reached: the cap (--steps) ends the run, and the card says so
+    capped = collect_dataset("point-reach", source="sac", n_steps=600, seed=0, progress=False, verbose=False,
+                             until_success=0.9, success_window=5, sac_kwargs=sac)  # fmt: skip
+    assert len(capped) == 600 and capped.metadata["params"]["until_success"]["reached"] is False
+
+
+def test_sac_keep_last_keeps_the_newest_whole_episodes(data_root, tmp_path, one_thread):
+    sac = {"learning_starts": 10_000}
+    full = collect_dataset("point-reach", source="sac", n_steps=1500, seed=0, progress=False, verbose=False,
+                           sac_kwargs=sac, out=tmp_path / "full.npz")  # fmt: skip
+    kept = collect_dataset("point-reach", source="sac", n_steps=1500, seed=0, progress=False, verbose=False,
+                           sac_kwargs=sac, keep_last=400, out=tmp_path / "kept.npz")  # fmt: skip
+    assert 0 < len(kept) <= 400 and kept.metadata["params"]["keep_last"] == 400
+    tail = full.episode_starts[-(kept.n_episodes + 1)]  # the same run's last episodes, array for array
+    np.testing.assert_array_equal(kept.observations, full.observations[tail:])
+    np.testing.assert_array_equal(kept.rewards, full.rewards[tail:])
+    assert len(full) - tail + full.episode_lengths[-(kept.n_episodes + 1)] > 400  # one more episode would not fit
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--until-success", "1.5"], "field 'until_success': must be a success fraction in (0, 1], got 1.5"),
+        (["--until-success", "0.5", "--source", "scripted"],
+         "field 'source': --until-success only apply to --source sac, not --source scripted"),
+        (["--keep-last", "0"], "field 'keep_last': must be a positive integer, got 0"),
+        (["--success-window", "4"], "field 'success_window': --success-window needs --until-success"),
+    ],
+)  # fmt: skip
+def test_sac_stop_options_bad_input(data_root, capsys, argv, message):
+    from sb3_pref.cli import main
+
+    source = [] if "--source" in argv else ["--source", "sac"]
+    assert main(["collect", "--env", "point-reach", "--steps", "50", *source, *argv]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+    assert not (data_root / "datasets").exists() or not list((data_root / "datasets").rglob("*.npz"))
+
+
 def _lines(stream) -> list[str]:
     """The progress lines a tqdm bar wrote to a non-terminal stream (each redraw starts with a carriage return)."""
     return [line.strip() for line in stream.getvalue().replace("\n", "\r").split("\r") if line.strip()]

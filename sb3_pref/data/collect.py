@@ -405,9 +405,18 @@ def _collect_sac(
     env: gym.Env, n_steps: int, seed: int, progress: bool, kw: dict[str, Any]
 ) -> tuple[list[dict[str, np.ndarray]], dict[str, Any]]:
     from stable_baselines3 import SAC
+    from stable_baselines3.common.callbacks import CallbackList
 
     sac_kw = dict(kw.pop("sac_kwargs", None) or {})
+    until_success = kw.pop("until_success", None)
+    window = kw.pop("success_window", 10)
+    keep_last = kw.pop("keep_last", None)
     _no_unknown(kw, "sac")
+    if until_success is not None and not (isinstance(until_success, (int, float)) and 0.0 < until_success <= 1.0):
+        raise DataError(f"must be a success fraction in (0, 1], got {until_success!r}", field="until_success")
+    for name, value in (("success_window", window), ("keep_last", keep_last)):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1):
+            raise DataError(f"must be a positive integer, got {value!r}", field=name)
     sac_kw.setdefault("learning_starts", min(1000, max(1, n_steps // 10)))
     sac_kw.setdefault("buffer_size", max(n_steps, 1))
     sac_kw.setdefault("device", "cpu")
@@ -415,12 +424,56 @@ def _collect_sac(
     model = SAC("MlpPolicy", recorder, seed=seed, verbose=0, **sac_kw)
     # Our own bar, not SB3's progress_bar=True (rich, which shows nothing when stderr is not a terminal).
     bar = _progress_bar(n_steps, f"sac {_env_id(env)}", progress, unit="step")
+    callbacks = [_sac_progress_callback(bar, recorder)] if progress else []
+    stop = None
+    if until_success is not None:
+        stop = _stop_at_success(recorder, float(until_success), int(window))
+        callbacks.append(stop)
     try:
-        model.learn(total_timesteps=n_steps, callback=_sac_progress_callback(bar, recorder) if progress else None)
+        model.learn(total_timesteps=n_steps, callback=CallbackList(callbacks) if callbacks else None)
     finally:
         bar.close()
-    params = {"sac": {k: (v if isinstance(v, (int, float, str, bool)) or v is None else str(v)) for k, v in sac_kw.items()}}
-    return recorder.finished_episodes(), params
+    params: dict[str, Any] = {
+        "sac": {k: (v if isinstance(v, (int, float, str, bool)) or v is None else str(v)) for k, v in sac_kw.items()}
+    }
+    episodes = recorder.finished_episodes()
+    if stop is not None:
+        params["until_success"] = {"target": float(until_success), "window": int(window), "reached": stop.reached,
+                                   "stopped_at_step": int(model.num_timesteps)}  # fmt: skip
+    if keep_last is not None:  # the newest whole episodes holding at most keep_last transitions (a FIFO buffer's)
+        total, first = 0, len(episodes)
+        while first > 0 and total + len(episodes[first - 1]["rewards"]) <= keep_last:
+            first -= 1
+            total += len(episodes[first]["rewards"])
+        episodes = episodes[first:]
+        params["keep_last"] = int(keep_last)
+        if not episodes:
+            raise DataError(f"keeps no whole episode (episodes are longer than {keep_last} steps)", field="keep_last")
+    return episodes, params
+
+
+def _stop_at_success(recorder: _Recorder, target: float, window: int) -> Any:
+    """An SB3 callback that stops SAC once the success fraction of its last ``window`` finished episodes reaches
+    ``target`` (LiRE's datasets: SAC's replay buffer up to a medium success rate). ``reached`` says whether it did."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class StopAtSuccess(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__(verbose=0)
+            self.reached = False
+
+        def _on_step(self) -> bool:
+            dones = self.locals.get("dones")
+            if dones is None or not np.any(dones):
+                return True
+            ended = recorder.episodes[:-1]  # the VecEnv has reset: the last episode is the new one
+            if len(ended) < window:
+                return True
+            recent = [any(ep["successes"]) for ep in ended[-window:]]
+            self.reached = float(np.mean(recent)) >= target
+            return not self.reached
+
+    return StopAtSuccess()
 
 
 def _env_id(env: gym.Env) -> str:
@@ -617,7 +670,10 @@ def collect_dataset(
     :param deterministic: for SB3 policies, roll out deterministic actions.
     :param env_kwargs: passed to ``make_env`` (e.g. ``max_episode_steps``, ``obs_order``).
     :param kw: ``scripted``: ``bias, novice, chunk, noise_min, noise_max, correlation`` (``ScriptedMixture``) and
-        ``jitter, power`` (``quality_schedule``); ``sac``: ``sac_kwargs`` (passed to ``SAC``).
+        ``jitter, power`` (``quality_schedule``); ``sac``: ``sac_kwargs`` (passed to ``SAC``), ``until_success``
+        (stop once the last ``success_window`` episodes, default 10, succeed at this fraction; ``n_steps`` is then
+        the cap: LiRE's "SAC replay buffer up to ~50 % success") and ``keep_last`` (keep the newest whole episodes
+        holding at most this many transitions, as a FIFO replay buffer of that size would).
     """
     suite = env_suite(env_name)
     env_name_c = canonical_name(env_name)

@@ -35,6 +35,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="DMControl observation key order (default dm_control, as dmc2gym and LiRE's files)",
     )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    lire = parser.add_argument_group("SAC replay buffers as LiRE's (--source sac)")
+    lire.add_argument(
+        "--until-success", type=float, default=None, metavar="F",
+        help="stop SAC once its last --success-window episodes succeed at this fraction (--steps: the cap)",
+    )  # fmt: skip
+    lire.add_argument("--success-window", type=int, default=None, metavar="N", help="episodes --until-success looks at (10)")
+    lire.add_argument(
+        "--keep-last", type=int, default=None, metavar="N",
+        help="keep the newest whole episodes holding at most N transitions (a replay buffer of size N)",
+    )  # fmt: skip
     parser.add_argument(
         "--trust-pickle", action="store_true",
         help="load the --policy zip: an SB3 zip holds cloudpickled objects (schedules, spaces) whose loading runs code "
@@ -63,6 +73,13 @@ def run(args: argparse.Namespace) -> int:
     for flag, value in sizes.items():
         if value is not None and value < 1:
             raise DataError(f"must be a positive integer, got {value}", field=flag)
+    sac = {"until_success": args.until_success, "success_window": args.success_window, "keep_last": args.keep_last}
+    sac = {k: v for k, v in sac.items() if v is not None}
+    if sac and source != "sac":
+        flags = ", ".join("--" + k.replace("_", "-") for k in sac)
+        raise DataError(f"{flags} only apply to --source sac, not --source {source}", field="source")
+    if args.success_window is not None and args.until_success is None:
+        raise DataError("--success-window needs --until-success", field="success_window")
     if policy not in (None, "random"):
         from pathlib import Path
 
@@ -87,5 +104,6 @@ def run(args: argparse.Namespace) -> int:
         policy=policy,
         deterministic=args.deterministic,
         env_kwargs=env_kwargs,
+        **sac,
     )
     return 0
