@@ -127,7 +127,12 @@ def budget_figure(base: Path, fig: Path) -> str:
         by_env.setdefault(path.parts[-4], []).append((d["timesteps"], d["successes"].mean(1)))
         n_episodes = d["successes"].shape[1]
     f, ax = plt.subplots(figsize=(6.5, 3.8))
-    lines = ["| task | seeds | " + " | ".join(f"{k}k" for k in (50, 100, 150, 200, 250, 300)) + " |", "|---|---|" + "---|" * 6]
+    marks = (10, 20, 50, 100, 150, 200, 250, 300)
+    lines = ["| task | seeds | " + " | ".join(f"{k}k" for k in marks) + " |", "|---|---|" + "---|" * len(marks)]
+    windows = [(0, 50), (50, 100), (100, 150), (150, 200), (200, 250), (250, 300)]
+    pooled = ["", "Pooled over the evaluations in each window of steps (all seeds; ± binomial s.e. of the pooled "
+              "episodes):", "", "| task | " + " | ".join(f"({a}k, {b}k]" for a, b in windows) + " |",
+              "|---|" + "---|" * len(windows)]  # fmt: skip
     for i, (env, curves) in enumerate(sorted(by_env.items())):
         n = min(len(t) for t, _ in curves)
         steps = curves[0][0][:n]
@@ -137,10 +142,19 @@ def budget_figure(base: Path, fig: Path) -> str:
         band = ys.std(0) if len(curves) > 1 else np.sqrt(ys[0] * (1 - ys[0]) / n_episodes)
         ax.fill_between(steps, ys.mean(0) - band, ys.mean(0) + band, color=f"C{i}", alpha=0.2)
         cells = []
-        for k in (50, 100, 150, 200, 250, 300):
+        for k in marks:
             j = np.where(steps == k * 1000)[0]
             cells.append(f"{ys[:, j[0]].mean():.2f}" if len(j) else "-")
         lines.append(f"| {env} | {len(curves)} | " + " | ".join(cells) + " |")
+        cells = []
+        for a, b in windows:
+            inside = (steps > a * 1000) & (steps <= b * 1000)
+            if not inside.any():
+                cells.append("-")
+                continue
+            p, n_eps = ys[:, inside].mean(), ys[:, inside].size * n_episodes
+            cells.append(f"{p:.2f} ± {np.sqrt(p * (1 - p) / n_eps):.2f}")
+        pooled.append(f"| {env} | " + " | ".join(cells) + " |")
     ax.set_xlabel("IQL gradient steps")
     ax.set_ylabel("success rate (25 episodes)")
     ax.set_ylim(0, 1.05)
@@ -149,7 +163,7 @@ def budget_figure(base: Path, fig: Path) -> str:
     f.tight_layout()
     f.savefig(fig, dpi=110)
     plt.close(f)
-    return "\n".join(lines)
+    return "\n".join(lines + pooled)
 
 
 def surf_figure(csv: Path, fig: Path) -> str:
