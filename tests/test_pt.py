@@ -105,6 +105,23 @@ def test_fit_follows_the_schedule(data):
     assert np.all(flat.history_["lr"] == 1e-3)
 
 
+def test_max_steps_caps_the_updates_in_whole_epochs_and_the_schedule_follows(data, tmp_path):
+    """As RewardEnsemble's max_steps: the same update budget for PT on 500 pairs and on CUDA's ~10k."""
+    train = data[1].subset(np.arange(64))  # 4 updates per epoch at batch 16
+    capped = PTReward(n_epochs=15, max_steps=10, batch_size=16, **TINY).fit(train)
+    plain = PTReward(n_epochs=3, batch_size=16, **TINY).fit(train)  # ceil(10 / 4) = 3 whole epochs
+    assert capped.n_epochs_ == plain.n_epochs_ == 3 and capped.history_["lr"].shape == (12,)
+    np.testing.assert_array_equal(capped.history_["lr"], plain.history_["lr"])  # warm-up and cosine over 12 updates
+    a, b = capped.net_.state_dict(), plain.net_.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert PTReward(n_epochs=2, max_steps=1000, batch_size=16, **TINY).fit(train).n_epochs_ == 2
+    capped.save(tmp_path / "pt.pt")
+    loaded = PTReward.load(tmp_path / "pt.pt")
+    assert loaded.max_steps == 10 and loaded.n_epochs_ == 3
+    with pytest.raises(ValueError, match="max_steps must be a positive integer or None, got 0"):
+        PTReward(max_steps=0, **TINY).fit(train)
+
+
 def test_weight_decay_applies_to_every_parameter():
     """optax.adamw with no mask decays all parameters (kernels, biases, LayerNorm, embeddings): p -= lr * wd * p."""
     assert PTReward()._optimizer(torch.nn.Linear(2, 2)).param_groups[0]["weight_decay"] == 1e-4  # optax's default

@@ -13,7 +13,8 @@ reward:
     n_layers: 1
     embed_dim: 64
     pref_attn_dim: 64
-    n_epochs: 10
+    n_epochs: 200       # capped like the MR models: the updates of 200 epochs on the 500 labeled pairs, 10 epochs
+    max_steps: 3200     # on CUDA's ~10.5k pairs (until 17 Dec: n_epochs 10 for both, 160 updates without augmentation)
 iql:
   n_timesteps: 5000     # paper 300k; cpu_grid.yml 10k
   log_interval: 1000

@@ -172,6 +172,7 @@ class PTReward(BaseEstimator):
         val_holdout: bool = False,
         batch_size: int = 32,
         n_epochs: int = 200,
+        max_steps: int | None = None,
         context_length: int = 25,
         device: str = "cpu",
         random_state: int | None = None,
@@ -192,6 +193,7 @@ class PTReward(BaseEstimator):
         self.val_holdout = val_holdout
         self.batch_size = batch_size
         self.n_epochs = n_epochs
+        self.max_steps = max_steps
         self.context_length = context_length
         self.device = device
         self.random_state = random_state
@@ -221,6 +223,8 @@ class PTReward(BaseEstimator):
             raise ValueError(f"warmup_fraction must be in [0, 1), got {self.warmup_fraction!r}")
         if not 0 <= self.val_fraction < 1:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction!r}")
+        if self.max_steps is not None and (int(self.max_steps) != self.max_steps or self.max_steps < 1):
+            raise ValueError(f"max_steps must be a positive integer or None, got {self.max_steps!r}")
         check_precision(self.precision, "precision")
 
     def _rng_devices(self, device: torch.device) -> list[int]:
@@ -232,11 +236,18 @@ class PTReward(BaseEstimator):
         ``add_decayed_weights`` followed by the scheduled learning rate."""
         return torch.optim.AdamW(net.parameters(), lr=self.learning_rate, weight_decay=self.weight_decay)
 
+    def _n_epochs_for(self, n_train: int) -> int:
+        """``n_epochs``, or fewer whole epochs when ``max_steps`` updates are reached sooner (as ``RewardEnsemble``)."""
+        if self.max_steps is None:
+            return int(self.n_epochs)
+        per_epoch = -(-n_train // self.batch_size)
+        return int(min(self.n_epochs, -(-self.max_steps // per_epoch)))
+
     def _schedule_steps(self, n_train: int) -> tuple[int, int]:
         """(total updates, warm-up updates): ``n_epochs * ceil(n_train / batch_size)`` and, as the PT code computes
-        it, ``int(n_epochs * warmup_fraction * steps_per_epoch)``."""
-        per_epoch = -(-n_train // self.batch_size)
-        return self.n_epochs * per_epoch, int(self.n_epochs * self.warmup_fraction * per_epoch)
+        it, ``int(n_epochs * warmup_fraction * steps_per_epoch)``, with the epochs ``max_steps`` allows."""
+        per_epoch, n_epochs = -(-n_train // self.batch_size), self._n_epochs_for(n_train)
+        return n_epochs * per_epoch, int(n_epochs * self.warmup_fraction * per_epoch)
 
     def _epoch_end(self, epoch: int, net: nn.Module) -> None:
         """Called after each epoch's evaluation with the current network (a no-op; tests snapshot weights here)."""
@@ -288,6 +299,7 @@ class PTReward(BaseEstimator):
         train_idx_t = torch.as_tensor(train_idx, device=device)
         mu_train = mu[train_idx_t]
         total_steps, warmup_steps = self._schedule_steps(n_train)
+        n_epochs = self._n_epochs_for(n_train)
 
         with torch.random.fork_rng(devices=self._rng_devices(device)):
             torch.manual_seed(seed)
@@ -295,11 +307,11 @@ class PTReward(BaseEstimator):
             optimizer = self._optimizer(net)
             best_loss, best_epoch = float("inf"), 0
             best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
-            train_loss = np.zeros(self.n_epochs)
-            val_loss = np.full(self.n_epochs, np.nan) if evaluation is not None else None
+            train_loss = np.zeros(n_epochs)
+            val_loss = np.full(n_epochs, np.nan) if evaluation is not None else None
             lrs = np.zeros(total_steps)
             step = 0
-            bar = _common.epoch_bar(self.n_epochs, "PT", self.verbose)
+            bar = _common.epoch_bar(n_epochs, "PT", self.verbose)
             for epoch in bar:
                 net.train()
                 perm = train_idx_t[torch.randperm(n_train).to(device)]
@@ -334,7 +346,7 @@ class PTReward(BaseEstimator):
                 if not bar.disable:
                     bar.set_postfix(_common.epoch_postfix(float(train_loss[epoch]), correct, mu_train, current_val),
                                     refresh=False)  # fmt: skip
-                if self.verbose >= 2 and (epoch % 10 == 0 or epoch == self.n_epochs - 1):
+                if self.verbose >= 2 and (epoch % 10 == 0 or epoch == n_epochs - 1):
                     extra = "" if current_val is None else f", eval loss {current_val:.4f}"
                     bar.write(f"epoch {epoch}: train loss {train_loss[epoch]:.4f}{extra}")
             bar.close()
@@ -347,6 +359,7 @@ class PTReward(BaseEstimator):
         self.segment_length_ = length
         self.max_positions_ = max_positions
         self.best_epoch_, self.best_loss_ = best_epoch, best_loss
+        self.n_epochs_ = n_epochs
         self.selection_, self.val_indices_ = selection, val_idx
         self.history_ = {"train_loss": train_loss, "lr": lrs}
         if val_loss is not None:
@@ -477,6 +490,7 @@ class PTReward(BaseEstimator):
         model.best_epoch_, model.best_loss_ = fit["best_epoch"], fit["best_loss"]
         model.train_accuracy_, model.val_accuracy_ = fit["train_accuracy"], fit["val_accuracy"]
         model.history_ = {"train_loss": fit["history_train_loss"].numpy()}
+        model.n_epochs_ = len(model.history_["train_loss"])
         # files written before the PT schedule and evaluation-loss selection lack these entries
         model.selection_ = fit.get("selection", "train_loss")
         val_indices = fit.get("val_indices")
