@@ -416,6 +416,20 @@ def test_paper_md_puts_our_runs_next_to_the_papers_tables():
     assert "500 labels 0.75" in text and "10,000 labels 0.95" in text
     assert paper.paper_value(paper.TABLE2, "lire", "lever-pull") == (0.82, 0.28)
     assert paper.paper_value(paper.TABLE2, "cuda", "walker-walk") is None
+    # Table 3: DMControl returns, ours from mean_return
+    assert "## Return on DMControl (Table 3)" in lines
+    assert paper.paper_value(paper.TABLE3, "cuda", "walker-walk") == (784.64, 34.21)
+
+
+def test_paper_md_table3_alone():
+    from sb3_pref.zoo import paper
+
+    rows = [{"env": "walker-walk", "method": m, "seed": s, "mean_return": r}
+            for m, s, r in (("cuda", 0, 700.0), ("cuda", 1, 800.0), ("gt", 0, 900.0))]  # fmt: skip
+    text = paper.to_markdown(rows, ["walker-walk"], ["gt", "mr-linear", "cuda"], {"gt": "GT", "cuda": "CUDA"})
+    lines = text.splitlines()
+    assert lines[lines.index("| CUDA | ours | 750.0 ± 50.0 (n=2) |") + 1] == "|  | paper | 784.6 ± 34.2 |"
+    assert "| mr-linear | paper | 635.0 ± 94.3 |" in lines and "## Success rate (Table 2)" not in text
     assert len(paper.TASKS) == 8 and all(len(v) == 8 for t in (paper.TABLE2, paper.TABLE8, paper.TABLE10) for v in t.values())
 
 

@@ -1,6 +1,7 @@
 """The CUDA paper's results, for the side-by-side tables of ``zoo/benchmark.py`` (``paper.md``).
 
-Transcribed from the paper (``../shared/paper``): Table 2 (MetaWorld success, mean ± std over its seeds),
+Transcribed from the paper (``../shared/paper``): Table 2 (MetaWorld success, mean ± std over its seeds), Table 3
+(DMControl returns),
 Table 8 (KL divergence of the augmented pairs from random pairs), Table 10 (agreement of the augmented pairs
 with the ground-truth returns) and Table 12 (Pearson correlation of the learned per-step reward with the
 ground-truth reward on box-close, by number of labels and label corruption). The paper's data are LiRE's SAC
@@ -46,6 +47,17 @@ TABLE2: dict[str, tuple[tuple[float, float], ...]] = {
              (0.84, 0.05)),
 }
 
+# Table 3: DMControl returns (mean, std), in DMC_TASKS order
+DMC_TASKS = ("hopper-hop", "walker-walk", "humanoid-walk")
+TABLE3: dict[str, tuple[tuple[float, float], ...]] = {
+    "gt": ((157.95, 9.64), (839.6, 36.57), (250.9, 11.62)),
+    "mr-linear": ((127.69, 26.22), (635.02, 94.35), (89.92, 12.78)),
+    "confidence": ((127.60, 29.00), (696.56, 78.61), (100.95, 15.21)),  # SURF
+    "seqrank": ((80.84, 27.67), (698.81, 91.71), (80.68, 14.67)),
+    "lire": ((99.14, 12.28), (822.27, 50.83), (104.08, 17.45)),
+    "cuda": ((132.50, 19.68), (784.64, 34.21), (148.06, 35.94)),
+}
+
 # Tables 8 (KL) and 10 (agreement), in TASKS order; CS = confidence, UF = uncertainty, BS+CS = bucket_confidence,
 # BS+UF = cuda
 TABLE8: dict[str, tuple[float, ...]] = {
@@ -76,9 +88,10 @@ PAPER_LABELS = {"confidence": "CS", "uncertainty": "UF", "bucket_confidence": "B
 
 def paper_value(table: Mapping[str, tuple[Any, ...]], method: str, env: str) -> Any:
     """The paper's entry of ``method`` on ``env``, or None (a method or task the table does not have)."""
-    if method not in table or env not in TASKS:
+    tasks = DMC_TASKS if table is TABLE3 else TASKS
+    if method not in table or env not in tasks:
         return None
-    return table[method][TASKS.index(env)]
+    return table[method][tasks.index(env)]
 
 
 def _values(rows: Iterable[Mapping[str, Any]], method: str, env: str, key: str) -> np.ndarray:
@@ -94,14 +107,20 @@ def _ours(values: np.ndarray, digits: int, spread: bool = True) -> str:
 
 
 def to_markdown(rows: list[Mapping[str, Any]], envs: list[str], methods: list[str], labels: Mapping[str, str]) -> str:
-    """paper.md: our results next to the paper's on the same rows (Tables 2, 8, 10, 12)."""
-    envs = [e for e in envs if e in TASKS]  # the paper's tables cover its 8 MetaWorld tasks
-    if not envs:
-        return "# Side by side with the paper\n\nNo task of the paper's Table 2 in this benchmark.\n"
+    """paper.md: our results next to the paper's on the same rows (Tables 2, 3, 8, 10, 12)."""
+    dmc = [e for e in envs if e in DMC_TASKS]
+    envs = [e for e in envs if e in TASKS]  # Tables 2, 8, 10 and 12 cover the paper's 8 MetaWorld tasks
     name = {m: labels.get(m, m) for m in methods}
     lines = ["# Side by side with the paper", "",
              "Ours: mean ± std over our seeds (population std) and the number of runs; paper: its tables. The paper "
-             "trains on LiRE's SAC replay buffers, we on scripted-expert mixtures (docs/datasets.md).", ""]  # fmt: skip
+             "trains on LiRE's SAC replay buffers, we on scripted-expert mixtures (MetaWorld) and our own SAC replay "
+             "buffers (DMControl; docs/datasets.md).", ""]  # fmt: skip
+    if dmc:
+        lines += _table3(rows, dmc, methods, name)
+    if not envs:
+        if not dmc:
+            lines.append("No task of the paper's Tables 2 and 3 in this benchmark.")
+        return "\n".join(lines) + "\n"
 
     head = ["method", "", *envs, "avg"]
     lines += ["## Success rate (Table 2)", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -153,3 +172,18 @@ def to_markdown(rows: list[Mapping[str, Any]], envs: list[str], methods: list[st
                   "models for CUDA and the other augmentations train on the ~10,500 refined pairs.", "",
                   "| " + " | ".join(head12) + " |", "|" + "---|" * len(head12), *body]  # fmt: skip
     return "\n".join(lines) + "\n"
+
+
+def _table3(rows: list[Mapping[str, Any]], envs: list[str], methods: list[str], name: Mapping[str, str]) -> list[str]:
+    head = ["method", "", *envs]
+    lines = ["## Return on DMControl (Table 3)", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for m in methods:
+        ours = [_values(rows, m, e, "mean_return") for e in envs]
+        if any(v.size for v in ours):
+            lines.append("| " + " | ".join([name[m], "ours", *[_ours(v, 1) for v in ours]]) + " |")
+        paper = [paper_value(TABLE3, m, e) for e in envs]
+        if any(p is not None for p in paper):
+            first = "" if any(v.size for v in ours) else name[m]
+            cells = ["-" if p is None else f"{p[0]:.1f} ± {p[1]:.1f}" for p in paper]
+            lines.append("| " + " | ".join([first, "paper", *cells]) + " |")
+    return [*lines, ""]
