@@ -1,0 +1,56 @@
+#!/usr/bin/env bash
+# Issue 15's remaining runs, in priority order, for a session to start and leave running (docs/benchmark.md,
+# "Issue 15, part 2"). Every step is resumable: a published run is skipped, a killed run continues from its last
+# resume point (same machine), a dataset already collected is loaded. Run it from the repo root in the README's
+# venv; each finished run is committed under docs/benchmark/<grid>/ as it completes.
+#   bash benchmarks/issue15_queue.sh            # everything left, two runs at a time
+#   bash benchmarks/issue15_queue.sh --dry-run  # what each step would run
+set -uo pipefail
+DRY=()
+[ "${1:-}" = "--dry-run" ] && DRY=(--dry-run)
+export MUJOCO_GL=${MUJOCO_GL:-osmesa}
+LOGS=${LOGS:-logs/issue15}
+LIRE_DIR=${LIRE_DIR:-${SB3_PREF_DATA:-$HOME/.cache/sb3_pref}/lire}
+mkdir -p "$LOGS" "$LIRE_DIR"
+TASKS=(box-close button-press-topdown button-press-topdown-wall dial-turn drawer-open lever-pull sweep sweep-into)
+step() { echo "[queue] $(date -u +%H:%M:%S) $*"; }
+bench() { python zoo/benchmark.py "${DRY[@]}" --git-commit --n-jobs 2 --threads 1 "$@"; }  # "$@" ends with --train-args
+
+# 1. The two SAC datasets, side by side (one core each): LiRE-style button-press-topdown (SAC's replay buffer until
+#    its success rate reaches 50 %, at most 100k transitions, as LiRE's) and walker-walk (the default 100k-step SAC
+#    buffer, which the benchmark would otherwise collect before starting any run).
+if [ ${#DRY[@]} -eq 0 ]; then
+    step "datasets"
+    [ -f "$LIRE_DIR/button-press-topdown.npz" ] || OMP_NUM_THREADS=1 python -m sb3_pref.cli collect \
+        --env button-press-topdown --source sac --steps 100000 --until-success 0.5 --keep-last 100000 --seed 0 \
+        --out "$LIRE_DIR/button-press-topdown.npz" --no-progress > "$LOGS/collect-lire-bpt.log" 2>&1 &
+    OMP_NUM_THREADS=1 python -m sb3_pref.cli collect --env walker-walk --seed 0 --no-progress \
+        > "$LOGS/collect-walker-walk.log" 2>&1 &
+    wait
+fi
+
+# 2. The grid, seed 0 first (every task and method), then the LiRE-style task and walker-walk, then seeds 1-2.
+METHODS=(gt mr-linear confidence cuda mr-exp mr-exp+cuda)
+step "grid seed 0"
+bench --envs "${TASKS[@]}" --methods "${METHODS[@]}" --seeds 0 --out "$LOGS/grid" --publish docs/benchmark/grid \
+    --train-args -conf iql_grid
+step "LiRE-style button-press-topdown x 5 seeds"
+# --dataset-dir falls back to the scripted dataset when the file is missing: never publish that as this task
+if [ ! -f "$LIRE_DIR/button-press-topdown.npz" ]; then
+    step "no $LIRE_DIR/button-press-topdown.npz: stop here"
+    [ ${#DRY[@]} -eq 0 ] && exit 1
+fi
+bench --envs button-press-topdown --methods gt mr-linear cuda --seeds 0 1 2 3 4 --out "$LOGS/lire-bpt" \
+    --dataset-dir "$LIRE_DIR" --publish docs/benchmark/lire_bpt --train-args -conf iql_grid
+step "walker-walk x 3 seeds"
+bench --envs walker-walk --methods gt mr-linear cuda --seeds 0 1 2 --out "$LOGS/walker-walk" \
+    --publish docs/benchmark/walker_walk --train-args -conf iql_grid
+step "grid seeds 1-2"
+bench --envs "${TASKS[@]}" --methods "${METHODS[@]}" --seeds 1 2 --out "$LOGS/grid" --publish docs/benchmark/grid \
+    --train-args -conf iql_grid
+
+# 3. The GT budget curves' other seeds (300k steps each).
+step "budget seeds 1-2"
+bench --envs box-close dial-turn sweep-into --methods gt --seeds 1 2 --out "$LOGS/budget" \
+    --publish docs/benchmark/budget --train-args -conf iql_budget
+step "done"
