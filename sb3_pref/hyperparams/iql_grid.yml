@@ -6,7 +6,8 @@ reward:
   n_epochs: 200         # the paper's 200 epochs, capped at the gradient steps of 200 epochs on the 500 labeled
   max_steps: 3200       # pairs: 10 epochs on CUDA's ~10.5k pairs (cut 3)
 iql:
-  n_timesteps: 50000    # paper 300k (cut 4); the GT reward's curve on box-close is flat from 20k to 300k
+  n_timesteps: 50000    # paper 300k; the issue's floor (cut 4), forced by the cost: GT's curve is flat from 20k on
+                        # box-close but still rises to ~60-100k on dial-turn and sweep-into (docs/benchmark.md)
   log_interval: 5000
 eval:
   eval_freq: 10000      # LiRE: 50 episodes every 5k steps; here 10 every 10k for the curves, 50 at the end
