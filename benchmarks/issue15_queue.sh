@@ -34,6 +34,10 @@ METHODS=(gt mr-linear confidence cuda mr-exp mr-exp+cuda)
 step "grid seed 0"
 bench --envs "${TASKS[@]}" --methods "${METHODS[@]}" --seeds 0 --out "$LOGS/grid" --publish docs/benchmark/grid \
     --train-args -conf iql_grid
+step "Tables 8 and 10 on every task (CS, UF, BS+CS, BS+UF; the score ensembles come from grid seed 0's cache)"
+[ ${#DRY[@]} -eq 0 ] && python benchmarks/surf_threshold.py --envs "${TASKS[@]}" --seeds 0 --taus 0.999 \
+    > "$LOGS/surf_threshold.log" 2>&1 && git add benchmarks/results/surf_threshold.csv \
+    && git commit -q -m "benchmark: Tables 8 and 10 rows on the 8 tasks" -- benchmarks/results/surf_threshold.csv
 step "LiRE-style button-press-topdown x 5 seeds"
 # --dataset-dir falls back to the scripted dataset when the file is missing: never publish that as this task
 if [ ! -f "$LIRE_DIR/button-press-topdown.npz" ]; then

@@ -23,18 +23,15 @@ from pathlib import Path
 import pandas as pd
 from scipy.special import logit
 
+from sb3_pref.zoo import paper as _paper
+
 TAUS = [0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99, 0.999]
-# The paper's Table 8 (KL) and Table 10 (agreement) per task: CS, BS+CS, BS+UF (CUDA)
+# The paper's Table 8 (KL) and Table 10 (agreement) per task: CS, BS+CS, BS+UF (CUDA) (sb3_pref/zoo/paper.py)
 PAPER = {
-    "button-press-topdown": {"kl": (0.4291, 0.0302, 0.0305), "agreement": (0.9990, 0.9706, 0.9696)},
-    "box-close": {"kl": (0.3166, 0.0126, 0.0124), "agreement": (0.9853, 0.8883, 0.8910)},
-    "dial-turn": {"kl": (0.1411, 0.0141, 0.0138), "agreement": (0.9621, 0.8576, 0.8575)},
-    "sweep": {"kl": (0.2902, 0.0216, 0.0248), "agreement": (0.9905, 0.9205, 0.9207)},
-    "button-press-topdown-wall": {"kl": (0.3836, 0.0273, 0.0257), "agreement": (0.9967, 0.9638, 0.9627)},
-    "sweep-into": {"kl": (0.2686, 0.0115, 0.0109), "agreement": (0.9400, 0.7510, 0.7525)},
-    "drawer-open": {"kl": (0.2566, 0.0232, 0.0227), "agreement": (0.9951, 0.9457, 0.9453)},
-    "lever-pull": {"kl": (0.3122, 0.0466, 0.0477), "agreement": (0.9951, 0.9520, 0.9522)},
-}
+    env: {key: tuple(_paper.paper_value(table, m, env) for m in ("confidence", "bucket_confidence", "cuda"))
+          for key, table in (("kl", _paper.TABLE8), ("agreement", _paper.TABLE10))}
+    for env in _paper.TASKS
+}  # fmt: skip
 KEYS = ["env", "seed", "method", "tau"]
 
 
