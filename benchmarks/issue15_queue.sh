@@ -16,17 +16,22 @@ TASKS=(box-close button-press-topdown button-press-topdown-wall dial-turn drawer
 step() { echo "[queue] $(date -u +%H:%M:%S) $*"; }
 bench() { python zoo/benchmark.py "${DRY[@]}" --git-commit --n-jobs 2 --threads 1 "$@"; }  # "$@" ends with --train-args
 
-# 1. The two SAC datasets, side by side (one core each): LiRE-style button-press-topdown (SAC's replay buffer until
-#    its success rate reaches 50 %, at most 100k transitions, as LiRE's) and walker-walk (the default 100k-step SAC
-#    buffer, which the benchmark would otherwise collect before starting any run).
+# 1. The two SAC datasets, collected in the background (one core each) while grid seed 0 runs: LiRE-style
+#    button-press-topdown (SAC's replay buffer until its success rate reaches 50 %, at most 100k transitions, as
+#    LiRE's) and walker-walk (the default 100k-step SAC buffer, which the benchmark would otherwise collect before
+#    starting any walker-walk run). The machine is oversubscribed until they finish, but no core waits.
+COLLECT=()
 if [ ${#DRY[@]} -eq 0 ]; then
-    step "datasets"
-    [ -f "$LIRE_DIR/button-press-topdown.npz" ] || OMP_NUM_THREADS=1 python -m sb3_pref.cli collect \
-        --env button-press-topdown --source sac --steps 100000 --until-success 0.5 --keep-last 100000 --seed 0 \
-        --out "$LIRE_DIR/button-press-topdown.npz" --no-progress > "$LOGS/collect-lire-bpt.log" 2>&1 &
+    step "datasets (background)"
+    if [ ! -f "$LIRE_DIR/button-press-topdown.npz" ]; then
+        OMP_NUM_THREADS=1 python -m sb3_pref.cli collect --env button-press-topdown --source sac --steps 100000 \
+            --until-success 0.5 --keep-last 100000 --seed 0 --out "$LIRE_DIR/button-press-topdown.npz" --no-progress \
+            > "$LOGS/collect-lire-bpt.log" 2>&1 &
+        COLLECT+=($!)
+    fi
     OMP_NUM_THREADS=1 python -m sb3_pref.cli collect --env walker-walk --seed 0 --no-progress \
         > "$LOGS/collect-walker-walk.log" 2>&1 &
-    wait
+    COLLECT+=($!)
 fi
 
 # 2. The grid, seed 0 first (every task and method), then the LiRE-style task and walker-walk, then seeds 1-2.
@@ -38,6 +43,7 @@ step "Tables 8 and 10 on every task (CS, UF, BS+CS, BS+UF; the score ensembles c
 [ ${#DRY[@]} -eq 0 ] && python benchmarks/surf_threshold.py --envs "${TASKS[@]}" --seeds 0 --taus 0.999 \
     > "$LOGS/surf_threshold.log" 2>&1 && git add benchmarks/results/surf_threshold.csv \
     && git commit -q -m "benchmark: Tables 8 and 10 rows on the 8 tasks" -- benchmarks/results/surf_threshold.csv
+[ ${#COLLECT[@]} -gt 0 ] && { step "waiting for the datasets"; wait "${COLLECT[@]}"; }
 step "LiRE-style button-press-topdown x 5 seeds"
 # --dataset-dir falls back to the scripted dataset when the file is missing: never publish that as this task
 if [ ! -f "$LIRE_DIR/button-press-topdown.npz" ]; then
