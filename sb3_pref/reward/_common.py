@@ -96,6 +96,20 @@ def check_labels(mu: np.ndarray, owner: str) -> None:
         )
 
 
+def check_max_steps(max_steps: int | None) -> None:
+    if max_steps is not None and (int(max_steps) != max_steps or max_steps < 1):
+        raise ValueError(f"max_steps must be a positive integer or None, got {max_steps!r}")
+
+
+def capped_epochs(n_epochs: int, max_steps: int | None, n_pairs: int, batch_size: int) -> int:
+    """``n_epochs``, or fewer whole epochs when ``max_steps`` gradient steps (``ceil(n_pairs / batch_size)`` per
+    epoch) are reached sooner: the same update budget for a model on 500 pairs and on ~10k augmented ones."""
+    if max_steps is None:
+        return int(n_epochs)
+    per_epoch = -(-n_pairs // batch_size)
+    return int(min(n_epochs, -(-max_steps // per_epoch)))
+
+
 def epoch_bar(n_epochs: int, desc: str, verbose: int) -> Any:
     """A tqdm bar over ``range(n_epochs)``, shown when ``verbose >= 1`` (a line every 15 s when stderr is not a
     terminal, so logs stay readable)."""

@@ -88,20 +88,12 @@ class RewardEnsemble(BaseEstimator):
             value = getattr(self, name)
             if int(value) != value or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
-        if self.max_steps is not None and (int(self.max_steps) != self.max_steps or self.max_steps < 1):
-            raise ValueError(f"max_steps must be a positive integer or None, got {self.max_steps!r}")
+        _common.check_max_steps(self.max_steps)
         if not self.learning_rate > 0:
             raise ValueError(f"learning_rate must be positive, got {self.learning_rate!r}")
         check_precision(self.precision, "precision")
         if not isinstance(self.normalize_obs, (bool, np.bool_)):
             raise ValueError(f"normalize_obs must be true or false, got {self.normalize_obs!r}")
-
-    def _n_epochs_for(self, n_pairs: int) -> int:
-        """``n_epochs``, or fewer whole epochs when ``max_steps`` gradient steps are reached sooner."""
-        if self.max_steps is None:
-            return int(self.n_epochs)
-        per_epoch = -(-n_pairs // self.batch_size)
-        return int(min(self.n_epochs, -(-self.max_steps // per_epoch)))
 
     def _build(self, in_features: int, generator: torch.Generator | None) -> EnsembleMLP:
         n = self.n_members if self.n_members is not None else DEFAULT_MEMBERS[self.kind]
@@ -137,7 +129,7 @@ class RewardEnsemble(BaseEstimator):
         best_loss = torch.full((n_members,), float("inf"), device=device)
         best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
         best_epoch = np.zeros(n_members, dtype=np.int64)
-        n_epochs = self._n_epochs_for(n_pairs)
+        n_epochs = _common.capped_epochs(self.n_epochs, self.max_steps, n_pairs, self.batch_size)
         train_loss = np.zeros((n_epochs, n_members))
         val_loss = np.zeros((n_epochs, n_members)) if val is not None else None
 

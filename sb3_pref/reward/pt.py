@@ -223,8 +223,7 @@ class PTReward(BaseEstimator):
             raise ValueError(f"warmup_fraction must be in [0, 1), got {self.warmup_fraction!r}")
         if not 0 <= self.val_fraction < 1:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction!r}")
-        if self.max_steps is not None and (int(self.max_steps) != self.max_steps or self.max_steps < 1):
-            raise ValueError(f"max_steps must be a positive integer or None, got {self.max_steps!r}")
+        _common.check_max_steps(self.max_steps)
         check_precision(self.precision, "precision")
 
     def _rng_devices(self, device: torch.device) -> list[int]:
@@ -236,17 +235,11 @@ class PTReward(BaseEstimator):
         ``add_decayed_weights`` followed by the scheduled learning rate."""
         return torch.optim.AdamW(net.parameters(), lr=self.learning_rate, weight_decay=self.weight_decay)
 
-    def _n_epochs_for(self, n_train: int) -> int:
-        """``n_epochs``, or fewer whole epochs when ``max_steps`` updates are reached sooner (as ``RewardEnsemble``)."""
-        if self.max_steps is None:
-            return int(self.n_epochs)
-        per_epoch = -(-n_train // self.batch_size)
-        return int(min(self.n_epochs, -(-self.max_steps // per_epoch)))
-
     def _schedule_steps(self, n_train: int) -> tuple[int, int]:
         """(total updates, warm-up updates): ``n_epochs * ceil(n_train / batch_size)`` and, as the PT code computes
         it, ``int(n_epochs * warmup_fraction * steps_per_epoch)``, with the epochs ``max_steps`` allows."""
-        per_epoch, n_epochs = -(-n_train // self.batch_size), self._n_epochs_for(n_train)
+        per_epoch = -(-n_train // self.batch_size)
+        n_epochs = _common.capped_epochs(self.n_epochs, self.max_steps, n_train, self.batch_size)
         return n_epochs * per_epoch, int(n_epochs * self.warmup_fraction * per_epoch)
 
     def _epoch_end(self, epoch: int, net: nn.Module) -> None:
@@ -299,7 +292,7 @@ class PTReward(BaseEstimator):
         train_idx_t = torch.as_tensor(train_idx, device=device)
         mu_train = mu[train_idx_t]
         total_steps, warmup_steps = self._schedule_steps(n_train)
-        n_epochs = self._n_epochs_for(n_train)
+        n_epochs = _common.capped_epochs(self.n_epochs, self.max_steps, n_train, self.batch_size)
 
         with torch.random.fork_rng(devices=self._rng_devices(device)):
             torch.manual_seed(seed)

@@ -143,7 +143,6 @@ def restore_evaluations(run_dir: Path, step: int) -> dict[str, list[Any]]:
         raise DataError(f"cannot read the evaluations ({exc})", path) from exc
     keep = np.asarray(data.get("timesteps", []), dtype=np.int64) <= step
     out = {attr: [row.tolist() for row in data[k][keep]] if k in data else [] for k, attr in keys.items()}
-    out["evaluations_timesteps"] = [int(t) for t in np.asarray(data["timesteps"])[keep]]
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
             np.savez(f, **{k: data[k][keep] for k in data})
