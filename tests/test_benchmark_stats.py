@@ -450,3 +450,11 @@ def test_the_transcribed_paper_tables_reproduce_the_papers_averages():
     for table, avgs in ((paper.TABLE8, avg8), (paper.TABLE10, avg10)):
         for method, avg in avgs.items():
             assert abs(np.mean(table[method]) - avg) <= 6e-5, method
+
+
+def test_a_task_without_runs_gets_its_suites_metric_in_the_table():
+    """A partial grid: a MetaWorld task with no row yet is headed 'success' (not 'return'), a DMControl one 'return'."""
+    rows = _rows({("box-close", "gt"): [0.5]})
+    envs = ["box-close", "dial-turn", "walker-walk"]
+    head = bench.to_markdown(bench.aggregate(rows, envs, ["gt", "cuda"]), envs).splitlines()[0]
+    assert head.startswith("| Method | box-close (success) | dial-turn (success) | walker-walk (return) | avg |")
