@@ -17,16 +17,17 @@ step() { echo "[queue] $(date -u +%H:%M:%S) $*"; }
 bench() { python zoo/benchmark.py "${DRY[@]}" --git-commit --n-jobs 2 --threads 1 "$@"; }  # "$@" ends with --train-args
 
 # 1. The two SAC datasets, collected in the background (one core each) while grid seed 0 runs: LiRE-style
-#    button-press-topdown (SAC's replay buffer until its success rate reaches 50 %, at most 100k transitions, as
-#    LiRE's) and walker-walk (the default 100k-step SAC buffer, which the benchmark would otherwise collect before
-#    starting any walker-walk run). The machine is oversubscribed until they finish, but no core waits.
+#    button-press-topdown (3 SAC runs, each SAC's replay buffer until its success rate reaches 50 %, at most 100k
+#    transitions, concatenated as LiRE's; each run is cached, so a killed collection restarts at its run) and
+#    walker-walk (the default 100k-step SAC buffer, which the benchmark would otherwise collect before starting any
+#    walker-walk run). The machine is oversubscribed until they finish, but no core waits.
 COLLECT=()
 if [ ${#DRY[@]} -eq 0 ]; then
     step "datasets (background)"
     if [ ! -f "$LIRE_DIR/button-press-topdown.npz" ]; then
         OMP_NUM_THREADS=1 python -m sb3_pref.cli collect --env button-press-topdown --source sac --steps 100000 \
-            --until-success 0.5 --keep-last 100000 --seed 0 --out "$LIRE_DIR/button-press-topdown.npz" --no-progress \
-            > "$LOGS/collect-lire-bpt.log" 2>&1 &
+            --until-success 0.5 --keep-last 100000 --runs 3 --seed 0 --out "$LIRE_DIR/button-press-topdown.npz" \
+            --no-progress > "$LOGS/collect-lire-bpt.log" 2>&1 &
         COLLECT+=($!)
     fi
     OMP_NUM_THREADS=1 python -m sb3_pref.cli collect --env walker-walk --seed 0 --no-progress \

@@ -188,6 +188,44 @@ def test_sac_keep_last_keeps_the_newest_whole_episodes(data_root, tmp_path, one_
     assert len(full) - tail + full.episode_lengths[-(kept.n_episodes + 1)] > 400  # one more episode would not fit
 
 
+def test_sac_runs_concatenate_cached_runs_in_seed_order(data_root, tmp_path, one_thread, monkeypatch):
+    """LiRE's files hold 3 SAC runs: --runs N is the runs of seeds seed..seed+N-1 one after another, each cached on
+    its own, so a collection killed in its second run collects only that run again."""
+    import sb3_pref.data.collect as collect
+
+    sac = {"learning_starts": 10_000}
+    kw = dict(source="sac", n_steps=300, progress=False, verbose=False, sac_kwargs=sac)
+    run1 = collect_dataset("point-reach", seed=1, **kw)  # as if a --runs 2 collection had been killed in run 2
+    seeds = []
+    real = collect._collect_sac
+    monkeypatch.setattr(collect, "_collect_sac",
+                        lambda env, steps, seed, *a: (seeds.append(seed), real(env, steps, seed, *a))[1])  # fmt: skip
+    both = collect_dataset("point-reach", seed=0, runs=2, out=tmp_path / "both.npz", **kw)
+    assert seeds == [0]  # seed 1 came from the cache
+    run0 = collect_dataset("point-reach", seed=0, **kw)
+    assert seeds == [0]
+    assert both.n_episodes == run0.n_episodes + run1.n_episodes and len(both) == 600
+    for k in FIELDS[:-1]:
+        np.testing.assert_array_equal(getattr(both, k), np.concatenate([getattr(run0, k), getattr(run1, k)]), err_msg=k)
+    np.testing.assert_array_equal(both.episode_starts[run0.n_episodes :], run1.episode_starts + len(run0))
+    assert both.metadata["run_seeds"] == [0, 1] and len(both.metadata["params"]["runs"]) == 2
+    assert_consistent_episodes(both)
+    (tmp_path / "again").mkdir()
+    collect_dataset("point-reach", seed=0, runs=2, out=tmp_path / "again" / "both.npz", **kw)
+    assert (tmp_path / "again" / "both.npz").read_bytes() == (tmp_path / "both.npz").read_bytes() and seeds == [0]
+
+
+def test_concatenate_refuses_datasets_of_different_widths():
+    a = OfflineDataset.from_episodes([{k: np.zeros((3, 2)) for k in ("observations", "next_observations", "actions")}
+                                      | {"rewards": np.zeros(3), "timeouts": np.array([0, 0, 1])}])  # fmt: skip
+    b = OfflineDataset.from_episodes([{k: np.zeros((3, 2)) for k in ("observations", "next_observations")}
+                                      | {"actions": np.zeros((3, 1)), "rewards": np.zeros(3)}])  # fmt: skip
+    with pytest.raises(DataError, match="field 'act_dim': dataset 1 has act_dim 1, dataset 0 has 2"):
+        OfflineDataset.concatenate([a, b])
+    with pytest.raises(DataError, match="no datasets given"):
+        OfflineDataset.concatenate([])
+
+
 @pytest.mark.parametrize(
     "argv, message",
     [
@@ -196,6 +234,8 @@ def test_sac_keep_last_keeps_the_newest_whole_episodes(data_root, tmp_path, one_
          "field 'source': --until-success only apply to --source sac, not --source scripted"),
         (["--keep-last", "0"], "field 'keep_last': must be a positive integer, got 0"),
         (["--success-window", "4"], "field 'success_window': --success-window needs --until-success"),
+        (["--runs", "0"], "field 'runs': must be a positive integer, got 0"),
+        (["--runs", "2", "--source", "scripted"], "field 'source': --runs only apply to --source sac, not --source scripted"),
     ],
 )  # fmt: skip
 def test_sac_stop_options_bad_input(data_root, capsys, argv, message):

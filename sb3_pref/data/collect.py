@@ -642,6 +642,48 @@ def format_card(card: dict[str, Any]) -> str:
 
 
 # ---------------------------------------------------------------------------------------------- entry point
+def _check_sizes(n_episodes: Any, n_steps: Any) -> None:
+    if n_episodes is not None and n_steps is not None:
+        raise ValueError("give n_episodes or n_steps, not both")
+    for name, value in (("n_episodes", n_episodes), ("n_steps", n_steps)):
+        if value is not None and (not isinstance(value, (int, np.integer)) or value < 1):
+            raise DataError(f"must be a positive integer, got {value!r}", field=name)
+
+
+def _check_runs(runs: Any, source: str) -> int:
+    if isinstance(runs, bool) or not isinstance(runs, (int, np.integer)) or runs < 1:
+        raise DataError(f"must be a positive integer, got {runs!r}", field="runs")
+    if runs > 1 and source != "sac":
+        raise DataError(f"only applies to source 'sac', not {source!r}", field="runs")
+    return int(runs)
+
+
+def _concatenate_runs(
+    env_name: str, path: Path, runs: int, seed: int, n_episodes: int | None, n_steps: int | None, progress: bool,
+    env_kwargs: dict[str, Any], verbose: bool, kw: dict[str, Any],
+) -> OfflineDataset:
+    """``runs`` SAC runs (seeds ``seed``, ``seed + 1``, ...), their buffers one after another (LiRE's datasets: 3
+    SAC runs per task). Each run is a cached dataset of its own, so a killed collection restarts at the run it was
+    in, and the same seeds give the same bytes."""
+    start = time.perf_counter()
+    parts = []
+    for k in range(runs):
+        if verbose:
+            print(f"SAC run {k + 1}/{runs} (seed {seed + k})")
+        parts.append(collect_dataset(env_name, "sac", n_episodes, n_steps, seed + k, progress=progress,
+                                     env_kwargs=env_kwargs, verbose=verbose, **kw))  # fmt: skip
+    metadata = {k: v for k, v in parts[0].metadata.items() if k not in ("name", "seed", "params")}
+    metadata.update(name=path.stem, seed=seed, run_seeds=[seed + k for k in range(runs)],
+                    params={"runs": [p.metadata["params"] for p in parts]})  # fmt: skip
+    dataset = OfflineDataset.concatenate(parts, metadata)
+    dataset.save(path, force=True)
+    write_card(dataset, path, collect_seconds=round(time.perf_counter() - start, 1))
+    if verbose:
+        print(f"Saved dataset {path} ({runs} SAC runs)")
+        print(format_card(dataset_card(dataset)))
+    return dataset
+
+
 def collect_dataset(
     env_name: str,
     source: str | None = None,
@@ -673,7 +715,9 @@ def collect_dataset(
         ``jitter, power`` (``quality_schedule``); ``sac``: ``sac_kwargs`` (passed to ``SAC``), ``until_success``
         (stop once the last ``success_window`` episodes, default 10, succeed at this fraction; ``n_steps`` is then
         the cap: LiRE's "SAC replay buffer up to ~50 % success") and ``keep_last`` (keep the newest whole episodes
-        holding at most this many transitions, as a FIFO replay buffer of that size would).
+        holding at most this many transitions, as a FIFO replay buffer of that size would) and ``runs`` (this many
+        SAC runs, seeds ``seed``, ``seed + 1``, ..., each of ``n_steps`` and cached on its own, their buffers
+        concatenated in seed order as LiRE's files hold 3 runs; ``force`` rewrites the output, not the cached runs).
     """
     suite = env_suite(env_name)
     env_name_c = canonical_name(env_name)
@@ -681,22 +725,20 @@ def collect_dataset(
         source = "scripted" if suite == "metaworld" else "sac"
     if source not in SOURCES:
         raise DataError(f"unknown source {source!r}; expected one of {SOURCES}", field="source")
-    if n_episodes is not None and n_steps is not None:
-        raise ValueError("give n_episodes or n_steps, not both")
-    for name, value in (("n_episodes", n_episodes), ("n_steps", n_steps)):
-        if value is not None and (not isinstance(value, (int, np.integer)) or value < 1):
-            raise DataError(f"must be a positive integer, got {value!r}", field=name)
+    _check_sizes(n_episodes, n_steps)
     if n_episodes is None and n_steps is None:
         if source == "sac":
             n_steps = DEFAULT_SAC_STEPS
         else:
             n_episodes = DEFAULT_EPISODES[source]
+    runs = _check_runs(kw.pop("runs", 1), source)
     env_kwargs = dict(env_kwargs or {})
     policy_key = _policy_cache_key(policy) if source == "policy" else None
     extra = {
         k: v
         for k, v in {
             **kw,
+            "runs": runs if runs > 1 else None,
             "env_kwargs": env_kwargs,
             "policy": None if policy_key == "random" else policy_key,
             "deterministic": deterministic if source == "policy" else None,
@@ -721,6 +763,8 @@ def collect_dataset(
                 print(format_card(dataset_card(dataset)))
             return dataset
 
+    if runs > 1:
+        return _concatenate_runs(env_name, path, runs, seed, n_episodes, n_steps, progress, env_kwargs, verbose, kw)
     start = time.perf_counter()
     env = make_env(env_name, seed=seed, **env_kwargs)
     flattened = not isinstance(env.observation_space, gym.spaces.Box)

@@ -45,6 +45,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--keep-last", type=int, default=None, metavar="N",
         help="keep the newest whole episodes holding at most N transitions (a replay buffer of size N)",
     )  # fmt: skip
+    lire.add_argument(
+        "--runs", type=int, default=None, metavar="N",
+        help="N SAC runs (seeds --seed, --seed+1, ...), their buffers concatenated (LiRE: 3); each run is cached, so "
+        "a killed collection restarts at the run it was in",
+    )  # fmt: skip
     parser.add_argument(
         "--trust-pickle", action="store_true",
         help="load the --policy zip: an SB3 zip holds cloudpickled objects (schedules, spaces) whose loading runs code "
@@ -73,7 +78,8 @@ def run(args: argparse.Namespace) -> int:
     for flag, value in sizes.items():
         if value is not None and value < 1:
             raise DataError(f"must be a positive integer, got {value}", field=flag)
-    sac = {"until_success": args.until_success, "success_window": args.success_window, "keep_last": args.keep_last}
+    sac = {"until_success": args.until_success, "success_window": args.success_window, "keep_last": args.keep_last,
+           "runs": args.runs}  # fmt: skip
     sac = {k: v for k, v in sac.items() if v is not None}
     if sac and source != "sac":
         flags = ", ".join("--" + k.replace("_", "-") for k in sac)

@@ -89,6 +89,27 @@ class OfflineDataset:
             physics_states=cat("physics_states", np.float64) if all("physics_states" in ep for ep in episodes) else None,
         )
 
+    @classmethod
+    def concatenate(cls, datasets: Sequence[OfflineDataset], metadata: dict[str, Any] | None = None) -> OfflineDataset:
+        """The episodes of ``datasets`` one after another, in order (LiRE's files: several SAC runs' buffers).
+        ``physics_states`` are kept if every dataset has them; ``metadata`` is the new dataset's."""
+        if not datasets:
+            raise DataError("no datasets given", field="datasets")
+        first = datasets[0]
+        for i, d in enumerate(datasets[1:], start=1):
+            for name in ("obs_dim", "act_dim"):
+                if getattr(d, name) != getattr(first, name):
+                    raise DataError(f"dataset {i} has {name} {getattr(d, name)}, dataset 0 has {getattr(first, name)}",
+                                    field=name)  # fmt: skip
+        offsets = np.cumsum([0] + [len(d) for d in datasets[:-1]])
+        states = [d.physics_states for d in datasets]
+        return cls(
+            **{k: np.concatenate([getattr(d, k) for d in datasets]) for k in _NPZ_FIELDS},
+            episode_starts=np.concatenate([[0]] + [d.episode_starts[1:] + o for d, o in zip(datasets, offsets, strict=True)]),
+            metadata=dict(metadata or {}),
+            physics_states=None if any(s is None for s in states) else np.concatenate(states),
+        )
+
     def validate(self, path: str | os.PathLike | None = None) -> None:
         """Check shapes, dtypes and finiteness; raise ``DataError`` naming the field."""
         self.observations = check_array(self.observations, "observations", ndim=2, path=path, dtype=np.float32)
