@@ -675,11 +675,15 @@ def _concatenate_runs(
     metadata = {k: v for k, v in parts[0].metadata.items() if k not in ("name", "seed", "params")}
     metadata.update(name=path.stem, seed=seed, run_seeds=[seed + k for k in range(runs)],
                     params={"runs": [p.metadata["params"] for p in parts]})  # fmt: skip
-    dataset = OfflineDataset.concatenate(parts, metadata)
+    return _save(OfflineDataset.concatenate(parts, metadata), path, start, verbose, f" ({runs} SAC runs)")
+
+
+def _save(dataset: OfflineDataset, path: Path, start: float, verbose: bool, what: str = "") -> OfflineDataset:
     dataset.save(path, force=True)
+    # The time goes into the card, not the .npz: the same seed gives the same bytes.
     write_card(dataset, path, collect_seconds=round(time.perf_counter() - start, 1))
     if verbose:
-        print(f"Saved dataset {path} ({runs} SAC runs)")
+        print(f"Saved dataset {path}{what}")
         print(format_card(dataset_card(dataset)))
     return dataset
 
@@ -812,11 +816,4 @@ def collect_dataset(
     if obs_keys is not None:
         metadata["obs_order"] = env_kwargs.get("obs_order", "dm_control")
         metadata["obs_keys"] = [[k, n] for k, n in obs_keys]
-    dataset = OfflineDataset.from_episodes(episodes, metadata=metadata)
-    dataset.save(path, force=True)
-    # The time goes into the card, not the .npz: the same seed gives the same bytes.
-    write_card(dataset, path, collect_seconds=round(time.perf_counter() - start, 1))
-    if verbose:
-        print(f"Saved dataset {path}")
-        print(format_card(dataset_card(dataset)))
-    return dataset
+    return _save(OfflineDataset.from_episodes(episodes, metadata=metadata), path, start, verbose)
