@@ -458,3 +458,34 @@ def test_a_task_without_runs_gets_its_suites_metric_in_the_table():
     envs = ["box-close", "dial-turn", "walker-walk"]
     head = bench.to_markdown(bench.aggregate(rows, envs, ["gt", "cuda"]), envs).splitlines()[0]
     assert head.startswith("| Method | box-close (success) | dial-turn (success) | walker-walk (return) | avg |")
+
+
+@needs_rliable
+def test_challenger_and_baseline_pick_the_compared_methods(tmp_path, capsys):
+    """--challenger / --baseline: P(PT + CUDA > PT) and paired differences to PT, for a grid without CUDA or
+    MR-linear rows; a method not in --methods is refused before anything is written."""
+    rows = _rows({("button-press-topdown", "pt"): [0.9, 0.4, 0.0], ("button-press-topdown", "pt+cuda"): [0.9, 0.1, 1.0],
+                  ("dial-turn", "pt"): [0.0, 0.0, 0.6], ("dial-turn", "pt+cuda"): [0.1, 0.1, 0.7]})  # fmt: skip
+    csv = tmp_path / "results.csv"
+    pd.DataFrame(rows, columns=bench.RESULT_COLUMNS).to_csv(csv, index=False)
+    argv = ["--envs", "button-press-topdown", "dial-turn", "--methods", "pt", "pt+cuda", "--seeds", "0", "1", "2",
+            "--results", str(csv), "--bootstrap-reps", str(REPS)]  # fmt: skip
+    assert bench.main([*argv, "--out", str(tmp_path / "default")]) == 0
+    default = json.loads((tmp_path / "default" / "stats.json").read_text())
+    assert default["aggregate"][0]["probability_of_improvement"]["over"] == {}  # no cuda rows
+    assert not (tmp_path / "default" / "improvement.png").exists()
+    out = tmp_path / "pt"
+    assert bench.main([*argv, "--out", str(out), "--challenger", "pt+cuda", "--baseline", "pt"]) == 0
+    s = json.loads((out / "stats.json").read_text())
+    poi = s["aggregate"][0]["probability_of_improvement"]
+    assert poi["of"] == "pt+cuda" and list(poi["over"]) == ["pt"]
+    # the same runs as seeds x tasks matrices, seed order kept
+    assert poi["over"]["pt"]["value"] == pytest.approx(stats.probability_of_improvement(
+        np.array([[0.9, 0.1], [0.1, 0.1], [1.0, 0.7]]), np.array([[0.9, 0.0], [0.4, 0.0], [0.0, 0.6]])))  # fmt: skip
+    paired = s["per_task"]["dial-turn"]
+    assert paired["vs"] == "pt" and paired["paired"]["pt+cuda"]["mean"] == pytest.approx(0.1)
+    assert "## Per task: paired difference to PT" in (out / "stats.md").read_text() and (out / "improvement.png").exists()
+    capsys.readouterr()
+    bad = tmp_path / "bad"
+    assert bench.main([*argv, "--out", str(bad), "--challenger", "cuda"]) == 2
+    assert "--challenger 'cuda' is not one of --methods (pt, pt+cuda)" in capsys.readouterr().err and not bad.exists()

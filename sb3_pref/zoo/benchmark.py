@@ -183,6 +183,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="auto: success_rate where the task defines success, else mean_return")  # fmt: skip
     p.add_argument("--bootstrap-reps", type=int, default=None, metavar="N",
                    help=f"bootstrap repetitions of the statistics (stats.md; default {DEFAULT_BOOTSTRAP_REPS})")  # fmt: skip
+    p.add_argument("--challenger", default=None, metavar="METHOD",
+                   help="the method whose probability of improvement over each other method stats.md reports "
+                        "(default cuda); one of --methods")  # fmt: skip
+    p.add_argument("--baseline", default=None, metavar="METHOD",
+                   help="the method stats.md's per-task paired differences are taken against (default mr-linear); "
+                        "one of --methods")  # fmt: skip
     p.add_argument("--results", type=str, default=None, metavar="CSV",
                    help="aggregate the rows of this results.csv (e.g. a committed one) instead of the runs; implies "
                         "--aggregate-only")  # fmt: skip
@@ -527,12 +533,13 @@ def to_markdown(table: list[dict[str, Any]], envs: list[str]) -> str:
 
 def write_outputs(
     out: Path, rows: list[dict[str, Any]], envs: list[str], methods: list[str], metric: str = "auto",
-    bootstrap_reps: int | None = None,
+    bootstrap_reps: int | None = None, challenger: str | None = None, baseline: str | None = None,
 ) -> dict[str, Path]:
     """results.csv, table.csv, table.md, paper.md (side by side with the paper's tables, ``sb3_pref.zoo.paper``),
     curves.png (when some run has its learning curve) and bars.png under
     ``out``; and the statistics of ``sb3_pref.zoo.stats`` (stats.json, stats.md, aggregate.png, improvement.png,
-    profiles.png; ``bootstrap_reps`` repetitions, default 2000) when rliable is installed."""
+    profiles.png; ``bootstrap_reps`` repetitions, default 2000; the probability of improvement of ``challenger``,
+    default cuda, and paired differences to ``baseline``, default mr-linear) when rliable is installed."""
     import pandas as pd
 
     from sb3_pref.utils import atomic_path
@@ -558,7 +565,8 @@ def write_outputs(
     metric_of = {env: _metric(rows, env, metric) for env in envs}
     reps = DEFAULT_BOOTSTRAP_REPS if bootstrap_reps is None else bootstrap_reps
     try:
-        paths.update(stats.write(out, rows, envs, methods, metric_of, reps, LABELS, _method_colors(methods)))
+        paths.update(stats.write(out, rows, envs, methods, metric_of, reps, LABELS, _method_colors(methods),
+                                 challenger or stats.CHALLENGER, baseline or stats.BASELINE))  # fmt: skip
     except stats.StatsUnavailable as exc:
         print(f"[benchmark] no stats.md: {exc}", flush=True)
     return paths
@@ -874,6 +882,10 @@ def run(args: argparse.Namespace) -> int:
             raise BenchmarkError("--git-commit needs --publish DIR")
         if reps is not None and reps < 1:
             raise BenchmarkError(f"--bootstrap-reps must be >= 1, got {reps}")
+        for flag in ("challenger", "baseline"):
+            chosen = getattr(args, flag, None)
+            if chosen is not None and chosen not in args.methods:
+                raise BenchmarkError(f"--{flag} {chosen!r} is not one of --methods ({', '.join(args.methods)})")
         jobs = make_jobs(args)
         if results is not None:  # --results CSV: aggregate its rows; no run is started
             rows = read_results(Path(results), list(args.envs), list(args.methods), list(args.seeds))
@@ -915,7 +927,8 @@ def run(args: argparse.Namespace) -> int:
         rows = collect_results(jobs, publisher.root if publisher is not None else None)
     methods = [m for m in method_names() if m in args.methods]  # the paper's row order, whatever order the jobs ran in
     methods += [m for m in args.methods if m not in methods]
-    paths = write_outputs(Path(args.out), rows, list(args.envs), methods, args.metric, reps)
+    paths = write_outputs(Path(args.out), rows, list(args.envs), methods, args.metric, reps,
+                          getattr(args, "challenger", None), getattr(args, "baseline", None))  # fmt: skip
     print(f"[benchmark] {len(rows)}/{len(jobs)} runs finished; table: {paths['table.md']}", flush=True)
     if "stats.md" in paths:
         print(f"[benchmark] statistics: {paths['stats.md']}", flush=True)

@@ -480,13 +480,15 @@ def write(
     reps: int = DEFAULT_REPS,
     labels: Mapping[str, str] | None = None,
     colors: Mapping[str, Any] | None = None,
+    challenger: str = CHALLENGER,
+    baseline: str = BASELINE,
 ) -> dict[str, Path]:
-    """stats.json, stats.md, aggregate.png, improvement.png (when CUDA and another method have runs) and profiles.png
-    under ``out``; returns the paths written."""
+    """stats.json, stats.md, aggregate.png, improvement.png (when ``challenger`` and another method have runs) and
+    profiles.png under ``out``; returns the paths written."""
     from sb3_pref.utils import atomic_path
 
     labels, colors = labels or {}, colors or {}
-    stats = compute(rows, envs, methods, metric_of, reps)
+    stats = compute(rows, envs, methods, metric_of, reps, challenger=challenger, baseline=baseline)
     paths = {name: out / name for name in FILES}
     with atomic_path(paths["stats.json"]) as tmp:
         tmp.write_text(json.dumps(stats, indent=1, allow_nan=False) + "\n")
