@@ -466,14 +466,15 @@ def read_results(path: Path, envs: list[str] | None = None, methods: list[str] |
 def _metric(rows: list[dict[str, Any]], env: str, choice: str) -> str:
     if choice != "auto":
         return choice
-    values = [r["success_rate"] for r in rows if r["env"] == env and r["success_rate"] is not None]
-    if not any(r["env"] == env for r in rows):  # no runs yet: the suite's metric (a MetaWorld task has success)
+    env_rows = [r for r in rows if r["env"] == env]
+    if not env_rows:  # no runs yet: the suite's metric (a MetaWorld task has success)
         from sb3_pref.envs.make import env_suite
 
         try:
             return "success_rate" if env_suite(env) == "metaworld" else "mean_return"
         except ValueError:
             return "mean_return"
+    values = [r["success_rate"] for r in env_rows if r["success_rate"] is not None]
     return "success_rate" if values and not all(np.isnan(v) for v in values) else "mean_return"
 
 
