@@ -422,6 +422,26 @@ def test_benchmark_curves_mark_every_evaluation(tmp_path, monkeypatch):
     assert (tmp_path / "curves.png").stat().st_size < 200_000
 
 
+def test_benchmark_curves_wrap_into_rows_of_four(tmp_path, monkeypatch):
+    """Five tasks: two rows of at most four panels, titled in task order, the three unused panels hidden."""
+    import matplotlib.pyplot as plt
+
+    bench = _load_zoo("benchmark")
+    figures = []
+    close = plt.close
+    monkeypatch.setattr(plt, "close", lambda fig=None: (figures.append(fig), close(fig)))
+    envs = [f"task-{i}" for i in range(5)]
+    rows = [{"env": env, "method": "gt", "seed": 0, "success_rate": 0.5, "mean_return": 1.0, "n_timesteps": 200,
+             "curve_steps": [100, 200], "curve_success": [0.2, 0.5], "curve_return": [1, 2], "agreement": None,
+             "kl": None} for env in envs]  # fmt: skip
+    bench._plot_curves(rows, envs, ["gt"], tmp_path / "curves.png")
+    axes = figures[0].axes
+    assert len(axes) == 8 and figures[0].get_size_inches().tolist() == [4.2 * 4, 3.4 * 2]
+    assert [ax.get_title() for ax in axes if ax.get_visible()] == envs
+    assert [ax.get_visible() for ax in axes] == [True] * 5 + [False] * 3
+    assert all(len(ax.lines) == 2 for ax in axes[:5])  # the curve and the final diamond on every task
+
+
 def test_benchmark_runs_on_a_local_ray(env_dirs, tmp_path, capsys):
     pytest.importorskip("ray", reason="the ray extra is not installed (CI installs it)")
     bench = _load_zoo("benchmark")

@@ -595,6 +595,9 @@ def _method_colors(methods: list[str]) -> dict[str, Any]:
     return {m: cycle[i % len(cycle)] for i, m in enumerate(methods)}
 
 
+CURVE_COLUMNS = 4  # panels per row of curves.png; 8 tasks in one row were too wide to read
+
+
 def _plot_curves(rows: list[dict[str, Any]], envs: list[str], methods: list[str], path: Path) -> None:
     """Per task: the mean over seeds of the evaluation curve (a marker at every evaluation), +/- one std over seeds
     (shaded), and the final evaluation's mean (a hollow diamond at the run's last step; other episodes)."""
@@ -607,10 +610,14 @@ def _plot_curves(rows: list[dict[str, Any]], envs: list[str], methods: list[str]
     from sb3_pref.utils import atomic_path
 
     colors = _method_colors(methods)
-    fig, axes = plt.subplots(1, len(envs), figsize=(4.2 * len(envs), 3.4), squeeze=False)
+    n_cols = min(len(envs), CURVE_COLUMNS)
+    n_rows = -(-len(envs) // n_cols)
+    fig, axes = plt.subplots(n_rows, n_cols, figsize=(4.2 * n_cols, 3.4 * n_rows), squeeze=False)
+    for ax in axes.flat[len(envs) :]:
+        ax.set_visible(False)
     shown: list[str] = []
     any_final = False
-    for ax, env in zip(axes[0], envs, strict=True):
+    for ax, env in zip(axes.flat, envs, strict=False):
         metric = _metric(rows, env, "auto")
         key = "curve_success" if metric == "success_rate" else "curve_return"
         for method in methods:
@@ -639,7 +646,7 @@ def _plot_curves(rows: list[dict[str, Any]], envs: list[str], methods: list[str]
                               label="final evaluation (mean over seeds)"))  # fmt: skip
     if handles:
         fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 5), fontsize=8)
-    fig.tight_layout(rect=(0, 0.12, 1, 1))
+    fig.tight_layout(rect=(0, 0.12 / n_rows, 1, 1))
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=100)
     plt.close(fig)
