@@ -1,6 +1,7 @@
 """Time a MetaWorld evaluation: today's sequential loop against the batched evaluator, in one run.
 
-    python benchmarks/eval_speed.py                        # 50 box-close episodes (500 steps each), n_envs 1 and 2
+    python benchmarks/eval_speed.py                        # 50 box-close episodes (500 steps each), in-process and
+                                                           # 2 workers (both worker modes)
     python benchmarks/eval_speed.py --episodes 10 --n-envs 2 3
 
 The policy is an untrained IQL ``MlpPolicy`` (256-256 actor): an evaluation's cost is the env steps and one
@@ -12,7 +13,11 @@ Rows:
 - ``sequential (old loop)``: the loop ``evaluate`` ran before batching, reimplemented here as the baseline: one env,
   ``model.predict`` on one observation per step, the first reset seeded;
 - ``batched, in-process``: ``Evaluator(env, n_envs=1)``, all episodes side by side, one ``predict`` per time step;
-- ``batched, N workers``: ``Evaluator(env, n_envs=N)``, the env copies stepped in N worker processes.
+- ``batched, N workers, episodes``: ``Evaluator(env, n_envs=N)`` (``worker_mode="episodes"``, the default): each
+  worker plays a contiguous share of the episodes with its own copy of the policy (sent at every evaluation, in the
+  warm time too), side by side in its slots, independently of the other workers;
+- ``batched, N workers, lockstep``: ``worker_mode="steps"``: the workers step their env copies in lockstep, this
+  process predicts every action (one message per worker per time step).
 
 A batched evaluator builds one env copy per episode slot (8 per stepping process; MetaWorld: about 1.4 s each,
 it samples its 50 MT1 tasks) and starts its workers once; ``cold`` includes that, ``warm`` is a second evaluation
@@ -26,6 +31,9 @@ from __future__ import annotations
 import argparse
 import os
 import time
+
+
+MODE_NAMES = {"episodes": "episodes", "steps": "lockstep"}
 
 
 def old_sequential_loop(model, env, n_episodes: int, seed: int) -> list[float]:
@@ -50,6 +58,8 @@ def main() -> None:
     p.add_argument("--n-envs", type=int, nargs="+", default=[2], help="worker counts to time (besides in-process)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None, help="torch threads of the main process (default: torch's)")
+    p.add_argument("--modes", nargs="+", choices=list(MODE_NAMES), default=list(MODE_NAMES),
+                   help="worker modes to time for each --n-envs")  # fmt: skip
     p.add_argument("--skip-old", action="store_true", help="do not time the old loop")
     p.add_argument("--skip-in-process", action="store_true", help="do not time the in-process batched evaluator")
     args = p.parse_args()
@@ -76,11 +86,12 @@ def main() -> None:
         old_sequential_loop(model, env, args.episodes, args.seed)
         rows.append(("sequential (old loop)", time.perf_counter() - t0, None))
         print(f"  {rows[-1][0]}: {rows[-1][1]:.2f} s", flush=True)
-    configs = ([] if args.skip_in_process else [1]) + list(args.n_envs)
-    for n_envs in configs:
-        name = "batched, in-process" if n_envs == 1 else f"batched, {n_envs} workers"
+    configs = [] if args.skip_in_process else [(1, "episodes")]
+    configs += [(n, mode) for n in args.n_envs for mode in args.modes]
+    for n_envs, mode in configs:
+        name = "batched, in-process" if n_envs == 1 else f"batched, {n_envs} workers, " + MODE_NAMES[mode]
         t0 = time.perf_counter()
-        with Evaluator(env.make_env_recipe, n_envs=n_envs) as evaluator:
+        with Evaluator(env.make_env_recipe, n_envs=n_envs, worker_mode=mode) as evaluator:
             cold = evaluator.evaluate(model, args.episodes, seed=args.seed)
             t1 = time.perf_counter()
             warm = evaluator.evaluate(model, args.episodes, seed=args.seed)

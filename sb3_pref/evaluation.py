@@ -1,9 +1,11 @@
 """Policy evaluation with the paper's protocol: an episode succeeds if ``info["is_success"]`` is true at any step.
 
-Episodes run side by side: every time step, one ``model.predict`` call gives the actions of all live episodes, and
-the envs step in this process (``n_envs=1``) or in ``n_envs`` worker processes (one message per worker per time
-step). Episode ``i`` is reset with its own seed (``seed + i``), so which env slot or process plays it, and which
-episodes run beside it, does not change its result: the batched and the one-at-a-time paths give identical
+Episodes run side by side: every time step, one ``model.predict`` call gives the actions of all live episodes of a
+process. With ``n_envs=1`` that is this process; with ``n_envs`` worker processes each worker plays a share of the
+episodes with its own copy of the model, independently of the others (or, for a model that cannot be copied, the
+workers step their envs in lockstep while this process predicts, one message per worker per time step). Episode
+``i`` is reset with its own seed (``seed + i``), so which env slot or process plays it, and which episodes run
+beside it, does not change its result: the batched and the one-at-a-time paths give identical
 successes, returns and lengths for a deterministic policy (``predict(deterministic=True)`` of this package's
 policies computes every row with arithmetic that does not depend on the batch).
 
@@ -37,6 +39,7 @@ import gymnasium as gym
 import numpy as np
 
 START_METHODS = ("spawn", "forkserver")
+WORKER_MODES = ("episodes", "steps")
 
 # Seconds between two progress lines when stderr is not a terminal (as sb3_pref.reward._common.epoch_bar).
 PROGRESS_INTERVAL_S = 15.0
@@ -135,9 +138,56 @@ def _run_commands(envs: list[gym.Env], commands: list[Command]) -> list[Result]:
     return out
 
 
+def _model_payload(model: Any) -> tuple[str, bytes] | None:
+    """``model`` as bytes a worker can rebuild it from, or None if it cannot be copied exactly.
+
+    An SB3 algorithm whose ``predict`` is SB3's (``policy.predict``) travels as its policy, a torch module by
+    ``torch.save`` (which writes storages shared by several parameters, as IQL's fused layout has, once, and keeps
+    that layout, so the copy's actions equal the original's bit for bit); a torch module likewise. Both must be on
+    the CPU (a copy on another device would compute other bits). Any other model is cloudpickled.
+    """
+    torch = sys.modules.get("torch")
+    base = sys.modules.get("stable_baselines3.common.base_class")
+    if base is not None and isinstance(model, base.BaseAlgorithm):
+        offline = sys.modules.get("sb3_pref.algos.common")
+        standard = {base.BaseAlgorithm.predict, *([offline.OfflineAlgorithm.predict] if offline else [])}
+        if type(model).predict not in standard:
+            return None
+        model = model.policy
+    if torch is not None and isinstance(model, torch.nn.Module):
+        tensors = [*model.parameters(), *model.buffers()]
+        if any(t.device.type != "cpu" for t in tensors):
+            return None
+        import io
+
+        buffer = io.BytesIO()
+        torch.save(model, buffer)
+        return "torch", buffer.getvalue()
+    try:
+        import cloudpickle
+
+        return "cloudpickle", cloudpickle.dumps(model)
+    except Exception:  # a lock, an open file, a generator...: the workers step, this process predicts
+        return None
+
+
+def _load_model(kind: str, data: bytes) -> Any:
+    """The worker's side of ``_model_payload``. The bytes come from the process that started this worker (its
+    own model, through a pipe), never from a file or a user, so unpickling them in full is safe."""
+    if kind == "torch":
+        import io
+
+        import torch
+
+        return torch.load(io.BytesIO(data), weights_only=False)
+    import cloudpickle
+
+    return cloudpickle.loads(data)
+
+
 def _worker_main(conn: Any, payload: bytes) -> None:
-    """A worker process: builds env copies from the pickled recipe and runs the commands it receives."""
-    envs: list[gym.Env] = []
+    """A worker process: builds env copies from the pickled recipe and runs what it receives: commands of
+    lockstep stepping ("run"), or whole episodes with its own copy of the model ("episodes")."""
     try:
         import cloudpickle
 
@@ -145,10 +195,12 @@ def _worker_main(conn: Any, payload: bytes) -> None:
         torch = sys.modules.get("torch")  # imported by the recipe (a reward model): one thread, the main one waits
         if torch is not None:
             torch.set_num_threads(1)
+        local = Evaluator(recipe, n_envs=1, torch_threads=None)  # its slots are this worker's envs
         conn.send(("ok", None))
     except BaseException:
         conn.send(("error", traceback.format_exc()))
         return
+    envs = local._local
     while True:
         try:
             cmd, arg = conn.recv()
@@ -158,11 +210,21 @@ def _worker_main(conn: Any, payload: bytes) -> None:
             if cmd == "run":
                 out: Any = _run_commands(envs, arg)
             elif cmd == "add":
-                envs.extend(recipe() for _ in range(arg))
+                local._ensure_slots(len(envs) + arg)
                 out = len(envs)
+            elif cmd == "episodes":
+                (kind, data), seeds, deterministic, n_slots = arg
+                try:
+                    model = _load_model(kind, data)
+                except Exception:
+                    out = None  # the main process then steps the envs in lockstep and predicts itself
+                else:
+                    if "torch" in sys.modules:
+                        sys.modules["torch"].set_num_threads(1)
+                    local._ensure_slots(n_slots)
+                    out = (local._evaluate(model, len(seeds), deterministic, seeds, n_slots, _NoBar()), len(envs))
             elif cmd == "close":
-                for env in envs:
-                    env.close()
+                local.close()
                 conn.send(("ok", None))
                 break
             else:
@@ -221,6 +283,25 @@ class _Worker:
 SLOTS_PER_PROCESS = 8
 
 
+def _summary(
+    returns: list[float], lengths: list[int], successes: list[bool], seeds: list[int], gt_returns: list[float] | None
+) -> dict[str, Any]:
+    out: dict[str, Any] = {
+        "success_rate": float(np.mean(successes)),
+        "mean_return": float(np.mean(returns)),
+        "std_return": float(np.std(returns)),
+        "episode_returns": returns,
+        "episode_lengths": lengths,
+        "episode_successes": successes,
+        "episode_seeds": seeds,
+    }
+    if gt_returns is not None:
+        out["mean_gt_return"] = float(np.mean(gt_returns))
+        out["std_gt_return"] = float(np.std(gt_returns))
+        out["episode_gt_returns"] = gt_returns
+    return out
+
+
 class Evaluator:
     """Runs evaluation episodes side by side; keeps its env copies (and worker processes) between calls.
 
@@ -228,6 +309,12 @@ class Evaluator:
         or any other env (not copyable: its episodes run one at a time in it, in this process)
     :param n_envs: 1 steps the envs in this process; ``n > 1`` starts up to ``n`` worker processes (at most one per
         episode slot) that hold the env copies, spread evenly
+    :param worker_mode: how ``n > 1`` workers share an evaluation. ``"episodes"`` (default): each worker plays a
+        contiguous share of the episodes with its own copy of the model (sent at every call, so it is the current
+        one), side by side in its own slots, and the workers run independently; ``"steps"``: the workers step their
+        env copies in lockstep and this process predicts every action (one message per worker per time step). A
+        model ``"episodes"`` cannot copy exactly (see ``_model_payload``: not picklable, on a GPU, an SB3 model with
+        its own ``predict``) is evaluated the ``"steps"`` way. Both give the results of the sequential loop
     :param max_parallel: at most this many episodes side by side (env slots); None: ``SLOTS_PER_PROCESS`` per
         stepping process (in this process, or per worker). ``max_parallel=1`` is the sequential path (one env, one
         episode after the other). More slots only amortise the policy forward further, while each copy of a
@@ -248,6 +335,7 @@ class Evaluator:
         max_parallel: int | None = None,
         start_method: str = "spawn",
         torch_threads: int | None = 1,
+        worker_mode: str = "episodes",
     ) -> None:
         if _is_vec_env(env):
             raise TypeError("evaluate takes a single gymnasium env, not a VecEnv (SB3's evaluate_policy handles VecEnvs)")
@@ -256,6 +344,8 @@ class Evaluator:
         _check_count("torch_threads", torch_threads, allow_none=True)
         if start_method not in START_METHODS:
             raise ValueError(f"start_method must be one of {START_METHODS}, got {start_method!r}")
+        if worker_mode not in WORKER_MODES:
+            raise ValueError(f"worker_mode must be one of {WORKER_MODES}, got {worker_mode!r}")
         self._recipe = env_recipe(env)
         self._env = env if isinstance(env, gym.Env) else None
         self.copyable = self._recipe is not None
@@ -269,6 +359,7 @@ class Evaluator:
         self.max_parallel = (None if max_parallel is None else int(max_parallel)) if self.copyable else 1
         self.start_method = start_method
         self.torch_threads = torch_threads
+        self.worker_mode = worker_mode
         self._local: list[gym.Env] = []  # in-process slots
         self._workers: list[_Worker] = []
         self._slots: list[tuple[int, int]] = []  # worker slots: (worker, index in the worker)
@@ -289,13 +380,7 @@ class Evaluator:
                 first = not self._local and self._env is not None
                 self._local.append(self._env if first else self._recipe())  # type: ignore[misc]
             return
-        if len(self._workers) < min(self.n_envs, n):  # at most one worker per slot; more as later calls need them
-            import cloudpickle
-
-            if self._payload is None:
-                self._payload = cloudpickle.dumps(self._recipe)
-            ctx = mp.get_context(self.start_method)
-            self._workers += [_Worker(ctx, self._payload, i) for i in range(len(self._workers), min(self.n_envs, n))]
+        self._start_workers(min(self.n_envs, n))  # at most one worker per slot; more as later calls need them
         added = [0] * len(self._workers)
         while len(self._slots) < n:  # a new slot goes to the worker with the fewest envs
             w = min(range(len(self._workers)), key=lambda i: self._workers[i].n_envs + added[i])
@@ -307,6 +392,15 @@ class Evaluator:
         for worker, k in zip(self._workers, added, strict=True):
             if k:
                 worker.n_envs = worker.recv()
+
+    def _start_workers(self, n: int) -> None:
+        if len(self._workers) < n:
+            import cloudpickle
+
+            if self._payload is None:
+                self._payload = cloudpickle.dumps(self._recipe)
+            ctx = mp.get_context(self.start_method)
+            self._workers += [_Worker(ctx, self._payload, i) for i in range(len(self._workers), n)]
 
     def _run(self, commands: list[tuple[int, int | None, np.ndarray | None]]) -> list[Result]:
         """Run (slot, seed, action) commands; one message per worker."""
@@ -344,6 +438,21 @@ class Evaluator:
         n_episodes = int(n_episodes)
         seeds = episode_seeds(n_episodes, seed)
         n_slots = self.n_slots(n_episodes)
+        if self.n_envs > 1 and self.worker_mode == "episodes":
+            payload = _model_payload(model)
+            if payload is not None:
+                bar = _progress_bar(n_episodes, progress)
+                try:
+                    out = self._evaluate_in_workers(payload, deterministic, seeds, n_slots, bar)
+                finally:
+                    bar.close()
+                if out is not None:
+                    return out
+            warnings.warn(
+                f"{type(model).__name__} cannot be copied to the evaluation workers exactly (see "
+                "sb3_pref.evaluation._model_payload): they step the envs in lockstep and this process predicts",
+                stacklevel=2,
+            )
         self._ensure_slots(n_slots)
         torch = sys.modules.get("torch")
         threads = None if torch is None or self.torch_threads is None else torch.get_num_threads()
@@ -358,6 +467,38 @@ class Evaluator:
         finally:
             if threads is not None and threads != self.torch_threads:
                 torch.set_num_threads(threads)  # type: ignore[union-attr]
+
+    def _evaluate_in_workers(
+        self, payload: tuple[str, bytes], deterministic: bool, seeds: list[int], n_slots: int, bar: Any
+    ) -> dict[str, Any] | None:
+        """``worker_mode="episodes"``: worker w plays the w-th contiguous block of the episodes with its copy of the
+        model; None if a worker could not rebuild the model (every worker is answered first, so all stay in step)."""
+        if self._closed:
+            raise RuntimeError("this Evaluator is closed")
+        n_workers = min(self.n_envs, len(seeds))
+        self._start_workers(n_workers)
+        blocks = [b.tolist() for b in np.array_split(np.arange(len(seeds)), n_workers)]
+        per_worker = -(-n_slots // n_workers)
+        for worker, block in zip(self._workers, blocks, strict=False):
+            worker.send("episodes", (payload, [seeds[i] for i in block], deterministic, min(per_worker, len(block))))
+        parts: list[dict[str, Any] | None] = []
+        n_success = n_done = 0
+        for worker, block in zip(self._workers, blocks, strict=False):
+            answer = worker.recv()
+            if answer is None:
+                parts.append(None)
+                continue
+            part, worker.n_envs = answer
+            parts.append(part)
+            n_done += len(block)
+            n_success += sum(part["episode_successes"])
+            bar.set_postfix(success=f"{n_success / n_done:.2f}", refresh=False)
+            bar.update(len(block))
+        if any(part is None for part in parts):
+            return None
+        merged = {key: [v for part in parts for v in part[key]] for key in parts[0] if key.startswith("episode_")}  # type: ignore[union-attr]
+        gt = merged.get("episode_gt_returns") if all("episode_gt_returns" in part for part in parts) else None  # type: ignore[operator]
+        return _summary(merged["episode_returns"], merged["episode_lengths"], merged["episode_successes"], seeds, gt)
 
     def _evaluate(
         self, model: Any, n_episodes: int, deterministic: bool, seeds: list[int], n_slots: int, bar: Any
@@ -402,20 +543,7 @@ class Evaluator:
             if live:
                 actions = self._predict(model, observations, deterministic, batched=n_slots > 1)
                 commands += [(slot, None, action) for slot, action in zip(live, actions, strict=True)]
-        out: dict[str, Any] = {
-            "success_rate": float(np.mean(successes)),
-            "mean_return": float(np.mean(returns)),
-            "std_return": float(np.std(returns)),
-            "episode_returns": returns,
-            "episode_lengths": lengths,
-            "episode_successes": successes,
-            "episode_seeds": seeds,
-        }
-        if has_gt:
-            out["mean_gt_return"] = float(np.mean(gt_returns))
-            out["std_gt_return"] = float(np.std(gt_returns))
-            out["episode_gt_returns"] = gt_returns
-        return out
+        return _summary(returns, lengths, successes, seeds, gt_returns if has_gt else None)
 
     @staticmethod
     def _predict(model: Any, observations: list[np.ndarray], deterministic: bool, batched: bool) -> list[np.ndarray]:
@@ -470,6 +598,7 @@ def evaluate(
     n_envs: int = 1,
     max_parallel: int | None = None,
     start_method: str = "spawn",
+    worker_mode: str = "episodes",
     progress: bool = False,
 ) -> dict[str, Any]:
     """Run ``n_episodes`` episodes of ``model.predict`` in copies of ``env``, side by side.
@@ -483,7 +612,8 @@ def evaluate(
     :param env: a ``make_env`` env, a ``LearnedRewardWrapper`` around one, a zero-argument callable returning an env,
         or an ``Evaluator`` (kept open); any other env cannot be copied and plays its episodes one at a time
     :param n_envs: 1: step the envs in this process; ``n > 1``: in ``n`` worker processes (spawned, then closed;
-        keep an ``Evaluator`` to reuse them)
+        keep an ``Evaluator`` to reuse them), each playing a share of the episodes with its own copy of the model
+        (``worker_mode="episodes"``) or stepping its envs in lockstep (``"steps"``; see ``Evaluator``)
     :param max_parallel: at most this many episodes side by side (None: 8 per stepping process, see ``Evaluator``)
     :param progress: show the episodes finished out of ``n_episodes`` (and their success fraction) on stderr: a bar
         on a terminal, else a line every ``PROGRESS_INTERVAL_S`` (15) seconds and one at the end; no effect on results
@@ -497,7 +627,9 @@ def evaluate(
     if _is_vec_env(env):
         raise TypeError("evaluate takes a single gymnasium env, not a VecEnv (SB3's evaluate_policy handles VecEnvs)")
     _check_count("n_episodes", n_episodes)
-    with Evaluator(env, n_envs=n_envs, max_parallel=max_parallel, start_method=start_method) as evaluator:
+    with Evaluator(
+        env, n_envs=n_envs, max_parallel=max_parallel, start_method=start_method, worker_mode=worker_mode
+    ) as evaluator:
         return evaluator.evaluate(model, n_episodes, deterministic, seed, progress=progress)
 
 

@@ -222,6 +222,57 @@ def test_workers_equal_in_process_with_a_learned_reward(model, reward, data):
     assert copy.reward_model is reward and copy._scale == env._scale and copy.dataset is None
 
 
+class _BatchExpert(Expert):
+    def predict(self, obs, deterministic=True):
+        return np.clip((obs[..., 2:] - obs[..., :2]) / 0.1, -1, 1).astype(np.float32), None
+
+
+class _Unpicklable(_BatchExpert):
+    """An expert holding a lock: cloudpickle refuses it, so the workers cannot get a copy."""
+
+    def __init__(self):
+        import threading
+
+        self.lock = threading.Lock()
+
+
+def _refuse_to_load():
+    raise RuntimeError("this model cannot be rebuilt here")
+
+
+class _FailsInWorker(_BatchExpert):
+    """Pickles, but unpickling it raises (in the worker)."""
+
+    def __reduce__(self):
+        return (_refuse_to_load, ())
+
+
+def test_workers_play_whole_episodes_with_their_own_copy_of_the_model(model, monkeypatch):
+    """worker_mode="episodes" (default): the workers predict with their copies (this process never calls predict)
+    and give the sequential loop's results; "steps": this process predicts every action, same results."""
+    sequential = evaluate(model, point(), 11, seed=4, max_parallel=1)
+    calls = []
+    monkeypatch.setattr(model, "predict", lambda *a, **k: (calls.append(1), type(model).predict(model, *a, **k))[1])
+    with Evaluator(point(), n_envs=2) as evaluator:
+        episodes = evaluator.evaluate(model, 11, seed=4)
+        assert [w.n_envs for w in evaluator._workers] == [6, 5]  # 11 episodes in blocks of 6 and 5, a slot each
+    assert calls == []
+    steps = evaluate(model, point(), 11, seed=4, n_envs=2, worker_mode="steps")
+    assert len(calls) > 0
+    for key in KEYS:
+        assert episodes[key] == sequential[key] == steps[key], key
+    assert episodes["success_rate"] == sequential["success_rate"] and episodes["mean_return"] == sequential["mean_return"]
+
+
+def test_a_model_the_workers_cannot_copy_is_evaluated_in_lockstep():
+    reference = evaluate(_BatchExpert(), point(), 5, seed=1)
+    for bad in (_Unpicklable(), _FailsInWorker()):
+        with pytest.warns(UserWarning, match=rf"{type(bad).__name__} cannot be copied to the evaluation workers"):
+            out = evaluate(bad, point(), 5, seed=1, n_envs=2)
+        for key in KEYS:
+            assert out[key] == reference[key], (type(bad).__name__, key)
+
+
 def test_worker_errors_name_the_worker():
     broken = functools.partial(sb3_pref.make_env, "no-such-env")  # fails in the worker, at its first env
     message = r"evaluation worker sb3-pref-eval-\d failed:(.|\n)*unknown environment 'no-such-env'"
@@ -243,6 +294,8 @@ def test_an_env_that_cannot_be_copied_runs_one_episode_at_a_time(model):
 
 def test_bad_arguments_fail_clearly(model):
     env = point()
+    with pytest.raises(ValueError, match=r"worker_mode must be one of \('episodes', 'steps'\), got 'rows'"):
+        evaluate(model, env, 2, n_envs=2, worker_mode="rows")
     for bad in (0, -1):
         with pytest.raises(ValueError, match=rf"n_envs must be >= 1, got {bad}"):
             evaluate(model, env, 2, n_envs=bad)
