@@ -35,15 +35,21 @@ if [ ${#DRY[@]} -eq 0 ]; then
     COLLECT+=($!)
 fi
 
-# 2. The grid, seed 0 first (every task and method), then the LiRE-style task and walker-walk, then seeds 1-2.
-METHODS=(gt mr-linear confidence cuda mr-exp mr-exp+cuda)
-step "grid seed 0"
-bench --envs "${TASKS[@]}" --methods "${METHODS[@]}" --seeds 0 --out "$LOGS/grid" --publish docs/benchmark/grid \
+# 2. The grid, seed 0 first: the paper's rows (GT, MR-linear, confidence, CUDA) on every task, then the MR-exp rows
+#    (the issue's first cut, so they come last within the seed); then the LiRE-style task and walker-walk, then
+#    seeds 1-2 (all six rows).
+PAPER_ROWS=(gt mr-linear confidence cuda)
+METHODS=("${PAPER_ROWS[@]}" mr-exp mr-exp+cuda)
+step "grid seed 0, the paper's rows"
+bench --envs "${TASKS[@]}" --methods "${PAPER_ROWS[@]}" --seeds 0 --out "$LOGS/grid" --publish docs/benchmark/grid \
     --train-args -conf iql_grid
-step "Tables 8 and 10 on every task (CS, UF, BS+CS, BS+UF; the score ensembles come from grid seed 0's cache)"
+step "Tables 8 and 10 on every task (CS, UF, BS+CS, BS+UF; the score ensembles come from grid seed 0's cache of the confidence and CUDA runs)"
 [ ${#DRY[@]} -eq 0 ] && python benchmarks/surf_threshold.py --envs "${TASKS[@]}" --seeds 0 --taus 0.999 \
     > "$LOGS/surf_threshold.log" 2>&1 && git add benchmarks/results/surf_threshold.csv \
     && git commit -q -m "benchmark: Tables 8 and 10 rows on the 8 tasks" -- benchmarks/results/surf_threshold.csv
+step "grid seed 0, the MR-exp rows"
+bench --envs "${TASKS[@]}" --methods mr-exp mr-exp+cuda --seeds 0 --out "$LOGS/grid" --publish docs/benchmark/grid \
+    --train-args -conf iql_grid
 [ ${#COLLECT[@]} -gt 0 ] && { step "waiting for the datasets"; wait "${COLLECT[@]}"; }
 step "LiRE-style button-press-topdown x 5 seeds"
 # --dataset-dir falls back to the scripted dataset when the file is missing: never publish that as this task
