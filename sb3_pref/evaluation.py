@@ -475,12 +475,12 @@ class Evaluator:
         model; None if a worker could not rebuild the model (every worker is answered first, so all stay in step)."""
         if self._closed:
             raise RuntimeError("this Evaluator is closed")
-        n_workers = min(self.n_envs, len(seeds))
+        n_workers = min(self.n_envs, n_slots)  # max_parallel caps the episodes at a time over all workers
         self._start_workers(n_workers)
         blocks = [b.tolist() for b in np.array_split(np.arange(len(seeds)), n_workers)]
-        per_worker = -(-n_slots // n_workers)
-        for worker, block in zip(self._workers, blocks, strict=False):
-            worker.send("episodes", (payload, [seeds[i] for i in block], deterministic, min(per_worker, len(block))))
+        slots = [len(b) for b in np.array_split(np.arange(n_slots), n_workers)]  # n_slots in all, never more
+        for worker, block, n in zip(self._workers, blocks, slots, strict=False):
+            worker.send("episodes", (payload, [seeds[i] for i in block], deterministic, min(n, len(block))))
         parts: list[dict[str, Any] | None] = []
         n_success = n_done = 0
         for worker, block in zip(self._workers, blocks, strict=False):

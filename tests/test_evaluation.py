@@ -256,11 +256,17 @@ def test_workers_play_whole_episodes_with_their_own_copy_of_the_model(model, mon
     with Evaluator(point(), n_envs=2) as evaluator:
         episodes = evaluator.evaluate(model, 11, seed=4)
         assert [w.n_envs for w in evaluator._workers] == [6, 5]  # 11 episodes in blocks of 6 and 5, a slot each
+    with Evaluator(point(), n_envs=2, max_parallel=3) as evaluator:  # 3 episodes at a time over both workers
+        capped = evaluator.evaluate(model, 11, seed=4)
+        assert [w.n_envs for w in evaluator._workers] == [2, 1]
+    with Evaluator(point(), n_envs=2, max_parallel=1) as evaluator:  # one episode at a time: one worker
+        one = evaluator.evaluate(model, 11, seed=4)
+        assert len(evaluator._workers) == 1 and evaluator._workers[0].n_envs == 1
     assert calls == []
     steps = evaluate(model, point(), 11, seed=4, n_envs=2, worker_mode="steps")
     assert len(calls) > 0
     for key in KEYS:
-        assert episodes[key] == sequential[key] == steps[key], key
+        assert episodes[key] == sequential[key] == steps[key] == capped[key] == one[key], key
     assert episodes["success_rate"] == sequential["success_rate"] and episodes["mean_return"] == sequential["mean_return"]
 
 
