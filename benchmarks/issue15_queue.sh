@@ -35,21 +35,18 @@ if [ ${#DRY[@]} -eq 0 ]; then
     COLLECT+=($!)
 fi
 
-# 2. The grid, seed 0 first: the paper's rows (GT, MR-linear, confidence, CUDA) on every task, then the MR-exp rows
-#    (the issue's first cut, so they come last within the seed); then the LiRE-style task and walker-walk, then
-#    seeds 1-2 (all six rows).
+# 2. The paper's rows (GT, MR-linear, confidence, CUDA) before the MR-exp rows everywhere, since the issue cuts the
+#    MR-exp rows first: grid seed 0 (paper's rows), Tables 8 / 10, the LiRE-style task and walker-walk, grid seed 0
+#    (MR-exp rows), grid seeds 1-2 (paper's rows), grid seeds 1-2 (MR-exp rows).
 PAPER_ROWS=(gt mr-linear confidence cuda)
-METHODS=("${PAPER_ROWS[@]}" mr-exp mr-exp+cuda)
+MR_EXP_ROWS=(mr-exp mr-exp+cuda)
+grid() { bench --envs "${TASKS[@]}" --out "$LOGS/grid" --publish docs/benchmark/grid "$@" --train-args -conf iql_grid; }
 step "grid seed 0, the paper's rows"
-bench --envs "${TASKS[@]}" --methods "${PAPER_ROWS[@]}" --seeds 0 --out "$LOGS/grid" --publish docs/benchmark/grid \
-    --train-args -conf iql_grid
+grid --methods "${PAPER_ROWS[@]}" --seeds 0
 step "Tables 8 and 10 on every task (CS, UF, BS+CS, BS+UF; the score ensembles come from grid seed 0's cache of the confidence and CUDA runs)"
 [ ${#DRY[@]} -eq 0 ] && python benchmarks/surf_threshold.py --envs "${TASKS[@]}" --seeds 0 --taus 0.999 \
     > "$LOGS/surf_threshold.log" 2>&1 && git add benchmarks/results/surf_threshold.csv \
     && git commit -q -m "benchmark: Tables 8 and 10 rows on the 8 tasks" -- benchmarks/results/surf_threshold.csv
-step "grid seed 0, the MR-exp rows"
-bench --envs "${TASKS[@]}" --methods mr-exp mr-exp+cuda --seeds 0 --out "$LOGS/grid" --publish docs/benchmark/grid \
-    --train-args -conf iql_grid
 [ ${#COLLECT[@]} -gt 0 ] && { step "waiting for the datasets"; wait "${COLLECT[@]}"; }
 step "LiRE-style button-press-topdown x 5 seeds"
 # --dataset-dir falls back to the scripted dataset when the file is missing: never publish that as this task
@@ -62,9 +59,12 @@ bench --envs button-press-topdown --methods gt mr-linear cuda --seeds 0 1 2 3 4 
 step "walker-walk x 3 seeds"
 bench --envs walker-walk --methods gt mr-linear cuda --seeds 0 1 2 --out "$LOGS/walker-walk" \
     --publish docs/benchmark/walker_walk --train-args -conf iql_grid
-step "grid seeds 1-2"
-bench --envs "${TASKS[@]}" --methods "${METHODS[@]}" --seeds 1 2 --out "$LOGS/grid" --publish docs/benchmark/grid \
-    --train-args -conf iql_grid
+step "grid seed 0, the MR-exp rows"
+grid --methods "${MR_EXP_ROWS[@]}" --seeds 0
+step "grid seeds 1-2, the paper's rows"
+grid --methods "${PAPER_ROWS[@]}" --seeds 1 2
+step "grid seeds 1-2, the MR-exp rows"
+grid --methods "${MR_EXP_ROWS[@]}" --seeds 1 2
 
 # 3. The GT budget curves' other seeds (300k steps each).
 step "budget seeds 1-2"
