@@ -126,6 +126,13 @@ def load_entry_points(loader: Callable[[Any], Any] | None = None) -> list[str]:
 
     names = []
     for ep in entry_points(group=ENTRY_POINT_GROUP):
-        (loader or (lambda e: e.load()))(ep)
+        try:
+            (loader or (lambda e: e.load()))(ep)
+        except ImportError as exc:  # a broken or half-installed plugin package: name it, no traceback
+            package = f" of package {ep.dist.name!r}" if getattr(ep, "dist", None) is not None else ""
+            raise DataError(
+                f"cannot load the {ENTRY_POINT_GROUP} entry point {ep.name!r} = {ep.value!r}{package} ({exc}); "
+                "reinstall or uninstall that package"
+            ) from exc
         names.append(ep.name)
     return names

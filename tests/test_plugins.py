@@ -14,6 +14,7 @@ import yaml
 from sb3_pref import make_pref_env, zoo_cli
 from sb3_pref.augment import AUGMENTERS, augment_methods
 from sb3_pref.envs.point import make_point_dataset
+from sb3_pref import registry
 from sb3_pref.registry import Registry, UnknownNameError, load_plugins
 from sb3_pref.utils import DataError
 
@@ -139,3 +140,47 @@ def test_user_augmenter_runs_through_train_augment_and_benchmark(plugin, dataset
     lines = capsys.readouterr().out.splitlines()
     assert len(lines) == 2 and all("--import my_augmenters" in line for line in lines)
     assert "--augment extremes --reward mr-linear" in lines[0] and "--augment extremes --reward mr-exp" in lines[1]
+
+
+def _install_entry_point(site, package: str, value: str) -> None:
+    """What pip leaves in site-packages for a package declaring ``[project.entry-points."sb3_pref.plugins"]``."""
+    info = site / f"{package}-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {package}\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text(f"[sb3_pref.plugins]\nextremes = {value}\n")
+
+
+def test_an_installed_package_registers_its_augmenter_through_its_entry_point(plugin, dataset_file, tmp_path,
+                                                                               monkeypatch, capsys):  # fmt: skip
+    """No --import: the entry point of an installed package loads the module (as every CLI does at start), and
+    `sb3-pref train --augment extremes` runs it."""
+    site = tmp_path / "site"
+    site.mkdir()
+    _install_entry_point(site, "my-augmenters", plugin)
+    monkeypatch.syspath_prepend(str(site))
+    monkeypatch.setattr(registry, "_ENTRY_POINTS_LOADED", False)
+    assert "extremes" not in AUGMENTERS
+    tiny = ["--env", "point-reach", "--dataset", str(dataset_file), "-n", "20", "--eval-freq", "-1",
+            "--n-feedback", "30", "-f", str(tmp_path / "logs"), "--verbose", "0", "--augment", "extremes",
+            "-params", f"feedback.segment_length:{SEG}", "score.n_epochs:1", "score.n_members:2", "reward.n_epochs:1",
+            "augmentation.n_pairs:40", "augmentation.n_candidates:100", "final_eval_episodes:1"]  # fmt: skip
+    assert zoo_cli.main(tiny) == 0
+    assert "extremes" in AUGMENTERS and registry.load_entry_points() == []  # loaded once per process
+    run = tmp_path / "logs" / "iql" / "point-reach_1"
+    assert json.loads((run / "diagnostics.json").read_text())["augment"] == "extremes"
+
+
+def test_a_broken_entry_point_fails_cleanly(tmp_path, monkeypatch, capsys):
+    site = tmp_path / "site"
+    site.mkdir()
+    _install_entry_point(site, "broken-plugin", "no_such_plugin_module")
+    monkeypatch.syspath_prepend(str(site))
+    monkeypatch.setattr(registry, "_ENTRY_POINTS_LOADED", False)
+    message = ("cannot load the sb3_pref.plugins entry point 'extremes' = 'no_such_plugin_module' of package "
+               "'broken-plugin' (No module named 'no_such_plugin_module'); reinstall or uninstall that package")  # fmt: skip
+    with pytest.raises(DataError) as err:
+        registry.load_entry_points()
+    assert str(err.value) == message
+    monkeypatch.setattr(registry, "_ENTRY_POINTS_LOADED", False)
+    assert zoo_cli.main(["--env", "point-reach", "-f", str(tmp_path / "logs")]) == 2
+    assert capsys.readouterr().err.strip().endswith(message) and not (tmp_path / "logs").exists()
