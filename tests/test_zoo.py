@@ -442,6 +442,37 @@ def test_benchmark_curves_wrap_into_rows_of_four(tmp_path, monkeypatch):
     assert all(len(ax.lines) == 2 for ax in axes[:5])  # the curve and the final diamond on every task
 
 
+def test_benchmark_reward_quality_plots_each_run(tmp_path, monkeypatch):
+    """reward_quality.png: one point per run with a learned reward at (reward_pearson, final success), one colour per
+    method, GT's mean as a dashed line; not written when no run has a reward_pearson."""
+    import matplotlib.pyplot as plt
+
+    bench = _load_zoo("benchmark")
+    figures = []
+    close = plt.close
+    monkeypatch.setattr(plt, "close", lambda fig=None: (figures.append(fig), close(fig)))
+    base = {"mean_return": 1.0, "n_timesteps": 100, "agreement": None, "kl": None}
+    rows = [
+        {**base, "env": "point-reach", "method": "gt", "seed": 0, "success_rate": 0.9, "reward_pearson": None},
+        {**base, "env": "point-reach", "method": "gt", "seed": 1, "success_rate": 0.7, "reward_pearson": float("nan")},
+        {**base, "env": "point-reach", "method": "cuda", "seed": 0, "success_rate": 0.6, "reward_pearson": 0.8},
+        {**base, "env": "point-reach", "method": "cuda", "seed": 1, "success_rate": 0.4, "reward_pearson": 0.7},
+        {**base, "env": "point-reach", "method": "mr-linear", "seed": 0, "success_rate": 0.2, "reward_pearson": 0.5},
+    ]
+    methods = ["gt", "mr-linear", "cuda"]
+    assert bench._plot_reward_quality(rows, ["point-reach"], methods, tmp_path / "rq.png") is True
+    ax = figures[0].axes[0]
+    points = {line.get_label(): sorted(zip(line.get_xdata(), line.get_ydata(), strict=True)) for line in ax.lines
+              if line.get_marker() == "o"}  # fmt: skip
+    assert points == {"CUDA": [(0.7, 0.4), (0.8, 0.6)], "MR-linear": [(0.5, 0.2)]}
+    dashed = [line for line in ax.lines if line.get_linestyle() == "--"]
+    assert len(dashed) == 1 and np.allclose(dashed[0].get_ydata(), 0.8)  # GT's mean success
+    assert ax.get_ylim() == (-0.05, 1.05) and (tmp_path / "rq.png").stat().st_size > 0
+    no_reward = [{**r, "reward_pearson": None} for r in rows]
+    assert bench._plot_reward_quality(no_reward, ["point-reach"], methods, tmp_path / "none.png") is False
+    assert not (tmp_path / "none.png").exists()
+
+
 def test_benchmark_runs_on_a_local_ray(env_dirs, tmp_path, capsys):
     pytest.importorskip("ray", reason="the ray extra is not installed (CI installs it)")
     bench = _load_zoo("benchmark")

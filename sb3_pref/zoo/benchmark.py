@@ -537,10 +537,11 @@ def write_outputs(
     bootstrap_reps: int | None = None, challenger: str | None = None, baseline: str | None = None,
 ) -> dict[str, Path]:
     """results.csv, table.csv, table.md, paper.md (side by side with the paper's tables, ``sb3_pref.zoo.paper``),
-    curves.png (when some run has its learning curve) and bars.png under
-    ``out``; and the statistics of ``sb3_pref.zoo.stats`` (stats.json, stats.md, aggregate.png, improvement.png,
-    profiles.png; ``bootstrap_reps`` repetitions, default 2000; the probability of improvement of ``challenger``,
-    default cuda, and paired differences to ``baseline``, default mr-linear) when rliable is installed."""
+    curves.png (when some run has its learning curve), bars.png and reward_quality.png (when some run has a
+    ``reward_pearson``) under ``out``; and the statistics of ``sb3_pref.zoo.stats`` (stats.json, stats.md,
+    aggregate.png, improvement.png, profiles.png; ``bootstrap_reps`` repetitions, default 2000; the probability of
+    improvement of ``challenger``, default cuda, and paired differences to ``baseline``, default mr-linear) when
+    rliable is installed."""
     import pandas as pd
 
     from sb3_pref.utils import atomic_path
@@ -548,7 +549,8 @@ def write_outputs(
 
     out.mkdir(parents=True, exist_ok=True)
     table = aggregate(rows, envs, methods, metric)
-    paths = {name: out / name for name in ("results.csv", "table.csv", "table.md", "paper.md", "curves.png", "bars.png")}
+    names = ("results.csv", "table.csv", "table.md", "paper.md", "curves.png", "bars.png", "reward_quality.png")
+    paths = {name: out / name for name in names}
     flat = [{k: v for k, v in r.items() if not k.startswith("curve_")} for r in rows]
     with atomic_path(paths["results.csv"]) as tmp:
         pd.DataFrame(flat, columns=RESULT_COLUMNS).to_csv(tmp, index=False)
@@ -563,6 +565,8 @@ def write_outputs(
     else:  # e.g. --results: a results.csv has no curves; an earlier curves.png is left as it is
         del paths["curves.png"]
     _plot_bars(table, envs, methods, paths["bars.png"])
+    if not _plot_reward_quality(rows, envs, methods, paths["reward_quality.png"]):
+        del paths["reward_quality.png"]
     metric_of = {env: _metric(rows, env, metric) for env in envs}
     reps = DEFAULT_BOOTSTRAP_REPS if bootstrap_reps is None else bootstrap_reps
     try:
@@ -686,6 +690,60 @@ def _plot_bars(table: list[dict[str, Any]], envs: list[str], methods: list[str],
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=100)
     plt.close(fig)
+
+
+def _plot_reward_quality(rows: list[dict[str, Any]], envs: list[str], methods: list[str], path: Path) -> bool:
+    """Per task, one point per run: the learned reward's Pearson correlation with GT over the dataset (x) against
+    the run's final success rate or return (y), one colour per method; GT's runs (no learned reward) as a dashed
+    line at their mean. False (nothing written) when no run has a ``reward_pearson``."""
+    def pearson(r: dict[str, Any]) -> float | None:
+        value = r.get("reward_pearson")
+        return float(value) if value is not None and np.isfinite(float(value)) else None
+
+    if not any(pearson(r) is not None for r in rows if r["env"] in envs):
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+
+    from sb3_pref.utils import atomic_path
+
+    colors = _method_colors(methods)
+    n_cols = min(len(envs), CURVE_COLUMNS)
+    n_rows = -(-len(envs) // n_cols)
+    fig, axes = plt.subplots(n_rows, n_cols, figsize=(4.2 * n_cols, 3.4 * n_rows), squeeze=False)
+    for ax in axes.flat[len(envs) :]:
+        ax.set_visible(False)
+    shown: list[str] = []
+    for ax, env in zip(axes.flat, envs, strict=False):
+        metric = _metric(rows, env, "auto")
+        task = [r for r in rows if r["env"] == env and r.get(metric) is not None and np.isfinite(r[metric])]
+        for method in methods:
+            points = [(pearson(r), r[metric]) for r in task if r["method"] == method and pearson(r) is not None]
+            if points:
+                xs, ys = zip(*points, strict=True)
+                ax.plot(xs, ys, marker="o", linestyle="none", color=colors[method], label=LABELS.get(method, method))
+                if method not in shown:
+                    shown.append(method)
+        gt = [r[metric] for r in task if r["method"] == "gt"]
+        if gt:
+            ax.axhline(float(np.mean(gt)), color="grey", linestyle="--", lw=1)
+        ax.set_title(env)
+        ax.set_xlabel("reward Pearson with GT")
+        ax.set_ylabel("success rate" if metric == "success_rate" else "return")
+        if metric == "success_rate":
+            ax.set_ylim(-0.05, 1.05)
+        ax.tick_params(labelsize=8)
+    handles = [Line2D([], [], color=colors[m], marker="o", linestyle="none", label=LABELS.get(m, m)) for m in shown]
+    handles.append(Line2D([], [], color="grey", linestyle="--", label="Ground Truth (mean over seeds)"))
+    fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 6), fontsize=8)
+    fig.tight_layout(rect=(0, 0.12 / n_rows, 1, 1))
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    plt.close(fig)
+    return True
 
 
 # ------------------------------------------------------------------------------------------------ publishing
