@@ -599,26 +599,46 @@ def _method_colors(methods: list[str]) -> dict[str, Any]:
     return {m: cycle[i % len(cycle)] for i, m in enumerate(methods)}
 
 
-CURVE_COLUMNS = 4  # panels per row of curves.png; 8 tasks in one row were too wide to read
+CURVE_COLUMNS = 4  # task panels per row of curves.png and reward_quality.png; 8 in one row were too wide to read
+
+
+def _task_panels(n_tasks: int) -> tuple[Any, Any]:
+    """A figure with one panel per task, at most ``CURVE_COLUMNS`` per row (the unused panels hidden)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n_cols = min(n_tasks, CURVE_COLUMNS)
+    n_rows = -(-n_tasks // n_cols)
+    fig, axes = plt.subplots(n_rows, n_cols, figsize=(4.2 * n_cols, 3.4 * n_rows), squeeze=False)
+    for ax in axes.flat[n_tasks:]:
+        ax.set_visible(False)
+    return fig, axes
+
+
+def _save_task_panels(fig: Any, handles: list[Any], max_columns: int, path: Path) -> None:
+    """The legend under the panels (when there is one), then the png, written atomically."""
+    import matplotlib.pyplot as plt
+
+    from sb3_pref.utils import atomic_path
+
+    n_rows = fig.axes[0].get_subplotspec().get_gridspec().nrows
+    if handles:
+        fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), max_columns), fontsize=8)
+    fig.tight_layout(rect=(0, 0.12 / n_rows, 1, 1))
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    plt.close(fig)
 
 
 def _plot_curves(rows: list[dict[str, Any]], envs: list[str], methods: list[str], path: Path) -> None:
     """Per task: the mean over seeds of the evaluation curve (a marker at every evaluation), +/- one std over seeds
     (shaded), and the final evaluation's mean (a hollow diamond at the run's last step; other episodes)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from matplotlib.lines import Line2D
 
-    from sb3_pref.utils import atomic_path
-
     colors = _method_colors(methods)
-    n_cols = min(len(envs), CURVE_COLUMNS)
-    n_rows = -(-len(envs) // n_cols)
-    fig, axes = plt.subplots(n_rows, n_cols, figsize=(4.2 * n_cols, 3.4 * n_rows), squeeze=False)
-    for ax in axes.flat[len(envs) :]:
-        ax.set_visible(False)
+    fig, axes = _task_panels(len(envs))
     shown: list[str] = []
     any_final = False
     for ax, env in zip(axes.flat, envs, strict=False):
@@ -648,12 +668,7 @@ def _plot_curves(rows: list[dict[str, Any]], envs: list[str], methods: list[str]
     if any_final:
         handles.append(Line2D([], [], color="grey", marker="D", markerfacecolor="none", linestyle="none",
                               label="final evaluation (mean over seeds)"))  # fmt: skip
-    if handles:
-        fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 5), fontsize=8)
-    fig.tight_layout(rect=(0, 0.12 / n_rows, 1, 1))
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=100)
-    plt.close(fig)
+    _save_task_panels(fig, handles, 5, path)
 
 
 def _plot_bars(table: list[dict[str, Any]], envs: list[str], methods: list[str], path: Path) -> None:
@@ -702,20 +717,10 @@ def _plot_reward_quality(rows: list[dict[str, Any]], envs: list[str], methods: l
 
     if not any(pearson(r) is not None for r in rows if r["env"] in envs):
         return False
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from matplotlib.lines import Line2D
 
-    from sb3_pref.utils import atomic_path
-
     colors = _method_colors(methods)
-    n_cols = min(len(envs), CURVE_COLUMNS)
-    n_rows = -(-len(envs) // n_cols)
-    fig, axes = plt.subplots(n_rows, n_cols, figsize=(4.2 * n_cols, 3.4 * n_rows), squeeze=False)
-    for ax in axes.flat[len(envs) :]:
-        ax.set_visible(False)
+    fig, axes = _task_panels(len(envs))
     shown: list[str] = []
     for ax, env in zip(axes.flat, envs, strict=False):
         metric = _metric(rows, env, "auto")
@@ -738,11 +743,7 @@ def _plot_reward_quality(rows: list[dict[str, Any]], envs: list[str], methods: l
         ax.tick_params(labelsize=8)
     handles = [Line2D([], [], color=colors[m], marker="o", linestyle="none", label=LABELS.get(m, m)) for m in shown]
     handles.append(Line2D([], [], color="grey", linestyle="--", label="Ground Truth (mean over seeds)"))
-    fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 6), fontsize=8)
-    fig.tight_layout(rect=(0, 0.12 / n_rows, 1, 1))
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=100)
-    plt.close(fig)
+    _save_task_panels(fig, handles, 6, path)
     return True
 
 
