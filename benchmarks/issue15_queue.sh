@@ -38,7 +38,10 @@ fi
 # 2. The paper's rows (GT, MR-linear, confidence, CUDA) before the MR-exp rows everywhere, since the issue cuts the
 #    MR-exp rows first: grid seed 0 (paper's rows), Tables 8 / 10, the LiRE-style task and walker-walk, grid seed 0
 #    (MR-exp rows), grid seeds 1-2 (paper's rows), grid seeds 1-2 (MR-exp rows).
-PAPER_ROWS=(gt mr-linear confidence cuda)
+# Two runs at a time start in this order: confidence and CUDA need the same score ensemble (7 x MR-exp, ~10 min of a
+# core), so they are kept two places apart; CUDA then starts after confidence has cached it instead of fitting it
+# again side by side.
+PAPER_ROWS=(gt confidence mr-linear cuda)
 MR_EXP_ROWS=(mr-exp mr-exp+cuda)
 grid() { bench --envs "${TASKS[@]}" --out "$LOGS/grid" --publish docs/benchmark/grid "$@" --train-args -conf iql_grid; }
 step "grid seed 0, the paper's rows"
