@@ -154,18 +154,17 @@ def _model_payload(model: Any) -> tuple[str, bytes] | None:
         if type(model).predict not in standard:
             return None
         model = model.policy
-    if torch is not None and isinstance(model, torch.nn.Module):
-        tensors = [*model.parameters(), *model.buffers()]
-        if any(t.device.type != "cpu" for t in tensors):
-            return None
-        import io
+    import cloudpickle
 
-        buffer = io.BytesIO()
-        torch.save(model, buffer)
-        return "torch", buffer.getvalue()
     try:
-        import cloudpickle
+        if torch is not None and isinstance(model, torch.nn.Module):
+            if any(t.device.type != "cpu" for t in [*model.parameters(), *model.buffers()]):
+                return None
+            import io
 
+            buffer = io.BytesIO()
+            torch.save(model, buffer, pickle_module=cloudpickle)  # cloudpickle: a lambda among its attributes is fine
+            return "torch", buffer.getvalue()
         return "cloudpickle", cloudpickle.dumps(model)
     except Exception:  # a lock, an open file, a generator...: the workers step, this process predicts
         return None

@@ -4,8 +4,11 @@ the one-at-a-time loop."""
 
 from __future__ import annotations
 
+import copy
 import functools
 import os
+import threading
+import warnings
 
 import numpy as np
 import pandas as pd
@@ -268,15 +271,25 @@ def test_workers_play_whole_episodes_with_their_own_copy_of_the_model(model, mon
     for key in KEYS:
         assert episodes[key] == sequential[key] == steps[key] == capped[key] == one[key], key
     assert episodes["success_rate"] == sequential["success_rate"] and episodes["mean_return"] == sequential["mean_return"]
+    # a policy (a torch module) given as the model travels by torch.save, a lambda among its attributes included
+    policy = copy.deepcopy(model.policy)
+    policy.note = lambda: "not picklable by pickle"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no fallback to lockstep
+        direct = evaluate(policy, point(), 11, seed=4, n_envs=2)
+    assert direct["episode_returns"] == sequential["episode_returns"]
 
 
-def test_a_model_the_workers_cannot_copy_is_evaluated_in_lockstep():
+def test_a_model_the_workers_cannot_copy_is_evaluated_in_lockstep(model):
     reference = evaluate(_BatchExpert(), point(), 5, seed=1)
-    for bad in (_Unpicklable(), _FailsInWorker()):
-        with pytest.warns(UserWarning, match=rf"{type(bad).__name__} cannot be copied to the evaluation workers"):
+    locked = copy.deepcopy(model.policy)
+    locked.lock = threading.Lock()  # a torch module that does not pickle
+    for bad, name in ((_Unpicklable(), "_Unpicklable"), (_FailsInWorker(), "_FailsInWorker"), (locked, "IQLPolicy")):
+        with pytest.warns(UserWarning, match=rf"{name} cannot be copied to the evaluation workers"):
             out = evaluate(bad, point(), 5, seed=1, n_envs=2)
+        expected = reference if name != "IQLPolicy" else evaluate(model, point(), 5, seed=1)
         for key in KEYS:
-            assert out[key] == reference[key], (type(bad).__name__, key)
+            assert out[key] == expected[key], (name, key)
 
 
 def test_worker_errors_name_the_worker():
