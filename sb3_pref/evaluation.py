@@ -243,7 +243,18 @@ class _Worker:
         self._started = False
 
     def send(self, cmd: str, arg: Any = None) -> None:
-        self.conn.send((cmd, arg))
+        try:
+            self.conn.send((cmd, arg))
+        except OSError:  # a message larger than the pipe's buffer meets a worker that has gone: say why it went
+            self.recv()  # raises the worker's own error, or that it died
+            raise self._died() from None
+
+    def _died(self) -> RuntimeError:
+        self.process.join(1)
+        return RuntimeError(
+            f"evaluation worker {self.process.name} died (exit code {self.process.exitcode}); with the 'spawn' start "
+            "method the main script must guard its code with `if __name__ == '__main__':`"
+        )
 
     def recv(self) -> Any:
         if not self._started:  # the start-up message comes before the first answer
@@ -252,11 +263,7 @@ class _Worker:
         try:
             status, value = self.conn.recv()
         except (EOFError, OSError):
-            self.process.join(1)
-            raise RuntimeError(
-                f"evaluation worker {self.process.name} died (exit code {self.process.exitcode}); with the 'spawn' start "
-                "method the main script must guard its code with `if __name__ == '__main__':`"
-            ) from None
+            raise self._died() from None
         if status == "error":
             raise RuntimeError(f"evaluation worker {self.process.name} failed:\n{value}")
         return value
@@ -267,7 +274,7 @@ class _Worker:
                 self.send("close")
                 if self.conn.poll(10):
                     self.conn.recv()
-        except (OSError, EOFError, BrokenPipeError):
+        except (OSError, EOFError, RuntimeError):
             pass
         self.process.join(5)
         if self.process.is_alive():

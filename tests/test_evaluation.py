@@ -299,6 +299,24 @@ def test_worker_errors_name_the_worker():
         evaluate(Expert(), broken, 2, seed=0, n_envs=2)
 
 
+class _DiesInWorker:
+    """An env recipe whose unpickling ends the worker process at once, before it can answer."""
+
+    def __call__(self):
+        return make_point_env()
+
+    def __reduce__(self):
+        return (os._exit, (3,))
+
+
+def test_a_worker_that_dies_at_start_is_reported_even_when_the_model_is_large():
+    big = _BatchExpert()
+    big.table = np.zeros(1 << 20)  # 8 MB: sending it to a dead worker breaks the pipe
+    for model in (big, _BatchExpert()):
+        with pytest.raises(RuntimeError, match=r"evaluation worker sb3-pref-eval-\d died \(exit code 3\)"):
+            evaluate(model, _DiesInWorker(), 4, seed=0, n_envs=2)
+
+
 def test_an_env_that_cannot_be_copied_runs_one_episode_at_a_time(model):
     reference = evaluate(model, point(), 6, seed=2)
     handmade = make_point_env()  # not made by make_env: no recipe
