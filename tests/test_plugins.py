@@ -65,6 +65,14 @@ def dataset_file(tmp_path_factory):
     return make_point_dataset(40, seed=0).save(tmp_path_factory.mktemp("plugin_data") / "point.npz")
 
 
+def _tiny_train(dataset_file, logs):
+    """A `sb3-pref train --augment extremes` of a few seconds on the point dataset."""
+    return ["--env", "point-reach", "--dataset", str(dataset_file), "-n", "20", "--eval-freq", "-1",
+            "--n-feedback", "30", "-f", str(logs), "--verbose", "0", "--augment", "extremes",
+            "-params", f"feedback.segment_length:{SEG}", "score.n_epochs:1", "score.n_members:2", "reward.n_epochs:1",
+            "augmentation.n_pairs:40", "augmentation.n_candidates:100", "final_eval_episodes:1"]  # fmt: skip
+
+
 def test_registry_names_and_errors():
     reg: Registry[type] = Registry("widget")
     reg.register("a", int)
@@ -106,10 +114,7 @@ def test_user_augmenter_runs_through_make_pref_env(plugin, dataset_file):
 def test_user_augmenter_runs_through_train_augment_and_benchmark(plugin, dataset_file, tmp_path, capsys):
     from sb3_pref.cli import main as cli_main
 
-    tiny = ["--env", "point-reach", "--dataset", str(dataset_file), "-n", "20", "--eval-freq", "-1",
-            "--n-feedback", "30", "-f", str(tmp_path / "logs"), "--verbose", "0", "--augment", "extremes",
-            "-params", f"feedback.segment_length:{SEG}", "score.n_epochs:1", "score.n_members:2", "reward.n_epochs:1",
-            "augmentation.n_pairs:40", "augmentation.n_candidates:100", "final_eval_episodes:1"]  # fmt: skip
+    tiny = _tiny_train(dataset_file, tmp_path / "logs")
     # Without --import the name is unknown, and nothing is written.
     assert zoo_cli.main(tiny) == 2
     assert "unknown augmentation.method 'extremes'" in capsys.readouterr().err and not (tmp_path / "logs").exists()
@@ -160,10 +165,7 @@ def test_an_installed_package_registers_its_augmenter_through_its_entry_point(pl
     monkeypatch.syspath_prepend(str(site))
     monkeypatch.setattr(registry, "_ENTRY_POINTS_LOADED", False)
     assert "extremes" not in AUGMENTERS
-    tiny = ["--env", "point-reach", "--dataset", str(dataset_file), "-n", "20", "--eval-freq", "-1",
-            "--n-feedback", "30", "-f", str(tmp_path / "logs"), "--verbose", "0", "--augment", "extremes",
-            "-params", f"feedback.segment_length:{SEG}", "score.n_epochs:1", "score.n_members:2", "reward.n_epochs:1",
-            "augmentation.n_pairs:40", "augmentation.n_candidates:100", "final_eval_episodes:1"]  # fmt: skip
+    tiny = _tiny_train(dataset_file, tmp_path / "logs")
     assert zoo_cli.main(tiny) == 0
     assert "extremes" in AUGMENTERS and registry.load_entry_points() == []  # loaded once per process
     run = tmp_path / "logs" / "iql" / "point-reach_1"

@@ -384,15 +384,21 @@ def test_benchmark_aggregates_finished_runs_and_resumes(env_dirs, first_run, tmp
     assert not (run.parent / "point-reach_2").exists()
 
 
-def test_benchmark_curves_mark_every_evaluation(tmp_path, monkeypatch):
-    """curves.png: a marker at every evaluation step any seed reached (seeds cut short are not truncated away), the
-    mean and std over the seeds that evaluated there, one colour per method in both figures, the final evaluation."""
+@pytest.fixture
+def figures(monkeypatch):
+    """The matplotlib figures closed during a test (the plotting functions close what they save), in order."""
     import matplotlib.pyplot as plt
 
-    bench = _load_zoo("benchmark")
-    figures = []
+    closed = []
     close = plt.close
-    monkeypatch.setattr(plt, "close", lambda fig=None: (figures.append(fig), close(fig)))
+    monkeypatch.setattr(plt, "close", lambda fig=None: (closed.append(fig), close(fig)))
+    return closed
+
+
+def test_benchmark_curves_mark_every_evaluation(tmp_path, figures):
+    """curves.png: a marker at every evaluation step any seed reached (seeds cut short are not truncated away), the
+    mean and std over the seeds that evaluated there, one colour per method in both figures, the final evaluation."""
+    bench = _load_zoo("benchmark")
     rows = [
         {"env": "point-reach", "method": "cuda", "seed": 0, "success_rate": 0.5, "mean_return": 1.0, "n_timesteps": 400,
          "curve_steps": [100, 200, 300, 400], "curve_success": [0.0, 0.2, 0.4, 0.6], "curve_return": [1, 2, 3, 4]},
@@ -422,14 +428,9 @@ def test_benchmark_curves_mark_every_evaluation(tmp_path, monkeypatch):
     assert (tmp_path / "curves.png").stat().st_size < 200_000
 
 
-def test_benchmark_curves_wrap_into_rows_of_four(tmp_path, monkeypatch):
+def test_benchmark_curves_wrap_into_rows_of_four(tmp_path, figures):
     """Five tasks: two rows of at most four panels, titled in task order, the three unused panels hidden."""
-    import matplotlib.pyplot as plt
-
     bench = _load_zoo("benchmark")
-    figures = []
-    close = plt.close
-    monkeypatch.setattr(plt, "close", lambda fig=None: (figures.append(fig), close(fig)))
     envs = [f"task-{i}" for i in range(5)]
     rows = [{"env": env, "method": "gt", "seed": 0, "success_rate": 0.5, "mean_return": 1.0, "n_timesteps": 200,
              "curve_steps": [100, 200], "curve_success": [0.2, 0.5], "curve_return": [1, 2], "agreement": None,
@@ -442,15 +443,10 @@ def test_benchmark_curves_wrap_into_rows_of_four(tmp_path, monkeypatch):
     assert all(len(ax.lines) == 2 for ax in axes[:5])  # the curve and the final diamond on every task
 
 
-def test_benchmark_reward_quality_plots_each_run(tmp_path, monkeypatch):
+def test_benchmark_reward_quality_plots_each_run(tmp_path, figures):
     """reward_quality.png: one point per run with a learned reward at (reward_pearson, final success), one colour per
     method, GT's mean as a dashed line; not written when no run has a reward_pearson."""
-    import matplotlib.pyplot as plt
-
     bench = _load_zoo("benchmark")
-    figures = []
-    close = plt.close
-    monkeypatch.setattr(plt, "close", lambda fig=None: (figures.append(fig), close(fig)))
     base = {"mean_return": 1.0, "n_timesteps": 100, "agreement": None, "kl": None}
     rows = [
         {**base, "env": "point-reach", "method": "gt", "seed": 0, "success_rate": 0.9, "reward_pearson": None},
