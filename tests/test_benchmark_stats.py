@@ -101,6 +101,19 @@ def test_stats_values_missing_seeds_and_determinism():
     json.dumps(s, allow_nan=False)
 
 
+@needs_rliable
+def test_paired_difference_the_same_on_every_seed_is_not_shown_as_certain():
+    """Both methods succeed in every episode of every seed: the t-interval [0, 0] is shown as 'same on every seed'."""
+    grid = {("a", "mr-linear"): [1.0, 1.0, 1.0], ("a", "cuda"): [1.0, 1.0, 1.0], ("a", "gt"): [0.9, 1.0, 0.8]}
+    s = stats.compute(_rows(grid), ["a"], ["gt", "mr-linear", "cuda"], {"a": "success_rate"}, reps=REPS)
+    cuda, gt = s["per_task"]["a"]["paired"]["cuda"], s["per_task"]["a"]["paired"]["gt"]
+    assert cuda["equal"] and cuda["ci"] == pytest.approx([0.0, 0.0]) and not gt["equal"]
+    md = stats.to_markdown(s, bench.LABELS)
+    assert "| CUDA | +0.00 same on every seed (n=3) |" in md
+    lo, hi = gt["ci"]
+    assert f"| Ground Truth | -0.10 [{lo:.2f}, {hi:.2f}] (n=3) |" in md and lo < -0.1 < hi
+
+
 RLIABLE_CHECK = textwrap.dedent(
     """
     import json

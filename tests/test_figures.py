@@ -1,4 +1,5 @@
-"""The figure scripts of benchmarks/ (plot_benchmark, plot_speed, plot_cuda_heatmap) and the figures they committed."""
+"""The scripts of benchmarks/ (plot_benchmark, plot_speed, plot_cuda_heatmap, plot_part1, cuda_kl_parts) and their
+figures."""
 
 from __future__ import annotations
 
@@ -144,3 +145,23 @@ def test_plot_part1_tables_and_figures_from_small_inputs(tmp_path):
         "| box-close | bucket_confidence | 0.9 | 8000 | 2000 | 0.930 | 0.0500 |",
     ]
     assert (tmp_path / "surf.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_cuda_kl_parts_shortfall_by_distance_and_margin():
+    """The filter's missing pairs are split by bucket distance, and its margin is set against the bucket gap."""
+    from types import SimpleNamespace
+
+    script = _load("cuda_kl_parts")
+    k = 4
+    allocation = np.triu(np.full((k, k), 10), 1)
+    shortfall = np.zeros((k, k), dtype=int)
+    shortfall[0, 1], shortfall[1, 2], shortfall[2, 3] = 10, 5, 0  # distance 1: 15 of 30
+    shortfall[0, 2] = 2  # distance 2: 2 of 20; distance 3 (0, 3): none of 10
+    buckets = np.repeat(np.arange(k), 3)
+    R = buckets * 2.0 + np.tile([-0.1, 0.0, 0.1], k)  # bucket means 0, 2, 4, 6: gap 2
+    aug = SimpleNamespace(k_=k, allocation_=allocation, shortfall_=shortfall, buckets_=buckets, R_=R,
+                          u_=np.full(len(R), 0.5), z=3.0)  # fmt: skip
+    assert script.shortfall_by_distance(aug) == {"short_d1": 0.5, "short_d2": 0.1, "short_d3+": 0.0}
+    assert script.margin_vs_gap(aug) == pytest.approx(
+        {"median_u": 0.5, "bucket_gap": 2.0, "margin": 3.0, "margin_over_gap": 1.5}
+    )

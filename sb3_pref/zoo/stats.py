@@ -248,6 +248,8 @@ def _per_task(scores: Scores, env: str, metric: str, methods: list[str], baselin
         d = np.array([runs[s] - base[s] for s in both], dtype=np.float64)
         entry["paired"][method] = {
             "seeds": both, "n": int(d.size), "mean": float(d.mean()) if d.size else None, "ci": _t_interval(d),
+            # every seed the same difference (e.g. both methods always succeed): a t-interval of no width
+            "equal": bool(d.size >= 2 and np.ptp(d) == 0),
         }  # fmt: skip
     return entry
 
@@ -361,14 +363,20 @@ def to_markdown(stats: Mapping[str, Any], labels: Mapping[str, str] | None = Non
         if paired:
             lines += ["", f"## Per task: paired difference to {name(baseline)}", "",
                       f"Method minus {name(baseline)} over the seeds both finished (same seed, same dataset and "
-                      f"labels): mean [{conf} t-interval] (n seeds); an interval needs two seeds.", "",
+                      f"labels): mean [{conf} t-interval] (n seeds); an interval needs two seeds. Where every seed "
+                      "gives the same difference (often both methods succeed in every episode) the t-interval has "
+                      "no width; it is shown as 'same on every seed', which is no evidence of a difference.", "",
                       "| Method | " + " | ".join(envs) + " |", "|" + "---|" * (len(envs) + 1)]  # fmt: skip
             for m in paired:
                 cells = []
                 for e in envs:
                     p = stats["per_task"][e]["paired"].get(m)
                     d = _digits(stats["per_task"][e]["metric"])
-                    cells.append("-" if not p or not p["n"] else f"{p['mean']:+.{d}f} {_ci(p['ci'], d)} (n={p['n']})")
+                    if not p or not p["n"]:
+                        cells.append("-")
+                        continue
+                    ci = "same on every seed" if p.get("equal") else _ci(p["ci"], d)
+                    cells.append(f"{p['mean']:+.{d}f} {ci} (n={p['n']})")
                 lines.append(f"| {name(m)} | " + " | ".join(cells) + " |")
         lines.append("")
     lines += ["## Notes", ""]

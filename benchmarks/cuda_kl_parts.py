@@ -1,0 +1,126 @@
+"""Where CUDA's KL to random pairs comes from, task by task (issue 15: button-press-topdown-wall's 0.21).
+
+For each task and seed: the grid's dataset, 500 labeled pairs and 7 x MR-exp score ensemble (from the stage cache
+when a grid run made it), then on CUDA's candidate pool (10,000 windows):
+
+- ``random``: uniformly random pairs, as many as CUDA's; the KL a finite sample has by chance alone;
+- ``buckets``: CUDA's buckets and allocation without the filter (z = 0: every cross-bucket pair passes);
+- ``cuda``: the grid's CUDA (z = 3.1);
+- ``cuda-centred``: the same with each member's mean per-step reward over the dataset removed before Eq. 5. A
+  constant added to a member's per-step reward changes none of its preference probabilities between segments of
+  equal length (the Bradley-Terry loss cannot see it), yet it enters u as sqrt(T) times the spread of the offsets.
+
+Each row also holds what the filter does: the pairs it could not find (shortfall, by bucket distance 1 / 2 / 3+),
+the score ensemble's margin z * (u_a + u_b) against the gap between neighbouring buckets' mean R, and the share of
+u^2 that is the members' offsets (``offset_share``: T * var(offsets) / median u^2); ``r_gt`` is the Pearson
+correlation of CUDA's R-hat with the candidates' GT segment returns.
+
+    python benchmarks/cuda_kl_parts.py --envs box-close button-press-topdown button-press-topdown-wall dial-turn \\
+        --seeds 0 --out benchmarks/results/cuda_kl_parts.csv
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+KEYS = ["env", "seed", "variant"]
+
+
+def shortfall_by_distance(aug) -> dict[str, float]:
+    """Share of the allocated pairs the filter left unfound, for buckets 1, 2 and 3+ apart."""
+    k = aug.k_
+    i, j = np.triu_indices(k, 1)
+    dist = j - i
+    out = {}
+    for name, sel in (("1", dist == 1), ("2", dist == 2), ("3+", dist >= 3)):
+        alloc = aug.allocation_[i[sel], j[sel]].sum()
+        out[f"short_d{name}"] = float(aug.shortfall_[i[sel], j[sel]].sum() / alloc) if alloc else 0.0
+    return out
+
+
+def margin_vs_gap(aug) -> dict[str, float]:
+    """Median filter margin z (u_a + u_b) of a candidate pair against the median gap of neighbouring bucket means."""
+    means = np.array([aug.R_[aug.buckets_ == b].mean() for b in range(aug.k_)])
+    gap = float(np.median(np.diff(means)))
+    margin = float(2 * aug.z * np.median(aug.u_))
+    return {"median_u": float(np.median(aug.u_)), "bucket_gap": gap, "margin": margin,
+            "margin_over_gap": margin / gap if gap else float("nan")}  # fmt: skip
+
+
+class CentredMembers:
+    """A score ensemble whose members' per-step rewards have their mean over ``dataset`` removed."""
+
+    def __init__(self, model, dataset, batch: int = 65_536):
+        self.model = model
+        sums = 0.0
+        for lo in range(0, len(dataset.observations), batch):
+            r = model.predict_members(dataset.observations[lo : lo + batch], dataset.actions[lo : lo + batch])
+            sums = sums + np.asarray(r, np.float64).sum(axis=1)
+        self.offsets_ = sums / len(dataset.observations)
+
+    def predict_members(self, observations, actions):
+        return np.asarray(self.model.predict_members(observations, actions), np.float64) - self.offsets_[:, None]
+
+
+def rows_for(env: str, seed: int, done: set) -> list[dict]:
+    from sb3_pref.augment import AUGMENTERS
+    from sb3_pref.augment.diagnostics import diagnose
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from surf_threshold import score_model
+
+    ds, prefs, model = score_model(env, seed, 200)
+    cuda = AUGMENTERS["cuda"](random_state=seed).fit(prefs, model, dataset=ds)
+    variants = {
+        "cuda": cuda,
+        "buckets": AUGMENTERS["cuda"](random_state=seed, z=0.0).fit(prefs, model, dataset=ds),
+        "random": AUGMENTERS["random"](random_state=seed, n_pairs=len(cuda.pairs_)).fit(prefs, model, dataset=ds),
+    }
+    centred = CentredMembers(model, ds)
+    variants["cuda-centred"] = AUGMENTERS["cuda"](random_state=seed).fit(prefs, centred, dataset=ds)
+    offset_share = float(cuda.segment_length * centred.offsets_.var() / np.median(cuda.u_) ** 2)
+    r_gt = float(np.corrcoef(cuda.R_, ds.segment_returns(*cuda.candidates_, cuda.segment_length))[0, 1])
+    rows = []
+    for name, aug in variants.items():
+        if (env, str(seed), name) in done:
+            continue
+        d = diagnose(aug, ds)
+        row = {"env": env, "seed": seed, "variant": name, "n_pairs": d["n_pairs"], "agreement": d["agreement"],
+               "kl": d["kl"], "k": d.get("k"), "shortfall": d.get("shortfall"), "offset_share": offset_share,
+               "r_gt": r_gt}  # fmt: skip
+        if name != "random":
+            row.update(shortfall_by_distance(aug))
+            row.update(margin_vs_gap(aug))
+        rows.append(row)
+        print(" ".join(f"{k}={v:.4f}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()), flush=True)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--envs", nargs="+", required=True)
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0])
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/results/cuda_kl_parts.csv"))
+    args = parser.parse_args(argv)
+    table = pd.read_csv(args.out) if args.out.exists() else pd.DataFrame(columns=KEYS)
+    done = {tuple(str(v) for v in r) for r in table[KEYS].itertuples(index=False)}
+    for env in args.envs:
+        for seed in args.seeds:
+            rows = rows_for(env, seed, done)
+            if rows:
+                table = pd.concat([table, pd.DataFrame(rows)], ignore_index=True) if len(table) else pd.DataFrame(rows)
+                args.out.parent.mkdir(parents=True, exist_ok=True)
+                tmp = args.out.with_suffix(".tmp")
+                table.to_csv(tmp, index=False)
+                tmp.replace(args.out)
+    print(table.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
