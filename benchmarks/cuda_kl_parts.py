@@ -17,6 +17,7 @@ correlation of CUDA's R-hat with the candidates' GT segment returns.
 
     python benchmarks/cuda_kl_parts.py --envs box-close button-press-topdown button-press-topdown-wall dial-turn \\
         --seeds 0 --out benchmarks/results/cuda_kl_parts.csv
+    python benchmarks/cuda_kl_parts.py --envs ... --markdown     # the table of docs/benchmark.md from the CSV
 """
 
 from __future__ import annotations
@@ -101,13 +102,48 @@ def rows_for(env: str, seed: int, done: set) -> list[dict]:
     return rows
 
 
+ROWS = [
+    ("random pairs", "random"),
+    ("buckets, no filter", "buckets"),
+    ("CUDA (the grid's)", "cuda"),
+    ("CUDA, member offsets removed", "cuda-centred"),
+]
+
+
+def markdown(table: pd.DataFrame, seed: int = 0) -> str:
+    """The table of docs/benchmark.md: KL / agreement per variant (pairs where short of 9,900), then the filter's
+    margin over the bucket gap and the offsets' share of u^2."""
+    t = table[table["seed"].astype(int) == seed]
+    envs = list(dict.fromkeys(t["env"]))
+    cell = {(r.env, r.variant): r for r in t.itertuples(index=False)}
+    lines = [f"| seed {seed} | " + " | ".join(envs) + " |", "|---|" + "---|" * len(envs)]
+    for label, variant in ROWS:
+        cells = []
+        for env in envs:
+            r = cell.get((env, variant))
+            text = "-" if r is None else f"{r.kl:.3f} / {r.agreement:.3f}"
+            if r is not None and r.n_pairs < 9_900:
+                text += f" ({int(r.n_pairs):,})"
+            cells.append(text)
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    for label, key in (("CUDA's filter margin 2 z median(u) / gap of neighbouring buckets", "margin_over_gap"),
+                       ("share of median u² that is the members' offsets", "offset_share")):  # fmt: skip
+        cells = [f"{cell[(e, 'cuda')]._asdict()[key]:.2f}" if (e, "cuda") in cell else "-" for e in envs]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--envs", nargs="+", required=True)
     parser.add_argument("--seeds", nargs="+", type=int, default=[0])
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/cuda_kl_parts.csv"))
+    parser.add_argument("--markdown", action="store_true", help="print the docs table of the rows in --out and exit")
     args = parser.parse_args(argv)
     table = pd.read_csv(args.out) if args.out.exists() else pd.DataFrame(columns=KEYS)
+    if args.markdown:
+        print(markdown(table[table["env"].isin(args.envs)], args.seeds[0]))
+        return 0
     done = {tuple(str(v) for v in r) for r in table[KEYS].itertuples(index=False)}
     for env in args.envs:
         for seed in args.seeds:

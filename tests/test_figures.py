@@ -165,3 +165,16 @@ def test_cuda_kl_parts_shortfall_by_distance_and_margin():
     assert script.margin_vs_gap(aug) == pytest.approx(
         {"median_u": 0.5, "bucket_gap": 2.0, "margin": 3.0, "margin_over_gap": 1.5}
     )
+    rows = [("a", 0, "random", 8000, 0.8, 0.0125, 0.6, 0.2), ("a", 0, "cuda", 8000, 0.9, 0.2, 0.6, 2.5),
+            ("b", 0, "cuda", 10000, 0.95, 0.03, 0.1, 0.5)]  # fmt: skip
+    table = pd.DataFrame(rows, columns=["env", "seed", "variant", "n_pairs", "agreement", "kl", "offset_share",
+                                        "margin_over_gap"])  # fmt: skip
+    assert script.markdown(table).splitlines() == [
+        "| seed 0 | a | b |", "|---|---|---|",
+        "| random pairs | 0.013 / 0.800 (8,000) | - |",
+        "| buckets, no filter | - | - |",
+        "| CUDA (the grid's) | 0.200 / 0.900 (8,000) | 0.030 / 0.950 |",
+        "| CUDA, member offsets removed | - | - |",
+        "| CUDA's filter margin 2 z median(u) / gap of neighbouring buckets | 2.50 | 0.50 |",
+        "| share of median u² that is the members' offsets | 0.60 | 0.10 |",
+    ]  # fmt: skip
