@@ -114,6 +114,31 @@ def test_paired_difference_the_same_on_every_seed_is_not_shown_as_certain():
     assert f"| Ground Truth | -0.10 [{lo:.2f}, {hi:.2f}] (n=3) |" in md and lo < -0.1 < hi
 
 
+@needs_rliable
+def test_one_seed_per_task_gives_no_interval(tmp_path):
+    """One run per task: every bootstrap resample is the sample itself, so the intervals are left undefined (not
+    [x, x]), said so in the notes, and the figures draw the points alone."""
+    grid = {("a", "mr-linear"): [0.2], ("b", "mr-linear"): [0.6], ("a", "cuda"): [0.4], ("b", "cuda"): [0.5]}
+    paths = stats.write(tmp_path, _rows(grid), ["a", "b"], ["mr-linear", "cuda"], METRIC, reps=REPS, labels=bench.LABELS)
+    s = json.loads(paths["stats.json"].read_text())
+    (group,) = s["aggregate"]
+    cuda = group["methods"]["cuda"]
+    assert cuda["mean"]["value"] == pytest.approx(0.45) and cuda["mean"]["ci"] == [None, None]
+    assert cuda["iqm"]["ci"] == [None, None] and None in group["profiles"]["cuda"]["ci_low"]
+    poi = group["probability_of_improvement"]["over"]["mr-linear"]
+    assert poi["value"] == pytest.approx(0.5) and poi["ci"] == [None, None]
+    md = paths["stats.md"].read_text()
+    assert "| CUDA | 2 | 0 | 0.45 | - | 0.45 | - |" in md
+    assert "mr-linear, cuda: one seed on every success rate task, so no interval" in md
+    for name in ("aggregate.png", "improvement.png", "profiles.png"):
+        assert paths[name].read_bytes()[:4] == b"\x89PNG", name
+    # two seeds: intervals again
+    grid2 = {k: [*v, v[0] + 0.1] for k, v in grid.items()}
+    s2 = stats.compute(_rows(grid2), ["a", "b"], ["mr-linear", "cuda"], METRIC, reps=REPS)
+    lo, hi = s2["aggregate"][0]["methods"]["cuda"]["mean"]["ci"]
+    assert lo < hi
+
+
 RLIABLE_CHECK = textwrap.dedent(
     """
     import json

@@ -119,9 +119,12 @@ def stratified_bootstrap(
     """``func(*arrays)`` (k values) and its (2, k) percentile interval over ``reps`` stratified-bootstrap repetitions:
     each (runs x tasks) array is resampled independently, runs with replacement within each task (rliable's
     ``get_interval_estimates``; with one array, ``StratifiedBootstrap``, with several,
-    ``StratifiedIndependentBootstrap``); the draws come from ``RandomState(seed)``."""
+    ``StratifiedIndependentBootstrap``); the draws come from ``RandomState(seed)``. With one run per task every
+    resample is the sample itself, an interval of no width that says nothing: the interval is NaN then."""
     rng = np.random.RandomState(seed)
     point = np.atleast_1d(np.asarray(func(*arrays), dtype=np.float64))
+    if min(a.shape[0] for a in arrays) < 2:
+        return point, np.full((2, point.size), np.nan)
     columns = [np.arange(a.shape[1])[None, :] for a in arrays]
     values = np.empty((reps, point.size))
     for i in range(reps):
@@ -282,6 +285,10 @@ def compute(
                          f"(finished on every task); left out: {where}")  # fmt: skip
         for method, why in group["excluded"].items():
             notes.append(f"{method}: left out of the {kind} aggregate, {why}")
+        single = [m for m, e in group["methods"].items() if len(e["seeds"]) == 1]
+        if single:
+            notes.append(f"{', '.join(single)}: one seed on every {kind} task, so no interval (a stratified bootstrap "
+                         "of one run per task has no spread); it needs two seeds")  # fmt: skip
     return _json({
         "bootstrap": {
             "reps": reps, "seed": seed, "confidence": CONFIDENCE,
@@ -405,6 +412,14 @@ def _save(fig: Any, path: Path) -> None:
     plt.close(fig)
 
 
+def _interval_bar(ax: Any, y: float, estimate: Mapping[str, Any], color: Any) -> None:
+    """The 95 % interval as a bar (none where it is undefined) and the point estimate as a black tick."""
+    lo, hi = estimate["ci"]
+    if lo is not None and hi is not None:
+        ax.barh(y, hi - lo, left=lo, height=0.6, color=color, alpha=0.75)
+    ax.plot([estimate["value"]] * 2, [y - 0.3, y + 0.3], color="black", lw=1.5)
+
+
 def plot_aggregate(stats: Mapping[str, Any], path: Path, labels: Mapping[str, str], colors: Mapping[str, Any]) -> None:
     """aggregate.png: IQM and mean per method, the point estimate and its 95 % interval (one row per metric)."""
     groups = [g for g in stats["aggregate"] if g["methods"]]
@@ -415,9 +430,7 @@ def plot_aggregate(stats: Mapping[str, Any], path: Path, labels: Mapping[str, st
         for ax, key, title in ((row[0], "iqm", "IQM"), (row[1], "mean", "Mean")):
             for y, m in enumerate(methods):
                 e = g["methods"][m][key]
-                lo, hi = e["ci"]
-                ax.barh(y, hi - lo, left=lo, height=0.6, color=colors.get(m), alpha=0.75)
-                ax.plot([e["value"]] * 2, [y - 0.3, y + 0.3], color="black", lw=1.5)
+                _interval_bar(ax, y, e, colors.get(m))
             ax.set_yticks(range(len(methods)), [labels.get(m, m) for m in methods] if key == "iqm" else [""] * len(methods))
             ax.set_xlabel(f"{title} ({METRIC_NAMES.get(g['metric'], g['metric'])})")
             ax.grid(axis="x", alpha=0.3)
@@ -443,10 +456,7 @@ def plot_improvement(stats: Mapping[str, Any], path: Path, labels: Mapping[str, 
         others = [m for m, e in poi["over"].items() if e["value"] is not None][::-1]
         ch = labels.get(poi["of"], poi["of"])
         for y, m in enumerate(others):
-            e = poi["over"][m]
-            lo, hi = e["ci"]
-            ax.barh(y, hi - lo, left=lo, height=0.6, color=colors.get(m), alpha=0.75)
-            ax.plot([e["value"]] * 2, [y - 0.3, y + 0.3], color="black", lw=1.5)
+            _interval_bar(ax, y, poi["over"][m], colors.get(m))
         ax.axvline(0.5, color="grey", ls="--", lw=1)
         ax.set_xlim(0, 1)
         ax.set_yticks(range(len(others)), [f"P({ch} > {labels.get(m, m)})" for m in others])
@@ -466,7 +476,8 @@ def plot_profiles(stats: Mapping[str, Any], path: Path, labels: Mapping[str, str
         for m in g["methods"]:
             p = g["profiles"][m]
             ax.plot(tau, p["fraction"], color=colors.get(m), label=labels.get(m, m), lw=1.5)
-            ax.fill_between(tau, p["ci_low"], p["ci_high"], color=colors.get(m), alpha=0.15, lw=0)
+            if None not in p["ci_low"]:  # no band for a method with one seed
+                ax.fill_between(tau, p["ci_low"], p["ci_high"], color=colors.get(m), alpha=0.15, lw=0)
         mname = METRIC_NAMES.get(g["metric"], g["metric"])
         ax.set_xlabel(f"{mname} τ")
         ax.set_ylabel(f"fraction of runs with {mname} > τ")
