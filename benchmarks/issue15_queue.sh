@@ -36,8 +36,9 @@ if [ ${#DRY[@]} -eq 0 ]; then
 fi
 
 # 2. The paper's rows (GT, MR-linear, confidence, CUDA) before the MR-exp rows everywhere, since the issue cuts the
-#    MR-exp rows first: grid seed 0 (paper's rows), Tables 8 / 10, the LiRE-style task and walker-walk, grid seed 0
-#    (MR-exp rows), grid seeds 1-2 (paper's rows), grid seeds 1-2 (MR-exp rows).
+#    MR-exp rows first and seeds (down to 3) second: grid seed 0 (paper's rows), Tables 8 / 10, the LiRE-style task
+#    and walker-walk, grid seeds 1-2 (paper's rows, seed 1 on every task before seed 2), then the MR-exp rows of
+#    seeds 0-2.
 # Two runs at a time start in this order: confidence and CUDA need the same score ensemble (7 x MR-exp, ~10 min of a
 # core), so they are kept two places apart; CUDA then starts after confidence has cached it instead of fitting it
 # again side by side.
@@ -62,12 +63,10 @@ bench --envs button-press-topdown --methods gt mr-linear cuda --seeds 0 1 2 3 4 
 step "walker-walk x 3 seeds"
 bench --envs walker-walk --methods gt mr-linear cuda --seeds 0 1 2 --out "$LOGS/walker-walk" \
     --publish docs/benchmark/walker_walk --train-args -conf iql_grid
-step "grid seed 0, the MR-exp rows"
-grid --methods "${MR_EXP_ROWS[@]}" --seeds 0
 step "grid seeds 1-2, the paper's rows"
 grid --methods "${PAPER_ROWS[@]}" --seeds 1 2
-step "grid seeds 1-2, the MR-exp rows"
-grid --methods "${MR_EXP_ROWS[@]}" --seeds 1 2
+step "grid seeds 0-2, the MR-exp rows"
+grid --methods "${MR_EXP_ROWS[@]}" --seeds 0 1 2
 
 # 3. The GT budget curves' other seeds (300k steps each).
 step "budget seeds 1-2"
