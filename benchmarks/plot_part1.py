@@ -6,7 +6,8 @@
 - the budget: the GT reward's learning curves (``docs/benchmark/budget/runs/<env>/gt/seed_*/evaluations.npz``)
   -> ``docs/figures/gt_budget.png``;
 - the SURF threshold (``benchmarks/results/surf_threshold.csv``): KL and agreement against tau, with the paper's
-  Table 8 / 10 values -> ``docs/figures/surf_threshold.png``.
+  Table 8 / 10 values -> ``docs/figures/surf_threshold.png`` (the tasks with a sweep), and Tables 8 / 10 on every
+  task at tau 0.999 beside the paper's.
 
     python benchmarks/plot_part1.py
 """
@@ -173,7 +174,10 @@ def surf_figure(csv: Path, fig: Path) -> str:
     from surf_threshold import PAPER
 
     t = pd.read_csv(csv)
-    envs = sorted(set(t.env))
+    swept = t[t.method == "confidence"].groupby("env")["tau"].nunique()
+    envs = sorted(swept.index[swept > 1])  # the tasks with a threshold sweep; the others are in tables_8_10
+    if not envs:
+        return "(no threshold sweep yet)"
     f, axes = plt.subplots(2, len(envs), figsize=(4.6 * len(envs), 6), squeeze=False)
     lines = ["| task | method | tau | pairs | shortfall | agreement | KL |", "|---|---|---|---|---|---|---|"]
     for c, env in enumerate(envs):
@@ -206,6 +210,35 @@ def surf_figure(csv: Path, fig: Path) -> str:
     return "\n".join(lines)
 
 
+TABLE_METHODS = (("confidence", "CS"), ("uncertainty", "UF"), ("bucket_confidence", "BS+CS"), ("cuda", "BS+UF (CUDA)"))
+
+
+def tables_8_10(csv: Path, tau: float = 0.999) -> str:
+    """Tables 8 (KL) and 10 (agreement) on every task in ``csv``: ours at ``tau`` (CS, BS+CS) and z = 3.1 (UF,
+    BS+UF), the paper's in brackets; the mean over seeds where there are several."""
+    if not csv.exists():
+        return "(no SURF threshold rows yet)"
+    from sb3_pref.zoo import paper
+
+    t = pd.read_csv(csv)
+    t = t[t.tau.isna() | np.isclose(t.tau, tau)]
+    envs = [e for e in paper.TASKS if e in set(t.env)]
+    out = []
+    for metric, table, name in (("kl", paper.TABLE8, "KL to random pairs (Table 8)"),
+                                ("agreement", paper.TABLE10, "agreement with GT (Table 10)")):  # fmt: skip
+        lines = [f"| {name} | " + " | ".join(envs) + " |", "|---|" + "---|" * len(envs)]
+        for method, label in TABLE_METHODS:
+            cells = []
+            for env in envs:
+                v = t[(t.env == env) & (t.method == method)][metric]
+                ref = paper.paper_value(table, method, env)
+                ours = "-" if v.empty else f"{v.mean():.3f}"
+                cells.append(ours if ref is None else f"{ours} ({ref:.3f})")
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        out.append("\n".join(lines))
+    return "\n\n".join(out)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--figures", default=str(ROOT / "docs" / "figures"))
@@ -220,6 +253,8 @@ def main(argv: list[str] | None = None) -> int:
     print(budget_figure(ROOT / "docs" / "benchmark" / "budget", figs / "gt_budget.png"))
     print("\n## SURF threshold\n")
     print(surf_figure(ROOT / "benchmarks" / "results" / "surf_threshold.csv", figs / "surf_threshold.png"))
+    print("\n## Tables 8 and 10 on every task (tau 0.999, z 3.1)\n")
+    print(tables_8_10(ROOT / "benchmarks" / "results" / "surf_threshold.csv"))
     return 0
 
 

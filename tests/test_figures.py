@@ -136,15 +136,27 @@ def test_plot_part1_tables_and_figures_from_small_inputs(tmp_path):
     surf = tmp_path / "surf.csv"
     cols = ["env", "seed", "method", "tau", "n_pairs", "shortfall", "agreement", "kl"]
     rows = [("box-close", 0, "cuda", None, 9000, 0, 0.9, 0.03), ("box-close", 0, "confidence", 0.9, 10000, 0, 0.95, 0.2),
-            ("box-close", 0, "bucket_confidence", 0.9, 8000, 2000, 0.93, 0.05)]  # fmt: skip
+            ("box-close", 0, "confidence", 0.999, 10000, 0, 0.99, 0.8),
+            ("box-close", 0, "bucket_confidence", 0.9, 8000, 2000, 0.93, 0.05),
+            ("dial-turn", 0, "cuda", None, 9990, 0, 0.89, 0.024), ("dial-turn", 1, "cuda", None, 9990, 0, 0.87, 0.026),
+            ("dial-turn", 0, "confidence", 0.999, 10000, 0, 0.98, 0.34)]  # fmt: skip
     pd.DataFrame(rows, columns=cols).to_csv(surf, index=False)
-    table = part1.surf_figure(surf, tmp_path / "surf.png")
+    table = part1.surf_figure(surf, tmp_path / "surf.png")  # dial-turn has no sweep: not in the figure or table
     assert table.splitlines()[2:] == [
         "| box-close | cuda | - | 9000 | 0 | 0.900 | 0.0300 |",
         "| box-close | confidence | 0.9 | 10000 | 0 | 0.950 | 0.2000 |",
+        "| box-close | confidence | 0.999 | 10000 | 0 | 0.990 | 0.8000 |",
         "| box-close | bucket_confidence | 0.9 | 8000 | 2000 | 0.930 | 0.0500 |",
     ]
     assert (tmp_path / "surf.png").read_bytes()[:4] == b"\x89PNG"
+    kl, agreement = part1.tables_8_10(surf).split("\n\n")
+    # the paper's task order; ours at tau 0.999 and z 3.1 (dial-turn: the mean of two seeds), the paper's in brackets
+    assert kl.splitlines()[0] == "| KL to random pairs (Table 8) | box-close | dial-turn |"
+    assert kl.splitlines()[2:] == [
+        "| CS | 0.800 (0.317) | 0.340 (0.141) |", "| UF | - (0.029) | - (0.036) |",
+        "| BS+CS | - (0.013) | - (0.014) |", "| BS+UF (CUDA) | 0.030 (0.012) | 0.025 (0.014) |",
+    ]  # fmt: skip
+    assert agreement.splitlines()[2] == "| CS | 0.990 (0.985) | 0.980 (0.962) |"
 
 
 def test_cuda_kl_parts_shortfall_by_distance_and_margin():
