@@ -29,7 +29,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+sys.path.insert(0, str(Path(__file__).parent))
+from surf_threshold import score_model, write  # the grid's score ensemble; the CSV's atomic write
+
 KEYS = ["env", "seed", "variant"]
+VARIANTS = ("cuda", "buckets", "random", "cuda-centred")
 
 
 def shortfall_by_distance(aug) -> dict[str, float]:
@@ -48,8 +52,9 @@ def margin_vs_gap(aug) -> dict[str, float]:
     """Median filter margin z (u_a + u_b) of a candidate pair against the median gap of neighbouring bucket means."""
     means = np.array([aug.R_[aug.buckets_ == b].mean() for b in range(aug.k_)])
     gap = float(np.median(np.diff(means)))
-    margin = float(2 * aug.z * np.median(aug.u_))
-    return {"median_u": float(np.median(aug.u_)), "bucket_gap": gap, "margin": margin,
+    median_u = float(np.median(aug.u_))
+    margin = 2 * aug.z * median_u
+    return {"median_u": median_u, "bucket_gap": gap, "margin": margin,
             "margin_over_gap": margin / gap if gap else float("nan")}  # fmt: skip
 
 
@@ -72,9 +77,8 @@ def rows_for(env: str, seed: int, done: set) -> list[dict]:
     from sb3_pref.augment import AUGMENTERS
     from sb3_pref.augment.diagnostics import diagnose
 
-    sys.path.insert(0, str(Path(__file__).parent))
-    from surf_threshold import score_model
-
+    if all((env, str(seed), name) in done for name in VARIANTS):
+        return []
     ds, prefs, model = score_model(env, seed, 200)
     cuda = AUGMENTERS["cuda"](random_state=seed).fit(prefs, model, dataset=ds)
     variants = {
@@ -128,7 +132,7 @@ def markdown(table: pd.DataFrame, seed: int = 0) -> str:
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     for label, key in (("CUDA's filter margin 2 z median(u) / gap of neighbouring buckets", "margin_over_gap"),
                        ("share of median u² that is the members' offsets", "offset_share")):  # fmt: skip
-        cells = [f"{cell[(e, 'cuda')]._asdict()[key]:.2f}" if (e, "cuda") in cell else "-" for e in envs]
+        cells = [f"{getattr(cell[(e, 'cuda')], key):.2f}" if (e, "cuda") in cell else "-" for e in envs]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -150,10 +154,7 @@ def main(argv: list[str] | None = None) -> int:
             rows = rows_for(env, seed, done)
             if rows:
                 table = pd.concat([table, pd.DataFrame(rows)], ignore_index=True) if len(table) else pd.DataFrame(rows)
-                args.out.parent.mkdir(parents=True, exist_ok=True)
-                tmp = args.out.with_suffix(".tmp")
-                table.to_csv(tmp, index=False)
-                tmp.replace(args.out)
+                write(table, args.out)
     print(table.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     return 0
 

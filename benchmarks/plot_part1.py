@@ -210,9 +210,6 @@ def surf_figure(csv: Path, fig: Path) -> str:
     return "\n".join(lines)
 
 
-TABLE_METHODS = (("confidence", "CS"), ("uncertainty", "UF"), ("bucket_confidence", "BS+CS"), ("cuda", "BS+UF (CUDA)"))
-
-
 def tables_8_10(csv: Path, tau: float = 0.999) -> str:
     """Tables 8 (KL) and 10 (agreement) on every task in ``csv``: ours at ``tau`` (CS, BS+CS) and z = 3.1 (UF,
     BS+UF), the paper's in brackets; the mean over seeds where there are several."""
@@ -227,7 +224,8 @@ def tables_8_10(csv: Path, tau: float = 0.999) -> str:
     for metric, table, name in (("kl", paper.TABLE8, "KL to random pairs (Table 8)"),
                                 ("agreement", paper.TABLE10, "agreement with GT (Table 10)")):  # fmt: skip
         lines = [f"| {name} | " + " | ".join(envs) + " |", "|---|" + "---|" * len(envs)]
-        for method, label in TABLE_METHODS:
+        for method, label in paper.PAPER_LABELS.items():
+            label += " (CUDA)" if method == "cuda" else ""
             cells = []
             for env in envs:
                 v = t[(t.env == env) & (t.method == method)][metric]
