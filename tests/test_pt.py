@@ -57,8 +57,8 @@ def test_default_is_paper_faithful():
     assert (model.batch_size, model.n_epochs) == (32, 200)
     net = model._build(39, 4, 25)
     assert len(net.blocks) == 3 and net.embed_obs.out_features == 256 and net.pref.out_features == 2 * 256 + 1
-    # 500 pairs in batches of 32: 16 updates per epoch, 3,200 in all, 320 of warm-up
-    assert model._schedule_steps(500) == (3200, 320)
+    # 500 pairs in batches of 32: 200 epochs of 16 updates, 3,200 in all, 320 of warm-up
+    assert model._schedule_steps(500) == (200, 3200, 320)
 
 
 def test_gpt_mlp_is_relu():

@@ -235,12 +235,13 @@ class PTReward(BaseEstimator):
         ``add_decayed_weights`` followed by the scheduled learning rate."""
         return torch.optim.AdamW(net.parameters(), lr=self.learning_rate, weight_decay=self.weight_decay)
 
-    def _schedule_steps(self, n_train: int) -> tuple[int, int]:
-        """(total updates, warm-up updates): ``n_epochs * ceil(n_train / batch_size)`` and, as the PT code computes
-        it, ``int(n_epochs * warmup_fraction * steps_per_epoch)``, with the epochs ``max_steps`` allows."""
+    def _schedule_steps(self, n_train: int) -> tuple[int, int, int]:
+        """(epochs, total updates, warm-up updates): the epochs ``max_steps`` allows, ``n_epochs *
+        ceil(n_train / batch_size)`` and, as the PT code computes it, ``int(n_epochs * warmup_fraction *
+        steps_per_epoch)``."""
         per_epoch = -(-n_train // self.batch_size)
         n_epochs = _common.capped_epochs(self.n_epochs, self.max_steps, n_train, self.batch_size)
-        return n_epochs * per_epoch, int(n_epochs * self.warmup_fraction * per_epoch)
+        return n_epochs, n_epochs * per_epoch, int(n_epochs * self.warmup_fraction * per_epoch)
 
     def _epoch_end(self, epoch: int, net: nn.Module) -> None:
         """Called after each epoch's evaluation with the current network (a no-op; tests snapshot weights here)."""
@@ -291,8 +292,7 @@ class PTReward(BaseEstimator):
         n_train = len(train_idx)
         train_idx_t = torch.as_tensor(train_idx, device=device)
         mu_train = mu[train_idx_t]
-        total_steps, warmup_steps = self._schedule_steps(n_train)
-        n_epochs = _common.capped_epochs(self.n_epochs, self.max_steps, n_train, self.batch_size)
+        n_epochs, total_steps, warmup_steps = self._schedule_steps(n_train)
 
         with torch.random.fork_rng(devices=self._rng_devices(device)):
             torch.manual_seed(seed)
