@@ -771,3 +771,22 @@ def test_reward_free_algorithms_resume_to_the_uninterrupted_weights(env_dirs, tm
     with np.load(runs["whole"] / "evaluations.npz") as x, np.load(runs["killed"] / "evaluations.npz") as y:
         np.testing.assert_array_equal(x["results"], y["results"])
         np.testing.assert_array_equal(x["timesteps"], [15, 30, 45])
+
+
+def test_benchmark_worker_lines_are_single_writes(monkeypatch):
+    """A worker thread's message is one write, text and newline together, so two workers' lines cannot run into
+    each other (print writes them apart: 18 Dec's queue log had "...seed 1 again[benchmark] ... resuming it")."""
+    bench = _load_zoo("benchmark")
+    writes = []
+
+    class Out:
+        def write(self, text):
+            writes.append(text)
+
+        def flush(self):
+            pass
+
+    monkeypatch.setattr(bench.sys, "stdout", Out())
+    bench._say("[benchmark] a")
+    bench._say("[benchmark] b")
+    assert writes == ["[benchmark] a\n", "[benchmark] b\n"]

@@ -235,6 +235,13 @@ def make_jobs(args: argparse.Namespace) -> list[Job]:
     return jobs
 
 
+def _say(line: str) -> None:
+    """Print ``line`` in one write: ``print`` writes its text and its newline apart, so the lines of two worker
+    threads could run together."""
+    sys.stdout.write(line + "\n")
+    sys.stdout.flush()
+
+
 def run_job(job: Job, threads: int = 1) -> dict[str, Any]:
     """Run one zoo/train.py process; its output goes to ``<folder>/train.log``.
 
@@ -253,11 +260,11 @@ def run_job(job: Job, threads: int = 1) -> dict[str, Any]:
         argv = ["--resume", str(killed[-1])]
         if "--verbose" in job.argv[:-1]:
             argv += ["--verbose", job.argv[job.argv.index("--verbose") + 1]]
-        print(f"[benchmark] {killed[-1]} was killed; resuming it", flush=True)
+        _say(f"[benchmark] {killed[-1]} was killed; resuming it")
     else:
         for run in killed:  # a killed run's folder without a resume point: kept for inspection, never aggregated
-            print(f"[benchmark] {run} is incomplete (its run was killed); running {job.env} {job.method} "
-                  f"seed {job.seed} again", flush=True)  # fmt: skip
+            _say(f"[benchmark] {run} is incomplete (its run was killed); running {job.env} {job.method} "
+                 f"seed {job.seed} again")  # fmt: skip
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
     t0 = time.perf_counter()
     try:
