@@ -60,6 +60,9 @@ if [ ! -f "$LIRE_DIR/button-press-topdown.npz" ]; then
 fi
 bench --envs button-press-topdown --methods gt mr-linear cuda --seeds 0 1 2 3 4 --out "$LOGS/lire-bpt" \
     --dataset-dir "$LIRE_DIR" --publish docs/benchmark/lire_bpt --train-args -conf iql_grid
+step "LiRE-style button-press-topdown: GT to 300k IQL steps (does GT fail there for the budget or for the data?)"
+bench --envs button-press-topdown --methods gt --seeds 0 --out "$LOGS/lire-budget" --dataset-dir "$LIRE_DIR" \
+    --publish docs/benchmark/lire_budget --train-args -conf iql_budget
 step "walker-walk x 3 seeds"
 bench --envs walker-walk --methods gt mr-linear cuda --seeds 0 1 2 --out "$LOGS/walker-walk" \
     --publish docs/benchmark/walker_walk --train-args -conf iql_grid
