@@ -48,6 +48,35 @@ def test_from_episodes_offsets_returns_and_successes():
     assert ds.summary()["episodes"] == 10
 
 
+def _episodes_with(returns, successes, n=10):
+    """Episodes of ``n`` steps whose GT returns and any-step successes are the given ones."""
+    eps = []
+    for ret, ok in zip(returns, successes, strict=True):
+        eps.append({"observations": np.zeros((n, 2)), "actions": np.zeros((n, 1)), "rewards": np.full(n, ret / n),
+                    "next_observations": np.zeros((n, 2)), "timeouts": np.r_[np.zeros(n - 1), 1.0],
+                    "successes": np.r_[np.zeros(n - 1), float(ok)]})  # fmt: skip
+    return OfflineDataset.from_episodes(eps, metadata={"name": "toy"})
+
+
+def test_return_success_figures_say_whether_the_return_ranks_successes_first():
+    # 20 episodes: the 2 best returns fail and successes sit in the middle (a shaped reward that pays for hovering)
+    returns = np.arange(20.0)
+    successes = np.isin(np.arange(20), [8, 9, 10, 11])
+    fig = _episodes_with(returns, successes).return_success_figures(top=0.1)
+    assert fig["success_among_top_returns"] == 0.0  # episodes 18 and 19
+    expected = np.corrcoef(returns, successes)[0, 1]
+    assert fig["return_success_correlation"] == pytest.approx(expected, abs=1e-6) and abs(expected) < 0.05
+    # successes are the best returns: all of the top share succeeds and the correlation is high
+    ranked = _episodes_with(returns, np.arange(20) >= 16)
+    card = ranked.summary()
+    assert card["success_among_top_returns"] == 1.0
+    assert card["return_success_correlation"] == pytest.approx(np.corrcoef(returns, np.arange(20) >= 16)[0, 1], abs=1e-6)
+    assert card["return_success_correlation"] > 0.6
+    assert ranked.return_success_figures(top=0.5)["success_among_top_returns"] == 0.4  # 4 of the top 10
+    # no success (or all): no correlation to give
+    assert _episodes_with(returns, np.zeros(20, bool)).summary()["return_success_correlation"] is None
+
+
 def test_splits_follow_the_paper():
     ds = make_dataset(lengths=[30] * 20)
     np.testing.assert_array_equal(ds.split_episodes("train"), [0, 1, 2, 3, 5, 6, 7, 8, 10, 11, 12, 13, 15, 16, 17, 18])

@@ -1,5 +1,5 @@
-"""The scripts of benchmarks/ (plot_benchmark, plot_speed, plot_cuda_heatmap, plot_part1, cuda_kl_parts) and their
-figures."""
+"""The scripts of benchmarks/ (plot_benchmark, plot_speed, plot_cuda_heatmap, plot_part1, cuda_kl_parts,
+dataset_quality) and their figures."""
 
 from __future__ import annotations
 
@@ -190,3 +190,21 @@ def test_cuda_kl_parts_shortfall_by_distance_and_margin():
         "| CUDA's filter margin 2 z median(u) / gap of neighbouring buckets | 2.50 | 0.50 |",
         "| share of median u² that is the members' offsets | 0.60 | 0.10 |",
     ]  # fmt: skip
+
+
+def test_dataset_quality_table(tmp_path, capsys):
+    from sb3_pref.data import OfflineDataset
+
+    eps = []
+    for ret, ok in [(1.0, False), (2.0, True), (3.0, False), (4.0, True)]:
+        eps.append({"observations": np.zeros((5, 2)), "actions": np.zeros((5, 1)), "rewards": np.full(5, ret / 5),
+                    "next_observations": np.zeros((5, 2)), "timeouts": np.r_[np.zeros(4), 1.0],
+                    "successes": np.r_[np.zeros(4), float(ok)]})  # fmt: skip
+    path = OfflineDataset.from_episodes(eps, metadata={"name": "toy", "env": "toy-env"}).save(tmp_path / "toy.npz")
+    script = _load("dataset_quality")
+    assert script.main([str(path)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    corr = np.corrcoef([1, 2, 3, 4], [0, 1, 0, 1])[0, 1]
+    assert len(lines) == 3 and lines[2] == f"| toy-env | toy.npz | 4 | 0.500 | 3 | 2 | 1.00 | {corr:.2f} |"
+    assert script.main([str(tmp_path / "missing.npz")]) == 2
+    assert capsys.readouterr().err == f"dataset_quality.py: error: {tmp_path / 'missing.npz'}: file not found\n"

@@ -301,6 +301,21 @@ class OfflineDataset:
             "episode_length": {"min": int(self.episode_lengths.min()), "max": int(self.episode_lengths.max())},
             "return": {"min": float(ret.min()), "median": float(np.median(ret)), "max": float(ret.max())},
             "success_fraction": float(self.episode_successes.mean()),
+            **self.return_success_figures(),
+        }
+
+    def return_success_figures(self, top: float = 0.1) -> dict[str, float | None]:
+        """How well the ground-truth return ranks the successful episodes first, which is what a return-maximising
+        learner (IQL on the GT reward) needs from the data: the success fraction of the ``top`` share of episodes by
+        return, and the correlation of episode return with success (point-biserial; None when every episode
+        succeeds or none does)."""
+        ret, success = self.episode_returns, self.episode_successes
+        n_top = max(1, round(top * self.n_episodes))
+        best = np.argsort(-ret, kind="stable")[:n_top]
+        spread = success.any() and not success.all() and ret.std() > 0
+        return {
+            "success_among_top_returns": float(success[best].mean()),
+            "return_success_correlation": float(np.corrcoef(ret, success)[0, 1]) if spread else None,
         }
 
     # ------------------------------------------------------------------ persistence
