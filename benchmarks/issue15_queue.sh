@@ -16,29 +16,10 @@ TASKS=(box-close button-press-topdown button-press-topdown-wall dial-turn drawer
 step() { echo "[queue] $(date -u +%H:%M:%S) $*"; }
 bench() { python zoo/benchmark.py "${DRY[@]}" --git-commit --n-jobs 2 --threads 1 "$@"; }  # "$@" ends with --train-args
 
-# 1. The two SAC datasets, collected in the background (one core each) while grid seed 0 runs: LiRE-style
-#    button-press-topdown (3 SAC runs, each SAC's replay buffer until its success rate reaches 50 %, at most 100k
-#    transitions, concatenated as LiRE's; each run is cached, so a killed collection restarts at its run) and
-#    walker-walk (the default 100k-step SAC buffer, which the benchmark would otherwise collect before starting any
-#    walker-walk run). The machine is oversubscribed until they finish, but no core waits.
-COLLECT=()
-if [ ${#DRY[@]} -eq 0 ]; then
-    step "datasets (background)"
-    if [ ! -f "$LIRE_DIR/button-press-topdown.npz" ]; then
-        OMP_NUM_THREADS=1 python -m sb3_pref.cli collect --env button-press-topdown --source sac --steps 100000 \
-            --until-success 0.5 --keep-last 100000 --runs 3 --seed 0 --out "$LIRE_DIR/button-press-topdown.npz" \
-            --no-progress > "$LOGS/collect-lire-bpt.log" 2>&1 &
-        COLLECT+=($!)
-    fi
-    OMP_NUM_THREADS=1 python -m sb3_pref.cli collect --env walker-walk --seed 0 --no-progress \
-        > "$LOGS/collect-walker-walk.log" 2>&1 &
-    COLLECT+=($!)
-fi
-
 # 2. The paper's rows (GT, MR-linear, confidence, CUDA) before the MR-exp rows everywhere, since the issue cuts the
-#    MR-exp rows first and seeds (down to 3) second: grid seed 0 (paper's rows), Tables 8 / 10, the LiRE-style task
-#    and walker-walk, grid seeds 1-2 (paper's rows, seed 1 on every task before seed 2), then the MR-exp rows of
-#    seeds 0-2.
+#    MR-exp rows first and seeds (down to 3) second: grid seed 0 (paper's rows), Tables 8 / 10, grid seed 1 (paper's
+#    rows), grid seed 2 (paper's rows) with the SAC datasets collected beside it, the LiRE-style task and
+#    walker-walk, then the MR-exp rows of seeds 0-2.
 # Two runs at a time start in this order: confidence and CUDA need the same score ensemble (7 x MR-exp, ~10 min of a
 # core), so they are kept two places apart; CUDA then starts after confidence has cached it instead of fitting it
 # again side by side.
@@ -51,6 +32,29 @@ step "Tables 8 and 10 on every task (CS, UF, BS+CS, BS+UF; the score ensembles c
 [ ${#DRY[@]} -eq 0 ] && python benchmarks/surf_threshold.py --envs "${TASKS[@]}" --seeds 0 --taus 0.999 \
     > "$LOGS/surf_threshold.log" 2>&1 && git add benchmarks/results/surf_threshold.csv \
     && git commit -q -m "benchmark: Tables 8 and 10 rows on the 8 tasks" -- benchmarks/results/surf_threshold.csv
+step "grid seed 1, the paper's rows (every task's seed 1 before the SAC datasets: the aggregate's intervals need it)"
+grid --methods "${PAPER_ROWS[@]}" --seeds 1
+# The two SAC datasets, collected in the background (one core each) while grid seed 2 runs: LiRE-style
+#    button-press-topdown (3 SAC runs, each SAC's replay buffer until its success rate reaches 50 %, at most 100k
+#    transitions, concatenated as LiRE's; each run is cached, so a killed collection restarts at its run) and
+#    walker-walk (the default 100k-step SAC buffer, which the benchmark would otherwise collect before starting any
+#    walker-walk run). The machine is oversubscribed until they finish, but no core waits.
+COLLECT=()
+if [ ${#DRY[@]} -eq 0 ]; then
+    step "SAC datasets (background)"
+    if [ ! -f "$LIRE_DIR/button-press-topdown.npz" ]; then
+        OMP_NUM_THREADS=1 python -m sb3_pref.cli collect --env button-press-topdown --source sac --steps 100000 \
+            --until-success 0.5 --keep-last 100000 --runs 3 --seed 0 --out "$LIRE_DIR/button-press-topdown.npz" \
+            --no-progress > "$LOGS/collect-lire-bpt.log" 2>&1 &
+        COLLECT+=($!)
+    fi
+    OMP_NUM_THREADS=1 python -m sb3_pref.cli collect --env walker-walk --seed 0 --no-progress \
+        > "$LOGS/collect-walker-walk.log" 2>&1 &
+    COLLECT+=($!)
+fi
+
+step "grid seed 2, the paper's rows"
+grid --methods "${PAPER_ROWS[@]}" --seeds 2
 [ ${#COLLECT[@]} -gt 0 ] && { step "waiting for the datasets"; wait "${COLLECT[@]}"; }
 step "LiRE-style button-press-topdown x 5 seeds"
 # --dataset-dir falls back to the scripted dataset when the file is missing: never publish that as this task
@@ -66,8 +70,6 @@ bench --envs button-press-topdown --methods gt --seeds 0 --out "$LOGS/lire-budge
 step "walker-walk x 3 seeds"
 bench --envs walker-walk --methods gt mr-linear cuda --seeds 0 1 2 --out "$LOGS/walker-walk" \
     --publish docs/benchmark/walker_walk --train-args -conf iql_grid
-step "grid seeds 1-2, the paper's rows"
-grid --methods "${PAPER_ROWS[@]}" --seeds 1 2
 step "grid seeds 0-2, the MR-exp rows"
 grid --methods "${MR_EXP_ROWS[@]}" --seeds 0 1 2
 

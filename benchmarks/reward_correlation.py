@@ -3,7 +3,10 @@
 For every finished run of a ``zoo/benchmark.py`` output folder that saved a reward model (``reward_model.pt``:
 MR-linear, MR-exp, PT, OPRL), relabels the run's own dataset (as ``config.yml`` resolves it, from the
 ``$SB3_PREF_DATA`` cache) with that model and correlates the per-step rewards with the GT rewards over all
-episodes. Writes ``<out>/reward_correlation.csv`` and prints mean +/- std over seeds per task and method.
+episodes. It also gives how well the learned return ranks the successful episodes first (the success fraction of
+the 10 % of episodes with the highest learned return, and the correlation of learned return with success;
+``OfflineDataset.return_success_figures``, the dataset card's figures for the GT return). Writes
+``<out>/reward_correlation.csv`` and prints mean +/- std over seeds per task and method.
 
     python benchmarks/reward_correlation.py --out logs/benchmark-other
 """
@@ -20,7 +23,7 @@ import yaml
 from sb3_pref import pipeline as pl
 from sb3_pref.reward.ensemble import RewardEnsemble
 from sb3_pref.reward.pt import PTReward
-from sb3_pref.reward.relabel import pearson
+from sb3_pref.reward.relabel import pearson, relabel
 from sb3_pref.utils import atomic_path
 
 
@@ -55,12 +58,16 @@ def main(argv: list[str] | None = None) -> int:
         kind = config["reward"].get("model", "mr-linear")
         model = (PTReward if kind == "pt" else RewardEnsemble).load(run / "reward_model.pt", device="cpu")
         r = pearson(datasets[key], model)
-        rows.append({"env": env, "method": method, "seed": seed, "reward_model": kind, "pearson": r, "run": str(run)})
-        print(f"{env} {method} seed {seed}: Pearson {r:.3f}", flush=True)
+        ranks = datasets[key].return_success_figures(rewards=relabel(datasets[key], model))
+        rows.append({"env": env, "method": method, "seed": seed, "reward_model": kind, "pearson": r, **ranks,
+                     "run": str(run)})  # fmt: skip
+        print(f"{env} {method} seed {seed}: Pearson {r:.3f}, success among the top 10 % learned returns "
+              f"{ranks['success_among_top_returns']:.2f}", flush=True)  # fmt: skip
     table = pd.DataFrame(rows)
     with atomic_path(out / "reward_correlation.csv") as tmp:
         table.to_csv(tmp, index=False)
-    summary = table.groupby(["env", "method"])["pearson"].agg(["mean", "std", "count"]).round(3)
+    columns = ["pearson", "success_among_top_returns", "return_success_correlation"]
+    summary = table.groupby(["env", "method"])[columns].agg(["mean", "std"]).round(3)
     print(summary.to_string())
     print(f"-> {out / 'reward_correlation.csv'}")
     return 0

@@ -75,6 +75,12 @@ def test_return_success_figures_say_whether_the_return_ranks_successes_first():
     assert ranked.return_success_figures(top=0.5)["success_among_top_returns"] == 0.4  # 4 of the top 10
     # no success (or all): no correlation to give
     assert _episodes_with(returns, np.zeros(20, bool)).summary()["return_success_correlation"] is None
+    # another per-step reward (a learned one) ranks the episodes instead of the GT return
+    ds = _episodes_with(returns, successes)
+    learned = np.repeat(np.where(successes, 100.0, returns), 10) / 10  # pays the successes most
+    assert ds.return_success_figures(rewards=learned)["success_among_top_returns"] == 1.0
+    with pytest.raises(DataError, match=r"rewards: expected shape \(200,\), got \(199,\)"):
+        ds.return_success_figures(rewards=learned[:-1])
 
 
 def test_splits_follow_the_paper():

@@ -304,12 +304,19 @@ class OfflineDataset:
             **self.return_success_figures(),
         }
 
-    def return_success_figures(self, top: float = 0.1) -> dict[str, float | None]:
-        """How well the ground-truth return ranks the successful episodes first, which is what a return-maximising
-        learner (IQL on the GT reward) needs from the data: the success fraction of the ``top`` share of episodes by
-        return, and the correlation of episode return with success (point-biserial; None when every episode
-        succeeds or none does)."""
-        ret, success = self.episode_returns, self.episode_successes
+    def return_success_figures(self, top: float = 0.1, rewards: np.ndarray | None = None) -> dict[str, float | None]:
+        """How well the ground-truth return (or the return of per-step ``rewards``, e.g. a learned reward's) ranks
+        the successful episodes first, which is what a return-maximising learner (IQL) needs from the data: the
+        success fraction of the ``top`` share of episodes by return, and the correlation of episode return with
+        success (point-biserial; None when every episode succeeds or none does)."""
+        success = self.episode_successes
+        if rewards is None:
+            ret = self.episode_returns
+        else:
+            rewards = np.asarray(rewards, dtype=np.float64)
+            if rewards.shape != (len(self),):
+                raise DataError(f"rewards: expected shape ({len(self)},), got {rewards.shape}")
+            ret = np.add.reduceat(rewards, self.episode_starts[:-1])
         n_top = max(1, round(top * self.n_episodes))
         best = np.argsort(-ret, kind="stable")[:n_top]
         spread = success.any() and not success.all() and ret.std() > 0
