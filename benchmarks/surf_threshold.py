@@ -49,12 +49,13 @@ def rows_for(env: str, seed: int, taus: list[float], done: set, score_epochs: in
     from sb3_pref.augment import AUGMENTERS
     from sb3_pref.augment.diagnostics import diagnose
 
-    ds, prefs, model = score_model(env, seed, score_epochs)
     todo = [("cuda", None), ("uncertainty", None)] + [(m, t) for t in taus for m in ("confidence", "bucket_confidence")]
+    todo = [(m, t) for m, t in todo if (env, str(seed), m, str(t)) not in done]
+    if not todo:  # the score ensemble costs ~10 min; skip it when every row is already in the csv
+        return []
+    ds, prefs, model = score_model(env, seed, score_epochs)
     rows = []
     for method, tau in todo:
-        if (env, str(seed), method, str(tau)) in done:
-            continue
         kwargs = {} if tau is None else {"tau": tau}
         aug = AUGMENTERS[method](random_state=seed, **kwargs).fit(prefs, model, dataset=ds)
         d = diagnose(aug, ds)

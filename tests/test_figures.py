@@ -208,3 +208,25 @@ def test_dataset_quality_table(tmp_path, capsys):
     assert len(lines) == 3 and lines[2] == f"| toy-env | toy.npz | 4 | 0.500 | 3 | 2 | 1.00 | {corr:.2f} |"
     assert script.main([str(tmp_path / "missing.npz")]) == 2
     assert capsys.readouterr().err == f"dataset_quality.py: error: {tmp_path / 'missing.npz'}: file not found\n"
+
+
+def test_surf_threshold_skips_the_score_ensemble_when_every_row_is_in_the_csv(tmp_path, monkeypatch):
+    surf = _load("surf_threshold")
+    calls = []
+
+    def score_model(*args):
+        calls.append(args)
+        raise RuntimeError("fit")
+
+    monkeypatch.setattr(surf, "score_model", score_model)
+    rows = [
+        {"env": "dial-turn", "seed": 0, "method": m, "tau": t}
+        for m, t in [("cuda", None), ("uncertainty", None), ("confidence", 0.9), ("bucket_confidence", 0.9)]
+    ]
+    out = tmp_path / "surf.csv"
+    pd.DataFrame(rows).to_csv(out, index=False)
+    assert surf.main(["--envs", "dial-turn", "--seeds", "0", "--taus", "0.9", "--out", str(out)]) == 0
+    assert calls == []
+    with pytest.raises(RuntimeError, match="fit"):  # one row missing: the ensemble is fitted
+        surf.main(["--envs", "dial-turn", "--seeds", "0", "--taus", "0.9", "0.99", "--out", str(out)])
+    assert len(calls) == 1
