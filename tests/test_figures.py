@@ -1,5 +1,5 @@
 """The scripts of benchmarks/ (plot_benchmark, plot_speed, plot_cuda_heatmap, plot_part1, cuda_kl_parts,
-dataset_quality) and their figures."""
+dataset_quality, reward_correlation, surf_threshold) and their figures."""
 
 from __future__ import annotations
 
@@ -230,3 +230,47 @@ def test_surf_threshold_skips_the_score_ensemble_when_every_row_is_in_the_csv(tm
     with pytest.raises(RuntimeError, match="fit"):  # one row missing: the ensemble is fitted
         surf.main(["--envs", "dial-turn", "--seeds", "0", "--taus", "0.9", "0.99", "--out", str(out)])
     assert len(calls) == 1
+
+
+def test_reward_correlation_scores_each_runs_own_model_on_its_dataset(tmp_path, capsys, one_thread):
+    import yaml
+
+    from sb3_pref.data import OfflineDataset
+    from sb3_pref.data.teacher import ScriptedTeacher
+    from sb3_pref.reward.ensemble import RewardEnsemble
+    from sb3_pref.reward.relabel import pearson, relabel
+
+    rng = np.random.default_rng(0)
+    eps = []
+    for _ in range(24):
+        obs = rng.normal(size=(20, 3)).astype(np.float32)
+        obs[:, 0] += rng.uniform(-1, 1)
+        eps.append({"observations": obs, "actions": rng.normal(size=(20, 2)), "rewards": obs[:, 0] + 1.0,
+                    "next_observations": obs, "timeouts": np.r_[np.zeros(19), 1.0],
+                    "successes": np.full(20, float(obs[:, 0].mean() > 0))})  # fmt: skip
+    ds = OfflineDataset.from_episodes(eps, metadata={"env": "toy-env"})
+    path = ds.save(tmp_path / "toy.npz")
+    prefs = ScriptedTeacher(segment_length=5).sample(ds, 30, 5, seed=0)
+    models = [RewardEnsemble(n_members=2, n_epochs=s + 1, random_state=s).fit(prefs) for s in (0, 1)]
+    out = tmp_path / "bench"
+    for method, seed, model in [("mr-linear", 0, models[0]), ("mr-linear", 1, models[1]), ("gt", 0, None)]:
+        run = out / "runs" / "toy-env" / method / f"seed_{seed}" / "abc" / "0"
+        run.mkdir(parents=True)
+        (run / "summary.json").write_text("{}")
+        (run / "config.yml").write_text(yaml.safe_dump({"dataset": str(path), "reward": {"model": "mr-linear"}}))
+        if model is not None:
+            model.save(run / "reward_model.pt")
+    script = _load("reward_correlation")
+    assert script.main(["--out", str(out)]) == 0
+    table = pd.read_csv(out / "reward_correlation.csv")
+    assert list(zip(table.method, table.seed, strict=True)) == [("mr-linear", 0), ("mr-linear", 1)]  # gt saved no model
+    for row, model in zip(table.itertuples(), models, strict=True):
+        assert row.pearson == pytest.approx(pearson(ds, model), abs=1e-6)
+        figures = ds.return_success_figures(rewards=relabel(ds, model))
+        assert row.success_among_top_returns == pytest.approx(figures["success_among_top_returns"])
+        assert row.return_success_correlation == pytest.approx(figures["return_success_correlation"], abs=1e-6)
+    assert table.pearson[0] != pytest.approx(table.pearson[1], abs=1e-6)
+    capsys.readouterr()
+    assert script.main(["--out", str(tmp_path / "empty")]) == 2
+    msg = f"reward_correlation.py: error: no finished run with a reward_model.pt under {tmp_path / 'empty' / 'runs'}\n"
+    assert capsys.readouterr().err == msg
