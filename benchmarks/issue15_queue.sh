@@ -3,8 +3,12 @@
 # "Issue 15, part 2"). Every step is resumable: a published run is skipped, a killed run continues from its last
 # resume point (same machine), a dataset already collected is loaded. Run it from the repo root in the README's
 # venv; each finished run is committed under docs/benchmark/<grid>/ as it completes.
-#   bash benchmarks/issue15_queue.sh            # everything left, two runs at a time
-#   bash benchmarks/issue15_queue.sh --dry-run  # what each step would run
+# Nothing on a session's machine outlives it, so the steps that need a SAC dataset (which must be collected again on
+# a fresh machine, and cannot resume mid-run elsewhere) start only when the session has time left for the whole step:
+# QUEUE_DEADLINE (any `date -d` time, e.g. 23:20) says when the session ends; unset, every step runs.
+#   bash benchmarks/issue15_queue.sh                        # everything left, two runs at a time
+#   QUEUE_DEADLINE=23:20 bash benchmarks/issue15_queue.sh   # the same, skipping a dataset step that would not finish
+#   bash benchmarks/issue15_queue.sh --dry-run              # what each step would run
 set -uo pipefail
 DRY=()
 [ "${1:-}" = "--dry-run" ] && DRY=(--dry-run)
@@ -15,11 +19,24 @@ mkdir -p "$LOGS" "$LIRE_DIR"
 TASKS=(box-close button-press-topdown button-press-topdown-wall dial-turn drawer-open lever-pull sweep sweep-into)
 step() { echo "[queue] $(date -u +%H:%M:%S) $*"; }
 bench() { python zoo/benchmark.py "${DRY[@]}" --git-commit --n-jobs 2 --threads 1 "$@"; }  # "$@" ends with --train-args
+DEADLINE=""
+if [ -n "${QUEUE_DEADLINE:-}" ]; then
+    DEADLINE=$(date -d "$QUEUE_DEADLINE" +%s) || { echo "QUEUE_DEADLINE: not a time: $QUEUE_DEADLINE" >&2; exit 2; }
+fi
+fits() {  # fits MINUTES "what": true when the session has MINUTES left (always without QUEUE_DEADLINE)
+    [ -z "$DEADLINE" ] && return 0
+    local left=$(( (DEADLINE - $(date +%s)) / 60 ))
+    [ "$left" -ge "$1" ] && return 0
+    step "skipped for this session: $2 needs about $1 min, $left min left"
+    return 1
+}
+pending() { python zoo/benchmark.py --dry-run "$@" | grep -c '^\[pending\]'; }  # runs not yet published
 
 # 2. The paper's rows (GT, MR-linear, confidence, CUDA) before the MR-exp rows everywhere, since the issue cuts the
 #    MR-exp rows first and seeds (down to 3) second: grid seed 0 (paper's rows), Tables 8 / 10, grid seed 1 (paper's
-#    rows), grid seed 2 (paper's rows) with the SAC datasets collected beside it, the LiRE-style task and
-#    walker-walk, then the MR-exp rows of seeds 0-2.
+#    rows), the LiRE-style task (its SAC dataset and the 5 seeds' runs, when the session has time for them; else
+#    after grid seed 2), grid seed 2 (paper's rows), walker-walk (its dataset and runs, when there is time), then the
+#    MR-exp rows of seeds 0-2.
 # Two runs at a time start in this order: confidence and CUDA need the same score ensemble (7 x MR-exp, ~10 min of a
 # core), so they are kept two places apart; CUDA then starts after confidence has cached it instead of fitting it
 # again side by side.
@@ -34,42 +51,79 @@ step "Tables 8 and 10 on every task (CS, UF, BS+CS, BS+UF; the score ensembles c
     && git commit -q -m "benchmark: Tables 8 and 10 rows on the 8 tasks" -- benchmarks/results/surf_threshold.csv
 step "grid seed 1, the paper's rows (every task's seed 1 before the SAC datasets: the aggregate's intervals need it)"
 grid --methods "${PAPER_ROWS[@]}" --seeds 1
-# The two SAC datasets, collected in the background (one core each) while grid seed 2 runs: LiRE-style
-#    button-press-topdown (3 SAC runs, each SAC's replay buffer until its success rate reaches 50 %, at most 100k
-#    transitions, concatenated as LiRE's; each run is cached, so a killed collection restarts at its run) and
-#    walker-walk (the default 100k-step SAC buffer, which the benchmark would otherwise collect before starting any
-#    walker-walk run). The machine is oversubscribed until they finish, but no core waits.
-COLLECT=()
-if [ ${#DRY[@]} -eq 0 ]; then
-    step "SAC datasets (background)"
-    if [ ! -f "$LIRE_DIR/button-press-topdown.npz" ]; then
-        OMP_NUM_THREADS=1 python -m sb3_pref.cli collect --env button-press-topdown --source sac --steps 100000 \
-            --until-success 0.5 --keep-last 100000 --runs 3 --seed 0 --out "$LIRE_DIR/button-press-topdown.npz" \
-            --no-progress > "$LOGS/collect-lire-bpt.log" 2>&1 &
-        COLLECT+=($!)
+# The LiRE-style button-press-topdown buffer: 3 SB3 SAC runs (seeds 0-2), each until its success rate reaches 50 %,
+# at most 100k transitions, concatenated as LiRE's (docs/benchmark.md). The runs are collected side by side (three
+# processes on the 2 cores, about 70 min; one after another took about 3.5 h of one core, more than a session), each
+# into its own cache entry, which `--runs 3` then concatenates. Seeds 0-3 were published on the buffer of 17 Dec;
+# the check below stops before publishing on any other (whether seeded SAC repeats it on a fresh machine is untested).
+LIRE=(--envs button-press-topdown --dataset-dir "$LIRE_DIR")
+LIRE_RUNS=(--methods gt mr-linear cuda --seeds 0 1 2 3 4 --out "$LOGS/lire-bpt" --publish docs/benchmark/lire_bpt)
+LIRE_BUDGET=(--methods gt --seeds 0 --out "$LOGS/lire-budget" --publish docs/benchmark/lire_budget)
+SAC_LIRE=(--env button-press-topdown --source sac --steps 100000 --until-success 0.5 --keep-last 100000 --no-progress)
+lire_dataset() {
+    [ -f "$LIRE_DIR/button-press-topdown.npz" ] && return 0
+    step "LiRE-style dataset: 3 SAC runs side by side"
+    local pids=()
+    for s in 0 1 2; do
+        OMP_NUM_THREADS=1 python -m sb3_pref.cli collect "${SAC_LIRE[@]}" --seed $s > "$LOGS/collect-lire-bpt-s$s.log" 2>&1 &
+        pids+=($!)
+    done
+    wait "${pids[@]}"
+    python -m sb3_pref.cli collect "${SAC_LIRE[@]}" --runs 3 --seed 0 --out "$LIRE_DIR/button-press-topdown.npz" \
+        > "$LOGS/collect-lire-bpt.log" 2>&1 || { step "LiRE-style dataset failed: $LOGS/collect-lire-bpt.log"; return 1; }
+    # the buffer of 17 Dec (docs/benchmark.md): 266,500 transitions, 533 episodes, 19 of them succeeding
+    python - "$LIRE_DIR/button-press-topdown.card.json" <<'PY' || { step "not the buffer seeds 0-3 ran on: not publishing"; return 1; }
+import json, sys
+card = json.load(open(sys.argv[1]))
+found = (card["transitions"], card["episodes"], round(card["success_fraction"] * card["episodes"]))
+print("[queue] LiRE-style dataset (transitions, episodes, succeeding):", found)
+sys.exit(found != (266500, 533, 19))
+PY
+}
+lire() {  # the 5 seeds' runs left, with GT to 300k IQL steps beside them when the session has time for both
+    local runs budget
+    runs=$(pending "${LIRE[@]}" "${LIRE_RUNS[@]}" --train-args -conf iql_grid)
+    budget=$(pending "${LIRE[@]}" "${LIRE_BUDGET[@]}" --train-args -conf iql_budget)
+    [ "$runs" -eq 0 ] && [ "$budget" -eq 0 ] && return 0
+    [ ! -f "$LIRE_DIR/button-press-topdown.npz" ] && ! fits 130 "the LiRE-style dataset and its runs" && return 0
+    if [ ${#DRY[@]} -eq 0 ]; then lire_dataset || return 1; fi
+    step "LiRE-style button-press-topdown x 5 seeds ($runs runs left); GT to 300k IQL steps ($budget left: does GT fail there for the budget or for the data?)"
+    if [ "$budget" -gt 0 ] && [ "$runs" -gt 0 ] && fits 95 "GT to 300k steps beside the 5 seeds' runs"; then
+        bench "${LIRE[@]}" "${LIRE_BUDGET[@]}" --n-jobs 1 --train-args -conf iql_budget &
+        local side=$!
+        bench "${LIRE[@]}" "${LIRE_RUNS[@]}" --n-jobs 1 --train-args -conf iql_grid
+        wait $side
+    else
+        [ "$runs" -gt 0 ] && bench "${LIRE[@]}" "${LIRE_RUNS[@]}" --train-args -conf iql_grid
+        [ "$budget" -gt 0 ] && fits 95 "GT to 300k steps" && bench "${LIRE[@]}" "${LIRE_BUDGET[@]}" --train-args -conf iql_budget
     fi
-    OMP_NUM_THREADS=1 python -m sb3_pref.cli collect --env walker-walk --seed 0 --no-progress \
-        > "$LOGS/collect-walker-walk.log" 2>&1 &
-    COLLECT+=($!)
-fi
+    return 0
+}
+# walker-walk: the default 100k-step SAC buffer (one SB3 SAC run, about 77 min of one core beside other jobs), then
+# GT, MR-linear and CUDA x 3 seeds
+WALKER=(--envs walker-walk --methods gt mr-linear cuda --seeds 0 1 2 --out "$LOGS/walker-walk" --publish docs/benchmark/walker_walk)
+walker() {
+    local runs
+    runs=$(pending "${WALKER[@]}" --train-args -conf iql_grid)
+    [ "$runs" -eq 0 ] && return 0
+    python -c "import sys; from sb3_pref.data.collect import dataset_path as p; sys.exit(not p('walker-walk', 'sac', None, 100000, 0).exists())" \
+        || fits 150 "the walker-walk dataset and its runs" || return 0
+    if [ ${#DRY[@]} -eq 0 ]; then
+        step "walker-walk dataset (collected or loaded)"
+        OMP_NUM_THREADS=2 python -m sb3_pref.cli collect --env walker-walk --seed 0 --no-progress \
+            > "$LOGS/collect-walker-walk.log" 2>&1 || { step "walker-walk dataset failed: $LOGS/collect-walker-walk.log"; return 1; }
+    fi
+    step "walker-walk x 3 seeds ($runs runs left)"
+    bench "${WALKER[@]}" --train-args -conf iql_grid
+}
 
+# At the start of a session (after grid seed 1) the LiRE-style step has the time it needs; later in a session it is
+# skipped and tried again after grid seed 2.
+lire
 step "grid seed 2, the paper's rows"
 grid --methods "${PAPER_ROWS[@]}" --seeds 2
-[ ${#COLLECT[@]} -gt 0 ] && { step "waiting for the datasets"; wait "${COLLECT[@]}"; }
-step "LiRE-style button-press-topdown x 5 seeds"
-# --dataset-dir falls back to the scripted dataset when the file is missing: never publish that as this task
-if [ ! -f "$LIRE_DIR/button-press-topdown.npz" ]; then
-    step "no $LIRE_DIR/button-press-topdown.npz: stop here"
-    [ ${#DRY[@]} -eq 0 ] && exit 1
-fi
-bench --envs button-press-topdown --methods gt mr-linear cuda --seeds 0 1 2 3 4 --out "$LOGS/lire-bpt" \
-    --dataset-dir "$LIRE_DIR" --publish docs/benchmark/lire_bpt --train-args -conf iql_grid
-step "LiRE-style button-press-topdown: GT to 300k IQL steps (does GT fail there for the budget or for the data?)"
-bench --envs button-press-topdown --methods gt --seeds 0 --out "$LOGS/lire-budget" --dataset-dir "$LIRE_DIR" \
-    --publish docs/benchmark/lire_budget --train-args -conf iql_budget
-step "walker-walk x 3 seeds"
-bench --envs walker-walk --methods gt mr-linear cuda --seeds 0 1 2 --out "$LOGS/walker-walk" \
-    --publish docs/benchmark/walker_walk --train-args -conf iql_grid
+lire
+walker
 step "grid seeds 0-2, the MR-exp rows"
 grid --methods "${MR_EXP_ROWS[@]}" --seeds 0 1 2
 
