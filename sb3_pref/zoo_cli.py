@@ -880,7 +880,8 @@ def _train(
         "success_rate": success_rate, "mean_return": float(scores["mean_return"]),
         "std_return": float(scores.get("std_return", float("nan"))), "n_eval_episodes": n_final,
         "agreement": diagnostics.get("agreement"), "kl": diagnostics.get("kl"),
-        "reward_pearson": diagnostics["reward_pearson"], "timings": result.timings,
+        "reward_pearson": diagnostics["reward_pearson"], "dataset_fingerprint": result.dataset.fingerprint(),
+        "timings": result.timings,
     }  # fmt: skip
 
 

@@ -90,6 +90,7 @@ def test_train_writes_every_file_of_the_run_folder(first_run):
     expected = np.corrcoef(learned.astype(np.float64), data.rewards.astype(np.float64))[0, 1]
     assert summary["reward_pearson"] == pytest.approx(expected, abs=1e-9)
     assert diagnostics["reward_pearson"] == summary["reward_pearson"]
+    assert summary["dataset_fingerprint"] == data.fingerprint()  # which data the run learned from
 
 
 def test_existing_run_is_never_overwritten_and_stages_come_from_the_cache(env_dirs, first_run, capsys):
