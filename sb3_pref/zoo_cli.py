@@ -881,6 +881,9 @@ def _train(
         "std_return": float(scores.get("std_return", float("nan"))), "n_eval_episodes": n_final,
         "agreement": diagnostics.get("agreement"), "kl": diagnostics.get("kl"),
         "reward_pearson": diagnostics["reward_pearson"], "dataset_fingerprint": result.dataset.fingerprint(),
+        # what ran, not what was asked: "auto" is bf16 on a CPU with fast bf16 matmuls and fp32 elsewhere
+        "precision": {"reward": getattr(result.reward_model, "precision_", None),
+                      "policy": getattr(model, "precision_", None)},
         "timings": result.timings,
     }  # fmt: skip
 

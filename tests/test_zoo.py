@@ -91,6 +91,10 @@ def test_train_writes_every_file_of_the_run_folder(first_run):
     assert summary["reward_pearson"] == pytest.approx(expected, abs=1e-9)
     assert diagnostics["reward_pearson"] == summary["reward_pearson"]
     assert summary["dataset_fingerprint"] == data.fingerprint()  # which data the run learned from
+    from sb3_pref.precision import resolve_precision
+
+    assert summary["precision"] == {"reward": reward.precision_, "policy": resolve_precision("auto", "cpu")}
+    assert reward.precision_ == resolve_precision("auto", "cpu")
 
 
 def test_existing_run_is_never_overwritten_and_stages_come_from_the_cache(env_dirs, first_run, capsys):
