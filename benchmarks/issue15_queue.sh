@@ -106,14 +106,10 @@ walker() {
     local runs
     runs=$(pending "${WALKER[@]}" --train-args -conf iql_grid)
     [ "$runs" -eq 0 ] && return 0
-    python -c "import sys; from sb3_pref.data.collect import dataset_path as p; sys.exit(not p('walker-walk', 'sac', None, 100000, 0).exists())" \
-        || fits 150 "the walker-walk dataset and its runs" || return 0
-    if [ ${#DRY[@]} -eq 0 ]; then
-        step "walker-walk dataset (collected or loaded)"
-        OMP_NUM_THREADS=2 python -m sb3_pref.cli collect --env walker-walk --seed 0 --no-progress \
-            > "$LOGS/collect-walker-walk.log" 2>&1 || { step "walker-walk dataset failed: $LOGS/collect-walker-walk.log"; return 1; }
-    fi
-    step "walker-walk x 3 seeds ($runs runs left)"
+    # the benchmark collects the dataset before the runs (`sb3-pref collect --env walker-walk --seed 0`, cached)
+    python -c "import sys; from sb3_pref.data.collect import DEFAULT_SAC_STEPS as n, dataset_path as p
+sys.exit(not p('walker-walk', 'sac', None, n, 0).exists())" || fits 150 "the walker-walk dataset and its runs" || return 0
+    step "walker-walk x 3 seeds ($runs runs left; its dataset collected first unless cached)"
     bench "${WALKER[@]}" --train-args -conf iql_grid
 }
 

@@ -880,7 +880,7 @@ def _train(
         "success_rate": success_rate, "mean_return": float(scores["mean_return"]),
         "std_return": float(scores.get("std_return", float("nan"))), "n_eval_episodes": n_final,
         "agreement": diagnostics.get("agreement"), "kl": diagnostics.get("kl"),
-        "reward_pearson": diagnostics["reward_pearson"], "dataset_fingerprint": result.dataset.fingerprint(),
+        "reward_pearson": diagnostics["reward_pearson"], "dataset_fingerprint": pipeline.dataset_fp,
         # what ran, not what was asked: "auto" is bf16 on a CPU with fast bf16 matmuls and fp32 elsewhere
         "precision": {"reward": getattr(result.reward_model, "precision_", None),
                       "policy": getattr(model, "precision_", None)},
