@@ -33,10 +33,9 @@ fits() {  # fits MINUTES "what": true when the session has MINUTES left (always 
 pending() { python zoo/benchmark.py --dry-run "$@" | grep -c '^\[pending\]'; }  # runs not yet published
 
 # 2. The paper's rows (GT, MR-linear, confidence, CUDA) before the MR-exp rows everywhere, since the issue cuts the
-#    MR-exp rows first and seeds (down to 3) second: grid seed 0 (paper's rows), Tables 8 / 10, grid seed 1 (paper's
-#    rows), the LiRE-style task (its SAC dataset and the 5 seeds' runs, when the session has time for them; else
-#    after grid seed 2), grid seed 2 (paper's rows), walker-walk (its dataset and runs, when there is time), then the
-#    MR-exp rows of seeds 0-2.
+#    MR-exp rows first and seeds (down to 3) second: grid seed 0 (paper's rows), Tables 8 / 10, grid seeds 1 and 2
+#    (paper's rows), the LiRE-style task (its SAC dataset and the 5 seeds' runs, when the session has time for them),
+#    walker-walk (its dataset and runs, when there is time), then the MR-exp rows of seeds 0-2.
 # Two runs at a time start in this order: confidence and CUDA need the same score ensemble (7 x MR-exp, ~10 min of a
 # core), so they are kept two places apart; CUDA then starts after confidence has cached it instead of fitting it
 # again side by side.
@@ -113,9 +112,9 @@ sys.exit(not p('walker-walk', 'sac', None, n, 0).exists())" || fits 150 "the wal
     bench "${WALKER[@]}" --train-args -conf iql_grid
 }
 
-# At the start of a session (after grid seed 1) the LiRE-style step has the time it needs; later in a session it is
-# skipped and tried again after grid seed 2.
-lire
+# Grid seed 2 before the LiRE-style step: it gives every task the 3 seeds the issue allows cutting down to (about
+# 2.5 h on a bf16 machine), while the LiRE-style buffer must be collected again and may not be the one seeds 0-3 ran
+# on. In the session that finds seed 2 done, the LiRE-style step starts first and has the time it needs.
 step "grid seed 2, the paper's rows"
 grid --methods "${PAPER_ROWS[@]}" --seeds 2
 lire
