@@ -274,3 +274,35 @@ def test_reward_correlation_scores_each_runs_own_model_on_its_dataset(tmp_path, 
     assert script.main(["--out", str(tmp_path / "empty")]) == 2
     msg = f"reward_correlation.py: error: no finished run with a reward_model.pt under {tmp_path / 'empty' / 'runs'}\n"
     assert capsys.readouterr().err == msg
+
+
+def test_grid_noise_z_pearson_correlation_and_last_rise(tmp_path, capsys):
+    script = _load("grid_noise")
+    assert script.z_of_difference(0.6, 0.4, 50) == pytest.approx(0.2 / np.sqrt(0.48 / 50))
+    assert script.z_of_difference(1.0, 1.0, 50) is None
+    rows = []
+    for env, gt, mr, cuda, p_mr, p_cuda in [("a", (0.9, 0.7), (0.5, 0.4), (0.9, 0.5), 0.5, 0.8),
+                                            ("b", (1.0, 1.0), (1.0, 0.2), (1.0, 0.3), 0.6, 0.6)]:  # fmt: skip
+        for seed in (0, 1):
+            for method, rate, pearson in [("gt", gt[seed], None), ("mr-linear", mr[seed], p_mr),
+                                          ("cuda", cuda[seed], p_cuda + 0.1 * seed)]:  # fmt: skip
+                run = f"runs/{env}/{method}/seed_{seed}"
+                (tmp_path / run).mkdir(parents=True)
+                np.savez(tmp_path / run / "evaluations.npz", timesteps=np.array([1, 2]), results=np.zeros((2, 4)),
+                         successes=np.array([[0, 0, 0, 0], [1, 1, 0, 0]]) if method == "cuda" else np.zeros((2, 4)))
+                rows.append({"env": env, "method": method, "seed": seed, "success_rate": rate, "run": run,
+                             "reward_pearson": pearson})  # fmt: skip
+    pd.DataFrame(rows).to_csv(tmp_path / "results.csv", index=False)
+    assert script.main(["--results", str(tmp_path / "results.csv")]) == 0
+    out = capsys.readouterr().out
+    z = 0.4 / np.sqrt((0.09 + 0.25) / 50)
+    assert f"| a | 0 | +0.40 | {z:+.2f} | +0.300 | 0.20 |" in out  # GT's spread on a: 0.9 - 0.7
+    assert "| b | 0 | +0.00 | - | +0.000 | 0.00 |" in out  # both at 1.0: no spread, no z
+    assert "4 (task, seed) pairs; |z| > 1.96 on 1 of the 3 with a spread (1 for cuda, 0 against;" in out
+    diffs, pdiffs = [0.4, 0.1, 0.0, 0.1], [0.3, 0.4, 0.0, 0.1]
+    assert f"over 4 pairs: {np.corrcoef(diffs, pdiffs)[0, 1]:+.2f}." in out
+    assert "| cuda | +0.500 | 4 |" in out and "| gt | +0.000 | 4 |" in out
+    assert script.main(["--results", str(tmp_path / "results.csv"), "--baseline", "mr-exp"]) == 2
+    assert capsys.readouterr().err == "error: no (task, seed) on which both 'cuda' and 'mr-exp' finished\n"
+    assert script.main(["--results", str(tmp_path / "missing.csv")]) == 2
+    assert capsys.readouterr().err == f"error: --results {tmp_path / 'missing.csv'}: no such file\n"
