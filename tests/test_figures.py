@@ -288,8 +288,12 @@ def test_grid_noise_z_pearson_correlation_and_last_rise(tmp_path, capsys):
                                           ("cuda", cuda[seed], p_cuda + 0.1 * seed)]:  # fmt: skip
                 run = f"runs/{env}/{method}/seed_{seed}"
                 (tmp_path / run).mkdir(parents=True)
-                np.savez(tmp_path / run / "evaluations.npz", timesteps=np.array([1, 2]), results=np.zeros((2, 4)),
-                         successes=np.array([[0, 0, 0, 0], [1, 1, 0, 0]]) if method == "cuda" else np.zeros((2, 4)))
+                np.savez(
+                    tmp_path / run / "evaluations.npz",
+                    timesteps=np.array([1, 2]),
+                    results=np.zeros((2, 4)),
+                    successes=np.array([[0, 0, 0, 0], [1, 1, 0, 0]]) if method == "cuda" else np.zeros((2, 4)),
+                )
                 rows.append({"env": env, "method": method, "seed": seed, "success_rate": rate, "run": run,
                              "reward_pearson": pearson})  # fmt: skip
     pd.DataFrame(rows).to_csv(tmp_path / "results.csv", index=False)
