@@ -37,7 +37,7 @@ def z_of_difference(p: float, q: float, n: int) -> float | None:
 
 
 def pairs(rows: list[dict], method: str, baseline: str) -> list[dict]:
-    """One record per (task, seed) both methods finished: their success rates, Pearsons and the z of the difference."""
+    """One record per (task, seed) both methods finished: their success rates and the difference of their Pearsons."""
     by_key = {(r["env"], r["method"], r["seed"]): r for r in rows}
     out = []
     for (env, m, seed), row in by_key.items():
