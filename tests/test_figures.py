@@ -1,5 +1,5 @@
 """The scripts of benchmarks/ (plot_benchmark, plot_speed, plot_cuda_heatmap, plot_part1, cuda_kl_parts,
-dataset_quality, reward_correlation, surf_threshold) and their figures."""
+dataset_quality, reward_correlation, surf_threshold, grid_noise, cuda_oracle) and their figures."""
 
 from __future__ import annotations
 
@@ -310,3 +310,66 @@ def test_grid_noise_z_pearson_correlation_and_last_rise(tmp_path, capsys):
     assert capsys.readouterr().err == "error: no (task, seed) on which both 'cuda' and 'mr-exp' finished\n"
     assert script.main(["--results", str(tmp_path / "missing.csv")]) == 2
     assert capsys.readouterr().err == f"error: --results {tmp_path / 'missing.csv'}: no such file\n"
+
+
+def test_cuda_oracle_variants_and_rows(tmp_path, monkeypatch, capsys):
+    from conftest import linear_reward_dataset, return_prefs
+
+    from sb3_pref.data.preferences import PreferenceDataset
+    from sb3_pref.data.teacher import ScriptedTeacher
+
+    script = _load("cuda_oracle")
+    ds = linear_reward_dataset(n_episodes=10, length=40)
+    truth = return_prefs(ds, 200, 10, seed=1)
+    flipped = np.arange(200) % 5 == 0
+    aug = PreferenceDataset(truth.episode_1, truth.start_1, truth.episode_2, truth.start_2,
+                            np.where(flipped, 1 - truth.mu, truth.mu), length_1=10, source="aug:cuda", dataset=ds)  # fmt: skip
+    assert np.array_equal(script.wrong_by_gt(aug), flipped)
+    oracle = script.changed_pairs(aug, "oracle")
+    assert len(oracle) == 160 and np.array_equal(oracle.mu, truth.mu[~flipped])
+    dropped = script.changed_pairs(aug, "random-drop", seed=3)
+    assert len(dropped) == 160 and script.wrong_by_gt(dropped).sum() > 0
+    assert np.array_equal(dropped.episode_1, script.changed_pairs(aug, "random-drop", seed=3).episode_1)
+    teacher = ScriptedTeacher(segment_length=10, tie_ratio=0.3)
+    ties = script.changed_pairs(aug, "teacher-ties", teacher=teacher)
+    d = ds.segment_returns(aug.episode_2, aug.start_2, 10) - ds.segment_returns(aug.episode_1, aug.start_1, 10)
+    is_tie = np.abs(d) < 3.0
+    assert 0 < is_tie.sum() < 200 and np.array_equal(ties.mu == 0.5, is_tie)
+    assert np.array_equal(ties.mu[~is_tie], aug.mu[~is_tie])
+    with pytest.raises(script.OracleError, match="unknown variant 'best'; choose one of oracle, random-drop, teacher-ties"):
+        script.changed_pairs(aug, "best")
+
+    # main: the grid's CUDA and MR-linear runs found, one row per variant, training replaced by a stand-in
+    grid = tmp_path / "grid"
+    for method, rate in (("cuda", 0.4), ("mr-linear", 0.7)):
+        run = grid / "runs" / "toy" / method / "seed_0" / "iql" / "toy_1"
+        run.mkdir(parents=True)
+        (run / "summary.json").write_text(json.dumps({"success_rate": rate}))
+    cuda_run = grid / "runs" / "toy" / "cuda" / "seed_0" / "iql" / "toy_1"
+    truth.subset(np.arange(20)).save(cuda_run / "feedback.csv")
+    aug.save(cuda_run / "augmented_preferences.csv")
+    (cuda_run / "config.yml").write_text("env: toy\nfeedback: {teacher: {tie_ratio: 0.3}}\n")
+    monkeypatch.setattr(script.pl, "load_dataset", lambda env, path, **kw: ds)
+    seen = []
+
+    def fake_train(env, seed, pairs_file, folder):
+        seen.append(len(PreferenceDataset.load(pairs_file, ds)))
+        (folder / "iql" / "toy_1").mkdir(parents=True)
+        (folder / "iql" / "toy_1" / "summary.json").write_text(json.dumps({"success_rate": 0.5, "reward_pearson": 0.9}))
+        return folder / "iql" / "toy_1"
+
+    monkeypatch.setattr(script, "train", fake_train)
+    argv = ["--grid", str(grid), "--envs", "toy", "--seeds", "0", "--out", str(tmp_path / "out"),
+            "--results", str(tmp_path / "rows.csv"), "--variants", "oracle", "teacher-ties"]  # fmt: skip
+    assert script.main(argv) == 0
+    assert seen == [20 + 160, 20 + 200]
+    rows = pd.read_csv(tmp_path / "rows.csv")
+    assert rows[["variant", "augmented", "ties", "wrong_in_cuda"]].values.tolist() == [
+        ["oracle", 160, 0, 40], ["teacher-ties", 200, int(is_tie.sum()), 40]]  # fmt: skip
+    assert rows[["success_rate", "cuda_success", "mr_linear_success"]].values.tolist() == [[0.5, 0.4, 0.7]] * 2
+    assert script.main(argv) == 0 and seen == [180, 220]  # rows already in the CSV are not run again
+    capsys.readouterr()
+    assert script.main([*argv[:-3], "--variants", "best"]) == 2
+    assert capsys.readouterr().err == "error: unknown variant 'best'; choose one of oracle, random-drop, teacher-ties\n"
+    assert script.main([*argv[:4], "--seeds", "1", *argv[6:]]) == 2
+    assert capsys.readouterr().err == f"error: no finished cuda run of toy seed 1 under {grid / 'runs'}\n"

@@ -1,0 +1,170 @@
+"""Do CUDA's wrong pairs cost it success? (issue 15: CUDA loses to MR-linear on sweep, docs/benchmark.md).
+
+A grid CUDA run's folder holds its 500 labeled pairs (``feedback.csv``) and CUDA's augmented pairs
+(``augmented_preferences.csv``). This script trains the grid's reward model (3 x MR-linear) and IQL again on the
+labeled pairs plus a changed copy of the augmented ones, with everything else the grid's (``-conf iql_grid``, the
+same seed; the reward model's 3,200 gradient steps whatever the number of pairs):
+
+- ``oracle``: the augmented pairs whose label disagrees with the ground-truth segment returns are dropped (a pair
+  of exactly equal returns is kept);
+- ``random-drop``: as many augmented pairs dropped, chosen at random (the control: fewer pairs alone);
+- ``teacher-ties``: the augmented pairs the scripted teacher would call a tie (|dR| below its threshold, 12.5 for
+  25 steps) relabeled 0.5, as the 500 labeled pairs are.
+
+Each (task, seed, variant) is one ``zoo/train.py`` run under ``--out``; a finished one is not run again. Rows go to
+``--results`` (atomically), beside the grid's CUDA and MR-linear success for the same seed::
+
+    python benchmarks/cuda_oracle.py --grid logs/issue15/grid --envs sweep --seeds 1 2 \\
+        --variants oracle random-drop --out logs/issue15/oracle --results benchmarks/results/cuda_oracle.csv
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import yaml
+
+from sb3_pref import pipeline as pl
+from sb3_pref.data.preferences import PreferenceDataset
+from sb3_pref.data.teacher import ScriptedTeacher
+from sb3_pref.utils import atomic_path
+
+VARIANTS = ("oracle", "random-drop", "teacher-ties")
+
+
+class OracleError(ValueError):
+    """Bad input: a missing run folder or an unknown variant."""
+
+
+def wrong_by_gt(pairs: PreferenceDataset) -> np.ndarray:
+    """Hard labels whose preferred segment has the smaller GT segment return (ties and equal returns: False)."""
+    ds, length = pairs.require_dataset(None, arg="pairs"), pairs.segment_length
+    d = ds.segment_returns(pairs.episode_2, pairs.start_2, length) - ds.segment_returns(pairs.episode_1, pairs.start_1, length)
+    return ((pairs.mu > 0.5) & (d < 0)) | ((pairs.mu < 0.5) & (d > 0))
+
+
+def changed_pairs(
+    augmented: PreferenceDataset, variant: str, seed: int = 0, teacher: ScriptedTeacher | None = None
+) -> PreferenceDataset:
+    """The augmented pairs as ``variant`` changes them (module docstring)."""
+    if variant not in VARIANTS:
+        raise OracleError(f"unknown variant {variant!r}; choose one of {', '.join(VARIANTS)}")
+    wrong = wrong_by_gt(augmented)
+    if variant == "oracle":
+        return augmented.subset(~wrong)
+    if variant == "random-drop":
+        drop = np.random.default_rng(seed).choice(len(augmented), size=int(wrong.sum()), replace=False)
+        return augmented.subset(np.setdiff1d(np.arange(len(augmented)), drop))
+    a = augmented
+    t_mu = (teacher or ScriptedTeacher()).compare(a.dataset, a.episode_1, a.start_1, a.episode_2, a.start_2, a.segment_length)
+    mu = np.where(t_mu == 0.5, 0.5, a.mu).astype(np.float32)
+    return PreferenceDataset(
+        a.episode_1, a.start_1, a.episode_2, a.start_2, mu, length_1=a.segment_length, source=a.source, dataset=a.dataset
+    )
+
+
+def grid_run(grid: Path, env: str, seed: int, method: str = "cuda") -> Path:
+    """The finished grid run of ``method`` on ``env`` at ``seed`` (its folder with summary.json)."""
+    found = sorted((grid / "runs" / env / method / f"seed_{seed}").glob("*/*/summary.json"))
+    if not found:
+        raise OracleError(f"no finished {method} run of {env} seed {seed} under {grid / 'runs'}")
+    return found[-1].parent
+
+
+def load_run_pairs(run: Path) -> tuple[PreferenceDataset, PreferenceDataset, dict]:
+    """(labeled pairs, augmented pairs, config) of a grid CUDA run, bound to its dataset."""
+    for name in ("feedback.csv", "augmented_preferences.csv", "config.yml"):
+        if not (run / name).exists():
+            raise OracleError(f"{run / name}: no such file (a CUDA run of zoo/train.py writes it)")
+    config = yaml.safe_load((run / "config.yml").read_text())
+    data_kwargs = {k: v for k, v in (config.get("data") or {}).items() if v is not None}
+    dataset = pl.load_dataset(config["env"], config.get("dataset"), **data_kwargs)
+    labeled = PreferenceDataset.load(run / "feedback.csv", dataset)
+    return labeled, PreferenceDataset.load(run / "augmented_preferences.csv", dataset), config
+
+
+def train(env: str, seed: int, pairs_file: Path, folder: Path) -> Path:
+    """One zoo/train.py run on ``pairs_file`` (no augmentation), or the one already finished in ``folder``."""
+    done = sorted(folder.glob("iql/*/summary.json"))
+    if not done:
+        argv = [sys.executable, "-m", "sb3_pref.zoo_cli", "--algo", "iql", "--env", env, "--seed", str(seed),
+                "-f", str(folder), "--augment", "none", "--reward", "mr-linear", "-conf", "iql_grid",
+                "--feedback-file", str(pairs_file)]  # fmt: skip
+        with open(folder / "train.log", "a") as log:
+            rc = subprocess.run(argv, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ)).returncode
+        if rc != 0:
+            raise OracleError(f"zoo/train.py failed (rc {rc}): {folder / 'train.log'}")
+        done = sorted(folder.glob("iql/*/summary.json"))
+    return done[-1].parent
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--grid", required=True, help="a zoo/benchmark.py output folder holding the CUDA runs")
+    p.add_argument("--envs", nargs="+", required=True)
+    p.add_argument("--seeds", nargs="+", type=int, required=True)
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS))
+    p.add_argument("--out", required=True, help="where the runs go")
+    p.add_argument("--results", required=True, help="the CSV of rows (rewritten with every finished run)")
+    args = p.parse_args(argv)
+    grid, out = Path(args.grid), Path(args.out)
+    try:
+        for v in args.variants:
+            if v not in VARIANTS:
+                raise OracleError(f"unknown variant {v!r}; choose one of {', '.join(VARIANTS)}")
+        runs = {(env, seed): grid_run(grid, env, seed) for env in args.envs for seed in args.seeds}
+        for env, seed in runs:
+            grid_run(grid, env, seed, "mr-linear")
+    except OracleError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    results = Path(args.results)
+    rows = pd.read_csv(results).to_dict("records") if results.exists() else []
+    try:
+        _run_all(runs, args.variants, grid, out, results, rows)
+    except OracleError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    print(pd.DataFrame(rows).to_string(index=False) if rows else "no rows")
+    return 0
+
+
+def _run_all(runs: dict, variants: list[str], grid: Path, out: Path, results: Path, rows: list[dict]) -> None:
+    for (env, seed), run in runs.items():
+        labeled, augmented, config = load_run_pairs(run)
+        teacher = ScriptedTeacher(segment_length=augmented.segment_length, **(config["feedback"].get("teacher") or {}))
+        wrong = wrong_by_gt(augmented)
+        for variant in variants:
+            if any(r["env"] == env and r["seed"] == seed and r["variant"] == variant for r in rows):
+                continue
+            folder = out / env / variant / f"seed_{seed}"
+            folder.mkdir(parents=True, exist_ok=True)
+            changed = changed_pairs(augmented, variant, seed, teacher)
+            pairs_file = labeled.concat(changed).save(folder / "pairs.csv")
+            print(f"[oracle] {env} seed {seed} {variant}: {len(changed)} of {len(augmented)} augmented pairs "
+                  f"({int(wrong.sum())} wrong by GT); training", flush=True)  # fmt: skip
+            summary = json.loads((train(env, seed, pairs_file, folder) / "summary.json").read_text())
+            grid_summary = {
+                m: json.loads((grid_run(grid, env, seed, m) / "summary.json").read_text()) for m in ("cuda", "mr-linear")
+            }
+            rows.append({"env": env, "seed": seed, "variant": variant, "augmented": len(changed),
+                         "ties": int((changed.mu == 0.5).sum()), "wrong_in_cuda": int(wrong.sum()),
+                         "success_rate": summary["success_rate"], "reward_pearson": summary.get("reward_pearson"),
+                         "cuda_success": grid_summary["cuda"]["success_rate"],
+                         "mr_linear_success": grid_summary["mr-linear"]["success_rate"]})  # fmt: skip
+            print(f"[oracle] {env} seed {seed} {variant}: success {summary['success_rate']:.2f} (grid: CUDA "
+                  f"{rows[-1]['cuda_success']:.2f}, MR-linear {rows[-1]['mr_linear_success']:.2f})", flush=True)  # fmt: skip
+            results.parent.mkdir(parents=True, exist_ok=True)
+            with atomic_path(results) as tmp:
+                pd.DataFrame(rows).to_csv(tmp, index=False)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
