@@ -12,10 +12,14 @@ same seed; the reward model's 3,200 gradient steps whatever the number of pairs)
   25 steps) relabeled 0.5, as the 500 labeled pairs are.
 
 Each (task, seed, variant) is one ``zoo/train.py`` run under ``--out``; a finished one is not run again. Rows go to
-``--results`` (atomically), beside the grid's CUDA and MR-linear success for the same seed::
+``--results`` (atomically), beside the grid's CUDA and MR-linear success for the same seed. ``--describe`` trains
+nothing and prints, per run, which of the pairs are near-ties (|dR| below the teacher's tie threshold) and which are
+wrong by GT. The grid's own run folders are needed (``zoo/benchmark.py --out``; the published ones under
+docs/benchmark/ keep no pairs)::
 
     python benchmarks/cuda_oracle.py --grid logs/issue15/grid --envs sweep --seeds 1 2 \\
-        --variants oracle random-drop --out logs/issue15/oracle --results benchmarks/results/cuda_oracle.csv
+        --variants oracle teacher-ties --out logs/issue15/oracle --results benchmarks/results/cuda_oracle.csv
+    python benchmarks/cuda_oracle.py --grid logs/issue15/grid --envs box-close dial-turn sweep --seeds 1 2 --describe
 """
 
 from __future__ import annotations
@@ -70,6 +74,21 @@ def changed_pairs(
     )
 
 
+def describe(labeled: PreferenceDataset, augmented: PreferenceDataset, teacher: ScriptedTeacher) -> dict[str, float]:
+    """Shares of the labeled pairs that are ties, and of the augmented pairs that are near-ties (|dR| below the
+    teacher's tie threshold), wrong by GT, wrong and near-tie, wrong and not; median |dR| of the wrong and of all."""
+    a = augmented
+    d = a.dataset.segment_returns(a.episode_2, a.start_2, a.segment_length) - a.dataset.segment_returns(
+        a.episode_1, a.start_1, a.segment_length
+    )
+    near, wrong = np.abs(d) < teacher.tie_threshold(a.dataset, a.segment_length), wrong_by_gt(a)
+    return {"labeled_ties": float(np.mean(labeled.mu == 0.5)), "near_tie": float(near.mean()),
+            "wrong": float(wrong.mean()), "wrong_near_tie": float(np.mean(wrong & near)),
+            "wrong_far": float(np.mean(wrong & ~near)),
+            "median_dr_wrong": float(np.median(np.abs(d[wrong]))) if wrong.any() else float("nan"),
+            "median_dr": float(np.median(np.abs(d)))}  # fmt: skip
+
+
 def grid_run(grid: Path, env: str, seed: int, method: str = "cuda") -> Path:
     """The finished grid run of ``method`` on ``env`` at ``seed`` (its folder with summary.json)."""
     found = sorted((grid / "runs" / env / method / f"seed_{seed}").glob("*/*/summary.json"))
@@ -88,6 +107,11 @@ def load_run_pairs(run: Path) -> tuple[PreferenceDataset, PreferenceDataset, dic
     dataset = pl.load_dataset(config["env"], config.get("dataset"), **data_kwargs)
     labeled = PreferenceDataset.load(run / "feedback.csv", dataset)
     return labeled, PreferenceDataset.load(run / "augmented_preferences.csv", dataset), config
+
+
+def run_teacher(config: dict, pairs: PreferenceDataset) -> ScriptedTeacher:
+    """The scripted teacher of a run's config (``feedback.teacher``)."""
+    return ScriptedTeacher(segment_length=pairs.segment_length, **((config.get("feedback") or {}).get("teacher") or {}))
 
 
 def train(env: str, seed: int, pairs_file: Path, folder: Path) -> Path:
@@ -111,10 +135,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--envs", nargs="+", required=True)
     p.add_argument("--seeds", nargs="+", type=int, required=True)
     p.add_argument("--variants", nargs="+", default=list(VARIANTS))
-    p.add_argument("--out", required=True, help="where the runs go")
-    p.add_argument("--results", required=True, help="the CSV of rows (rewritten with every finished run)")
+    p.add_argument("--out", help="where the runs go")
+    p.add_argument("--results", help="the CSV of rows (rewritten with every finished run)")
+    p.add_argument("--describe", action="store_true", help="print the pairs' near-ties and GT errors; train nothing")
     args = p.parse_args(argv)
-    grid, out = Path(args.grid), Path(args.out)
+    if not args.describe and (args.out is None or args.results is None):
+        p.error("--out and --results are required (unless --describe)")
+    grid = Path(args.grid)
     try:
         for v in args.variants:
             if v not in VARIANTS:
@@ -125,10 +152,20 @@ def main(argv: list[str] | None = None) -> int:
     except OracleError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    if args.describe:
+        print("| task | seed | labeled ties | augmented near-ties | wrong by GT | wrong, near-tie | wrong, not | "
+              "median dR wrong / all |\n|---|---|---|---|---|---|---|---|")  # fmt: skip
+        for (env, seed), run in runs.items():
+            labeled, augmented, config = load_run_pairs(run)
+            f = describe(labeled, augmented, run_teacher(config, augmented))
+            cells = [f"{f['labeled_ties']:.2f}", f"{f['near_tie']:.2f}", f"{f['wrong']:.3f}", f"{f['wrong_near_tie']:.3f}",
+                     f"{f['wrong_far']:.3f}", f"{f['median_dr_wrong']:.1f} / {f['median_dr']:.1f}"]  # fmt: skip
+            print(f"| {env} | {seed} | {' | '.join(cells)} |")
+        return 0
     results = Path(args.results)
     rows = pd.read_csv(results).to_dict("records") if results.exists() else []
     try:
-        _run_all(runs, args.variants, grid, out, results, rows)
+        _run_all(runs, args.variants, grid, Path(args.out), results, rows)
     except OracleError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
@@ -139,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
 def _run_all(runs: dict, variants: list[str], grid: Path, out: Path, results: Path, rows: list[dict]) -> None:
     for (env, seed), run in runs.items():
         labeled, augmented, config = load_run_pairs(run)
-        teacher = ScriptedTeacher(segment_length=augmented.segment_length, **(config["feedback"].get("teacher") or {}))
+        teacher = run_teacher(config, augmented)
         wrong = wrong_by_gt(augmented)
         for variant in variants:
             if any(r["env"] == env and r["seed"] == seed and r["variant"] == variant for r in rows):

@@ -338,6 +338,11 @@ def test_cuda_oracle_variants_and_rows(tmp_path, monkeypatch, capsys):
     assert np.array_equal(ties.mu[~is_tie], aug.mu[~is_tie])
     with pytest.raises(script.OracleError, match="unknown variant 'best'; choose one of oracle, random-drop, teacher-ties"):
         script.changed_pairs(aug, "best")
+    labeled = return_prefs(ds, 20, 10, seed=2, tie=3.0)
+    f = script.describe(labeled, aug, teacher)
+    assert f["labeled_ties"] == np.mean(labeled.mu == 0.5) and f["near_tie"] == is_tie.mean() and f["wrong"] == 0.2
+    assert f["wrong_near_tie"] == np.mean(flipped & is_tie) and f["wrong_far"] == np.mean(flipped & ~is_tie)
+    assert f["median_dr_wrong"] == pytest.approx(np.median(np.abs(d[flipped])))
 
     # main: the grid's CUDA and MR-linear runs found, one row per variant, training replaced by a stand-in
     grid = tmp_path / "grid"
@@ -359,6 +364,12 @@ def test_cuda_oracle_variants_and_rows(tmp_path, monkeypatch, capsys):
         return folder / "iql" / "toy_1"
 
     monkeypatch.setattr(script, "train", fake_train)
+    assert script.main(["--grid", str(grid), "--envs", "toy", "--seeds", "0", "--describe"]) == 0
+    g = script.describe(truth.subset(np.arange(20)), aug, teacher)
+    assert f"| toy | 0 | {g['labeled_ties']:.2f} | {g['near_tie']:.2f} | 0.200 |" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        script.main(["--grid", str(grid), "--envs", "toy", "--seeds", "0"])
+    assert "--out and --results are required (unless --describe)" in capsys.readouterr().err
     argv = ["--grid", str(grid), "--envs", "toy", "--seeds", "0", "--out", str(tmp_path / "out"),
             "--results", str(tmp_path / "rows.csv"), "--variants", "oracle", "teacher-ties"]  # fmt: skip
     assert script.main(argv) == 0
