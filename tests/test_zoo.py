@@ -433,6 +433,23 @@ def test_benchmark_curves_mark_every_evaluation(tmp_path, figures):
     assert (tmp_path / "curves.png").stat().st_size < 200_000
 
 
+def test_benchmark_curves_of_one_task_keep_the_whole_legend(tmp_path, figures):
+    """One panel is narrower than a legend of four methods: the png still holds all of it (its border is background)."""
+    from PIL import Image
+
+    bench = _load_zoo("benchmark")
+    methods = ["gt", "mr-linear", "cuda", "confidence"]
+    rows = [{"env": "point-reach", "method": m, "seed": 0, "success_rate": 0.5, "mean_return": 1.0, "n_timesteps": 200,
+             "curve_steps": [100, 200], "curve_success": [0.2, 0.5], "curve_return": [1, 2], "agreement": None,
+             "kl": None} for m in methods]  # fmt: skip
+    bench._plot_curves(rows, ["point-reach"], methods, tmp_path / "curves.png")
+    legend = figures[0].legends[0].get_window_extent()
+    assert legend.width > figures[0].bbox.width  # the case: a legend wider than the figure
+    png = np.asarray(Image.open(tmp_path / "curves.png").convert("L"))
+    assert png.shape[1] >= legend.width
+    assert png[:, 0].min() == 255 and png[:, -1].min() == 255 and png[-1].min() == 255
+
+
 def test_benchmark_curves_wrap_into_rows_of_four(tmp_path, figures):
     """Five tasks: two rows of at most four panels, titled in task order, the three unused panels hidden."""
     bench = _load_zoo("benchmark")

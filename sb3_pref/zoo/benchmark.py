@@ -634,8 +634,8 @@ def _save_task_panels(fig: Any, handles: list[Any], max_columns: int, path: Path
     if handles:
         fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), max_columns), fontsize=8)
     fig.tight_layout(rect=(0, 0.12 / n_rows, 1, 1))
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=100)
+    with atomic_path(path) as tmp:  # a one-panel figure is narrower than its legend: the tight box keeps all of it
+        fig.savefig(tmp, format="png", dpi=100, bbox_inches="tight", pad_inches=0.05)
     plt.close(fig)
 
 
