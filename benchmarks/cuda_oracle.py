@@ -186,7 +186,7 @@ def _run_all(runs: dict, variants: list[str], grid: Path, out: Path, results: Pa
             changed = changed_pairs(augmented, variant, seed, teacher)
             pairs_file = labeled.concat(changed).save(folder / "pairs.csv")
             print(f"[oracle] {env} seed {seed} {variant}: {len(changed)} of {len(augmented)} augmented pairs "
-                  f"({int(wrong.sum())} wrong by GT); training", flush=True)  # fmt: skip
+                  f"({int(wrong.sum())} wrong by GT); training (unless finished before)", flush=True)  # fmt: skip
             summary = json.loads((train(env, seed, pairs_file, folder) / "summary.json").read_text())
             grid_summary = {
                 m: json.loads((grid_run(grid, env, seed, m) / "summary.json").read_text()) for m in ("cuda", "mr-linear")
