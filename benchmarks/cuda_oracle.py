@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -36,6 +35,7 @@ import pandas as pd
 import yaml
 
 from sb3_pref import pipeline as pl
+from sb3_pref.augment.diagnostics import _pair_returns
 from sb3_pref.data.preferences import PreferenceDataset
 from sb3_pref.data.teacher import ScriptedTeacher
 from sb3_pref.utils import atomic_path
@@ -47,10 +47,20 @@ class OracleError(ValueError):
     """Bad input: a missing run folder or an unknown variant."""
 
 
+def check_variant(variant: str) -> None:
+    if variant not in VARIANTS:
+        raise OracleError(f"unknown variant {variant!r}; choose one of {', '.join(VARIANTS)}")
+
+
+def return_gap(pairs: PreferenceDataset) -> np.ndarray:
+    """GT segment return of the second segment minus the first's, per pair (the pairs' bound dataset)."""
+    r1, r2, _ = _pair_returns(pairs, None)
+    return r2 - r1
+
+
 def wrong_by_gt(pairs: PreferenceDataset) -> np.ndarray:
     """Hard labels whose preferred segment has the smaller GT segment return (ties and equal returns: False)."""
-    ds, length = pairs.require_dataset(None, arg="pairs"), pairs.segment_length
-    d = ds.segment_returns(pairs.episode_2, pairs.start_2, length) - ds.segment_returns(pairs.episode_1, pairs.start_1, length)
+    d = return_gap(pairs)
     return ((pairs.mu > 0.5) & (d < 0)) | ((pairs.mu < 0.5) & (d > 0))
 
 
@@ -58,8 +68,7 @@ def changed_pairs(
     augmented: PreferenceDataset, variant: str, seed: int = 0, teacher: ScriptedTeacher | None = None
 ) -> PreferenceDataset:
     """The augmented pairs as ``variant`` changes them (module docstring)."""
-    if variant not in VARIANTS:
-        raise OracleError(f"unknown variant {variant!r}; choose one of {', '.join(VARIANTS)}")
+    check_variant(variant)
     wrong = wrong_by_gt(augmented)
     if variant == "oracle":
         return augmented.subset(~wrong)
@@ -77,10 +86,7 @@ def changed_pairs(
 def describe(labeled: PreferenceDataset, augmented: PreferenceDataset, teacher: ScriptedTeacher) -> dict[str, float]:
     """Shares of the labeled pairs that are ties, and of the augmented pairs that are near-ties (|dR| below the
     teacher's tie threshold), wrong by GT, wrong and near-tie, wrong and not; median |dR| of the wrong and of all."""
-    a = augmented
-    d = a.dataset.segment_returns(a.episode_2, a.start_2, a.segment_length) - a.dataset.segment_returns(
-        a.episode_1, a.start_1, a.segment_length
-    )
+    a, d = augmented, return_gap(augmented)
     near, wrong = np.abs(d) < teacher.tie_threshold(a.dataset, a.segment_length), wrong_by_gt(a)
     return {"labeled_ties": float(np.mean(labeled.mu == 0.5)), "near_tie": float(near.mean()),
             "wrong": float(wrong.mean()), "wrong_near_tie": float(np.mean(wrong & near)),
@@ -122,7 +128,7 @@ def train(env: str, seed: int, pairs_file: Path, folder: Path) -> Path:
                 "-f", str(folder), "--augment", "none", "--reward", "mr-linear", "-conf", "iql_grid",
                 "--feedback-file", str(pairs_file)]  # fmt: skip
         with open(folder / "train.log", "a") as log:
-            rc = subprocess.run(argv, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ)).returncode
+            rc = subprocess.run(argv, stdout=log, stderr=subprocess.STDOUT).returncode
         if rc != 0:
             raise OracleError(f"zoo/train.py failed (rc {rc}): {folder / 'train.log'}")
         done = sorted(folder.glob("iql/*/summary.json"))
@@ -144,8 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     grid = Path(args.grid)
     try:
         for v in args.variants:
-            if v not in VARIANTS:
-                raise OracleError(f"unknown variant {v!r}; choose one of {', '.join(VARIANTS)}")
+            check_variant(v)
         runs = {(env, seed): grid_run(grid, env, seed) for env in args.envs for seed in args.seeds}
         for env, seed in runs:
             grid_run(grid, env, seed, "mr-linear")
@@ -178,6 +183,9 @@ def _run_all(runs: dict, variants: list[str], grid: Path, out: Path, results: Pa
         labeled, augmented, config = load_run_pairs(run)
         teacher = run_teacher(config, augmented)
         wrong = wrong_by_gt(augmented)
+        grid_summary = {
+            m: json.loads((grid_run(grid, env, seed, m) / "summary.json").read_text()) for m in ("cuda", "mr-linear")
+        }
         for variant in variants:
             if any(r["env"] == env and r["seed"] == seed and r["variant"] == variant for r in rows):
                 continue
@@ -188,9 +196,6 @@ def _run_all(runs: dict, variants: list[str], grid: Path, out: Path, results: Pa
             print(f"[oracle] {env} seed {seed} {variant}: {len(changed)} of {len(augmented)} augmented pairs "
                   f"({int(wrong.sum())} wrong by GT); training (unless finished before)", flush=True)  # fmt: skip
             summary = json.loads((train(env, seed, pairs_file, folder) / "summary.json").read_text())
-            grid_summary = {
-                m: json.loads((grid_run(grid, env, seed, m) / "summary.json").read_text()) for m in ("cuda", "mr-linear")
-            }
             rows.append({"env": env, "seed": seed, "variant": variant, "augmented": len(changed),
                          "ties": int((changed.mu == 0.5).sum()), "wrong_in_cuda": int(wrong.sum()),
                          "success_rate": summary["success_rate"], "reward_pearson": summary.get("reward_pearson"),
