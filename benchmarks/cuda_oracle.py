@@ -34,11 +34,11 @@ import numpy as np
 import pandas as pd
 import yaml
 
-from sb3_pref import pipeline as pl
 from sb3_pref.augment.diagnostics import _pair_returns
 from sb3_pref.data.preferences import PreferenceDataset
 from sb3_pref.data.teacher import ScriptedTeacher
 from sb3_pref.utils import atomic_path
+from sb3_pref.zoo.enjoy import run_dataset
 
 VARIANTS = ("oracle", "random-drop", "teacher-ties")
 
@@ -109,8 +109,7 @@ def load_run_pairs(run: Path) -> tuple[PreferenceDataset, PreferenceDataset, dic
         if not (run / name).exists():
             raise OracleError(f"{run / name}: no such file (a CUDA run of zoo/train.py writes it)")
     config = yaml.safe_load((run / "config.yml").read_text())
-    data_kwargs = {k: v for k, v in (config.get("data") or {}).items() if v is not None}
-    dataset = pl.load_dataset(config["env"], config.get("dataset"), **data_kwargs)
+    dataset = run_dataset(config)
     labeled = PreferenceDataset.load(run / "feedback.csv", dataset)
     return labeled, PreferenceDataset.load(run / "augmented_preferences.csv", dataset), config
 

@@ -20,11 +20,11 @@ from pathlib import Path
 import pandas as pd
 import yaml
 
-from sb3_pref import pipeline as pl
 from sb3_pref.reward.ensemble import RewardEnsemble
 from sb3_pref.reward.pt import PTReward
 from sb3_pref.reward.relabel import pearson, relabel
 from sb3_pref.utils import atomic_path
+from sb3_pref.zoo.enjoy import run_dataset
 
 
 def finished_runs(out: Path) -> list[tuple[str, str, int, Path]]:
@@ -51,10 +51,9 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for env, method, seed, run in runs:
         config = yaml.safe_load((run / "config.yml").read_text())
-        data_kwargs = {k: v for k, v in (config.get("data") or {}).items() if v is not None}
-        key = (env, config.get("dataset"), tuple(sorted(data_kwargs.items())))
+        key = (env, config.get("dataset"), repr(config.get("data")))
         if key not in datasets:
-            datasets[key] = pl.load_dataset(env, config.get("dataset"), **data_kwargs)
+            datasets[key] = run_dataset(config)
         kind = config["reward"].get("model", "mr-linear")
         model = (PTReward if kind == "pt" else RewardEnsemble).load(run / "reward_model.pt", device="cpu")
         r = pearson(datasets[key], model)

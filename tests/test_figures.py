@@ -257,7 +257,8 @@ def test_reward_correlation_scores_each_runs_own_model_on_its_dataset(tmp_path, 
         run = out / "runs" / "toy-env" / method / f"seed_{seed}" / "abc" / "0"
         run.mkdir(parents=True)
         (run / "summary.json").write_text("{}")
-        (run / "config.yml").write_text(yaml.safe_dump({"dataset": str(path), "reward": {"model": "mr-linear"}}))
+        config = {"env": "toy-env", "dataset": str(path), "data": {"seed": 0}, "reward": {"model": "mr-linear"}}
+        (run / "config.yml").write_text(yaml.safe_dump(config))
         if model is not None:
             model.save(run / "reward_model.pt")
     script = _load("reward_correlation")
@@ -353,8 +354,8 @@ def test_cuda_oracle_variants_and_rows(tmp_path, monkeypatch, capsys):
     cuda_run = grid / "runs" / "toy" / "cuda" / "seed_0" / "iql" / "toy_1"
     truth.subset(np.arange(20)).save(cuda_run / "feedback.csv")
     aug.save(cuda_run / "augmented_preferences.csv")
-    (cuda_run / "config.yml").write_text("env: toy\nfeedback: {teacher: {tie_ratio: 0.3}}\n")
-    monkeypatch.setattr(script.pl, "load_dataset", lambda env, path, **kw: ds)
+    (cuda_run / "config.yml").write_text(f"env: toy\ndataset: {ds.save(tmp_path / 'toy.npz')}\n"
+                                         "feedback: {teacher: {tie_ratio: 0.3}}\n")  # fmt: skip
     seen = []
 
     def fake_train(env, seed, pairs_file, folder):

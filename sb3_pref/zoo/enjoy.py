@@ -147,6 +147,15 @@ def load_run(run: Path, device: str = "auto", **which: Any) -> tuple[Any, dict[s
     return algo_class(config.get("algo", "iql")).load(path, env=None, device=device), config
 
 
+def run_dataset(config: dict[str, Any], trust_pickle: bool = False) -> Any:
+    """The offline dataset a run trained on, from its resolved ``config.yml`` (``load_run``'s config): its
+    ``dataset`` file, or else the ``data`` section's collection (loaded from the cache, collected if missing)."""
+    from sb3_pref.pipeline import load_dataset
+
+    data_kwargs = {k: v for k, v in (config.get("data") or {}).items() if v is not None}
+    return load_dataset(config["env"], config.get("dataset"), trust_pickle=trust_pickle, **data_kwargs)
+
+
 def rollout_timesteps(
     model: Any, env: Any, n_timesteps: int, seed: int = 0, deterministic: bool = True, max_episodes: int | None = None
 ) -> dict[str, Any]:
