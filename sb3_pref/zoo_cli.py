@@ -528,6 +528,9 @@ def new_run_dir(log_folder: str | os.PathLike, algo: str, env: str) -> Path:
 # A run folder holds this from its start until summary.json or failed.json is written: left behind, it marks a run
 # that was killed (run_state tells which).
 RUNNING = "running.json"
+# episode i of every evaluation during training is reset with seed + EVAL_SEED_OFFSET + i, of the final one with
+# seed + FINAL_SEED_OFFSET + i (docs/zoo.md#evaluation)
+EVAL_SEED_OFFSET, FINAL_SEED_OFFSET = 1000, 2000
 
 
 def run_state(run_dir: str | os.PathLike) -> str:
@@ -822,7 +825,7 @@ def _train(
     # One batched evaluator for the evaluations during training and the final one: its env copies (and worker
     # processes, eval.n_eval_envs) are made once. Episode i of an evaluation is reset with seed + 1000 + i (the
     # same episodes at every evaluation), of the final evaluation with seed + 2000 + i (docs/zoo.md#evaluation).
-    recipe = EnvRecipe(args.env, seed + 1000, env_kwargs)  # make_env(args.env, seed + 1000, ...), by the evaluator
+    recipe = EnvRecipe(args.env, seed + EVAL_SEED_OFFSET, env_kwargs)  # make_env(...), by the evaluator
     evaluator = Evaluator(recipe, n_envs=n_eval_envs(eval_cfg.n_eval_envs, args.env))
     try:
         callbacks: list[Any] = []
@@ -830,7 +833,7 @@ def _train(
         if eval_freq > 0:
             eval_callback = BatchedEvalCallback(
                 evaluator, n_eval_episodes=eval_cfg.eval_episodes, eval_freq=eval_freq,
-                log_path=str(run_dir), deterministic=True, seed=seed + 1000, verbose=args.verbose,
+                log_path=str(run_dir), deterministic=True, seed=seed + EVAL_SEED_OFFSET, verbose=args.verbose,
                 best_model_save_path=str(run_dir), after_eval=after_eval,
             )  # fmt: skip
             callbacks.append(eval_callback)
@@ -864,7 +867,7 @@ def _train(
 
         _log(args, f"evaluate: {n_final} episodes ...")
         t0 = time.perf_counter()
-        scores = evaluator.evaluate(model, n_episodes=n_final, seed=seed + 2000)
+        scores = evaluator.evaluate(model, n_episodes=n_final, seed=seed + FINAL_SEED_OFFSET)
         success = scores.get("success_rate", float("nan"))
         pipeline.record(StageResult("evaluate", scores, time.perf_counter() - t0))
         _log(args, f"evaluate: done in {time.perf_counter() - t0:.1f} s "

@@ -154,6 +154,34 @@ def test_enjoy_with_the_final_evaluation_seeds_reproduces_the_summary(first_run,
     assert json.loads(capsys.readouterr().out)["mean_return"] != summary["mean_return"]
 
 
+def test_eval_episodes_replays_both_evaluations_of_a_run(first_run, tmp_path, capsys):
+    """benchmarks/eval_episodes.py replays the final model on the in-training and the final seed sequences: the first
+    n episodes reproduce the last in-training evaluation and summary.json; rows of a run are replaced, not added."""
+    path = Path(__file__).parents[1] / "benchmarks" / "eval_episodes.py"
+    spec = importlib.util.spec_from_file_location("eval_episodes", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    summary = json.loads((first_run / "summary.json").read_text())
+    with np.load(first_run / "evaluations.npz") as npz:
+        training_return = float(np.mean(npz["results"][-1]))
+    out = tmp_path / "eval_episodes.csv"
+    for _ in range(2):
+        assert script.main(["--runs", str(first_run), "--episodes", "5", "--results", str(out)]) == 0
+    table = pd.read_csv(out)
+    assert list(table.episodes) == ["training", "final"] and list(table.first_seed) == [1000, 2000]
+    assert list(table.n) == [1, summary["n_eval_episodes"]] and list(table.n_replayed) == [5, 5]
+    assert table.recorded_matches.all()
+    assert table.replayed_return[0] == pytest.approx(training_return, rel=1e-9)
+    assert table.replayed_return[1] == pytest.approx(summary["mean_return"], rel=1e-9)
+    assert table.replayed_success[1] == summary["success_rate"]
+    assert table.all_return[0] != pytest.approx(table.all_return[1])  # two different episode sequences
+    capsys.readouterr()
+    assert script.main(["--runs", str(tmp_path)]) == 2
+    assert capsys.readouterr().err == (
+        f"eval_episodes.py: error: {tmp_path / 'summary.json'}: no such file (not a finished zoo run)\n"
+    )
+
+
 def test_the_latest_run_is_the_largest_number(tmp_path, capsys):
     """Run folders _2 and _10: everything that picks "the latest run" compares the numbers, not the names."""
     enjoy, bench = _load_zoo("enjoy"), _load_zoo("benchmark")
