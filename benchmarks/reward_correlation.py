@@ -5,10 +5,14 @@ MR-linear, MR-exp, PT, OPRL), relabels the run's own dataset (as ``config.yml`` 
 ``$SB3_PREF_DATA`` cache) with that model and correlates the per-step rewards with the GT rewards over all
 episodes. It also gives how well the learned return ranks the successful episodes first (the success fraction of
 the 10 % of episodes with the highest learned return, and the correlation of learned return with success;
-``OfflineDataset.return_success_figures``, the dataset card's figures for the GT return). Writes
-``<out>/reward_correlation.csv`` and prints mean +/- std over seeds per task and method.
+``OfflineDataset.return_success_figures``, the dataset card's figures for the GT return), and the reward's shape:
+its spread and 95th percentile, and the mean standardised reward of the steps flagged successful and of the steps
+of failing episodes (how far the reward lifts success above everything else, in the reward's own standard
+deviations). Writes ``<out>/reward_correlation.csv`` (or ``--results``) and prints mean +/- std over seeds per task
+and method.
 
     python benchmarks/reward_correlation.py --out logs/benchmark-other
+    python benchmarks/reward_correlation.py --out logs/issue15/grid --envs sweep dial-turn --results shape.csv
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import argparse
 import sys
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import yaml
 
@@ -28,9 +33,12 @@ from sb3_pref.zoo.enjoy import run_dataset
 
 
 def finished_runs(out: Path) -> list[tuple[str, str, int, Path]]:
-    """(env, method, seed, run folder) of every run under ``<out>/runs`` with a summary and a reward model."""
+    """(env, method, seed, run folder) of every run under ``<out>/runs`` (``zoo/benchmark.py --out``), or under
+    ``<out>`` itself when it has no ``runs`` folder (``benchmarks/cuda_oracle.py --out``), with a summary and a
+    reward model."""
     runs = []
-    for summary in sorted(out.glob("runs/*/*/seed_*/*/*/summary.json")):
+    root = out / "runs" if (out / "runs").is_dir() else out
+    for summary in sorted(root.glob("*/*/seed_*/*/*/summary.json")):
         run = summary.parent
         if (run / "reward_model.pt").exists():
             seed_dir = run.parent.parent
@@ -38,14 +46,33 @@ def finished_runs(out: Path) -> list[tuple[str, str, int, Path]]:
     return runs
 
 
+def reward_shape(dataset, rewards: np.ndarray) -> dict[str, float]:
+    """Spread and 95th percentile of the per-step ``rewards``, and their mean z-score over the steps flagged
+    successful and over the steps of failing episodes."""
+    r = np.asarray(rewards, dtype=np.float64)
+    z = (r - r.mean()) / r.std() if r.std() > 0 else np.zeros_like(r)
+    success_step = dataset.successes.astype(bool)
+    failing_step = ~np.repeat(dataset.episode_successes, dataset.episode_lengths)
+    return {
+        "reward_std": float(r.std()), "reward_p95": float(np.percentile(r, 95)),
+        "z_success_steps": float(z[success_step].mean()) if success_step.any() else float("nan"),
+        "z_failing_episodes": float(z[failing_step].mean()) if failing_step.any() else float("nan"),
+    }  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", required=True, help="a zoo/benchmark.py output folder")
+    parser.add_argument("--envs", nargs="+", help="only these tasks (default: every task under --out)")
+    parser.add_argument("--results", type=Path, help="the CSV written (default: <out>/reward_correlation.csv)")
     args = parser.parse_args(argv)
     out = Path(args.out)
-    runs = finished_runs(out)
+    results = args.results or out / "reward_correlation.csv"
+    runs = [run for run in finished_runs(out) if args.envs is None or run[0] in args.envs]
     if not runs:
-        print(f"reward_correlation.py: error: no finished run with a reward_model.pt under {out / 'runs'}", file=sys.stderr)
+        which = "" if args.envs is None else f" of {' '.join(args.envs)}"
+        print(f"reward_correlation.py: error: no finished run{which} with a reward_model.pt under {out}",
+              file=sys.stderr)  # fmt: skip
         return 2
     datasets: dict[tuple, object] = {}
     rows = []
@@ -57,18 +84,19 @@ def main(argv: list[str] | None = None) -> int:
         kind = config["reward"].get("model", "mr-linear")
         model = (PTReward if kind == "pt" else RewardEnsemble).load(run / "reward_model.pt", device="cpu")
         r = pearson(datasets[key], model)
-        ranks = datasets[key].return_success_figures(rewards=relabel(datasets[key], model))
+        rewards = relabel(datasets[key], model)
+        ranks = datasets[key].return_success_figures(rewards=rewards)
         rows.append({"env": env, "method": method, "seed": seed, "reward_model": kind, "pearson": r, **ranks,
-                     "run": str(run)})  # fmt: skip
+                     **reward_shape(datasets[key], rewards), "run": str(run)})  # fmt: skip
         print(f"{env} {method} seed {seed}: Pearson {r:.3f}, success among the top 10 % learned returns "
               f"{ranks['success_among_top_returns']:.2f}", flush=True)  # fmt: skip
     table = pd.DataFrame(rows)
-    with atomic_path(out / "reward_correlation.csv") as tmp:
+    with atomic_path(results) as tmp:
         table.to_csv(tmp, index=False)
-    columns = ["pearson", "success_among_top_returns", "return_success_correlation"]
+    columns = ["pearson", "success_among_top_returns", "return_success_correlation", "reward_std", "z_success_steps"]
     summary = table.groupby(["env", "method"])[columns].agg(["mean", "std"]).round(3)
     print(summary.to_string())
-    print(f"-> {out / 'reward_correlation.csv'}")
+    print(f"-> {results}")
     return 0
 
 

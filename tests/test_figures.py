@@ -270,10 +270,25 @@ def test_reward_correlation_scores_each_runs_own_model_on_its_dataset(tmp_path, 
         figures = ds.return_success_figures(rewards=relabel(ds, model))
         assert row.success_among_top_returns == pytest.approx(figures["success_among_top_returns"])
         assert row.return_success_correlation == pytest.approx(figures["return_success_correlation"], abs=1e-6)
+        r = relabel(ds, model).astype(np.float64)
+        z = (r - r.mean()) / r.std()
+        success = ds.successes.astype(bool)  # whole episodes succeed or fail in this dataset
+        assert row.reward_std == pytest.approx(r.std()) and row.reward_p95 == pytest.approx(np.percentile(r, 95))
+        assert row.z_success_steps == pytest.approx(z[success].mean()) and row.z_success_steps > 0
+        assert row.z_failing_episodes == pytest.approx(z[~success].mean()) and row.z_failing_episodes < 0
     assert table.pearson[0] != pytest.approx(table.pearson[1], abs=1e-6)
+    other = tmp_path / "shape.csv"  # --envs and --results: the same rows, another file
+    assert script.main(["--out", str(out), "--envs", "toy-env", "--results", str(other)]) == 0
+    pd.testing.assert_frame_equal(pd.read_csv(other), table)
+    assert script.main(["--out", str(out / "runs"), "--results", str(other)]) == 0  # cuda_oracle.py's layout
+    pd.testing.assert_frame_equal(pd.read_csv(other), table)
+    capsys.readouterr()
+    assert script.main(["--out", str(out), "--envs", "sweep"]) == 2
+    msg = f"reward_correlation.py: error: no finished run of sweep with a reward_model.pt under {out}\n"
+    assert capsys.readouterr().err == msg
     capsys.readouterr()
     assert script.main(["--out", str(tmp_path / "empty")]) == 2
-    msg = f"reward_correlation.py: error: no finished run with a reward_model.pt under {tmp_path / 'empty' / 'runs'}\n"
+    msg = f"reward_correlation.py: error: no finished run with a reward_model.pt under {tmp_path / 'empty'}\n"
     assert capsys.readouterr().err == msg
 
 
