@@ -93,7 +93,8 @@ def main(argv: list[str] | None = None) -> int:
     table = pd.DataFrame(rows)
     with atomic_path(results) as tmp:
         table.to_csv(tmp, index=False)
-    columns = ["pearson", "success_among_top_returns", "return_success_correlation", "reward_std", "z_success_steps"]
+    columns = ["pearson", "success_among_top_returns", "return_success_correlation", "reward_std", "reward_p95",
+               "z_success_steps"]  # fmt: skip
     summary = table.groupby(["env", "method"])[columns].agg(["mean", "std"]).round(3)
     print(summary.to_string())
     print(f"-> {results}")
