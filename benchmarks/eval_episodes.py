@@ -47,8 +47,7 @@ def replay(run: Path, n_episodes: int) -> list[dict]:
     summary = json.loads((run / "summary.json").read_text())
     model, config = load_run(run, device="cpu")
     seed, env = int(config["seed"]), config["env"]
-    eval_cfg = config.get("eval") or {}
-    counts = {"training": int(eval_cfg.get("eval_episodes", 10)), "final": int(summary["n_eval_episodes"])}
+    counts = {"training": int(config["eval"]["eval_episodes"]), "final": int(summary["n_eval_episodes"])}
     records = recorded(run, summary)
     rows = []
     with Evaluator(EnvRecipe(env, seed + EVAL_SEED_OFFSET, config.get("env_kwargs") or {})) as evaluator:

@@ -27,7 +27,7 @@ import yaml
 
 from sb3_pref.reward.ensemble import RewardEnsemble
 from sb3_pref.reward.pt import PTReward
-from sb3_pref.reward.relabel import pearson, relabel
+from sb3_pref.reward.relabel import correlation, relabel
 from sb3_pref.utils import atomic_path
 from sb3_pref.zoo.enjoy import run_dataset
 
@@ -83,8 +83,8 @@ def main(argv: list[str] | None = None) -> int:
             datasets[key] = run_dataset(config)
         kind = config["reward"].get("model", "mr-linear")
         model = (PTReward if kind == "pt" else RewardEnsemble).load(run / "reward_model.pt", device="cpu")
-        r = pearson(datasets[key], model)
-        rewards = relabel(datasets[key], model)
+        rewards = relabel(datasets[key], model)  # once: pearson(dataset, model) would predict every row again
+        r = correlation(rewards, datasets[key].rewards)
         ranks = datasets[key].return_success_figures(rewards=rewards)
         rows.append({"env": env, "method": method, "seed": seed, "reward_model": kind, "pearson": r, **ranks,
                      **reward_shape(datasets[key], rewards), "run": str(run)})  # fmt: skip

@@ -823,8 +823,8 @@ def _train(
     eval_freq = eval_cfg.eval_freq if eval_cfg.eval_freq > 0 else -1
     n_final = eval_cfg.n_final
     # One batched evaluator for the evaluations during training and the final one: its env copies (and worker
-    # processes, eval.n_eval_envs) are made once. Episode i of an evaluation is reset with seed + 1000 + i (the
-    # same episodes at every evaluation), of the final evaluation with seed + 2000 + i (docs/zoo.md#evaluation).
+    # processes, eval.n_eval_envs) are made once. Every evaluation during training plays the same episodes
+    # (EVAL_SEED_OFFSET), the final one others (FINAL_SEED_OFFSET).
     recipe = EnvRecipe(args.env, seed + EVAL_SEED_OFFSET, env_kwargs)  # make_env(...), by the evaluator
     evaluator = Evaluator(recipe, n_envs=n_eval_envs(eval_cfg.n_eval_envs, args.env))
     try:

@@ -84,7 +84,13 @@ def pearson(
         learned = _predict_rows(model, dataset.observations[rows], dataset.actions[rows], batch_size=rows.size)
     else:
         learned = relabel(dataset, model)[rows]
-    learned, truth = learned.astype(np.float64), dataset.rewards[rows].astype(np.float64)
+    return correlation(learned, dataset.rewards[rows])
+
+
+def correlation(learned: np.ndarray, truth: np.ndarray) -> float:
+    """Pearson correlation of two per-step rewards (``pearson``'s measure on rewards already computed, e.g.
+    ``relabel``'s); NaN when either is constant."""
+    learned, truth = np.asarray(learned, dtype=np.float64), np.asarray(truth, dtype=np.float64)
     if learned.std() == 0 or truth.std() == 0:
         return float("nan")
     return float(np.corrcoef(learned, truth)[0, 1])

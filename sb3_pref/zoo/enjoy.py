@@ -152,8 +152,7 @@ def run_dataset(config: dict[str, Any], trust_pickle: bool = False) -> Any:
     ``dataset`` file, or else the ``data`` section's collection (loaded from the cache, collected if missing)."""
     from sb3_pref.pipeline import load_dataset
 
-    data_kwargs = {k: v for k, v in (config.get("data") or {}).items() if v is not None}
-    return load_dataset(config["env"], config.get("dataset"), trust_pickle=trust_pickle, **data_kwargs)
+    return load_dataset(config["env"], config.get("dataset"), trust_pickle=trust_pickle, **(config.get("data") or {}))
 
 
 def rollout_timesteps(
