@@ -32,13 +32,12 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import yaml
 
 from sb3_pref.augment.diagnostics import _pair_returns
 from sb3_pref.data.preferences import PreferenceDataset
 from sb3_pref.data.teacher import ScriptedTeacher
 from sb3_pref.utils import atomic_path
-from sb3_pref.zoo.enjoy import run_dataset
+from sb3_pref.zoo.enjoy import run_config, run_dataset
 
 VARIANTS = ("oracle", "random-drop", "teacher-ties")
 
@@ -108,7 +107,7 @@ def load_run_pairs(run: Path) -> tuple[PreferenceDataset, PreferenceDataset, dic
     for name in ("feedback.csv", "augmented_preferences.csv", "config.yml"):
         if not (run / name).exists():
             raise OracleError(f"{run / name}: no such file (a CUDA run of zoo/train.py writes it)")
-    config = yaml.safe_load((run / "config.yml").read_text())
+    config = run_config(run)
     dataset = run_dataset(config)
     labeled = PreferenceDataset.load(run / "feedback.csv", dataset)
     return labeled, PreferenceDataset.load(run / "augmented_preferences.csv", dataset), config

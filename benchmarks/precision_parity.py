@@ -27,7 +27,6 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import yaml
 
 ROOT = Path(__file__).resolve().parent.parent
 PRECISIONS = ("fp32", "bf16")
@@ -53,18 +52,17 @@ def val_preferences(dataset, n_pairs: int = 2000):
 
 
 def measure_run(run: Path, datasets: dict) -> dict:
-    from sb3_pref import pipeline as pl
     from sb3_pref.reward.ensemble import RewardEnsemble
     from sb3_pref.reward.relabel import pearson
+    from sb3_pref.zoo.enjoy import run_config, run_dataset
 
-    config = yaml.safe_load((run / "config.yml").read_text())
+    config = run_config(run)
     summary = json.loads((run / "summary.json").read_text())
     diagnostics = json.loads((run / "diagnostics.json").read_text())
     env = summary["env"]
-    data_kwargs = {k: v for k, v in (config.get("data") or {}).items() if v is not None}
-    key = (env, tuple(sorted(data_kwargs.items())))
+    key = (env, config.get("dataset"), repr(config.get("data")))
     if key not in datasets:
-        ds = pl.load_dataset(env, None, **data_kwargs)
+        ds = run_dataset(config)
         datasets[key] = (ds, val_preferences(ds))
     ds, val = datasets[key]
     reward = RewardEnsemble.load(run / "reward_model.pt", device="cpu")

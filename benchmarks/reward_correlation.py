@@ -23,13 +23,12 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import yaml
 
 from sb3_pref.reward.ensemble import RewardEnsemble
 from sb3_pref.reward.pt import PTReward
 from sb3_pref.reward.relabel import correlation, relabel
 from sb3_pref.utils import atomic_path
-from sb3_pref.zoo.enjoy import run_dataset
+from sb3_pref.zoo.enjoy import run_config, run_dataset
 
 
 def finished_runs(out: Path) -> list[tuple[str, str, int, Path]]:
@@ -77,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     datasets: dict[tuple, object] = {}
     rows = []
     for env, method, seed, run in runs:
-        config = yaml.safe_load((run / "config.yml").read_text())
+        config = run_config(run)
         key = (env, config.get("dataset"), repr(config.get("data")))
         if key not in datasets:
             datasets[key] = run_dataset(config)

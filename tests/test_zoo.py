@@ -182,6 +182,30 @@ def test_eval_episodes_replays_both_evaluations_of_a_run(first_run, tmp_path, ca
     )
 
 
+def test_run_config_reads_a_run_and_refuses_code(first_run, tmp_path, capsys):
+    """``run_config`` (enjoy, the benchmark scripts) gives config.yml's values back, and never builds a tagged
+    object: a config.yml asking for one fails with the file named, before any model is loaded."""
+    enjoy = _load_zoo("enjoy")
+    config = enjoy.run_config(first_run)
+    assert config == yaml.safe_load((first_run / "config.yml").read_text())
+    assert config["env"] == "point-reach" and config["iql"]["n_timesteps"] == 30
+    run = tmp_path / "run"
+    shutil.copytree(first_run, run)
+    (run / "config.yml").write_text("env: point-reach\nseed: !!python/object/apply:os.system ['touch pwned']\n")
+    assert enjoy.main(["--run", str(run), "--no-render"]) == 2
+    assert capsys.readouterr().err == (
+        f"zoo/enjoy.py: error: {run / 'config.yml'}: not plain YAML (could not determine a constructor for the tag "
+        "'tag:yaml.org,2002:python/object/apply:os.system')\n"
+    )
+    assert not Path("pwned").exists()
+    (run / "config.yml").write_text("- point-reach\n")
+    with pytest.raises(ValueError, match=r"config\.yml: not a zoo run's config \(no 'env' key\)$"):
+        enjoy.run_config(run)
+    (run / "config.yml").unlink()
+    with pytest.raises(FileNotFoundError, match=r"is not a zoo run folder \(no config\.yml\)$"):
+        enjoy.run_config(run)
+
+
 def test_the_latest_run_is_the_largest_number(tmp_path, capsys):
     """Run folders _2 and _10: everything that picks "the latest run" compares the numbers, not the names."""
     enjoy, bench = _load_zoo("enjoy"), _load_zoo("benchmark")

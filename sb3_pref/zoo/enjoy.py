@@ -129,26 +129,37 @@ def model_tag(path: Path) -> str:
     return f"step{m.group(1)}" if m else "final"
 
 
+def run_config(run: Path) -> dict[str, Any]:
+    """A zoo run folder's resolved ``config.yml`` (read as plain YAML: no tags, no code)."""
+    import yaml
+
+    config_path = Path(run) / "config.yml"
+    if not config_path.exists():
+        raise FileNotFoundError(f"{run} is not a zoo run folder (no config.yml)")
+    try:
+        config = yaml.safe_load(config_path.read_text())
+    except yaml.YAMLError as exc:  # a python/object tag among them: safe_load refuses to build it
+        raise ValueError(f"{config_path}: not plain YAML ({str(exc).splitlines()[0]})") from None
+    if not isinstance(config, dict) or "env" not in config:
+        raise ValueError(f"{config_path}: not a zoo run's config (no 'env' key)")
+    return config
+
+
 def load_run(run: Path, device: str = "auto", **which: Any) -> tuple[Any, dict[str, Any]]:
     """The trained model and the run's resolved config; ``which``: ``model_path``'s ``load_*`` arguments.
 
     The config gets ``model_path`` (the zip loaded) added.
     """
-    import yaml
-
     from sb3_pref.zoo_cli import algo_class
 
-    config_path = run / "config.yml"
-    if not config_path.exists():
-        raise FileNotFoundError(f"{run} is not a zoo run folder (no config.yml)")
-    config = yaml.safe_load(config_path.read_text())
+    config = run_config(run)
     path = model_path(run, config["env"], **which)
     config["model_path"] = str(path)
     return algo_class(config.get("algo", "iql")).load(path, env=None, device=device), config
 
 
 def run_dataset(config: dict[str, Any], trust_pickle: bool = False) -> Any:
-    """The offline dataset a run trained on, from its resolved ``config.yml`` (``load_run``'s config): its
+    """The offline dataset a run trained on, from its resolved ``config.yml`` (``run_config``): its
     ``dataset`` file, or else the ``data`` section's collection (loaded from the cache, collected if missing)."""
     from sb3_pref.pipeline import load_dataset
 
