@@ -3,13 +3,17 @@
 A grid CUDA run's folder holds its 500 labeled pairs (``feedback.csv``) and CUDA's augmented pairs
 (``augmented_preferences.csv``). This script trains the grid's reward model (3 x MR-linear) and IQL again on the
 labeled pairs plus a changed copy of the augmented ones, with everything else the grid's (``-conf iql_grid``, the
-same seed; the reward model's 3,200 gradient steps whatever the number of pairs):
+same seed; the reward model's 3,200 gradient steps whatever the number of pairs, except in ``uncapped``):
 
 - ``oracle``: the augmented pairs whose label disagrees with the ground-truth segment returns are dropped (a pair
   of exactly equal returns is kept);
 - ``random-drop``: as many augmented pairs dropped, chosen at random (the control: fewer pairs alone);
 - ``teacher-ties``: the augmented pairs the scripted teacher would call a tie (|dR| below its threshold, 12.5 for
-  25 steps) relabeled 0.5, as the 500 labeled pairs are.
+  25 steps) relabeled 0.5, as the 500 labeled pairs are;
+- ``unchanged``: the augmented pairs as they are (the control of ``uncapped``: the grid's CUDA run again, its
+  pairs read back from the files);
+- ``uncapped``: the augmented pairs unchanged, the reward model trained for its 200 epochs without the 3,200-step
+  cap (``-params reward.max_steps:null``; the issue's cut 3 undone: ~20x the gradient steps on ~10k pairs).
 
 Each (task, seed, variant) is one ``zoo/train.py`` run under ``--out``; a finished one is not run again. Rows go to
 ``--results`` (atomically), beside the grid's CUDA and MR-linear success for the same seed. ``--describe`` trains
@@ -39,7 +43,8 @@ from sb3_pref.data.teacher import ScriptedTeacher
 from sb3_pref.utils import atomic_path
 from sb3_pref.zoo.enjoy import run_config, run_dataset
 
-VARIANTS = ("oracle", "random-drop", "teacher-ties")
+VARIANTS = ("oracle", "random-drop", "teacher-ties", "unchanged", "uncapped")
+TRAIN_PARAMS = {"uncapped": ("reward.max_steps:null",)}  # zoo/train.py -params of a variant (default: none)
 
 
 class OracleError(ValueError):
@@ -71,6 +76,8 @@ def changed_pairs(
     wrong = wrong_by_gt(augmented)
     if variant == "oracle":
         return augmented.subset(~wrong)
+    if variant in ("unchanged", "uncapped"):
+        return augmented
     if variant == "random-drop":
         drop = np.random.default_rng(seed).choice(len(augmented), size=int(wrong.sum()), replace=False)
         return augmented.subset(np.setdiff1d(np.arange(len(augmented)), drop))
@@ -118,13 +125,14 @@ def run_teacher(config: dict, pairs: PreferenceDataset) -> ScriptedTeacher:
     return ScriptedTeacher(segment_length=pairs.segment_length, **((config.get("feedback") or {}).get("teacher") or {}))
 
 
-def train(env: str, seed: int, pairs_file: Path, folder: Path) -> Path:
-    """One zoo/train.py run on ``pairs_file`` (no augmentation), or the one already finished in ``folder``."""
+def train(env: str, seed: int, pairs_file: Path, folder: Path, params: tuple[str, ...] = ()) -> Path:
+    """One zoo/train.py run on ``pairs_file`` (no augmentation; ``params``: its ``-params``), or the one already
+    finished in ``folder``."""
     done = sorted(folder.glob("iql/*/summary.json"))
     if not done:
         argv = [sys.executable, "-m", "sb3_pref.zoo_cli", "--algo", "iql", "--env", env, "--seed", str(seed),
                 "-f", str(folder), "--augment", "none", "--reward", "mr-linear", "-conf", "iql_grid",
-                "--feedback-file", str(pairs_file)]  # fmt: skip
+                "--feedback-file", str(pairs_file), *(("-params", *params) if params else ())]  # fmt: skip
         with open(folder / "train.log", "a") as log:
             rc = subprocess.run(argv, stdout=log, stderr=subprocess.STDOUT).returncode
         if rc != 0:
@@ -193,7 +201,8 @@ def _run_all(runs: dict, variants: list[str], grid: Path, out: Path, results: Pa
             pairs_file = labeled.concat(changed).save(folder / "pairs.csv")
             print(f"[oracle] {env} seed {seed} {variant}: {len(changed)} of {len(augmented)} augmented pairs "
                   f"({int(wrong.sum())} wrong by GT); training (unless finished before)", flush=True)  # fmt: skip
-            summary = json.loads((train(env, seed, pairs_file, folder) / "summary.json").read_text())
+            done = train(env, seed, pairs_file, folder, TRAIN_PARAMS.get(variant, ()))
+            summary = json.loads((done / "summary.json").read_text())
             rows.append({"env": env, "seed": seed, "variant": variant, "augmented": len(changed),
                          "ties": int((changed.mu == 0.5).sum()), "wrong_in_cuda": int(wrong.sum()),
                          "success_rate": summary["success_rate"], "reward_pearson": summary.get("reward_pearson"),

@@ -122,6 +122,26 @@ step "grid seed 2, the paper's rows"
 grid --methods "${PAPER_ROWS[@]}" --seeds 2
 lire
 walker
+# Does cut 3 cost CUDA sweep? (docs/benchmark.md, "Why CUDA loses on sweep"): the grid's CUDA pairs again, with the
+# reward model's step cap (unchanged, ~10 min) and without it (uncapped, ~40 min), seeds 1-2 side by side. It
+# needs the grid's own CUDA run folders of sweep (the published ones keep no pairs), so only the machine that ran
+# them can; elsewhere it stops at once with cuda_oracle.py's error.
+oracle() {
+    local s pids=() args=(--grid "$LOGS/grid" --envs sweep --variants unchanged uncapped --out "$LOGS/oracle")
+    for s in 1 2; do  # one results file each: two writers of one CSV would lose each other's rows
+        OMP_NUM_THREADS=1 python benchmarks/cuda_oracle.py "${args[@]}" --seeds $s \
+            --results "$LOGS/oracle/cut3_seed$s.csv" > "$LOGS/oracle-cut3-s$s.log" 2>&1 &
+        pids+=($!)
+    done
+    wait "${pids[@]}"
+    # every run is finished now, so this only adds their rows to the committed CSV
+    python benchmarks/cuda_oracle.py "${args[@]}" --seeds 1 2 --results benchmarks/results/cuda_oracle.csv \
+        > "$LOGS/oracle-cut3.log" 2>&1 || { step "cut-3 test failed: $LOGS/oracle-cut3*.log"; return 1; }
+    git add benchmarks/results/cuda_oracle.csv
+    git commit -q -m "benchmark: sweep's CUDA pairs with and without the reward model's step cap" -- benchmarks/results/cuda_oracle.csv
+}
+step "sweep: CUDA's pairs with and without the reward model's step cap (cut 3), seeds 1-2"
+[ ${#DRY[@]} -eq 0 ] && oracle
 step "grid seeds 0-2, the MR-exp rows"
 grid --methods "${MR_EXP_ROWS[@]}" --seeds 0 1 2
 

@@ -6,11 +6,14 @@ from __future__ import annotations
 import importlib.util
 import json
 import sys
+import types
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
+
+from sb3_pref import zoo_cli
 
 ROOT = Path(__file__).resolve().parent.parent
 FIGURES = ROOT / "docs" / "figures"
@@ -352,7 +355,10 @@ def test_cuda_oracle_variants_and_rows(tmp_path, monkeypatch, capsys):
     is_tie = np.abs(d) < 3.0
     assert 0 < is_tie.sum() < 200 and np.array_equal(ties.mu == 0.5, is_tie)
     assert np.array_equal(ties.mu[~is_tie], aug.mu[~is_tie])
-    with pytest.raises(script.OracleError, match="unknown variant 'best'; choose one of oracle, random-drop, teacher-ties"):
+    for variant in ("unchanged", "uncapped"):  # the pairs as they are: uncapped changes only the training
+        assert script.changed_pairs(aug, variant) is aug
+    unknown = "unknown variant 'best'; choose one of oracle, random-drop, teacher-ties, unchanged, uncapped"
+    with pytest.raises(script.OracleError, match=unknown):
         script.changed_pairs(aug, "best")
     labeled = return_prefs(ds, 20, 10, seed=2, tie=3.0)
     f = script.describe(labeled, aug, teacher)
@@ -371,13 +377,34 @@ def test_cuda_oracle_variants_and_rows(tmp_path, monkeypatch, capsys):
     aug.save(cuda_run / "augmented_preferences.csv")
     (cuda_run / "config.yml").write_text(f"env: toy\ndataset: {ds.save(tmp_path / 'toy.npz')}\n"
                                          "feedback: {teacher: {tie_ratio: 0.3}}\n")  # fmt: skip
-    seen = []
+    seen, trained_with = [], []
 
-    def fake_train(env, seed, pairs_file, folder):
+    def fake_train(env, seed, pairs_file, folder, params=()):
         seen.append(len(PreferenceDataset.load(pairs_file, ds)))
+        trained_with.append(params)
         (folder / "iql" / "toy_1").mkdir(parents=True)
         (folder / "iql" / "toy_1" / "summary.json").write_text(json.dumps({"success_rate": 0.5, "reward_pearson": 0.9}))
         return folder / "iql" / "toy_1"
+
+    # the real train's command line: uncapped's -params resolve to a reward model without the grid's step cap
+    commands = []
+
+    def fake_run(cmd, **kwargs):
+        commands.append(cmd)
+        (Path(cmd[cmd.index("-f") + 1]) / "iql" / "sweep_1").mkdir(parents=True)
+        (Path(cmd[cmd.index("-f") + 1]) / "iql" / "sweep_1" / "summary.json").write_text("{}")
+        return types.SimpleNamespace(returncode=0)
+
+    monkeypatch.setattr(script.subprocess, "run", fake_run)
+    for name, params in (("capped", ()), ("uncapped", script.TRAIN_PARAMS["uncapped"])):
+        (tmp_path / name).mkdir()
+        script.train("sweep", 1, tmp_path / "pairs.csv", tmp_path / name, params)
+    resolved = [zoo_cli.resolve_config(zoo_cli.build_parser().parse_args(cmd[3:]))[0] for cmd in commands]
+    kwargs = [c.pipeline.reward.model_kwargs() for c in resolved]  # what RewardEnsemble is built with
+    assert [k["max_steps"] for k in kwargs] == [3200, None] and kwargs[1]["n_epochs"] == 200
+    assert commands[1][-2:] == ["-params", "reward.max_steps:null"] and "-params" not in commands[0]
+    assert script.train("sweep", 1, tmp_path / "pairs.csv", tmp_path / "capped") == tmp_path / "capped" / "iql" / "sweep_1"
+    assert len(commands) == 2  # a finished run is not trained again
 
     monkeypatch.setattr(script, "train", fake_train)
     assert script.main(["--grid", str(grid), "--envs", "toy", "--seeds", "0", "--describe"]) == 0
@@ -387,16 +414,17 @@ def test_cuda_oracle_variants_and_rows(tmp_path, monkeypatch, capsys):
         script.main(["--grid", str(grid), "--envs", "toy", "--seeds", "0"])
     assert "--out and --results are required (unless --describe)" in capsys.readouterr().err
     argv = ["--grid", str(grid), "--envs", "toy", "--seeds", "0", "--out", str(tmp_path / "out"),
-            "--results", str(tmp_path / "rows.csv"), "--variants", "oracle", "teacher-ties"]  # fmt: skip
+            "--results", str(tmp_path / "rows.csv"), "--variants", "oracle", "teacher-ties", "uncapped"]  # fmt: skip
     assert script.main(argv) == 0
-    assert seen == [20 + 160, 20 + 200]
+    assert seen == [20 + 160, 20 + 200, 20 + 200]
+    assert trained_with == [(), (), ("reward.max_steps:null",)]
     rows = pd.read_csv(tmp_path / "rows.csv")
     assert rows[["variant", "augmented", "ties", "wrong_in_cuda"]].values.tolist() == [
-        ["oracle", 160, 0, 40], ["teacher-ties", 200, int(is_tie.sum()), 40]]  # fmt: skip
-    assert rows[["success_rate", "cuda_success", "mr_linear_success"]].values.tolist() == [[0.5, 0.4, 0.7]] * 2
-    assert script.main(argv) == 0 and seen == [180, 220]  # rows already in the CSV are not run again
+        ["oracle", 160, 0, 40], ["teacher-ties", 200, int(is_tie.sum()), 40], ["uncapped", 200, 0, 40]]  # fmt: skip
+    assert rows[["success_rate", "cuda_success", "mr_linear_success"]].values.tolist() == [[0.5, 0.4, 0.7]] * 3
+    assert script.main(argv) == 0 and seen == [180, 220, 220]  # rows already in the CSV are not run again
     capsys.readouterr()
-    assert script.main([*argv[:-3], "--variants", "best"]) == 2
-    assert capsys.readouterr().err == "error: unknown variant 'best'; choose one of oracle, random-drop, teacher-ties\n"
+    assert script.main([*argv[:-4], "--variants", "best"]) == 2
+    assert capsys.readouterr().err == f"error: {unknown}\n"
     assert script.main([*argv[:4], "--seeds", "1", *argv[6:]]) == 2
     assert capsys.readouterr().err == f"error: no finished cuda run of toy seed 1 under {grid / 'runs'}\n"
