@@ -151,6 +151,30 @@ def test_sac_replay_buffer(data_root, tmp_path, one_thread):
     assert_same(ds, again)
 
 
+def test_sac_buffer_is_the_seeds_whatever_the_callers_thread_count(data_root, tmp_path, one_thread):
+    """SAC's buffer depends on torch's thread count (matmul sums split by thread: on walker-walk 2 threads act
+    differently from the 4th update on), so collection pins it (1 by default) and restores the caller's count: the
+    same seed gives the same arrays under a caller's 1 or 2 threads."""
+    import torch
+
+    kw = dict(n_steps=410, seed=0, progress=False, verbose=False, sac_kwargs={"learning_starts": 400},
+              env_kwargs={"max_episode_steps": 250})  # fmt: skip
+    two = collect_dataset("walker-walk", torch_threads=2, out=tmp_path / "two.npz", **kw)
+    assert torch.get_num_threads() == 1  # the fixture's count, restored
+    torch.set_num_threads(2)
+    default = collect_dataset("walker-walk", out=tmp_path / "default.npz", **kw)  # under a caller's 2 threads
+    assert torch.get_num_threads() == 2
+    torch.set_num_threads(1)
+    one = collect_dataset("walker-walk", out=tmp_path / "one.npz", **kw)
+    assert_same(default, one)
+    assert default.metadata["params"]["torch_threads"] == 1 and two.metadata["params"]["torch_threads"] == 2
+    np.testing.assert_array_equal(two.actions[:401], one.actions[:401])  # random steps, then the first update
+    assert not np.array_equal(two.actions, one.actions)  # what the pinning is for
+    with pytest.raises(DataError, match=r"^field 'torch_threads': must be a positive integer, got 0$"):
+        collect_dataset("walker-walk", torch_threads=0, out=tmp_path / "zero.npz", **kw)
+    assert not (tmp_path / "zero.npz").exists()
+
+
 def _last_window_success(ds, end: int, window: int) -> float:
     """Success fraction of the ``window`` episodes before episode ``end``."""
     hits = [ds.successes[a:b].any() for a, b in zip(ds.episode_starts[:-1], ds.episode_starts[1:], strict=True)]

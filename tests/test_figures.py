@@ -428,3 +428,27 @@ def test_cuda_oracle_variants_and_rows(tmp_path, monkeypatch, capsys):
     assert capsys.readouterr().err == f"error: {unknown}\n"
     assert script.main([*argv[:4], "--seeds", "1", *argv[6:]]) == 2
     assert capsys.readouterr().err == f"error: no finished cuda run of toy seed 1 under {grid / 'runs'}\n"
+
+
+def test_sac_threads_finds_the_first_different_step(tmp_path, monkeypatch, capsys, one_thread):
+    import dataclasses
+
+    from conftest import linear_reward_dataset
+
+    script = _load("sac_threads")
+    a = linear_reward_dataset(n_episodes=3, length=20)
+    assert script.first_difference(a, a) is None
+    actions = a.actions.copy()
+    actions[37, 1] += 1e-7
+    assert script.first_difference(a, dataclasses.replace(a, actions=actions)) == 37
+    shorter = a.subset(np.arange(2))
+    assert script.first_difference(a, shorter) == len(shorter) == 40  # the same rows, then one buffer ends
+    monkeypatch.setenv("SB3_PREF_DATA", str(tmp_path / "data"))
+    argv = ["--env", "Pendulum-v1", "--steps", "120", "--learning-starts", "100", "--threads", "1", "1"]
+    assert script.main(argv) == 0
+    assert capsys.readouterr().out == (
+        "Pendulum-v1 seed 0, 1 torch thread(s): identical arrays (against 1 thread(s))\n" * 2
+    )
+    assert not (tmp_path / "data").exists()  # collected into a temporary folder, nothing cached
+    assert script.main([*argv[:-3], "--threads", "1", "0"]) == 2
+    assert capsys.readouterr().err == "sac_threads.py: error: --threads: a thread count must be >= 1, got 0\n"

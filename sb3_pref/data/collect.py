@@ -404,6 +404,7 @@ def _collect_scripted(
 def _collect_sac(
     env: gym.Env, n_steps: int, seed: int, progress: bool, kw: dict[str, Any]
 ) -> tuple[list[dict[str, np.ndarray]], dict[str, Any]]:
+    import torch
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import CallbackList
 
@@ -411,30 +412,38 @@ def _collect_sac(
     until_success = kw.pop("until_success", None)
     window = kw.pop("success_window", 10)
     keep_last = kw.pop("keep_last", None)
+    threads = kw.pop("torch_threads", 1)
     _no_unknown(kw, "sac")
     if until_success is not None and not (isinstance(until_success, (int, float)) and 0.0 < until_success <= 1.0):
         raise DataError(f"must be a success fraction in (0, 1], got {until_success!r}", field="until_success")
-    for name, value in (("success_window", window), ("keep_last", keep_last)):
+    for name, value in (("success_window", window), ("keep_last", keep_last), ("torch_threads", threads)):
         if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1):
             raise DataError(f"must be a positive integer, got {value!r}", field=name)
     sac_kw.setdefault("learning_starts", min(1000, max(1, n_steps // 10)))
     sac_kw.setdefault("buffer_size", max(n_steps, 1))
     sac_kw.setdefault("device", "cpu")
     recorder = _Recorder(env)
-    model = SAC("MlpPolicy", recorder, seed=seed, verbose=0, **sac_kw)
+    # The buffer is a function of the seed only at a fixed torch thread count: matmuls split their sums by thread,
+    # so SAC's first updates differ in the last bits and its episodes part (walker-walk, 1 against 2 threads: from
+    # step 403 on; the same count twice: the same bytes).
+    threads_before = torch.get_num_threads()
+    torch.set_num_threads(int(threads))
     # Our own bar, not SB3's progress_bar=True (rich, which shows nothing when stderr is not a terminal).
     bar = _progress_bar(n_steps, f"sac {_env_id(env)}", progress, unit="step")
-    callbacks = [_sac_progress_callback(bar, recorder)] if progress else []
-    stop = None
-    if until_success is not None:
-        stop = _stop_at_success(recorder, float(until_success), int(window))
-        callbacks.append(stop)
     try:
+        model = SAC("MlpPolicy", recorder, seed=seed, verbose=0, **sac_kw)
+        callbacks = [_sac_progress_callback(bar, recorder)] if progress else []
+        stop = None
+        if until_success is not None:
+            stop = _stop_at_success(recorder, float(until_success), int(window))
+            callbacks.append(stop)
         model.learn(total_timesteps=n_steps, callback=CallbackList(callbacks) if callbacks else None)
     finally:
         bar.close()
+        torch.set_num_threads(threads_before)
     params: dict[str, Any] = {
-        "sac": {k: (v if isinstance(v, (int, float, str, bool)) or v is None else str(v)) for k, v in sac_kw.items()}
+        "sac": {k: (v if isinstance(v, (int, float, str, bool)) or v is None else str(v)) for k, v in sac_kw.items()},
+        "torch_threads": int(threads),
     }
     episodes = recorder.finished_episodes()
     if stop is not None:
@@ -721,7 +730,9 @@ def collect_dataset(
         the cap: LiRE's "SAC replay buffer up to ~50 % success") and ``keep_last`` (keep the newest whole episodes
         holding at most this many transitions, as a FIFO replay buffer of that size would) and ``runs`` (this many
         SAC runs, seeds ``seed``, ``seed + 1``, ..., each of ``n_steps`` and cached on its own, their buffers
-        concatenated in seed order as LiRE's files hold 3 runs; ``force`` rewrites the output, not the cached runs).
+        concatenated in seed order as LiRE's files hold 3 runs; ``force`` rewrites the output, not the cached runs)
+        and ``torch_threads`` (SAC's torch threads, default 1: the buffer depends on the thread count, so a fixed
+        count makes it the seed's on any machine; restored afterwards).
     """
     suite = env_suite(env_name)
     env_name_c = canonical_name(env_name)
