@@ -170,6 +170,11 @@ def test_sac_buffer_is_the_seeds_whatever_the_callers_thread_count(data_root, tm
     assert default.metadata["params"]["torch_threads"] == 1 and two.metadata["params"]["torch_threads"] == 2
     np.testing.assert_array_equal(two.actions[:401], one.actions[:401])  # random steps, then the first update
     assert not np.array_equal(two.actions, one.actions)  # what the pinning is for
+    torch.set_num_threads(2)
+    callers = collect_dataset("walker-walk", torch_threads=None, out=tmp_path / "callers.npz", **kw)
+    torch.set_num_threads(1)
+    assert_same(callers, two)  # None: the caller's 2 threads
+    assert callers.metadata["params"]["torch_threads"] == 2
     with pytest.raises(DataError, match=r"^field 'torch_threads': must be a positive integer, got 0$"):
         collect_dataset("walker-walk", torch_threads=0, out=tmp_path / "zero.npz", **kw)
     assert not (tmp_path / "zero.npz").exists()

@@ -427,7 +427,8 @@ def _collect_sac(
     # so SAC's first updates differ in the last bits and its episodes part (walker-walk, 1 against 2 threads: from
     # step 403 on; the same count twice: the same bytes).
     threads_before = torch.get_num_threads()
-    torch.set_num_threads(int(threads))
+    if threads is not None:  # None: the caller's count, as it stands
+        torch.set_num_threads(int(threads))
     # Our own bar, not SB3's progress_bar=True (rich, which shows nothing when stderr is not a terminal).
     bar = _progress_bar(n_steps, f"sac {_env_id(env)}", progress, unit="step")
     try:
@@ -443,7 +444,7 @@ def _collect_sac(
         torch.set_num_threads(threads_before)
     params: dict[str, Any] = {
         "sac": {k: (v if isinstance(v, (int, float, str, bool)) or v is None else str(v)) for k, v in sac_kw.items()},
-        "torch_threads": int(threads),
+        "torch_threads": int(threads if threads is not None else threads_before),
     }
     episodes = recorder.finished_episodes()
     if stop is not None:
@@ -732,7 +733,7 @@ def collect_dataset(
         SAC runs, seeds ``seed``, ``seed + 1``, ..., each of ``n_steps`` and cached on its own, their buffers
         concatenated in seed order as LiRE's files hold 3 runs; ``force`` rewrites the output, not the cached runs)
         and ``torch_threads`` (SAC's torch threads, default 1: the buffer depends on the thread count, so a fixed
-        count makes it the seed's on any machine; restored afterwards).
+        count makes it the seed's on any machine; restored afterwards; None keeps the caller's).
     """
     suite = env_suite(env_name)
     env_name_c = canonical_name(env_name)
