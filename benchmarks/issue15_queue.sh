@@ -142,6 +142,16 @@ oracle() {
 }
 step "sweep: CUDA's pairs with and without the reward model's step cap (cut 3), seeds 1-2"
 [ ${#DRY[@]} -eq 0 ] && oracle
+# Cut 3 undone for CUDA (the sweep test above: +0.22 on both seeds): the grid's CUDA runs again with the reward
+# model's 200 epochs uncapped, seed 1 on every task, then seed 2 (about 45 min a run). The issue cuts the MR-exp
+# rows before the reward epochs, so this comes first. Each run's labels, score ensemble and CUDA pairs are the grid
+# run's (same seed, cached or recomputed alike); only the reward model's training differs.
+UNCAPPED=(--out "$LOGS/grid-uncapped" --publish docs/benchmark/grid_uncapped)
+step "grid seeds 1-2, CUDA with the reward model's 200 epochs uncapped (cut 3 undone)"
+# sweep last: cuda_oracle.py's uncapped variant already measured it (the same pairs and training)
+bench --envs box-close button-press-topdown button-press-topdown-wall dial-turn drawer-open lever-pull sweep-into \
+    sweep --methods cuda --seeds 1 2 "${UNCAPPED[@]}" \
+    --train-args -conf iql_grid -params reward.max_steps:null
 step "grid seeds 0-2, the MR-exp rows"
 grid --methods "${MR_EXP_ROWS[@]}" --seeds 0 1 2
 
