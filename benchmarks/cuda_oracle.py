@@ -177,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = pd.read_csv(results).to_dict("records") if results.exists() else []
     try:
         _run_all(runs, args.variants, grid, Path(args.out), results, rows)
-    except OracleError as exc:
+    except ValueError as exc:  # OracleError, or a config.yml that is not a run's (run_config)
         print(f"error: {exc}", file=sys.stderr)
         return 1
     print(pd.DataFrame(rows).to_string(index=False) if rows else "no rows")
