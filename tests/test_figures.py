@@ -1,5 +1,5 @@
 """The scripts of benchmarks/ (plot_benchmark, plot_speed, plot_cuda_heatmap, plot_part1, cuda_kl_parts,
-dataset_quality, reward_correlation, surf_threshold, grid_noise, cuda_oracle) and their figures."""
+dataset_quality, reward_correlation, surf_threshold, grid_noise, cuda_oracle, sac_threads, cut3) and their figures."""
 
 from __future__ import annotations
 
@@ -452,3 +452,34 @@ def test_sac_threads_finds_the_first_different_step(tmp_path, monkeypatch, capsy
     assert not (tmp_path / "data").exists()  # collected into a temporary folder, nothing cached
     assert script.main([*argv[:-3], "--threads", "1", "0"]) == 2
     assert capsys.readouterr().err == "sac_threads.py: error: --threads: a thread count must be >= 1, got 0\n"
+
+
+def test_cut3_pairs_the_uncapped_runs_with_the_grids(tmp_path, capsys):
+    pytest.importorskip("rliable")
+    script = _load("cut3")
+    grid, uncapped = [], []
+    rates = {"a": {"mr-linear": (0.5, 0.4, 0.3), "cuda": (0.6, 0.5, 0.2)},
+             "b": {"mr-linear": (0.9, 0.8, 0.7), "cuda": (0.7, 0.6, 0.9)}}
+    for env, by_method in rates.items():
+        for method, values in by_method.items():
+            grid += [{"env": env, "method": method, "seed": s, "success_rate": v} for s, v in enumerate(values)]
+    for env, values in (("a", (0.8, 0.9)), ("b", (0.75, 0.8))):  # seeds 1 and 2 only
+        uncapped += [{"env": env, "method": "cuda", "seed": s, "success_rate": v} for s, v in zip((1, 2), values, strict=True)]
+    pd.DataFrame(grid).to_csv(tmp_path / "grid.csv", index=False)
+    pd.DataFrame(uncapped).to_csv(tmp_path / "uncapped.csv", index=False)
+    argv = ["--grid", str(tmp_path / "grid.csv"), "--uncapped", str(tmp_path / "uncapped.csv"),
+            "--out", str(tmp_path / "out"), "--bootstrap-reps", "50"]  # fmt: skip
+    assert script.main(argv) == 0
+    assert capsys.readouterr().out.startswith("2 tasks x seeds 1, 2: ")
+    result = json.loads((tmp_path / "out" / "stats.json").read_text())
+    assert result["methods"] == ["mr-linear", "cuda", "cuda-uncapped"]
+    for env, (d1, d2) in (("a", (0.8 - 0.5, 0.9 - 0.2)), ("b", (0.75 - 0.6, 0.8 - 0.9))):  # paired with capped cuda
+        paired = result["per_task"][env]["paired"]["cuda-uncapped"]
+        assert result["per_task"][env]["vs"] == "cuda"
+        assert paired["seeds"] == [1, 2] and paired["mean"] == pytest.approx((d1 + d2) / 2)
+    assert result["per_task"]["a"]["methods"]["mr-linear"]["seeds"] == [1, 2]  # seed 0 left out: no uncapped run
+    assert "CUDA, reward model uncapped" in (tmp_path / "out" / "stats.md").read_text()
+    uncapped.append({"env": "c", "method": "cuda", "seed": 1, "success_rate": 0.5})
+    pd.DataFrame(uncapped).to_csv(tmp_path / "uncapped.csv", index=False)
+    assert script.main(argv) == 2
+    assert capsys.readouterr().err == "cut3.py: error: --grid: no cuda run of c seed 1 to pair with the uncapped one\n"

@@ -1,0 +1,67 @@
+"""What the issue's cut 3 costs CUDA: the grid's CUDA runs against the same runs with the reward model uncapped.
+
+The grid (``-conf iql_grid``) caps every reward model at 3,200 gradient steps, 200 epochs of the 500 labeled pairs
+but about 10 of CUDA's ~10,000; ``benchmarks/issue15_queue.sh`` reruns CUDA with the 200 epochs uncapped
+(``-params reward.max_steps:null``) into its own results.csv. This script sets those rows, as method
+``cuda-uncapped``, beside the grid's rows of the same tasks and seeds (every other method's included), and writes
+the grid's statistics for them under ``--out`` (``sb3_pref.zoo.stats``: stats.md and stats.json, the aggregate,
+probability-of-improvement and profile plots), with ``cuda-uncapped`` as the challenger and the grid's capped
+``cuda`` as the per-task paired baseline::
+
+    python benchmarks/cut3.py --grid docs/benchmark/grid/results.csv \\
+        --uncapped docs/benchmark/grid_uncapped/results.csv --out docs/benchmark/grid_uncapped/cut3
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from sb3_pref.zoo import stats
+from sb3_pref.zoo.benchmark import LABELS, BenchmarkError, read_results
+
+UNCAPPED = "cuda-uncapped"
+LABEL = "CUDA, reward model uncapped"
+
+
+def paired_rows(grid: list[dict], uncapped: list[dict], methods: list[str]) -> tuple[list[dict], list[str], list[int]]:
+    """The uncapped CUDA rows as ``cuda-uncapped`` plus the grid's rows of ``methods`` on their tasks and seeds;
+    the tasks (in the grid's order) and the seeds they cover."""
+    done = {(r["env"], int(r["seed"])) for r in uncapped if r["method"] == "cuda" and r.get("success_rate") is not None}
+    if not done:
+        raise BenchmarkError("--uncapped: no finished cuda run")
+    missing = sorted(k for k in done if not any((r["env"], int(r["seed"]), r["method"]) == (*k, "cuda") for r in grid))
+    if missing:
+        env, seed = missing[0]
+        raise BenchmarkError(f"--grid: no cuda run of {env} seed {seed} to pair with the uncapped one")
+    envs = list(dict.fromkeys(r["env"] for r in grid if (r["env"], int(r["seed"])) in done))
+    rows = [{**r, "method": UNCAPPED} for r in uncapped if r["method"] == "cuda" and (r["env"], int(r["seed"])) in done]
+    rows += [r for r in grid if r["method"] in methods and (r["env"], int(r["seed"])) in done]
+    return rows, envs, sorted({s for _, s in done})
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--grid", type=Path, required=True, help="the grid's results.csv (its capped cuda rows)")
+    p.add_argument("--uncapped", type=Path, required=True, help="the results.csv of the uncapped cuda runs")
+    p.add_argument("--out", type=Path, required=True, help="the folder of stats.md and the plots")
+    p.add_argument("--methods", nargs="+", default=["gt", "mr-linear", "confidence", "cuda"],
+                   help="the grid's methods set beside cuda-uncapped")  # fmt: skip
+    p.add_argument("--bootstrap-reps", type=int, default=stats.DEFAULT_REPS)
+    args = p.parse_args(argv)
+    try:
+        rows, envs, seeds = paired_rows(read_results(args.grid), read_results(args.uncapped), args.methods)
+        methods = [m for m in args.methods if any(r["method"] == m for r in rows)] + [UNCAPPED]
+        args.out.mkdir(parents=True, exist_ok=True)
+        paths = stats.write(args.out, rows, envs, methods, {e: "success_rate" for e in envs}, args.bootstrap_reps,
+                            {**LABELS, UNCAPPED: LABEL}, None, UNCAPPED, "cuda")  # fmt: skip
+    except (BenchmarkError, ValueError, stats.StatsUnavailable) as exc:
+        print(f"cut3.py: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"{len(envs)} tasks x seeds {', '.join(map(str, seeds))}: " + ", ".join(str(p) for p in paths.values()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
