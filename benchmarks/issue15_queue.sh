@@ -128,6 +128,9 @@ walker
 # them can; elsewhere it stops at once with cuda_oracle.py's error.
 oracle() {
     local s pids=() args=(--grid "$LOGS/grid" --envs sweep --variants unchanged uncapped --out "$LOGS/oracle")
+    local v rows=benchmarks/results/cuda_oracle.csv done=1
+    for s in 1 2; do for v in unchanged uncapped; do grep -q "^sweep,$s,$v," $rows 2>/dev/null || done=0; done; done
+    [ $done -eq 1 ] && { step "cut-3 test: its 4 rows are in $rows"; return 0; }
     for s in 1 2; do  # one results file each: two writers of one CSV would lose each other's rows
         OMP_NUM_THREADS=1 python benchmarks/cuda_oracle.py "${args[@]}" --seeds $s \
             --results "$LOGS/oracle/cut3_seed$s.csv" > "$LOGS/oracle-cut3-s$s.log" 2>&1 &
@@ -135,10 +138,10 @@ oracle() {
     done
     wait "${pids[@]}"
     # every run is finished now, so this only adds their rows to the committed CSV
-    python benchmarks/cuda_oracle.py "${args[@]}" --seeds 1 2 --results benchmarks/results/cuda_oracle.csv \
+    python benchmarks/cuda_oracle.py "${args[@]}" --seeds 1 2 --results $rows \
         > "$LOGS/oracle-cut3.log" 2>&1 || { step "cut-3 test failed: $LOGS/oracle-cut3*.log"; return 1; }
-    git add benchmarks/results/cuda_oracle.csv
-    git commit -q -m "benchmark: sweep's CUDA pairs with and without the reward model's step cap" -- benchmarks/results/cuda_oracle.csv
+    git add $rows
+    git commit -q -m "benchmark: sweep's CUDA pairs with and without the reward model's step cap" -- $rows
 }
 step "sweep: CUDA's pairs with and without the reward model's step cap (cut 3), seeds 1-2"
 [ ${#DRY[@]} -eq 0 ] && oracle
