@@ -54,13 +54,13 @@ def val_preferences(dataset, n_pairs: int = 2000):
 def measure_run(run: Path, datasets: dict) -> dict:
     from sb3_pref.reward.ensemble import RewardEnsemble
     from sb3_pref.reward.relabel import pearson
-    from sb3_pref.zoo.enjoy import run_config, run_dataset
+    from sb3_pref.zoo.enjoy import run_config, run_dataset, run_dataset_key
 
     config = run_config(run)
     summary = json.loads((run / "summary.json").read_text())
     diagnostics = json.loads((run / "diagnostics.json").read_text())
     env = summary["env"]
-    key = (env, config.get("dataset"), repr(config.get("data")))
+    key = run_dataset_key(config)
     if key not in datasets:
         ds = run_dataset(config)
         datasets[key] = (ds, val_preferences(ds))

@@ -28,7 +28,7 @@ from sb3_pref.reward.ensemble import RewardEnsemble
 from sb3_pref.reward.pt import PTReward
 from sb3_pref.reward.relabel import correlation, relabel
 from sb3_pref.utils import atomic_path
-from sb3_pref.zoo.enjoy import run_config, run_dataset
+from sb3_pref.zoo.enjoy import run_config, run_dataset, run_dataset_key
 
 
 def finished_runs(out: Path) -> list[tuple[str, str, int, Path]]:
@@ -77,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for env, method, seed, run in runs:
         config = run_config(run)
-        key = (env, config.get("dataset"), repr(config.get("data")))
+        key = run_dataset_key(config)
         if key not in datasets:
             datasets[key] = run_dataset(config)
         kind = config["reward"].get("model", "mr-linear")

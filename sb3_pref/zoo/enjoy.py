@@ -166,6 +166,11 @@ def run_dataset(config: dict[str, Any], trust_pickle: bool = False) -> Any:
     return load_dataset(config["env"], config.get("dataset"), trust_pickle=trust_pickle, **(config.get("data") or {}))
 
 
+def run_dataset_key(config: dict[str, Any]) -> tuple[Any, ...]:
+    """What ``run_dataset`` depends on in a run's config: runs with equal keys train on the same dataset."""
+    return (config["env"], config.get("dataset"), repr(config.get("data")))
+
+
 def rollout_timesteps(
     model: Any, env: Any, n_timesteps: int, seed: int = 0, deterministic: bool = True, max_episodes: int | None = None
 ) -> dict[str, Any]:
