@@ -163,25 +163,30 @@ def main(argv: list[str] | None = None) -> int:
     except OracleError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    if args.describe:
-        print("| task | seed | labeled ties | augmented near-ties | wrong by GT | wrong, near-tie | wrong, not | "
-              "median dR wrong / all |\n|---|---|---|---|---|---|---|---|")  # fmt: skip
-        for (env, seed), run in runs.items():
-            labeled, augmented, config = load_run_pairs(run)
-            f = describe(labeled, augmented, run_teacher(config, augmented))
-            cells = [f"{f['labeled_ties']:.2f}", f"{f['near_tie']:.2f}", f"{f['wrong']:.3f}", f"{f['wrong_near_tie']:.3f}",
-                     f"{f['wrong_far']:.3f}", f"{f['median_dr_wrong']:.1f} / {f['median_dr']:.1f}"]  # fmt: skip
-            print(f"| {env} | {seed} | {' | '.join(cells)} |")
-        return 0
-    results = Path(args.results)
-    rows = pd.read_csv(results).to_dict("records") if results.exists() else []
+    results = None if args.describe else Path(args.results)
+    rows = pd.read_csv(results).to_dict("records") if results is not None and results.exists() else []
     try:
+        if args.describe:
+            _describe_all(runs)
+            return 0
         _run_all(runs, args.variants, grid, Path(args.out), results, rows)
-    except ValueError as exc:  # OracleError, or a config.yml that is not a run's (run_config)
+    except (ValueError, FileNotFoundError) as exc:  # OracleError, or a config.yml that is not a run's (run_config)
         print(f"error: {exc}", file=sys.stderr)
         return 1
     print(pd.DataFrame(rows).to_string(index=False) if rows else "no rows")
     return 0
+
+
+def _describe_all(runs: dict) -> None:
+    # every run's pairs are read before the table's first line, so a bad config.yml prints no half table
+    described = {key: describe(labeled, augmented, run_teacher(config, augmented))
+                 for key, (labeled, augmented, config) in ((k, load_run_pairs(r)) for k, r in runs.items())}  # fmt: skip
+    print("| task | seed | labeled ties | augmented near-ties | wrong by GT | wrong, near-tie | wrong, not | "
+          "median dR wrong / all |\n|---|---|---|---|---|---|---|---|")  # fmt: skip
+    for (env, seed), f in described.items():
+        cells = [f"{f['labeled_ties']:.2f}", f"{f['near_tie']:.2f}", f"{f['wrong']:.3f}", f"{f['wrong_near_tie']:.3f}",
+                 f"{f['wrong_far']:.3f}", f"{f['median_dr_wrong']:.1f} / {f['median_dr']:.1f}"]  # fmt: skip
+        print(f"| {env} | {seed} | {' | '.join(cells)} |")
 
 
 def _run_all(runs: dict, variants: list[str], grid: Path, out: Path, results: Path, rows: list[dict]) -> None:

@@ -428,6 +428,10 @@ def test_cuda_oracle_variants_and_rows(tmp_path, monkeypatch, capsys):
     assert capsys.readouterr().err == f"error: {unknown}\n"
     assert script.main([*argv[:4], "--seeds", "1", *argv[6:]]) == 2
     assert capsys.readouterr().err == f"error: no finished cuda run of toy seed 1 under {grid / 'runs'}\n"
+    (cuda_run / "config.yml").write_text("env: !!python/object/apply:os.system [echo hi]\n")
+    assert script.main(["--grid", str(grid), "--envs", "toy", "--seeds", "0", "--describe"]) == 1
+    printed = capsys.readouterr()
+    assert printed.out == "" and printed.err.startswith(f"error: {cuda_run / 'config.yml'}: not plain YAML (")
 
 
 def test_sac_threads_finds_the_first_different_step(tmp_path, monkeypatch, capsys, one_thread):
@@ -483,3 +487,21 @@ def test_cut3_pairs_the_uncapped_runs_with_the_grids(tmp_path, capsys):
     pd.DataFrame(uncapped).to_csv(tmp_path / "uncapped.csv", index=False)
     assert script.main(argv) == 2
     assert capsys.readouterr().err == "cut3.py: error: --grid: no cuda run of c seed 1 to pair with the uncapped one\n"
+
+
+def test_reward_profile_splits_a_fit_into_matmuls_and_the_rest(capsys, one_thread):
+    script = _load("reward_profile")
+    out = script.main(["--threads", "1", "--pairs", "64", "--epochs", "1", "--precision", "fp32"])
+    assert out["matmul_s"] > 0 and out["other_s"] > 0
+    assert out["fused_bound"] == pytest.approx(1 / out["matmul_share"])
+    assert out["fused_bound"] == pytest.approx((out["matmul_s"] + out["other_s"]) / out["matmul_s"])
+    printed = capsys.readouterr().out
+    assert printed.startswith("3 x MR-linear, 64 pairs, 1 epochs, 1 thread(s), fp32\n")
+    assert "aten::bmm" in printed and f"at most {out['fused_bound']:.2f}x" in printed
+    assert script.shares({"aten::bmm": 3.0, "aten::relu": 1.0}) == {
+        "matmul_s": 3.0, "other_s": 1.0, "matmul_share": 0.75, "fused_bound": 4 / 3}  # fmt: skip
+    with pytest.raises(ValueError, match=r"^the profile holds no matmul: nothing was trained$"):
+        script.shares({"aten::relu": 1.0})
+    with pytest.raises(SystemExit):
+        script.main(["--pairs", "0"])
+    assert capsys.readouterr().err.endswith("reward_profile.py: error: --pairs must be at least 1, got 0\n")
