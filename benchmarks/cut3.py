@@ -9,7 +9,12 @@ probability-of-improvement and profile plots), with ``cuda-uncapped`` as the cha
 ``cuda`` as the per-task paired baseline::
 
     python benchmarks/cut3.py --grid docs/benchmark/grid/results.csv \\
-        --uncapped docs/benchmark/grid_uncapped/results.csv --out docs/benchmark/grid_uncapped/cut3
+        --uncapped docs/benchmark/grid_uncapped/results.csv --out docs/benchmark/grid_uncapped/cut3 \\
+        --oracle benchmarks/results/cuda_oracle.csv
+
+``--oracle`` takes the rows of ``benchmarks/cuda_oracle.py``: its ``uncapped`` variant is the same experiment (the
+grid run's own CUDA pairs, trained with the 200 epochs uncapped; its ``unchanged`` variant reproduces the grid's
+CUDA runs to the digit), so it fills the tasks and seeds the uncapped results.csv does not hold yet.
 """
 
 from __future__ import annotations
@@ -41,6 +46,23 @@ def paired_rows(grid: list[dict], uncapped: list[dict], methods: list[str]) -> t
     return rows, envs, sorted({s for _, s in done})
 
 
+def oracle_rows(path: Path, uncapped: list[dict]) -> list[dict]:
+    """cuda_oracle.py's ``uncapped`` rows as uncapped cuda rows, for the tasks and seeds ``uncapped`` lacks."""
+    import pandas as pd
+
+    if not path.is_file():
+        raise BenchmarkError(f"--oracle {path}: no such file")
+    frame = pd.read_csv(path)
+    missing = [c for c in ("env", "seed", "variant", "success_rate") if c not in frame.columns]
+    if missing:
+        raise BenchmarkError(f"--oracle {path}: no column {', '.join(missing)} (cuda_oracle.py writes them)")
+    have = {(r["env"], int(r["seed"])) for r in uncapped if r["method"] == "cuda"}
+    records = [r for r in frame.to_dict("records") if r["variant"] == "uncapped"]
+    return [{"env": r["env"], "method": "cuda", "seed": int(r["seed"]), "success_rate": float(r["success_rate"]),
+             "reward_pearson": r.get("reward_pearson"), "run": None}
+            for r in records if (r["env"], int(r["seed"])) not in have]  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--grid", type=Path, required=True, help="the grid's results.csv (its capped cuda rows)")
@@ -48,10 +70,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True, help="the folder of stats.md and the plots")
     p.add_argument("--methods", nargs="+", default=["gt", "mr-linear", "confidence", "cuda"],
                    help="the grid's methods set beside cuda-uncapped")  # fmt: skip
+    p.add_argument("--oracle", type=Path, help="cuda_oracle.py's rows: its uncapped runs fill what --uncapped lacks")
     p.add_argument("--bootstrap-reps", type=int, default=stats.DEFAULT_REPS)
     args = p.parse_args(argv)
     try:
-        rows, envs, seeds = paired_rows(read_results(args.grid), read_results(args.uncapped), args.methods)
+        uncapped = read_results(args.uncapped)
+        if args.oracle is not None:
+            uncapped += oracle_rows(args.oracle, uncapped)
+        rows, envs, seeds = paired_rows(read_results(args.grid), uncapped, args.methods)
         methods = [m for m in args.methods if any(r["method"] == m for r in rows)] + [UNCAPPED]
         args.out.mkdir(parents=True, exist_ok=True)
         paths = stats.write(args.out, rows, envs, methods, {e: "success_rate" for e in envs}, args.bootstrap_reps,

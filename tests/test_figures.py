@@ -483,6 +483,22 @@ def test_cut3_pairs_the_uncapped_runs_with_the_grids(tmp_path, capsys):
         assert paired["seeds"] == [1, 2] and paired["mean"] == pytest.approx((d1 + d2) / 2)
     assert result["per_task"]["a"]["methods"]["mr-linear"]["seeds"] == [1, 2]  # seed 0 left out: no uncapped run
     assert "CUDA, reward model uncapped" in (tmp_path / "out" / "stats.md").read_text()
+    # cuda_oracle.py's uncapped runs fill a task the uncapped results.csv lacks; its other variants, and a task and
+    # seed the results.csv has, are not taken
+    oracle = pd.DataFrame([{"env": "b", "seed": 0, "variant": "uncapped", "success_rate": 0.95},
+                           {"env": "b", "seed": 0, "variant": "unchanged", "success_rate": 0.7},
+                           {"env": "a", "seed": 1, "variant": "uncapped", "success_rate": 0.1}])  # fmt: skip
+    oracle.to_csv(tmp_path / "oracle.csv", index=False)
+    assert script.main([*argv, "--oracle", str(tmp_path / "oracle.csv")]) == 0
+    assert capsys.readouterr().out.startswith("2 tasks x seeds 0, 1, 2: ")
+    result = json.loads((tmp_path / "out" / "stats.json").read_text())
+    paired = result["per_task"]["b"]["paired"]["cuda-uncapped"]
+    assert paired["seeds"] == [0, 1, 2] and paired["mean"] == pytest.approx((0.95 - 0.7 + 0.75 - 0.6 + 0.8 - 0.9) / 3)
+    assert result["per_task"]["a"]["paired"]["cuda-uncapped"]["mean"] == pytest.approx((0.3 + 0.7) / 2)
+    oracle.drop(columns="variant").to_csv(tmp_path / "bad.csv", index=False)
+    assert script.main([*argv, "--oracle", str(tmp_path / "bad.csv")]) == 2
+    assert capsys.readouterr().err == (
+        f"cut3.py: error: --oracle {tmp_path / 'bad.csv'}: no column variant (cuda_oracle.py writes them)\n")
     uncapped.append({"env": "c", "method": "cuda", "seed": 1, "success_rate": 0.5})
     pd.DataFrame(uncapped).to_csv(tmp_path / "uncapped.csv", index=False)
     assert script.main(argv) == 2
