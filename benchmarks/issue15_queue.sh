@@ -151,9 +151,10 @@ step "sweep: CUDA's pairs with and without the reward model's step cap (cut 3), 
 # run's (same seed, cached or recomputed alike); only the reward model's training differs.
 UNCAPPED=(--out "$LOGS/grid-uncapped" --publish docs/benchmark/grid_uncapped)
 step "grid seeds 1-2, CUDA with the reward model's 200 epochs uncapped (cut 3 undone)"
-# sweep last: cuda_oracle.py's uncapped variant already measured it (the same pairs and training)
+# Not sweep: cuda_oracle.py's uncapped variant is the same run (the same pairs and training; its unchanged variant
+# reproduces the grid's sweep runs to the digit), and `benchmarks/cut3.py --oracle` takes its rows.
 bench --envs box-close button-press-topdown button-press-topdown-wall dial-turn drawer-open lever-pull sweep-into \
-    sweep --methods cuda --seeds 1 2 "${UNCAPPED[@]}" \
+    --methods cuda --seeds 1 2 "${UNCAPPED[@]}" \
     --train-args -conf iql_grid -params reward.max_steps:null
 step "grid seeds 0-2, the MR-exp rows"
 grid --methods "${MR_EXP_ROWS[@]}" --seeds 0 1 2
