@@ -8,8 +8,10 @@ the 10 % of episodes with the highest learned return, and the correlation of lea
 ``OfflineDataset.return_success_figures``, the dataset card's figures for the GT return), and the reward's shape:
 its spread and 95th percentile, and the mean standardised reward of the steps flagged successful and of the steps
 of failing episodes (how far the reward lifts success above everything else, in the reward's own standard
-deviations). Writes ``<out>/reward_correlation.csv`` (or ``--results``) and prints mean +/- std over seeds per task
-and method.
+deviations), the mean Pearson within an episode (how well the reward orders the steps of one episode, whatever
+its level against other episodes), and, for an ensemble, how far its members disagree (the mean over steps of
+their standard deviation). Writes ``<out>/reward_correlation.csv`` (or ``--results``) and prints mean +/- std
+over seeds per task and method.
 
     python benchmarks/reward_correlation.py --out logs/benchmark-other
     python benchmarks/reward_correlation.py --out logs/issue15/grid --envs sweep dial-turn --results shape.csv
@@ -59,6 +61,29 @@ def reward_shape(dataset, rewards: np.ndarray) -> dict[str, float]:
     }  # fmt: skip
 
 
+def within_episode_pearson(dataset, rewards: np.ndarray) -> float:
+    """Mean over episodes of the Pearson of ``rewards`` with the GT rewards inside the episode (episodes where
+    either is constant are left out; NaN if every one is)."""
+    ep = np.repeat(np.arange(len(dataset.episode_lengths)), dataset.episode_lengths)
+    n = np.asarray(dataset.episode_lengths, dtype=np.float64)
+
+    def centred(x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        return x - (np.bincount(ep, x) / n)[ep]
+
+    a, b = centred(rewards), centred(dataset.rewards)
+    cov, var_a, var_b = np.bincount(ep, a * b), np.bincount(ep, a * a), np.bincount(ep, b * b)
+    ok = (var_a > 0) & (var_b > 0)
+    return float(np.mean(cov[ok] / np.sqrt(var_a[ok] * var_b[ok]))) if ok.any() else float("nan")
+
+
+def member_std(dataset, model) -> float:
+    """Mean over steps of the ensemble members' standard deviation (NaN for a model without members)."""
+    if not isinstance(model, RewardEnsemble):
+        return float("nan")
+    return float(model.predict_members(dataset.observations, dataset.actions).astype(np.float64).std(0).mean())
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", required=True, help="a zoo/benchmark.py output folder")
@@ -86,14 +111,16 @@ def main(argv: list[str] | None = None) -> int:
         r = correlation(rewards, datasets[key].rewards)
         ranks = datasets[key].return_success_figures(rewards=rewards)
         rows.append({"env": env, "method": method, "seed": seed, "reward_model": kind, "pearson": r, **ranks,
-                     **reward_shape(datasets[key], rewards), "run": str(run)})  # fmt: skip
+                     **reward_shape(datasets[key], rewards),
+                     "within_episode_pearson": within_episode_pearson(datasets[key], rewards),
+                     "member_std": member_std(datasets[key], model), "run": str(run)})  # fmt: skip
         print(f"{env} {method} seed {seed}: Pearson {r:.3f}, success among the top 10 % learned returns "
               f"{ranks['success_among_top_returns']:.2f}", flush=True)  # fmt: skip
     table = pd.DataFrame(rows)
     with atomic_path(results) as tmp:
         table.to_csv(tmp, index=False)
     columns = ["pearson", "success_among_top_returns", "return_success_correlation", "reward_std", "reward_p95",
-               "z_success_steps"]  # fmt: skip
+               "z_success_steps", "within_episode_pearson", "member_std"]  # fmt: skip
     summary = table.groupby(["env", "method"])[columns].agg(["mean", "std"]).round(3)
     print(summary.to_string())
     print(f"-> {results}")

@@ -279,7 +279,16 @@ def test_reward_correlation_scores_each_runs_own_model_on_its_dataset(tmp_path, 
         assert row.reward_std == pytest.approx(r.std()) and row.reward_p95 == pytest.approx(np.percentile(r, 95))
         assert row.z_success_steps == pytest.approx(z[success].mean()) and row.z_success_steps > 0
         assert row.z_failing_episodes == pytest.approx(z[~success].mean()) and row.z_failing_episodes < 0
+        per_episode = [np.corrcoef(r[e * 20 : (e + 1) * 20], ds.rewards[e * 20 : (e + 1) * 20])[0, 1] for e in range(24)]
+        assert row.within_episode_pearson == pytest.approx(np.mean(per_episode))
+        members = model.predict_members(ds.observations, ds.actions).astype(np.float64)
+        assert row.member_std == pytest.approx(members.std(0).mean()) and row.member_std > 0
     assert table.pearson[0] != pytest.approx(table.pearson[1], abs=1e-6)
+    constant = OfflineDataset.from_episodes([{**eps[0], "rewards": np.ones(20)}, eps[1]])  # episode 0: GT constant
+    r = relabel(constant, models[0])
+    assert script.within_episode_pearson(constant, r) == pytest.approx(np.corrcoef(r[20:], eps[1]["rewards"])[0, 1])
+    assert np.isnan(script.within_episode_pearson(constant.subset(np.arange(1)), r[:20]))
+    assert np.isnan(script.member_std(ds, object()))
     other = tmp_path / "shape.csv"  # --envs and --results: the same rows, another file
     assert script.main(["--out", str(out), "--envs", "toy-env", "--results", str(other)]) == 0
     pd.testing.assert_frame_equal(pd.read_csv(other), table)
