@@ -11,7 +11,6 @@ import io
 import json
 import os
 import shutil
-import time
 from pathlib import Path
 
 import numpy as np
@@ -64,15 +63,20 @@ def _wait_ready(page, not_id: str | None = None) -> str:
     return page.evaluate("document.body.dataset.ready")
 
 
-def _wait_frame(page, lo: int, hi: int, timeout: float = 20.0) -> int:
-    """Poll the animation's frame index (body[data-frame]) until it is in [lo, hi]."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        k = int(page.evaluate("Number(document.body.dataset.frame || -1)"))
-        if lo <= k <= hi:
-            return k
-        time.sleep(0.03)
-    raise AssertionError(f"the animation never showed a frame in [{lo}, {hi}]")
+def _freeze(page) -> None:
+    """Stop the page's clock (installed with ``page.clock.install(time=0)`` before ``goto``): from here the
+    animation moves only when ``_show_frame`` steps it, so a slow screenshot on a loaded machine sees the frame it
+    asked for (the pause jumps both Date.now() and performance.now(), which time=0 keeps equal, ahead 1 s)."""
+    page.clock.pause_at(page.evaluate("Date.now()") + 1000)
+
+
+def _show_frame(page, k: int, max_steps: int = 200) -> None:
+    """Step the frozen clock 100 ms (one frame at the page's 10 fps) at a time until the panes show frame ``k``."""
+    for _ in range(max_steps):
+        page.clock.run_for(100)
+        if int(page.evaluate("Number(document.body.dataset.frame || -1)")) == k:
+            return
+    raise AssertionError(f"the animation never showed frame {k}")
 
 
 def _pane(png: bytes) -> np.ndarray:
@@ -94,22 +98,29 @@ def test_label_by_keys_undo_kill_resume_and_check_the_file(browser, tmp_path):
     server = LabelProcess(*args)
     assert server.url.startswith("http://127.0.0.1:") and "token=" in server.url
     page = browser.new_page(viewport={"width": 1000, "height": 800})
+    # the animation is checked on a second view of the same pair, whose clock the test stops; the labels below are
+    # timed on the first page's real clock
+    view = browser.new_page(viewport={"width": 1000, "height": 800})
+    view.clock.install(time=0)  # Date.now() and performance.now() from one origin
     try:
         page.goto(server.url)
         first = _wait_ready(page)
-        _wait_frame(page, 12, 23)
+        view.goto(server.url)
+        assert _wait_ready(view) == first
+        _freeze(view)
+        _show_frame(view, 17)
         shot = tmp_path / "label_page.png"
-        page.screenshot(path=str(shot))
+        view.screenshot(path=str(shot))
         _keep(shot)
         full = np.asarray(Image.open(shot).convert("RGB")).astype(int)
         assert full.shape[1] == 1000
-        left, right = _pane(page.locator("#left").screenshot()), _pane(page.locator("#right").screenshot())
+        left, right = _pane(view.locator("#left").screenshot()), _pane(view.locator("#right").screenshot())
         _assert_shows_a_segment(left)
         _assert_shows_a_segment(right)
         assert not np.array_equal(left, right)
         # the panes animate from one clock: both change between two moments
-        _wait_frame(page, 1, 6)
-        left2, right2 = _pane(page.locator("#left").screenshot()), _pane(page.locator("#right").screenshot())
+        _show_frame(view, 3)
+        left2, right2 = _pane(view.locator("#left").screenshot()), _pane(view.locator("#right").screenshot())
         assert not np.array_equal(left, left2) and not np.array_equal(right, right2)
         assert page.locator("#count").inner_text() == "0 / 4"
 
@@ -157,6 +168,7 @@ def test_label_by_keys_undo_kill_resume_and_check_the_file(browser, tmp_path):
         status = page.evaluate("async (u) => (await fetch(u)).status", stale)
         assert status == 403  # the killed session's token does not open the new one
     finally:
+        view.close()
         page.close()
         server.stop()
     prefs = PreferenceDataset.load(out, ds)
@@ -225,20 +237,22 @@ def test_dmc_page_shows_the_scene_and_skips_by_key(browser, tmp_path):
                           "--segment-length", str(length), "--frame-size", str(size))  # --renderer auto
     page = browser.new_page(viewport={"width": 1000, "height": 700})
     local = make_renderer(ds, "auto", size, size)
+    page.clock.install(time=0)  # Date.now() and performance.now() from one origin
     try:
         assert isinstance(local, PhysicsRenderer)
         page.goto(server.url)
         first = _wait_ready(page)
+        _freeze(page)
         token = server.url.split("token=", 1)[1]
         state = page.evaluate("async (u) => (await fetch(u)).json()", server.url.split("?", 1)[0] + "api/state?token=" + token)
         assert state["renderer"] == "mujoco" and state["note"] == ""
         assert page.locator("#note").inner_text() == ""
-        _wait_frame(page, length - 2, length - 1)
+        _show_frame(page, length - 1)
         late = {side: _pane(page.locator("#" + side).screenshot()) for side in ("left", "right")}
         shot = tmp_path / "label_page_dmc.png"
         page.screenshot(path=str(shot))
         _keep(shot)
-        _wait_frame(page, 0, 1)
+        _show_frame(page, 0)
         for side in ("left", "right"):
             pane = _pane(page.locator("#" + side).screenshot())[3:-3, 3:-3]  # inside the canvas' 3 px border
             assert pane.std() > 20
@@ -253,6 +267,7 @@ def test_dmc_page_shows_the_scene_and_skips_by_key(browser, tmp_path):
             other = local.render(0, 12, 1)[0]  # a frame of another segment, for scale
             far = float(np.abs(pane - np.asarray(Image.fromarray(other).resize(pane.shape[1::-1], Image.NEAREST))).mean())
             assert min(err) < 8 and min(err) < 0.4 * far, (err, far)  # measured: about 4.4 against 23
+        page.clock.resume()
         page.keyboard.press("s")
         current = _wait_ready(page, first)
         assert current != first
