@@ -179,8 +179,10 @@ def main(argv: list[str] | None = None) -> int:
 
 def _describe_all(runs: dict) -> None:
     # every run's pairs are read before the table's first line, so a bad config.yml prints no half table
-    described = {key: describe(labeled, augmented, run_teacher(config, augmented))
-                 for key, (labeled, augmented, config) in ((k, load_run_pairs(r)) for k, r in runs.items())}  # fmt: skip
+    described = {}
+    for key, run in runs.items():
+        labeled, augmented, config = load_run_pairs(run)
+        described[key] = describe(labeled, augmented, run_teacher(config, augmented))
     print("| task | seed | labeled ties | augmented near-ties | wrong by GT | wrong, near-tie | wrong, not | "
           "median dR wrong / all |\n|---|---|---|---|---|---|---|---|")  # fmt: skip
     for (env, seed), f in described.items():
