@@ -156,11 +156,18 @@ step "grid seeds 1-2, CUDA with the reward model's 200 epochs uncapped (cut 3 un
 bench --envs box-close button-press-topdown button-press-topdown-wall dial-turn drawer-open lever-pull sweep-into \
     --methods cuda --seeds 1 2 "${UNCAPPED[@]}" \
     --train-args -conf iql_grid -params reward.max_steps:null
-step "grid seeds 0-2, the MR-exp rows"
-grid --methods "${MR_EXP_ROWS[@]}" --seeds 0 1 2
-
-# 3. The GT budget curves' other seeds (300k steps each).
+# The GT budget curves' other seeds (300k steps each): part 1 asks for 3 seeds. GT has no reward model, so these
+# runs resume from any 10k-step resume point; a session's last hour is theirs when it cannot finish an uncapped
+# run's reward stage (about 40 min, which cannot resume).
 step "budget seeds 1-2"
 bench --envs box-close dial-turn sweep-into --methods gt --seeds 1 2 --out "$LOGS/budget" \
     --publish docs/benchmark/budget --train-args -conf iql_budget
+# Cut 3 undone for the other augmentation: confidence's ~10,000 SURF pairs are capped the same way as CUDA's, so
+# CUDA uncapped against confidence capped would not be a fair comparison. Before the MR-exp rows, which the issue
+# cuts first.
+step "grid seeds 1-2, confidence with the reward model's 200 epochs uncapped (cut 3 undone)"
+bench --envs "${TASKS[@]}" --methods confidence --seeds 1 2 "${UNCAPPED[@]}" \
+    --train-args -conf iql_grid -params reward.max_steps:null
+step "grid seeds 0-2, the MR-exp rows"
+grid --methods "${MR_EXP_ROWS[@]}" --seeds 0 1 2
 step "done"
