@@ -150,6 +150,9 @@ step "sweep: CUDA's pairs with and without the reward model's step cap (cut 3), 
 # rows before the reward epochs, so this comes first. Each run's labels, score ensemble and CUDA pairs are the grid
 # run's (same seed, cached or recomputed alike); only the reward model's training differs.
 UNCAPPED=(--out "$LOGS/grid-uncapped" --publish docs/benchmark/grid_uncapped)
+# An uncapped run's reward stage (about 40 min) cannot resume, so none starts in a session's last 50 minutes: the
+# step ends there and the queue goes on to the budget runs, which resume from any 10k-step resume point.
+[ -n "$DEADLINE" ] && UNCAPPED+=(--start-before "$(date -d "@$((DEADLINE - 50 * 60))" +%Y-%m-%dT%H:%M:%S)")
 step "grid seeds 1-2, CUDA with the reward model's 200 epochs uncapped (cut 3 undone)"
 # Not sweep: cuda_oracle.py's uncapped variant is the same run (the same pairs and training; its unchanged variant
 # reproduces the grid's sweep runs to the digit), and `benchmarks/cut3.py --oracle` takes its rows.
@@ -157,8 +160,7 @@ bench --envs box-close button-press-topdown button-press-topdown-wall dial-turn 
     --methods cuda --seeds 1 2 "${UNCAPPED[@]}" \
     --train-args -conf iql_grid -params reward.max_steps:null
 # The GT budget curves' other seeds (300k steps each): part 1 asks for 3 seeds. GT has no reward model, so these
-# runs resume from any 10k-step resume point; a session's last hour is theirs when it cannot finish an uncapped
-# run's reward stage (about 40 min, which cannot resume).
+# runs resume from any 10k-step resume point: a session's last 50 minutes are theirs (UNCAPPED's --start-before).
 step "budget seeds 1-2"
 bench --envs box-close dial-turn sweep-into --methods gt --seeds 1 2 --out "$LOGS/budget" \
     --publish docs/benchmark/budget --train-args -conf iql_budget

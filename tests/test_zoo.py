@@ -626,6 +626,39 @@ def test_benchmark_bad_input(tmp_path, capsys):
         assert "--backend ray needs Ray: pip install 'sb3-pref[ray]'" in capsys.readouterr().err
 
 
+def test_benchmark_starts_no_run_past_start_before(tmp_path, capsys):
+    import datetime as dt
+    import time
+
+    bench = _load_zoo("benchmark")
+    noon = dt.datetime(2026, 12, 21, 12, 0).timestamp()  # local time, as HH:MM is read
+    assert bench.parse_start_before("13:05", now=noon) == dt.datetime(2026, 12, 21, 13, 5).timestamp()
+    assert bench.parse_start_before("11:30", now=noon) == dt.datetime(2026, 12, 22, 11, 30).timestamp()  # tomorrow
+    assert bench.parse_start_before("2026-12-21T14:00:00+00:00") == dt.datetime(2026, 12, 21, 14, tzinfo=dt.UTC).timestamp()
+    with pytest.raises(bench.BenchmarkError) as exc:
+        bench.parse_start_before("soon")
+    assert str(exc.value) == "--start-before: not a time (HH:MM, or an ISO 8601 date and time): 'soon'"
+
+    folder = tmp_path / "runs" / "point-reach" / "gt" / "seed_0"
+    job = bench.Job("point-reach", "gt", 0, folder, ("--algo", "iql", "--env", "point-reach"))
+    status = bench.run_job(job, start_before=time.time() - 1)
+    assert status["not_started"] and status["skipped"].startswith("not started, past --start-before (")
+    assert not folder.exists()  # no folder, no claim, no train.log
+    # the whole benchmark: nothing starts, nothing is prepared or published, and the aggregation still runs
+    past = dt.datetime.fromtimestamp(time.time() - 60).isoformat(timespec="seconds")
+    argv = ["--envs", "point-reach", "--methods", "gt", "--out", str(tmp_path / "b"), "--publish", str(tmp_path / "pub"),
+            "--start-before", past]  # fmt: skip
+    assert bench.main(argv) == 0
+    out = capsys.readouterr().out
+    assert f"[benchmark] past --start-before {past}: no run started\n" in out
+    assert "[benchmark] 0/3 runs finished" in out
+    assert not (tmp_path / "b" / "prepare").exists() and not (tmp_path / "b" / "runs").exists()
+    assert not (tmp_path / "pub" / "runs").exists()
+    assert bench.main([*argv[:-1], "25:00"]) == 2
+    err = "zoo/benchmark.py: error: --start-before: not a time (HH:MM, or an ISO 8601 date and time): '25:00'\n"
+    assert capsys.readouterr().err == err
+
+
 def test_hyperparams_file_covers_the_papers_tasks():
     table = yaml.safe_load((ZOO / "hyperparams" / "iql.yml").read_text())
     tasks = ["box-close", "button-press-topdown", "button-press-topdown-wall", "dial-turn", "sweep", "sweep-into",

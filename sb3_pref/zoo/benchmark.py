@@ -198,6 +198,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "are skipped")  # fmt: skip
     p.add_argument("--git-commit", action="store_true",
                    help="with --publish: git add and commit each published run (one commit per run)")  # fmt: skip
+    p.add_argument("--start-before", default=None, metavar="TIME",
+                   help="start no run at or after TIME (HH:MM: its next occurrence, local time; or an ISO 8601 date "
+                        "and time); the runs not started are skipped, so that a session can end with no run cut off "
+                        "in a stage that cannot resume")  # fmt: skip
     p.add_argument("--train-args", nargs=argparse.REMAINDER, default=[], help="further zoo/train.py arguments (put last)")
 
 
@@ -242,15 +246,39 @@ def _say(line: str) -> None:
     sys.stdout.flush()
 
 
-def run_job(job: Job, threads: int = 1) -> dict[str, Any]:
+def parse_start_before(text: str, now: float | None = None) -> float:
+    """``--start-before``'s TIME as a Unix time: ``HH:MM`` is its next occurrence after ``now`` (local time), anything
+    else an ISO 8601 date and time (local time unless it names a zone)."""
+    import datetime as dt
+
+    now_dt = dt.datetime.fromtimestamp(time.time() if now is None else now)
+    try:
+        clock = dt.datetime.strptime(text, "%H:%M")
+    except ValueError:
+        try:
+            return dt.datetime.fromisoformat(text).timestamp()
+        except ValueError:
+            raise BenchmarkError(f"--start-before: not a time (HH:MM, or an ISO 8601 date and time): {text!r}") from None
+    when = now_dt.replace(hour=clock.hour, minute=clock.minute, second=0, microsecond=0)
+    return (when if when > now_dt else when + dt.timedelta(days=1)).timestamp()
+
+
+def _too_late(start_before: float | None) -> bool:
+    return start_before is not None and time.time() >= start_before
+
+
+def run_job(job: Job, threads: int = 1, start_before: float | None = None) -> dict[str, Any]:
     """Run one zoo/train.py process; its output goes to ``<folder>/train.log``.
 
     A job another benchmark process has finished or is running (its ``claim.json``) is skipped, so several
-    benchmark processes can share one grid.
+    benchmark processes can share one grid; so is every job once the Unix time ``start_before`` has come.
     """
     status = {"env": job.env, "method": job.method, "seed": job.seed, "rc": 0, "seconds": 0.0}
     if job.finished_run() is not None:
         return {**status, "skipped": "finished by another benchmark process"}
+    if _too_late(start_before):
+        stamp = time.strftime("%Y-%m-%d %H:%M", time.localtime(start_before))
+        return {**status, "skipped": f"not started, past --start-before ({stamp})", "not_started": True}
     job.folder.mkdir(parents=True, exist_ok=True)
     if not _claim(job.folder / "claim.json"):
         return {**status, "skipped": f"running in another benchmark process ({job.folder / 'claim.json'})"}
@@ -334,7 +362,8 @@ def prepare_datasets(jobs: list[Job], out: Path) -> None:
 
 
 def run_jobs(
-    jobs: list[Job], n_jobs: int = 1, backend: str = "local", ray_address: str | None = None, threads: int | None = None
+    jobs: list[Job], n_jobs: int = 1, backend: str = "local", ray_address: str | None = None, threads: int | None = None,
+    start_before: float | None = None,
 ) -> list[dict[str, Any]]:
     """Run the jobs that have not finished; returns one status dict per job run."""
     todo = [j for j in jobs if j.finished_run() is None]
@@ -359,7 +388,7 @@ def run_jobs(
         ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
         try:
             remote = ray.remote(num_cpus=threads)(run_job)
-            refs = [remote.remote(j, threads) for j in todo]
+            refs = [remote.remote(j, threads, start_before) for j in todo]
             for status in ray.get(refs):
                 _report(status)
                 statuses.append(status)
@@ -369,7 +398,7 @@ def run_jobs(
         return statuses
     # Each run is its own process (zoo/train.py); the threads only wait on them.
     with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, n_jobs)) as pool:
-        for status in pool.map(lambda j: run_job(j, threads), todo):
+        for status in pool.map(lambda j: run_job(j, threads, start_before), todo):
             _report(status)
             statuses.append(status)
     return statuses
@@ -895,7 +924,7 @@ class Publisher:
 
 def run_jobs_published(
     jobs: list[Job], publisher: Publisher, n_jobs: int = 1, backend: str = "local", ray_address: str | None = None,
-    threads: int | None = None,
+    threads: int | None = None, start_before: float | None = None,
 ) -> list[dict[str, Any]]:
     """``run_jobs`` for ``--publish``: the same runs, each published (``Publisher.publish``) in this process as soon as
     it finishes, in the order the runs finish; returns one status dict per job run."""
@@ -910,7 +939,7 @@ def run_jobs_published(
     def finished(job: Job, status: dict[str, Any]) -> None:
         _report(status)
         statuses.append(status)
-        if status["rc"] == 0:  # also a run another benchmark process finished
+        if status["rc"] == 0 and not status.get("not_started"):  # also a run another benchmark process finished
             try:
                 publisher.publish(job)
             except (OSError, ValueError, subprocess.SubprocessError) as exc:
@@ -926,7 +955,7 @@ def run_jobs_published(
         ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
         try:
             remote = ray.remote(num_cpus=threads)(run_job)
-            pending = {remote.remote(j, threads): j for j in todo}
+            pending = {remote.remote(j, threads, start_before): j for j in todo}
             while pending:
                 ready, _ = ray.wait(list(pending), num_returns=1)
                 for ref in ready:
@@ -936,7 +965,7 @@ def run_jobs_published(
                 ray.shutdown()
         return statuses
     with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, n_jobs)) as pool:
-        futures = {pool.submit(run_job, j, threads): j for j in todo}
+        futures = {pool.submit(run_job, j, threads, start_before): j for j in todo}
         for future in concurrent.futures.as_completed(futures):
             finished(futures[future], future.result())
     return statuses
@@ -956,6 +985,7 @@ def run(args: argparse.Namespace) -> int:
             raise BenchmarkError("--git-commit needs --publish DIR")
         if reps is not None and reps < 1:
             raise BenchmarkError(f"--bootstrap-reps must be >= 1, got {reps}")
+        start_before = parse_start_before(args.start_before) if getattr(args, "start_before", None) else None
         for flag in ("challenger", "baseline"):
             chosen = getattr(args, flag, None)
             if chosen is not None and chosen not in args.methods:
@@ -985,12 +1015,17 @@ def run(args: argparse.Namespace) -> int:
                 print(f"[benchmark] {len(jobs)} runs: {len(jobs) - len(todo)} published in {publisher.root}", flush=True)
             else:
                 todo = jobs
-            if not args.no_prepare:
-                prepare_datasets(todo, Path(args.out))
-            if publisher is not None:
-                statuses = run_jobs_published(todo, publisher, args.n_jobs, args.backend, args.ray_address, args.threads)
+            if todo and _too_late(start_before):  # nothing would start: no dataset to prepare either
+                print(f"[benchmark] past --start-before {args.start_before}: no run started", flush=True)
+                statuses = []
             else:
-                statuses = run_jobs(jobs, args.n_jobs, args.backend, args.ray_address, args.threads)
+                if not args.no_prepare:
+                    prepare_datasets(todo, Path(args.out))
+                if publisher is not None:
+                    statuses = run_jobs_published(todo, publisher, args.n_jobs, args.backend, args.ray_address,
+                                                  args.threads, start_before)  # fmt: skip
+                else:
+                    statuses = run_jobs(jobs, args.n_jobs, args.backend, args.ray_address, args.threads, start_before)
             failed = [s for s in statuses if s["rc"] != 0]
             if failed:
                 print(f"[benchmark] {len(failed)} run(s) failed; rerun the same command to retry them", flush=True)
