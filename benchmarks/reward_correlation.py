@@ -29,7 +29,7 @@ import pandas as pd
 from sb3_pref.reward.ensemble import RewardEnsemble
 from sb3_pref.reward.pt import PTReward
 from sb3_pref.reward.relabel import correlation, relabel
-from sb3_pref.utils import atomic_path
+from sb3_pref.utils import DataError, atomic_path
 from sb3_pref.zoo.enjoy import run_config, run_dataset, run_dataset_key
 
 
@@ -79,9 +79,22 @@ def within_episode_pearson(dataset, rewards: np.ndarray) -> float:
 
 def member_std(dataset, model) -> float:
     """Mean over steps of the ensemble members' standard deviation (NaN for a model without members)."""
+    return scores(dataset, model)[1] if isinstance(model, RewardEnsemble) else float("nan")
+
+
+def scores(dataset, model) -> tuple[np.ndarray, float]:
+    """The learned reward of every row (``relabel``'s, to the bit) and ``member_std``, predicting each row once.
+
+    An ensemble's members are predicted once and averaged here; ``relabel`` would predict them all again for their
+    mean. Its 65,536-row batches are whole multiples of ``predict_members``' batches, so the sums are the same."""
     if not isinstance(model, RewardEnsemble):
-        return float("nan")
-    return float(model.predict_members(dataset.observations, dataset.actions).astype(np.float64).std(0).mean())
+        return relabel(dataset, model), float("nan")
+    members = model.predict_members(dataset.observations, dataset.actions)
+    rewards = members.mean(axis=0)
+    if not np.all(np.isfinite(rewards)):  # relabel's check, word for word
+        bad = int(np.argmax(~np.isfinite(rewards)))
+        raise DataError(f"the model returned NaN or inf at row {bad}", field="rewards")
+    return rewards, float(members.astype(np.float64).std(0).mean())
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -107,13 +120,13 @@ def main(argv: list[str] | None = None) -> int:
             datasets[key] = run_dataset(config)
         kind = config["reward"].get("model", "mr-linear")
         model = (PTReward if kind == "pt" else RewardEnsemble).load(run / "reward_model.pt", device="cpu")
-        rewards = relabel(datasets[key], model)  # once: pearson(dataset, model) would predict every row again
+        rewards, spread = scores(datasets[key], model)  # once: pearson(dataset, model) would predict every row again
         r = correlation(rewards, datasets[key].rewards)
         ranks = datasets[key].return_success_figures(rewards=rewards)
         rows.append({"env": env, "method": method, "seed": seed, "reward_model": kind, "pearson": r, **ranks,
                      **reward_shape(datasets[key], rewards),
                      "within_episode_pearson": within_episode_pearson(datasets[key], rewards),
-                     "member_std": member_std(datasets[key], model), "run": str(run)})  # fmt: skip
+                     "member_std": spread, "run": str(run)})  # fmt: skip
         print(f"{env} {method} seed {seed}: Pearson {r:.3f}, success among the top 10 % learned returns "
               f"{ranks['success_among_top_returns']:.2f}", flush=True)  # fmt: skip
     table = pd.DataFrame(rows)

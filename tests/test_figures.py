@@ -236,12 +236,14 @@ def test_surf_threshold_skips_the_score_ensemble_when_every_row_is_in_the_csv(tm
 
 
 def test_reward_correlation_scores_each_runs_own_model_on_its_dataset(tmp_path, capsys, one_thread):
+    import torch
     import yaml
 
     from sb3_pref.data import OfflineDataset
     from sb3_pref.data.teacher import ScriptedTeacher
     from sb3_pref.reward.ensemble import RewardEnsemble
     from sb3_pref.reward.relabel import pearson, relabel
+    from sb3_pref.utils import DataError
 
     rng = np.random.default_rng(0)
     eps = []
@@ -289,6 +291,15 @@ def test_reward_correlation_scores_each_runs_own_model_on_its_dataset(tmp_path, 
     assert script.within_episode_pearson(constant, r) == pytest.approx(np.corrcoef(r[20:], eps[1]["rewards"])[0, 1])
     assert np.isnan(script.within_episode_pearson(constant.subset(np.arange(1)), r[:20]))
     assert np.isnan(script.member_std(ds, object()))
+    models[0].predict_batch_size = 64  # 480 rows: 8 batches, the last one short
+    rewards, spread = script.scores(ds, models[0])
+    assert rewards.dtype == np.float32 and rewards.tobytes() == relabel(ds, models[0]).tobytes()
+    assert spread == script.member_std(ds, models[0]) == pytest.approx(table.member_std[0])
+    broken = RewardEnsemble.load(out / "runs" / "toy-env" / "mr-linear" / "seed_0" / "abc" / "0" / "reward_model.pt")
+    with torch.no_grad():
+        next(broken.net_.parameters()).fill_(float("nan"))
+    with pytest.raises(DataError, match=r"^field 'rewards': the model returned NaN or inf at row 0$"):
+        script.scores(ds, broken)
     other = tmp_path / "shape.csv"  # --envs and --results: the same rows, another file
     assert script.main(["--out", str(out), "--envs", "toy-env", "--results", str(other)]) == 0
     pd.testing.assert_frame_equal(pd.read_csv(other), table)
