@@ -145,13 +145,19 @@ oracle() {
 }
 step "sweep: CUDA's pairs with and without the reward model's step cap (cut 3), seeds 1-2"
 [ ${#DRY[@]} -eq 0 ] && oracle
+# The GT budget curves' other seeds (300k steps each, about 42 min two at a time): part 1 asks for 3 seeds, so they
+# come before the cut-3 runs below, which go beyond what the issue asks (moved here on 21 Dec, 15:10 UTC). GT has no
+# reward model: these runs resume from any 10k-step resume point.
+step "budget seeds 1-2"
+bench --envs box-close dial-turn sweep-into --methods gt --seeds 1 2 --out "$LOGS/budget" \
+    --publish docs/benchmark/budget --train-args -conf iql_budget
 # Cut 3 undone for CUDA (the sweep test above: +0.22 on both seeds): the grid's CUDA runs again with the reward
 # model's 200 epochs uncapped, seed 1 on every task, then seed 2 (about 45 min a run). The issue cuts the MR-exp
 # rows before the reward epochs, so this comes first. Each run's labels, score ensemble and CUDA pairs are the grid
 # run's (same seed, cached or recomputed alike); only the reward model's training differs.
 UNCAPPED=(--out "$LOGS/grid-uncapped" --publish docs/benchmark/grid_uncapped)
 # An uncapped run's reward stage (about 40 min) cannot resume, so none starts in a session's last 50 minutes: the
-# step ends there and the queue goes on to the budget runs, which resume from any 10k-step resume point.
+# step ends there (and the queue goes on to steps whose runs are shorter or resume).
 [ -n "$DEADLINE" ] && UNCAPPED+=(--start-before "$(date -d "@$((DEADLINE - 50 * 60))" +%Y-%m-%dT%H:%M:%S)")
 step "grid seeds 1-2, CUDA with the reward model's 200 epochs uncapped (cut 3 undone)"
 # Not sweep: cuda_oracle.py's uncapped variant is the same run (the same pairs and training; its unchanged variant
@@ -159,11 +165,6 @@ step "grid seeds 1-2, CUDA with the reward model's 200 epochs uncapped (cut 3 un
 bench --envs box-close button-press-topdown button-press-topdown-wall dial-turn drawer-open lever-pull sweep-into \
     --methods cuda --seeds 1 2 "${UNCAPPED[@]}" \
     --train-args -conf iql_grid -params reward.max_steps:null
-# The GT budget curves' other seeds (300k steps each): part 1 asks for 3 seeds. GT has no reward model, so these
-# runs resume from any 10k-step resume point: a session's last 50 minutes are theirs (UNCAPPED's --start-before).
-step "budget seeds 1-2"
-bench --envs box-close dial-turn sweep-into --methods gt --seeds 1 2 --out "$LOGS/budget" \
-    --publish docs/benchmark/budget --train-args -conf iql_budget
 # Cut 3 undone for the other augmentation: confidence's ~10,000 SURF pairs are capped the same way as CUDA's, so
 # CUDA uncapped against confidence capped would not be a fair comparison. Before the MR-exp rows, which the issue
 # cuts first.
