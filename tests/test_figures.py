@@ -541,3 +541,54 @@ def test_reward_profile_splits_a_fit_into_matmuls_and_the_rest(capsys, one_threa
     with pytest.raises(SystemExit):
         script.main(["--pairs", "0"])
     assert capsys.readouterr().err.endswith("reward_profile.py: error: --pairs must be at least 1, got 0\n")
+
+
+def test_zero_reward_zeroes_only_the_rewards_and_reuses_finished_runs(tmp_path, capsys, monkeypatch):
+    import yaml
+
+    from sb3_pref.data import OfflineDataset
+
+    script = _load("zero_reward")
+    rng = np.random.default_rng(0)
+    eps = [{"observations": rng.normal(size=(10, 3)).astype(np.float32), "actions": rng.normal(size=(10, 2)),
+            "rewards": rng.uniform(0, 5, 10), "next_observations": rng.normal(size=(10, 3)),
+            "timeouts": np.r_[np.zeros(9), 1.0], "successes": np.zeros(10)} for _ in range(3)]  # fmt: skip
+    ds = OfflineDataset.from_episodes(eps, metadata={"env": "toy-env"})
+    zero = script.zeroed(ds)
+    assert zero.rewards.dtype == ds.rewards.dtype and not zero.rewards.any() and ds.rewards.all()  # a copy
+    for name in ("observations", "actions", "next_observations", "timeouts", "successes", "episode_starts"):
+        assert getattr(zero, name).tobytes() == getattr(ds, name).tobytes()
+
+    grid, out = tmp_path / "grid", tmp_path / "zero"
+    argv = ["--grid", str(grid), "--envs", "toy-env", "--seeds", "1", "--out", str(out),
+            "--results", str(tmp_path / "zero.csv")]  # fmt: skip
+    assert script.main(argv) == 2  # no GT run of the grid: nothing written
+    gt_runs = grid / "runs" / "toy-env" / "gt" / "seed_1"
+    assert capsys.readouterr().err == (f"zero_reward.py: error: no GT run of toy-env seed 1 under {grid / 'runs'} "
+                                       "(its config.yml names the dataset)\n")  # fmt: skip
+    assert not out.exists() and not (tmp_path / "zero.csv").exists()
+
+    source = gt_runs / "iql" / "toy-env_1"
+    source.mkdir(parents=True)
+    (source / "config.yml").write_text(yaml.safe_dump({"env": "toy-env", "dataset": str(ds.save(tmp_path / "toy.npz"))}))
+    trained = []
+
+    def fake_run(cmd, stdout, stderr):  # stands in for zoo_cli: records the command, writes what a run writes
+        trained.append(cmd)
+        folder = Path(cmd[cmd.index("-f") + 1]) / "iql" / "toy-env_1"
+        folder.mkdir(parents=True)
+        (folder / "summary.json").write_text(json.dumps({"success_rate": 0.25, "mean_return": 3.5}))
+        return types.SimpleNamespace(returncode=0)
+
+    monkeypatch.setattr(script.subprocess, "run", fake_run)
+    assert script.main(argv) == 0
+    data = out / "datasets" / "toy-env.npz"
+    assert trained == [[*script.TRAIN, "--algo", "iql", "--env", "toy-env", "--seed", "1", "-f",
+                        str(out / "runs" / "toy-env" / "seed_1"), "--augment", "none", "--reward", "gt",
+                        "--dataset", str(data), "-conf", "iql_grid"]]  # fmt: skip
+    saved = OfflineDataset.load(data)
+    assert not saved.rewards.any() and saved.observations.tobytes() == ds.observations.tobytes()
+    table = pd.read_csv(tmp_path / "zero.csv")
+    assert table[["env", "seed", "success_rate", "mean_return"]].values.tolist() == [["toy-env", 1, 0.25, 3.5]]
+    assert script.main(argv) == 0 and len(trained) == 1  # finished: read back, not trained again
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "zero.csv"), table)
