@@ -165,12 +165,13 @@ step "grid seeds 1-2, CUDA with the reward model's 200 epochs uncapped (cut 3 un
 bench --envs box-close button-press-topdown button-press-topdown-wall dial-turn drawer-open lever-pull sweep-into \
     --methods cuda --seeds 1 2 "${UNCAPPED[@]}" \
     --train-args -conf iql_grid -params reward.max_steps:null
+step "grid seeds 0-2, the MR-exp rows"
+grid --methods "${MR_EXP_ROWS[@]}" --seeds 0 1 2
 # Cut 3 undone for the other augmentation: confidence's ~10,000 SURF pairs are capped the same way as CUDA's, so
-# CUDA uncapped against confidence capped would not be a fair comparison. Before the MR-exp rows, which the issue
-# cuts first.
+# CUDA uncapped against confidence capped would not be a fair comparison. Last since 21 Dec, 16:20 UTC: over CUDA's
+# first 10 uncapped pairs undoing the cut gained CUDA +0.01 on average (docs/benchmark.md), so the grid's capped rows stand and
+# this is worth its ~6 h only if CUDA's seed 2 changes that.
 step "grid seeds 1-2, confidence with the reward model's 200 epochs uncapped (cut 3 undone)"
 bench --envs "${TASKS[@]}" --methods confidence --seeds 1 2 "${UNCAPPED[@]}" \
     --train-args -conf iql_grid -params reward.max_steps:null
-step "grid seeds 0-2, the MR-exp rows"
-grid --methods "${MR_EXP_ROWS[@]}" --seeds 0 1 2
 step "done"
