@@ -592,3 +592,36 @@ def test_zero_reward_zeroes_only_the_rewards_and_reuses_finished_runs(tmp_path, 
     assert table[["env", "seed", "success_rate", "mean_return"]].values.tolist() == [["toy-env", 1, 0.25, 3.5]]
     assert script.main(argv) == 0 and len(trained) == 1  # finished: read back, not trained again
     pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "zero.csv"), table)
+
+
+def test_collapse_splits_the_paired_difference_by_the_baselines_collapse(tmp_path, capsys):
+    script = _load("collapse")
+    shape = pd.DataFrame({"env": ["a", "a", "b", "b", "c", "c"], "method": ["cuda", "mr-linear"] * 3,
+                          "seed": [1] * 6, "reward_p95": [1.2, 0.01, 0.9, 1.5, 0.05, 0.10]})  # fmt: skip
+    grid = pd.DataFrame({"env": ["a", "a", "b", "b", "c", "c", "d"], "method": ["cuda", "mr-linear"] * 3 + ["gt"],
+                         "seed": [1] * 7, "success_rate": [0.6, 0.3, 0.5, 0.7, 0.4, 0.2, 0.9]})  # fmt: skip
+    zero = pd.DataFrame({"env": ["a", "c"], "seed": [1, 1], "success_rate": [0.32, 0.18]})
+    for name, table in [("shape", shape), ("grid", grid), ("zero", zero)]:
+        table.to_csv(tmp_path / f"{name}.csv", index=False)
+    argv = ["--shape", str(tmp_path / "shape.csv"), "--grid", str(tmp_path / "grid.csv")]
+    assert script.main([*argv, "--zero", str(tmp_path / "zero.csv")]) == 0
+    out = capsys.readouterr().out
+    assert "| cuda | 1 | 3 |" in out and "| mr-linear | 2 | 3 |" in out
+    assert "| a | mr-linear | 1 | 0.010 | 0.30 | 0.32 |" in out and "| c | cuda | 1 | 0.050 | 0.40 | 0.18 |" in out
+    assert "| b |" not in out.split("| task |")[1].split("| cuda - mr-linear")[0]  # b collapsed for neither
+    # a: +0.3 and c: +0.2 where MR-linear collapsed; b: -0.2 where it did not
+    d = script.paired(script.runs(shape, grid, 0.15), "cuda", "mr-linear").set_index("env")
+    assert d.difference.round(6).to_dict() == {"a": 0.3, "b": -0.2, "c": 0.2}
+    assert d.baseline_collapsed.to_dict() == {"a": True, "b": False, "c": True}
+    half = 12.706205 * np.std([0.3, 0.2], ddof=1) / np.sqrt(2)
+    assert f"| mr-linear's reward collapsed | +0.25 [{0.25 - half:+.2f}, {0.25 + half:+.2f}] (n=2) |" in out
+    assert "| mr-linear's reward not collapsed | -0.20 (n=1) |" in out
+    assert script.main([*argv, "--threshold", "0.02"]) == 0  # only a's MR-linear below 0.02; no floor column values
+    out = capsys.readouterr().out
+    assert "| a | mr-linear | 1 | 0.010 | 0.30 | - |" in out and "| c | cuda" not in out
+    assert script.main([*argv, "--threshold", "nan"]) == 2
+    assert capsys.readouterr().err == "collapse.py: error: --threshold must be a positive number, got nan\n"
+    assert script.main(["--shape", str(tmp_path / "grid.csv"), "--grid", str(tmp_path / "grid.csv")]) == 2
+    assert capsys.readouterr().err == f"collapse.py: error: {tmp_path / 'grid.csv'}: no column reward_p95\n"
+    assert script.main(["--shape", str(tmp_path / "none.csv"), "--grid", str(tmp_path / "grid.csv")]) == 2
+    assert capsys.readouterr().err == f"collapse.py: error: {tmp_path / 'none.csv'}: no such file\n"
