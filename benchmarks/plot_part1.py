@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -24,6 +25,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
+
+from sb3_pref.zoo.paper import TABLE2, paper_value
 
 ROOT = Path(__file__).resolve().parents[1]
 VARIANTS = {  # folder -> label
@@ -132,8 +135,9 @@ def budget_figure(base: Path, fig: Path) -> str:
     lines = ["| task | seeds | " + " | ".join(f"{k}k" for k in marks) + " |", "|---|---|" + "---|" * len(marks)]
     windows = [(0, 50), (50, 100), (100, 150), (150, 200), (200, 250), (250, 300)]
     pooled = ["", "Pooled over the evaluations in each window of steps (all seeds; ± binomial s.e. of the pooled "
-              "episodes):", "", "| task | " + " | ".join(f"({a}k, {b}k]" for a, b in windows) + " |",
-              "|---|" + "---|" * len(windows)]  # fmt: skip
+              "episodes), then the final evaluation's success (its own episodes, mean over seeds) and the paper's GT:",
+              "", "| task | " + " | ".join(f"({a}k, {b}k]" for a, b in windows) + " | final, at the last step | paper GT |",
+              "|---|" + "---|" * (len(windows) + 2)]  # fmt: skip
     for i, (env, curves) in enumerate(sorted(by_env.items())):
         n = min(len(t) for t, _ in curves)
         steps = curves[0][0][:n]
@@ -155,6 +159,11 @@ def budget_figure(base: Path, fig: Path) -> str:
                 continue
             p, n_eps = ys[:, inside].mean(), ys[:, inside].size * n_episodes
             cells.append(f"{p:.2f} ± {np.sqrt(p * (1 - p) / n_eps):.2f}")
+        summaries = sorted((base / "runs" / env / "gt").glob("seed_*/summary.json"))
+        finals = [json.loads(f.read_text())["success_rate"] for f in summaries]
+        paper = paper_value(TABLE2, "gt", env)
+        cells += [f"{np.mean(finals):.2f} (n={len(finals)})" if finals else "-",
+                  "-" if paper is None else f"{paper[0]:.2f}"]  # fmt: skip
         pooled.append(f"| {env} | " + " | ".join(cells) + " |")
     ax.set_xlabel("IQL gradient steps")
     ax.set_ylabel("success rate (25 episodes)")

@@ -131,10 +131,12 @@ def test_plot_part1_tables_and_figures_from_small_inputs(tmp_path):
         run.mkdir(parents=True)
         steps = np.arange(1, 7) * 50_000
         np.savez(run / "evaluations.npz", timesteps=steps, successes=np.full((6, 4), level) * (steps[:, None] / 300_000))
+        (run / "summary.json").write_text(json.dumps({"success_rate": 0.3 + level}))  # the final evaluation's own
     table = part1.budget_figure(budget, tmp_path / "budget.png")
     assert "| box-close | 2 | - | - | 0.05 | 0.10 | 0.15 | 0.20 | 0.25 | 0.30 |" in table
-    # pooled over each window: 2 seeds x 4 episodes, binomial s.e. sqrt(p (1 - p) / 8)
-    assert "| box-close | 0.05 ± 0.08 | 0.10 ± 0.11 | 0.15 ± 0.13 | 0.20 ± 0.14 | 0.25 ± 0.15 | 0.30 ± 0.16 |" in table
+    # pooled over each window: 2 seeds x 4 episodes, binomial s.e. sqrt(p (1 - p) / 8); the finals' mean, Table 2's GT
+    assert ("| box-close | 0.05 ± 0.08 | 0.10 ± 0.11 | 0.15 ± 0.13 | 0.20 ± 0.14 | 0.25 ± 0.15 | 0.30 ± 0.16 "
+            "| 0.60 (n=2) | 0.75 |") in table  # fmt: skip
 
     surf = tmp_path / "surf.csv"
     cols = ["env", "seed", "method", "tau", "n_pairs", "shortfall", "agreement", "kl"]
