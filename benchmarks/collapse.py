@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from scipy import stats
+
+from sb3_pref.zoo.stats import _t_interval
 
 KEYS = ["env", "method", "seed"]
 
@@ -43,8 +44,8 @@ def runs(shape: pd.DataFrame, grid: pd.DataFrame, threshold: float) -> pd.DataFr
 def t_interval(x: np.ndarray) -> str:
     if len(x) < 2:
         return f"{x.mean():+.2f} (n={len(x)})" if len(x) else "- (n=0)"
-    half = stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x))
-    return f"{x.mean():+.2f} [{x.mean() - half:+.2f}, {x.mean() + half:+.2f}] (n={len(x)})"
+    lo, hi = _t_interval(x)
+    return f"{x.mean():+.2f} [{lo:+.2f}, {hi:+.2f}] (n={len(x)})"
 
 
 def paired(table: pd.DataFrame, challenger: str, baseline: str) -> pd.DataFrame:

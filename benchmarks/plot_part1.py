@@ -26,7 +26,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
-from sb3_pref.zoo.paper import TABLE2, paper_value
+from sb3_pref.zoo import paper
+from sb3_pref.zoo.stats import _t_interval
 
 ROOT = Path(__file__).resolve().parents[1]
 VARIANTS = {  # folder -> label
@@ -47,14 +48,12 @@ def mean_std(x: pd.Series) -> str:
 
 def paired(a: pd.Series, b: pd.Series) -> str:
     """Mean difference a - b over the seeds both have, with a 95 % t-interval."""
-    from scipy import stats
-
     both = a.index.intersection(b.index)
     d = (a[both] - b[both]).to_numpy(float)
     if len(d) < 2:
         return "-"
-    half = stats.t.ppf(0.975, len(d) - 1) * d.std(ddof=1) / np.sqrt(len(d))
-    return f"{d.mean():+.2f} [{d.mean() - half:+.2f}, {d.mean() + half:+.2f}]"
+    lo, hi = _t_interval(d)
+    return f"{d.mean():+.2f} [{lo:+.2f}, {hi:+.2f}]"
 
 
 def mr_linear_table(base: Path, fig: Path) -> str:
@@ -161,9 +160,9 @@ def budget_figure(base: Path, fig: Path) -> str:
             cells.append(f"{p:.2f} ± {np.sqrt(p * (1 - p) / n_eps):.2f}")
         summaries = sorted((base / "runs" / env / "gt").glob("seed_*/summary.json"))
         finals = [json.loads(f.read_text())["success_rate"] for f in summaries]
-        paper = paper_value(TABLE2, "gt", env)
+        paper_gt = paper.paper_value(paper.TABLE2, "gt", env)
         cells += [f"{np.mean(finals):.2f} (n={len(finals)})" if finals else "-",
-                  "-" if paper is None else f"{paper[0]:.2f}"]  # fmt: skip
+                  "-" if paper_gt is None else f"{paper_gt[0]:.2f}"]  # fmt: skip
         pooled.append(f"| {env} | " + " | ".join(cells) + " |")
     ax.set_xlabel("IQL gradient steps")
     ax.set_ylabel("success rate (25 episodes)")
@@ -191,14 +190,14 @@ def surf_figure(csv: Path, fig: Path) -> str:
     lines = ["| task | method | tau | pairs | shortfall | agreement | KL |", "|---|---|---|---|---|---|---|"]
     for c, env in enumerate(envs):
         d = t[t.env == env]
-        paper = PAPER.get(env)
+        reference = PAPER.get(env)
         for r, metric in enumerate(("kl", "agreement")):
             ax = axes[r][c]
             for j, (m, lab) in enumerate((("confidence", "CS"), ("bucket_confidence", "BS+CS"))):
                 g = d[d.method == m].groupby("tau")[metric].mean()
                 ax.plot(g.index, g.to_numpy(), marker="o", color=f"C{j}", label=f"ours {lab}")
-                if paper:
-                    ax.axhline(paper[metric][j], color=f"C{j}", ls=":", label=f"paper {lab}")
+                if reference:
+                    ax.axhline(reference[metric][j], color=f"C{j}", ls=":", label=f"paper {lab}")
             cuda = d[d.method == "cuda"][metric].mean()
             ax.axhline(cuda, color="C2", ls="--", label="ours CUDA (z 3.1)")
             ax.set_xscale("logit")
@@ -224,8 +223,6 @@ def tables_8_10(csv: Path, tau: float = 0.999) -> str:
     BS+UF), the paper's in brackets; the mean over seeds where there are several."""
     if not csv.exists():
         return "(no SURF threshold rows yet)"
-    from sb3_pref.zoo import paper
-
     t = pd.read_csv(csv)
     t = t[t.tau.isna() | np.isclose(t.tau, tau)]
     envs = [e for e in paper.TASKS if e in set(t.env)]

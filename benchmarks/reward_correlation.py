@@ -28,8 +28,8 @@ import pandas as pd
 
 from sb3_pref.reward.ensemble import RewardEnsemble
 from sb3_pref.reward.pt import PTReward
-from sb3_pref.reward.relabel import correlation, relabel
-from sb3_pref.utils import DataError, atomic_path
+from sb3_pref.reward.relabel import _checked, correlation, relabel
+from sb3_pref.utils import atomic_path
 from sb3_pref.zoo.enjoy import run_config, run_dataset, run_dataset_key
 
 
@@ -90,11 +90,7 @@ def scores(dataset, model) -> tuple[np.ndarray, float]:
     if not isinstance(model, RewardEnsemble):
         return relabel(dataset, model), float("nan")
     members = model.predict_members(dataset.observations, dataset.actions)
-    rewards = members.mean(axis=0)
-    if not np.all(np.isfinite(rewards)):  # relabel's check, word for word
-        bad = int(np.argmax(~np.isfinite(rewards)))
-        raise DataError(f"the model returned NaN or inf at row {bad}", field="rewards")
-    return rewards, float(members.astype(np.float64).std(0).mean())
+    return _checked(members.mean(axis=0), len(dataset)), float(members.astype(np.float64).std(0).mean())
 
 
 def main(argv: list[str] | None = None) -> int:
