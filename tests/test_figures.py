@@ -627,3 +627,29 @@ def test_collapse_splits_the_paired_difference_by_the_baselines_collapse(tmp_pat
     assert capsys.readouterr().err == f"collapse.py: error: {tmp_path / 'grid.csv'}: no column reward_p95\n"
     assert script.main(["--shape", str(tmp_path / "none.csv"), "--grid", str(tmp_path / "grid.csv")]) == 2
     assert capsys.readouterr().err == f"collapse.py: error: {tmp_path / 'none.csv'}: no such file\n"
+
+
+def test_grid_cost_sums_run_and_stage_times_and_marks_resumed_grids(tmp_path, capsys):
+    script = _load("grid_cost")
+    runs = [("a", "cuda", 0, 600.0, None, None, {"score": 120.0, "reward": 60.0, "iql": 400.0, "evaluate": 20.0}),
+            ("b", "cuda", 0, 1200.0, 30000, {"policy": "bf16"}, {"iql": 1100.0}),
+            ("a", "gt", 1, 360.0, None, {"reward": None, "policy": "bf16"}, {"iql": 300.0, "evaluate": 60.0})]
+    for env, method, seed, seconds, resumed, precision, timings in runs:
+        folder = tmp_path / "g" / "runs" / env / method / f"seed_{seed}"
+        folder.mkdir(parents=True)
+        (folder / "summary.json").write_text(json.dumps({"total_seconds": seconds, "resumed_at_step": resumed,
+                                                         "precision": precision, "timings": timings}))  # fmt: skip
+    assert script.main([str(tmp_path / "g")]) == 0
+    out = capsys.readouterr().out
+    # cuda: 2 runs, one fp32 (no precision recorded), one resumed; median 15 min; 0.5 h; stages summed per column
+    assert "| g | cuda | 2 | 1 / 1 | 1 | 15.0 | 0.50 | 0.03 | 0.02 | 0.42 | 0.01 |" in out
+    assert "| g | gt | 1 | 0 / 1 | 0 | 6.0 | 0.10 | 0.00 | 0.00 | 0.08 | 0.02 |" in out
+    assert "| g | 3 | 1 | >= 0.6 | >= 0.3 |" in out  # a resumed run makes the sums lower bounds
+    (tmp_path / "g" / "runs" / "b" / "cuda" / "seed_0" / "summary.json").write_text('{"success_rate": 1.0}')
+    assert script.main([str(tmp_path / "g")]) == 2
+    err = capsys.readouterr().err
+    assert err == (f"grid_cost.py: error: {tmp_path / 'g/runs/b/cuda/seed_0/summary.json'}: not a run summary "
+                   "with total_seconds ('total_seconds')\n")  # fmt: skip
+    assert script.main([str(tmp_path)]) == 2
+    assert capsys.readouterr().err == (f"grid_cost.py: error: {tmp_path}: no runs/<env>/<method>/seed_<s>/summary.json"
+                                       " (not a published grid)\n")  # fmt: skip
