@@ -23,8 +23,11 @@ import argparse
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from sb3_pref.zoo import stats
 from sb3_pref.zoo.benchmark import LABELS, BenchmarkError, read_results
+from sb3_pref.zoo.stats import _t_interval
 
 UNCAPPED = "cuda-uncapped"
 LABEL = "CUDA, reward model uncapped"
@@ -63,6 +66,27 @@ def oracle_rows(path: Path, uncapped: list[dict]) -> list[dict]:
             for r in records if (r["env"], int(r["seed"])) not in have]  # fmt: skip
 
 
+def pooled(rows: list[dict], methods: list[str], seeds: list[int]) -> str:
+    """``cuda-uncapped`` minus each method over every (task, seed) pair both have, and per seed: the mean, its 95 %
+    t-interval over the pairs, and how many pairs went up, down or stayed level."""
+    rate = {(r["env"], int(r["seed"]), r["method"]): float(r["success_rate"]) for r in rows}
+    lines = [f"| {UNCAPPED} - method, paired over (task, seed) | seeds | mean [95 % t-interval] | up / down / level |",
+             "|---|---|---|---|"]  # fmt: skip
+    for method in methods:
+        for label, keep in [("all", seeds), *((str(s), [s]) for s in seeds)]:
+            d = np.array([v - rate[(e, s, method)] for (e, s, m), v in rate.items()
+                          if m == UNCAPPED and s in keep and (e, s, method) in rate])  # fmt: skip
+            if len(d) == 0:
+                continue
+            cell = f"{d.mean():+.2f}"
+            if len(d) > 1:
+                lo, hi = _t_interval(d)
+                cell += f" [{lo:+.2f}, {hi:+.2f}]"
+            counts = f"{(d > 1e-9).sum()} / {(d < -1e-9).sum()} / {(np.abs(d) <= 1e-9).sum()}"
+            lines.append(f"| {method} | {label} | {cell} (n={len(d)}) | {counts} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--grid", type=Path, required=True, help="the grid's results.csv (its capped cuda rows)")
@@ -86,6 +110,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"cut3.py: error: {exc}", file=sys.stderr)
         return 2
     print(f"{len(envs)} tasks x seeds {', '.join(map(str, seeds))}: " + ", ".join(str(p) for p in paths.values()))
+    print(pooled(rows, methods[:-1], seeds))
     return 0
 
 

@@ -496,7 +496,14 @@ def test_cut3_pairs_the_uncapped_runs_with_the_grids(tmp_path, capsys):
     argv = ["--grid", str(tmp_path / "grid.csv"), "--uncapped", str(tmp_path / "uncapped.csv"),
             "--out", str(tmp_path / "out"), "--bootstrap-reps", "50"]  # fmt: skip
     assert script.main(argv) == 0
-    assert capsys.readouterr().out.startswith("2 tasks x seeds 1, 2: ")
+    out = capsys.readouterr().out
+    assert out.startswith("2 tasks x seeds 1, 2: ")
+    # pooled over the 4 (task, seed) pairs: uncapped - capped cuda +0.3, +0.7, +0.15, -0.1; seed 2 alone +0.7, -0.1
+    d = np.array([0.3, 0.7, 0.15, -0.1])
+    lo, hi = d.mean() + np.array([-1, 1]) * 3.182446 * d.std(ddof=1) / 2
+    assert f"| cuda | all | +0.26 [{lo:+.2f}, {hi:+.2f}] (n=4) | 3 / 1 / 0 |" in out
+    assert "| cuda | 2 | +0.30 [" in out and "(n=2) | 1 / 1 / 0 |" in out
+    assert "| mr-linear | 1 | +0.17 [" in out and "(n=2) | 1 / 1 / 0 |" in out  # 0.8 - 0.4, 0.75 - 0.8
     result = json.loads((tmp_path / "out" / "stats.json").read_text())
     assert result["methods"] == ["mr-linear", "cuda", "cuda-uncapped"]
     for env, (d1, d2) in (("a", (0.8 - 0.5, 0.9 - 0.2)), ("b", (0.75 - 0.6, 0.8 - 0.9))):  # paired with capped cuda
