@@ -87,6 +87,31 @@ def pooled(rows: list[dict], methods: list[str], seeds: list[int]) -> str:
     return "\n".join(lines)
 
 
+SHAPE = ["pearson", "within_episode_pearson", "reward_p95"]
+
+
+def shape_change(capped: Path, uncapped: Path) -> str:
+    """The reward's shape, capped against uncapped, over the (task, seed) pairs both ``reward_correlation.py`` CSVs
+    hold a cuda run of: each column's mean before and after, and on how many pairs it fell."""
+    import pandas as pd
+
+    frames = []
+    for flag, path in (("--shape", capped), ("--shape-uncapped", uncapped)):
+        if not path.is_file():
+            raise BenchmarkError(f"{flag} {path}: no such file")
+        frame = pd.read_csv(path)
+        missing = [c for c in ("env", "seed", "method", *SHAPE) if c not in frame.columns]
+        if missing:
+            raise BenchmarkError(f"{flag} {path}: no column {', '.join(missing)} (reward_correlation.py writes them)")
+        frames.append(frame[frame.method == "cuda"][["env", "seed", *SHAPE]])
+    both = frames[0].merge(frames[1], on=["env", "seed"], suffixes=("_c", "_u"))
+    lines = [f"| reward, capped -> uncapped ({len(both)} pairs) | capped | uncapped | lower on |", "|---|---|---|---|"]
+    for c in SHAPE:
+        lines.append(f"| {c} | {both[c + '_c'].mean():.3f} | {both[c + '_u'].mean():.3f} | "
+                     f"{int((both[c + '_u'] < both[c + '_c']).sum())} |")  # fmt: skip
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--grid", type=Path, required=True, help="the grid's results.csv (its capped cuda rows)")
@@ -96,6 +121,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="the grid's methods set beside cuda-uncapped")  # fmt: skip
     p.add_argument("--oracle", type=Path, help="cuda_oracle.py's rows: its uncapped runs fill what --uncapped lacks")
     p.add_argument("--bootstrap-reps", type=int, default=stats.DEFAULT_REPS)
+    p.add_argument("--shape", type=Path, help="reward_correlation.py's CSV of the grid (capped) runs")
+    p.add_argument("--shape-uncapped", type=Path, help="reward_correlation.py's CSV of the uncapped runs")
     args = p.parse_args(argv)
     try:
         uncapped = read_results(args.uncapped)
@@ -104,6 +131,9 @@ def main(argv: list[str] | None = None) -> int:
         rows, envs, seeds = paired_rows(read_results(args.grid), uncapped, args.methods)
         methods = [m for m in args.methods if any(r["method"] == m for r in rows)] + [UNCAPPED]
         args.out.mkdir(parents=True, exist_ok=True)
+        if (args.shape is None) != (args.shape_uncapped is None):
+            raise BenchmarkError("--shape and --shape-uncapped go together")
+        shape = None if args.shape is None else shape_change(args.shape, args.shape_uncapped)
         paths = stats.write(args.out, rows, envs, methods, {e: "success_rate" for e in envs}, args.bootstrap_reps,
                             {**LABELS, UNCAPPED: LABEL}, None, UNCAPPED, "cuda")  # fmt: skip
     except (BenchmarkError, ValueError, stats.StatsUnavailable) as exc:
@@ -111,6 +141,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(f"{len(envs)} tasks x seeds {', '.join(map(str, seeds))}: " + ", ".join(str(p) for p in paths.values()))
     print(pooled(rows, methods[:-1], seeds))
+    if shape is not None:
+        print(shape)
     return 0
 
 

@@ -528,6 +528,25 @@ def test_cut3_pairs_the_uncapped_runs_with_the_grids(tmp_path, capsys):
     assert script.main([*argv, "--oracle", str(tmp_path / "bad.csv")]) == 2
     assert capsys.readouterr().err == (
         f"cut3.py: error: --oracle {tmp_path / 'bad.csv'}: no column variant (cuda_oracle.py writes them)\n")
+    # the reward's shape: only cuda rows on pairs both CSVs hold; each column's means and how often it fell
+    cols = {"pearson": (0.8, 0.6), "within_episode_pearson": (0.4, 0.5), "reward_p95": (0.1, 1.0)}
+    capped_shape = pd.DataFrame([{"env": "a", "seed": 1, "method": "cuda", **{c: v[0] for c, v in cols.items()}},
+                                 {"env": "a", "seed": 1, "method": "mr-linear", **{c: 9.0 for c in cols}},
+                                 {"env": "b", "seed": 2, "method": "cuda", **{c: 0.3 for c in cols}}])  # fmt: skip
+    capped_shape.to_csv(tmp_path / "shape.csv", index=False)
+    pd.DataFrame([{"env": "a", "seed": 1, "method": "cuda", **{c: v[1] for c, v in cols.items()}}]).to_csv(
+        tmp_path / "shape_u.csv", index=False)
+    shape = ["--shape", str(tmp_path / "shape.csv"), "--shape-uncapped", str(tmp_path / "shape_u.csv")]
+    assert script.main([*argv, *shape]) == 0
+    out = capsys.readouterr().out
+    assert "| reward, capped -> uncapped (1 pairs) | capped | uncapped | lower on |" in out
+    assert "| pearson | 0.800 | 0.600 | 1 |" in out and "| within_episode_pearson | 0.400 | 0.500 | 0 |" in out
+    assert script.main([*argv, shape[0], shape[1]]) == 2
+    assert capsys.readouterr().err == "cut3.py: error: --shape and --shape-uncapped go together\n"
+    capped_shape.drop(columns="reward_p95").to_csv(tmp_path / "shape.csv", index=False)
+    assert script.main([*argv, *shape]) == 2
+    assert capsys.readouterr().err == (f"cut3.py: error: --shape {tmp_path / 'shape.csv'}: no column reward_p95 "
+                                       "(reward_correlation.py writes them)\n")  # fmt: skip
     uncapped.append({"env": "c", "method": "cuda", "seed": 1, "success_rate": 0.5})
     pd.DataFrame(uncapped).to_csv(tmp_path / "uncapped.csv", index=False)
     assert script.main(argv) == 2
