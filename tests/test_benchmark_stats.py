@@ -83,9 +83,9 @@ def test_stats_values_missing_seeds_and_determinism():
     assert prof["cuda"]["fraction"][0] == 1.0 and prof["cuda"]["fraction"][-1] == 0.0
     c = prof["cuda"]
     assert all(lo <= f <= hi for lo, f, hi in zip(c["ci_low"], c["fraction"], c["ci_high"], strict=True))
-    # per task: mean +/- std of every finished seed; paired difference to mr-linear with a t-interval
+    # per task: mean +/- sample std (ddof=1) of every finished seed; paired difference to mr-linear with a t-interval
     b = s["per_task"]["b"]
-    assert b["methods"]["cuda"]["seeds"] == [0, 1, 2] and b["methods"]["cuda"]["std"] == pytest.approx(np.std([0.7, 0.6, 0.9]))
+    assert b["methods"]["cuda"]["seeds"] == [0, 1, 2] and b["methods"]["cuda"]["std"] == pytest.approx(np.std([0.7, 0.6, 0.9], ddof=1))
     d = np.array([0.7, 0.6, 0.9]) - np.array([0.5, 0.4, 0.6])
     from scipy import stats as st
 
@@ -112,6 +112,34 @@ def test_paired_difference_the_same_on_every_seed_is_not_shown_as_certain():
     assert "| CUDA | +0.00 same on every seed (n=3) |" in md
     lo, hi = gt["ci"]
     assert f"| Ground Truth | -0.10 [{lo:.2f}, {hi:.2f}] (n=3) |" in md and lo < -0.1 < hi
+
+
+def test_tables_give_the_sample_std_and_none_for_one_seed():
+    """table.md and stats.md's per-task table: mean ± the sample std (ddof=1), said in the header; one seed, no std."""
+    assert stats.sample_std([0.2, 0.6]) == pytest.approx(0.2828427) and stats.sample_std([0.5]) is None
+    assert stats.sample_std([0.5, 0.5]) == 0.0
+    rows = _rows({("a", "cuda"): [0.2, 0.6], ("a", "gt"): [0.5], ("a", "mr-linear"): [0.3, 0.3]})
+    lines = bench.to_markdown(bench.aggregate(rows, ["a"], ["gt", "mr-linear", "cuda"]), ["a"]).splitlines()
+    assert lines[0].startswith("| Method (mean ± sample std over seeds) | a (success) |")
+    assert "| CUDA | 0.40 ± 0.28 (n=2) | 0.40 | - | - |" in lines  # the population std would be 0.20
+    assert "| Ground Truth | 0.50 (n=1) | 0.50 | - | - |" in lines and "| MR-linear | 0.30 ± 0.00 (n=2) | 0.30 | - | - |" in lines
+    assert stats.per_task_cell(None, None, 0, 2) == "-"
+
+
+def test_results_seeds_filter_keeps_only_those_seeds(tmp_path, capsys):
+    """--results with --seeds 0 1: the tables are those of seeds 0-1 (the committed grid keeps more seeds of some
+    tasks; the page's table names the seeds it shows)."""
+    csv = tmp_path / "results.csv"
+    import pandas as pd
+
+    pd.DataFrame([{"env": "box-close", "method": "cuda", "seed": s, "success_rate": v, "mean_return": 1.0,
+                   "agreement": 0.9, "kl": 0.02} for s, v in enumerate([0.2, 0.4, 1.0])]).to_csv(csv, index=False)  # fmt: skip
+    out = tmp_path / "agg"
+    argv = ["--envs", "box-close", "--methods", "cuda", "--seeds", "0", "1", "--out", str(out), "--results", str(csv),
+            "--bootstrap-reps", "10"]  # fmt: skip
+    assert bench.main(argv) == 0
+    assert "(1 other rows left out: not in --envs, --methods, --seeds)" in capsys.readouterr().out
+    assert "| CUDA | 0.30 ± 0.14 (n=2) | 0.30 | 0.90 | 0.020 |" in (out / "table.md").read_text()
 
 
 @needs_rliable
@@ -495,7 +523,7 @@ def test_a_task_without_runs_gets_its_suites_metric_in_the_table():
     rows = _rows({("box-close", "gt"): [0.5]})
     envs = ["box-close", "dial-turn", "walker-walk"]
     head = bench.to_markdown(bench.aggregate(rows, envs, ["gt", "cuda"]), envs).splitlines()[0]
-    assert head.startswith("| Method | box-close (success) | dial-turn (success) | walker-walk (return) | avg |")
+    assert head.startswith("| Method (mean ± sample std over seeds) | box-close (success) | dial-turn (success) | walker-walk (return) | avg |")
 
 
 @needs_rliable

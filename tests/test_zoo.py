@@ -414,8 +414,8 @@ def test_benchmark_aggregates_finished_runs_and_resumes(env_dirs, first_run, tmp
     argv = ["--envs", "point-reach", "--methods", "mr-linear", "cuda", "--seeds", "0", "1", "--out", str(out)]
     assert bench.main([*argv, "--aggregate-only"]) == 0
     table = (out / "table.md").read_text()
-    assert "| CUDA | 0.40 ± 0.20 (n=2) | 0.40 | 0.85 | 0.200 |" in table
-    assert "| MR-linear | 0.50 ± 0.00 (n=1) | 0.50 | - | - |" in table
+    assert "| CUDA | 0.40 ± 0.28 (n=2) | 0.40 | 0.85 | 0.200 |" in table  # sample std of 0.2, 0.6
+    assert "| MR-linear | 0.50 (n=1) | 0.50 | - | - |" in table  # one seed: no std
     results = pd.read_csv(out / "results.csv")
     assert sorted(results["success_rate"]) == [0.2, 0.5, 0.6]
     assert (out / "curves.png").stat().st_size > 0 and (out / "bars.png").stat().st_size > 0

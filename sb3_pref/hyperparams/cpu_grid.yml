@@ -8,14 +8,14 @@ score:
   n_epochs: 50          # paper 200 (as iql_cpu_grid.yml); OPRL's disagreement ensembles use these settings too
 reward:
   n_epochs: 200         # the paper's 200, capped at the gradient steps of 200 epochs on the 500 labeled pairs:
-  max_steps: 3200       # 200 epochs without augmentation, 10 on CUDA's ~10.5k pairs (docs/benchmark.md, Part 1;
-                        # until 17 Dec this was n_epochs: 10 for every method, 160 steps without augmentation)
+  max_steps: 3200       # 200 epochs without augmentation, 10 on CUDA's ~10.5k pairs, so every method's reward
+                        # model gets the same gradient steps (docs/analysis/mr-linear.md)
   pt:                   # PT: paper 3 layers, embedding 256, 200 epochs (~125 s per epoch on 500 pairs on our CPUs)
     n_layers: 1
     embed_dim: 64
     pref_attn_dim: 64
     n_epochs: 200       # capped like the MR models: the updates of 200 epochs on the 500 labeled pairs, 10 epochs
-    max_steps: 3200     # on CUDA's ~10.5k pairs (until 17 Dec: n_epochs 10 for both, 160 updates without augmentation)
+    max_steps: 3200     # on CUDA's ~10.5k pairs (docs/analysis/pt-cuda.md)
 iql:
   n_timesteps: 10000    # paper 300k (as iql_cpu_grid.yml)
   log_interval: 1000

@@ -1,4 +1,4 @@
-# The setting of the committed issue-6 grid (docs/methods.md, "Benchmark rows"): cpu_grid.yml with half its
+# The setting of the committed grid of the other methods (docs/methods.md, "Benchmark rows on CPU"): cpu_grid.yml with half its
 # gradient steps (DPPO a fifth), so that 10 methods x 2 tasks x 3 seeds fit in about 2.5 hours on 2 shared CPU cores. Pass it with
 # `-conf zoo/hyperparams/cpu_grid_5k.yml`. Everything not listed keeps the paper's value from <algo>.yml (500
 # labeled pairs, ~10k augmented pairs, z = 3.1, K = 20, 7 score / 3 reward models, OPRL's 5 rounds).
@@ -7,14 +7,14 @@ score:
   n_epochs: 50          # paper 200 (as cpu_grid.yml; the score ensembles and CUDA pairs come from the same cache)
 reward:
   n_epochs: 200         # the paper's 200, capped at the gradient steps of 200 epochs on the 500 labeled pairs:
-  max_steps: 3200       # 200 epochs without augmentation, 10 on CUDA's ~10.5k pairs (docs/benchmark.md, Part 1;
-                        # until 17 Dec this was n_epochs: 10 for every method, 160 steps without augmentation)
+  max_steps: 3200       # 200 epochs without augmentation, 10 on CUDA's ~10.5k pairs, so every method's reward
+                        # model gets the same gradient steps (docs/analysis/mr-linear.md)
   pt:                   # PT: paper 3 layers, embedding 256, 200 epochs
     n_layers: 1
     embed_dim: 64
     pref_attn_dim: 64
     n_epochs: 200       # capped like the MR models: the updates of 200 epochs on the 500 labeled pairs, 10 epochs
-    max_steps: 3200     # on CUDA's ~10.5k pairs (until 17 Dec: n_epochs 10 for both, 160 updates without augmentation)
+    max_steps: 3200     # on CUDA's ~10.5k pairs (docs/analysis/pt-cuda.md)
 iql:
   n_timesteps: 5000     # paper 300k; cpu_grid.yml 10k
   log_interval: 1000

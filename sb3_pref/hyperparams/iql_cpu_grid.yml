@@ -6,8 +6,8 @@ score:
   n_epochs: 50          # paper 200; the 7 exp models reach 100 % train accuracy on the 500 pairs well before 50
 reward:
   n_epochs: 200         # the paper's 200, capped at the gradient steps of 200 epochs on the 500 labeled pairs:
-  max_steps: 3200       # 200 epochs without augmentation, 10 on CUDA's ~10.5k pairs (docs/benchmark.md, Part 1;
-                        # until 17 Dec this was n_epochs: 10 for every method, 160 steps without augmentation)
+  max_steps: 3200       # 200 epochs without augmentation, 10 on CUDA's ~10.5k pairs, so every method's reward
+                        # model gets the same gradient steps (docs/analysis/mr-linear.md)
 iql:
   n_timesteps: 10000    # paper 300k; ~5-7 ms per step on 1 CPU thread
   log_interval: 1000

@@ -28,6 +28,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from sb3_pref.zoo import stats
 from sb3_pref.zoo.stats import DEFAULT_REPS as DEFAULT_BOOTSTRAP_REPS
 
 # Each run is one `sb3-pref train` process (the same code as zoo/train.py), so it works from an installed wheel.
@@ -518,7 +519,8 @@ def _stats(values: list[float | None]) -> tuple[float, float, int]:
     v = np.array([x for x in values if x is not None and np.isfinite(x)], dtype=np.float64)
     if v.size == 0:
         return float("nan"), float("nan"), 0
-    return float(v.mean()), float(v.std()), int(v.size)
+    std = stats.sample_std(v)  # ddof=1; none for one seed
+    return float(v.mean()), float("nan") if std is None else std, int(v.size)
 
 
 def aggregate(rows: list[dict[str, Any]], envs: list[str], methods: list[str], metric: str = "auto") -> list[dict[str, Any]]:
@@ -548,7 +550,7 @@ def _fmt(x: float, digits: int = 2) -> str:
 def to_markdown(table: list[dict[str, Any]], envs: list[str]) -> str:
     metrics = {env: (table[0][f"{env}_metric"] if table else "success_rate") for env in envs}
     head = [
-        "Method",
+        "Method (mean ± sample std over seeds)",
         *[f"{env} ({'success' if metrics[env] == 'success_rate' else 'return'})" for env in envs],
         "avg",
         "agreement",
@@ -560,9 +562,7 @@ def to_markdown(table: list[dict[str, Any]], envs: list[str]) -> str:
         cells = [LABELS.get(e["method"], e["method"])]
         for env in envs:
             n = e[f"{env}_n"]
-            cells.append(
-                "-" if n == 0 else f"{_fmt(e[f'{env}_mean'], digits[env])} ± {_fmt(e[f'{env}_std'], digits[env])} (n={n})"
-            )
+            cells.append(stats.per_task_cell(e[f"{env}_mean"], e[f"{env}_std"], n, digits[env]))
         cells += [_fmt(e["avg"]), _fmt(e["agreement"]), _fmt(e["kl"], 3)]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
@@ -581,7 +581,7 @@ def write_outputs(
     import pandas as pd
 
     from sb3_pref.utils import atomic_path
-    from sb3_pref.zoo import paper, stats
+    from sb3_pref.zoo import paper
 
     out.mkdir(parents=True, exist_ok=True)
     table = aggregate(rows, envs, methods, metric)

@@ -10,7 +10,7 @@ Over tasks x seeds, per method (Agarwal et al. 2021, "Deep RL at the edge of the
   stratified-bootstrap interval;
 - performance profiles: the fraction of runs (all tasks) whose score exceeds tau, with pointwise bootstrap bands.
 
-Per task: mean +/- std over seeds (population std, as table.md) and the paired difference of each method to
+Per task: mean +/- sample std over seeds (``sample_std``: ddof=1, none for one seed; as table.md) and the paired difference of each method to
 MR-linear over the seeds both finished: its mean and a 95 % t-interval (mean +/- t(0.975, n-1) s / sqrt(n)).
 
 Equal runs per task: the stratified bootstrap resamples a (runs x tasks) matrix, so each method's aggregate uses
@@ -53,6 +53,12 @@ BASELINE = "mr-linear"  # the per-task paired differences are against this metho
 PROFILE_POINTS = 101
 METRIC_NAMES = {"success_rate": "success rate", "mean_return": "return"}
 FILES = ("stats.json", "stats.md", "aggregate.png", "improvement.png", "profiles.png")
+
+
+def sample_std(values: Iterable[float]) -> float | None:
+    """The sample standard deviation (ddof=1) of ``values``; None for fewer than two values, where it is undefined."""
+    v = np.asarray(list(values), dtype=np.float64)
+    return float(v.std(ddof=1)) if v.size >= 2 else None
 
 
 class StatsUnavailable(ImportError):
@@ -235,7 +241,7 @@ def _group(
 
 
 def _per_task(scores: Scores, env: str, metric: str, methods: list[str], baseline: str) -> dict[str, Any]:
-    """Mean +/- std over the seeds of each method on ``env``, and its paired difference to ``baseline``."""
+    """Mean +/- sample std over the seeds of each method on ``env``, and its paired difference to ``baseline``."""
     entry: dict[str, Any] = {"metric": metric, "methods": {}, "vs": baseline, "paired": {}}
     base = scores.get((env, baseline), {})
     for method in methods:
@@ -243,7 +249,7 @@ def _per_task(scores: Scores, env: str, metric: str, methods: list[str], baselin
         v = np.array([runs[s] for s in sorted(runs)], dtype=np.float64)
         entry["methods"][method] = {
             "seeds": sorted(runs), "values": v, "n": int(v.size),
-            "mean": float(v.mean()) if v.size else None, "std": float(v.std()) if v.size else None,
+            "mean": float(v.mean()) if v.size else None, "std": sample_std(v),
         }  # fmt: skip
         if method == baseline or not base:
             continue
@@ -300,6 +306,14 @@ def compute(
 
 
 # ------------------------------------------------------------------------------------------------------ tables
+def per_task_cell(mean: float | None, std: float | None, n: int, digits: int) -> str:
+    """'mean ± sample std (n=N)'; without the std for one seed; '-' for none."""
+    if not n:
+        return "-"
+    spread = "" if std is None or not math.isfinite(std) else f" ± {std:.{digits}f}"
+    return f"{mean:.{digits}f}{spread} (n={n})"
+
+
 def _num(x: float | None, digits: int) -> str:
     return "-" if x is None else f"{x:.{digits}f}"
 
@@ -356,14 +370,14 @@ def to_markdown(stats: Mapping[str, Any], labels: Mapping[str, str] | None = Non
     if envs:
         methods = stats["methods"]
         head = [f"{e} ({METRIC_NAMES.get(stats['per_task'][e]['metric'], 'return')})" for e in envs]
-        lines += ["## Per task: mean ± std over seeds", "", "| Method | " + " | ".join(head) + " |",
+        lines += ["## Per task: mean ± sample std (ddof=1) over seeds", "", "| Method | " + " | ".join(head) + " |",
                   "|" + "---|" * (len(envs) + 1)]  # fmt: skip
         for m in methods:
             cells = []
             for e in envs:
                 t = stats["per_task"][e]["methods"][m]
                 d = _digits(stats["per_task"][e]["metric"])
-                cells.append("-" if not t["n"] else f"{_num(t['mean'], d)} ± {_num(t['std'], d)} (n={t['n']})")
+                cells.append(per_task_cell(t["mean"], t["std"], t["n"], d))
             lines.append(f"| {name(m)} | " + " | ".join(cells) + " |")
         baseline = stats["per_task"][envs[0]]["vs"]
         paired = [m for m in methods if any(m in stats["per_task"][e]["paired"] for e in envs)]
