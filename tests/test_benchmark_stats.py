@@ -85,7 +85,8 @@ def test_stats_values_missing_seeds_and_determinism():
     assert all(lo <= f <= hi for lo, f, hi in zip(c["ci_low"], c["fraction"], c["ci_high"], strict=True))
     # per task: mean +/- sample std (ddof=1) of every finished seed; paired difference to mr-linear with a t-interval
     b = s["per_task"]["b"]
-    assert b["methods"]["cuda"]["seeds"] == [0, 1, 2] and b["methods"]["cuda"]["std"] == pytest.approx(np.std([0.7, 0.6, 0.9], ddof=1))
+    assert b["methods"]["cuda"]["seeds"] == [0, 1, 2]
+    assert b["methods"]["cuda"]["std"] == pytest.approx(np.std([0.7, 0.6, 0.9], ddof=1))
     d = np.array([0.7, 0.6, 0.9]) - np.array([0.5, 0.4, 0.6])
     from scipy import stats as st
 
@@ -122,7 +123,8 @@ def test_tables_give_the_sample_std_and_none_for_one_seed():
     lines = bench.to_markdown(bench.aggregate(rows, ["a"], ["gt", "mr-linear", "cuda"]), ["a"]).splitlines()
     assert lines[0].startswith("| Method (mean ± sample std over seeds) | a (success) |")
     assert "| CUDA | 0.40 ± 0.28 (n=2) | 0.40 | - | - |" in lines  # the population std would be 0.20
-    assert "| Ground Truth | 0.50 (n=1) | 0.50 | - | - |" in lines and "| MR-linear | 0.30 ± 0.00 (n=2) | 0.30 | - | - |" in lines
+    assert "| Ground Truth | 0.50 (n=1) | 0.50 | - | - |" in lines
+    assert "| MR-linear | 0.30 ± 0.00 (n=2) | 0.30 | - | - |" in lines
     assert stats.per_task_cell(None, None, 0, 2) == "-"
 
 
@@ -523,7 +525,8 @@ def test_a_task_without_runs_gets_its_suites_metric_in_the_table():
     rows = _rows({("box-close", "gt"): [0.5]})
     envs = ["box-close", "dial-turn", "walker-walk"]
     head = bench.to_markdown(bench.aggregate(rows, envs, ["gt", "cuda"]), envs).splitlines()[0]
-    assert head.startswith("| Method (mean ± sample std over seeds) | box-close (success) | dial-turn (success) | walker-walk (return) | avg |")
+    assert head.startswith("| Method (mean ± sample std over seeds) | box-close (success) | dial-turn (success) "
+                           "| walker-walk (return) | avg |")
 
 
 @needs_rliable

@@ -10,8 +10,9 @@ Over tasks x seeds, per method (Agarwal et al. 2021, "Deep RL at the edge of the
   stratified-bootstrap interval;
 - performance profiles: the fraction of runs (all tasks) whose score exceeds tau, with pointwise bootstrap bands.
 
-Per task: mean +/- sample std over seeds (``sample_std``: ddof=1, none for one seed; as table.md) and the paired difference of each method to
-MR-linear over the seeds both finished: its mean and a 95 % t-interval (mean +/- t(0.975, n-1) s / sqrt(n)).
+Per task: mean +/- sample std over seeds (``sample_std``: ddof=1, none for one seed; as table.md) and the paired
+difference of each method to MR-linear over the seeds both finished: its mean and a 95 % t-interval
+(mean +/- t(0.975, n-1) s / sqrt(n)).
 
 Equal runs per task: the stratified bootstrap resamples a (runs x tasks) matrix, so each method's aggregate uses
 the seeds it finished on *every* task of the group (its "complete seeds"); a pairwise probability of improvement
