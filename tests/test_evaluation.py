@@ -120,7 +120,7 @@ def test_progress_prints_episodes_finished_when_stderr_is_not_a_terminal(model, 
     not a terminal; off by default; the results do not change (episodes side by side, slots reused)."""
     import io
 
-    from sb3_pref import evaluation
+    from sb3_pref.evaluation import workers
 
     env = point()
     quiet = evaluate(model, env, n_episodes=8, seed=1, max_parallel=3)
@@ -128,7 +128,7 @@ def test_progress_prints_episodes_finished_when_stderr_is_not_a_terminal(model, 
     monkeypatch.setattr("sys.stderr", stream)
     assert evaluate(model, env, n_episodes=8, seed=1, max_parallel=3) == quiet
     assert stream.getvalue() == ""  # no bar unless asked
-    monkeypatch.setattr(evaluation, "PROGRESS_INTERVAL_S", 0.0)
+    monkeypatch.setattr(workers, "PROGRESS_INTERVAL_S", 0.0)
     shown = evaluate(model, env, n_episodes=8, seed=1, max_parallel=3, progress=True)
     with Evaluator(env, max_parallel=1) as evaluator:
         again = evaluator.evaluate(model, 8, seed=1, progress=True)

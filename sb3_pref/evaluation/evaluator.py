@@ -1,29 +1,4 @@
-"""Policy evaluation with the paper's protocol: an episode succeeds if ``info["is_success"]`` is true at any step.
-
-Episodes run side by side: every time step, one ``model.predict`` call gives the actions of all live episodes of a
-process. With ``n_envs=1`` that is this process; with ``n_envs`` worker processes each worker plays a share of the
-episodes with its own copy of the model, independently of the others (or, for a model that cannot be copied, the
-workers step their envs in lockstep while this process predicts, one message per worker per time step). Episode
-``i`` is reset with its own seed (``seed + i``), so which env slot or process plays it, and which episodes run
-beside it, does not change its result: the batched and the one-at-a-time paths give identical
-successes, returns and lengths for a deterministic policy (``predict(deterministic=True)`` of this package's
-policies computes every row with arithmetic that does not depend on the batch).
-
-Several episodes at once need several env instances. ``evaluate`` takes
-
-- an env made by ``sb3_pref.make_env`` (it records its arguments: copies are made the same way), or a
-  ``LearnedRewardWrapper`` around one (copies share its reward model and normalisation constants and never relabel
-  its dataset);
-- a zero-argument callable that returns a new env (pickled with cloudpickle for worker processes);
-- any other ``gym.Env``: it cannot be copied, so its episodes run one at a time in it (same seeds, same results).
-
-A copy of a MetaWorld env takes about a second to build (MetaWorld samples its 50 MT1 tasks), so code that evaluates
-repeatedly keeps an ``Evaluator`` (its env copies and worker processes live until ``close()``), as
-``BatchedEvalCallback`` does during training.
-
-This module imports neither torch nor Stable-Baselines3 at import time, so worker processes start quickly;
-``BatchedEvalCallback`` (an SB3 callback) is created on first access.
-"""
+"""The batched evaluator: episodes side by side, in this process or in worker processes (``workers``); ``evaluate``."""
 
 from __future__ import annotations
 
@@ -32,158 +7,32 @@ import os
 import sys
 import traceback
 import warnings
-from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-START_METHODS = ("spawn", "forkserver")
-WORKER_MODES = ("episodes", "steps")
-
-# Seconds between two progress lines when stderr is not a terminal (as sb3_pref.reward._common.epoch_bar).
-PROGRESS_INTERVAL_S = 15.0
-
-EnvSource = gym.Env | Callable[[], gym.Env]
-
-
-# ---------------------------------------------------------------------------------------------- seeds and copies
-def episode_seeds(n_episodes: int, seed: int | None) -> list[int]:
-    """The reset seed of each episode: ``seed + i``, or fresh entropy per episode when ``seed`` is None."""
-    if seed is None:
-        return [int(s) for s in np.random.SeedSequence().generate_state(n_episodes, dtype=np.uint32)]
-    return [int(seed) + i for i in range(n_episodes)]
-
-
-def env_recipe(env: EnvSource) -> Callable[[], gym.Env] | None:
-    """A zero-argument callable that makes copies of ``env``, or None if ``env`` cannot be copied.
-
-    ``make_env`` envs carry their recipe (``env.make_env_recipe``); a ``LearnedRewardWrapper`` around a copyable
-    env gives one through ``copy_recipe``; a callable is its own recipe. Any other env (another wrapper, an env made
-    by hand) is not copyable.
-    """
-    if isinstance(env, gym.Env):
-        recipe = env.__dict__.get("make_env_recipe")  # set on the env make_env returns, not inherited by wrappers
-        if recipe is not None:
-            return recipe
-        wrappers = sys.modules.get("sb3_pref.envs.wrappers")  # not imported: env cannot be a LearnedRewardWrapper
-        if wrappers is not None and type(env) is wrappers.LearnedRewardWrapper:
-            inner = env_recipe(env.env)
-            return None if inner is None else env.copy_recipe(inner)
-        return None
-    if callable(env):
-        return env
-    raise TypeError(f"env must be a gymnasium env or a zero-argument callable returning one, got {type(env).__name__}")
+from sb3_pref.envs.make import env_suite
+from sb3_pref.evaluation.workers import (
+    START_METHODS,
+    WORKER_MODES,
+    Command,
+    EnvSource,
+    Result,
+    _check_count,
+    _is_vec_env,
+    _load_model,
+    _model_payload,
+    _NoBar,
+    _progress_bar,
+    _run_commands,
+    _Worker,
+    env_recipe,
+    episode_seeds,
+)
 
 
-def _check_count(name: str, value: Any, allow_none: bool = False) -> None:
-    if allow_none and value is None:
-        return
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise ValueError(f"{name} must be an integer >= 1{' or None' if allow_none else ''}, got {value!r}")
-    if value < 1:
-        raise ValueError(f"{name} must be >= 1, got {value!r}")
-
-
-def _is_vec_env(env: Any) -> bool:
-    vec = sys.modules.get("stable_baselines3.common.vec_env")
-    return vec is not None and isinstance(env, vec.VecEnv)
-
-
-class _NoBar:
-    """What ``_progress_bar`` returns when no bar is wanted: tqdm is not even imported."""
-
-    def update(self, n: int = 1) -> None:
-        pass
-
-    def set_postfix(self, **kwargs: Any) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-
-def _progress_bar(n_episodes: int, enabled: bool) -> Any:
-    """Episodes finished out of ``n_episodes`` on stderr: a tqdm bar on a terminal, else a line every
-    ``PROGRESS_INTERVAL_S`` seconds and one at the end."""
-    if not enabled:
-        return _NoBar()
-    from tqdm.auto import tqdm
-
-    tty = hasattr(sys.stderr, "isatty") and sys.stderr.isatty()
-    return tqdm(total=n_episodes, desc="evaluate", unit="ep", leave=not tty,
-                mininterval=0.5 if tty else PROGRESS_INTERVAL_S, dynamic_ncols=tty)  # fmt: skip
-
-
-# ---------------------------------------------------------------------------------------------- stepping
-# A command is (env index, seed, action): action None resets with seed, otherwise the env steps.
-# A result is (obs, is_success, reward, done, gt_reward); reward and gt_reward are None after a reset, gt_reward also
-# when the env reports no info["gt_reward"].
-Command = tuple[int, "int | None", "np.ndarray | None"]
-Result = tuple[np.ndarray, bool, "float | None", bool, "float | None"]
-
-
-def _run_commands(envs: list[gym.Env], commands: list[Command]) -> list[Result]:
-    out: list[Result] = []
-    for index, seed, action in commands:
-        env = envs[index]
-        if action is None:
-            obs, info = env.reset(seed=seed)
-            out.append((obs, bool(info.get("is_success", False)), None, False, None))
-        else:
-            obs, reward, terminated, truncated, info = env.step(action)
-            gt = info.get("gt_reward")
-            success = bool(info.get("is_success", False))
-            out.append((obs, success, float(reward), bool(terminated or truncated), None if gt is None else float(gt)))
-    return out
-
-
-def _model_payload(model: Any) -> tuple[str, bytes] | None:
-    """``model`` as bytes a worker can rebuild it from, or None if it cannot be copied exactly.
-
-    An SB3 algorithm whose ``predict`` is SB3's (``policy.predict``) travels as its policy, a torch module by
-    ``torch.save`` (which writes storages shared by several parameters, as IQL's fused layout has, once, and keeps
-    that layout, so the copy's actions equal the original's bit for bit); a torch module likewise. Both must be on
-    the CPU (a copy on another device would compute other bits). Any other model is cloudpickled.
-    """
-    torch = sys.modules.get("torch")
-    base = sys.modules.get("stable_baselines3.common.base_class")
-    if base is not None and isinstance(model, base.BaseAlgorithm):
-        offline = sys.modules.get("sb3_pref.algos.common")
-        standard = {base.BaseAlgorithm.predict, *([offline.OfflineAlgorithm.predict] if offline else [])}
-        if type(model).predict not in standard:
-            return None
-        model = model.policy
-    import cloudpickle
-
-    try:
-        if torch is not None and isinstance(model, torch.nn.Module):
-            if any(t.device.type != "cpu" for t in [*model.parameters(), *model.buffers()]):
-                return None
-            import io
-
-            buffer = io.BytesIO()
-            torch.save(model, buffer, pickle_module=cloudpickle)  # cloudpickle: a lambda among its attributes is fine
-            return "torch", buffer.getvalue()
-        return "cloudpickle", cloudpickle.dumps(model)
-    except Exception:  # a lock, an open file, a generator...: the workers step, this process predicts
-        return None
-
-
-def _load_model(kind: str, data: bytes) -> Any:
-    """The worker's side of ``_model_payload``. The bytes come from the process that started this worker (its
-    own model, through a pipe), never from a file or a user, so unpickling them in full is safe."""
-    if kind == "torch":
-        import io
-
-        import torch
-
-        return torch.load(io.BytesIO(data), weights_only=False)
-    import cloudpickle
-
-    return cloudpickle.loads(data)
-
-
+# ---------------------------------------------------------------------------------------------- the evaluator
 def _worker_main(conn: Any, payload: bytes) -> None:
     """A worker process: builds env copies from the pickled recipe and runs what it receives: commands of
     lockstep stepping ("run"), or whole episodes with its own copy of the model ("episodes")."""
@@ -233,57 +82,6 @@ def _worker_main(conn: Any, payload: bytes) -> None:
             conn.send(("error", traceback.format_exc()))
 
 
-class _Worker:
-    def __init__(self, ctx: Any, payload: bytes, index: int):
-        self.conn, child = ctx.Pipe()
-        self.process = ctx.Process(target=_worker_main, args=(child, payload), daemon=True, name=f"sb3-pref-eval-{index}")
-        self.process.start()
-        child.close()
-        self.n_envs = 0
-        self._started = False
-
-    def send(self, cmd: str, arg: Any = None) -> None:
-        try:
-            self.conn.send((cmd, arg))
-        except OSError:  # a message larger than the pipe's buffer meets a worker that has gone: say why it went
-            self.recv()  # raises the worker's own error, or that it died
-            raise self._died() from None
-
-    def _died(self) -> RuntimeError:
-        self.process.join(1)
-        return RuntimeError(
-            f"evaluation worker {self.process.name} died (exit code {self.process.exitcode}); with the 'spawn' start "
-            "method the main script must guard its code with `if __name__ == '__main__':`"
-        )
-
-    def recv(self) -> Any:
-        if not self._started:  # the start-up message comes before the first answer
-            self._started = True
-            self.recv()
-        try:
-            status, value = self.conn.recv()
-        except (EOFError, OSError):
-            raise self._died() from None
-        if status == "error":
-            raise RuntimeError(f"evaluation worker {self.process.name} failed:\n{value}")
-        return value
-
-    def close(self) -> None:
-        try:
-            if self.process.is_alive():
-                self.send("close")
-                if self.conn.poll(10):
-                    self.conn.recv()
-        except (OSError, EOFError, RuntimeError):
-            pass
-        self.process.join(5)
-        if self.process.is_alive():
-            self.process.terminate()
-            self.process.join(5)
-        self.conn.close()
-
-
-# ---------------------------------------------------------------------------------------------- the evaluator
 #: default episode slots per stepping process: the policy forward (~0.2 ms) is then ~5 % of a time step of
 #: 8 MetaWorld envs (~0.45 ms each), and building the copies stays cheap
 SLOTS_PER_PROCESS = 8
@@ -406,7 +204,7 @@ class Evaluator:
             if self._payload is None:
                 self._payload = cloudpickle.dumps(self._recipe)
             ctx = mp.get_context(self.start_method)
-            self._workers += [_Worker(ctx, self._payload, i) for i in range(len(self._workers), n)]
+            self._workers += [_Worker(ctx, self._payload, i, _worker_main) for i in range(len(self._workers), n)]
 
     def _run(self, commands: list[tuple[int, int | None, np.ndarray | None]]) -> list[Result]:
         """Run (slot, seed, action) commands; one message per worker."""
@@ -644,133 +442,8 @@ def default_n_envs(env_name: str | None = None) -> int:
     than they save) or on one CPU; else 2 worker processes, which step the MuJoCo envs on two cores while the
     trainer waits (on a machine whose cores other jobs hold they were slower than in-process: docs/zoo.md#evaluation)."""
     if env_name is not None:
-        from sb3_pref.envs.make import env_suite
-
         if env_suite(env_name) == "gym":
             return 1
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     return 1 if cpus < 2 else 2
 
-
-# ---------------------------------------------------------------------------------------------- the callback
-def _make_callback_class() -> type:
-    from stable_baselines3.common.callbacks import BaseCallback
-
-    class BatchedEvalCallback(BaseCallback):
-        """SB3's ``EvalCallback`` on the batched evaluator: every ``eval_freq`` calls (gradient steps of the offline
-        algorithms) it evaluates ``n_eval_episodes`` episodes and writes ``<log_path>/evaluations.npz`` in
-        ``EvalCallback``'s format (``timesteps``, ``results`` and ``ep_lengths`` of shape (n_evals, n_episodes),
-        ``successes``), logs ``eval/mean_reward``, ``eval/mean_ep_length``, ``eval/success_rate``.
-
-        Every evaluation plays the same episodes: episode ``i`` is reset with seed ``seed + i`` (EvalCallback's env
-        continues its RNG, so each of its evaluations sees other start states). Successive evaluations of the
-        learning curve then differ by the policy only.
-
-        :param eval_env: an env or recipe as ``evaluate`` takes, or an ``Evaluator`` (then it is not closed here)
-        :param verbose: 1: print each evaluation's results; 2: also a bar of the episodes finished during it
-        :param n_envs, max_parallel: as ``evaluate``; the workers start at the first evaluation and stay up until
-            the end of training (``on_training_end`` closes an evaluator this callback made)
-        :param best_model_save_path: save the model as ``<path>/best_model.zip`` whenever an evaluation beats the
-            best mean return so far (``EvalCallback``'s rule)
-        :param after_eval: called as ``after_eval(num_timesteps, scores)`` after every evaluation; returning False
-            stops training (a hyperparameter search's pruner)
-        """
-
-        def __init__(
-            self,
-            eval_env: EnvSource | Evaluator,
-            n_eval_episodes: int = 5,
-            eval_freq: int = 10_000,
-            log_path: str | os.PathLike | None = None,
-            deterministic: bool = True,
-            seed: int | None = 0,
-            n_envs: int = 1,
-            max_parallel: int | None = None,
-            verbose: int = 1,
-            best_model_save_path: str | os.PathLike | None = None,
-            after_eval: Any = None,
-        ) -> None:
-            super().__init__(verbose=verbose)
-            self.after_eval = after_eval
-            self.stopped = False
-            self.best_model_save_path = None if best_model_save_path is None else os.fspath(best_model_save_path)
-            _check_count("n_eval_episodes", n_eval_episodes)
-            self.owns_evaluator = not isinstance(eval_env, Evaluator)
-            self.evaluator = Evaluator(eval_env, n_envs, max_parallel) if self.owns_evaluator else eval_env
-            self.n_eval_episodes = int(n_eval_episodes)
-            self.eval_freq = int(eval_freq)
-            self.deterministic = deterministic
-            self.seed = seed
-            self.log_path = None if log_path is None else os.path.join(os.fspath(log_path), "evaluations")
-            self.best_mean_reward = -np.inf
-            self.last_mean_reward = -np.inf
-            self.last_scores: dict[str, Any] | None = None
-            self.evaluations_timesteps: list[int] = []
-            self.evaluations_results: list[list[float]] = []
-            self.evaluations_length: list[list[int]] = []
-            self.evaluations_successes: list[list[bool]] = []
-
-        def _init_callback(self) -> None:
-            if self.log_path is not None:
-                os.makedirs(os.path.dirname(self.log_path), exist_ok=True)
-
-        def _on_step(self) -> bool:
-            if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
-                scores = self.evaluate_now()
-                if self.after_eval is not None and self.after_eval(self.num_timesteps, scores) is False:
-                    self.stopped = True
-                    return False
-            return True
-
-        def evaluate_now(self) -> dict[str, Any]:
-            """One evaluation of the current model: recorded, saved and logged."""
-            scores = self.evaluator.evaluate(
-                self.model, self.n_eval_episodes, self.deterministic, self.seed, progress=self.verbose >= 2
-            )
-            self.last_scores = scores
-            self.evaluations_timesteps.append(self.num_timesteps)
-            self.evaluations_results.append(scores["episode_returns"])
-            self.evaluations_length.append(scores["episode_lengths"])
-            self.evaluations_successes.append(scores["episode_successes"])
-            if self.log_path is not None:
-                np.savez(
-                    self.log_path,
-                    timesteps=self.evaluations_timesteps,
-                    results=self.evaluations_results,
-                    ep_lengths=self.evaluations_length,
-                    successes=self.evaluations_successes,
-                )
-            mean_reward, std_reward = scores["mean_return"], scores["std_return"]
-            mean_length, std_length = float(np.mean(scores["episode_lengths"])), float(np.std(scores["episode_lengths"]))
-            self.last_mean_reward = mean_reward
-            if self.verbose >= 1:
-                print(f"Eval num_timesteps={self.num_timesteps}, episode_reward={mean_reward:.2f} +/- {std_reward:.2f}")
-                print(f"Episode length: {mean_length:.2f} +/- {std_length:.2f}")
-                print(f"Success rate: {100 * scores['success_rate']:.2f}%")
-            self.logger.record("eval/mean_reward", float(mean_reward))
-            self.logger.record("eval/mean_ep_length", mean_length)
-            self.logger.record("eval/success_rate", scores["success_rate"])
-            self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
-            self.logger.dump(self.num_timesteps)
-            if mean_reward > self.best_mean_reward:
-                self.best_mean_reward = mean_reward
-                if self.best_model_save_path is not None:
-                    if self.verbose >= 1:
-                        print("New best mean reward!")
-                    self.model.save(os.path.join(self.best_model_save_path, "best_model"))
-            return scores
-
-        def _on_training_end(self) -> None:
-            if self.owns_evaluator:
-                self.evaluator.close()
-
-    BatchedEvalCallback.__qualname__ = "BatchedEvalCallback"
-    return BatchedEvalCallback
-
-
-def __getattr__(name: str) -> Any:
-    if name == "BatchedEvalCallback":  # defined on first use: it subclasses SB3's BaseCallback (imports torch)
-        cls = _make_callback_class()
-        globals()[name] = cls
-        return cls
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

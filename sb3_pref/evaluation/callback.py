@@ -1,0 +1,121 @@
+"""``BatchedEvalCallback``: SB3's ``EvalCallback`` on the batched evaluator."""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_pref.evaluation.evaluator import Evaluator
+from sb3_pref.evaluation.workers import EnvSource, _check_count
+
+
+class BatchedEvalCallback(BaseCallback):
+    """SB3's ``EvalCallback`` on the batched evaluator: every ``eval_freq`` calls (gradient steps of the offline
+    algorithms) it evaluates ``n_eval_episodes`` episodes and writes ``<log_path>/evaluations.npz`` in
+    ``EvalCallback``'s format (``timesteps``, ``results`` and ``ep_lengths`` of shape (n_evals, n_episodes),
+    ``successes``), logs ``eval/mean_reward``, ``eval/mean_ep_length``, ``eval/success_rate``.
+
+    Every evaluation plays the same episodes: episode ``i`` is reset with seed ``seed + i`` (EvalCallback's env
+    continues its RNG, so each of its evaluations sees other start states). Successive evaluations of the
+    learning curve then differ by the policy only.
+
+    :param eval_env: an env or recipe as ``evaluate`` takes, or an ``Evaluator`` (then it is not closed here)
+    :param verbose: 1: print each evaluation's results; 2: also a bar of the episodes finished during it
+    :param n_envs, max_parallel: as ``evaluate``; the workers start at the first evaluation and stay up until
+        the end of training (``on_training_end`` closes an evaluator this callback made)
+    :param best_model_save_path: save the model as ``<path>/best_model.zip`` whenever an evaluation beats the
+        best mean return so far (``EvalCallback``'s rule)
+    :param after_eval: called as ``after_eval(num_timesteps, scores)`` after every evaluation; returning False
+        stops training (a hyperparameter search's pruner)
+    """
+
+    def __init__(
+        self,
+        eval_env: EnvSource | Evaluator,
+        n_eval_episodes: int = 5,
+        eval_freq: int = 10_000,
+        log_path: str | os.PathLike | None = None,
+        deterministic: bool = True,
+        seed: int | None = 0,
+        n_envs: int = 1,
+        max_parallel: int | None = None,
+        verbose: int = 1,
+        best_model_save_path: str | os.PathLike | None = None,
+        after_eval: Any = None,
+    ) -> None:
+        super().__init__(verbose=verbose)
+        self.after_eval = after_eval
+        self.stopped = False
+        self.best_model_save_path = None if best_model_save_path is None else os.fspath(best_model_save_path)
+        _check_count("n_eval_episodes", n_eval_episodes)
+        self.owns_evaluator = not isinstance(eval_env, Evaluator)
+        self.evaluator = Evaluator(eval_env, n_envs, max_parallel) if self.owns_evaluator else eval_env
+        self.n_eval_episodes = int(n_eval_episodes)
+        self.eval_freq = int(eval_freq)
+        self.deterministic = deterministic
+        self.seed = seed
+        self.log_path = None if log_path is None else os.path.join(os.fspath(log_path), "evaluations")
+        self.best_mean_reward = -np.inf
+        self.last_mean_reward = -np.inf
+        self.last_scores: dict[str, Any] | None = None
+        self.evaluations_timesteps: list[int] = []
+        self.evaluations_results: list[list[float]] = []
+        self.evaluations_length: list[list[int]] = []
+        self.evaluations_successes: list[list[bool]] = []
+
+    def _init_callback(self) -> None:
+        if self.log_path is not None:
+            os.makedirs(os.path.dirname(self.log_path), exist_ok=True)
+
+    def _on_step(self) -> bool:
+        if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
+            scores = self.evaluate_now()
+            if self.after_eval is not None and self.after_eval(self.num_timesteps, scores) is False:
+                self.stopped = True
+                return False
+        return True
+
+    def evaluate_now(self) -> dict[str, Any]:
+        """One evaluation of the current model: recorded, saved and logged."""
+        scores = self.evaluator.evaluate(
+            self.model, self.n_eval_episodes, self.deterministic, self.seed, progress=self.verbose >= 2
+        )
+        self.last_scores = scores
+        self.evaluations_timesteps.append(self.num_timesteps)
+        self.evaluations_results.append(scores["episode_returns"])
+        self.evaluations_length.append(scores["episode_lengths"])
+        self.evaluations_successes.append(scores["episode_successes"])
+        if self.log_path is not None:
+            np.savez(
+                self.log_path,
+                timesteps=self.evaluations_timesteps,
+                results=self.evaluations_results,
+                ep_lengths=self.evaluations_length,
+                successes=self.evaluations_successes,
+            )
+        mean_reward, std_reward = scores["mean_return"], scores["std_return"]
+        mean_length, std_length = float(np.mean(scores["episode_lengths"])), float(np.std(scores["episode_lengths"]))
+        self.last_mean_reward = mean_reward
+        if self.verbose >= 1:
+            print(f"Eval num_timesteps={self.num_timesteps}, episode_reward={mean_reward:.2f} +/- {std_reward:.2f}")
+            print(f"Episode length: {mean_length:.2f} +/- {std_length:.2f}")
+            print(f"Success rate: {100 * scores['success_rate']:.2f}%")
+        self.logger.record("eval/mean_reward", float(mean_reward))
+        self.logger.record("eval/mean_ep_length", mean_length)
+        self.logger.record("eval/success_rate", scores["success_rate"])
+        self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
+        self.logger.dump(self.num_timesteps)
+        if mean_reward > self.best_mean_reward:
+            self.best_mean_reward = mean_reward
+            if self.best_model_save_path is not None:
+                if self.verbose >= 1:
+                    print("New best mean reward!")
+                self.model.save(os.path.join(self.best_model_save_path, "best_model"))
+        return scores
+
+    def _on_training_end(self) -> None:
+        if self.owns_evaluator:
+            self.evaluator.close()
