@@ -232,7 +232,7 @@ class LabelProcess:
         if threads is not None:
             env["OMP_NUM_THREADS"] = str(threads)
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "sb3_pref.cli", "label", "--no-browser", *args],
+            [sys.executable, "-m", "sb3_pref.commands", "label", "--no-browser", *args],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
         )  # fmt: skip
         self.lines: list[str] = []

@@ -19,27 +19,27 @@ import pytest
 PACKAGE = "sb3_pref"
 ROOT = Path(__file__).resolve().parents[1] / PACKAGE
 
-# Lowest first. A module belongs to the layer of the longest prefix that names it (``sb3_pref.data.collect`` is in
-# "collection", the rest of ``sb3_pref.data`` in "data"); it may import modules of its own layer and lower ones.
+# Lowest first (docs/architecture.md). A module belongs to the layer of the longest prefix that names it
+# (``sb3_pref.data.collect`` is in "collection", the rest of ``sb3_pref.data`` in "data"); it may import modules of
+# its own layer and lower ones.
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
     # the root package holds __version__ and a table of lazily imported names; it imports no stage
     ("base", ("sb3_pref", "sb3_pref.utils", "sb3_pref.precision", "sb3_pref.registry")),
+    # datasets, their readers, preference pairs, the scripted teacher
     ("data", ("sb3_pref.data",)),
+    # reward models fit on data
     ("reward", ("sb3_pref.reward",)),
-    # LearnedRewardWrapper relabels with a reward model: above reward
+    # make_env, MuJoCo state access, and the wrappers (LearnedRewardWrapper relabels with a reward model)
     ("envs", ("sb3_pref.envs",)),
-    # rolling policies out in environments to make datasets: above envs
+    # rolling policies out in environments to make datasets: data's collectors, above envs
     ("collection", ("sb3_pref.data.collect",)),
-    ("augment", ("sb3_pref.augment",)),
-    ("algos", ("sb3_pref.algos",)),
-    ("evaluation", ("sb3_pref.evaluation",)),
+    ("augment and algos", ("sb3_pref.augment", "sb3_pref.algos")),
+    ("evaluation and label", ("sb3_pref.evaluation", "sb3_pref.label")),
     ("pipeline", ("sb3_pref.pipeline",)),
-    # command lines and the labeling app: may import anything
-    (
-        "interfaces",
-        ("sb3_pref.cli", "sb3_pref.zoo_cli", "sb3_pref.zoo", "sb3_pref.augment.cli", "sb3_pref.data.collect_cli",
-         "sb3_pref.label"),
-    ),
+    # the experiment, its config sections, the search, enjoy, the benchmark
+    ("zoo", ("sb3_pref.zoo",)),
+    # argument parsing only, each command handing over to the layers below
+    ("commands", ("sb3_pref.commands",)),
 ]
 
 # Algorithm packages are siblings; one imports another only where it extends it.

@@ -323,7 +323,7 @@ def test_unknown_method_and_missing_teacher(ds):
 
 # ---------------------------------------------------------------------------------------------- CLI
 def test_cli_augment_writes_outputs_and_refuses_to_overwrite(tmp_path, capsys, monkeypatch):
-    from sb3_pref.cli import main
+    from sb3_pref.commands.main import main
 
     monkeypatch.setenv("SB3_PREF_DATA", str(tmp_path / "data"))  # a fresh stage cache: the first run computes
     path = mixed_quality_dataset(n_episodes=60, T=50).save(tmp_path / "ds.npz")

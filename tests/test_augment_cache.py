@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sb3_pref import zoo_cli
-from sb3_pref.cli import main
+from sb3_pref.commands import train as train_cmd
+from sb3_pref.commands.main import main
 from sb3_pref.data.preferences import PreferenceDataset
 from sb3_pref.data.teacher import ScriptedTeacher
 from sb3_pref.envs.point import make_point_dataset
@@ -165,7 +165,7 @@ def point(tmp_path_factory):
 def test_train_after_augment_reuses_the_score_model(fits, point, tmp_path):
     assert main(point_augment_argv(point, tmp_path / "aug")) == 0
     assert len(score_fits(fits)) == 1
-    assert zoo_cli.main(train_argv(point, tmp_path / "logs")) == 0
+    assert train_cmd.main(train_argv(point, tmp_path / "logs")) == 0
     assert len(score_fits(fits)) == 1  # train trained its reward model only
     run = tmp_path / "logs" / "iql" / "point-reach_1"
     diag = json.loads((run / "diagnostics.json").read_text())
@@ -179,7 +179,7 @@ def test_train_after_augment_reuses_the_score_model(fits, point, tmp_path):
 def test_augment_after_train_reuses_the_score_model(fits, point, tmp_path):
     # train --seed 1 uses the dataset and labels of seed 0 (data.seed, feedback.seed); augment --seed 1 would
     # label with seed 1, so --feedback-seed 0 gives it the same labels (and the same cache entry).
-    assert zoo_cli.main(train_argv(point, tmp_path / "logs", seed=1)) == 0
+    assert train_cmd.main(train_argv(point, tmp_path / "logs", seed=1)) == 0
     diag = json.loads((tmp_path / "logs" / "iql" / "point-reach_1" / "diagnostics.json").read_text())
     assert diag["score_cache_hit"] is False and diag["score_fit_seconds"] > 0 and diag["augment_seconds"] >= 0
     assert diag["seconds_from_scratch"] == pytest.approx(diag["score_fit_seconds"] + diag["seconds"])

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sb3_pref.cli import main
+from sb3_pref.commands.main import main
 from sb3_pref.data.teacher import ScriptedTeacher
 from sb3_pref.envs.point import make_point_dataset
 

@@ -1,5 +1,5 @@
 """zoo/benchmark.py's statistics (sb3_pref.zoo.stats: rliable IQM / mean / probability of improvement / profiles,
-per-task paired differences), --results, and --publish [--git-commit] on fake runs in a temporary git repository."""
+per-task paired differences) and --results."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from sb3_pref.commands.benchmark import main as bench_main
 from sb3_pref.zoo import benchmark as bench
 from sb3_pref.zoo import stats
 
@@ -239,7 +240,7 @@ def test_aggregate_the_committed_results_csv(tmp_path, capsys):
     argv = ["--envs", "box-close", "button-press-topdown", "dial-turn", "--methods", "mr-linear", "cuda", "confidence",
             "gt", "--seeds", "0", "1", "2", "--out", str(out), "--results", str(committed),
             "--bootstrap-reps", "100"]  # fmt: skip
-    assert bench.main(argv) == 0
+    assert bench_main(argv) == 0
     assert "36 rows of" in capsys.readouterr().out
     assert (out / "results.csv").read_bytes() == committed.read_bytes()
     assert (out / "table.md").read_text() == (ROOT / "docs" / "benchmark" / "table.md").read_text()
@@ -247,8 +248,8 @@ def test_aggregate_the_committed_results_csv(tmp_path, capsys):
     s = json.loads((out / "stats.json").read_text())
     assert s["bootstrap"]["reps"] == 100 and not s["notes"]
     assert s["aggregate"][0]["methods"]["cuda"]["mean"]["value"] == pytest.approx(0.8 / 3, abs=1e-9)
-    assert bench.main([*argv[:-2], "--bootstrap-reps", "0"]) == 2
-    assert bench.main([*argv[:-4], "--results", str(tmp_path / "none.csv")]) == 2
+    assert bench_main([*argv[:-2], "--bootstrap-reps", "0"]) == 2
+    assert bench_main([*argv[:-4], "--results", str(tmp_path / "none.csv")]) == 2
     assert "no such file" in capsys.readouterr().err
 
 
@@ -266,163 +267,11 @@ def test_plot_benchmark_stats_match_the_benchmarks(tmp_path, capsys):
     assert script.main(["--dir", str(folder), "--stats", "--bootstrap-reps", "50"]) == 0
     assert "(50 bootstrap repetitions)" in capsys.readouterr().out
     out = tmp_path / "agg"
-    assert bench.main(["--envs", "box-close", "button-press-topdown", "dial-turn", "--methods", "mr-linear", "cuda",
+    assert bench_main(["--envs", "box-close", "button-press-topdown", "dial-turn", "--methods", "mr-linear", "cuda",
                        "confidence", "gt", "--out", str(out), "--results", str(folder / "results.csv"),
                        "--bootstrap-reps", "50"]) == 0  # fmt: skip
     for name in stats.FILES:
         assert (folder / name).read_bytes() == (out / name).read_bytes(), name
-
-
-# ------------------------------------------------------------------------------------------------- --publish
-FAKE_TRAIN = textwrap.dedent(
-    """
-    import argparse, json, os, sys, time
-    from pathlib import Path
-
-    import numpy as np
-
-    p = argparse.ArgumentParser()
-    p.add_argument("--env"); p.add_argument("--seed", type=int); p.add_argument("-f")
-    p.add_argument("--augment", default="none"); p.add_argument("--reward", default=None)
-    a, _ = p.parse_known_args()
-    fail = os.environ.get("FAKE_FAIL")
-    if fail and Path(fail).read_text().strip() == f"{a.env}/{a.augment}/{a.seed}":
-        sys.exit(3)
-    method = "gt" if a.reward == "gt" else ("cuda" if a.augment == "cuda" else "mr-linear")
-    time.sleep({"gt": 0.6, "mr-linear": 0.3, "cuda": 0.0}[method] if a.seed == 0 else 0.0)  # finish out of order
-    run = Path(a.f) / "iql" / f"{a.env}_1"
-    run.mkdir(parents=True)
-    score = {"gt": 0.9, "mr-linear": 0.2, "cuda": 0.5}[method] + 0.01 * a.seed
-    np.savez(run / "evaluations.npz", timesteps=[5, 10], results=np.ones((2, 2)) * score,
-             successes=np.full((2, 2), score > 0.4))
-    (run / "summary.json").write_text(json.dumps({"success_rate": score, "mean_return": 10 * score,
-                                                  "std_return": 1.0, "n_timesteps": 10}))
-    """
-)
-
-
-def _git(repo: Path, *args: str) -> str:
-    return subprocess.run(["git", *args], cwd=repo, check=True, capture_output=True, text=True).stdout
-
-
-@pytest.fixture
-def fake_grid(tmp_path, monkeypatch):
-    """A git repository (publish folder repo/docs/grid) and a fake zoo/train.py (instant runs, known scores)."""
-    if shutil.which("git") is None:
-        pytest.skip("git is not installed")
-    repo = tmp_path / "repo"
-    repo.mkdir()
-    _git(repo, "init", "-q")
-    _git(repo, "config", "user.email", "bench@example.com")
-    _git(repo, "config", "user.name", "bench")
-    (repo / "README").write_text("grid\n")
-    _git(repo, "add", "README")
-    _git(repo, "commit", "-q", "-m", "start")
-    script = tmp_path / "fake_train.py"
-    script.write_text(FAKE_TRAIN)
-    fail = tmp_path / "fail.txt"
-    fail.write_text("")
-    monkeypatch.setenv("FAKE_FAIL", str(fail))
-    monkeypatch.setattr(bench, "TRAIN_COMMAND", (sys.executable, str(script)))
-    return repo, fail
-
-
-def _argv(out: Path, publish: Path, *extra: str) -> list[str]:
-    return ["--envs", "ea", "eb", "--methods", "gt", "mr-linear", "cuda", "--seeds", "0", "1", "--out", str(out),
-            "--publish", str(publish), "--git-commit", "--no-prepare", "--bootstrap-reps", "20", *extra]  # fmt: skip
-
-
-def test_publish_commits_each_run_and_resumes_from_the_commits(fake_grid, tmp_path, capsys):
-    repo, fail = fake_grid
-    publish = repo / "docs" / "grid"
-    (repo / "staged.txt").write_text("the user's own staged change\n")
-    _git(repo, "add", "staged.txt")
-    fail.write_text("eb/cuda/1")  # one run fails
-    assert bench.main(_argv(tmp_path / "out", publish, "--n-jobs", "3")) == 0
-    log = capsys.readouterr().out
-    assert "1 run(s) failed" in log and "eb cuda seed 1: FAILED" in log
-    subjects = _git(repo, "log", "--format=%s").splitlines()[:-1]
-    assert len(subjects) == 11 and len(set(subjects)) == 11  # one commit per finished run
-    assert "benchmark: eb cuda seed 1" not in subjects and "benchmark: ea gt seed 0" in subjects
-    # the seed-0 runs finished out of order (cuda first, gt last): each commit holds its own run's files only
-    for sha in _git(repo, "log", "--format=%H", "-11").split():
-        _, env, method, _, seed = _git(repo, "log", "-1", "--format=%s", sha).split()
-        files = set(_git(repo, "show", "--name-only", "--format=", sha).split())
-        folder = f"docs/grid/runs/{env}/{method}/seed_{seed}"
-        assert files == {f"{folder}/summary.json", f"{folder}/evaluations.npz", "docs/grid/results.csv"}, sha
-    assert _git(repo, "diff", "--cached", "--name-only").split() == ["staged.txt"]  # not swept into a commit
-    assert _git(repo, "status", "--porcelain", "--", "docs").strip() == ""
-    table = pd.read_csv(publish / "results.csv")
-    assert len(table) == 11 and not table.duplicated(["env", "method", "seed"]).any()
-    row = table[(table.env == "ea") & (table.method == "cuda") & (table.seed == 1)].iloc[0]
-    assert row["success_rate"] == pytest.approx(0.51) and row["run"] == "runs/ea/cuda/seed_1"
-
-    # another machine: a clone of the repository, an empty --out: nothing but the failed run runs again
-    clone = tmp_path / "clone"
-    subprocess.run(["git", "clone", "-q", str(repo), str(clone)], check=True)
-    _git(clone, "config", "user.email", "other@example.com")
-    _git(clone, "config", "user.name", "other")
-    fail.write_text("")
-    out2 = tmp_path / "out2"
-    assert bench.main(_argv(out2, clone / "docs" / "grid")) == 0
-    log = capsys.readouterr().out
-    assert "12 runs: 11 published in" in log and "1 runs to run" in log and "eb cuda seed 1: done" in log
-    assert _git(clone, "log", "-1", "--format=%s").strip() == "benchmark: eb cuda seed 1"
-    assert sorted(p.parts[-4] for p in (out2 / "runs").glob("*/*/*/iql")) == ["eb"]  # only that run trained here
-    results = pd.read_csv(out2 / "results.csv")  # the aggregate takes the published runs
-    assert len(results) == 12
-    s = json.loads((out2 / "stats.json").read_text())
-    assert s["aggregate"][0]["methods"]["cuda"]["seeds"] == [0, 1]
-    assert s["aggregate"][0]["probability_of_improvement"]["over"]["mr-linear"]["value"] == 1.0
-    assert (out2 / "curves.png").exists()  # from the published evaluations.npz
-    # and a dry run there lists every run as done
-    assert bench.main([*_argv(tmp_path / "out3", clone / "docs" / "grid"), "--dry-run"]) == 0
-    assert {line.split()[0] for line in capsys.readouterr().out.splitlines()} == {"[done]"}
-
-
-def test_publish_after_an_interruption(fake_grid, tmp_path, capsys):
-    """Killed after a run finished, before it was published or committed: the next start publishes and commits it."""
-    repo, _ = fake_grid
-    publish = repo / "grid"
-    out = tmp_path / "out"
-    argv = ["--envs", "ea", "--methods", "cuda", "gt", "--seeds", "0", "--no-prepare", "--bootstrap-reps", "20",
-            "--out", str(out)]  # fmt: skip
-    assert bench.main(argv) == 0  # a grid run without --publish
-    capsys.readouterr()
-    # half-published by hand: gt's summary copied, no row, no commit
-    (publish / "runs" / "ea" / "gt" / "seed_0").mkdir(parents=True)
-    shutil.copy(next((out / "runs" / "ea" / "gt").glob("seed_0/iql/*/summary.json")), publish / "runs/ea/gt/seed_0")
-    assert bench.main([*argv, "--publish", str(publish), "--git-commit"]) == 0
-    log = capsys.readouterr().out
-    assert "2 runs: 2 published in" in log and "0 runs to run" in log
-    assert sorted(_git(repo, "log", "--format=%s").splitlines()[:-1]) == ["benchmark: ea cuda seed 0",
-                                                                          "benchmark: ea gt seed 0"]  # fmt: skip
-    assert sorted(pd.read_csv(publish / "results.csv")["method"]) == ["cuda", "gt"]
-    assert _git(repo, "status", "--porcelain").strip() == ""
-    assert bench.main([*argv, "--publish", str(publish), "--git-commit"]) == 0  # nothing new: no commit
-    assert len(_git(repo, "log", "--format=%s").splitlines()) == 3
-    # --results on the published folder: its rows and (from the published evaluations.npz) the curves
-    agg = tmp_path / "agg"
-    assert bench.main([*argv, "--out", str(agg), "--results", str(publish / "results.csv")]) == 0
-    assert (agg / "curves.png").exists() and len(pd.read_csv(agg / "results.csv")) == 2
-    # errors: --git-commit without --publish, or outside a git repository
-    capsys.readouterr()
-    assert bench.main([*argv, "--git-commit"]) == 2
-    assert "--git-commit needs --publish" in capsys.readouterr().err
-    assert bench.main([*argv, "--publish", str(tmp_path / "no-git"), "--git-commit"]) == 2
-    assert "not in a git working tree" in capsys.readouterr().err
-
-
-def test_publish_on_a_local_ray(fake_grid, tmp_path, capsys):
-    pytest.importorskip("ray", reason="the ray extra is not installed (CI installs it)")
-    repo, _ = fake_grid
-    publish = repo / "grid"
-    argv = ["--envs", "ea", "--methods", "gt", "cuda", "--seeds", "0", "--out", str(tmp_path / "out"), "--no-prepare",
-            "--publish", str(publish), "--git-commit", "--backend", "ray", "--bootstrap-reps", "20"]  # fmt: skip
-    assert bench.main(argv) == 0
-    assert "gt seed 0: done" in capsys.readouterr().out
-    assert sorted(_git(repo, "log", "--format=%s").splitlines()[:-1]) == ["benchmark: ea cuda seed 0",
-                                                                          "benchmark: ea gt seed 0"]  # fmt: skip
 
 
 def test_paper_md_puts_our_runs_next_to_the_papers_tables():
@@ -508,12 +357,12 @@ def test_challenger_and_baseline_pick_the_compared_methods(tmp_path, capsys):
     pd.DataFrame(rows, columns=bench.RESULT_COLUMNS).to_csv(csv, index=False)
     argv = ["--envs", "button-press-topdown", "dial-turn", "--methods", "pt", "pt+cuda", "--seeds", "0", "1", "2",
             "--results", str(csv), "--bootstrap-reps", str(REPS)]  # fmt: skip
-    assert bench.main([*argv, "--out", str(tmp_path / "default")]) == 0
+    assert bench_main([*argv, "--out", str(tmp_path / "default")]) == 0
     default = json.loads((tmp_path / "default" / "stats.json").read_text())
     assert default["aggregate"][0]["probability_of_improvement"]["over"] == {}  # no cuda rows
     assert not (tmp_path / "default" / "improvement.png").exists()
     out = tmp_path / "pt"
-    assert bench.main([*argv, "--out", str(out), "--challenger", "pt+cuda", "--baseline", "pt"]) == 0
+    assert bench_main([*argv, "--out", str(out), "--challenger", "pt+cuda", "--baseline", "pt"]) == 0
     s = json.loads((out / "stats.json").read_text())
     poi = s["aggregate"][0]["probability_of_improvement"]
     assert poi["of"] == "pt+cuda" and list(poi["over"]) == ["pt"]
@@ -525,5 +374,5 @@ def test_challenger_and_baseline_pick_the_compared_methods(tmp_path, capsys):
     assert "## Per task: paired difference to PT" in (out / "stats.md").read_text() and (out / "improvement.png").exists()
     capsys.readouterr()
     bad = tmp_path / "bad"
-    assert bench.main([*argv, "--out", str(bad), "--challenger", "cuda"]) == 2
+    assert bench_main([*argv, "--out", str(bad), "--challenger", "cuda"]) == 2
     assert "--challenger 'cuda' is not one of --methods (pt, pt+cuda)" in capsys.readouterr().err and not bad.exists()

@@ -18,7 +18,7 @@ from sb3_pref.envs.point import make_point_dataset
 from sb3_pref.pipeline.cache import clean_cache, fingerprint_dataset, fit_cached
 from sb3_pref.reward.ensemble import RewardEnsemble
 from sb3_pref.utils import atomic_path, remove_stale_temps
-from sb3_pref.zoo_cli import RUNNING, run_state
+from sb3_pref.zoo.run_folder import RUNNING, run_state
 
 SEG = 10
 
@@ -97,6 +97,7 @@ def test_killed_run_is_marked_incomplete(tmp_path):
 
 
 def test_benchmark_sorts_runs_by_number_and_sees_killed_ones(tmp_path):
+    from sb3_pref.commands.benchmark import main as bench_main
     from sb3_pref.zoo import benchmark as bench
 
     folder = tmp_path / "runs" / "point-reach" / "cuda" / "seed_0"

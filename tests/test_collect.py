@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from sb3_pref.cli import main
+from sb3_pref.commands.main import main
 from sb3_pref.data.collect import ScriptedMixture, card_path, collect_dataset, rollout
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.envs import make_env
@@ -268,7 +268,7 @@ def test_concatenate_refuses_datasets_of_different_widths():
     ],
 )  # fmt: skip
 def test_sac_stop_options_bad_input(data_root, capsys, argv, message):
-    from sb3_pref.cli import main
+    from sb3_pref.commands.main import main
 
     source = [] if "--source" in argv else ["--source", "sac"]
     assert main(["collect", "--env", "point-reach", "--steps", "50", *source, *argv]) == 2

@@ -10,10 +10,12 @@ import pytest
 import torch
 import yaml
 
-from sb3_pref import zoo_cli
+from sb3_pref.commands import train as train_cmd
 from sb3_pref.envs.point import make_point_dataset
 from sb3_pref.pipeline import PipelineConfig
-from sb3_pref.pipeline.config import ConfigError, LinearSchedule, RunConfig, from_kwargs
+from sb3_pref.pipeline.config import ConfigError, from_kwargs
+from sb3_pref.zoo import hyperparams
+from sb3_pref.zoo.config import LinearSchedule, RunConfig
 
 SEG = 10
 TINY = ["feedback.segment_length:10", "score.n_epochs:1", "score.n_members:2", "reward.n_epochs:1",
@@ -61,7 +63,7 @@ def args_for(dataset: Path, logs: Path, *extra: str, params: tuple[str, ...] = (
 def test_bad_config_fails_before_any_stage(dataset_file, tmp_path, capsys, extra, params, message):
     import re
 
-    assert zoo_cli.main(args_for(dataset_file, tmp_path / "logs", *extra, params=params)) == 2
+    assert train_cmd.main(args_for(dataset_file, tmp_path / "logs", *extra, params=params)) == 2
     captured = capsys.readouterr()
     assert re.search(message, captured.err), captured.err
     assert "Traceback" not in captured.err and "[sb3-pref]" not in captured.out  # no stage started
@@ -70,7 +72,7 @@ def test_bad_config_fails_before_any_stage(dataset_file, tmp_path, capsys, extra
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
 def test_cuda_device_without_cuda_fails_first(dataset_file, tmp_path, capsys):
-    assert zoo_cli.main(args_for(dataset_file, tmp_path / "logs", "--device", "cuda")) == 2
+    assert train_cmd.main(args_for(dataset_file, tmp_path / "logs", "--device", "cuda")) == 2
     assert "--device 'cuda': CUDA is not available on this machine" in capsys.readouterr().err
 
 
@@ -85,8 +87,8 @@ def test_api_checks_the_same_way():
 
 
 def test_lin_schedule_reaches_the_algorithm(dataset_file):
-    args = zoo_cli.build_parser().parse_args(args_for(dataset_file, Path("unused"), params=("iql.learning_rate:lin_3e-4",)))
-    run, _ = zoo_cli.resolve_config(args)
+    args = train_cmd.build_parser().parse_args(args_for(dataset_file, Path("unused"), params=("iql.learning_rate:lin_3e-4",)))
+    run, _ = hyperparams.resolve_config(args)
     lr = run.algo.algo_kwargs()["learning_rate"]
     assert isinstance(lr, LinearSchedule) and lr(1.0) == 3e-4 and lr(0.5) == 1.5e-4
     assert run.to_dict()["iql"]["learning_rate"] == "lin_3e-4"
@@ -105,15 +107,15 @@ def _weights_hash(path: Path) -> str:
 def test_config_yml_is_complete_and_reproduces_the_run(dataset_file, tmp_path, monkeypatch):
     monkeypatch.setenv("SB3_PREF_DATA", str(tmp_path / "data"))
     logs = tmp_path / "logs"
-    assert zoo_cli.main(args_for(dataset_file, logs, "--seed", "3", "--verbose", "0", params=("augmentation.z:2.5",))) == 0
+    assert train_cmd.main(args_for(dataset_file, logs, "--seed", "3", "--verbose", "0", params=("augmentation.z:2.5",))) == 0
     first = logs / "iql" / "point-reach_1"
     config = yaml.safe_load((first / "config.yml").read_text())
     assert config["seed"] == 3 and config["dataset"] == str(dataset_file) and config["augmentation"]["z"] == 2.5
     assert config["score"]["hidden_sizes"] == [256, 256] and "n_init" in config["augmentation"]  # defaults spelled out
-    RunConfig.from_dict("iql", "point-reach", {k: v for k, v in config.items() if k not in zoo_cli.RUN_KEYS}).validate()
+    RunConfig.from_dict("iql", "point-reach", {k: v for k, v in config.items() if k not in hyperparams.RUN_KEYS}).validate()
     # Only the config file: the seed, the dataset and every hyperparameter come from it.
     again = ["--env", "point-reach", "-conf", str(first / "config.yml"), "-f", str(logs), "--verbose", "0", "--no-cache"]
-    assert zoo_cli.main(again) == 0
+    assert train_cmd.main(again) == 0
     second = logs / "iql" / "point-reach_2"
     assert (first / "feedback.csv").read_bytes() == (second / "feedback.csv").read_bytes()
     assert (first / "augmented_preferences.csv").read_bytes() == (second / "augmented_preferences.csv").read_bytes()

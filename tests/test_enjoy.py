@@ -23,7 +23,8 @@ from PIL import Image
 
 from conftest import mujoco_render_problem
 
-from sb3_pref import zoo_cli
+from sb3_pref.commands import train as train_cmd
+from sb3_pref.commands.enjoy import main as enjoy_main
 from sb3_pref.envs.point import make_point_dataset
 
 ZOO = Path(__file__).resolve().parent.parent / "zoo"
@@ -52,7 +53,7 @@ def run(tmp_path_factory, one_thread_module) -> Path:
     ]  # fmt: skip
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("SB3_PREF_DATA", str(root / "data"))
-        assert zoo_cli.main(args) == 0
+        assert train_cmd.main(args) == 0
     folder = root / "logs" / "iql" / "point-reach_1"
     shutil.copy(folder / "point-reach.zip", folder / "best_model.zip")
     for step in (10, 20):
@@ -62,7 +63,7 @@ def run(tmp_path_factory, one_thread_module) -> Path:
 
 def _enjoy(capsys, *argv: str) -> dict:
     capsys.readouterr()
-    assert enjoy.main(list(argv)) == 0
+    assert enjoy_main(list(argv)) == 0
     return json.loads(capsys.readouterr().out.split("\nvideo:")[0])
 
 
@@ -100,21 +101,21 @@ def test_load_best_and_checkpoints(run, capsys):
     last = _enjoy(capsys, "--run", str(run), "--n-episodes", "1", "--no-render", "--load-last-checkpoint")
     assert last["model"] == "step20"
     capsys.readouterr()
-    assert enjoy.main(["--run", str(run), "--no-render", "--load-checkpoint", "99"]) == 2
+    assert enjoy_main(["--run", str(run), "--no-render", "--load-checkpoint", "99"]) == 2
     assert "rl_model_99_steps.zip not found; checkpoints at steps [10, 20]" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # argparse: one model at a time
-        enjoy.main(["--run", str(run), "--load-best", "--load-checkpoint", "20"])
+        enjoy_main(["--run", str(run), "--load-best", "--load-checkpoint", "20"])
 
 
 def test_missing_best_model_and_bad_counts(run, tmp_path, capsys):
     bare = tmp_path / "bare"
     shutil.copytree(run, bare, ignore=shutil.ignore_patterns("best_model.zip", "rl_model_*"))
     capsys.readouterr()
-    assert enjoy.main(["--run", str(bare), "--load-best", "--no-render"]) == 2
+    assert enjoy_main(["--run", str(bare), "--load-best", "--no-render"]) == 2
     assert "best_model.zip not found" in capsys.readouterr().err
-    assert enjoy.main(["--run", str(bare), "--load-last-checkpoint", "--no-render"]) == 2
+    assert enjoy_main(["--run", str(bare), "--load-last-checkpoint", "--no-render"]) == 2
     assert "no checkpoint (rl_model_<N>_steps.zip)" in capsys.readouterr().err
-    assert enjoy.main(["--run", str(run), "-n", "0", "--no-render"]) == 2
+    assert enjoy_main(["--run", str(run), "-n", "0", "--no-render"]) == 2
     assert "-n must be >= 1, got 0" in capsys.readouterr().err
 
 
@@ -125,14 +126,14 @@ def test_stochastic(run, capsys):
 
 def test_point_reach_video(run, capsys):
     capsys.readouterr()
-    assert enjoy.main(["--run", str(run), "--n-episodes", "1", "--size", "64", "--max-frames", "30"]) == 0
+    assert enjoy_main(["--run", str(run), "--n-episodes", "1", "--size", "64", "--max-frames", "30"]) == 0
     captured = capsys.readouterr()
     path = run / "videos" / "point-reach.gif"
     assert f"video: {path}" in captured.out and "no video" not in captured.err
     with Image.open(path) as gif:
         assert gif.size == (64, 64) and 2 <= gif.n_frames <= 30
     # The best model's video has its own name.
-    assert enjoy.main(["--run", str(run), "--n-episodes", "1", "--load-best", "--size", "32", "--max-frames", "5"]) == 0
+    assert enjoy_main(["--run", str(run), "--n-episodes", "1", "--load-best", "--size", "32", "--max-frames", "5"]) == 0
     assert (run / "videos" / "point-reach-best.gif").exists()
 
 

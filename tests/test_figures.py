@@ -13,7 +13,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from sb3_pref import zoo_cli
+from sb3_pref.commands import train as train_cmd
+from sb3_pref.zoo import hyperparams
 
 ROOT = Path(__file__).resolve().parent.parent
 FIGURES = ROOT / "docs" / "figures"
@@ -421,7 +422,7 @@ def test_cuda_oracle_variants_and_rows(tmp_path, monkeypatch, capsys):
     for name, params in (("capped", ()), ("uncapped", script.TRAIN_PARAMS["uncapped"])):
         (tmp_path / name).mkdir()
         script.train("sweep", 1, tmp_path / "pairs.csv", tmp_path / name, params)
-    resolved = [zoo_cli.resolve_config(zoo_cli.build_parser().parse_args(cmd[3:]))[0] for cmd in commands]
+    resolved = [hyperparams.resolve_config(train_cmd.build_parser().parse_args(cmd[3:]))[0] for cmd in commands]
     kwargs = [c.pipeline.reward.model_kwargs() for c in resolved]  # what RewardEnsemble is built with
     assert [k["max_steps"] for k in kwargs] == [3200, None] and kwargs[1]["n_epochs"] == 200
     assert commands[1][-2:] == ["-params", "reward.max_steps:null"] and "-params" not in commands[0]

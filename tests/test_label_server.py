@@ -79,7 +79,7 @@ def no_serving(monkeypatch):
 
 
 def label_main(argv):
-    from sb3_pref.cli import main
+    from sb3_pref.commands.main import main
 
     return main(["label", "--no-browser", *argv])
 

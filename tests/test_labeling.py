@@ -590,7 +590,7 @@ def test_callback_can_look_at_frames(ds, tmp_path):
 
 
 def test_cli_errors_are_clear(ds, tmp_path, capsys):
-    from sb3_pref.cli import main
+    from sb3_pref.commands.main import main
 
     path = ds.save(tmp_path / "d.npz")
     base = ["label", "--dataset", str(path), "--no-browser"]
@@ -662,7 +662,7 @@ def dmc_ds(tmp_path_factory) -> OfflineDataset:
 
 
 def test_dmc_collection_records_physics_states_that_a_fresh_replay_reproduces(dmc_ds, tmp_path):
-    from sb3_pref.data.collect import physics_access
+    from sb3_pref.envs.physics import physics_access
     from sb3_pref.envs.make import make_env
 
     ds = dmc_ds
@@ -702,7 +702,7 @@ def test_a_dataset_without_physics_states_saves_and_loads_as_before(ds, tmp_path
 
 @pytest.mark.skipif(not _osmesa_available(), reason="MuJoCo offscreen rendering needs libosmesa6 (apt-get install libosmesa6)")
 def test_dmc_segments_render_from_the_recorded_states(dmc_ds):
-    from sb3_pref.data.collect import physics_access
+    from sb3_pref.envs.physics import physics_access
     from sb3_pref.envs.make import make_env
     from sb3_pref.label.render import PhysicsRenderer
 

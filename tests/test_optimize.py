@@ -10,8 +10,9 @@ import yaml
 
 optuna = pytest.importorskip("optuna")
 
-from sb3_pref import zoo_cli  # noqa: E402
+from sb3_pref.commands import train as train_cmd  # noqa: E402
 from sb3_pref.envs.point import make_point_dataset  # noqa: E402
+from sb3_pref.zoo import hyperparams  # noqa: E402
 from sb3_pref.zoo import optimize as opt  # noqa: E402
 from sb3_pref.zoo.optimize import SEARCH_SPACE, Param, applicable  # noqa: E402
 
@@ -31,7 +32,7 @@ def test_three_trial_study(tmp_path, monkeypatch, one_thread):
             "--n-feedback", "30", "-f", str(tmp_path / "logs"), "--verbose", "0", "-optimize", "--n-trials", "3",
             "--sampler", "random", "--pruner", "median", "--n-startup-trials", "1", "--storage", storage,
             "--study-name", "s", "-params", *TINY, "reward.n_epochs:1"]  # fmt: skip
-    assert zoo_cli.main(argv) == 0
+    assert train_cmd.main(argv) == 0
     folder = tmp_path / "logs" / "iql" / "point-reach_optimize"
     summary = json.loads((folder / "study.json").read_text())
     assert summary["n_trials"] == 3 and summary["n_complete"] + summary["n_pruned"] == 3
@@ -49,16 +50,16 @@ def test_three_trial_study(tmp_path, monkeypatch, one_thread):
     assert best["iql"]["beta"] == pytest.approx(params["iql.beta"]) and best["reward"]["n_epochs"] == params["reward.n_epochs"]
     # -conf takes the best config back: one plain run with the tuned values.
     again = ["--env", "point-reach", "-conf", str(folder / "best.yml"), "-f", str(tmp_path / "best"), "--verbose", "0"]
-    assert zoo_cli.main(again) == 0
+    assert train_cmd.main(again) == 0
     run = next((tmp_path / "best" / "iql").glob("point-reach_*"))
     assert yaml.safe_load((run / "config.yml").read_text())["iql"]["expectile"] == pytest.approx(params["iql.expectile"])
     # A second process on the same storage continues the study (Optuna's distributed mode).
-    assert zoo_cli.main([*argv[: argv.index("--n-trials") + 1], "1", *argv[argv.index("--n-trials") + 2 :]]) == 0
+    assert train_cmd.main([*argv[: argv.index("--n-trials") + 1], "1", *argv[argv.index("--n-trials") + 2 :]]) == 0
     assert len(optuna.load_study(study_name="s", storage=storage).trials) == 4
 
 
 def test_search_space_follows_the_method():
-    args = zoo_cli.build_parser().parse_args(["--algo", "ipl", "--env", "point-reach", "--augment", "none"])
-    config, _ = zoo_cli.resolve_config(args)
+    args = train_cmd.build_parser().parse_args(["--algo", "ipl", "--env", "point-reach", "--augment", "none"])
+    config, _ = hyperparams.resolve_config(args)
     names = [name for name, _ in applicable(SEARCH_SPACE, config)]
     assert names == ["ipl.beta", "ipl.expectile", "ipl.learning_rate"]  # no augmenter, no reward model

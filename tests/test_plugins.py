@@ -11,10 +11,11 @@ import numpy as np
 import pytest
 import yaml
 
-from sb3_pref import make_pref_env, zoo_cli
-from sb3_pref.augment import AUGMENTERS, augment_methods
-from sb3_pref.envs.point import make_point_dataset
+from sb3_pref import make_pref_env
 from sb3_pref import registry
+from sb3_pref.augment import AUGMENTERS, augment_methods
+from sb3_pref.commands import train as train_cmd
+from sb3_pref.envs.point import make_point_dataset
 from sb3_pref.registry import Registry, UnknownNameError, load_plugins
 from sb3_pref.utils import DataError
 
@@ -112,13 +113,13 @@ def test_user_augmenter_runs_through_make_pref_env(plugin, dataset_file):
 
 
 def test_user_augmenter_runs_through_train_augment_and_benchmark(plugin, dataset_file, tmp_path, capsys):
-    from sb3_pref.cli import main as cli_main
+    from sb3_pref.commands.main import main as cli_main
 
     tiny = _tiny_train(dataset_file, tmp_path / "logs")
     # Without --import the name is unknown, and nothing is written.
-    assert zoo_cli.main(tiny) == 2
+    assert train_cmd.main(tiny) == 2
     assert "unknown augmentation.method 'extremes'" in capsys.readouterr().err and not (tmp_path / "logs").exists()
-    assert zoo_cli.main(["--import", plugin, *tiny]) == 0
+    assert train_cmd.main(["--import", plugin, *tiny]) == 0
     run = tmp_path / "logs" / "iql" / "point-reach_1"
     assert json.loads((run / "diagnostics.json").read_text())["augment"] == "extremes"
     config = yaml.safe_load((run / "config.yml").read_text())
@@ -136,12 +137,13 @@ def test_user_augmenter_runs_through_train_augment_and_benchmark(plugin, dataset
     stats = json.loads((out / "diagnostics.json").read_text())
     assert stats["method"] == "extremes" and stats["n_pairs"] == 25 and stats["score_cache_hit"] is True  # train's fit
 
+    from sb3_pref.commands.benchmark import main as bench_main
     from sb3_pref.zoo import benchmark as bench
 
     capsys.readouterr()
     argv = ["--envs", "point-reach", "--methods", "extremes", "mr-exp+extremes", "--seeds", "0", "--out",
             str(tmp_path / "bench"), "--import", plugin, "--dry-run", "--no-prepare"]  # fmt: skip
-    assert bench.main(argv) == 0
+    assert bench_main(argv) == 0
     lines = capsys.readouterr().out.splitlines()
     assert len(lines) == 2 and all("--import my_augmenters" in line for line in lines)
     assert "--augment extremes --reward mr-linear" in lines[0] and "--augment extremes --reward mr-exp" in lines[1]
@@ -166,7 +168,7 @@ def test_an_installed_package_registers_its_augmenter_through_its_entry_point(pl
     monkeypatch.setattr(registry, "_ENTRY_POINTS_LOADED", False)
     assert "extremes" not in AUGMENTERS
     tiny = _tiny_train(dataset_file, tmp_path / "logs")
-    assert zoo_cli.main(tiny) == 0
+    assert train_cmd.main(tiny) == 0
     assert "extremes" in AUGMENTERS and registry.load_entry_points() == []  # loaded once per process
     run = tmp_path / "logs" / "iql" / "point-reach_1"
     assert json.loads((run / "diagnostics.json").read_text())["augment"] == "extremes"
@@ -184,5 +186,5 @@ def test_a_broken_entry_point_fails_cleanly(tmp_path, monkeypatch, capsys):
         registry.load_entry_points()
     assert str(err.value) == message
     monkeypatch.setattr(registry, "_ENTRY_POINTS_LOADED", False)
-    assert zoo_cli.main(["--env", "point-reach", "-f", str(tmp_path / "logs")]) == 2
+    assert train_cmd.main(["--env", "point-reach", "-f", str(tmp_path / "logs")]) == 2
     assert capsys.readouterr().err.strip().endswith(message) and not (tmp_path / "logs").exists()

@@ -23,7 +23,7 @@ def test_ci_runs_the_readme_commands():
 
 
 def test_cli_without_subcommand_prints_help(capsys):
-    from sb3_pref.cli import main
+    from sb3_pref.commands.main import main
 
     assert main([]) == 2
     assert "collect" in capsys.readouterr().out

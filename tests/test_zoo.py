@@ -1,4 +1,4 @@
-"""zoo/train.py (sb3_pref.zoo_cli), zoo/enjoy.py and zoo/benchmark.py on the tiny point env."""
+"""zoo/train.py (sb3_pref.commands.train, sb3_pref.zoo.experiment), zoo/enjoy.py and zoo/benchmark.py on the tiny point env."""
 
 from __future__ import annotations
 
@@ -14,11 +14,15 @@ import pandas as pd
 import pytest
 import yaml
 
-from sb3_pref import cli, zoo_cli
-from sb3_pref.pipeline.config import RunConfig
+from sb3_pref.commands import main as cli
+from sb3_pref.commands import train as train_cmd
+from sb3_pref.commands.benchmark import main as bench_main
+from sb3_pref.commands.enjoy import main as enjoy_main
 from sb3_pref.data.preferences import PreferenceDataset
 from sb3_pref.envs.point import make_point_dataset
 from sb3_pref.reward.ensemble import RewardEnsemble
+from sb3_pref.zoo import hyperparams, plots, run_folder
+from sb3_pref.zoo.config import RunConfig
 
 ZOO = Path(__file__).resolve().parent.parent / "zoo"
 RUN_FILES = ("point-reach.zip", "config.yml", "command.txt", "evaluations.npz", "progress.csv", "reward_model.pt",
@@ -55,7 +59,7 @@ def env_dirs(tmp_path_factory, one_thread_module):
 @pytest.fixture(scope="module")
 def first_run(env_dirs):
     root, dataset = env_dirs
-    assert zoo_cli.main(tiny_args(dataset, root / "logs")) == 0
+    assert train_cmd.main(tiny_args(dataset, root / "logs")) == 0
     return root / "logs" / "iql" / "point-reach_1"
 
 
@@ -114,7 +118,7 @@ def test_existing_run_is_never_overwritten_and_stages_come_from_the_cache(env_di
 
 def test_enjoy_evaluates_a_run(first_run, capsys):
     enjoy = _load_zoo("enjoy")
-    assert enjoy.main(["--run", str(first_run), "--n-episodes", "2", "--no-render"]) == 0
+    assert enjoy_main(["--run", str(first_run), "--n-episodes", "2", "--no-render"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["env"] == "point-reach" and 0 <= out["success_rate"] <= 1 and len(out["episode_lengths"]) == 2
     found = enjoy.find_run(first_run.parent.parent, "iql", "point-reach", exp_id=1)
@@ -144,13 +148,13 @@ def test_enjoy_with_the_final_evaluation_seeds_reproduces_the_summary(first_run,
     n = summary["n_eval_episodes"]
     assert summary["seed"] == 0 and n == 2
     capsys.readouterr()
-    assert enjoy.main(["--run", str(first_run), "--n-episodes", str(n), "--seed", "2000", "--no-render"]) == 0
+    assert enjoy_main(["--run", str(first_run), "--n-episodes", str(n), "--seed", "2000", "--no-render"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["episode_seeds"] == [2000, 2001]
     assert out["success_rate"] == summary["success_rate"]
     assert out["mean_return"] == summary["mean_return"] and out["std_return"] == summary["std_return"]
     # other seeds are other episodes: the comparison above is not vacuous
-    assert enjoy.main(["--run", str(first_run), "--n-episodes", str(n), "--seed", "0", "--no-render"]) == 0
+    assert enjoy_main(["--run", str(first_run), "--n-episodes", str(n), "--seed", "0", "--no-render"]) == 0
     assert json.loads(capsys.readouterr().out)["mean_return"] != summary["mean_return"]
 
 
@@ -192,7 +196,7 @@ def test_run_config_reads_a_run_and_refuses_code(first_run, tmp_path, capsys):
     run = tmp_path / "run"
     shutil.copytree(first_run, run)
     (run / "config.yml").write_text("env: point-reach\nseed: !!python/object/apply:os.system ['touch pwned']\n")
-    assert enjoy.main(["--run", str(run), "--no-render"]) == 2
+    assert enjoy_main(["--run", str(run), "--no-render"]) == 2
     assert capsys.readouterr().err == (
         f"zoo/enjoy.py: error: {run / 'config.yml'}: not plain YAML (could not determine a constructor for the tag "
         "'tag:yaml.org,2002:python/object/apply:os.system')\n"
@@ -215,9 +219,9 @@ def test_the_latest_run_is_the_largest_number(tmp_path, capsys):
     (logs / "iql" / "point-reach_x").mkdir()  # not a run folder
     assert enjoy.find_run(logs, "iql", "point-reach").name == "point-reach_10"  # --exp-id 0: the latest
     assert enjoy.find_run(logs, "iql", "point-reach", exp_id=2).name == "point-reach_2"
-    assert enjoy.main(["--env", "point-reach", "-f", str(logs), "--no-render"]) == 2
+    assert enjoy_main(["--env", "point-reach", "-f", str(logs), "--no-render"]) == 2
     assert "point-reach_10 is not a zoo run folder" in capsys.readouterr().err  # it looked at _10
-    assert zoo_cli.new_run_dir(logs, "iql", "point-reach").name == "point-reach_11"
+    assert run_folder.new_run_dir(logs, "iql", "point-reach").name == "point-reach_11"
     # the benchmark's finished run of a job is its latest run with a summary.json
     folder = tmp_path / "bench" / "seed_0"
     for n in (2, 10):
@@ -232,7 +236,7 @@ def test_a_run_repeated_with_no_cache_gives_the_same_results_and_weights(env_dir
     _, dataset = env_dirs
     logs = tmp_path / "logs"
     for _ in range(2):
-        assert zoo_cli.main([*tiny_args(dataset, logs), "--no-cache"]) == 0
+        assert train_cmd.main([*tiny_args(dataset, logs), "--no-cache"]) == 0
     runs = [logs / "iql" / "point-reach_1", logs / "iql" / "point-reach_2"]
     for run in runs:
         hits = json.loads((run / "diagnostics.json").read_text())["cache_hits"]
@@ -246,7 +250,7 @@ def test_a_run_repeated_with_no_cache_gives_the_same_results_and_weights(env_dir
     for name in ("feedback.csv", "augmented_preferences.csv"):
         assert (runs[0] / name).read_bytes() == (runs[1] / name).read_bytes() == (first_run / name).read_bytes()
     # another seed is another run
-    assert zoo_cli.main([*tiny_args(dataset, logs), "--no-cache", "--seed", "1"]) == 0
+    assert train_cmd.main([*tiny_args(dataset, logs), "--no-cache", "--seed", "1"]) == 0
     other = _weights(logs / "iql" / "point-reach_3")
     assert any(not other[k].equal(reference[k]) for k in reference if k not in ("obs_mean", "obs_std"))
 
@@ -268,14 +272,14 @@ def test_half_written_cache_entries_are_recomputed_by_the_next_run(env_dirs, fir
     score.write_bytes(whole[: len(whole) // 2])
     (augment / "diagnostics.json").unlink()
     with pytest.warns(UserWarning, match=r"damaged cache entry: .*\.pt does not match its checksum; recomputing it"):
-        assert zoo_cli.main(tiny_args(dataset, tmp_path / "logs")) == 0
+        assert train_cmd.main(tiny_args(dataset, tmp_path / "logs")) == 0
     run = tmp_path / "logs" / "iql" / "point-reach_1"
     diagnostics = json.loads((run / "diagnostics.json").read_text())
     assert diagnostics["cache_hits"] == {"score": False, "augment": False, "reward": True}
     assert diagnostics["cache_keys"] == keys
     assert _results(run) == _results(first_run)
     assert score.read_bytes() == whole and (augment / "diagnostics.json").exists()  # the entries are whole again
-    assert zoo_cli.main(tiny_args(dataset, tmp_path / "logs")) == 0
+    assert train_cmd.main(tiny_args(dataset, tmp_path / "logs")) == 0
     hits = json.loads((tmp_path / "logs" / "iql" / "point-reach_2" / "diagnostics.json").read_text())["cache_hits"]
     assert hits == {"score": True, "augment": True, "reward": True}
 
@@ -286,13 +290,13 @@ def test_reward_free_algorithm_takes_the_preferences(env_dirs, tmp_path, capsys,
     extra = ["dppo.predictor_epochs:2"] if algo == "dppo" else []
     args = tiny_args(dataset, tmp_path / "logs", *extra)
     args[args.index("-n") + 1] = "10"
-    assert zoo_cli.main(["--algo", algo, "--augment", "none", *args]) == 0
+    assert train_cmd.main(["--algo", algo, "--augment", "none", *args]) == 0
     run = tmp_path / "logs" / algo / "point-reach_1"
     summary = json.loads((run / "summary.json").read_text())
     assert summary["algo"] == algo and summary["reward"] is None and summary["n_timesteps"] == 10
     assert (run / "point-reach.zip").exists() and not (run / "reward_model.pt").exists()
     assert len(PreferenceDataset.load(run / "feedback.csv")) == 30
-    assert zoo_cli.main(["--algo", algo, "--reward", "mr-linear", *args]) == 2
+    assert train_cmd.main(["--algo", algo, "--reward", "mr-linear", *args]) == 2
     assert f"--algo {algo} learns from the preferences directly; --reward does not apply" in capsys.readouterr().err
 
 
@@ -301,7 +305,7 @@ def test_query_oprl_spends_the_budget_on_oprl_pairs(env_dirs, first_run, tmp_pat
     from sb3_pref.data.teacher import ScriptedTeacher
 
     _, dataset = env_dirs
-    assert zoo_cli.main(["--query", "oprl", *tiny_args(dataset, tmp_path / "logs", "feedback.oprl.n_rounds:3")]) == 0
+    assert train_cmd.main(["--query", "oprl", *tiny_args(dataset, tmp_path / "logs", "feedback.oprl.n_rounds:3")]) == 0
     run = tmp_path / "logs" / "iql" / "point-reach_1"
     ds = OfflineDataset.load(dataset)
     labels = PreferenceDataset.load(run / "feedback.csv", ds)
@@ -341,7 +345,7 @@ def test_query_oprl_bad_input_is_refused_before_any_work(env_dirs, first_run, tm
     extra = [str(first_run / "feedback.csv") if e == "FEEDBACK" else e for e in extra]
     args = tiny_args(dataset, tmp_path / "logs")
     args = [*args, *extra[1:]] if extra[0] == "-params" else [*extra, *args]  # -params values go after the others
-    assert zoo_cli.main(["--query", "oprl", *args]) == 2
+    assert train_cmd.main(["--query", "oprl", *args]) == 2
     err = capsys.readouterr().err
     assert re.search(message, err), err
     assert not (tmp_path / "logs").exists()
@@ -351,18 +355,18 @@ def test_one_conf_file_serves_every_algorithm(tmp_path):
     grid = ZOO / "hyperparams" / "cpu_grid.yml"
     steps = {}
     for algo in ("iql", "ipl", "dppo"):
-        args = zoo_cli.build_parser().parse_args(["--algo", algo, "--env", "box-close", "-conf", str(grid)])
-        config, _ = zoo_cli.resolve_config(args)
+        args = train_cmd.build_parser().parse_args(["--algo", algo, "--env", "box-close", "-conf", str(grid)])
+        config, _ = hyperparams.resolve_config(args)
         resolved = config.to_dict()
         steps[algo] = resolved[algo]["n_timesteps"]
         assert resolved["eval"] == {"eval_freq": 5000, "eval_episodes": 10, "final_eval_episodes": 10, "n_eval_envs": "auto"}
-        assert not set(resolved) & (set(zoo_cli.ALGOS) - {algo})  # the other algorithms' sections are dropped
+        assert not set(resolved) & (set(hyperparams.ALGOS) - {algo})  # the other algorithms' sections are dropped
     assert steps == {"iql": 10000, "ipl": 10000, "dppo": 10000}
     # The IQL-only file does not silently give IPL the paper's 300k steps.
     iql_only = str(ZOO / "hyperparams" / "iql_cpu_grid.yml")
-    args = zoo_cli.build_parser().parse_args(["--algo", "ipl", "--env", "box-close", "-conf", iql_only])
-    with pytest.raises(zoo_cli.ConfigError, match=r"iql_cpu_grid\.yml: sets iql but has no 'ipl' section"):
-        zoo_cli.resolve_config(args)
+    args = train_cmd.build_parser().parse_args(["--algo", "ipl", "--env", "box-close", "-conf", iql_only])
+    with pytest.raises(hyperparams.ConfigError, match=r"iql_cpu_grid\.yml: sets iql but has no 'ipl' section"):
+        hyperparams.resolve_config(args)
 
 
 @pytest.mark.parametrize(
@@ -394,7 +398,7 @@ def test_bad_input_stops_before_any_long_work(env_dirs, tmp_path, capsys, change
                               "length_2": [10], "mu": [1.0], "source": ["human"]})  # fmt: skip
         frame.to_csv(tmp_path / "bad.csv", index=False)
         args = ["--feedback-file", str(tmp_path / "bad.csv"), *args]
-    assert zoo_cli.main(args) == 2
+    assert train_cmd.main(args) == 2
     err = capsys.readouterr().err
     assert re.search(message, err), err
     assert not (tmp_path / "logs").exists()  # no run folder, so no stage ran
@@ -412,7 +416,7 @@ def test_benchmark_aggregates_finished_runs_and_resumes(env_dirs, first_run, tmp
         summary.update(success_rate=success, agreement=agreement, kl=kl)
         (run / "summary.json").write_text(json.dumps(summary))
     argv = ["--envs", "point-reach", "--methods", "mr-linear", "cuda", "--seeds", "0", "1", "--out", str(out)]
-    assert bench.main([*argv, "--aggregate-only"]) == 0
+    assert bench_main([*argv, "--aggregate-only"]) == 0
     table = (out / "table.md").read_text()
     assert "| CUDA | 0.40 ± 0.20 (n=2) | 0.40 | 0.85 | 0.200 |" in table
     assert "| MR-linear | 0.50 ± 0.00 (n=1) | 0.50 | - | - |" in table
@@ -427,15 +431,15 @@ def test_benchmark_aggregates_finished_runs_and_resumes(env_dirs, first_run, tmp
     gt = ["--envs", "point-reach", "--methods", "gt", "--seeds", "0", "--out", str(out), "-n", "20",
           "--dataset-dir", str(dataset.parent), "--train-args", *train_args]  # fmt: skip
     (dataset.parent / "point-reach.npz").write_bytes(dataset.read_bytes())
-    assert bench.main(gt) == 0
+    assert bench_main(gt) == 0
     log = capsys.readouterr().out
     assert "1 runs: 0 finished before, 1 to run" in log and "gt seed 0: done" in log
     run = out / "runs" / "point-reach" / "gt" / "seed_0" / "iql" / "point-reach_1"
     assert json.loads((run / "summary.json").read_text())["reward"] == "gt"
     assert json.loads((run / "summary.json").read_text())["reward_pearson"] is None  # no learned reward
-    assert bench.main(gt) == 0
+    assert bench_main(gt) == 0
     assert "1 runs: 1 finished before, 0 to run" in capsys.readouterr().out
-    assert bench.main([*gt[: gt.index("--train-args")], "--seeds", "0", "1", "--dry-run"]) == 0
+    assert bench_main([*gt[: gt.index("--train-args")], "--seeds", "0", "1", "--dry-run"]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert [line.split()[0] for line in lines] == ["[done]", "[pending]"] and "--seed 1" in lines[1]
     assert not (run.parent / "point-reach_2").exists()
@@ -467,8 +471,8 @@ def test_benchmark_curves_mark_every_evaluation(tmp_path, figures):
     for row in rows:
         row.update(agreement=None, kl=None)
     methods = ["gt", "cuda"]
-    bench._plot_curves(rows, ["point-reach"], methods, tmp_path / "curves.png")
-    bench._plot_bars(bench.aggregate(rows, ["point-reach"], methods), ["point-reach"], methods, tmp_path / "bars.png")
+    plots._plot_curves(rows, ["point-reach"], methods, tmp_path / "curves.png")
+    plots._plot_bars(bench.aggregate(rows, ["point-reach"], methods), ["point-reach"], methods, tmp_path / "bars.png")
     ax = figures[0].axes[0]
     curves = {line.get_label(): line for line in ax.lines if line.get_linestyle() != "None"}
     finals = [line for line in ax.lines if line.get_marker() == "D"]
@@ -494,7 +498,7 @@ def test_benchmark_curves_of_one_task_keep_the_whole_legend(tmp_path, figures):
     rows = [{"env": "point-reach", "method": m, "seed": 0, "success_rate": 0.5, "mean_return": 1.0, "n_timesteps": 200,
              "curve_steps": [100, 200], "curve_success": [0.2, 0.5], "curve_return": [1, 2], "agreement": None,
              "kl": None} for m in methods]  # fmt: skip
-    bench._plot_curves(rows, ["point-reach"], methods, tmp_path / "curves.png")
+    plots._plot_curves(rows, ["point-reach"], methods, tmp_path / "curves.png")
     legend = figures[0].legends[0].get_window_extent()
     assert legend.width > figures[0].bbox.width  # the case: a legend wider than the figure
     png = np.asarray(Image.open(tmp_path / "curves.png").convert("L"))
@@ -509,7 +513,7 @@ def test_benchmark_curves_wrap_into_rows_of_four(tmp_path, figures):
     rows = [{"env": env, "method": "gt", "seed": 0, "success_rate": 0.5, "mean_return": 1.0, "n_timesteps": 200,
              "curve_steps": [100, 200], "curve_success": [0.2, 0.5], "curve_return": [1, 2], "agreement": None,
              "kl": None} for env in envs]  # fmt: skip
-    bench._plot_curves(rows, envs, ["gt"], tmp_path / "curves.png")
+    plots._plot_curves(rows, envs, ["gt"], tmp_path / "curves.png")
     axes = figures[0].axes
     assert len(axes) == 8 and figures[0].get_size_inches().tolist() == [4.2 * 4, 3.4 * 2]
     assert [ax.get_title() for ax in axes if ax.get_visible()] == envs
@@ -530,7 +534,7 @@ def test_benchmark_reward_quality_plots_each_run(tmp_path, figures):
         {**base, "env": "point-reach", "method": "mr-linear", "seed": 0, "success_rate": 0.2, "reward_pearson": 0.5},
     ]
     methods = ["gt", "mr-linear", "cuda"]
-    assert bench._plot_reward_quality(rows, ["point-reach"], methods, tmp_path / "rq.png") is True
+    assert plots._plot_reward_quality(rows, ["point-reach"], methods, tmp_path / "rq.png") is True
     ax = figures[0].axes[0]
     points = {line.get_label(): sorted(zip(line.get_xdata(), line.get_ydata(), strict=True)) for line in ax.lines
               if line.get_marker() == "o"}  # fmt: skip
@@ -539,7 +543,7 @@ def test_benchmark_reward_quality_plots_each_run(tmp_path, figures):
     assert len(dashed) == 1 and np.allclose(dashed[0].get_ydata(), 0.8)  # GT's mean success
     assert ax.get_ylim() == (-0.05, 1.05) and (tmp_path / "rq.png").stat().st_size > 0
     no_reward = [{**r, "reward_pearson": None} for r in rows]
-    assert bench._plot_reward_quality(no_reward, ["point-reach"], methods, tmp_path / "none.png") is False
+    assert plots._plot_reward_quality(no_reward, ["point-reach"], methods, tmp_path / "none.png") is False
     assert not (tmp_path / "none.png").exists()
 
 
@@ -552,7 +556,7 @@ def test_benchmark_runs_on_a_local_ray(env_dirs, tmp_path, capsys):
     train_args = ["--eval-freq", "10", "--eval-episodes", "1", "--n-feedback", "30", "--verbose", "0", "-params", *TINY_PARAMS]
     argv = ["--envs", "point-reach", "--methods", "gt", "mr-linear", "--seeds", "0", "--out", str(out), "-n", "20",
             "--dataset-dir", str(dataset.parent), "--backend", "ray", "--train-args", *train_args]  # fmt: skip
-    assert bench.main(argv) == 0
+    assert bench_main(argv) == 0
     log = capsys.readouterr().out
     assert "2 runs: 0 finished before, 2 to run (ray, 1 at a time)" in log
     assert "gt seed 0: done" in log and "mr-linear seed 0: done" in log
@@ -565,27 +569,6 @@ def test_benchmark_runs_on_a_local_ray(env_dirs, tmp_path, capsys):
     import ray
 
     assert not ray.is_initialized()  # the benchmark shut down the Ray it started
-
-
-def test_benchmark_processes_share_a_grid_through_claims(tmp_path):
-    import socket
-    import subprocess
-
-    bench = _load_zoo("benchmark")
-    folder = tmp_path / "runs" / "point-reach" / "gt" / "seed_0"
-    folder.mkdir(parents=True)
-    job = bench.Job("point-reach", "gt", 0, folder, ("--algo", "iql", "--env", "no-such-env"))
-    claim = folder / "claim.json"
-    claim.write_text(json.dumps({"host": socket.gethostname(), "pid": os.getpid()}))  # a live owner
-    status = bench.run_job(job)
-    assert status["skipped"] == f"running in another benchmark process ({claim})"
-    assert not (folder / "train.log").exists() and claim.exists()
-    dead = subprocess.Popen([sys.executable, "-c", "pass"])
-    dead.wait()
-    claim.write_text(json.dumps({"host": socket.gethostname(), "pid": dead.pid}))  # its owner died: taken over
-    status = bench.run_job(job)
-    assert "skipped" not in status and status["rc"] == 2  # train.py refused the unknown env
-    assert "no-such-env" in (folder / "train.log").read_text() and not claim.exists()
 
 
 def test_benchmark_dry_run_lists_the_other_methods_with_their_flags(tmp_path, capsys):
@@ -602,7 +585,7 @@ def test_benchmark_dry_run_lists_the_other_methods_with_their_flags(tmp_path, ca
     }  # fmt: skip
     argv = ["--envs", "box-close", "dial-turn", "--methods", *expected, "--seeds", "0", "1", "2", "--out", str(tmp_path),
             "--dry-run", "--train-args", "-conf", "zoo/hyperparams/cpu_grid.yml"]  # fmt: skip
-    assert bench.main(argv) == 0
+    assert bench_main(argv) == 0
     lines = capsys.readouterr().out.splitlines()
     assert len(lines) == 2 * 3 * len(expected) and all(line.startswith("[pending]") for line in lines)
     for line in lines:
@@ -617,46 +600,13 @@ def test_benchmark_dry_run_lists_the_other_methods_with_their_flags(tmp_path, ca
 
 def test_benchmark_bad_input(tmp_path, capsys):
     bench = _load_zoo("benchmark")
-    assert bench.main(["--envs", "point-reach", "--methods", "cudaa", "--out", str(tmp_path)]) == 2
+    assert bench_main(["--envs", "point-reach", "--methods", "cudaa", "--out", str(tmp_path)]) == 2
     assert "unknown method 'cudaa' (did you mean 'cuda'?)" in capsys.readouterr().err
-    assert bench.main(["--envs", "point-reach", "--out", str(tmp_path), "--threads", "0"]) == 2
+    assert bench_main(["--envs", "point-reach", "--out", str(tmp_path), "--threads", "0"]) == 2
     assert "--threads must be >= 1, got 0" in capsys.readouterr().err
     if importlib.util.find_spec("ray") is None:
-        assert bench.main(["--envs", "point-reach", "--methods", "gt", "--out", str(tmp_path), "--backend", "ray"]) == 2
+        assert bench_main(["--envs", "point-reach", "--methods", "gt", "--out", str(tmp_path), "--backend", "ray"]) == 2
         assert "--backend ray needs Ray: pip install 'sb3-pref[ray]'" in capsys.readouterr().err
-
-
-def test_benchmark_starts_no_run_past_start_before(tmp_path, capsys):
-    import datetime as dt
-    import time
-
-    bench = _load_zoo("benchmark")
-    noon = dt.datetime(2026, 12, 21, 12, 0).timestamp()  # local time, as HH:MM is read
-    assert bench.parse_start_before("13:05", now=noon) == dt.datetime(2026, 12, 21, 13, 5).timestamp()
-    assert bench.parse_start_before("11:30", now=noon) == dt.datetime(2026, 12, 22, 11, 30).timestamp()  # tomorrow
-    assert bench.parse_start_before("2026-12-21T14:00:00+00:00") == dt.datetime(2026, 12, 21, 14, tzinfo=dt.UTC).timestamp()
-    with pytest.raises(bench.BenchmarkError) as exc:
-        bench.parse_start_before("soon")
-    assert str(exc.value) == "--start-before: not a time (HH:MM, or an ISO 8601 date and time): 'soon'"
-
-    folder = tmp_path / "runs" / "point-reach" / "gt" / "seed_0"
-    job = bench.Job("point-reach", "gt", 0, folder, ("--algo", "iql", "--env", "point-reach"))
-    status = bench.run_job(job, start_before=time.time() - 1)
-    assert status["not_started"] and status["skipped"].startswith("not started, past --start-before (")
-    assert not folder.exists()  # no folder, no claim, no train.log
-    # the whole benchmark: nothing starts, nothing is prepared or published, and the aggregation still runs
-    past = dt.datetime.fromtimestamp(time.time() - 60).isoformat(timespec="seconds")
-    argv = ["--envs", "point-reach", "--methods", "gt", "--out", str(tmp_path / "b"), "--publish", str(tmp_path / "pub"),
-            "--start-before", past]  # fmt: skip
-    assert bench.main(argv) == 0
-    out = capsys.readouterr().out
-    assert f"[benchmark] past --start-before {past}: no run started\n" in out
-    assert "[benchmark] 0/3 runs finished" in out
-    assert not (tmp_path / "b" / "prepare").exists() and not (tmp_path / "b" / "runs").exists()
-    assert not (tmp_path / "pub" / "runs").exists()
-    assert bench.main([*argv[:-1], "25:00"]) == 2
-    err = "zoo/benchmark.py: error: --start-before: not a time (HH:MM, or an ISO 8601 date and time): '25:00'\n"
-    assert capsys.readouterr().err == err
 
 
 def test_hyperparams_file_covers_the_papers_tasks():
@@ -668,9 +618,9 @@ def test_hyperparams_file_covers_the_papers_tasks():
     assert default["iql"]["n_timesteps"] == 300_000 and default["feedback"]["n_feedback"] == 500
     assert default["augmentation"]["n_pairs"] == 10_000 and default["augmentation"]["z"] == 3.1
     assert default["score"]["n_members"] == 7 and default["reward"]["n_members"] == 3
-    for algo in zoo_cli.ALGOS:
+    for algo in hyperparams.ALGOS:
         for task in tasks:
-            config, _ = zoo_cli.load_hyperparams(algo, task)
+            config, _ = hyperparams.load_hyperparams(algo, task)
             run = RunConfig.from_dict(algo, task, config).validate()  # every key is a real constructor argument or ours
             assert all(k.startswith("augmentation.") for k in run.ignored), run.ignored  # only other methods' keys
 
@@ -678,12 +628,12 @@ def test_hyperparams_file_covers_the_papers_tasks():
 def test_hyperparameter_resolution_order(tmp_path):
     conf = tmp_path / "conf.yml"
     conf.write_text("default:\n  augmentation: {z: 2.0}\nbox-close:\n  augmentation: {k_max: 12}\n")
-    parser = zoo_cli.build_parser()
+    parser = train_cmd.build_parser()
     args = parser.parse_args(
         ["--env", "box-close-v3", "-conf", str(conf), "-n", "77", "--augment", "confidence",
          "-params", "augmentation.k_max:14", "policy_kwargs:dict(net_arch=[64, 64])", "reward.normalize:minmax"]
     )  # fmt: skip
-    run, origin = zoo_cli.resolve_config(args)
+    run, origin = hyperparams.resolve_config(args)
     assert origin == f"iql.yml:box-close-v3 + {conf}"
     aug = run.pipeline.augmentation
     assert aug.method == "confidence" and aug.kwargs == {"n_pairs": 10000, "n_candidates": 10000, "z": 2.0, "k_max": 14}
@@ -692,21 +642,21 @@ def test_hyperparameter_resolution_order(tmp_path):
     assert run.ignored == {"augmentation.z": why, "augmentation.k_max": why}
     assert run.to_dict()["augmentation"]["tau"] == 0.999  # the resolved config holds the method's defaults
     assert run.algo.n_timesteps == 77 and run.pipeline.reward.normalize == "minmax"
-    assert zoo_cli.eval_policy_kwargs(run.algo.policy_kwargs) == {"net_arch": [64, 64]}
+    assert hyperparams.eval_policy_kwargs(run.algo.policy_kwargs) == {"net_arch": [64, 64]}
     config = run.to_dict()
     assert (
-        zoo_cli.parse_value("1e-3") == 1e-3 and zoo_cli.parse_value("null") is None and zoo_cli.parse_value("[1, 2]") == [1, 2]
+        hyperparams.parse_value("1e-3") == 1e-3 and hyperparams.parse_value("null") is None and hyperparams.parse_value("[1, 2]") == [1, 2]
     )
     # As in rl-zoo, a bare key the algorithm has is the algorithm's; one only the models share is ambiguous.
-    bare = zoo_cli.apply_overrides(config, ["batch_size:64", "learning_rate:1e-3"])
+    bare = hyperparams.apply_overrides(config, ["batch_size:64", "learning_rate:1e-3"])
     assert bare["iql"]["batch_size"] == 64 and bare["iql"]["learning_rate"] == 1e-3
     assert bare["score"]["batch_size"] == config["score"]["batch_size"] == 32
-    with pytest.raises(zoo_cli.ConfigError, match=r"hyperparameter 'n_members' is in several sections \['score', 'reward'\]"):
-        zoo_cli.apply_overrides(config, ["n_members:5"])
+    with pytest.raises(hyperparams.ConfigError, match=r"hyperparameter 'n_members' is in several sections \['score', 'reward'\]"):
+        hyperparams.apply_overrides(config, ["n_members:5"])
     with pytest.raises(
-        zoo_cli.ConfigError, match=r"unknown hyperparameter section 'augmentaton' in 'augmentaton\.z:1'; did you mean"
+        hyperparams.ConfigError, match=r"unknown hyperparameter section 'augmentaton' in 'augmentaton\.z:1'; did you mean"
     ):
-        zoo_cli.apply_overrides(config, ["augmentaton.z:1"])
+        hyperparams.apply_overrides(config, ["augmentaton.z:1"])
 
 
 # ---------------------------------------------------------------------------------------------- resuming
@@ -731,7 +681,7 @@ def _mark_killed(run: Path) -> None:
     dead.wait()
     (run / "failed.json").unlink()
     (run / "running.json").write_text(json.dumps({"pid": dead.pid, "host": socket.gethostname()}))
-    assert zoo_cli.run_state(run) == "incomplete"
+    assert run_folder.run_state(run) == "incomplete"
 
 
 RESUME_PARAMS = ["-n", "45", "--eval-freq", "15"]  # resume points at 15 and 30; log lines every 10 steps
@@ -746,12 +696,12 @@ def killed_and_whole(env_dirs):
     """The same run twice: once uninterrupted, once killed in its second evaluation (step 30, before the resume
     point of that step; the last point is step 15's, in the middle of a log window) and resumed with ``--resume``."""
     root, dataset = env_dirs
-    assert zoo_cli.main(_resume_args(dataset, root / "whole")) == 0
+    assert train_cmd.main(_resume_args(dataset, root / "whole")) == 0
     argv = _resume_args(dataset, root / "killed")
-    args = zoo_cli.build_parser().parse_args(argv)
+    args = train_cmd.build_parser().parse_args(argv)
     args._argv = argv
     with pytest.raises(_Killed):
-        zoo_cli.run(args, after_eval=_kill_at(30))
+        train_cmd.run(args, after_eval=_kill_at(30))
     killed = root / "killed" / "iql" / "point-reach_1"
     shutil.copytree(killed, root / "killed-copy")  # as the kill left it, for the benchmark's test
     return root / "whole" / "iql" / "point-reach_1", killed
@@ -776,7 +726,7 @@ def test_resume_ends_with_the_weights_evaluations_and_log_of_the_uninterrupted_r
     _mark_killed(killed)
     assert cli.main(["train", "--resume", str(killed), "--verbose", "1"]) == 0
     assert f"resuming {killed} at step 15" in capsys.readouterr().out
-    assert zoo_cli.run_state(killed) == "finished"
+    assert run_folder.run_state(killed) == "finished"
     assert not (killed / "resume.json").exists() and not list(killed.glob("resume_*.zip"))
     a, b = IQL.load(whole / "point-reach.zip"), IQL.load(killed / "point-reach.zip")
     assert a.num_timesteps == b.num_timesteps == 45
@@ -827,7 +777,7 @@ def test_resume_bad_input(env_dirs, first_run, tmp_path, capsys, case, message):
             (run / "resume.json").write_text(json.dumps(point))
     before = sorted(p.name for p in run.iterdir()) if run.exists() else None
     extra = ["--seed", "3"] if case == "extra-flag" else []
-    assert zoo_cli.main(["--resume", str(run), *extra]) == 2
+    assert train_cmd.main(["--resume", str(run), *extra]) == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err and err.count("\n") == 1
     assert (sorted(p.name for p in run.iterdir()) if run.exists() else None) == before  # nothing written
@@ -863,15 +813,15 @@ def test_reward_free_algorithms_resume_to_the_uninterrupted_weights(env_dirs, tm
     runs = {}
     for name in ("whole", "killed"):
         argv = ["--algo", algo, *_resume_args(dataset, tmp_path / name)]
-        args = zoo_cli.build_parser().parse_args(argv)
+        args = train_cmd.build_parser().parse_args(argv)
         args._argv = argv
         if name == "whole":
-            assert zoo_cli.run(args) == 0
+            assert train_cmd.run(args) == 0
         else:
             with pytest.raises(_Killed):
-                zoo_cli.run(args, after_eval=_kill_at(30))
+                train_cmd.run(args, after_eval=_kill_at(30))
         runs[name] = tmp_path / name / algo / "point-reach_1"
-    assert zoo_cli.main(["--resume", str(runs["killed"]), "--verbose", "0"]) == 0
+    assert train_cmd.main(["--resume", str(runs["killed"]), "--verbose", "0"]) == 0
     a, b = (ALGOS[algo].load(runs[name] / "point-reach.zip") for name in ("whole", "killed"))
     sa, sb = a.policy.state_dict(), b.policy.state_dict()
     assert [k for k in sa if not th.equal(sa[k], sb[k])] == []

@@ -9,10 +9,10 @@ a ``summary.json`` is skipped, so an interrupted benchmark resumes where it stop
 KL of the augmented pairs), ``<out>/curves.png`` (learning curves) and ``<out>/bars.png``.
 """
 
-# The code lives in sb3_pref/zoo/benchmark.py (also `sb3-pref benchmark`); this script is rl-zoo's entry point.
+# The flags are in sb3_pref/commands/benchmark.py, the code in sb3_pref/zoo/benchmark.py (also `sb3-pref benchmark`); this script is rl-zoo's entry point.
 import sys
 
-from sb3_pref.zoo.benchmark import main
+from sb3_pref.commands.benchmark import main
 
 if __name__ == "__main__":
     sys.exit(main())

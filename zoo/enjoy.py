@@ -15,10 +15,10 @@ recorded. MuJoCo renders offscreen with ``MUJOCO_GL=osmesa`` (``apt-get install 
 set. Videos are written with imageio: ``.mp4`` needs ``imageio-ffmpeg``; ``.gif`` always works.
 """
 
-# The code lives in sb3_pref/zoo/enjoy.py (also `sb3-pref enjoy`); this script is rl-zoo's entry point.
+# The flags are in sb3_pref/commands/enjoy.py, the code in sb3_pref/zoo/enjoy.py (also `sb3-pref enjoy`); this script is rl-zoo's entry point.
 import sys
 
-from sb3_pref.zoo.enjoy import main
+from sb3_pref.commands.enjoy import main
 
 if __name__ == "__main__":
     sys.exit(main())

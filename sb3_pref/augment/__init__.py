@@ -14,8 +14,7 @@ from sb3_pref.augment.baselines import (
 )
 from sb3_pref.augment.cuda import CUDAAugmenter
 from sb3_pref.augment.ranking import LiREAugmenter, SeqRankAugmenter
-
-from sb3_pref.registry import Registry
+from sb3_pref.registry import Registry, UnknownNameError, unknown_message
 
 # Every augmenter by name. What a method needs follows from its class: ``uses_score_model`` (a score ensemble
 # fitted on the labeled pairs) and ``uses_teacher`` (it spends the label budget on scripted-teacher queries).
@@ -56,8 +55,6 @@ def augment_methods() -> list[str]:
 
 def split_method(method: str) -> tuple[str | None, str]:
     """``"lire+cuda"`` -> ``("lire", "cuda")``; ``"cuda"`` -> ``(None, "cuda")``. Checks the names."""
-    from sb3_pref.registry import UnknownNameError, unknown_message
-
     if method not in augment_methods():
         raise UnknownNameError(unknown_message("augmentation method", method, augment_methods()))
     first, _, second = method.partition("+")

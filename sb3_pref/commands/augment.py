@@ -19,8 +19,15 @@ from typing import Any
 
 import numpy as np
 
+from sb3_pref.augment import NoAugmenter
+from sb3_pref.augment.diagnostics import diagnose, reward_correlation
+from sb3_pref.commands.common import add_import_argument, add_trust_arguments
+from sb3_pref.data.teacher import ScriptedTeacher
+from sb3_pref.pipeline import AugmentConfig, DataConfig, FeedbackConfig, Pipeline, PipelineConfig, ScoreConfig
 from sb3_pref.precision import PRECISIONS
-from sb3_pref.utils import DataError, atomic_path, to_json
+from sb3_pref.reward.ensemble import RewardEnsemble
+from sb3_pref.utils import DataError, atomic_path, data_root, to_json
+from sb3_pref.zoo.hyperparams import load_parts
 
 OUTPUTS = ("labeled.csv", "pairs.csv", "refined.csv", "diagnostics.json", "heatmap.png", "score_model.pt")
 
@@ -89,8 +96,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="recompute the score ensemble and the augmentation (do not read or write the cache)",
     )
     parser.add_argument("--force", action="store_true", help="overwrite an existing output folder")
-    from sb3_pref.zoo_cli import add_import_argument, add_trust_arguments
-
     add_import_argument(parser)
     add_trust_arguments(parser, mismatch=False)
 
@@ -103,8 +108,6 @@ def _augment_flags(args: argparse.Namespace) -> dict[str, Any]:
 
 def build_config(args: argparse.Namespace) -> Any:
     """The ``PipelineConfig`` these flags describe (stopping after the augmentation), validated."""
-    from sb3_pref.pipeline import AugmentConfig, DataConfig, FeedbackConfig, PipelineConfig, ScoreConfig
-
     data_seed, feedback_seed = _seeds(args)
     config = PipelineConfig(
         env=args.env, seed=args.seed, data=DataConfig(seed=data_seed),
@@ -133,11 +136,6 @@ def _file_sha256(path: str | Path) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sb3_pref.augment.diagnostics import diagnose, reward_correlation
-    from sb3_pref.data.teacher import ScriptedTeacher
-    from sb3_pref.pipeline import Pipeline
-    from sb3_pref.zoo_cli import load_parts
-
     load_parts(args.imports)
     default_out = Path("augment") / f"{args.env}-{args.method.replace('+', '-')}-s{args.seed}"
     out = Path(args.out) if args.out is not None else default_out
@@ -149,8 +147,6 @@ def run(args: argparse.Namespace) -> int:
     if args.dataset is not None and not args.dataset.startswith("minari:") and not Path(args.dataset).exists():
         raise DataError("dataset file not found", Path(args.dataset))
     config = build_config(args)
-    from sb3_pref.utils import data_root
-
     data_root()  # $SB3_PREF_DATA must be a folder (the dataset and stage cache)
     for key, why in config.ignored.items():
         print(f"note: {key} ignored ({why})")
@@ -158,8 +154,6 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     score_model = score_key = None
     if args.score_model is not None and config.uses_score_model:
-        from sb3_pref.reward.ensemble import RewardEnsemble
-
         score_model = RewardEnsemble.load(args.score_model)
         score_key = "file:" + _file_sha256(args.score_model)  # the augmentation's cache key names the file
         print(f"Loaded score models from {args.score_model}")
@@ -223,8 +217,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _none_augmenter(labeled: Any) -> Any:
-    from sb3_pref.augment import NoAugmenter
-
     return NoAugmenter(segment_length=labeled.segment_length).fit(labeled, None, dataset=labeled.dataset)
 
 

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from sb3_pref.data.collect import SOURCES
+from sb3_pref.data.collect import SOURCES, collect_dataset
+from sb3_pref.utils import DataError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -58,15 +59,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sb3_pref.data.collect import collect_dataset
-
     env_kwargs = {}
     if args.max_episode_steps is not None:
         env_kwargs["max_episode_steps"] = args.max_episode_steps
     if args.obs_order is not None:
         env_kwargs["obs_order"] = args.obs_order
-    from sb3_pref.utils import DataError
-
     source, policy = args.source, args.policy
     if policy is not None and source is None:
         source = "policy"

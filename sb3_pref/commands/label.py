@@ -12,8 +12,12 @@ import webbrowser
 from pathlib import Path
 from typing import Any
 
-from sb3_pref.label.render import RENDERERS
+from sb3_pref.label.render import RENDERERS, metaworld_env_name, physics_env_name
 from sb3_pref.label.select import SELECT_METHODS
+from sb3_pref.label.server import LabelServer, _loopback, resolve_bind_address
+from sb3_pref.label.session import FRAME_SIZES, MAX_BUDGET, MAX_PREFETCH, LabelSession, validate_options
+from sb3_pref.pipeline import FeedbackConfig, Pipeline, PipelineConfig, load_dataset
+from sb3_pref.reward.ensemble import RewardEnsemble
 from sb3_pref.utils import DataError
 
 
@@ -58,15 +62,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _load_score_model(path: str) -> Any:
-    from sb3_pref.reward.ensemble import RewardEnsemble
-
     return RewardEnsemble.load(path)
 
 
 def _fit_score_model(args: argparse.Namespace, dataset: Any) -> Any:
     """The pipeline's score stage on ``--score-labels`` (cached like every score ensemble)."""
-    from sb3_pref.pipeline import FeedbackConfig, Pipeline, PipelineConfig
-
     config = PipelineConfig(
         env=args.env or str(dataset.metadata.get("env") or "dataset"), seed=args.seed,
         feedback=FeedbackConfig(segment_length=args.segment_length), reward=None,
@@ -76,8 +76,6 @@ def _fit_score_model(args: argparse.Namespace, dataset: Any) -> Any:
 
 def check_arguments(args: argparse.Namespace) -> None:
     """The checks that need no dataset, before anything is read or written (``DataError`` naming the flag)."""
-    from sb3_pref.label.session import FRAME_SIZES, MAX_BUDGET, MAX_PREFETCH
-
     if args.n < 1:
         raise DataError(f"the labeling budget must be positive, got {args.n}", field="--n")
     if args.n > MAX_BUDGET:
@@ -117,14 +115,8 @@ def _serve_until_stopped(server: Any, session: Any, args: argparse.Namespace) ->
 def run(args: argparse.Namespace) -> int:
     """Validate every input, then bind the socket, then open the session (the first write): a start that fails
     leaves no file behind, and a resumed session's files unchanged."""
-    from sb3_pref.label.render import metaworld_env_name, physics_env_name
-    from sb3_pref.label.server import LabelServer, _loopback, resolve_bind_address
-    from sb3_pref.label.session import LabelSession, validate_options
-
     check_arguments(args)
     _, address = resolve_bind_address(args.host)
-    from sb3_pref.pipeline import load_dataset  # the same reader as zoo/train.py --dataset, so the indices agree
-
     dataset = load_dataset(args.env or "", args.dataset, trust_pickle=args.trust_pickle)
     if args.env:
         dataset.metadata["env"] = args.env

@@ -1,7 +1,7 @@
 """``sb3-pref`` command line: collect | augment | train | label | enjoy | benchmark.
 
-Each subcommand's arguments and behaviour live next to the stage they drive; this file only
-wires them together, importing a stage's module when its subcommand is chosen.
+Each subcommand's flags are in its own module of ``sb3_pref.commands``, which hands the parsed arguments to the
+layer below; this file only wires them together, importing a subcommand's module when it is chosen.
 """
 
 from __future__ import annotations
@@ -9,15 +9,16 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+from sb3_pref.utils import DataError
 
 # subcommand -> (module with add_arguments(parser) and run(args) -> int, help)
 SUBCOMMANDS = {
-    "collect": ("sb3_pref.data.collect_cli", "collect an offline dataset (scripted experts, SAC replay buffer or a policy)"),
-    "augment": ("sb3_pref.augment.cli", "train the score ensemble and augment preference pairs (CUDA and baselines)"),
-    "train": ("sb3_pref.zoo_cli", "run the whole pipeline and train a policy (same as zoo/train.py)"),
-    "label": ("sb3_pref.label.cli", "label segment pairs by hand in a local web page"),
-    "enjoy": ("sb3_pref.zoo.enjoy", "evaluate a trained run and record a video (same as zoo/enjoy.py)"),
-    "benchmark": ("sb3_pref.zoo.benchmark", "run a grid of tasks x methods x seeds and aggregate it (zoo/benchmark.py)"),
+    "collect": ("sb3_pref.commands.collect", "collect an offline dataset (scripted experts, SAC replay buffer or a policy)"),
+    "augment": ("sb3_pref.commands.augment", "train the score ensemble and augment preference pairs (CUDA and baselines)"),
+    "train": ("sb3_pref.commands.train", "run the whole pipeline and train a policy (same as zoo/train.py)"),
+    "label": ("sb3_pref.commands.label", "label segment pairs by hand in a local web page"),
+    "enjoy": ("sb3_pref.commands.enjoy", "evaluate a trained run and record a video (same as zoo/enjoy.py)"),
+    "benchmark": ("sb3_pref.commands.benchmark", "run a grid of tasks x methods x seeds and aggregate it (zoo/benchmark.py)"),
 }
 
 
@@ -44,8 +45,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
-    from sb3_pref.utils import DataError
-
     try:
         return int(modules[args.command].run(args) or 0)
     except (DataError, FileExistsError, FileNotFoundError, KeyError) as exc:

@@ -27,7 +27,9 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from sb3_pref.data.dataset import OfflineDataset
-from sb3_pref.utils import DataError
+from sb3_pref.envs.make import make_env
+from sb3_pref.envs.physics import physics_access
+from sb3_pref.utils import DataError, atomic_path
 
 # MuJoCo picks its GL backend when first imported: on a machine without a display use OSMesa (CPU).
 if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
@@ -360,9 +362,6 @@ class PhysicsRenderer:
     ) -> None:
         import mujoco
 
-        from sb3_pref.data.collect import physics_access
-        from sb3_pref.envs.make import make_env
-
         if quality not in ("fast", "full"):
             raise DataError(f"unknown quality {quality!r}; expected 'fast' or 'full'", field="quality")
         recorded = dataset.metadata.get("physics_state")
@@ -550,8 +549,6 @@ def render_pair(
 
     MP4 needs ``imageio`` with ``imageio-ffmpeg``; GIF needs only Pillow. Written atomically; returns the path.
     """
-    from sb3_pref.utils import atomic_path
-
     path = os.fspath(path)
     ext = os.path.splitext(path)[1].lower()
     if ext not in (".gif", ".mp4"):

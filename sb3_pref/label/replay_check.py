@@ -25,6 +25,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from sb3_pref.data.collect import collect_dataset
+from sb3_pref.envs.make import env_suite, make_env
+from sb3_pref.envs.physics import physics_access
+from sb3_pref.label.render import MetaWorldRenderer, PhysicsRenderer, make_renderer, metaworld_env_name
+from sb3_pref.utils import DataError
 
 PAPER_TASKS = (
     "box-close,button-press-topdown,button-press-topdown-wall,dial-turn,drawer-open,lever-pull,sweep-into,sweep,"
@@ -38,10 +43,6 @@ def physics_replay_drift(dataset: Any, episode: int, steps: int | None = None) -
     A new env of the dataset's task is made, the episode's first recorded state restored, and the recorded actions
     stepped (the first ``steps``, default all); each state reached is compared with the recorded one.
     """
-    from sb3_pref.data.collect import physics_access
-    from sb3_pref.envs.make import make_env
-    from sb3_pref.utils import DataError
-
     states = dataset.physics_states
     if states is None:
         raise DataError("the dataset has no recorded physics states", field="physics_states")
@@ -65,9 +66,6 @@ def physics_replay_drift(dataset: Any, episode: int, steps: int | None = None) -
 
 
 def _check_physics(name: str, seed: int, steps: int, speed: bool, tmp: Path) -> None:
-    from sb3_pref.data.collect import collect_dataset
-    from sb3_pref.label.render import PhysicsRenderer, make_renderer
-
     ds = collect_dataset(name, source="policy", policy="random", n_episodes=2, seed=seed,
                          env_kwargs={"max_episode_steps": steps}, out=tmp / f"{name}_{seed}.npz", force=True,
                          progress=False, verbose=False)  # fmt: skip
@@ -97,10 +95,6 @@ def _check_physics(name: str, seed: int, steps: int, speed: bool, tmp: Path) -> 
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sb3_pref.data.collect import collect_dataset
-    from sb3_pref.envs.make import env_suite
-    from sb3_pref.label.render import MetaWorldRenderer, make_renderer, metaworld_env_name
-
     parser = argparse.ArgumentParser(prog="python -m sb3_pref.label.replay_check", description=__doc__.split("\n\n")[0])
     parser.add_argument("tasks", nargs="?", default=PAPER_TASKS,
                         help="comma-separated MetaWorld, DMControl or gymnasium MuJoCo tasks "

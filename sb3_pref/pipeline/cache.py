@@ -21,6 +21,8 @@ import numpy as np
 
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.data.preferences import PreferenceDataset
+from sb3_pref.precision import resolve_precision
+from sb3_pref.reward._common import resolve_device
 from sb3_pref.utils import DataError, atomic_path, data_root, remove_stale_temps
 
 # Bump when a stage's cached output format or meaning changes.
@@ -105,9 +107,6 @@ def canonical_kwargs(cls: Any, kwargs: dict[str, Any]) -> dict[str, Any]:
     full = {p.name: p.default for p in params if p.default is not inspect.Parameter.empty}
     full.update(kwargs)
     if "precision" in full:  # what runs, not what was asked: "auto" is bf16 on one machine and fp32 on another
-        from sb3_pref.precision import resolve_precision
-        from sb3_pref.reward._common import resolve_device
-
         full["precision"] = resolve_precision(full["precision"], resolve_device(full.get("device", "cpu")))
     return {k: v for k, v in full.items() if k not in KEY_IGNORED}
 

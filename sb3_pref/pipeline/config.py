@@ -25,6 +25,14 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from sb3_pref.augment import AUGMENTERS, augment_methods, split_method
+from sb3_pref.data.collect import SOURCE_KEYWORDS, SOURCES, collect_dataset
+from sb3_pref.data.teacher import ScriptedTeacher
+from sb3_pref.envs.make import env_suite
+from sb3_pref.registry import unknown_message
+from sb3_pref.reward import REWARD_MODELS, reward_choices, reward_defaults
+from sb3_pref.reward.active import OPRLQuerySelector
+from sb3_pref.reward.ensemble import RewardEnsemble
 from sb3_pref.utils import DataError
 
 PRECISION_KEY = "precision"
@@ -60,8 +68,6 @@ def suggest(name: str, choices: Any) -> str:
 def check_choice(where: str, value: Any, choices: Any) -> None:
     choices = list(choices)
     if value not in choices:
-        from sb3_pref.registry import unknown_message
-
         raise ConfigError(unknown_message(where, value, ["null" if c is None else str(c) for c in choices]))
 
 
@@ -176,8 +182,6 @@ class DataConfig:
         return {k: v for k, v in {**own, **self.kwargs}.items() if v is not None}
 
     def validate(self, env: str | None = None) -> None:
-        from sb3_pref.data.collect import SOURCE_KEYWORDS, SOURCES, collect_dataset
-
         reserved = (RESERVED - {"seed"}) | {"env_name", "out", "force", "progress"}
         params = parameters(collect_dataset)
         for key, value in {**self.collect_kwargs(), **self.kwargs}.items():
@@ -188,8 +192,6 @@ class DataConfig:
             check_choice("data.source", self.source, SOURCES)
         source = self.source
         if source is None and env is not None:
-            from sb3_pref.envs.make import env_suite
-
             try:
                 source = "scripted" if env_suite(env) == "metaworld" else "sac"
             except Exception:  # an unknown env fails with its own message elsewhere
@@ -229,17 +231,12 @@ class FeedbackConfig:
                 raise ConfigError(f"feedback.{key} must be an integer, got {value!r}")
             check_value("feedback", key, value)
         check_choice("feedback.query", self.query, QUERY_METHODS)
-        from sb3_pref.data.teacher import ScriptedTeacher
-
         check_kwargs("feedback.teacher", self.teacher, ScriptedTeacher, RESERVED - {"random_state"})
         try:
             ScriptedTeacher(**self.teacher_kwargs())._check_params()
         except (TypeError, ValueError) as exc:
             raise ConfigError(f"feedback.teacher: {exc}") from exc
         if self.oprl:
-            from sb3_pref.reward.active import OPRLQuerySelector
-            from sb3_pref.reward.ensemble import RewardEnsemble
-
             check_kwargs("feedback.oprl", self.oprl, OPRLQuerySelector, RESERVED | {"n_feedback", "segment_length"})
             ensemble = _mapping("feedback.oprl.ensemble_kwargs", self.oprl.get("ensemble_kwargs"))
             check_kwargs("feedback.oprl.ensemble_kwargs", ensemble, RewardEnsemble, RESERVED - {"random_state"})
@@ -259,14 +256,10 @@ class ScoreConfig:
         return {**SCORE_DEFAULTS, **self.kwargs}
 
     def validate(self) -> None:
-        from sb3_pref.reward.ensemble import RewardEnsemble
-
         check_kwargs("score", self.kwargs, RewardEnsemble)
         _check_params("score", RewardEnsemble, self.model_kwargs())
 
     def to_dict(self) -> dict[str, Any]:
-        from sb3_pref.reward.ensemble import RewardEnsemble
-
         return _with_defaults(RewardEnsemble, self.model_kwargs())
 
 
@@ -278,20 +271,14 @@ class AugmentConfig:
     kwargs: dict[str, Any] = field(default_factory=dict)
 
     def parts(self) -> tuple[str | None, str]:
-        from sb3_pref.augment import split_method
-
         return split_method(self.method)
 
     def classes(self) -> list[type]:
-        from sb3_pref.augment import AUGMENTERS
-
         return [AUGMENTERS[name] for name in self.parts() if name is not None]
 
     def augmenter_kwargs(self, name: str, segment_length: int, n_feedback: int) -> dict[str, Any]:
         """The arguments of augmenter ``name`` (one part of the method): the keys its class takes, plus the
         feedback section's segment length and, for a method that queries the teacher, its label budget."""
-        from sb3_pref.augment import AUGMENTERS
-
         cls = AUGMENTERS[name]
         params = parameters(cls)
         out = {k: v for k, v in self.kwargs.items() if k in params}
@@ -307,11 +294,7 @@ class AugmentConfig:
         return {f"augmentation.{k}": f"not an argument of {self.method}" for k in self.kwargs if k not in taken}
 
     def validate(self, segment_length: int = 25, n_feedback: int = 500) -> None:
-        from sb3_pref.augment import AUGMENTERS, augment_methods
-
         if self.method not in augment_methods():
-            from sb3_pref.registry import unknown_message
-
             teacher = [n for n, c in AUGMENTERS.items() if c.uses_teacher]
             message = unknown_message("augmentation.method", self.method, augment_methods())
             head = message.split("; choose one of")[0]
@@ -355,18 +338,12 @@ class RewardConfig:
     nested: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def model_class(self) -> type:
-        from sb3_pref.reward import REWARD_MODELS
-
         return REWARD_MODELS[self.model]
 
     def _flat(self) -> bool:
-        from sb3_pref.reward import reward_defaults
-
         return "kind" in reward_defaults(self.model)  # the MR family
 
     def model_kwargs(self) -> dict[str, Any]:
-        from sb3_pref.reward import reward_defaults
-
         kwargs = reward_defaults(self.model)
         if self._flat():
             kwargs.update(self.kwargs)
@@ -386,9 +363,6 @@ class RewardConfig:
         return out
 
     def validate(self) -> None:
-        from sb3_pref.reward import REWARD_MODELS, reward_choices
-        from sb3_pref.reward.ensemble import RewardEnsemble
-
         check_choice("reward.model", self.model, reward_choices())
         check_choice("reward.normalize", self.normalize, NORMALIZE)
         check_kwargs("reward", self.kwargs, RewardEnsemble, RESERVED | {"kind"})
@@ -400,8 +374,6 @@ class RewardConfig:
             _check_params("reward", self.model_class(), self.model_kwargs())
 
     def to_dict(self) -> dict[str, Any]:
-        from sb3_pref.reward import REWARD_MODELS
-
         out: dict[str, Any] = {"model": self.model, "normalize": self.normalize}
         if self.model != "gt" and self._flat():
             out.update({k: v for k, v in _with_defaults(REWARD_MODELS[self.model], self.model_kwargs()).items()
@@ -528,8 +500,6 @@ class PipelineConfig:
                     f"feedback.query oprl cannot be combined with augmentation.method {self.augmentation.method}, "
                     "which spends the label budget itself"
                 )
-            from sb3_pref.reward.active import OPRLQuerySelector
-
             kwargs = {k: v for k, v in self.oprl_kwargs().items()}
             try:
                 OPRLQuerySelector(
@@ -559,8 +529,6 @@ class PipelineConfig:
         reward: RewardConfig | None = None
         if top.pop("reward", True) is not None:
             rew_own, rew_rest = _split("reward", sections.get("reward"), {"model": "mr-linear", "normalize": None})
-            from sb3_pref.reward import REWARD_MODELS
-
             nested = {k: _mapping(f"reward.{k}", rew_rest.pop(k)) for k in list(rew_rest)
                       if k in REWARD_MODELS or isinstance(rew_rest[k], dict)}  # fmt: skip
             reward = RewardConfig(kwargs=rew_rest, nested=nested, **rew_own)
@@ -613,8 +581,6 @@ def from_kwargs(
     data_own = {k: data_kwargs.pop(k) for k in ("source", "n_episodes", "n_steps", "seed", "policy") if k in data_kwargs}
     rew = None
     if reward is not None:
-        from sb3_pref.reward import reward_defaults
-
         rkw = dict(reward_kwargs or {})
         flat = reward == "gt" or "kind" in (reward_defaults(reward) if reward in _reward_names() else {"kind": 1})
         rew = RewardConfig(model=reward, normalize=normalize, kwargs=rkw if flat else {},
@@ -632,279 +598,4 @@ def from_kwargs(
 
 
 def _reward_names() -> list[str]:
-    from sb3_pref.reward import REWARD_MODELS
-
     return list(REWARD_MODELS)
-
-
-# ---------------------------------------------------------------------------------------------- a zoo run
-@dataclass
-class AlgoConfig:
-    """The policy learner: ``name`` (``sb3_pref.algos.ALGOS``), rl-zoo's ``n_timesteps`` / ``policy`` /
-    ``policy_kwargs``, the progress.csv interval, and the class's own arguments."""
-
-    name: str = "iql"
-    n_timesteps: int = 300_000
-    policy: str = "MlpPolicy"
-    policy_kwargs: Any = None
-    log_interval: int = 1000
-    kwargs: dict[str, Any] = field(default_factory=dict)
-
-    OWN = ("n_timesteps", "policy", "policy_kwargs", "log_interval")
-    # Set by the zoo from other keys or flags (n_timesteps, --device, --seed, the pipeline's pairs).
-    SET_BY_ZOO = frozenset({"n_steps", "device", "policy_kwargs"})
-
-    def algo_class(self) -> type:
-        from sb3_pref.algos import ALGOS
-
-        return ALGOS[self.name]
-
-    @property
-    def learns_from_preferences(self) -> bool:
-        return bool(getattr(self.algo_class(), "learns_from_preferences", False))
-
-    def validate(self) -> None:
-        from sb3_pref.algos import ALGOS
-
-        if self.name not in ALGOS:
-            raise ConfigError(ALGOS.unknown_message(self.name))
-        check_value(self.name, "n_timesteps", self.n_timesteps, _INT)
-        check_value(self.name, "log_interval", self.log_interval, _INT)
-        if not isinstance(self.policy, str):
-            raise ConfigError(f"{self.name}.policy must be a policy name such as MlpPolicy, got {self.policy!r}")
-        kwargs = dict(self.kwargs)
-        lr = kwargs.pop("learning_rate", None)
-        if lr is not None:
-            parse_learning_rate(f"{self.name}.learning_rate", lr)
-        check_kwargs(self.name, kwargs, self.algo_class(), RESERVED | self.SET_BY_ZOO)
-
-    def algo_kwargs(self) -> dict[str, Any]:
-        kwargs = dict(self.kwargs)
-        if "learning_rate" in kwargs:
-            kwargs["learning_rate"] = parse_learning_rate(f"{self.name}.learning_rate", kwargs["learning_rate"])
-        return kwargs
-
-    def to_dict(self) -> dict[str, Any]:
-        out = {"n_timesteps": self.n_timesteps, "policy": self.policy, "policy_kwargs": self.policy_kwargs,
-               "log_interval": self.log_interval}  # fmt: skip
-        full = _with_defaults(self.algo_class(), self.kwargs)
-        out.update({k: v for k, v in full.items() if k not in self.SET_BY_ZOO and _plain(v)})
-        return out
-
-
-def _plain(value: Any) -> bool:
-    return value is None or isinstance(value, (bool, int, float, str, list, dict))
-
-
-_INT = inspect.Parameter("x", inspect.Parameter.KEYWORD_ONLY, annotation="int")
-
-
-class LinearSchedule:
-    """rl-zoo's ``lin_<value>``: the learning rate falls linearly from ``value`` to 0 over training (SB3 passes the
-    remaining progress, 1 -> 0)."""
-
-    def __init__(self, start: float):
-        self.start = float(start)
-
-    def __call__(self, progress_remaining: float) -> float:
-        return progress_remaining * self.start
-
-    def __repr__(self) -> str:
-        return f"lin_{self.start:g}"
-
-
-def parse_learning_rate(where: str, value: Any) -> float | LinearSchedule:
-    """A positive number, or ``lin_<positive number>`` (a linear schedule)."""
-    if isinstance(value, str) and value.startswith("lin_"):
-        try:
-            start = float(value[4:])
-        except ValueError:
-            start = float("nan")
-        if not math.isfinite(start) or start <= 0:
-            raise ConfigError(f"{where} {value!r}: lin_<value> needs a positive number, e.g. lin_3e-4")
-        return LinearSchedule(start)
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-        raise ConfigError(f"{where} must be a positive number or lin_<value>, got {value!r}")
-    return float(value)
-
-
-@dataclass
-class EvalConfig:
-    """Evaluation during training (every ``eval_freq`` gradient steps; -1: none) and after it."""
-
-    eval_freq: int = 5000
-    eval_episodes: int = 10
-    final_eval_episodes: int | None = None
-    n_eval_envs: int | str = "auto"
-
-    def validate(self) -> None:
-        if isinstance(self.eval_freq, bool) or not isinstance(self.eval_freq, int) or self.eval_freq < -1:
-            raise ConfigError(
-                f"eval.eval_freq must be a positive integer (-1 or 0: none), got {self.eval_freq!r}"
-            )
-        check_value("eval", "eval_episodes", self.eval_episodes, _INT)
-        if self.final_eval_episodes is not None:
-            check_value("eval", "final_eval_episodes", self.final_eval_episodes, _INT)
-        value = self.n_eval_envs
-        if value is not None and value != "auto" and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
-            raise ConfigError(f"eval.n_eval_envs must be a positive integer or 'auto', got {value!r}")
-
-    @property
-    def n_final(self) -> int:
-        return int(self.final_eval_episodes or self.eval_episodes)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"eval_freq": self.eval_freq, "eval_episodes": self.eval_episodes,
-                "final_eval_episodes": self.final_eval_episodes, "n_eval_envs": self.n_eval_envs}  # fmt: skip
-
-
-# Top-level keys of a run's config.yml besides the sections; -conf accepts them back.
-RUN_KEYS = ("algo", "env", "seed", "device", "dataset", "feedback_file", "feedback_format", "hyperparams_origin", "ignored")
-
-
-@dataclass
-class RunConfig:
-    """A ``sb3-pref train`` run: the pipeline, the policy learner and the evaluation."""
-
-    pipeline: PipelineConfig
-    algo: AlgoConfig
-    eval: EvalConfig
-    dataset: str | None = None
-    feedback_file: str | None = None
-    notes: dict[str, str] = field(default_factory=dict)  # keys set aside by the zoo (e.g. for the ground truth)
-
-    @classmethod
-    def from_dict(cls, algo: str, env: str, sections: dict[str, Any], seed: int = 0, device: str = "auto",
-                  dataset: str | None = None, feedback_file: str | None = None, cache: bool = True) -> RunConfig:  # fmt: skip
-        from sb3_pref.algos import ALGOS
-
-        if algo not in ALGOS:
-            raise ConfigError(ALGOS.unknown_message(algo))
-        sections = copy.deepcopy(sections)
-        algo_cfg = AlgoConfig(name=algo)
-        own, rest = _split(algo, sections.pop(algo, None), {k: getattr(algo_cfg, k) for k in AlgoConfig.OWN})
-        algo_cfg = AlgoConfig(name=algo, kwargs=rest, **own)
-        eval_own, eval_rest = _split("eval", sections.pop("eval", None), EvalConfig().to_dict())
-        if eval_rest:
-            key = next(iter(eval_rest))
-            raise ConfigError(f"unknown hyperparameter eval.{key}{suggest(key, EvalConfig().to_dict())}")
-        notes = {}
-        reward_free = bool(getattr(ALGOS[algo], "learns_from_preferences", False))
-        if reward_free and sections.get("reward"):
-            notes["reward"] = f"{algo} learns from the preferences directly; no reward model is trained"
-        others = [s for s in sections if s in ALGOS]
-        for other in others:
-            notes[other] = f"settings of --algo {other}, not {algo}"
-            sections.pop(other)
-        if not reward_free and (sections.get("reward") or {}).get("model") == "gt":
-            # The oracle trains no model and uses no labels: nothing to augment or to select.
-            sections.setdefault("augmentation", {})
-            sections.setdefault("feedback", {})
-            if sections["augmentation"].get("method", "cuda") != "none":
-                notes["augmentation.method"] = "the ground-truth reward needs no augmentation"
-            if sections["feedback"].get("query", "random") != "random":
-                notes["feedback.query"] = "the ground-truth reward uses no labels"
-            sections["augmentation"]["method"] = "none"
-            sections["feedback"]["query"] = "random"
-        pipeline = PipelineConfig.from_dict(
-            env, {k: v for k, v in sections.items() if not (reward_free and k == "reward")}, seed=seed, device=device,
-            cache=cache, **({"reward": None} if reward_free else {}),
-        )  # fmt: skip
-        return cls(pipeline, algo_cfg, EvalConfig(**eval_own), dataset, feedback_file, notes)
-
-    def validate(self) -> RunConfig:
-        self.pipeline.validate()
-        self.algo.validate()
-        self.eval.validate()
-        return self
-
-    @property
-    def ignored(self) -> dict[str, str]:
-        return {**self.notes, **self.pipeline.ignored}
-
-    def to_dict(self) -> dict[str, Any]:
-        """The complete resolved config, as ``config.yml`` (``-conf`` takes it back)."""
-        p = self.pipeline
-        out: dict[str, Any] = {"algo": self.algo.name, "env": p.env, "seed": p.seed, "device": p.device,
-                               "dataset": self.dataset, "feedback_file": self.feedback_file}  # fmt: skip
-        out.update(p.to_dict())
-        out[self.algo.name] = self.algo.to_dict()
-        out["eval"] = self.eval.to_dict()
-        out["ignored"] = self.ignored
-        return out
-
-
-# ---------------------------------------------------------------------------------------------- policy_kwargs
-_ACTIVATIONS = ("ReLU", "Tanh", "ELU", "LeakyReLU", "GELU", "SiLU", "Sigmoid", "Softplus", "Mish", "SELU", "Identity")
-_OPTIMIZERS = ("Adam", "AdamW", "SGD", "RMSprop")
-# The names a policy_kwargs string may use, as rl-zoo writes them (nn.ReLU, th.nn.Tanh, torch.optim.Adam, ...).
-POLICY_NAMES = tuple(
-    [f"{p}.{n}" for p in ("nn", "th.nn", "torch.nn") for n in _ACTIVATIONS]
-    + [f"{p}.{n}" for p in ("optim", "th.optim", "torch.optim") for n in _OPTIMIZERS]
-)
-
-
-def parse_policy_kwargs(value: Any, where: str = "policy_kwargs") -> dict[str, Any]:
-    """rl-zoo's ``policy_kwargs``: a mapping, or a string such as ``"dict(net_arch=[256, 256], activation_fn=nn.ReLU)"``.
-
-    The string is parsed, never evaluated: literals (numbers, strings, True/False/None, lists, tuples, dicts),
-    ``dict(key=...)`` and the names in ``POLICY_NAMES``. Anything else fails naming the token.
-    """
-    import ast
-
-    if value is None:
-        return {}
-    if isinstance(value, dict):
-        return dict(value)
-    if not isinstance(value, str):
-        raise ConfigError(f"{where} must be a mapping or a dict(...) string, got {value!r}")
-    try:
-        tree = ast.parse(value.strip(), mode="eval")
-    except SyntaxError as exc:
-        raise ConfigError(f"{where} {value!r} cannot be parsed ({exc.msg})") from exc
-
-    def name_of(node: ast.AST) -> str | None:
-        if isinstance(node, ast.Name):
-            return node.id
-        if isinstance(node, ast.Attribute):
-            base = name_of(node.value)
-            return None if base is None else f"{base}.{node.attr}"
-        return None
-
-    def resolve(dotted: str) -> Any:
-        import torch
-
-        kind, _, attr = dotted.rpartition(".")
-        return getattr(torch.optim if kind.endswith("optim") else torch.nn, attr)
-
-    def build(node: ast.AST) -> Any:
-        if isinstance(node, ast.Constant) and isinstance(node.value, (int, float, str, bool, type(None))):
-            return node.value
-        if isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.USub, ast.UAdd)):
-            inner = build(node.operand)
-            if isinstance(inner, (int, float)) and not isinstance(inner, bool):
-                return -inner if isinstance(node.op, ast.USub) else inner
-        if isinstance(node, ast.List):
-            return [build(e) for e in node.elts]
-        if isinstance(node, ast.Tuple):
-            return tuple(build(e) for e in node.elts)
-        if isinstance(node, ast.Dict) and all(k is not None for k in node.keys):
-            return {build(k): build(v) for k, v in zip(node.keys, node.values, strict=True)}
-        if isinstance(node, ast.Call) and name_of(node.func) == "dict" and not node.args:
-            if any(k.arg is None for k in node.keywords):
-                raise ConfigError(f"{where}: '**' is not allowed in {value!r}")
-            return {k.arg: build(k.value) for k in node.keywords}
-        dotted = name_of(node)
-        if dotted is not None and dotted in POLICY_NAMES:
-            return resolve(dotted)
-        culprit = node.func if isinstance(node, ast.Call) else node
-        token = ast.get_source_segment(value.strip(), culprit) or type(culprit).__name__
-        raise ConfigError(
-            f"{where}: {token!r} is not allowed in {value!r}; use literals, dict(...), nn.<activation> and "
-            "torch.optim.<optimizer> (the names in sb3_pref.pipeline.config.POLICY_NAMES)"
-        )
-
-    result = build(tree.body)
-    if not isinstance(result, dict):
-        raise ConfigError(f"{where} must describe a dict, got {type(result).__name__}")
-    return result

@@ -19,8 +19,10 @@ import numpy as np
 
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.data.preferences import PreferenceDataset
+from sb3_pref.envs.make import make_env
+from sb3_pref.envs.wrappers import LearnedRewardWrapper
 from sb3_pref.pipeline import stages
-from sb3_pref.pipeline.cache import fingerprint_dataset
+from sb3_pref.pipeline.cache import clean_cache, fingerprint_dataset
 from sb3_pref.pipeline.config import PipelineConfig, from_kwargs
 from sb3_pref.pipeline.stages import Augmentation, StageResult
 
@@ -93,8 +95,6 @@ class Pipeline:
         """Every stage up to ``until`` (``augment`` stops before the reward model); returns the result."""
         cfg, result = self.config, self.result
         if cfg.cache:
-            from sb3_pref.pipeline.cache import clean_cache
-
             clean_cache(cfg.cache_root)  # what a killed run left behind
         self.dataset()
         self.labels()
@@ -338,8 +338,6 @@ def make_pref_env(
     your own included. Further keyword arguments go to ``run_pipeline`` (``n_feedback``, ``query``,
     ``score_kwargs``, ``augment_kwargs``, ``reward_kwargs``, ``cache``, ``verbose``, ...).
     """
-    from sb3_pref.envs.make import make_env
-
     config = env_name if isinstance(env_name, PipelineConfig) else None
     name = config.env if config is not None else env_name
     verbose = kwargs.pop("verbose", 1)
@@ -366,8 +364,6 @@ def wrap_env(env: Any, result: PipelineResult, verbose: int = 1) -> Any:
     ``result.rewards`` is its ``get_dataset()["rewards"]``.
     """
     import time
-
-    from sb3_pref.envs.wrappers import LearnedRewardWrapper
 
     normalize = None if result.config is None or result.config.reward is None else result.config.reward.normalize
     kwargs = {} if normalize is None else {"normalize": normalize}

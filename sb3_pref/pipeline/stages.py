@@ -19,8 +19,12 @@ from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
 import numpy as np
 
+from sb3_pref.augment import AUGMENTERS
+from sb3_pref.augment.diagnostics import diagnose
+from sb3_pref.data.collect import collect_dataset
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.data.preferences import PreferenceDataset
+from sb3_pref.data.teacher import ScriptedTeacher
 from sb3_pref.pipeline.cache import (
     CacheInfo,
     cache_dir,
@@ -35,6 +39,10 @@ from sb3_pref.pipeline.cache import (
     write_card,
 )
 from sb3_pref.pipeline.config import SCORE_DEFAULTS, PipelineConfig
+from sb3_pref.reward import REWARD_MODELS, reward_defaults
+from sb3_pref.reward.active import OPRLQuerySelector
+from sb3_pref.reward.ensemble import RewardEnsemble
+from sb3_pref.reward.relabel import relabel
 from sb3_pref.utils import DataError, atomic_path, read_pickle, to_json
 
 if TYPE_CHECKING:
@@ -84,8 +92,6 @@ def load_dataset(
     if isinstance(dataset, OfflineDataset):
         return dataset
     if dataset is None:
-        from sb3_pref.data.collect import collect_dataset
-
         kwargs = {k: v for k, v in data_kwargs.items() if v is not None}
         return collect_dataset(env_name, **kwargs)
     if isinstance(dataset, str) and dataset.startswith("minari:"):  # a Minari dataset by id, from the local root
@@ -210,8 +216,6 @@ def label_preferences(
     teacher_kwargs: dict[str, Any] | None = None,
 ) -> PreferenceDataset:
     """``n_feedback`` random segment pairs of the training split, labeled by the scripted teacher."""
-    from sb3_pref.data.teacher import ScriptedTeacher
-
     teacher = ScriptedTeacher(**(teacher_kwargs or {}))
     return teacher.sample(dataset, n_pairs=n_feedback, segment_length=segment_length, seed=seed)
 
@@ -222,9 +226,6 @@ def select_oprl_preferences(
     """``n_feedback`` pairs chosen by OPRL's disagreement rounds and labeled by the scripted teacher (source
     ``"oprl"``), a summary of the rounds, and the cache entry; cached by the dataset, budget, seed, teacher and
     OPRL settings (``feedback.oprl``: ``OPRLQuerySelector`` arguments)."""
-    from sb3_pref.data.teacher import ScriptedTeacher
-    from sb3_pref.reward.active import OPRLQuerySelector
-
     fb = config.feedback
     params = OPRLQuerySelector(
         n_feedback=fb.n_feedback, segment_length=fb.segment_length, random_state=fb.seed, **config.oprl_kwargs()
@@ -276,8 +277,6 @@ def fit_score_model(
     The key holds every ``RewardEnsemble`` argument (defaults filled in), so ``sb3-pref augment`` and
     ``sb3-pref train`` share an entry whenever the dataset, the labels and the ensemble's settings agree.
     """
-    from sb3_pref.reward.ensemble import RewardEnsemble
-
     kwargs = {**SCORE_DEFAULTS, **score_kwargs}
     kwargs.setdefault("random_state", seed)
     fp = dataset_fp or fingerprint_dataset(bound_dataset(preferences))
@@ -295,8 +294,6 @@ def fit_reward_model(
 ) -> Any:
     """The reward model ``reward`` (``sb3_pref.reward.REWARD_MODELS``: 3 x MR-linear, 3 x MR-exp, PT, or one you
     registered) trained from scratch on F_refined; cached by its inputs."""
-    from sb3_pref.reward import REWARD_MODELS, reward_defaults
-
     cls = REWARD_MODELS[reward]
     kwargs = {**reward_defaults(reward), **reward_kwargs}
     kwargs.setdefault("random_state", seed)
@@ -350,8 +347,6 @@ def augment_cached(
     kwargs: dict[str, Any],
 ) -> tuple[Augmentation, CacheInfo]:
     """``augment_preferences`` with its cache entry (``augment/<key>/``: refined.csv, diagnostics.json, heatmap)."""
-    from sb3_pref.augment import AUGMENTERS
-
     cls = AUGMENTERS[method]
     ds = bound_dataset(preferences) if preferences is not None else dataset
     if ds is None:
@@ -377,9 +372,6 @@ def augment_cached(
         augmented = refined.subset(np.arange(n_labeled, len(refined)))
         diagnostics = json.loads((folder / "diagnostics.json").read_text())
         return Augmentation(None, augmented, refined, diagnostics), CacheInfo(key, True, folder)
-
-    from sb3_pref.augment.diagnostics import diagnose
-    from sb3_pref.data.teacher import ScriptedTeacher
 
     augmenter = cls(**kwargs)
     if cls.uses_teacher:
@@ -456,8 +448,6 @@ def ranking_stage(config: PipelineConfig, dataset: OfflineDataset, dataset_fp: s
 
 def score_stage(config: PipelineConfig, labels: PreferenceDataset, dataset_fp: str, verbose: int = 0) -> StageResult[Any]:
     """The score ensemble on the labeled pairs (``score`` section); cached."""
-    from sb3_pref.reward.ensemble import RewardEnsemble
-
     kwargs = config.score_kwargs()
     if verbose:
         kwargs.setdefault("verbose", 1)  # an epoch progress bar; not part of the key
@@ -510,8 +500,6 @@ def _augment_stage(
 
 def reward_stage(config: PipelineConfig, refined: PreferenceDataset, dataset_fp: str, verbose: int = 0) -> StageResult[Any]:
     """The reward model (``reward`` section) trained from scratch on F_refined; cached."""
-    from sb3_pref.reward import REWARD_MODELS
-
     assert config.reward is not None
     kwargs = config.reward_kwargs()
     if verbose and "verbose" in inspect_parameters(REWARD_MODELS[config.reward.model]):
@@ -523,8 +511,6 @@ def reward_stage(config: PipelineConfig, refined: PreferenceDataset, dataset_fp:
 
 def relabel_stage(config: PipelineConfig, dataset: OfflineDataset, reward_model: Any) -> StageResult[np.ndarray]:
     """Every transition's reward under the learned model (``reward.normalize``: None or ``minmax``)."""
-    from sb3_pref.reward.relabel import relabel
-
     assert config.reward is not None
     rewards, seconds = _timed(relabel, dataset, reward_model, normalize=config.reward.normalize)
     rewards = np.asarray(rewards, dtype=np.float32)

@@ -1,1 +1,3 @@
-"""The zoo: rl-baselines3-zoo-style training (``sb3_pref.zoo_cli``), hyperparameter search (``optimize``)."""
+"""The zoo: rl-baselines3-zoo-style training (``experiment``: the ``Experiment`` phases; ``config``, ``hyperparams``,
+``run_folder``), hyperparameter search (``optimize``), ``enjoy``, the benchmark (``benchmark``, ``results``, ``plots``,
+``stats``, ``paper``)."""

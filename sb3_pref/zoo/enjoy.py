@@ -27,6 +27,11 @@ from typing import Any
 
 import numpy as np
 
+from sb3_pref.algos import ALGOS as ALGO_CLASSES
+from sb3_pref.envs.make import canonical_name, env_suite, make_env
+from sb3_pref.evaluation import evaluate
+from sb3_pref.pipeline import load_dataset
+
 ALGOS = ("iql", "ipl", "dppo")
 DEFAULT_EPISODES = 5  # when neither -n nor --n-episodes is given
 CHECKPOINT_RE = re.compile(r"^rl_model_(\d+)_steps\.zip$")
@@ -150,19 +155,15 @@ def load_run(run: Path, device: str = "auto", **which: Any) -> tuple[Any, dict[s
 
     The config gets ``model_path`` (the zip loaded) added.
     """
-    from sb3_pref.zoo_cli import algo_class
-
     config = run_config(run)
     path = model_path(run, config["env"], **which)
     config["model_path"] = str(path)
-    return algo_class(config.get("algo", "iql")).load(path, env=None, device=device), config
+    return ALGO_CLASSES[config.get("algo", "iql")].load(path, env=None, device=device), config
 
 
 def run_dataset(config: dict[str, Any], trust_pickle: bool = False) -> Any:
     """The offline dataset a run trained on, from its resolved ``config.yml`` (``run_config``): its
     ``dataset`` file, or else the ``data`` section's collection (loaded from the cache, collected if missing)."""
-    from sb3_pref.pipeline import load_dataset
-
     return load_dataset(config["env"], config.get("dataset"), trust_pickle=trust_pickle, **(config.get("data") or {}))
 
 
@@ -219,8 +220,6 @@ def rollout_timesteps(
 
 def render_kwargs(env_name: str, size: int = 240, camera: str | None = None) -> dict[str, Any]:
     """``make_env`` arguments for ``size``-pixel ``rgb_array`` frames of ``env_name``."""
-    from sb3_pref.envs.make import canonical_name, env_suite
-
     kwargs: dict[str, Any] = {"render_mode": "rgb_array"}
     suite = env_suite(env_name)
     if suite == "metaworld":
@@ -251,8 +250,6 @@ def record_video(
     if "DISPLAY" not in os.environ:
         os.environ.setdefault("MUJOCO_GL", "osmesa")
     import imageio
-
-    from sb3_pref.envs.make import make_env
 
     env = make_env(env_name, seed=seed, **render_kwargs(env_name, size, camera))
     # MetaWorld's corner camera renders upside down; its default camera is upright.
@@ -301,9 +298,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sb3_pref.envs.make import make_env
-    from sb3_pref.evaluation import evaluate
-
     try:
         if args.algo not in ALGOS:
             raise ValueError(f"unknown algo {args.algo!r}; available: {', '.join(ALGOS)}")
@@ -353,7 +347,3 @@ def run(args: argparse.Namespace) -> int:
         except Exception as exc:  # rendering depends on the machine (GL, codecs) and the env
             print(f"no video: rendering {env_name} failed ({type(exc).__name__}: {exc})", file=sys.stderr)
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 from collections.abc import Callable
 
+from sb3_pref.pipeline.config import parameters
 from sb3_pref.utils import DataError
 
 
@@ -54,8 +55,6 @@ SEARCH_SPACE: tuple[Param, ...] = (
 def applicable(space: tuple[Param, ...], config: Any) -> list[tuple[str, Param]]:
     """``(section.key, param)`` for the parameters the run's method takes (no augmentation keys for ``none``, no
     reward keys for IPL/DPPO)."""
-    from sb3_pref.pipeline.config import parameters
-
     algo = config.algo.name
     out = []
     taken = set().union(*(parameters(c) for c in config.pipeline.augmentation.classes()))

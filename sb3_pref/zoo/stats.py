@@ -44,6 +44,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from sb3_pref.utils import atomic_path
 
 DEFAULT_REPS = 2000
 BOOTSTRAP_SEED = 0
@@ -404,8 +405,6 @@ def _figure(n_rows: int, n_cols: int, width: float, height: float) -> tuple[Any,
 def _save(fig: Any, path: Path) -> None:
     import matplotlib.pyplot as plt
 
-    from sb3_pref.utils import atomic_path
-
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=100)
@@ -504,8 +503,6 @@ def write(
 ) -> dict[str, Path]:
     """stats.json, stats.md, aggregate.png, improvement.png (when ``challenger`` and another method have runs) and
     profiles.png under ``out``; returns the paths written."""
-    from sb3_pref.utils import atomic_path
-
     labels, colors = labels or {}, colors or {}
     stats = compute(rows, envs, methods, metric_of, reps, challenger=challenger, baseline=baseline)
     paths = {name: out / name for name in FILES}

@@ -1,0 +1,147 @@
+"""``sb3-pref train`` / ``python zoo/train.py``: the rl-zoo flags plus the preference flags, handed to the zoo's
+``Experiment`` (``sb3_pref.zoo.experiment``), which runs the pipeline and trains a policy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from sb3_pref.algos import ALGOS
+from sb3_pref.commands.common import add_import_argument, add_trust_arguments
+from sb3_pref.precision import PRECISIONS
+from sb3_pref.utils import DataError
+from sb3_pref.zoo.experiment import Experiment
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The rl-zoo flags plus the preference flags."""
+    parser.add_argument("--algo", type=str, default="iql", help=f"RL algorithm ({', '.join(ALGOS)}, or one you registered)")
+    parser.add_argument(
+        "--env", type=str, default=None,
+        help="environment name (MetaWorld short name, DMC domain-task, gym id); required unless --resume",
+    )
+    parser.add_argument("-n", "--n-timesteps", type=int, default=None, help="gradient steps (overrides iql.n_timesteps)")
+    parser.add_argument(
+        "--seed", type=int, default=None, help="seed of the score/reward models, augmenter and policy (default 0)"
+    )
+    parser.add_argument("-f", "--log-folder", type=str, default="logs", help="log folder")
+    parser.add_argument("--eval-freq", type=int, default=None, help="evaluate every N gradient steps (-1: no evaluation)")
+    parser.add_argument("--eval-episodes", type=int, default=None, help="episodes per evaluation")
+    parser.add_argument(
+        "--n-eval-envs", type=_n_eval_envs_arg, default=None, metavar="N|auto",
+        help="evaluation worker processes (1: in this process; auto: 2 on MetaWorld/DMControl with >= 2 CPUs, else 1)",
+    )  # fmt: skip
+    parser.add_argument(
+        "-params", "--hyperparams", type=str, nargs="+", default=[], metavar="KEY:VALUE",
+        help="override hyperparameters, e.g. augmentation.z:2.5 n_timesteps:50000",
+    )  # fmt: skip
+    parser.add_argument("-conf", "--conf-file", type=str, default=None, help="custom hyperparameter yml file")
+    parser.add_argument("--device", type=str, default=None, help="torch device (auto, cpu, cuda, cuda:N, mps; default auto)")
+    parser.add_argument(
+        "--precision", type=str, default=None, choices=PRECISIONS,
+        help="matmul precision of the score and reward models and the policy learner (sets score.precision, "
+        "reward.precision and <algo>.precision; auto: bf16 where the CPU/GPU has fast bf16, see docs/precision.md)",
+    )  # fmt: skip
+    parser.add_argument("-P", "--progress", action="store_true", default=False, help="show progress bars")
+    parser.add_argument(
+        "--save-freq", type=int, default=-1, help="save a checkpoint (rl_model_<N>_steps.zip) every N gradient steps"
+    )
+    parser.add_argument(
+        "--resume-freq", type=int, default=None,
+        help="write a resume point every N gradient steps (default: at every evaluation; -1: none); docs/zoo.md#resuming",
+    )
+    parser.add_argument(
+        "--resume", type=str, default=None, metavar="RUN_DIR",
+        help="continue a killed run from its last resume point, with the run's own command line (no other flags "
+        "but --verbose)",
+    )
+    parser.add_argument(
+        "-tb", "--tensorboard-log", type=str, default="", help="TensorBoard log folder (<dir>/<env>/<algo>_<id>)"
+    )
+    parser.add_argument(
+        "--env-kwargs", type=str, nargs="+", default=[], metavar="KEY:VALUE",
+        help="keyword arguments of make_env for the training and evaluation envs, e.g. max_episode_steps:200",
+    )  # fmt: skip
+    opt = parser.add_argument_group("hyperparameter search (Optuna; docs/zoo.md#tuning)")
+    opt.add_argument("-optimize", "--optimize-hyperparameters", action="store_true", default=False,
+                     help="search the space of sb3_pref.zoo.optimize.SEARCH_SPACE instead of one run")  # fmt: skip
+    opt.add_argument("--n-trials", type=int, default=10, help="trials of the search (in this process)")
+    opt.add_argument("--n-jobs", type=int, default=1, help="trials run in parallel threads")
+    opt.add_argument("--sampler", type=str, default="tpe", choices=("tpe", "random"), help="Optuna sampler")
+    opt.add_argument("--pruner", type=str, default="median", choices=("median", "none"), help="Optuna pruner")
+    opt.add_argument("--n-startup-trials", type=int, default=3, help="trials before the sampler and pruner act")
+    opt.add_argument("--storage", type=str, default=None,
+                     help="Optuna storage URL (e.g. sqlite:///study.db): processes sharing it work on one study")  # fmt: skip
+    opt.add_argument("--study-name", type=str, default=None, help="study name (default <algo>_<env>_<augment>)")
+    parser.add_argument("--verbose", type=int, default=1, help="0: quiet, 1: stage lines and training logs")
+    add_import_argument(parser)
+    pref = parser.add_argument_group("preferences")
+    pref.add_argument(
+        "--augment", type=str, default=None,
+        help="feedback augmentation method (sb3_pref.augment.augment_methods(): none, cuda, random, confidence, "
+        "uncertainty, bucket_confidence, lire, seqrank, lire+cuda, ..., or one you registered)",
+    )  # fmt: skip
+    pref.add_argument(
+        "--reward", type=str, default=None,
+        help="reward model (mr-linear, mr-exp, pt, gt: the ground truth, or one you registered)",
+    )  # fmt: skip
+    pref.add_argument("--n-feedback", type=int, default=None, help="labeled pairs from the scripted teacher (default 500)")
+    pref.add_argument(
+        "--query", type=str, default=None, choices=("random", "oprl"),
+        help="how the labeled pairs are chosen: random training-split pairs, or OPRL's active selection (same budget)",
+    )  # fmt: skip
+    pref.add_argument(
+        "--feedback-file", type=str, default=None,
+        help="labels to use instead of the scripted teacher: .csv/.parquet, LiRE .txt or ranked list, Uni-RLHF/PT .pkl",
+    )  # fmt: skip
+    pref.add_argument("--dataset", type=str, default=None, help="offline dataset (.npz, LiRE .pkl, D4RL .hdf5, Minari folder)")
+    pref.add_argument(
+        "--no-cache", action="store_true", default=False, help="recompute every stage (do not read or write the cache)"
+    )
+    add_trust_arguments(pref)
+
+
+def _n_eval_envs_arg(text: str) -> int | str:
+    """``--n-eval-envs``: a positive integer or ``auto``."""
+    if text == "auto":
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer or 'auto', got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="zoo/train.py", description="Offline preference-based RL: the pipeline and a policy."
+    )
+    add_arguments(parser)
+    return parser
+
+
+def run(args: argparse.Namespace, after_eval: Any = None) -> int:
+    """Hand the parsed arguments to the zoo: ``Experiment(args, build_parser(), after_eval).run()``.
+    ``after_eval(step, scores)`` is called after every evaluation (False stops)."""
+    return Experiment(args, build_parser(), after_eval).run()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``zoo/train.py`` entry point (``sb3-pref train`` goes through ``sb3_pref.commands.main``)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser().parse_args(argv)
+    args._argv = argv
+    try:
+        return int(run(args) or 0)
+    except (DataError, FileExistsError, FileNotFoundError, KeyError) as exc:
+        msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+        print(f"zoo/train.py: error: {msg}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

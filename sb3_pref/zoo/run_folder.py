@@ -1,0 +1,101 @@
+"""A zoo run's folder: ``<log-folder>/<algo>/<env>_<id>/`` (a new id every run), its state (running, finished,
+failed, incomplete), and the files written as rl-zoo writes them (``command.txt``, ``<env>/config.yml``,
+``<env>/args.yml``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shlex
+import socket
+import sys
+from collections import OrderedDict
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from sb3_pref.utils import DataError, atomic_path, make_dirs, to_json
+
+def new_run_dir(log_folder: str | os.PathLike, algo: str, env: str) -> Path:
+    """``<log_folder>/<algo>/<env>_<id>`` with id = 1 + the largest existing id; created, never reused."""
+    base = make_dirs(Path(log_folder) / algo)
+    pattern = re.compile(rf"^{re.escape(env)}_(\d+)$")
+    ids = [int(m.group(1)) for p in base.iterdir() if (m := pattern.match(p.name))]
+    run_id = max(ids, default=0) + 1
+    while True:
+        path = base / f"{env}_{run_id}"
+        try:
+            path.mkdir()
+            return path
+        except FileExistsError:
+            run_id += 1
+        except OSError as exc:
+            raise DataError(f"cannot create the run folder ({exc.strerror or exc})", path) from exc
+
+
+# A run folder holds this from its start until summary.json or failed.json is written: left behind, it marks a run
+# that was killed (run_state tells which).
+RUNNING = "running.json"
+# episode i of every evaluation during training is reset with seed + EVAL_SEED_OFFSET + i, of the final one with
+# seed + FINAL_SEED_OFFSET + i (docs/zoo.md#evaluation)
+EVAL_SEED_OFFSET, FINAL_SEED_OFFSET = 1000, 2000
+
+
+def run_state(run_dir: str | os.PathLike) -> str:
+    """``finished`` (summary.json), ``failed`` (failed.json), ``running`` (a live process on this host holds it),
+    or ``incomplete`` (killed: neither file, and no live owner)."""
+    run_dir = Path(run_dir)
+    if (run_dir / "summary.json").exists():
+        return "finished"
+    if (run_dir / "failed.json").exists():
+        return "failed"
+    try:
+        owner = json.loads((run_dir / RUNNING).read_text())
+    except (OSError, ValueError):
+        return "incomplete"
+    if owner.get("host") == socket.gethostname():
+        try:
+            os.kill(int(owner["pid"]), 0)
+            return "running"
+        except (OSError, KeyError, ValueError):
+            return "incomplete"
+    return "running"  # another host's run: assume alive
+
+
+def write_json(path: Path, data: dict[str, Any]) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(to_json(data), indent=2) + "\n")
+
+
+def write_yaml(path: Path, data: dict[str, Any]) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(yaml.safe_dump(to_json(data), sort_keys=False))
+
+
+def write_zoo_params(folder: Path, algo_section: dict[str, Any], args: argparse.Namespace) -> None:
+    """rl-zoo's ``<env>/config.yml`` (the algorithm's hyperparameters, sorted) and ``<env>/args.yml`` (the command
+    line's arguments, sorted), written as rl-zoo writes them, so its enjoy and push tools can read the run."""
+    make_dirs(folder)
+    hyperparams = OrderedDict((k, to_json(algo_section[k])) for k in sorted(algo_section))
+    arguments = {k: v for k, v in vars(args).items() if not k.startswith("_")}
+    ordered = OrderedDict((k, to_json(arguments[k])) for k in sorted(arguments))
+    for name, data in (("config.yml", hyperparams), ("args.yml", ordered)):
+        with atomic_path(folder / name) as tmp:
+            tmp.write_text(yaml.dump(data))
+
+
+def run_argv(args: argparse.Namespace) -> list[str]:
+    """The run's own arguments (what ``command.txt`` shows after the program name)."""
+    return list(getattr(args, "_argv", None) or sys.argv[1:])
+
+
+def command_line(args: argparse.Namespace) -> str:
+    argv = run_argv(args)
+    prog = sys.argv[0] if sys.argv and sys.argv[0] else "zoo/train.py"
+    if Path(prog).name == "sb3-pref":
+        return shlex.join(["sb3-pref", *argv])
+    return shlex.join(["python", prog, *argv])
