@@ -130,7 +130,7 @@ def train(env: str, seed: int, pairs_file: Path, folder: Path, params: tuple[str
     finished in ``folder``."""
     done = sorted(folder.glob("iql/*/summary.json"))
     if not done:
-        argv = [sys.executable, "-m", "sb3_pref.zoo_cli", "--algo", "iql", "--env", env, "--seed", str(seed),
+        argv = [sys.executable, "-m", "sb3_pref.commands.train", "--algo", "iql", "--env", env, "--seed", str(seed),
                 "-f", str(folder), "--augment", "none", "--reward", "mr-linear", "-conf", "iql_grid",
                 "--feedback-file", str(pairs_file), *(("-params", *params) if params else ())]  # fmt: skip
         with open(folder / "train.log", "a") as log:

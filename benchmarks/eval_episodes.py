@@ -25,7 +25,7 @@ from sb3_pref.envs.make import EnvRecipe
 from sb3_pref.evaluation import Evaluator
 from sb3_pref.utils import atomic_path
 from sb3_pref.zoo.enjoy import load_run
-from sb3_pref.zoo_cli import EVAL_SEED_OFFSET, FINAL_SEED_OFFSET
+from sb3_pref.zoo.run_folder import EVAL_SEED_OFFSET, FINAL_SEED_OFFSET
 
 
 def recorded(run: Path, summary: dict) -> dict[str, tuple[int, float | None, float]]:

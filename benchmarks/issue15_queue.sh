@@ -64,14 +64,14 @@ lire_dataset() {
     step "LiRE-style dataset: 3 SAC runs side by side"
     local pids=()
     for s in 0 1 2; do
-        OMP_NUM_THREADS=1 python -m sb3_pref.cli collect "${SAC_LIRE[@]}" --seed $s > "$LOGS/collect-lire-bpt-s$s.log" 2>&1 &
+        OMP_NUM_THREADS=1 python -m sb3_pref.commands collect "${SAC_LIRE[@]}" --seed $s > "$LOGS/collect-lire-bpt-s$s.log" 2>&1 &
         pids+=($!)
     done
     local failed=""
     for s in 0 1 2; do wait "${pids[$s]}" || failed="$failed $LOGS/collect-lire-bpt-s$s.log"; done
     # a failed run would otherwise be collected again by the --runs 3 call below, one after another (hours)
     [ -n "$failed" ] && { step "LiRE-style SAC run failed:$failed"; return 1; }
-    python -m sb3_pref.cli collect "${SAC_LIRE[@]}" --runs 3 --seed 0 --out "$LIRE_DIR/button-press-topdown.npz" \
+    python -m sb3_pref.commands collect "${SAC_LIRE[@]}" --runs 3 --seed 0 --out "$LIRE_DIR/button-press-topdown.npz" \
         > "$LOGS/collect-lire-bpt.log" 2>&1 || { step "LiRE-style dataset failed: $LOGS/collect-lire-bpt.log"; return 1; }
     # the buffer of 17 Dec (docs/benchmark.md): 266,500 transitions, 533 episodes, 19 of them succeeding
     python - "$LIRE_DIR/button-press-topdown.card.json" <<'PY' || { step "not the buffer seeds 0-3 ran on: not publishing"; return 1; }

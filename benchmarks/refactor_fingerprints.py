@@ -77,7 +77,7 @@ def cli_case(dataset_path: Path, folder: Path) -> dict[str, str]:
 
     from sb3_pref import OfflineDataset, PreferenceDataset
     from sb3_pref.reward.ensemble import RewardEnsemble
-    from sb3_pref.zoo_cli import main
+    from sb3_pref.commands.train import main
 
     argv = [
         "--algo", "iql", "--env", "point-reach", "--dataset", str(dataset_path), "-f", str(folder), "-n", "200",

@@ -26,7 +26,7 @@ import pandas as pd
 from sb3_pref.utils import atomic_path
 from sb3_pref.zoo.enjoy import run_config, run_dataset
 
-TRAIN = [sys.executable, "-m", "sb3_pref.zoo_cli"]
+TRAIN = [sys.executable, "-m", "sb3_pref.commands.train"]
 
 
 def zeroed(dataset):
