@@ -303,7 +303,7 @@ def test_progress_prints_lines_when_stderr_is_not_a_terminal(tmp_path, monkeypat
     lines = _lines(stream)
     assert len(lines) == 2 and "3/3" in lines[-1] and "success=0.00" in lines[-1]
 
-    monkeypatch.setattr(collect, "PROGRESS_INTERVAL_S", 0.0)
+    monkeypatch.setattr(collect.rollouts, "PROGRESS_INTERVAL_S", 0.0)
     stream = io.StringIO()
     monkeypatch.setattr("sys.stderr", stream)
     shown = collect_dataset("Pendulum-v1", n_steps=260, seed=0, verbose=False, sac_kwargs=sac, out=tmp_path / "shown.npz")

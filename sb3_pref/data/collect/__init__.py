@@ -1,0 +1,224 @@
+"""``collect_dataset``: make an offline dataset by rolling out scripted experts, SAC or a given policy.
+
+Sources:
+
+- ``scripted`` (default for MetaWorld): MetaWorld's scripted experts mixed with novice behaviour, with a quality
+  that rises over the dataset like a learning agent's replay buffer (see ``ScriptedMixture``, docs/datasets.md).
+- ``sac`` (default elsewhere): SB3 SAC trained online on the ground-truth reward; the dataset is its replay buffer.
+- ``policy``: roll out an SB3 model zip, an already loaded model, or ``"random"``.
+
+The package: ``rollouts`` (episodes of a policy, the recorders), ``sources`` (scripted, sac, policy) and
+``cache`` (the cached files and their cards). Datasets are cached under ``<data_root>/datasets/<env>/<source>-e<episodes>-s<seed>.npz`` with a dataset card
+(``.card.json``) next to them.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+import sb3_pref
+from sb3_pref.data.collect.cache import card_path, dataset_card, dataset_path, format_card, write_card
+from sb3_pref.data.collect.rollouts import PROGRESS_INTERVAL_S, Policy, _episode_steps, _PhysicsStateRecorder, rollout
+from sb3_pref.data.collect.sources import (
+    DEFAULT_EPISODES,
+    DEFAULT_SAC_STEPS,
+    SCRIPTED_POWER,
+    SOURCE_KEYWORDS,
+    SOURCES,
+    ScriptedMixture,
+    _collect_sac,
+    _collect_scripted,
+    _load_policy,
+    _no_unknown,
+    _policy_cache_key,
+    quality_schedule,
+)
+from sb3_pref.data.dataset import OfflineDataset
+from sb3_pref.envs.make import canonical_name, env_suite, make_env
+from sb3_pref.utils import DataError
+
+__all__ = [
+    "DEFAULT_EPISODES", "DEFAULT_SAC_STEPS", "PROGRESS_INTERVAL_S", "SCRIPTED_POWER", "SOURCE_KEYWORDS", "SOURCES",
+    "Policy", "ScriptedMixture", "card_path", "collect_dataset", "dataset_card", "dataset_path", "format_card",
+    "quality_schedule", "rollout", "write_card",
+]  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------------- entry point
+def _check_sizes(n_episodes: Any, n_steps: Any) -> None:
+    if n_episodes is not None and n_steps is not None:
+        raise ValueError("give n_episodes or n_steps, not both")
+    for name, value in (("n_episodes", n_episodes), ("n_steps", n_steps)):
+        if value is not None and (not isinstance(value, (int, np.integer)) or value < 1):
+            raise DataError(f"must be a positive integer, got {value!r}", field=name)
+
+def _check_runs(runs: Any, source: str) -> int:
+    if isinstance(runs, bool) or not isinstance(runs, (int, np.integer)) or runs < 1:
+        raise DataError(f"must be a positive integer, got {runs!r}", field="runs")
+    if runs > 1 and source != "sac":
+        raise DataError(f"only applies to source 'sac', not {source!r}", field="runs")
+    return int(runs)
+
+def _concatenate_runs(
+    env_name: str, path: Path, runs: int, seed: int, n_episodes: int | None, n_steps: int | None, progress: bool,
+    env_kwargs: dict[str, Any], verbose: bool, kw: dict[str, Any],
+) -> OfflineDataset:
+    """``runs`` SAC runs (seeds ``seed``, ``seed + 1``, ...), their buffers one after another (LiRE's datasets: 3
+    SAC runs per task). Each run is a cached dataset of its own, so a killed collection restarts at the run it was
+    in, and the same seeds give the same bytes."""
+    start = time.perf_counter()
+    parts = []
+    for k in range(runs):
+        if verbose:
+            print(f"SAC run {k + 1}/{runs} (seed {seed + k})")
+        parts.append(collect_dataset(env_name, "sac", n_episodes, n_steps, seed + k, progress=progress,
+                                     env_kwargs=env_kwargs, verbose=verbose, **kw))  # fmt: skip
+    metadata = {k: v for k, v in parts[0].metadata.items() if k not in ("name", "seed", "params")}
+    metadata.update(name=path.stem, seed=seed, run_seeds=[seed + k for k in range(runs)],
+                    params={"runs": [p.metadata["params"] for p in parts]})  # fmt: skip
+    return _save(OfflineDataset.concatenate(parts, metadata), path, start, verbose, f" ({runs} SAC runs)")
+
+def _save(dataset: OfflineDataset, path: Path, start: float, verbose: bool, what: str = "") -> OfflineDataset:
+    dataset.save(path, force=True)
+    # The time goes into the card, not the .npz: the same seed gives the same bytes.
+    write_card(dataset, path, collect_seconds=round(time.perf_counter() - start, 1))
+    if verbose:
+        print(f"Saved dataset {path}{what}")
+        print(format_card(dataset_card(dataset)))
+    return dataset
+
+def collect_dataset(
+    env_name: str,
+    source: str | None = None,
+    n_episodes: int | None = None,
+    n_steps: int | None = None,
+    seed: int = 0,
+    out: str | os.PathLike | None = None,
+    force: bool = False,
+    progress: bool = True,
+    *,
+    policy: Any = None,
+    deterministic: bool = False,
+    env_kwargs: dict[str, Any] | None = None,
+    verbose: bool = True,
+    **kw: Any,
+) -> OfflineDataset:
+    """Collect (or load from the cache) an offline dataset of ``env_name``.
+
+    :param source: ``"scripted"`` (MetaWorld default), ``"sac"`` (default elsewhere) or ``"policy"``.
+    :param n_episodes: number of whole episodes (scripted default 300, policy 100); or give ``n_steps``
+        (sac default 100,000; scripted/policy round up to whole episodes).
+    :param seed: seeds the env, the mixture/SAC/policy RNGs: the same seed gives identical arrays.
+    :param out: write here instead of the cache; an existing file raises ``FileExistsError`` unless ``force``.
+    :param force: collect again and overwrite.
+    :param policy: for ``source="policy"``: ``"random"``, a path to an SB3 zip, a loaded model or a callable.
+    :param deterministic: for SB3 policies, roll out deterministic actions.
+    :param env_kwargs: passed to ``make_env`` (e.g. ``max_episode_steps``, ``obs_order``).
+    :param kw: ``scripted``: ``bias, novice, chunk, noise_min, noise_max, correlation`` (``ScriptedMixture``) and
+        ``jitter, power`` (``quality_schedule``); ``sac``: ``sac_kwargs`` (passed to ``SAC``), ``until_success``
+        (stop once the last ``success_window`` episodes, default 10, succeed at this fraction; ``n_steps`` is then
+        the cap: LiRE's "SAC replay buffer up to ~50 % success") and ``keep_last`` (keep the newest whole episodes
+        holding at most this many transitions, as a FIFO replay buffer of that size would) and ``runs`` (this many
+        SAC runs, seeds ``seed``, ``seed + 1``, ..., each of ``n_steps`` and cached on its own, their buffers
+        concatenated in seed order as LiRE's files hold 3 runs; ``force`` rewrites the output, not the cached runs)
+        and ``torch_threads`` (SAC's torch threads, default 1: the buffer depends on the thread count, so a fixed
+        count makes it the seed's on any machine; restored afterwards; None keeps the caller's).
+    """
+    suite = env_suite(env_name)
+    env_name_c = canonical_name(env_name)
+    if source is None:
+        source = "scripted" if suite == "metaworld" else "sac"
+    if source not in SOURCES:
+        raise DataError(f"unknown source {source!r}; expected one of {SOURCES}", field="source")
+    _check_sizes(n_episodes, n_steps)
+    if n_episodes is None and n_steps is None:
+        if source == "sac":
+            n_steps = DEFAULT_SAC_STEPS
+        else:
+            n_episodes = DEFAULT_EPISODES[source]
+    runs = _check_runs(kw.pop("runs", 1), source)
+    env_kwargs = dict(env_kwargs or {})
+    policy_key = _policy_cache_key(policy) if source == "policy" else None
+    extra = {
+        k: v
+        for k, v in {
+            **kw,
+            "runs": runs if runs > 1 else None,
+            "env_kwargs": env_kwargs,
+            "policy": None if policy_key == "random" else policy_key,
+            "deterministic": deterministic if source == "policy" else None,
+        }.items()
+        if v
+    }
+
+    if out is not None:
+        path = Path(out)
+        if path.suffix != ".npz":
+            path = path.with_name(path.name + ".npz")
+        if path.exists() and not force:
+            raise FileExistsError(f"{path} already exists; pass force=True (--force on the command line) to overwrite it")
+    else:
+        if source == "policy" and policy_key is None:
+            raise DataError("a policy object cannot be cached; pass out=PATH", field="policy")
+        path = dataset_path(env_name_c, source, n_episodes, n_steps, seed, extra)
+        if path.exists() and not force:
+            dataset = OfflineDataset.load(path)
+            if verbose:
+                print(f"Loaded cached dataset {path}")
+                print(format_card(dataset_card(dataset)))
+            return dataset
+
+    if runs > 1:
+        return _concatenate_runs(env_name, path, runs, seed, n_episodes, n_steps, progress, env_kwargs, verbose, kw)
+    start = time.perf_counter()
+    env = make_env(env_name, seed=seed, **env_kwargs)
+    flattened = not isinstance(env.observation_space, gym.spaces.Box)
+    if flattened:
+        # Dict observations (e.g. gymnasium-robotics goal envs) are stored flat, in gymnasium's key order.
+        env = gym.wrappers.FlattenObservation(env)
+    env, state_recorder = _PhysicsStateRecorder.wrap(env, suite)
+    try:
+        if source == "scripted":
+            episodes, params = _collect_scripted(env_name_c, env, n_episodes, n_steps, seed, progress, kw)
+        elif source == "sac":
+            steps = n_steps if n_steps is not None else n_episodes * _episode_steps(env)  # type: ignore[operator]
+            episodes, params = _collect_sac(env, steps, seed, progress, kw)
+        else:
+            _no_unknown(kw, "policy")
+            act, name = _load_policy(policy, env, seed, deterministic)
+            episodes = rollout(
+                env, act, n_episodes=n_episodes, n_steps=n_steps, progress=progress, desc=f"policy {env_name_c}"
+            )
+            params = {"policy": name, "deterministic": deterministic}
+        obs_keys = env.get_wrapper_attr("obs_keys") if env.has_wrapper_attr("obs_keys") else None
+        episode_steps = _episode_steps(env)
+        physics_meta = _PhysicsStateRecorder.attach_to(state_recorder, episodes)
+    finally:
+        env.close()
+
+    metadata: dict[str, Any] = {
+        "name": path.stem,
+        "env": env_name_c,
+        "suite": suite,
+        "source": source,
+        "seed": seed,
+        "n_episodes": n_episodes,
+        "n_steps": n_steps,
+        "max_episode_steps": episode_steps,
+        "env_kwargs": env_kwargs,
+        "params": params,
+        "sb3_pref_version": sb3_pref.__version__,
+    }
+    if flattened:
+        metadata["obs_flattened"] = True
+    metadata.update(physics_meta)  # {"physics_state": layout} where the states were recorded
+    if obs_keys is not None:
+        metadata["obs_order"] = env_kwargs.get("obs_order", "dm_control")
+        metadata["obs_keys"] = [[k, n] for k, n in obs_keys]
+    return _save(OfflineDataset.from_episodes(episodes, metadata=metadata), path, start, verbose)

@@ -1,0 +1,329 @@
+"""The sources of a dataset: ``scripted`` (MetaWorld's experts mixed with novice behaviour, ``ScriptedMixture``),
+``sac`` (SB3 SAC's replay buffer) and ``policy`` (an SB3 model zip, a loaded model, or ``"random"``)."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from sb3_pref.data.collect.rollouts import Policy, _episode_steps, _progress_bar, _Recorder, rollout
+from sb3_pref.envs.make import canonical_name, env_suite
+from sb3_pref.utils import DataError
+
+
+SOURCES = ("scripted", "sac", "policy")
+
+# Default sizes (see docs/datasets.md for why).
+DEFAULT_EPISODES = {"scripted": 300, "policy": 100}
+
+DEFAULT_SAC_STEPS = 100_000
+
+# quality_schedule's ``power`` per MetaWorld task, calibrated so that 20-40 % of the episodes succeed
+# (measured in docs/datasets.md); tasks not listed use 1.0 (quality rising linearly).
+SCRIPTED_POWER = {
+    "box-close": 0.6,
+    "button-press-topdown": 2.0,
+    "button-press-topdown-wall": 2.0,
+    "dial-turn": 0.7,
+    "sweep": 0.6,
+    "sweep-into": 0.7,
+    "drawer-open": 1.3,
+    "lever-pull": 0.7,
+}
+
+# ---------------------------------------------------------------------------------------------- scripted
+def quality_schedule(n_episodes: int, rng: np.random.Generator, jitter: float = 0.15, power: float = 1.0) -> np.ndarray:
+    """Per-episode quality in [0, 1]: rises linearly over the dataset (``t ** power``) plus Gaussian jitter,
+    as the episodes of a learning agent's replay buffer get better over time."""
+    t = np.linspace(0.0, 1.0, n_episodes) if n_episodes > 1 else np.ones(1)
+    return np.clip(t**power + rng.normal(0.0, jitter, n_episodes), 0.0, 1.0)
+
+class ScriptedMixture:
+    """A MetaWorld expert degraded by a quality ``q`` in [0, 1] (``q = 1``: the expert with small noise).
+
+    Three kinds of mistakes, all scaled by ``1 - q``:
+
+    - a hand-position bias, fixed for the episode, in what the expert sees (``bias * (1 - q)`` metres, per axis):
+      the expert confidently aims next to the object or goal, as a half-trained policy does;
+    - novice chunks: each ``chunk`` steps, with probability ``novice * (1 - q)`` the actions are temporally
+      correlated random actions instead of the expert's;
+    - Gaussian action noise with standard deviation ``noise_min + (noise_max - noise_min) * (1 - q)``.
+    """
+
+    def __init__(
+        self,
+        task: str,
+        rng: np.random.Generator,
+        bias: float = 0.1,
+        novice: float = 0.8,
+        chunk: int = 25,
+        noise_min: float = 0.1,
+        noise_max: float = 0.5,
+        correlation: float = 0.9,
+    ):
+        import warnings
+
+        from metaworld.policies import ENV_POLICY_MAP
+
+        # MetaWorld warns that its experts' gains exceed the [-1, 1] action range; actions are clipped anyway.
+        warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high", category=UserWarning)
+        key = task if task.endswith("-v3") else task + "-v3"
+        if key not in ENV_POLICY_MAP:
+            raise DataError(f"MetaWorld has no scripted expert for {task!r}", field="env")
+        self.expert = ENV_POLICY_MAP[key]()
+        self.rng = rng
+        self.bias, self.novice, self.chunk = bias, novice, chunk
+        self.noise_min, self.noise_max, self.correlation = noise_min, noise_max, correlation
+        self.begin_episode(1.0)
+
+    def begin_episode(self, quality: float) -> None:
+        self.quality = float(quality)
+        self.offset = self.rng.normal(0.0, self.bias * (1.0 - self.quality), 3)
+        self.t = 0
+        self.in_novice = False
+        self.novice_action = self.rng.uniform(-1.0, 1.0, 4)
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        bad = 1.0 - self.quality
+        if self.t % self.chunk == 0:
+            self.in_novice = bool(self.rng.random() < self.novice * bad)
+        self.t += 1
+        if self.in_novice:
+            c = self.correlation
+            self.novice_action = c * self.novice_action + np.sqrt(1 - c * c) * self.rng.normal(0.0, 1.0, 4)
+            action = self.novice_action
+        else:
+            seen = np.asarray(obs, dtype=np.float64).copy()
+            seen[0:3] += self.offset
+            seen[18:21] += self.offset
+            action = self.expert.get_action(seen)
+        sigma = self.noise_min + (self.noise_max - self.noise_min) * bad
+        return np.clip(action + self.rng.normal(0.0, sigma, 4), -1.0, 1.0).astype(np.float32)
+
+# ---------------------------------------------------------------------------------------------- sources
+def _collect_scripted(
+    env_name: str, env: gym.Env, n_episodes: int | None, n_steps: int | None, seed: int, progress: bool, kw: dict[str, Any]
+) -> tuple[list[dict[str, np.ndarray]], dict[str, Any]]:
+    if env_suite(env_name) != "metaworld":
+        raise DataError(
+            f"source 'scripted' needs a MetaWorld task (scripted experts); {env_name!r} is not one; "
+            "use source='sac' or 'policy'",
+            field="source",
+        )
+    rng = np.random.default_rng(seed)
+    sched = {"jitter": 0.15, "power": SCRIPTED_POWER.get(env_name, 1.0)}
+    sched.update({k: kw.pop(k) for k in ("jitter", "power") if k in kw})
+    mix_keys = ("bias", "novice", "chunk", "noise_min", "noise_max", "correlation")
+    mix_kw = {k: kw.pop(k) for k in mix_keys if k in kw}
+    _no_unknown(kw, "scripted")
+    mixture = ScriptedMixture(canonical_name(env_name), rng, **mix_kw)
+    n_eps = n_episodes if n_episodes is not None else -(-n_steps // _episode_steps(env))  # type: ignore[operator]
+    quality = quality_schedule(n_eps, rng, **sched)
+    episodes = rollout(
+        env,
+        mixture,
+        n_episodes=n_eps,
+        begin_episode=lambda i: mixture.begin_episode(quality[i]),
+        progress=progress,
+        desc=f"scripted {env_name}",
+    )
+    params = {
+        "schedule": sched,
+        "mixture": {k: getattr(mixture, k) for k in mix_keys},
+        "quality": [round(float(q), 4) for q in quality],
+    }
+    return episodes, params
+
+def _collect_sac(
+    env: gym.Env, n_steps: int, seed: int, progress: bool, kw: dict[str, Any]
+) -> tuple[list[dict[str, np.ndarray]], dict[str, Any]]:
+    import torch
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.callbacks import CallbackList
+
+    sac_kw = dict(kw.pop("sac_kwargs", None) or {})
+    until_success = kw.pop("until_success", None)
+    window = kw.pop("success_window", 10)
+    keep_last = kw.pop("keep_last", None)
+    threads = kw.pop("torch_threads", 1)
+    _no_unknown(kw, "sac")
+    if until_success is not None and not (isinstance(until_success, (int, float)) and 0.0 < until_success <= 1.0):
+        raise DataError(f"must be a success fraction in (0, 1], got {until_success!r}", field="until_success")
+    for name, value in (("success_window", window), ("keep_last", keep_last), ("torch_threads", threads)):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1):
+            raise DataError(f"must be a positive integer, got {value!r}", field=name)
+    sac_kw.setdefault("learning_starts", min(1000, max(1, n_steps // 10)))
+    sac_kw.setdefault("buffer_size", max(n_steps, 1))
+    sac_kw.setdefault("device", "cpu")
+    recorder = _Recorder(env)
+    # The buffer is a function of the seed only at a fixed torch thread count: matmuls split their sums by thread,
+    # so SAC's first updates differ in the last bits and its episodes part (walker-walk, 1 against 2 threads: from
+    # step 403 on; the same count twice: the same bytes).
+    threads_before = torch.get_num_threads()
+    if threads is not None:  # None: the caller's count, as it stands
+        torch.set_num_threads(int(threads))
+    # Our own bar, not SB3's progress_bar=True (rich, which shows nothing when stderr is not a terminal).
+    bar = _progress_bar(n_steps, f"sac {_env_id(env)}", progress, unit="step")
+    try:
+        model = SAC("MlpPolicy", recorder, seed=seed, verbose=0, **sac_kw)
+        callbacks = [_sac_progress_callback(bar, recorder)] if progress else []
+        stop = None
+        if until_success is not None:
+            stop = _stop_at_success(recorder, float(until_success), int(window))
+            callbacks.append(stop)
+        model.learn(total_timesteps=n_steps, callback=CallbackList(callbacks) if callbacks else None)
+    finally:
+        bar.close()
+        torch.set_num_threads(threads_before)
+    params: dict[str, Any] = {
+        "sac": {k: (v if isinstance(v, (int, float, str, bool)) or v is None else str(v)) for k, v in sac_kw.items()},
+        "torch_threads": int(threads if threads is not None else threads_before),
+    }
+    episodes = recorder.finished_episodes()
+    if stop is not None:
+        params["until_success"] = {"target": float(until_success), "window": int(window), "reached": stop.reached,
+                                   "stopped_at_step": int(model.num_timesteps)}  # fmt: skip
+    if keep_last is not None:  # the newest whole episodes holding at most keep_last transitions (a FIFO buffer's)
+        total, first = 0, len(episodes)
+        while first > 0 and total + len(episodes[first - 1]["rewards"]) <= keep_last:
+            first -= 1
+            total += len(episodes[first]["rewards"])
+        episodes = episodes[first:]
+        params["keep_last"] = int(keep_last)
+        if not episodes:
+            raise DataError(f"keeps no whole episode (episodes are longer than {keep_last} steps)", field="keep_last")
+    return episodes, params
+
+def _stop_at_success(recorder: _Recorder, target: float, window: int) -> Any:
+    """An SB3 callback that stops SAC once the success fraction of its last ``window`` finished episodes reaches
+    ``target`` (LiRE's datasets: SAC's replay buffer up to a medium success rate). ``reached`` says whether it did."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class StopAtSuccess(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__(verbose=0)
+            self.reached = False
+
+        def _on_step(self) -> bool:
+            dones = self.locals.get("dones")
+            if dones is None or not np.any(dones):
+                return True
+            ended = recorder.episodes[:-1]  # the VecEnv has reset: the last episode is the new one
+            if len(ended) < window:
+                return True
+            recent = [any(ep["successes"]) for ep in ended[-window:]]
+            self.reached = float(np.mean(recent)) >= target
+            return not self.reached
+
+    return StopAtSuccess()
+
+def _env_id(env: gym.Env) -> str:
+    return env.spec.id if env.spec is not None else type(env.unwrapped).__name__
+
+def _sac_progress_callback(bar: Any, recorder: _Recorder) -> Any:
+    """An SB3 callback that moves ``bar`` one step per environment step, with the number of finished episodes and
+    their success fraction as its postfix. It reads what the recorder holds and draws no random numbers, so the
+    collected dataset does not depend on whether the bar is shown."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class SACProgress(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__(verbose=0)
+            self.n_episodes = self.n_success = 0
+
+        def _on_step(self) -> bool:
+            dones = self.locals.get("dones")
+            if dones is not None and np.any(dones):
+                # SB3's VecEnv has already reset the env: the recorder's last episode is the new one
+                ended = recorder.episodes[self.n_episodes : len(recorder.episodes) - 1]
+                self.n_episodes += len(ended)
+                self.n_success += sum(any(ep["successes"]) for ep in ended)
+                bar.set_postfix(episodes=self.n_episodes, success=f"{self.n_success / self.n_episodes:.2f}",
+                                refresh=False)  # fmt: skip
+            bar.update(self.training_env.num_envs if self.training_env is not None else 1)
+            return True
+
+    return SACProgress()
+
+def _load_policy(policy: Any, env: gym.Env, seed: int, deterministic: bool) -> tuple[Policy, str]:
+    if policy is None or (isinstance(policy, str) and policy == "random"):
+        space = env.action_space
+        space.seed(seed)
+        return (lambda obs: space.sample()), "random"
+    if isinstance(policy, (str, os.PathLike)):
+        model, name = _load_sb3_model(Path(policy)), Path(policy).stem
+    elif hasattr(policy, "predict"):
+        model, name = policy, type(policy).__name__
+    elif callable(policy):
+        return policy, getattr(policy, "__name__", type(policy).__name__)
+    else:
+        raise DataError(
+            f"policy must be 'random', a path to an SB3 .zip, a model or a callable; got {policy!r}", field="policy"
+        )
+    if hasattr(model, "set_random_seed"):
+        model.set_random_seed(seed)
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        return model.predict(obs, deterministic=deterministic)[0]
+
+    return act, name
+
+def _load_sb3_model(path: Path) -> Any:
+    """Load an SB3 zip with the algorithm class its policy class belongs to, else try the common ones."""
+    import importlib
+
+    from stable_baselines3.common.save_util import load_from_zip_file
+
+    if not path.exists():
+        raise FileNotFoundError(f"policy file {path} not found")
+    candidates: list[Any] = []
+    try:
+        data, _, _ = load_from_zip_file(path, device="cpu", load_data=True)
+        module = getattr((data or {}).get("policy_class"), "__module__", "")
+        package = module.rsplit(".", 1)[0] if module.endswith(".policies") else ""
+        if package:
+            mod = importlib.import_module(package)
+            candidates += [getattr(mod, n) for n in dir(mod) if n.upper() == package.rsplit(".", 1)[-1].upper()]
+    except Exception as exc:  # fall back to trying each algorithm below
+        first_error: Exception | None = exc
+    else:
+        first_error = None
+    import stable_baselines3 as sb3
+
+    candidates += [getattr(sb3, n) for n in ("SAC", "TD3", "PPO", "A2C", "DDPG", "DQN")]
+    errors = []
+    for cls in candidates:
+        try:
+            return cls.load(path, device="cpu")
+        except Exception as exc:
+            errors.append(f"{cls.__name__}: {exc}")
+    detail = "; ".join(errors[:3]) or str(first_error)
+    raise DataError(f"cannot load an SB3 model from this file ({detail})", path, "policy")
+
+def _policy_cache_key(policy: Any) -> str | None:
+    """``"random"``, or a zip's path and content hash (a retrained zip is a new dataset); None for objects."""
+    if policy is None or (isinstance(policy, str) and policy == "random"):
+        return "random"
+    if isinstance(policy, (str, os.PathLike)):
+        path = Path(policy)
+        if not path.exists():
+            raise FileNotFoundError(f"policy file {path} not found")
+        return f"{path.resolve()}#{hashlib.sha1(path.read_bytes()).hexdigest()[:12]}"
+    return None
+
+# The source-specific keywords of collect_dataset (**kw), per source: the config checks them before any stage.
+SOURCE_KEYWORDS: dict[str, tuple[str, ...]] = {
+    "scripted": ("jitter", "power", "bias", "novice", "chunk", "noise_min", "noise_max", "correlation"),
+    "sac": ("sac_kwargs",),
+    "policy": (),
+}
+
+def _no_unknown(kw: dict[str, Any], source: str) -> None:
+    if kw:
+        raise TypeError(f"collect_dataset(source={source!r}) got unexpected keyword arguments {sorted(kw)}")
