@@ -602,7 +602,7 @@ def test_zero_reward_zeroes_only_the_rewards_and_reuses_finished_runs(tmp_path, 
     (source / "config.yml").write_text(yaml.safe_dump({"env": "toy-env", "dataset": str(ds.save(tmp_path / "toy.npz"))}))
     trained = []
 
-    def fake_run(cmd, stdout, stderr):  # stands in for zoo_cli: records the command, writes what a run writes
+    def fake_run(cmd, stdout, stderr):  # stands in for sb3_pref.commands.train: records the command, writes what a run writes
         trained.append(cmd)
         folder = Path(cmd[cmd.index("-f") + 1]) / "iql" / "toy-env_1"
         folder.mkdir(parents=True)
