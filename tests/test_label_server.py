@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from sb3_pref.commands import label as label_cli
 from sb3_pref.data import PreferenceDataset
 from sb3_pref.label import LabelServer, LabelSession, LabelStore, log_path_for
-from sb3_pref.label import cli as label_cli
 from sb3_pref.utils import DataError
 
 from conftest import LabelProcess, http_request as request, random_walk_dataset

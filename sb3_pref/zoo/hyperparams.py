@@ -17,8 +17,7 @@ import yaml
 from sb3_pref.algos import ALGOS, learns_from_preferences
 from sb3_pref.augment import AUGMENTERS
 from sb3_pref.data.collect import collect_dataset
-from sb3_pref.envs import make as make_module
-from sb3_pref.envs.make import env_suite, make_env
+from sb3_pref.envs.make import canonical_name, env_suite, make_env
 from sb3_pref.evaluation import default_n_envs
 from sb3_pref.pipeline import config as cfg
 from sb3_pref.pipeline.config import ConfigError, parameters, suggest
@@ -294,11 +293,8 @@ def eval_policy_kwargs(value: Any, algo: str = "iql") -> dict[str, Any]:
 
 
 def _canonical_env(env: str) -> str:
-    canonical = getattr(make_module, "canonical_name", None)
-    if canonical is None:
-        return env
     try:
-        name = str(canonical(env))
+        name = str(canonical_name(env))
     except Exception:
         return env
     return re.sub(r"-v\d+$", "", name) if name.endswith("-v3") else name
