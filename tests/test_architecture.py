@@ -1,5 +1,6 @@
 """Import direction (docs/architecture.md, "Import direction"): no import cycle between the modules of
-``sb3_pref``, and a module imports only from its own layer or lower ones.
+``sb3_pref``, a module imports only from its own layer or lower ones, and it imports the package's modules at module
+level (a function imports only optional third-party dependencies).
 
 Every module under ``sb3_pref/`` is parsed with ``ast`` (nothing is imported). An import is any ``import`` or
 ``from ... import`` statement anywhere in the file, module level or inside a function, absolute or relative, plus
@@ -196,6 +197,27 @@ def test_algorithms_import_each_other_only_where_one_extends_another(graph):
     assert not bad, "shared pieces go to sb3_pref/algos/common.py or preference_common.py:\n" + "\n".join(bad)
 
 
+def function_level_imports(source: str) -> list[tuple[str, int]]:
+    """``(module, line)`` of every ``import`` of a ``sb3_pref`` module (absolute or relative) inside a function."""
+    found = []
+    for fn in ast.walk(ast.parse(source)):
+        if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            for node in ast.walk(fn):
+                if isinstance(node, ast.ImportFrom) and (node.level or (node.module or "").split(".")[0] == PACKAGE):
+                    found.append(("." * node.level + (node.module or ""), node.lineno))
+                elif isinstance(node, ast.Import):
+                    found += [(a.name, node.lineno) for a in node.names if a.name.split(".")[0] == PACKAGE]
+    return found
+
+
+def test_package_imports_sit_at_module_level():
+    """A function imports only optional third-party dependencies (minari, h5py, optuna, ...), never a module of the
+    package: the import graph is then what a reader sees at the top of each file."""
+    bad = [f"{module}, line {line}, imports {name}" for module, path in module_files().items()
+           for name, line in function_level_imports(path.read_text())]  # fmt: skip
+    assert not bad, "move these imports to the top of the module:\n" + "\n".join(bad)
+
+
 # ---------------------------------------------------------------------- the checker itself
 def test_find_cycle_reports_a_hand_made_cycle():
     assert find_cycle({"a": ["b"], "b": ["c"], "c": []}) is None
@@ -220,6 +242,12 @@ def test_parser_sees_function_level_relative_and_lazy_imports(tmp_path):
     assert g["sb3_pref.data.teacher"] == {"sb3_pref.data.dataset": 1, "sb3_pref.data": 2}
     assert g["sb3_pref.top"] == {"sb3_pref.data": 1}  # a name from a package's __init__
     assert find_cycle(g) == ["sb3_pref.data.dataset", "sb3_pref.data.importers", "sb3_pref.data.dataset"]
+
+
+def test_function_level_imports_are_found():
+    source = "import os\nfrom sb3_pref import utils\ndef f():\n    import json\n    from sb3_pref.data import x\n" \
+        "    from . import y\n    import sb3_pref.envs\n"
+    assert function_level_imports(source) == [("sb3_pref.data", 5), (".", 6), ("sb3_pref.envs", 7)]
 
 
 def test_layer_rule_flags_an_upward_import():
