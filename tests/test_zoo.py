@@ -644,14 +644,14 @@ def test_hyperparameter_resolution_order(tmp_path):
     assert run.algo.n_timesteps == 77 and run.pipeline.reward.normalize == "minmax"
     assert hyperparams.eval_policy_kwargs(run.algo.policy_kwargs) == {"net_arch": [64, 64]}
     config = run.to_dict()
-    assert (
-        hyperparams.parse_value("1e-3") == 1e-3 and hyperparams.parse_value("null") is None and hyperparams.parse_value("[1, 2]") == [1, 2]
-    )
+    parse = hyperparams.parse_value
+    assert parse("1e-3") == 1e-3 and parse("null") is None and parse("[1, 2]") == [1, 2]
     # As in rl-zoo, a bare key the algorithm has is the algorithm's; one only the models share is ambiguous.
     bare = hyperparams.apply_overrides(config, ["batch_size:64", "learning_rate:1e-3"])
     assert bare["iql"]["batch_size"] == 64 and bare["iql"]["learning_rate"] == 1e-3
     assert bare["score"]["batch_size"] == config["score"]["batch_size"] == 32
-    with pytest.raises(hyperparams.ConfigError, match=r"hyperparameter 'n_members' is in several sections \['score', 'reward'\]"):
+    several = r"hyperparameter 'n_members' is in several sections \['score', 'reward'\]"
+    with pytest.raises(hyperparams.ConfigError, match=several):
         hyperparams.apply_overrides(config, ["n_members:5"])
     with pytest.raises(
         hyperparams.ConfigError, match=r"unknown hyperparameter section 'augmentaton' in 'augmentaton\.z:1'; did you mean"

@@ -9,7 +9,10 @@ from sb3_pref.zoo.benchmark import BUILTIN_ORDER, DEFAULT_BOOTSTRAP_REPS, run
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="zoo/benchmark.py", description="Benchmark grid: tasks x methods x seeds through sb3-pref train, then tables and figures.")
+    p = argparse.ArgumentParser(
+        prog="zoo/benchmark.py",
+        description="Benchmark grid: tasks x methods x seeds through sb3-pref train, then tables and figures.",
+    )
     add_arguments(p)
     return p
 

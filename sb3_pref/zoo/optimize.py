@@ -92,8 +92,9 @@ def _metric(summary_or_scores: dict[str, Any]) -> float:
 
 
 def optimize(args: argparse.Namespace, resolve_config: Callable[..., Any], run: Callable[..., int]) -> int:
-    """Run the study; returns 0. ``resolve_config`` and ``run`` are the zoo's (``sb3_pref.zoo.hyperparams``, ``Experiment``): the base config
-    (yml, -conf, -params, flags) is checked before any trial, and each trial is one ``run``."""
+    """Run the study; returns 0. ``resolve_config`` and ``run`` are the zoo's (``sb3_pref.zoo.hyperparams``,
+    ``sb3_pref.zoo.experiment.Experiment``): the base config (yml, -conf, -params, flags) is checked before any
+    trial, and each trial is one ``run``."""
     try:
         import optuna
     except ImportError as exc:

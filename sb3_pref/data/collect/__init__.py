@@ -8,8 +8,8 @@ Sources:
 - ``policy``: roll out an SB3 model zip, an already loaded model, or ``"random"``.
 
 The package: ``rollouts`` (episodes of a policy, the recorders), ``sources`` (scripted, sac, policy) and
-``cache`` (the cached files and their cards). Datasets are cached under ``<data_root>/datasets/<env>/<source>-e<episodes>-s<seed>.npz`` with a dataset card
-(``.card.json``) next to them.
+``cache`` (the cached files and their cards). Datasets are cached under
+``<data_root>/datasets/<env>/<source>-e<episodes>-s<seed>.npz`` with a dataset card (``.card.json``) next to them.
 """
 
 from __future__ import annotations
