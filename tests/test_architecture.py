@@ -1,5 +1,6 @@
 """Import direction (docs/architecture.md, "Import direction"): no import cycle between the modules of
-``sb3_pref``, and a module imports only from its own layer or lower ones.
+``sb3_pref``, a module imports only from its own layer or lower ones, and it imports the package's modules at module
+level (a function imports only optional third-party dependencies).
 
 Every module under ``sb3_pref/`` is parsed with ``ast`` (nothing is imported). An import is any ``import`` or
 ``from ... import`` statement anywhere in the file, module level or inside a function, absolute or relative, plus
@@ -19,27 +20,27 @@ import pytest
 PACKAGE = "sb3_pref"
 ROOT = Path(__file__).resolve().parents[1] / PACKAGE
 
-# Lowest first. A module belongs to the layer of the longest prefix that names it (``sb3_pref.data.collect`` is in
-# "collection", the rest of ``sb3_pref.data`` in "data"); it may import modules of its own layer and lower ones.
+# Lowest first (docs/architecture.md). A module belongs to the layer of the longest prefix that names it
+# (``sb3_pref.data.collect`` is in "collection", the rest of ``sb3_pref.data`` in "data"); it may import modules of
+# its own layer and lower ones.
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
     # the root package holds __version__ and a table of lazily imported names; it imports no stage
     ("base", ("sb3_pref", "sb3_pref.utils", "sb3_pref.precision", "sb3_pref.registry")),
+    # datasets, their readers, preference pairs, the scripted teacher
     ("data", ("sb3_pref.data",)),
+    # reward models fit on data
     ("reward", ("sb3_pref.reward",)),
-    # LearnedRewardWrapper relabels with a reward model: above reward
+    # make_env, MuJoCo state access, and the wrappers (LearnedRewardWrapper relabels with a reward model)
     ("envs", ("sb3_pref.envs",)),
-    # rolling policies out in environments to make datasets: above envs
+    # rolling policies out in environments to make datasets: data's collectors, above envs
     ("collection", ("sb3_pref.data.collect",)),
-    ("augment", ("sb3_pref.augment",)),
-    ("algos", ("sb3_pref.algos",)),
-    ("evaluation", ("sb3_pref.evaluation",)),
+    ("augment and algos", ("sb3_pref.augment", "sb3_pref.algos")),
+    ("evaluation and label", ("sb3_pref.evaluation", "sb3_pref.label")),
     ("pipeline", ("sb3_pref.pipeline",)),
-    # command lines and the labeling app: may import anything
-    (
-        "interfaces",
-        ("sb3_pref.cli", "sb3_pref.zoo_cli", "sb3_pref.zoo", "sb3_pref.augment.cli", "sb3_pref.data.collect_cli",
-         "sb3_pref.label"),
-    ),
+    # the experiment, its config sections, the search, enjoy, the benchmark
+    ("zoo", ("sb3_pref.zoo",)),
+    # argument parsing only, each command handing over to the layers below
+    ("commands", ("sb3_pref.commands",)),
 ]
 
 # Algorithm packages are siblings; one imports another only where it extends it.
@@ -196,6 +197,27 @@ def test_algorithms_import_each_other_only_where_one_extends_another(graph):
     assert not bad, "shared pieces go to sb3_pref/algos/common.py or preference_common.py:\n" + "\n".join(bad)
 
 
+def function_level_imports(source: str) -> list[tuple[str, int]]:
+    """``(module, line)`` of every ``import`` of a ``sb3_pref`` module (absolute or relative) inside a function."""
+    found = []
+    for fn in ast.walk(ast.parse(source)):
+        if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            for node in ast.walk(fn):
+                if isinstance(node, ast.ImportFrom) and (node.level or (node.module or "").split(".")[0] == PACKAGE):
+                    found.append(("." * node.level + (node.module or ""), node.lineno))
+                elif isinstance(node, ast.Import):
+                    found += [(a.name, node.lineno) for a in node.names if a.name.split(".")[0] == PACKAGE]
+    return found
+
+
+def test_package_imports_sit_at_module_level():
+    """A function imports only optional third-party dependencies (minari, h5py, optuna, ...), never a module of the
+    package: the import graph is then what a reader sees at the top of each file."""
+    bad = [f"{module}, line {line}, imports {name}" for module, path in module_files().items()
+           for name, line in function_level_imports(path.read_text())]  # fmt: skip
+    assert not bad, "move these imports to the top of the module:\n" + "\n".join(bad)
+
+
 # ---------------------------------------------------------------------- the checker itself
 def test_find_cycle_reports_a_hand_made_cycle():
     assert find_cycle({"a": ["b"], "b": ["c"], "c": []}) is None
@@ -220,6 +242,12 @@ def test_parser_sees_function_level_relative_and_lazy_imports(tmp_path):
     assert g["sb3_pref.data.teacher"] == {"sb3_pref.data.dataset": 1, "sb3_pref.data": 2}
     assert g["sb3_pref.top"] == {"sb3_pref.data": 1}  # a name from a package's __init__
     assert find_cycle(g) == ["sb3_pref.data.dataset", "sb3_pref.data.importers", "sb3_pref.data.dataset"]
+
+
+def test_function_level_imports_are_found():
+    source = "import os\nfrom sb3_pref import utils\ndef f():\n    import json\n    from sb3_pref.data import x\n" \
+        "    from . import y\n    import sb3_pref.envs\n"
+    assert function_level_imports(source) == [("sb3_pref.data", 5), (".", 6), ("sb3_pref.envs", 7)]
 
 
 def test_layer_rule_flags_an_upward_import():

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from sb3_pref.cli import main
+from sb3_pref.commands.main import main
 from sb3_pref.data.collect import ScriptedMixture, card_path, collect_dataset, rollout
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.envs import make_env
@@ -268,7 +268,7 @@ def test_concatenate_refuses_datasets_of_different_widths():
     ],
 )  # fmt: skip
 def test_sac_stop_options_bad_input(data_root, capsys, argv, message):
-    from sb3_pref.cli import main
+    from sb3_pref.commands.main import main
 
     source = [] if "--source" in argv else ["--source", "sac"]
     assert main(["collect", "--env", "point-reach", "--steps", "50", *source, *argv]) == 2
@@ -303,7 +303,7 @@ def test_progress_prints_lines_when_stderr_is_not_a_terminal(tmp_path, monkeypat
     lines = _lines(stream)
     assert len(lines) == 2 and "3/3" in lines[-1] and "success=0.00" in lines[-1]
 
-    monkeypatch.setattr(collect, "PROGRESS_INTERVAL_S", 0.0)
+    monkeypatch.setattr(collect.rollouts, "PROGRESS_INTERVAL_S", 0.0)
     stream = io.StringIO()
     monkeypatch.setattr("sys.stderr", stream)
     shown = collect_dataset("Pendulum-v1", n_steps=260, seed=0, verbose=False, sac_kwargs=sac, out=tmp_path / "shown.npz")

@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from sb3_pref.commands import label as label_cli
 from sb3_pref.data import PreferenceDataset
 from sb3_pref.label import LabelServer, LabelSession, LabelStore, log_path_for
-from sb3_pref.label import cli as label_cli
 from sb3_pref.utils import DataError
 
 from conftest import LabelProcess, http_request as request, random_walk_dataset
@@ -79,7 +79,7 @@ def no_serving(monkeypatch):
 
 
 def label_main(argv):
-    from sb3_pref.cli import main
+    from sb3_pref.commands.main import main
 
     return main(["label", "--no-browser", *argv])
 

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 from collections.abc import Callable
 
+from sb3_pref.pipeline.config import parameters
 from sb3_pref.utils import DataError
 
 
@@ -54,8 +55,6 @@ SEARCH_SPACE: tuple[Param, ...] = (
 def applicable(space: tuple[Param, ...], config: Any) -> list[tuple[str, Param]]:
     """``(section.key, param)`` for the parameters the run's method takes (no augmentation keys for ``none``, no
     reward keys for IPL/DPPO)."""
-    from sb3_pref.pipeline.config import parameters
-
     algo = config.algo.name
     out = []
     taken = set().union(*(parameters(c) for c in config.pipeline.augmentation.classes()))
@@ -93,8 +92,9 @@ def _metric(summary_or_scores: dict[str, Any]) -> float:
 
 
 def optimize(args: argparse.Namespace, resolve_config: Callable[..., Any], run: Callable[..., int]) -> int:
-    """Run the study; returns 0. ``resolve_config`` and ``run`` are the zoo's (``sb3_pref.zoo_cli``): the base config
-    (yml, -conf, -params, flags) is checked before any trial, and each trial is one ``run``."""
+    """Run the study; returns 0. ``resolve_config`` and ``run`` are the zoo's (``sb3_pref.zoo.hyperparams``,
+    ``sb3_pref.zoo.experiment.Experiment``): the base config (yml, -conf, -params, flags) is checked before any
+    trial, and each trial is one ``run``."""
     try:
         import optuna
     except ImportError as exc:

@@ -1,0 +1,439 @@
+"""``sb3-pref train`` / ``python zoo/train.py``: the whole pipeline and a policy, rl-baselines3-zoo style.
+
+``Experiment`` is rl-zoo's ``ExperimentManager`` for preference-based runs, in named phases::
+
+    read_hyperparameters   the yml files, -params and the flags -> a checked RunConfig; the env is built once
+    build_pipeline         the dataset and the labels, read and checked; the run folder
+    setup_experiment       the pipeline's stages (score, augment, reward, relabel), the training env, the model
+    create_callbacks       the batched evaluator, BatchedEvalCallback, the resume points, checkpoints
+    learn                  the policy's gradient steps
+    save                   the model, then the final evaluation and summary.json
+    optimize               -optimize: an Optuna search over runs instead of one run (sb3_pref.zoo.optimize)
+
+A run goes to ``<log-folder>/<algo>/<env>_<id>/`` (a new id every time; a folder is never overwritten) and holds the
+model zip, ``config.yml`` (the resolved hyperparameters), ``command.txt``, ``evaluations.npz`` (EvalCallback's format),
+``progress.csv`` (SB3 csv logger), the reward model, the labeled and augmented pairs, ``diagnostics.json`` and
+``summary.json``. Every check of the input (algo, env, hyperparameter keys, dataset and feedback file) runs before
+the first long stage.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import shutil
+import socket
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
+from stable_baselines3.common.logger import Logger, make_output_format
+
+from sb3_pref.envs.make import EnvRecipe, make_env
+from sb3_pref.evaluation import BatchedEvalCallback, Evaluator
+from sb3_pref.pipeline import Pipeline, StageResult, detect_feedback_format, wrap_env
+from sb3_pref.pipeline.config import ConfigError, parameters
+from sb3_pref.utils import DataError, data_root
+from sb3_pref.zoo.config import RunConfig
+from sb3_pref.zoo.hyperparams import (
+    _suite,
+    check_algo,
+    check_env,
+    eval_policy_kwargs,
+    load_parts,
+    n_eval_envs,
+    parse_env_kwargs,
+    resolve_config,
+)
+from sb3_pref.zoo.optimize import optimize
+from sb3_pref.zoo.resume import (
+    RESUME_JSON,
+    ResumePoint,
+    cut_progress,
+    make_resume_callback,
+    open_progress,
+    read_resume_point,
+    remove_resume_points,
+    restore_evaluations,
+)
+from sb3_pref.zoo.run_folder import (
+    EVAL_SEED_OFFSET,
+    FINAL_SEED_OFFSET,
+    RUNNING,
+    command_line,
+    new_run_dir,
+    run_argv,
+    run_state,
+    write_json,
+    write_yaml,
+    write_zoo_params,
+)
+
+
+class Experiment:
+    """One zoo run from the command line's arguments (``args``, as ``sb3_pref.commands.train`` parses them).
+
+    :param parser: the parser of those arguments; ``--resume`` parses the run's own command line with it
+    :param after_eval: called as ``after_eval(step, scores)`` after every evaluation; returning False stops training
+    """
+
+    def __init__(self, args: argparse.Namespace, parser: argparse.ArgumentParser, after_eval: Any = None) -> None:
+        self.args = args
+        self.parser = parser
+        self.after_eval = after_eval
+        self.point: ResumePoint | None = None
+        self.config: RunConfig | None = None
+        self.origin = ""
+        self.env_kwargs: dict[str, Any] = {}
+        self.pipeline: Any = None
+        self.feedback_format: str | None = None
+        self.run_dir: Path | None = None
+
+    def log(self, text: str) -> None:
+        if self.args.verbose:
+            print(f"[sb3-pref] {text}", flush=True)
+
+    # ------------------------------------------------------------------------------------------ the phases
+    def run(self) -> int:
+        """Every phase in order (or ``optimize``); writes the run folder; 0 on success."""
+        t_start = time.perf_counter()
+        if getattr(self.args, "resume", None) is not None:
+            self.args, self.point = resume_arguments(self.args, self.parser)
+        elif self.args.env is None:
+            raise ConfigError("the following arguments are required: --env (or --resume RUN_DIR)")
+        # Every check of the input runs before the run folder is made and before any long stage.
+        load_parts(getattr(self.args, "imports", None))
+        if getattr(self.args, "optimize_hyperparameters", False):
+            return self.optimize()
+        self.read_hyperparameters()
+        self.build_pipeline()
+        run_dir = self.run_dir
+        try:
+            model, train_env = self.setup_experiment()
+            evaluator = Evaluator(
+                EnvRecipe(self.args.env, self.config.pipeline.seed + EVAL_SEED_OFFSET, self.env_kwargs),
+                n_envs=n_eval_envs(self.config.eval.n_eval_envs, self.args.env),
+            )  # make_env(...) in the evaluator; its copies (and workers) serve every evaluation and the final one
+            try:
+                callback, eval_callback = self.create_callbacks(model, evaluator)
+                self.learn(model, callback, eval_callback)
+                summary = self.save(model, evaluator)
+            finally:
+                evaluator.close()
+        except BaseException as exc:
+            write_json(run_dir / "failed.json", {"error": f"{type(exc).__name__}: {exc}"})
+            (run_dir / RUNNING).unlink(missing_ok=True)
+            raise
+        summary["total_seconds"] = time.perf_counter() - t_start
+        write_json(run_dir / "summary.json", summary)
+        (run_dir / RUNNING).unlink(missing_ok=True)
+        remove_resume_points(run_dir)
+        success = "n/a" if summary["success_rate"] is None else f"{summary['success_rate']:.3f}"
+        self.log(f"success_rate {success}, mean_return {summary['mean_return']:.2f} -> {run_dir}")
+        return 0
+
+    def read_hyperparameters(self) -> RunConfig:
+        """The run's typed config, checked in full; the flags, the data folder and the env are checked too."""
+        args = self.args
+        self.env_kwargs = parse_env_kwargs(getattr(args, "env_kwargs", None))
+        for flag in ("save_freq", "resume_freq"):
+            value = getattr(args, flag, -1)
+            if value is not None and value != -1 and value < 1:
+                raise ConfigError(f"--{flag.replace('_', '-')} must be a positive integer or -1 (none), got {value}")
+        check_algo(args.algo)
+        self.config, self.origin = resolve_config(args)
+        data_root()  # $SB3_PREF_DATA must be a folder (the dataset and stage cache)
+        check_env(args.env, self.env_kwargs)
+        return self.config
+
+    def build_pipeline(self) -> Any:
+        """The pipeline with its dataset and labels read and checked (a feedback file against the dataset), then
+        the run folder (a new one, or the resumed run's)."""
+        args, pc = self.args, self.config.pipeline
+        if args.dataset is not None and not args.dataset.startswith("minari:") and not Path(args.dataset).exists():
+            raise DataError("dataset file not found", args.dataset)
+        if args.feedback_file is not None:
+            if pc.feedback.query == "oprl" and not pc.ground_truth:
+                raise ConfigError(
+                    "--query oprl selects its own pairs and has the scripted teacher label them; it cannot use "
+                    "--feedback-file"
+                )
+            if pc.uses_teacher and not pc.ground_truth:
+                raise ConfigError(
+                    f"--augment {pc.augmentation.method} spends the label budget on scripted-teacher queries; "
+                    "it cannot use --feedback-file"
+                )
+            self.feedback_format = detect_feedback_format(args.feedback_file, args.trust_pickle)
+        self.pipeline = Pipeline(
+            pc, args.dataset, args.feedback_file, trust_pickle=args.trust_pickle, allow_mismatch=args.allow_mismatch,
+            verbose=args.verbose,
+        )  # fmt: skip
+        self.pipeline.dataset()
+        self.pipeline.labels()  # a feedback file is read and checked against the dataset here
+        if args.feedback_file is not None and pc.ground_truth:
+            self.log("note: --reward gt uses ground-truth rewards; the feedback file is checked, not used")
+        self._open_run_dir()
+        return self.pipeline
+
+    def _open_run_dir(self) -> None:
+        args, point = self.args, self.point
+        owner = {"pid": os.getpid(), "host": socket.gethostname()}
+        if point is not None:  # the run's folder, command and config stay as they are
+            self.run_dir = point.run_dir
+            (self.run_dir / "failed.json").unlink(missing_ok=True)
+            write_json(self.run_dir / RUNNING, owner)
+            self.log(f"resuming {self.run_dir} at step {point.step}")
+            return
+        self.run_dir = new_run_dir(args.log_folder, args.algo, args.env)
+        write_json(self.run_dir / RUNNING, owner)
+        self.log(f"run folder {self.run_dir} (hyperparameters from {self.origin})")
+        (self.run_dir / "command.txt").write_text(command_line(args) + "\n")
+        resolved = {**self.config.to_dict(), "feedback_format": self.feedback_format, "hyperparams_origin": self.origin}
+        if self.env_kwargs:
+            resolved["env_kwargs"] = self.env_kwargs
+        write_yaml(self.run_dir / "config.yml", resolved)
+        write_zoo_params(self.run_dir / args.env, resolved[args.algo], args)
+
+    def setup_experiment(self) -> tuple[Any, Any]:
+        """The pipeline's stages, their outputs in the run folder, the training env and the model (new, or loaded
+        at the resume point)."""
+        args, config, run_dir, point = self.args, self.config, self.run_dir, self.point
+        pc, algo_cfg = config.pipeline, config.algo
+        reward_free = algo_cfg.learns_from_preferences
+        result = self.result = self.pipeline.run("augment" if reward_free else "reward")
+        if reward_free:  # IPL / DPPO learn from the (augmented) pairs; the env carries no learned reward
+            train_env = make_env(args.env, seed=pc.seed, **self.env_kwargs)
+        else:  # the relabel stage
+            train_env = wrap_env(make_env(args.env, seed=pc.seed, **self.env_kwargs), result, verbose=args.verbose)
+        self._save_stage_outputs()
+
+        algo_cls = algo_cfg.algo_class()
+        algo_kwargs = algo_cfg.algo_kwargs()
+        params = parameters(algo_cls)
+        if "n_steps" in params:
+            algo_kwargs["n_steps"] = algo_cfg.n_timesteps
+        if reward_free:
+            algo_kwargs.update(preferences=result.refined, dataset=result.dataset)
+            if "segment_length" in params:
+                algo_kwargs.setdefault("segment_length", pc.feedback.segment_length)
+        if point is None:
+            model = algo_cls(
+                algo_cfg.policy, train_env, seed=pc.seed, device=pc.device, verbose=args.verbose,
+                policy_kwargs=eval_policy_kwargs(algo_cfg.policy_kwargs, args.algo), **algo_kwargs,
+            )  # fmt: skip
+        else:  # weights, optimizer and random streams as at the resume point (OfflineAlgorithm.load)
+            data = {k: algo_kwargs[k] for k in ("preferences", "dataset") if k in algo_kwargs}
+            model = algo_cls.load(point.model, env=train_env, device=pc.device, **data)
+            _restore_losses(model, point, cut_progress(run_dir, point.step))
+        model.set_logger(_logger(args, run_dir, resumed=point is not None))
+        return model, train_env
+
+    def _save_stage_outputs(self) -> None:
+        result, run_dir, pc = self.result, self.run_dir, self.config.pipeline
+        if result.preferences is not None:
+            result.preferences.save(run_dir / "feedback.csv")
+        if result.augmented is not None:
+            result.augmented.save(run_dir / "augmented_preferences.csv")
+        if result.reward_model is not None:
+            result.reward_model.save(run_dir / "reward_model.pt")
+        diagnostics = dict(result.diagnostics)
+        heatmap = diagnostics.get("heatmap")
+        if heatmap and Path(heatmap).exists():
+            shutil.copyfile(heatmap, run_dir / "heatmap.png")
+            diagnostics["heatmap"] = "heatmap.png"
+        diagnostics.update(_model_diagnostics(result))
+        diagnostics["reward_pearson"] = reward_pearson(result)
+        diagnostics.update(
+            {"augment": pc.augmentation.method, "reward": None if pc.reward is None else pc.reward.model,
+             "query": pc.feedback.query, "cache_hits": result.cache_hits, "cache_keys": result.cache_keys,
+             "timings": result.timings}
+        )  # fmt: skip
+        write_json(run_dir / "diagnostics.json", diagnostics)
+        self.diagnostics = diagnostics
+
+    def create_callbacks(self, model: Any, evaluator: Evaluator) -> tuple[Any, Any]:
+        """(the callback ``learn`` gets, the evaluation callback or None). Every evaluation during training plays
+        the same episodes (EVAL_SEED_OFFSET), the final one others (FINAL_SEED_OFFSET)."""
+        args, eval_cfg, point, run_dir = self.args, self.config.eval, self.point, self.run_dir
+        seed = self.config.pipeline.seed
+        eval_freq = eval_cfg.eval_freq if eval_cfg.eval_freq > 0 else -1
+        callbacks: list[Any] = []
+        eval_callback = None
+        if eval_freq > 0:
+            eval_callback = BatchedEvalCallback(
+                evaluator, n_eval_episodes=eval_cfg.eval_episodes, eval_freq=eval_freq,
+                log_path=str(run_dir), deterministic=True, seed=seed + EVAL_SEED_OFFSET, verbose=args.verbose,
+                best_model_save_path=str(run_dir), after_eval=self.after_eval,
+            )  # fmt: skip
+            callbacks.append(eval_callback)
+        resume_freq = eval_freq if getattr(args, "resume_freq", None) is None else args.resume_freq
+        if resume_freq > 0:  # after the evaluation, so that a point taken at an evaluation step holds it
+            start_dir = point.cwd if point is not None else os.getcwd()  # where the command line's paths start
+            callbacks.append(make_resume_callback(run_dir, resume_freq, run_argv(args), start_dir, eval_callback))
+        if getattr(args, "save_freq", -1) and args.save_freq > 0:
+            callbacks.append(CheckpointCallback(args.save_freq, str(run_dir), name_prefix="rl_model", verbose=args.verbose))
+        if point is not None:
+            if eval_callback is not None:
+                for name, values in restore_evaluations(run_dir, point.step).items():
+                    setattr(eval_callback, name, values)
+                eval_callback.best_mean_reward = point.best_mean_reward
+            for cb in callbacks:  # their every-N-steps counters continue from the point
+                cb.n_calls = point.step
+        return (CallbackList(callbacks) if callbacks else None), eval_callback
+
+    def learn(self, model: Any, callback: Any, eval_callback: Any) -> None:
+        args, algo_cfg, point = self.args, self.config.algo, self.point
+        n_timesteps = algo_cfg.n_timesteps
+        done = 0 if point is None else point.step
+        self.log(f"{args.algo}: {n_timesteps - done} gradient steps ...")
+        t0 = time.perf_counter()
+        if point is None:
+            torch.manual_seed(self.config.pipeline.seed)
+        log_interval = max(1, min(algo_cfg.log_interval, n_timesteps))
+        model.learn(total_timesteps=n_timesteps - done, callback=callback, log_interval=log_interval,
+                    progress_bar=args.progress, reset_num_timesteps=point is None)  # fmt: skip
+        if eval_callback is not None and eval_callback.stopped:
+            self.log(f"{args.algo}: stopped after {model.num_timesteps} steps (the search pruned this trial)")
+        self.pipeline.record(StageResult(args.algo, model, time.perf_counter() - t0))
+        self.log(f"{args.algo}: done in {time.perf_counter() - t0:.1f} s")
+
+    def save(self, model: Any, evaluator: Evaluator) -> dict[str, Any]:
+        """The model zip, then the final evaluation; returns the summary."""
+        args, config, point, result = self.args, self.config, self.point, self.result
+        pc, eval_cfg = config.pipeline, config.eval
+        model.save(self.run_dir / f"{args.env}.zip")
+        n_final = eval_cfg.n_final
+        self.log(f"evaluate: {n_final} episodes ...")
+        t0 = time.perf_counter()
+        scores = evaluator.evaluate(model, n_episodes=n_final, seed=pc.seed + FINAL_SEED_OFFSET)
+        success = scores.get("success_rate", float("nan"))
+        self.pipeline.record(StageResult("evaluate", scores, time.perf_counter() - t0))
+        self.log(f"evaluate: done in {time.perf_counter() - t0:.1f} s "
+                 f"(success_rate {success:.3f}, mean_return {scores['mean_return']:.2f})")  # fmt: skip
+        success_rate = float(scores.get("success_rate", float("nan")))
+        if _suite(args.env) == "dmc":  # DMControl defines no success; the paper reports returns
+            success_rate = None
+        diagnostics = self.diagnostics
+        return {
+            "env": args.env, "algo": args.algo, "augment": pc.augmentation.method,
+            "reward": None if pc.reward is None else pc.reward.model, "query": pc.feedback.query, "seed": pc.seed,
+            "n_timesteps": config.algo.n_timesteps, "resumed_at_step": None if point is None else point.step,
+            "success_rate": success_rate, "mean_return": float(scores["mean_return"]),
+            "std_return": float(scores.get("std_return", float("nan"))), "n_eval_episodes": n_final,
+            "agreement": diagnostics.get("agreement"), "kl": diagnostics.get("kl"),
+            "reward_pearson": diagnostics["reward_pearson"], "dataset_fingerprint": self.pipeline.dataset_fp,
+            # what ran, not what was asked: "auto" is bf16 on a CPU with fast bf16 matmuls and fp32 elsewhere
+            "precision": {"reward": getattr(result.reward_model, "precision_", None),
+                          "policy": getattr(model, "precision_", None)},
+            "timings": result.timings,
+        }  # fmt: skip
+
+    def optimize(self) -> int:
+        """``-optimize``: an Optuna search, each trial a run of its own (``sb3_pref.zoo.optimize``)."""
+        return optimize(self.args, resolve_config, self._trial)
+
+    def _trial(self, args: argparse.Namespace, after_eval: Any = None) -> int:
+        return Experiment(args, self.parser, after_eval).run()
+
+
+def run(args: argparse.Namespace, parser: argparse.ArgumentParser, after_eval: Any = None) -> int:
+    """``Experiment(args, parser, after_eval).run()``."""
+    return Experiment(args, parser, after_eval).run()
+
+
+# ---------------------------------------------------------------------------------------------- resuming
+def resume_arguments(
+    args: argparse.Namespace, parser: argparse.ArgumentParser
+) -> tuple[argparse.Namespace, ResumePoint]:
+    """``--resume RUN_DIR``: the arguments of the run's own command line (its ``resume.json``), parsed by ``parser``,
+    with relative paths taken from the directory it started in and the run's ``config.yml`` as ``-conf``; checked
+    before any work."""
+    run_dir = Path(args.resume)
+    if not run_dir.is_dir():
+        raise DataError("run folder not found (--resume)", run_dir)
+    given = {k: v for k, v in vars(args).items() if not k.startswith("_") and k not in ("resume", "verbose", "command")}
+    defaults = vars(parser.parse_args([]))
+    extra = sorted(k for k, v in given.items() if k in defaults and v != defaults[k])
+    if extra:
+        flags = ", ".join("--" + k.replace("_", "-") for k in extra)
+        raise ConfigError(f"--resume continues the run with its own command line; it takes no other flags ({flags})")
+    state = run_state(run_dir)
+    if state == "finished":
+        raise DataError("the run has finished (summary.json); there is nothing to resume", run_dir)
+    if state == "running":
+        owner = json.loads((run_dir / RUNNING).read_text())
+        raise DataError(f"the run is still running (pid {owner.get('pid')} on {owner.get('host')})", run_dir)
+    point = read_resume_point(run_dir)
+    if point is None:
+        raise DataError(
+            "has no resume point (resume.json): the run was stopped before its first one (written at every "
+            "evaluation, --resume-freq); start it again instead", run_dir,
+        )  # fmt: skip
+    try:
+        resumed = parser.parse_args(point.argv)
+    except SystemExit as exc:
+        raise DataError(f"the run's command line in {RESUME_JSON} does not parse: {shlex.join(point.argv)}", run_dir) from exc
+    for name in ("dataset", "feedback_file", "tensorboard_log"):
+        value = getattr(resumed, name, None)
+        if value and not value.startswith("minari:") and not Path(value).is_absolute():
+            setattr(resumed, name, str(Path(point.cwd) / value))
+    resumed.conf_file = str(run_dir / "config.yml")
+    resumed.log_folder = str(run_dir.parent.parent)
+    resumed.verbose = args.verbose
+    resumed.resume = str(run_dir)
+    resumed._argv = point.argv
+    return resumed, point
+
+
+# ---------------------------------------------------------------------------------------------- pieces
+def _logger(args: argparse.Namespace, run_dir: Path, resumed: bool = False) -> Any:
+    """SB3's logger: stdout (when verbose) and progress.csv in the run folder (continued when ``resumed``),
+    TensorBoard under -tb."""
+    formats = [open_progress(run_dir / "progress.csv") if resumed else make_output_format("csv", str(run_dir))]
+    if args.verbose:
+        formats.insert(0, make_output_format("stdout", str(run_dir)))
+    if args.tensorboard_log:
+        tb = Path(args.tensorboard_log) / args.env / f"{args.algo}_{run_dir.name.rsplit('_', 1)[-1]}"
+        formats.append(make_output_format("tensorboard", str(tb)))
+    return Logger(str(run_dir), formats)
+
+
+def reward_pearson(result: Any) -> float | None:
+    """Pearson correlation of the learned per-step reward (the relabeled dataset) with the ground-truth reward, the
+    paper's Table 12 measure; None without a learned reward (``gt``, IPL, DPPO) or when either is constant."""
+    if result.reward_model is None or result.rewards is None:
+        return None
+    learned = np.asarray(result.rewards, dtype=np.float64)
+    truth = np.asarray(result.dataset.rewards, dtype=np.float64)
+    if learned.shape != truth.shape or learned.std() == 0 or truth.std() == 0:
+        return None
+    return float(np.corrcoef(learned, truth)[0, 1])
+
+
+def _restore_losses(model: Any, point: ResumePoint, logged_at_point: bool) -> None:
+    """The training losses summed since the last log line, as at the point (the zip leaves them out); zero if that
+    line was logged after the point was written."""
+    sums = getattr(model, "_loss_sums", None)
+    if sums is None or point.loss_sums is None or len(point.loss_sums) != len(sums):
+        return
+    if logged_at_point:
+        sums.zero_()
+        model._loss_count = 0
+    else:
+        sums.copy_(torch.tensor(point.loss_sums, dtype=sums.dtype))
+        model._loss_count = point.loss_count
+
+
+def _model_diagnostics(result: Any) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for name, model in (("score", result.score_model), ("reward", result.reward_model)):
+        for attr in ("train_accuracy_", "val_accuracy_"):
+            value = getattr(model, attr, None) if model is not None else None
+            if value is not None:
+                out[f"{name}_{attr.rstrip('_')}"] = float(np.mean(value))
+    return out
