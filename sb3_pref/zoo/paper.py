@@ -103,7 +103,9 @@ def _ours(values: np.ndarray, digits: int, spread: bool = True) -> str:
     if values.size == 0:
         return "-"
     text = f"{values.mean():.{digits}f}"
-    return f"{text} ± {values.std():.{digits}f} (n={values.size})" if spread else f"{text} (n={values.size})"
+    if not spread or values.size < 2:  # a sample std needs two runs
+        return f"{text} (n={values.size})"
+    return f"{text} ± {values.std(ddof=1):.{digits}f} (n={values.size})"
 
 
 def to_markdown(rows: list[Mapping[str, Any]], envs: list[str], methods: list[str], labels: Mapping[str, str]) -> str:
@@ -112,7 +114,7 @@ def to_markdown(rows: list[Mapping[str, Any]], envs: list[str], methods: list[st
     envs = [e for e in envs if e in TASKS]  # Tables 2, 8, 10 and 12 cover the paper's 8 MetaWorld tasks
     name = {m: labels.get(m, m) for m in methods}
     lines = ["# Side by side with the paper", "",
-             "Ours: mean ± std over our seeds (population std) and the number of runs; paper: its tables. The paper "
+             "Ours: mean ± std over our seeds (sample std, ddof = 1) and the number of runs; paper: its tables. The paper "
              "trains on LiRE's SAC replay buffers, we on scripted-expert mixtures (MetaWorld) and our own SAC replay "
              "buffers (DMControl; docs/datasets.md).", ""]  # fmt: skip
     if dmc:
