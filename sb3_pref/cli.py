@@ -44,13 +44,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
-    from sb3_pref.utils import DataError
+    from sb3_pref.utils import DataError, one_line
 
     try:
         return int(modules[args.command].run(args) or 0)
     except (DataError, FileExistsError, FileNotFoundError, KeyError) as exc:
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
-        print(f"sb3-pref {args.command}: error: {msg}", file=sys.stderr)
+        print(f"sb3-pref {args.command}: error: {one_line(msg)}", file=sys.stderr)
         return 2
 
 

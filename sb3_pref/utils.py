@@ -27,6 +27,25 @@ class DataError(ValueError):
         self.field = field
 
 
+MAX_MESSAGE_CHARS = 500
+
+
+def shorten(text: object, limit: int = 80) -> str:
+    """``str(text)`` cut to ``limit`` characters, with an ellipsis and how much was cut."""
+    text = str(text)
+    if len(text) <= limit:
+        return text
+    return f"{text[:limit]}... ({len(text) - limit} more characters)"
+
+
+def one_line(message: object, limit: int = MAX_MESSAGE_CHARS) -> str:
+    """An error message as the single line a command prints: newlines folded, at most ``limit`` characters."""
+    text = str(message)
+    if "\n" in text or "\r" in text:
+        text = " ".join(part.strip() for part in text.splitlines() if part.strip())
+    return shorten(text, limit)
+
+
 def to_json(value: object) -> object:
     """``value`` as plain JSON data: numpy scalars and arrays as numbers and lists, non-finite floats as None,
     paths as strings, tuples as lists, and anything else as its ``repr``."""

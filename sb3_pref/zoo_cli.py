@@ -28,7 +28,8 @@ from sb3_pref.algos import ALGOS, learns_from_preferences
 from sb3_pref.pipeline.config import RUN_KEYS, ConfigError, RunConfig, parameters, suggest
 from sb3_pref.precision import PRECISIONS
 from sb3_pref.registry import load_entry_points, load_plugins
-from sb3_pref.utils import DataError, atomic_path, to_json
+from sb3_pref import safe_yaml
+from sb3_pref.utils import DataError, atomic_path, one_line, to_json
 from sb3_pref.zoo.resume import (
     RESUME_JSON,
     ResumePoint,
@@ -194,11 +195,7 @@ def deep_update(base: dict[str, Any], other: dict[str, Any]) -> dict[str, Any]:
 def _read_yaml(path: Path) -> dict[str, Any]:
     if not path.exists():
         raise ConfigError("hyperparameter file not found", path)
-    try:
-        with open(path) as fh:
-            data = yaml.safe_load(fh) or {}
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"not valid YAML ({exc})", path) from exc
+    data = safe_yaml.load_file(path) or {}
     if not isinstance(data, dict):
         raise ConfigError("must hold a mapping of env names (and 'default') to sections", path)
     return data
@@ -307,7 +304,7 @@ def parse_value(text: str) -> Any:
         except ValueError:
             pass
     try:
-        return yaml.safe_load(text)
+        return safe_yaml.loads(text)  # an alias or a deep nest is refused; a syntax error leaves a string
     except yaml.YAMLError:
         return text
 
@@ -943,7 +940,7 @@ def main(argv: list[str] | None = None) -> int:
         return int(run(args) or 0)
     except (DataError, FileExistsError, FileNotFoundError, KeyError) as exc:
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
-        print(f"zoo/train.py: error: {msg}", file=sys.stderr)
+        print(f"zoo/train.py: error: {one_line(msg)}", file=sys.stderr)
         return 2
 
 

@@ -10,6 +10,7 @@ goes through it. The readers below (``load_dataset``, ``load_feedback``) and the
 
 from __future__ import annotations
 
+import codecs
 import json
 import os
 import time
@@ -118,6 +119,8 @@ def detect_feedback_format(path: str | os.PathLike, trust_pickle: bool = False) 
     path = Path(path)
     if not path.exists():
         raise DataError("feedback file not found", path)
+    if path.is_dir():
+        raise DataError("is a folder, not a feedback file", path)
     suffix = path.suffix.lower()
     if suffix == ".parquet":
         return "native"
@@ -129,8 +132,8 @@ def detect_feedback_format(path: str | os.PathLike, trust_pickle: bool = False) 
         if suffix in (".csv", ".txt", ".tsv"):
             raise DataError(f"is named {suffix} but holds a pickle; rename it to .pkl if it is a label pickle", path)
         return _pickle_label_format(path, trust_pickle)
-    try:
-        text = head.decode("utf-8")
+    try:  # a character cut by the 4096-byte window is not an error: the rest of it is past the window
+        text = codecs.getincrementaldecoder("utf-8")().decode(head, final=len(head) < 4096)
     except UnicodeDecodeError as exc:
         raise DataError("cannot tell the label format: not text and not a pickle", path) from exc
     lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]

@@ -131,15 +131,12 @@ def model_tag(path: Path) -> str:
 
 def run_config(run: Path) -> dict[str, Any]:
     """A zoo run folder's resolved ``config.yml`` (read as plain YAML: no tags, no code)."""
-    import yaml
+    from sb3_pref import safe_yaml
 
     config_path = Path(run) / "config.yml"
     if not config_path.exists():
         raise FileNotFoundError(f"{run} is not a zoo run folder (no config.yml)")
-    try:
-        config = yaml.safe_load(config_path.read_text())
-    except yaml.YAMLError as exc:  # a python/object tag among them: safe_load refuses to build it
-        raise ValueError(f"{config_path}: not plain YAML ({str(exc).splitlines()[0]})") from None
+    config = safe_yaml.load_file(config_path)  # a python/object tag, an alias: refused, one line
     if not isinstance(config, dict) or "env" not in config:
         raise ValueError(f"{config_path}: not a zoo run's config (no 'env' key)")
     return config
@@ -292,7 +289,9 @@ def record_video(
 
 
 def _error(message: str) -> int:
-    print(f"zoo/enjoy.py: error: {message}", file=sys.stderr)
+    from sb3_pref.utils import one_line
+
+    print(f"zoo/enjoy.py: error: {one_line(message)}", file=sys.stderr)
     return 2
 
 
