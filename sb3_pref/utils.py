@@ -8,6 +8,7 @@ import pickle
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+from types import FunctionType
 
 import numpy as np
 
@@ -188,13 +189,96 @@ _SAFE_GLOBALS = {
 }  # fmt: skip
 
 
+# What a restricted load may build with the callables above, beyond the bytes the file itself holds: at most
+# PICKLE_ALLOC_RATIO x the file's size, and never less than PICKLE_ALLOC_FLOOR bytes. ``list(range(3 * 10**7))`` is 62
+# bytes of pickle and 1.9 GB of memory; each call is sized before it runs. SB3_PREF_PICKLE_MAX_BYTES sets the budget
+# in bytes (``unlimited``: no budget); trust=True (--trust-pickle) loads with plain pickle, unbounded.
+PICKLE_ALLOC_RATIO = 16
+PICKLE_ALLOC_FLOOR = 64 << 20
+PICKLE_BUDGET_ENV = "SB3_PREF_PICKLE_MAX_BYTES"
+_ITEM_BYTES = 64  # a container slot and the object in it (a new int, a numpy scalar, a hash entry)
+
+
+class _OverBudget(pickle.UnpicklingError):
+    pass
+
+
+def _n_items(value: object) -> int:
+    try:
+        return len(value)  # type: ignore[arg-type]
+    except (TypeError, OverflowError):  # a range longer than sys.maxsize
+        return 1 << 62 if isinstance(value, range) else 0
+
+
+def _array_bytes(shape: object, dtype: object) -> int:
+    dims = (shape,) if isinstance(shape, int) else tuple(shape)  # type: ignore[arg-type]
+    n = 1
+    for d in dims:
+        n *= max(int(d), 0)
+    return n * np.dtype(dtype).itemsize  # type: ignore[arg-type]
+
+
+def _call_bytes(name: str, args: tuple, kwargs: dict) -> int:
+    """What calling the allowed global ``name`` with these arguments allocates (an upper estimate)."""
+    first = args[0] if args else None
+    if name in ("bytes", "bytearray"):
+        if isinstance(first, int) and not isinstance(first, bool):
+            return first
+        return _n_items(first) * (4 if isinstance(first, str) else 1)
+    if name in ("list", "tuple", "set", "frozenset", "dict", "OrderedDict", "str", "encode"):
+        return (_n_items(first) + len(kwargs)) * _ITEM_BYTES
+    if name == "_reconstruct" and len(args) >= 3:
+        return _array_bytes(args[1], args[2])
+    if name == "ndarray" and args and kwargs.get("buffer", args[2] if len(args) > 2 else None) is None:
+        return _array_bytes(first, kwargs.get("dtype", args[1] if len(args) > 1 else float))
+    if name == "_reconstructor" and len(args) >= 3:
+        base = getattr(args[1], "__name__", "")
+        return _call_bytes(base, (args[2],), {}) if args[2] is not None else 0
+    return 0
+
+
 class _RestrictedUnpickler(pickle.Unpickler):
+    def __init__(self, fh: object, budget: int | None = None) -> None:
+        super().__init__(fh)  # type: ignore[arg-type]
+        self.budget, self.used = budget, 0
+        self._wrapped: dict[object, object] = {}  # guard -> the real class, for calls that take the class
+
     def find_class(self, module: str, name: str) -> object:
-        if (module, name) in _SAFE_GLOBALS:
-            return super().find_class(module, name)
-        if module == "numpy.dtypes" and name.endswith("DType"):
-            return super().find_class(module, name)
+        if (module, name) in _SAFE_GLOBALS or (module == "numpy.dtypes" and name.endswith("DType")):
+            real = super().find_class(module, name)
+            if self.budget is None or name not in _SIZED:
+                return real
+            return self._guard(f"{module}.{name}", name, real)
         raise pickle.UnpicklingError(f"refusing to load {module}.{name}")
+
+    def _guard(self, qualname: str, name: str, real: object) -> object:
+        def guarded(*args: object, **kwargs: object) -> object:
+            args = tuple(self._wrapped.get(a, a) if isinstance(a, FunctionType) else a for a in args)  # the class
+            self.used += _call_bytes(name, args, kwargs)
+            if self.used > self.budget:  # type: ignore[operator]
+                raise _OverBudget(f"{qualname} would take {self.used} bytes")
+            return real(*args, **kwargs)  # type: ignore[operator]
+
+        self._wrapped[guarded] = real
+        return guarded
+
+
+_SIZED = {"bytes", "bytearray", "list", "tuple", "set", "frozenset", "dict", "OrderedDict", "str", "encode",
+          "_reconstruct", "ndarray", "_reconstructor"}
+
+
+def pickle_budget(file_size: int) -> int | None:
+    """Bytes a restricted load of a ``file_size``-byte pickle may build (None: no limit); see PICKLE_ALLOC_RATIO."""
+    env = os.environ.get(PICKLE_BUDGET_ENV, "").strip()
+    if env.lower() in ("unlimited", "none", "inf"):
+        return None
+    if env:
+        try:
+            return int(env)
+        except ValueError:
+            raise DataError(f"must be a number of bytes or 'unlimited', got {shorten(env, 40)!r}",
+                            field=PICKLE_BUDGET_ENV) from None
+    return max(PICKLE_ALLOC_RATIO * file_size, PICKLE_ALLOC_FLOOR)
 
 
 def read_pickle(path: str | os.PathLike, trust: bool = False) -> object:
@@ -205,9 +289,20 @@ def read_pickle(path: str | os.PathLike, trust: bool = False) -> object:
     path = Path(path)
     if not path.exists():
         raise DataError("file not found", path)
+    if path.is_dir():
+        raise DataError("is a folder, not a pickle file", path)
+    budget = None if trust else pickle_budget(path.stat().st_size)
     try:
         with open(path, "rb") as fh:
-            return pickle.load(fh) if trust else _RestrictedUnpickler(fh).load()
+            return pickle.load(fh) if trust else _RestrictedUnpickler(fh, budget).load()
+    except _OverBudget as exc:
+        raise DataError(
+            f"the pickle would build more than {budget} bytes ({exc}) from a {path.stat().st_size}-byte file, over "
+            f"what an untrusted pickle may allocate ({PICKLE_ALLOC_RATIO} x its size, at least {PICKLE_ALLOC_FLOOR >> 20}"
+            f" MiB); set {PICKLE_BUDGET_ENV} (bytes, or 'unlimited') to raise the limit, or pass trust_pickle=True "
+            "(--trust-pickle) if you trust this file",
+            path,
+        ) from None
     except pickle.UnpicklingError as exc:
         if str(exc).startswith("refusing to load "):
             raise DataError(
@@ -216,8 +311,8 @@ def read_pickle(path: str | os.PathLike, trust: bool = False) -> object:
                 "trust_pickle=True (--trust-pickle on the command line)",
                 path,
             ) from exc
-        raise DataError(f"not a readable pickle file (UnpicklingError: {exc})", path) from exc
-    except Exception as exc:
-        raise DataError(f"not a readable pickle file ({type(exc).__name__}: {exc})", path) from exc
+        raise DataError(f"not a readable pickle file (UnpicklingError: {one_line(exc, 200)})", path) from exc
+    except Exception as exc:  # RecursionError and MemoryError included: a hostile file must not end in a traceback
+        raise DataError(f"not a readable pickle file ({type(exc).__name__}: {one_line(exc, 200)})", path) from exc
 
 
