@@ -27,7 +27,7 @@ import numpy as np
 
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.data.preferences import PreferenceDataset
-from sb3_pref.utils import DataError
+from sb3_pref.utils import DataError, shorten
 
 LOG_VERSION = 1
 LOG_SUFFIX = ".events.jsonl"
@@ -123,6 +123,9 @@ class LabelStore:
         self._fh: Any = None
         self._closed = False
         self._broken: str | None = None  # set when a failed write could not be undone on disk
+        for path, flag in ((self.out, "--out"), (self.log_path, "label log")):
+            if path.is_symlink():  # writes would land in whatever file the link points to
+                raise DataError(f"is a symbolic link; give the file itself (the {flag} is rewritten in place)", path)
         if read_only:
             if not self.log_path.exists():
                 raise DataError("label log not found", self.log_path)
@@ -135,7 +138,11 @@ class LabelStore:
             )
         if not self.log_path.exists():
             return  # a new log is created by the first append, so a session that fails to start leaves no file
-        self._fh = open(self.log_path, "ab", buffering=0)  # held open, with the lock, until close()
+        try:  # held open, with the lock, until close()
+            fd = os.open(self.log_path, os.O_WRONLY | os.O_APPEND | getattr(os, "O_NOFOLLOW", 0))
+        except OSError as exc:
+            raise DataError(f"cannot open the label log ({exc.strerror or exc})", self.log_path) from None
+        self._fh = open(fd, "ab", buffering=0)
         self._lock()
         try:
             self._replay(repair=True)
@@ -181,29 +188,53 @@ class LabelStore:
 
     # ------------------------------------------------------------------ reading
     def _replay(self, repair: bool) -> None:
+        """Replay every complete line (each is validated); only then, in a log that validates, drop a torn last
+        line: by writing the log without it to a new file and renaming that over the log."""
         with open(self.log_path, "rb") as fh:
             raw = fh.read()
         lines = raw.split(b"\n")
-        torn = lines[-1] != b""  # the last write never finished (no newline): it was never acknowledged
-        if torn:
-            warnings.warn(f"{self.log_path}: dropping an unfinished last line ({len(lines[-1])} bytes)")
-        if torn and repair:
-            with open(self.log_path, "r+b") as fh:
-                fh.truncate(len(raw) - len(lines[-1]))
-                fh.flush()
-                os.fsync(fh.fileno())
         for number, line in enumerate(lines[:-1], start=1):
             if not line.strip():
                 continue
+            if len(line) > MAX_LINE_BYTES:
+                raise DataError(f"line {number} is over {MAX_LINE_BYTES} bytes", self.log_path)
             try:
                 event = json.loads(line)
             except json.JSONDecodeError as exc:
-                raise DataError(f"line {number} is not valid JSON ({exc.msg})", self.log_path) from exc
+                raise DataError(f"line {number} is not valid JSON ({exc.msg})", self.log_path) from None
+            except ValueError:  # not UTF-8
+                raise DataError(f"line {number} is not UTF-8 text", self.log_path) from None
+            except RecursionError:
+                raise DataError(f"line {number} is nested too deeply", self.log_path) from None
             try:
                 self._apply(event, check_header=True)
             except DataError as exc:
                 message = str(exc).removeprefix(f"field '{exc.field}': ") if exc.field else str(exc)
-                raise DataError(f"line {number}: {message}", self.log_path, exc.field) from exc
+                raise DataError(f"line {number}: {message}", self.log_path, exc.field) from None
+        torn = lines[-1] != b""  # the last write never finished (no newline): it was never acknowledged
+        if torn:
+            warnings.warn(f"{self.log_path}: dropping an unfinished last line ({len(lines[-1])} bytes)")
+        if torn and repair:
+            self._rewrite(raw[: len(raw) - len(lines[-1])])
+
+    def _rewrite(self, data: bytes) -> None:
+        """Replace the log by ``data``: a new file, fsync'd and locked, renamed over the log; then append to it."""
+        tmp = self.log_path.with_name(f".{self.log_path.name}.{os.getpid()}.{time.monotonic_ns()}.tmp")
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o600)
+        new = open(fd, "ab", buffering=0)
+        try:
+            os.fchmod(fd, os.fstat(self._fh.fileno()).st_mode & 0o7777)
+            new.write(data)
+            os.fsync(fd)
+            old, self._fh = self._fh, new
+            self._lock()  # the new file is locked before it takes the log's name
+            os.replace(tmp, self.log_path)
+        except BaseException:
+            new.close()
+            tmp.unlink(missing_ok=True)
+            raise
+        old.close()
+        _fsync_dir(self.log_path.parent)
 
     def _check_pair_id(self, pair_id: Any) -> int:
         if isinstance(pair_id, bool) or not isinstance(pair_id, int) or not 0 <= pair_id < len(self.plan_):
@@ -216,18 +247,22 @@ class LabelStore:
             raise DataError(f"expected an object with 'event' in {EVENTS}, got {str(event)[:80]!r}", field="event")
         kind = event["event"]
         if kind == "session":
+            version = event.get("version")
+            if isinstance(version, bool) or not isinstance(version, int) or not 1 <= version <= LOG_VERSION:
+                raise DataError(f"log version {shorten(repr(version), 20)} is not one this sb3-pref reads "
+                                f"(1 to {LOG_VERSION})", field="version")
             if check_header:
                 self._check_session(event)
             self.sessions_.append(event)
         elif kind == "plan":
-            pairs = np.asarray(event.get("pairs"), dtype=np.int64)
-            if pairs.ndim != 2 or pairs.shape[1] != 4 or event.get("first_id") != len(self.plan_):
-                raise DataError(f"plan must be rows of 4 integers starting at id {len(self.plan_)}", field="pairs")
-            self.plan_ = np.concatenate([self.plan_, pairs], axis=0)
+            self.plan_ = np.concatenate([self.plan_, self._check_plan(event)], axis=0)
         elif kind == "answer":
             pid = self._check_pair_id(event.get("pair_id"))
-            if event.get("label") not in LABELS:
-                raise DataError(f"label {event.get('label')!r} is not one of {sorted(LABELS)}", field="label")
+            label = event.get("label")
+            if not isinstance(label, str) or label not in LABELS:
+                raise DataError(f"label {shorten(label, 20)!r} is not one of {sorted(LABELS)}", field="label")
+            if event.get("mu") != LABELS[label]:
+                raise DataError(f"mu {shorten(event.get('mu'), 20)!r} does not match label {label!r}", field="mu")
             seconds = event.get("seconds")
             if seconds is not None and (isinstance(seconds, bool) or not isinstance(seconds, (int, float))
                                         or not math.isfinite(seconds) or seconds < 0):
@@ -252,6 +287,23 @@ class LabelStore:
             else:
                 self.skipped_.discard(pid)
         self.n_events_ += 1
+
+    def _check_plan(self, event: dict[str, Any]) -> np.ndarray:
+        """The ``(M, 4)`` pairs of a plan event: integers naming segments that lie inside the dataset's episodes."""
+        wanted = f"plan must be rows of 4 integers starting at id {len(self.plan_)}"
+        rows = event.get("pairs")
+        first = event.get("first_id")
+        if (not isinstance(rows, list) or isinstance(first, bool) or first != len(self.plan_)
+                or not all(isinstance(r, list) and len(r) == 4 for r in rows)
+                or not all(isinstance(x, int) and not isinstance(x, bool) for r in rows for x in r)):
+            raise DataError(wanted, field="pairs")
+        lengths = [int(n) for n in self.dataset.episode_lengths]
+        for i, (e1, s1, e2, s2) in enumerate(rows):
+            for e, s in ((e1, s1), (e2, s2)):
+                if not (0 <= e < len(lengths) and 0 <= s <= lengths[e] - self.segment_length):
+                    raise DataError(f"pair {first + i}: segment ({shorten(e, 20)}, {shorten(s, 20)}) is not a "
+                                    f"{self.segment_length}-step segment of this dataset", field="pairs")
+        return np.asarray(rows, dtype=np.int64).reshape(-1, 4)
 
     def _check_session(self, event: dict[str, Any]) -> None:
         fp = event.get("dataset")
