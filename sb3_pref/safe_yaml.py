@@ -73,8 +73,8 @@ def _expanded_size(node: yaml.Node, sizes: dict[int, int], open_nodes: set[int])
     open_nodes.discard(key)
     if total > MAX_EXPANDED_NODES:
         mark = node.start_mark
-        raise YAMLRefused(f"line {mark.line + 1}, column {mark.column + 1}: expands to over {MAX_EXPANDED_NODES} values "
-                          "through its aliases (*name)")
+        raise YAMLRefused(f"line {mark.line + 1}, column {mark.column + 1}: expands to over {MAX_EXPANDED_NODES} values once "
+                          "its aliases are written out")
     sizes[key] = total
     return total
 

@@ -296,10 +296,11 @@ def read_pickle(path: str | os.PathLike, trust: bool = False) -> object:
         with open(path, "rb") as fh:
             return pickle.load(fh) if trust else _RestrictedUnpickler(fh, budget).load()
     except _OverBudget as exc:
+        rule = (f"as {PICKLE_BUDGET_ENV} sets" if os.environ.get(PICKLE_BUDGET_ENV, "").strip()
+                else f"{PICKLE_ALLOC_RATIO} x its size, at least {PICKLE_ALLOC_FLOOR >> 20} MiB")
         raise DataError(
             f"the pickle would build more than {budget} bytes ({exc}) from a {path.stat().st_size}-byte file, over "
-            f"what an untrusted pickle may allocate ({PICKLE_ALLOC_RATIO} x its size, at least {PICKLE_ALLOC_FLOOR >> 20}"
-            f" MiB); set {PICKLE_BUDGET_ENV} (bytes, or 'unlimited') to raise the limit, or pass trust_pickle=True "
+            f"what an untrusted pickle may allocate ({rule}); set {PICKLE_BUDGET_ENV} (bytes, or 'unlimited') to raise the limit, or pass trust_pickle=True "
             "(--trust-pickle) if you trust this file",
             path,
         ) from None

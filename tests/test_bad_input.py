@@ -52,12 +52,29 @@ def _make_inputs(folder: Path) -> None:
     (folder / "empty.hdf5").write_bytes(b"")
     (folder / "garbage.hdf5").write_bytes(b"garbage" * 10)
     (folder / "afile").write_text("x")
+    (folder / "adir").mkdir()
+    (folder / "latin.yml").write_bytes("default:\n  iql:\n    n_timesteps: 5  # caf\xe9\n".encode("latin-1"))
+    (folder / "deep.yml").write_text("a: " + "[" * 5000 + "]" * 5000 + "\n")
+    (folder / "bomb.yml").write_text("a: &a [1, 1, 1, 1, 1, 1, 1, 1, 1]\n" + "".join(
+        f"{c}: &{c} [{', '.join([f'*{p}'] * 9)}]\n" for p, c in zip("abcde", "bcdef")))
+    (folder / "loop.yml").write_text("a: &a [1, *a]\n")
+    (folder / "unclosed.yml").write_text("default:\n  iql: [1, 2\n")
+    # 43 bytes of pickle for list(range(3 * 10**7)) (1.9 GB), 65 for bytes(1.25e9) through copyreg._reconstructor
+    (folder / "range.pkl").write_bytes(b"\x80\x04cbuiltins\nlist\ncbuiltins\nrange\nJ\x80\xc3\xc9\x01\x85R\x85R.")
+    (folder / "reconstructor.pkl").write_bytes(
+        b"ccopyreg\n_reconstructor\n(cbuiltins\nbytes\ncbuiltins\nbytes\nJ\x80\xb2\x80\x4atR.")
+    (folder / "persid.pkl").write_bytes(b"\x80\x04Pabc\n.")
 
 
 TRAIN = ["train", "--env", "point-reach", "-n", "5", "--eval-freq", "-1", "--n-feedback", "10", "-f", "logs",
          "-params", f"feedback.segment_length:{SEG}"]  # fmt: skip
 AUGMENT = ["augment", "--env", "point-reach", "--dataset", "point.npz", "--segment-length", str(SEG), "--out", "aug"]
 PWN = "iql.policy_kwargs:dict(a=__import__('os').system('touch PWNED'))"
+BOMB = "{a: &a [1, 1, 1, 1, 1, 1, 1, 1, 1], " + ", ".join(f"{c}: &{c} [{', '.join([f'*{p}'] * 9)}]"
+                                                         for p, c in zip("abcde", "bcdef")) + "}"
+BUDGET = (" from a {size}-byte file, over what an untrusted pickle may allocate (16 x its size, at least 64 MiB); set "
+          "SB3_PREF_PICKLE_MAX_BYTES (bytes, or 'unlimited') to raise the limit, or pass trust_pickle=True "
+          "(--trust-pickle) if you trust this file")
 
 CASES = [
     # code never runs from a config or a data file
@@ -72,6 +89,36 @@ CASES = [
     ([*AUGMENT[:4], "evil.pkl", *AUGMENT[5:]], "evil.pkl: the pickle holds posix.system"),
     (["collect", "--env", "point-reach", "--policy", "point.npz", "--out", "c.npz"],
      "point.npz: field '--policy': an SB3 model zip holds cloudpickled objects, and loading it runs code"),
+    # resources: a YAML alias bomb, a pickle that asks for gigabytes
+    ([*TRAIN, "--dataset", "point.npz", "-conf", "bomb.yml"],
+     "bomb.yml: line 6, column 4: expands to over 200000 values once its aliases are written out"),
+    ([*TRAIN, "--dataset", "point.npz", "-conf", "loop.yml"],
+     "loop.yml: line 1, column 4: an alias refers to the value that holds it"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", f"iql.policy_kwargs:{BOMB}"],
+     f"error: '{BOMB[:60]}... (195 more characters)': line 1, column 216: expands to over 200000 values once its "
+     "aliases are written out"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", f"feedback.teacher:{BOMB}"],
+     "line 1, column 216: expands to over 200000 values once its aliases are written out"),
+    ([*TRAIN, "--dataset", "range.pkl"],
+     "range.pkl: the pickle would build more than 67108864 bytes (builtins.list would take 1920000000 bytes)"
+     + BUDGET.format(size=43)),
+    ([*TRAIN, "--dataset", "reconstructor.pkl"],
+     "reconstructor.pkl: the pickle would build more than 67108864 bytes (copyreg._reconstructor would take "
+     "1249948288 bytes)" + BUDGET.format(size=65)),
+    # one line where a traceback or a multi-line message was
+    ([*TRAIN, "--dataset", "point.npz", "-conf", "adir"], "adir: is a folder, not a YAML file"),
+    ([*TRAIN, "--dataset", "point.npz", "--feedback-file", "adir"], "adir: is a folder, not a feedback file"),
+    ([*TRAIN, "--dataset", "point.npz", "-conf", "latin.yml"],
+     "latin.yml: is not UTF-8 text (byte 0xe9 on line 3); save it as UTF-8"),
+    ([*TRAIN, "--dataset", "point.npz", "-conf", "deep.yml"], "deep.yml: line 1, column 67: nested deeper than 64 levels"),
+    ([*TRAIN, "--dataset", "point.npz", "-conf", "unclosed.yml"],
+     "unclosed.yml: not plain YAML (while parsing a flow sequence: expected ',' or ']', but got '<stream end>' at "
+     "line 3, column 1)"),
+    ([*TRAIN, "--dataset", "point.npz", "--feedback-file", "persid.pkl"],
+     "persid.pkl: not a readable pickle file (UnpicklingError: A load persistent id instruction was encountered, but "
+     "no persistent_load function was specified.)"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", "feedback.teacher:" + "x" * 100_000],
+     "... (99"),  # the value is cut: the line stays short (checked below)
     # broken or foreign data files
     ([*TRAIN, "--dataset", "object.npz"],
      "object.npz: field 'actions': holds a non-numeric (object) array, which needs pickle to load"),
@@ -126,7 +173,7 @@ def test_bad_input_fails_cleanly_and_writes_nothing(inputs, tmp_path, monkeypatc
     assert main(list(argv)) == 2
     err = capsys.readouterr().err
     assert message in err, err
-    assert err.count("\n") == 1 and "Traceback" not in err  # one line
+    assert err.count("\n") == 1 and "Traceback" not in err and len(err) < 600  # one short line
     assert _snapshot(work) == before  # nothing written, nothing changed (and no PWNED)
     assert not (tmp_path / "cache").exists()  # no stage started
 
@@ -172,3 +219,52 @@ def test_same_seed_same_bytes(tmp_path, monkeypatch):
     model.save(tmp_path / "m1.pt")
     model.save(tmp_path / "m2.pt")
     assert (tmp_path / "m1.pt").read_bytes() == (tmp_path / "m2.pt").read_bytes()
+
+
+def test_pickle_allocation_budget_and_its_opt_out(inputs, tmp_path, monkeypatch):
+    """A restricted load may build 16 x the file's size (at least 64 MiB) through its allowed callables; the budget
+    is lifted by SB3_PREF_PICKLE_MAX_BYTES, and ordinary pickles of arrays and containers never meet it."""
+    import collections
+
+    from sb3_pref.utils import DataError, read_pickle
+
+    small = tmp_path / "small.pkl"  # list(range(1000)): 64 kB by the estimate
+    small.write_bytes(b"\x80\x04cbuiltins\nlist\ncbuiltins\nrange\nM\xe8\x03\x85R\x85R.")
+    assert read_pickle(small) == list(range(1000))
+    monkeypatch.setenv("SB3_PREF_PICKLE_MAX_BYTES", "1000")
+    with pytest.raises(DataError, match=r"small.pkl: the pickle would build more than 1000 bytes \(builtins.list would "
+                                        r"take 64000 bytes\) from a 41-byte file, over what an "
+                                        r"untrusted pickle may allocate \(as SB3_PREF_PICKLE_MAX_BYTES sets\); set"):
+        read_pickle(small)
+    monkeypatch.setenv("SB3_PREF_PICKLE_MAX_BYTES", "unlimited")
+    assert read_pickle(small) == list(range(1000))
+    monkeypatch.setenv("SB3_PREF_PICKLE_MAX_BYTES", "lots")
+    with pytest.raises(DataError, match=r"field 'SB3_PREF_PICKLE_MAX_BYTES': must be a number of bytes or 'unlimited', "
+                                        r"got 'lots'"):
+        read_pickle(small)
+    monkeypatch.delenv("SB3_PREF_PICKLE_MAX_BYTES")
+    obj = {"a": np.arange(10.0), "b": [1.5, 2, "x"], "c": collections.OrderedDict(x=1), "d": {1, 2}, "e": frozenset([3]),
+           "f": b"xyz", "g": np.float32(3), "h": range(5), "i": slice(1, 2), "j": complex(1, 2), "l": bytearray(b"ab"),
+           "m": np.array(["a", "bc"]), "n": np.dtype("f4"), "o": np.zeros((2000, 100), np.float32)}
+    for protocol in range(3, pickle.HIGHEST_PROTOCOL + 1):
+        (tmp_path / "ok.pkl").write_bytes(pickle.dumps(obj, protocol=protocol))
+        assert repr(read_pickle(tmp_path / "ok.pkl")) == repr(obj)
+    with pytest.raises(DataError, match="builtins.list would take 1920000000 bytes"):
+        read_pickle(inputs / "range.pkl")
+
+
+def test_format_sniff_accepts_a_character_cut_at_byte_4096(inputs, tmp_path):
+    """A CSV of valid UTF-8 whose multi-byte character straddles the 4096-byte sniff window is still a CSV."""
+    from sb3_pref.data import PreferenceDataset
+    from sb3_pref.pipeline.stages import detect_feedback_format
+
+    raw = (inputs / "labels_other.csv").read_bytes()
+    head, last = raw.rstrip(b"\n").rsplit(b"\n", 1)
+    prefix = head + b"\n" + last.rsplit(b",", 1)[0] + b","
+    pad = 4095 - len(prefix)
+    data = prefix + ("a" * (pad % 2) + "é" * (pad // 2 + 1)).encode() + b"\n"  # the source column of the last row
+    assert data[4095:4097] == "é".encode()
+    (tmp_path / "wide.csv").write_bytes(data)
+    assert detect_feedback_format(tmp_path / "wide.csv") == "native"
+    prefs = PreferenceDataset.load(tmp_path / "wide.csv")
+    assert len(prefs) == 5 and str(prefs.source[-1]).endswith("é")

@@ -2,7 +2,9 @@
 
 IPv4 and IPv6 addresses (``::1``, ``::``) and host names are accepted as ``host``; ``0.0.0.0`` / ``::`` listen on
 every address. At most ``max_threads`` connections are served at once (one more gets a 503 and is closed), and
-each connection's socket has a ``timeout`` (seconds), so idle or slow clients cannot hold the server.
+each request must arrive whole within ``timeout`` seconds (one deadline per request, not per ``recv``: a client that
+trickles a byte a second gets a 408), so idle or slow clients cannot hold the server. Headers are parsed strictly:
+a duplicate or non-numeric ``Content-Length`` is a 400. A server-side error is a 500 that does not show its text.
 
 Every request must carry the session token (``?token=...``; compared in constant time). Requests are
 validated before anything changes: the Host header, the path, the query parameters, the body size,
@@ -18,6 +20,7 @@ from __future__ import annotations
 
 import errno
 import hmac
+import io
 import ipaddress
 import json
 import math
@@ -25,6 +28,7 @@ import operator
 import secrets
 import socket
 import threading
+import time
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
@@ -90,6 +94,37 @@ def _pair_id(value: Any, name: str = "pair_id", from_query: bool = False) -> int
     return value
 
 
+class _Deadline(io.RawIOBase):
+    """The connection's input with one deadline per request (not per ``recv``): a client that trickles a byte at a
+    time still has to finish its request within the timeout. ``received`` counts the request's bytes so far."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        self.sock = sock
+        self.deadline = math.inf
+        self.received = 0
+        self.expired = False
+
+    def start(self, seconds: float) -> None:
+        self.deadline, self.received, self.expired = time.monotonic() + seconds, 0, False
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, buffer: Any) -> int:
+        left = self.deadline - time.monotonic()
+        if left <= 0:
+            self.expired = True
+            raise TimeoutError("request deadline passed")
+        self.sock.settimeout(left)
+        try:
+            n = self.sock.recv_into(buffer)
+        except TimeoutError:
+            self.expired = True
+            raise
+        self.received += n
+        return n
+
+
 class _Handler(BaseHTTPRequestHandler):
     server: _Server
     protocol_version = "HTTP/1.1"
@@ -101,6 +136,26 @@ class _Handler(BaseHTTPRequestHandler):
     def setup(self) -> None:
         self.timeout = self.server.request_timeout  # StreamRequestHandler applies it to the socket
         super().setup()
+        self._input = _Deadline(self.connection)
+        self.rfile = io.BufferedReader(self._input)
+
+    def handle_one_request(self) -> None:
+        """One request within one deadline; a request begun but not finished by then gets a 408 (a keep-alive
+        connection that sends nothing more is closed without a word)."""
+        self._input.start(self.server.request_timeout)
+        self._replied = False
+        super().handle_one_request()  # http.server closes the connection on a timeout while reading the head
+        if self._input.expired and self._input.received and not self._replied:
+            self.close_connection = True
+            self.command, self.request_version = None, "HTTP/1.1"
+            self.requestline = getattr(self, "requestline", "")
+            try:
+                self._timed_out()
+            except OSError:
+                pass
+
+    def _timed_out(self) -> None:
+        self._refuse(HTTPStatus.REQUEST_TIMEOUT, f"the request did not arrive within {self.server.request_timeout:g} s")
 
     def send_error(self, code: int, message: str | None = None, explain: str | None = None) -> None:
         """http.server's own refusals (bad request line, headers too long...) as JSON, with the same headers."""
@@ -115,6 +170,8 @@ class _Handler(BaseHTTPRequestHandler):
             super().log_message(format, *args)
 
     def _send(self, status: HTTPStatus, body: bytes, content_type: str, cache: str = "no-store") -> None:
+        self._replied = True
+        self.connection.settimeout(self.server.request_timeout)  # the reply gets its own time to be read
         self.send_response(status)
         self.send_header("Content-Type", content_type)
         self.send_header("Content-Length", str(len(body)))
@@ -145,16 +202,17 @@ class _Handler(BaseHTTPRequestHandler):
             self._refuse(HTTPStatus.BAD_REQUEST, str(exc.args[0] if exc.args else exc))
         except (BrokenPipeError, ConnectionResetError):
             pass
-        except TimeoutError:  # the body did not arrive (or the reply was not read) within the connection timeout
+        except TimeoutError:  # the body did not arrive (or the reply was not read) within the request deadline
             self.close_connection = True
             try:
-                waited = f"{self.server.request_timeout:g}"
-                self._refuse(HTTPStatus.REQUEST_TIMEOUT, f"the request did not arrive within {waited} s")
+                self._timed_out()
             except OSError:
                 pass
-        except Exception as exc:  # a bug or a failed render: say so, keep serving
+        except Exception as exc:  # a bug or a failed render: recorded in server.errors, not shown to the client
             self.server.errors.append(repr(exc))
-            self._refuse(HTTPStatus.INTERNAL_SERVER_ERROR, f"{type(exc).__name__}: {exc}")
+            self._refuse(HTTPStatus.INTERNAL_SERVER_ERROR, "internal error (the server records it; see --verbose)")
+            if self.server.verbose:
+                self.log_error("internal error: %r", exc)
 
     do_GET = do_POST = _handle
 
@@ -200,9 +258,14 @@ class _Handler(BaseHTTPRequestHandler):
     def _body(self, schema: dict[str, bool]) -> dict[str, Any]:
         if self.headers.get("Transfer-Encoding"):
             raise BadRequest(HTTPStatus.LENGTH_REQUIRED, "chunked bodies are not accepted; send Content-Length")
-        length = self.headers.get("Content-Length")
-        if length is None or not length.isdigit():
+        lengths = self.headers.get_all("Content-Length") or []
+        if not lengths:
             raise BadRequest(HTTPStatus.LENGTH_REQUIRED, "Content-Length is required")
+        if len(lengths) > 1:
+            raise BadRequest(HTTPStatus.BAD_REQUEST, "Content-Length is given more than once")
+        length = lengths[0].strip()
+        if not (length.isascii() and length.isdigit()) or len(length) > 9:  # no sign, no "1_0", no "²"
+            raise BadRequest(HTTPStatus.BAD_REQUEST, f"Content-Length must be a number of bytes, got {length[:20]!r}")
         if int(length) > MAX_BODY:
             raise BadRequest(HTTPStatus.REQUEST_ENTITY_TOO_LARGE, f"body of {length} bytes is over the {MAX_BODY}-byte limit")
         ctype = self.headers.get("Content-Type", "").split(";")[0].strip().lower()
