@@ -503,3 +503,153 @@ def test_sigkill_then_restart_resumes_with_no_duplicates(point, tmp_path):
     keys = {tuple(r) for r in np.stack([prefs.episode_1, prefs.start_1, prefs.episode_2, prefs.start_2], 1).tolist()}
     assert len(prefs) == 6 and len(keys) == 6
     np.testing.assert_array_equal(prefs.mu, [{"left": 0.0, "right": 1.0, "equal": 0.5}[v] for v in answered.values()])
+
+
+# ---------------------------------------------------------------------- a hostile label log (issue #33)
+def _a_log(point, tmp_path, capsys):
+    """A finished start (session + plan) in ``tmp_path/out``: (argv, out, the log's lines)."""
+    path, _ = point
+    out = tmp_path / "out" / "labels.csv"
+    argv = ["--dataset", str(path), "--out", str(out), "--n", "3"]
+    assert label_main(argv) == 0
+    capsys.readouterr()
+    return argv, out, log_path_for(out).read_bytes().splitlines(keepends=True)
+
+
+def _edit(line: bytes, **changes) -> bytes:
+    return json.dumps({**json.loads(line), **changes}).encode() + b"\n"
+
+
+BAD_LOGS = [  # (the log from the good lines [session, plan], the message after "<log>: ")
+    (lambda s, p: b"not json\n" + p + b'{"event": "ans', "line 1 is not valid JSON (Expecting value)"),
+    (lambda s, p: _edit(s, version="1") + p, "field 'version': line 1: log version '1' is not one this sb3-pref reads "
+                                             "(1 to 1)"),
+    (lambda s, p: _edit(s, version=2) + p, "field 'version': line 1: log version 2 is not one this sb3-pref reads "
+                                           "(1 to 1)"),
+    (lambda s, p: s + _edit(p, pairs="abc"), "field 'pairs': line 2: plan must be rows of 4 integers starting at id 0"),
+    (lambda s, p: s + _edit(p, pairs=[[10**30, 0, 1, 0]]),
+     "field 'pairs': line 2: pair 0: segment (10000000000000000000... (11 more characters), 0) is not a 25-step "
+     "segment of this dataset"),
+    (lambda s, p: s + _edit(p, pairs=[[0, 40, 1, 0]]),
+     "field 'pairs': line 2: pair 0: segment (0, 40) is not a 25-step segment of this dataset"),
+    (lambda s, p: s + p + b"[" * 100_000 + b"]" * 100_000 + b"\n", "line 3 is nested too deeply"),
+    (lambda s, p: s + p + json.dumps({"event": "answer", "pair_id": 0, "label": "left", "mu": 1.0}).encode() + b"\n",
+     "field 'mu': line 3: mu 1.0 does not match label 'left'"),
+    (lambda s, p: s + p + b'{"event": "skip", "pair_id": 0, "note": "caf\xe9"}\n', "line 3 is not UTF-8 text"),
+]
+
+
+@pytest.mark.parametrize("make,message", BAD_LOGS, ids=[m[:30] for _, m in BAD_LOGS])
+def test_a_bad_log_is_refused_in_one_line_and_left_unchanged(point, tmp_path, capsys, no_serving, make, message):
+    """Every line is validated before anything is written, a torn last line included: the log keeps every byte."""
+    argv, out, (session, plan) = _a_log(point, tmp_path, capsys)
+    log_path_for(out).write_bytes(make(session, plan))
+    before = checksums(tmp_path)
+    assert label_main(argv) == 2
+    err = capsys.readouterr().err
+    assert err == f"sb3-pref label: error: {log_path_for(out)}: {message}\n"
+    assert checksums(tmp_path) == before
+
+
+def test_a_torn_last_line_of_a_good_log_is_dropped_by_a_rename(point, tmp_path, capsys, no_serving):
+    argv, out, lines = _a_log(point, tmp_path, capsys)
+    log = log_path_for(out)
+    log.write_bytes(b"".join(lines) + b'{"event": "answer", "pair')
+    inode = log.stat().st_ino
+    with pytest.warns(UserWarning, match="dropping an unfinished last line"):
+        assert label_main(argv) == 0
+    data = log.read_bytes()
+    assert data.startswith(b"".join(lines)) and b'"pair\n' not in data and b"pair{" not in data
+    assert [e["event"] for e in events(out)] == ["session", "plan", "session"]
+    assert log.stat().st_ino != inode  # a new file took the log's name; the old one was never cut
+    assert sorted(p.name for p in log.parent.iterdir()) == ["labels.csv", log.name]  # no temp file left
+
+
+@pytest.mark.parametrize("which", ["log", "out"])
+def test_a_symlinked_log_or_out_is_refused(point, tmp_path, capsys, no_serving, which):
+    argv, out, lines = _a_log(point, tmp_path, capsys)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    link = log_path_for(out) if which == "log" else out
+    target = elsewhere / link.name
+    target.write_bytes(link.read_bytes() + (b'{"torn' if which == "log" else b""))
+    link.unlink()
+    link.symlink_to(target)
+    before = checksums(tmp_path)
+    assert label_main(argv) == 2
+    flag = "label log" if which == "log" else "--out"
+    assert capsys.readouterr().err == (
+        f"sb3-pref label: error: {link}: is a symbolic link; give the file itself (the {flag} is rewritten in place)\n")
+    assert checksums(tmp_path) == before and link.is_symlink()
+
+
+# ---------------------------------------------------------------------- slow clients, strict headers (issue #33)
+def test_trickling_clients_are_cut_at_the_request_deadline(point, tmp_path):
+    """Clients that send a byte every 0.2 s hold a slot only until the request deadline (not per recv): they get
+    a 408, and a real request made after it is served."""
+    _, ds = point
+    session = LabelSession(ds, tmp_path / "slow.csv", n=2, renderer="plot", prefetch=-1)
+    server = LabelServer(session, max_threads=2, timeout=1.0).start()
+    replies: list[bytes] = []
+
+    def trickle():
+        with socket.create_connection(("127.0.0.1", server.port)) as s:
+            try:
+                for byte in f"GET /api/state?token={server.token} HTTP/1.1\r\n".encode():
+                    s.sendall(bytes([byte]))
+                    time.sleep(0.2)
+            except OSError:  # the server closed the connection at the deadline
+                pass
+            replies.append(_read_all(s))
+
+    try:
+        clients = [threading.Thread(target=trickle) for _ in range(2)]
+        for t in clients:
+            t.start()
+        assert _wait_for(lambda: server.threads["active"] == 2)
+        t0 = time.monotonic()
+        for t in clients:
+            t.join(15)
+        assert time.monotonic() - t0 < 5  # cut at about 1 s, not after the 10 s the whole request line takes
+        assert len(replies) == 2 and all(r.startswith(b"HTTP/1.1 408 ") for r in replies), replies
+        assert all(b"the request did not arrive within 1 s" in r for r in replies)
+        assert _wait_for(lambda: server.threads["active"] == 0)
+        assert request(server.port, "GET", "/api/state", server.token)[0] == 200
+    finally:
+        server.close()
+
+
+BAD_HEADERS = [  # (extra header lines, status, message)
+    ("Content-Length: \u00b2\r\n", 400, "Content-Length must be a number of bytes, got '\u00b2'"),
+    ("Content-Length: -5\r\n", 400, "Content-Length must be a number of bytes, got '-5'"),
+    ("Content-Length: 1_0\r\n", 400, "Content-Length must be a number of bytes, got '1_0'"),
+    ("Content-Length: 2\r\nContent-Length: 40\r\n", 400, "Content-Length is given more than once"),
+    ("", 411, "Content-Length is required"),
+]
+
+
+@pytest.mark.parametrize("extra,status,message", BAD_HEADERS, ids=[m for _, _, m in BAD_HEADERS])
+def test_content_length_is_parsed_strictly(served, extra, status, message):
+    server, out = served
+    before = checksums(out.parent)
+    body = '{"pair_id": 0, "label": "left"}'
+    with socket.create_connection(("127.0.0.1", server.port)) as s:
+        s.sendall((f"POST /api/answer?token={server.token} HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\n"
+                   f"Content-Type: application/json\r\n{extra}\r\n{body}").encode("latin-1"))  # as http.server reads it
+        reply = _read_all(s)
+    head, _, payload = reply.partition(b"\r\n\r\n")
+    assert head.startswith(f"HTTP/1.1 {status} ".encode()), reply
+    assert json.loads(payload) == {"error": message}
+    assert checksums(out.parent) == before and server.errors == []
+
+
+def test_an_internal_error_is_a_500_without_its_text(served, monkeypatch):
+    server, _ = served
+
+    def broken():
+        raise RuntimeError("secret internal detail")
+
+    monkeypatch.setattr(server.session, "state", broken)
+    status, reply, _ = request(server.port, "GET", "/api/state", server.token)
+    assert status == 500 and reply == {"error": "internal error (the server records it; see --verbose)"}
+    assert server.errors == ["RuntimeError('secret internal detail')"]

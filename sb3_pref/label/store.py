@@ -262,7 +262,7 @@ class LabelStore:
             if not isinstance(label, str) or label not in LABELS:
                 raise DataError(f"label {shorten(label, 20)!r} is not one of {sorted(LABELS)}", field="label")
             if event.get("mu") != LABELS[label]:
-                raise DataError(f"mu {shorten(event.get('mu'), 20)!r} does not match label {label!r}", field="mu")
+                raise DataError(f"mu {shorten(repr(event.get('mu')), 20)} does not match label {label!r}", field="mu")
             seconds = event.get("seconds")
             if seconds is not None and (isinstance(seconds, bool) or not isinstance(seconds, (int, float))
                                         or not math.isfinite(seconds) or seconds < 0):
