@@ -268,3 +268,24 @@ def test_format_sniff_accepts_a_character_cut_at_byte_4096(inputs, tmp_path):
     assert detect_feedback_format(tmp_path / "wide.csv") == "native"
     prefs = PreferenceDataset.load(tmp_path / "wide.csv")
     assert len(prefs) == 5 and str(prefs.source[-1]).endswith("é")
+
+
+def test_safe_yaml_reads_the_packaged_files_as_safe_load_does(tmp_path):
+    """Anchors and aliases within the expansion cap load as ``yaml.safe_load`` loads them (the packaged files use
+    them); a tag is still refused."""
+    import yaml
+
+    from sb3_pref import safe_yaml
+    from sb3_pref.utils import DataError
+
+    hyperparams = Path(safe_yaml.__file__).parent / "hyperparams"
+    files = sorted(hyperparams.glob("*.yml"))
+    assert files and any("&" in f.read_text() for f in files)
+    for path in files:
+        assert safe_yaml.load_file(path) == yaml.safe_load(path.read_text()), path
+    assert safe_yaml.loads("{a: &x [1, 2], b: *x}") == {"a": [1, 2], "b": [1, 2]}
+    (tmp_path / "tag.yml").write_text("seed: !!python/object/apply:os.system ['touch PWNED']\n")
+    with pytest.raises(DataError, match=r"tag.yml: not plain YAML \(could not determine a constructor for the tag "
+                                        r"'tag:yaml.org,2002:python/object/apply:os.system'\)$"):
+        safe_yaml.load_file(tmp_path / "tag.yml")
+    assert not Path("PWNED").exists()

@@ -54,7 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-threads", type=int, default=16,
                         help="connections served at once (default 16); one more gets HTTP 503")
     parser.add_argument("--timeout", type=float, default=30.0,
-                        help="seconds a connection may stay idle or stall mid-request (default 30)")
+                        help="seconds a request may take to arrive whole, and a connection may stay idle (default 30)")
 
 
 def _load_score_model(path: str) -> Any:

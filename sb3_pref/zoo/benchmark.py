@@ -1030,7 +1030,9 @@ def run(args: argparse.Namespace) -> int:
             if failed:
                 print(f"[benchmark] {len(failed)} run(s) failed; rerun the same command to retry them", flush=True)
     except BenchmarkError as exc:
-        print(f"zoo/benchmark.py: error: {exc}", file=sys.stderr)
+        from sb3_pref.utils import one_line
+
+        print(f"zoo/benchmark.py: error: {one_line(exc)}", file=sys.stderr)
         return 2
     if rows is None:
         rows = collect_results(jobs, publisher.root if publisher is not None else None)
