@@ -300,7 +300,8 @@ def read_pickle(path: str | os.PathLike, trust: bool = False) -> object:
                 else f"{PICKLE_ALLOC_RATIO} x its size, at least {PICKLE_ALLOC_FLOOR >> 20} MiB")
         raise DataError(
             f"the pickle would build more than {budget} bytes ({exc}) from a {path.stat().st_size}-byte file, over "
-            f"what an untrusted pickle may allocate ({rule}); set {PICKLE_BUDGET_ENV} (bytes, or 'unlimited') to raise the limit, or pass trust_pickle=True "
+            f"what an untrusted pickle may allocate ({rule}); set {PICKLE_BUDGET_ENV} (bytes, or 'unlimited') to raise "
+            "the limit, or pass trust_pickle=True "
             "(--trust-pickle) if you trust this file",
             path,
         ) from None

@@ -4,7 +4,8 @@ IPv4 and IPv6 addresses (``::1``, ``::``) and host names are accepted as ``host`
 every address. At most ``max_threads`` connections are served at once (one more gets a 503 and is closed), and
 each request must arrive whole within ``timeout`` seconds (one deadline per request, not per ``recv``: a client that
 trickles a byte a second gets a 408), so idle or slow clients cannot hold the server. Headers are parsed strictly:
-a duplicate or non-numeric ``Content-Length`` is a 400. A server-side error is a 500 that does not show its text (a failed log write, an OSError, does).
+a duplicate or non-numeric ``Content-Length`` is a 400. A server-side error is a 500 that does not show its text
+(a failed log write, an OSError, does).
 
 Every request must carry the session token (``?token=...``; compared in constant time). Requests are
 validated before anything changes: the Host header, the path, the query parameters, the body size,

@@ -247,10 +247,6 @@ class LabelStore:
             raise DataError(f"expected an object with 'event' in {EVENTS}, got {str(event)[:80]!r}", field="event")
         kind = event["event"]
         if kind == "session":
-            version = event.get("version")
-            if isinstance(version, bool) or not isinstance(version, int) or not 1 <= version <= LOG_VERSION:
-                raise DataError(f"log version {shorten(repr(version), 20)} is not one this sb3-pref reads "
-                                f"(1 to {LOG_VERSION})", field="version")
             if check_header:
                 self._check_session(event)
             self.sessions_.append(event)
@@ -306,6 +302,10 @@ class LabelStore:
         return np.asarray(rows, dtype=np.int64).reshape(-1, 4)
 
     def _check_session(self, event: dict[str, Any]) -> None:
+        version = event.get("version")
+        if isinstance(version, bool) or not isinstance(version, int) or not 1 <= version <= LOG_VERSION:
+            raise DataError(f"log version {shorten(repr(version), 20)} is not one this sb3-pref reads "
+                            f"(1 to {LOG_VERSION})", field="version")
         fp = event.get("dataset")
         mine = self.fingerprint if not (isinstance(fp, dict) and "sha1" in fp) else _legacy_fingerprint(self.dataset)
         if fp != mine:
