@@ -653,3 +653,24 @@ def test_an_internal_error_is_a_500_without_its_text(served, monkeypatch):
     status, reply, _ = request(server.port, "GET", "/api/state", server.token)
     assert status == 500 and reply == {"error": "internal error (the server records it; see --verbose)"}
     assert server.errors == ["RuntimeError('secret internal detail')"]
+
+
+@pytest.mark.parametrize("version", ["1", 1.5, None], ids=["string", "float", "null"])
+def test_a_score_model_with_a_bad_version_is_one_line(point, tmp_path, capsys, no_serving, version):
+    import torch
+
+    from sb3_pref.data.teacher import ScriptedTeacher
+    from sb3_pref.reward.ensemble import RewardEnsemble
+
+    path, ds = point
+    prefs = ScriptedTeacher(segment_length=5).sample(ds, 10, 5, seed=0)
+    model = tmp_path / "score.pt"
+    RewardEnsemble(n_members=2, n_epochs=1).fit(prefs).save(model)
+    obj = torch.load(model, weights_only=True)
+    torch.save({**obj, "version": version}, model)
+    before = checksums(tmp_path)
+    argv = ["--dataset", str(path), "--out", str(tmp_path / "l.csv"), "--select", "disagreement", "--score-model", str(model)]
+    assert label_main(argv) == 2
+    assert capsys.readouterr().err == (
+        f"sb3-pref label: error: {model}: field 'version': must be an integer, got {version!r}\n")
+    assert checksums(tmp_path) == before

@@ -11,7 +11,7 @@ import torch
 
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.data.preferences import PreferenceDataset
-from sb3_pref.utils import DataError, atomic_path, check_array
+from sb3_pref.utils import DataError, atomic_path, check_array, shorten
 
 FILE_FORMAT_VERSION = 1
 
@@ -164,7 +164,10 @@ def load_checkpoint(path: str | os.PathLike, kind: str) -> dict[str, Any]:
     if not isinstance(obj, dict) or obj.get("format") != kind:
         found = obj.get("format") if isinstance(obj, dict) else type(obj).__name__
         raise DataError(f"not a {kind} file (format {found!r})", path, "format")
-    if obj.get("version", 0) > FILE_FORMAT_VERSION:
+    version = obj.get("version", 0)
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise DataError(f"must be an integer, got {shorten(repr(version), 40)}", path, "version")
+    if version > FILE_FORMAT_VERSION:
         newer = f"file version {obj['version']} > {FILE_FORMAT_VERSION}"
         raise DataError(f"written by a newer sb3-pref ({newer})", path, "version")
     return obj
