@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parents[1] / PACKAGE
 # "collection", the rest of ``sb3_pref.data`` in "data"); it may import modules of its own layer and lower ones.
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
     # the root package holds __version__ and a table of lazily imported names; it imports no stage
-    ("base", ("sb3_pref", "sb3_pref.utils", "sb3_pref.precision", "sb3_pref.registry")),
+    ("base", ("sb3_pref", "sb3_pref.utils", "sb3_pref.precision", "sb3_pref.registry", "sb3_pref.safe_yaml")),
     ("data", ("sb3_pref.data",)),
     ("reward", ("sb3_pref.reward",)),
     # LearnedRewardWrapper relabels with a reward model: above reward
