@@ -9,7 +9,8 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
-from sb3_pref.utils import DataError
+
+from sb3_pref.utils import DataError, one_line
 
 # subcommand -> (module with add_arguments(parser) and run(args) -> int, help)
 SUBCOMMANDS = {
@@ -49,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
         return int(modules[args.command].run(args) or 0)
     except (DataError, FileExistsError, FileNotFoundError, KeyError) as exc:
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
-        print(f"sb3-pref {args.command}: error: {msg}", file=sys.stderr)
+        print(f"sb3-pref {args.command}: error: {one_line(msg)}", file=sys.stderr)
         return 2
 
 

@@ -11,7 +11,7 @@ from typing import Any
 from sb3_pref.algos import ALGOS
 from sb3_pref.commands.common import add_import_argument, add_trust_arguments
 from sb3_pref.precision import PRECISIONS
-from sb3_pref.utils import DataError
+from sb3_pref.utils import DataError, one_line
 from sb3_pref.zoo.experiment import Experiment
 
 
@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
         return int(run(args) or 0)
     except (DataError, FileExistsError, FileNotFoundError, KeyError) as exc:
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
-        print(f"zoo/train.py: error: {msg}", file=sys.stderr)
+        print(f"zoo/train.py: error: {one_line(msg)}", file=sys.stderr)
         return 2
 
 

@@ -14,6 +14,7 @@ from typing import Any
 
 import yaml
 
+from sb3_pref import safe_yaml
 from sb3_pref.algos import ALGOS, learns_from_preferences
 from sb3_pref.augment import AUGMENTERS
 from sb3_pref.data.collect import collect_dataset
@@ -56,11 +57,7 @@ def deep_update(base: dict[str, Any], other: dict[str, Any]) -> dict[str, Any]:
 def _read_yaml(path: Path) -> dict[str, Any]:
     if not path.exists():
         raise ConfigError("hyperparameter file not found", path)
-    try:
-        with open(path) as fh:
-            data = yaml.safe_load(fh) or {}
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"not valid YAML ({exc})", path) from exc
+    data = safe_yaml.load_file(path) or {}
     if not isinstance(data, dict):
         raise ConfigError("must hold a mapping of env names (and 'default') to sections", path)
     return data
@@ -167,7 +164,7 @@ def parse_value(text: str) -> Any:
         except ValueError:
             pass
     try:
-        return yaml.safe_load(text)
+        return safe_yaml.loads(text)  # an alias or a deep nest is refused; a syntax error leaves a string
     except yaml.YAMLError:
         return text
 
