@@ -31,7 +31,7 @@ from sb3_pref.algos import ALGOS, learns_from_preferences
 from sb3_pref.augment import augment_methods
 from sb3_pref.registry import load_entry_points, load_plugins
 from sb3_pref.reward import REWARD_MODELS
-from sb3_pref.utils import atomic_path
+from sb3_pref.utils import atomic_path, one_line
 from sb3_pref.zoo import paper, stats
 from sb3_pref.zoo.plots import _method_colors, _plot_bars, _plot_curves, _plot_reward_quality
 from sb3_pref.zoo.results import (
@@ -356,8 +356,6 @@ def run(args: argparse.Namespace) -> int:
             if failed:
                 print(f"[benchmark] {len(failed)} run(s) failed; rerun the same command to retry them", flush=True)
     except BenchmarkError as exc:
-        from sb3_pref.utils import one_line
-
         print(f"zoo/benchmark.py: error: {one_line(exc)}", file=sys.stderr)
         return 2
     if rows is None:

@@ -27,10 +27,12 @@ from typing import Any
 
 import numpy as np
 
+from sb3_pref import safe_yaml
 from sb3_pref.algos import ALGOS as ALGO_CLASSES
 from sb3_pref.envs.make import canonical_name, env_suite, make_env
 from sb3_pref.evaluation import evaluate
 from sb3_pref.pipeline import load_dataset
+from sb3_pref.utils import one_line
 
 ALGOS = ("iql", "ipl", "dppo")
 DEFAULT_EPISODES = 5  # when neither -n nor --n-episodes is given
@@ -136,8 +138,6 @@ def model_tag(path: Path) -> str:
 
 def run_config(run: Path) -> dict[str, Any]:
     """A zoo run folder's resolved ``config.yml`` (read as plain YAML: no tags, no code)."""
-    from sb3_pref import safe_yaml
-
     config_path = Path(run) / "config.yml"
     if not config_path.exists():
         raise FileNotFoundError(f"{run} is not a zoo run folder (no config.yml)")
@@ -286,8 +286,6 @@ def record_video(
 
 
 def _error(message: str) -> int:
-    from sb3_pref.utils import one_line
-
     print(f"zoo/enjoy.py: error: {one_line(message)}", file=sys.stderr)
     return 2
 
