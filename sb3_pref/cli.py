@@ -44,6 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    args._argv = argv[argv.index(args.command) + 1 :]  # the subcommand's own arguments (resume.json stores them)
     from sb3_pref.utils import DataError
 
     try:

@@ -32,11 +32,15 @@ from sb3_pref.utils import DataError, atomic_path, to_json
 from sb3_pref.zoo.resume import (
     RESUME_JSON,
     ResumePoint,
+    check_point,
+    check_run_files,
+    check_trust_flags,
     cut_progress,
     make_resume_callback,
     open_progress,
     read_resume_point,
     remove_resume_points,
+    restore_state,
     restore_evaluations,
 )
 
@@ -620,6 +624,8 @@ def run(args: argparse.Namespace, after_eval: Any = None) -> int:
         verbose=args.verbose,
     )  # fmt: skip
     pipeline.dataset()
+    if point is not None:  # the point fits this run: its length, its dataset
+        check_point(point, config.algo.n_timesteps, pipeline.dataset_fp)
     pipeline.labels()  # a feedback file is read and checked against the dataset here
     if args.feedback_file is not None and pc.ground_truth:
         _log(args, "note: --reward gt uses ground-truth rewards; the feedback file is checked, not used")
@@ -667,7 +673,8 @@ def resume_arguments(args: argparse.Namespace) -> tuple[argparse.Namespace, Resu
     run_dir = Path(args.resume)
     if not run_dir.is_dir():
         raise DataError("run folder not found (--resume)", run_dir)
-    given = {k: v for k, v in vars(args).items() if not k.startswith("_") and k not in ("resume", "verbose", "command")}
+    typed = ("resume", "verbose", "command", "trust_pickle", "allow_mismatch", "imports")  # trust: check_trust_flags
+    given = {k: v for k, v in vars(args).items() if not k.startswith("_") and k not in typed}
     defaults = vars(build_parser().parse_args([]))
     extra = sorted(k for k, v in given.items() if k in defaults and v != defaults[k])
     if extra:
@@ -689,6 +696,10 @@ def resume_arguments(args: argparse.Namespace) -> tuple[argparse.Namespace, Resu
         resumed = build_parser().parse_args(point.argv)
     except SystemExit as exc:
         raise DataError(f"the run's command line in {RESUME_JSON} does not parse: {shlex.join(point.argv)}", run_dir) from exc
+    if resumed.optimize_hyperparameters or resumed.resume is not None:
+        raise DataError(f"the run's command line in {RESUME_JSON} is not one run's: {shlex.join(point.argv)}", run_dir)
+    check_trust_flags(resumed, args, run_dir)
+    check_run_files(run_dir)
     for name in ("dataset", "feedback_file", "tensorboard_log"):
         value = getattr(resumed, name, None)
         if value and not value.startswith("minari:") and not Path(value).is_absolute():
@@ -810,14 +821,12 @@ def _train(
         algo_kwargs.update(preferences=result.refined, dataset=result.dataset)
         if "segment_length" in params:
             algo_kwargs.setdefault("segment_length", pc.feedback.segment_length)
-    if point is None:
-        model = algo_cls(
-            algo_cfg.policy, train_env, seed=seed, device=pc.device, verbose=args.verbose,
-            policy_kwargs=eval_policy_kwargs(algo_cfg.policy_kwargs, args.algo), **algo_kwargs,
-        )  # fmt: skip
-    else:  # weights, optimizer and random streams as at the resume point (OfflineAlgorithm.load)
-        data = {k: algo_kwargs[k] for k in ("preferences", "dataset") if k in algo_kwargs}
-        model = algo_cls.load(point.model, env=train_env, device=pc.device, **data)
+    model = algo_cls(
+        algo_cfg.policy, train_env, seed=seed, device=pc.device, verbose=args.verbose,
+        policy_kwargs=eval_policy_kwargs(algo_cfg.policy_kwargs, args.algo), **algo_kwargs,
+    )  # fmt: skip
+    if point is not None:  # weights, optimizer states, counters and random streams as at the point (no unpickling)
+        restore_state(model, point)
         _restore_losses(model, point, cut_progress(run_dir, point.step))
     model.set_logger(_logger(args, run_dir, resumed=point is not None))
     eval_freq = eval_cfg.eval_freq if eval_cfg.eval_freq > 0 else -1
@@ -840,7 +849,7 @@ def _train(
         resume_freq = eval_freq if getattr(args, "resume_freq", None) is None else args.resume_freq
         if resume_freq > 0:  # after the evaluation, so that a point taken at an evaluation step holds it
             callbacks.append(make_resume_callback(run_dir, resume_freq, _run_argv(args), _start_dir(args, point),
-                                                  eval_callback))  # fmt: skip
+                                                  eval_callback, n_timesteps, pipeline.dataset_fp))  # fmt: skip
         if getattr(args, "save_freq", -1) and args.save_freq > 0:
             callbacks.append(CheckpointCallback(args.save_freq, str(run_dir), name_prefix="rl_model", verbose=args.verbose))
         done = 0 if point is None else point.step

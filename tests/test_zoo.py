@@ -760,8 +760,13 @@ def killed_and_whole(env_dirs):
 def test_a_killed_run_writes_its_last_resume_point(killed_and_whole):
     _, killed = killed_and_whole
     point = json.loads((killed / "resume.json").read_text())
-    assert point["step"] == 15 and point["model"] == "resume_15.zip" and point["loss_count"] == 5  # steps 11-15
-    assert sorted(p.name for p in killed.glob("resume_*.zip")) == ["resume_15.zip"]
+    assert point["step"] == 15 and point["state"] == "resume_15.pt" and point["loss_count"] == 5  # steps 11-15
+    assert sorted(p.name for p in killed.glob("resume_*")) == ["resume_15.pt"]  # tensors: no pickled SB3 zip
+    assert point["counters"]["num_timesteps"] == point["counters"]["_n_updates"] == 15 and point["n_timesteps"] == 45
+    import torch as th
+
+    state = th.load(killed / "resume_15.pt", weights_only=True)  # tensors and builtin containers only
+    assert sorted(state) == ["parameters", "rng"] and sorted(state["parameters"]) == ["policy", "policy.optimizer"]
     assert point["argv"][:2] == ["--env", "point-reach"] and point["cwd"] == os.getcwd()
     with np.load(killed / "evaluations.npz") as npz:
         np.testing.assert_array_equal(npz["timesteps"], [15, 30])  # the evaluation at 30 ran, then the kill

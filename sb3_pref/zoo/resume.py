@@ -1,23 +1,30 @@
-"""Resume points of a zoo run: a killed ``zoo/train.py`` run continues from its last one (docs/zoo.md#resuming).
+"""Resume points of a zoo run: a killed run continues from its last one (docs/zoo.md#resuming-a-killed-run).
 
-A resume point is ``resume_<step>.zip`` (the model with its optimizer and random streams, ``OfflineAlgorithm.save``)
-plus ``resume.json``, which names it and holds what the zip does not: the step, the command line and directory the
-run started from, the training losses accumulated since the last log line and the best evaluation so far. Both are
-written by rename, the json last, so a kill at any moment leaves the previous point or the new one whole. A run
-writes one after every in-training evaluation (``--resume-freq``) and removes them when it finishes.
+A resume point is ``resume_<step>.pt`` (tensors only: the weights and optimizer states of ``get_parameters()``
+and the random streams' states) plus ``resume.json`` (plain JSON: the step, the training counters, the command
+line and directory the run started from, the losses summed since the last log line, the best evaluation so far,
+the dataset's fingerprint and the sha256 of ``resume_<step>.pt`` and ``config.yml``). Both are written by rename,
+the json last, so a kill at any moment leaves the previous point or the new one whole. A run writes one after
+every in-training evaluation (``--resume-freq``) and removes them when it finishes.
 
-Resuming rebuilds the pipeline's stages from the stage cache (or recomputes them: they are deterministic), loads
-the model, cuts ``evaluations.npz`` and ``progress.csv`` back to the point and runs the remaining gradient steps,
-so the run ends with the weights and evaluations of a run that was never interrupted.
+Resuming never unpickles and never runs code from the run folder: the tensors load with
+``torch.load(weights_only=True)`` into a model built from the run's configuration, every field of ``resume.json``
+is checked, the files it hashes must match, and flags that grant trust (``--trust-pickle``, ``--allow-mismatch``,
+``--import``) are never taken from the stored command line: the user types them again. It then cuts
+``evaluations.npz`` and ``progress.csv`` back to the point and runs the remaining gradient steps, so the run ends
+with the weights and evaluations of a run that was never interrupted.
 """
 
 from __future__ import annotations
 
+import argparse
 import csv
+import hashlib
 import io
 import json
 import math
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,35 +36,76 @@ from sb3_pref.utils import DataError, atomic_path
 RESUME_JSON = "resume.json"
 EVALUATIONS = "evaluations.npz"
 PROGRESS = "progress.csv"
+CONFIG = "config.yml"
 STEP_COLUMN = "time/total_timesteps"
+FORMAT = 2  # 1: resume_<step>.zip, an SB3 zip (pickles); no longer read
+
+#: model attributes a resume point records (SB3's training counters and the observation statistics' flag)
+COUNTERS = {"num_timesteps": int, "_n_updates": int, "_episode_num": int, "_current_progress_remaining": float,
+            "_obs_stats_fitted": bool}  # fmt: skip
+#: flags that grant trust or run code: a resume takes them from the user's command line, never from resume.json
+TRUST_FLAGS = {"trust_pickle": "--trust-pickle", "allow_mismatch": "--allow-mismatch"}
+_MAX_INT = 2**62
 
 
 @dataclass(frozen=True)
 class ResumePoint:
-    """What ``resume.json`` records (``model`` is the zip it names, in the run folder)."""
+    """What ``resume.json`` records, with the tensors of ``resume_<step>.pt`` (``state``) loaded and checked."""
 
     run_dir: Path
     step: int
-    model: Path
+    n_timesteps: int
+    state_file: Path
+    state: dict[str, Any]
+    counters: dict[str, Any]
     argv: list[str]
     cwd: str
     loss_sums: list[float] | None
     loss_count: int
     best_mean_reward: float
+    dataset_fingerprint: str | None
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _is_int(value: Any, low: int = 0, high: int = _MAX_INT) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and low <= value <= high
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0][:200]}" if text else type(exc).__name__
 
 
 def read_resume_point(run_dir: str | os.PathLike) -> ResumePoint | None:
-    """The run's resume point; None if it has none. A damaged ``resume.json`` raises ``DataError`` naming the field."""
+    """The run's resume point; None if it has none. A damaged or changed point raises ``DataError`` (one line,
+    naming the file and field) before anything is written; nothing in it is unpickled."""
     run_dir = Path(run_dir)
     path = run_dir / RESUME_JSON
     if not path.is_file():
         return None
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError) as exc:
-        raise DataError(f"cannot read the resume point ({exc})", path) from exc
+        raise DataError(f"cannot read the resume point ({_first_line(exc)})", path) from exc
     if not isinstance(data, dict):
         raise DataError(f"must hold a JSON object, got {type(data).__name__}", path)
+    if data.get("format") != FORMAT:
+        if "model" in data and "format" not in data:
+            raise DataError(
+                "an older resume point (an SB3 zip, which resuming no longer unpickles); start the run again", path
+            )
+        raise DataError(f"must be {FORMAT}, got {data.get('format')!r}", path, "format")
 
     def field(name: str, ok: Any, what: str) -> Any:
         value = data.get(name)
@@ -65,42 +113,182 @@ def read_resume_point(run_dir: str | os.PathLike) -> ResumePoint | None:
             raise DataError(f"must be {what}, got {value!r}", path, name)
         return value
 
-    step = field("step", lambda v: isinstance(v, int) and not isinstance(v, bool) and v > 0, "a positive integer")
-    model = field("model", lambda v: isinstance(v, str) and v and Path(v).name == v, "a file name in the run folder")
+    n_timesteps = field("n_timesteps", lambda v: _is_int(v, 1), "a positive integer")
+    step = field("step", lambda v: _is_int(v, 1, n_timesteps), f"an integer in [1, n_timesteps={n_timesteps}]")
+    state_name = f"resume_{step}.pt"
+    field("state", lambda v: v == state_name, f"{state_name!r} (the file of step {step})")
     argv = field("argv", lambda v: isinstance(v, list) and all(isinstance(a, str) for a in v), "a list of strings")
-    cwd = field("cwd", lambda v: isinstance(v, str) and v, "a directory")
-    sums = field("loss_sums", lambda v: v is None or (isinstance(v, list) and all(_is_number(x) for x in v)),
-                 "null or a list of numbers")  # fmt: skip
-    count = field("loss_count", lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0, "an integer >= 0")
+    cwd = field("cwd", lambda v: isinstance(v, str) and os.path.isabs(v), "an absolute directory")
+    sums = field("loss_sums", lambda v: v is None or (isinstance(v, list) and len(v) <= 64 and all(_is_number(x) for x in v)),
+                 "null or a list of at most 64 numbers")  # fmt: skip
+    count = field("loss_count", lambda v: _is_int(v, 0, step), f"an integer in [0, step={step}]")
     best = field("best_mean_reward", lambda v: v is None or _is_number(v), "null or a number")
-    if not (run_dir / model).is_file():
-        raise DataError(f"names {model}, which is not in {run_dir}", path, "model")
-    return ResumePoint(run_dir, step, run_dir / model, list(argv), cwd, sums, count, -math.inf if best is None else best)
+    fp = field("dataset_fingerprint", lambda v: v is None or (isinstance(v, str) and re.fullmatch(r"[0-9a-f]{8,128}", v)),
+               "null or a hex fingerprint")  # fmt: skip
+    counters = field("counters", lambda v: isinstance(v, dict) and set(v) == set(COUNTERS),
+                     f"an object with exactly the keys {sorted(COUNTERS)}")  # fmt: skip
+    for name, kind in COUNTERS.items():
+        value = counters[name]
+        if kind is bool:
+            ok = isinstance(value, bool)
+        elif kind is float:
+            ok = _is_number(value) and 0.0 <= value <= 1.0
+        else:
+            ok = _is_int(value, 0, step) and (name != "num_timesteps" or value == step)
+        if not ok:
+            what = {bool: "true or false", float: "a number in [0, 1]"}.get(kind, f"an integer in [0, step={step}]")
+            if name == "num_timesteps":
+                what = f"the step ({step})"
+            raise DataError(f"must be {what}, got {value!r}", path, f"counters.{name}")
+    hashes = field("sha256", lambda v: isinstance(v, dict) and set(v) == {state_name, CONFIG}
+                   and all(isinstance(h, str) and re.fullmatch(r"[0-9a-f]{64}", h) for h in v.values()),
+                   f"an object with the sha256 of {state_name} and {CONFIG}")  # fmt: skip
+    for name, digest in hashes.items():
+        if not (run_dir / name).is_file():
+            raise DataError(f"names {name}, which is not in {run_dir}", path, "sha256")
+        if _sha256(run_dir / name) != digest:
+            raise DataError(f"{name} does not match its recorded sha256: the run folder was changed after the "
+                            "point was written; start the run again", path, "sha256")  # fmt: skip
+    state = _load_state(run_dir / state_name)
+    return ResumePoint(
+        run_dir, step, n_timesteps, run_dir / state_name, state, dict(counters), list(argv), cwd, sums, count,
+        -math.inf if best is None else float(best), fp,
+    )  # fmt: skip
 
 
-def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+def _load_state(path: Path) -> dict[str, Any]:
+    """``resume_<step>.pt``: tensors and builtin containers only (``weights_only=True``: nothing else unpickles)."""
+    import torch
+
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 -- whatever the file holds, one line
+        raise DataError(f"cannot read the resume point's tensors ({_first_line(exc)})", path) from exc
+    if not (isinstance(state, dict) and set(state) == {"parameters", "rng"} and isinstance(state["parameters"], dict)
+            and all(isinstance(k, str) and isinstance(v, dict) for k, v in state["parameters"].items())
+            and isinstance(state["rng"], dict)):  # fmt: skip
+        raise DataError("must hold {'parameters': {name: state_dict}, 'rng': {...}}", path)
+    return state
 
 
-def write_resume_point(run_dir: Path, model: Any, argv: list[str], cwd: str, best_mean_reward: float) -> Path:
-    """Save ``model`` as ``resume_<step>.zip`` and point ``resume.json`` at it; older points are then removed."""
+def check_point(point: ResumePoint, n_timesteps: int, dataset_fingerprint: str | None = None) -> None:
+    """The point fits the run its command line and ``config.yml`` describe (the same length, the same data)."""
+    path = point.run_dir / RESUME_JSON
+    if point.n_timesteps != n_timesteps:
+        raise DataError(f"must be the run's n_timesteps ({n_timesteps}), got {point.n_timesteps}", path, "n_timesteps")
+    fp = point.dataset_fingerprint
+    if dataset_fingerprint is not None and fp is not None and fp != dataset_fingerprint:
+        raise DataError(f"the run trained on dataset {fp}; its command line now names dataset {dataset_fingerprint}",
+                        path, "dataset_fingerprint")  # fmt: skip
+
+
+def check_trust_flags(stored: argparse.Namespace, typed: argparse.Namespace, run_dir: Path) -> None:
+    """Trust and import flags come from the user's command line only: each one the run was started with must be
+    typed again, and none it was started without may be added. ``stored`` then holds the typed ones."""
+    for name, flag in TRUST_FLAGS.items():
+        had, has = bool(getattr(stored, name, False)), bool(getattr(typed, name, False))
+        if had and not has:
+            raise DataError(f"the run was started with {flag}; --resume never takes it from {RESUME_JSON}: "
+                            f"type it again (--resume {run_dir} {flag})")  # fmt: skip
+        if has and not had:
+            raise DataError(f"the run was started without {flag}; resume it without {flag}")
+        setattr(stored, name, has)
+    had_imports, typed_imports = list(getattr(stored, "imports", None) or []), list(getattr(typed, "imports", None) or [])
+    for module in had_imports:
+        if module not in typed_imports:
+            raise DataError(f"the run was started with --import {module}; --resume never takes it from {RESUME_JSON}: "
+                            f"type it again (--resume {run_dir} --import {module})")  # fmt: skip
+    for module in typed_imports:
+        if module not in had_imports:
+            raise DataError(f"the run was started without --import {module}; resume it without it")
+    stored.imports = typed_imports
+
+
+def check_run_files(run_dir: Path) -> None:
+    """``progress.csv`` and ``evaluations.npz`` can be cut back to a point (checked before anything is written)."""
+    _read_progress(run_dir / PROGRESS)
+    _read_evaluations(run_dir / EVALUATIONS)
+
+
+def save_state(model: Any) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The tensors (``get_parameters()`` and the random streams) and the counters of ``model``."""
+    rng = model._rng_state() if hasattr(model, "_rng_state") else {}
+    tensors = {"parameters": model.get_parameters(), "rng": rng}
+    counters = {name: kind(getattr(model, name)) for name, kind in COUNTERS.items()}
+    return tensors, counters
+
+
+def restore_state(model: Any, point: ResumePoint) -> None:
+    """Put the point's weights, optimizer states, counters and random streams into ``model``, a fresh model built
+    as the run built it; tensors that do not fit it are refused."""
+    import torch
+
+    where = point.state_file
+    params = point.state["parameters"]
+    expected = model.get_parameters()
+    if set(params) != set(expected):
+        raise DataError(f"holds the parameters {sorted(params)}, the model has {sorted(expected)}", where)
+    for name, state in expected.items():
+        if not isinstance(state, dict) or "state" in state or "param_groups" in state:
+            continue  # an optimizer: load_state_dict checks its groups
+        for key, tensor in state.items():
+            got = params[name].get(key)
+            if not isinstance(got, torch.Tensor) or got.shape != tensor.shape or got.dtype != tensor.dtype:
+                shape = tuple(got.shape) if isinstance(got, torch.Tensor) else type(got).__name__
+                raise DataError(f"{name}.{key} is {shape}, the model's is {tuple(tensor.shape)} {tensor.dtype}", where)
+    try:
+        model.set_parameters(params, exact_match=True, device=model.device)
+    except (RuntimeError, ValueError, KeyError, TypeError, IndexError) as exc:
+        raise DataError(f"does not fit the model ({_first_line(exc)})", where) from exc
+    for name, value in point.counters.items():
+        setattr(model, name, value)
+    rng = dict(point.state["rng"])
+    try:
+        if "torch" in rng:
+            torch.random.set_rng_state(rng.pop("torch"))
+        cuda_state = rng.pop("torch_cuda", None)
+        if cuda_state is not None and model.device.type == "cuda":
+            torch.cuda.set_rng_state(cuda_state, model.device)
+    except (RuntimeError, TypeError) as exc:
+        raise DataError(f"holds a random state torch cannot use ({_first_line(exc)})", where, "rng") from exc
+    for name, entry in rng.items():  # the batch samplers' generators, taken when they are built
+        if not (isinstance(entry, tuple) and len(entry) == 2 and isinstance(entry[0], str)
+                and isinstance(entry[1], torch.Tensor) and entry[1].dtype == torch.uint8):  # fmt: skip
+            raise DataError(f"must be (device type, uint8 tensor), got {type(entry).__name__}", where, f"rng.{name}")
+    model._resume_rng = rng or None
+
+
+def write_resume_point(
+    run_dir: Path, model: Any, argv: list[str], cwd: str, best_mean_reward: float, n_timesteps: int,
+    dataset_fingerprint: str | None = None,
+) -> Path:  # fmt: skip
+    """Save ``model``'s tensors as ``resume_<step>.pt`` and point ``resume.json`` at them; older points are then
+    removed."""
+    import torch
+
     step = int(model.num_timesteps)
-    name = f"resume_{step}.zip"
+    name = f"resume_{step}.pt"
+    tensors, counters = save_state(model)
     with atomic_path(run_dir / name) as tmp:
-        model.save(tmp)
+        torch.save(tensors, tmp)
     sums = getattr(model, "_loss_sums", None)
     data = {
+        "format": FORMAT,
         "step": step,
-        "model": name,
+        "n_timesteps": int(n_timesteps),
+        "state": name,
+        "counters": counters,
         "argv": list(argv),
         "cwd": cwd,
         "loss_sums": None if sums is None else [float(x) for x in sums.tolist()],
         "loss_count": int(getattr(model, "_loss_count", 0)),
         "best_mean_reward": float(best_mean_reward) if math.isfinite(best_mean_reward) else None,
+        "dataset_fingerprint": dataset_fingerprint,
+        "sha256": {name: _sha256(run_dir / name), CONFIG: _sha256(run_dir / CONFIG)},
     }
     with atomic_path(run_dir / RESUME_JSON) as tmp:
         tmp.write_text(json.dumps(data, indent=2) + "\n")
-    for old in run_dir.glob("resume_*.zip"):
+    for old in [*run_dir.glob("resume_*.pt"), *run_dir.glob("resume_*.zip")]:
         if old.name != name:
             old.unlink(missing_ok=True)
     return run_dir / name
@@ -109,11 +297,14 @@ def write_resume_point(run_dir: Path, model: Any, argv: list[str], cwd: str, bes
 def remove_resume_points(run_dir: Path) -> None:
     """What a finished run no longer needs: its resume points."""
     (run_dir / RESUME_JSON).unlink(missing_ok=True)
-    for old in run_dir.glob("resume_*.zip"):
+    for old in [*run_dir.glob("resume_*.pt"), *run_dir.glob("resume_*.zip")]:
         old.unlink(missing_ok=True)
 
 
-def make_resume_callback(run_dir: Path, freq: int, argv: list[str], cwd: str, eval_callback: Any = None) -> Any:
+def make_resume_callback(
+    run_dir: Path, freq: int, argv: list[str], cwd: str, eval_callback: Any = None, n_timesteps: int = 0,
+    dataset_fingerprint: str | None = None,
+) -> Any:  # fmt: skip
     """An SB3 callback writing a resume point every ``freq`` gradient steps. Put it after ``eval_callback`` (whose
     best mean return it records) in the callback list, so a point taken at an evaluation step includes it."""
     from stable_baselines3.common.callbacks import BaseCallback
@@ -122,53 +313,79 @@ def make_resume_callback(run_dir: Path, freq: int, argv: list[str], cwd: str, ev
         def _on_step(self) -> bool:
             if self.n_calls % freq == 0:
                 best = -math.inf if eval_callback is None else float(eval_callback.best_mean_reward)
-                write_resume_point(run_dir, self.model, argv, cwd, best)
+                write_resume_point(run_dir, self.model, argv, cwd, best, n_timesteps, dataset_fingerprint)
             return True
 
     return ResumeCallback()
+
+
+_EVAL_KEYS = {"timesteps": "evaluations_timesteps", "results": "evaluations_results", "ep_lengths": "evaluations_length",
+              "successes": "evaluations_successes"}  # fmt: skip
+
+
+def _read_evaluations(path: Path) -> dict[str, np.ndarray] | None:
+    """``evaluations.npz`` (numpy arrays only, no pickles), checked: numeric arrays, one row per timestep."""
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            data = {k: npz[k] for k in _EVAL_KEYS if k in npz}
+    except Exception as exc:  # noqa: BLE001 -- a damaged zip raises many kinds; one line
+        raise DataError(f"cannot read the evaluations ({_first_line(exc)})", path) from exc
+    if "timesteps" not in data:
+        raise DataError("has no array 'timesteps'", path, "timesteps")
+    n = len(data["timesteps"]) if data["timesteps"].ndim == 1 else -1
+    for key, value in data.items():
+        if value.dtype.kind not in "biuf" or value.ndim < 1 or len(value) != n:
+            raise DataError(f"must be a numeric array with one row per timestep ({n}), got {value.dtype} "
+                            f"{value.shape}", path, key)  # fmt: skip
+    return data
 
 
 def restore_evaluations(run_dir: Path, step: int) -> dict[str, list[Any]]:
     """The evaluations of ``evaluations.npz`` up to ``step`` as ``BatchedEvalCallback``'s lists; the file is cut
     back to them (evaluations after the point are run again)."""
     path = run_dir / EVALUATIONS
-    keys = {"timesteps": "evaluations_timesteps", "results": "evaluations_results", "ep_lengths": "evaluations_length",
-            "successes": "evaluations_successes"}  # fmt: skip
-    if not path.is_file():
-        return {attr: [] for attr in keys.values()}
-    try:
-        with np.load(path) as npz:
-            data = {k: npz[k] for k in keys if k in npz}
-    except (OSError, ValueError) as exc:
-        raise DataError(f"cannot read the evaluations ({exc})", path) from exc
-    keep = np.asarray(data.get("timesteps", []), dtype=np.int64) <= step
-    out = {attr: [row.tolist() for row in data[k][keep]] if k in data else [] for k, attr in keys.items()}
+    data = _read_evaluations(path)
+    if data is None:
+        return {attr: [] for attr in _EVAL_KEYS.values()}
+    keep = np.asarray(data["timesteps"], dtype=np.int64) <= step
+    out = {attr: [row.tolist() for row in data[k][keep]] if k in data else [] for k, attr in _EVAL_KEYS.items()}
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
             np.savez(f, **{k: data[k][keep] for k in data})
     return out
 
 
+def _read_progress(path: Path) -> list[tuple[str, list[str]]]:
+    """``progress.csv``: (line, row) pairs, the header first, checked (text, CSV, a ``time/total_timesteps`` column)."""
+    if not path.is_file():
+        return []
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines(keepends=True)
+        rows = [(line, next(csv.reader(io.StringIO(line)), [])) for line in lines]
+    except (OSError, ValueError, csv.Error) as exc:
+        raise DataError(f"cannot read the training log ({_first_line(exc)})", path) from exc
+    if rows and STEP_COLUMN not in rows[0][1]:
+        raise DataError(f"has no column {STEP_COLUMN!r}; cannot cut it back to a resume point", path)
+    return rows
+
+
 def cut_progress(run_dir: Path, step: int) -> bool:
     """Keep the rows of ``progress.csv`` logged at or before ``step`` (byte for byte); rows after it are logged
     again by the resumed run. True if a training row (``train/n_updates``) was logged at ``step`` itself."""
     path = run_dir / PROGRESS
-    if not path.is_file():
+    rows = _read_progress(path)
+    if not rows:
         return False
-    lines = path.read_text().splitlines(keepends=True)
-    if not lines:
-        return False
-    header = next(csv.reader([lines[0]]))
-    if STEP_COLUMN not in header:
-        raise DataError(f"has no column {STEP_COLUMN!r}; cannot cut it back to step {step}", path)
+    header = rows[0][1]
     col = header.index(STEP_COLUMN)
     updates = header.index("train/n_updates") if "train/n_updates" in header else None
-    kept, train_row_at_step = [lines[0]], False
-    for line in lines[1:]:
-        row = next(csv.reader(io.StringIO(line)), [])
+    kept, train_row_at_step = [rows[0][0]], False
+    for line, row in rows[1:]:
         try:
             row_step = int(float(row[col]))
-        except (IndexError, ValueError):
+        except (IndexError, ValueError, OverflowError):
             continue
         if row_step <= step:
             kept.append(line)
