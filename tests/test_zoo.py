@@ -805,37 +805,163 @@ def test_resume_ends_with_the_weights_evaluations_and_log_of_the_uninterrupted_r
     assert sa["resumed_at_step"] is None and sb["resumed_at_step"] == 15
 
 
-@pytest.mark.parametrize(
-    "case, message",
-    [
-        ("finished", "the run has finished (summary.json); there is nothing to resume"),
-        ("no-point", "has no resume point (resume.json): the run was stopped before its first one"),
-        ("bad-step", "resume.json: field 'step': must be a positive integer, got -3"),
-        ("lost-zip", "resume.json: field 'model': names resume_9.zip, which is not in"),
-        ("extra-flag", "--resume continues the run with its own command line; it takes no other flags (--seed)"),
-        ("missing", "run folder not found (--resume)"),
-    ],
-)
-def test_resume_bad_input(env_dirs, first_run, tmp_path, capsys, case, message):
+class _Payload:
+    """A pickle whose loading would create ``marker``: resuming must never load it."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (Path.touch, (self.marker,))
+
+
+def _snapshot(folder: Path) -> dict[str, str]:
+    import hashlib
+
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*"))
+            if p.is_file()}  # fmt: skip
+
+
+def _rehash(run: Path, point: dict) -> None:
+    import hashlib
+
+    point["sha256"] = {name: hashlib.sha256((run / name).read_bytes()).hexdigest() for name in point["sha256"]}
+
+
+def _tamper(case: str, run: Path, point: dict, marker: Path, other_dataset: Path) -> list[str]:
+    """Change the copied run folder as ``case`` says; returns the flags typed after ``--resume RUN``."""
+    import pickle
+    import zipfile
+
+    import torch as th
+
+    if case in ("state-pickle", "state-pickle-rehashed"):
+        with open(run / "resume_15.pt", "wb") as fh:
+            pickle.dump({"parameters": _Payload(marker)}, fh)
+        if case == "state-pickle-rehashed":
+            _rehash(run, point)
+    elif case == "state-torch-pickle":  # a torch file with an object in it, its hash recorded
+        th.save({"parameters": {"policy": {"w": _Payload(marker)}}, "rng": {}}, run / "resume_15.pt")
+        _rehash(run, point)
+    elif case == "old-zip":  # the format before: an SB3 zip, whose "data" entry SB3's loader would unpickle
+        import base64
+
+        blob = base64.b64encode(pickle.dumps(_Payload(marker))).decode()
+        with zipfile.ZipFile(run / "resume_15.zip", "w") as z:
+            z.writestr("data", json.dumps({"policy_class": {":type:": "<class 'abc.ABCMeta'>", ":serialized:": blob}}))
+        point.clear()
+        point.update({"step": 15, "model": "resume_15.zip", "argv": ["--env", "point-reach"], "cwd": "/",
+                      "loss_sums": None, "loss_count": 0, "best_mean_reward": None})  # fmt: skip
+    elif case == "garbage-state":
+        (run / "resume_15.pt").write_bytes(b"\x00garbage" * 8)
+        _rehash(run, point)
+    elif case == "wrong-shape":
+        state = th.load(run / "resume_15.pt", weights_only=True)
+        key = next(iter(state["parameters"]["policy"]))
+        state["parameters"]["policy"][key] = th.zeros(3)
+        th.save(state, run / "resume_15.pt")
+        _rehash(run, point)
+    elif case == "config-changed":
+        with open(run / "config.yml", "a") as fh:
+            fh.write("# edited\n")
+    elif case == "lost-state":
+        (run / "resume_15.pt").unlink()
+    elif case == "trust-pickle":
+        point["argv"].append("--trust-pickle")
+    elif case == "import":
+        point["argv"] += ["--import", "resume_payload"]
+    elif case == "other-dataset":
+        point["argv"][point["argv"].index("--dataset") + 1] = str(other_dataset)
+    elif case == "search":
+        point["argv"].append("-optimize")
+    elif case == "step-huge":
+        point["step"] = 10**30
+    elif case == "bad-step":
+        point["step"] = -3
+    elif case == "n-timesteps":
+        point["n_timesteps"] = 100
+    elif case == "counter":
+        point["counters"]["_n_updates"] = -1
+    elif case == "garbage-progress":
+        (run / "progress.csv").write_bytes(b"\xff\xfe" + bytes(range(256)))
+    elif case == "progress-columns":
+        (run / "progress.csv").write_text("a,b\n1,2\n")
+    elif case == "garbage-evaluations":
+        (run / "evaluations.npz").write_bytes(b"PK\x03\x04garbage")
+    (run / "resume.json").write_text(json.dumps(point))
+    return {"retype-missing": [], "extra-trust": ["--trust-pickle"], "extra-import": ["--import", "json"],
+            "extra-flag": ["--seed", "3"]}.get(case, [])  # fmt: skip
+
+
+RUN = "<run>/resume.json: "
+RESUME_CASES = [
+    ("finished", "the run has finished (summary.json); there is nothing to resume"),
+    ("no-point", "has no resume point (resume.json): the run was stopped before its first one"),
+    ("missing", "run folder not found (--resume)"),
+    ("extra-flag", "--resume continues the run with its own command line; it takes no other flags (--seed)"),
+    ("state-pickle", RUN + "field 'sha256': resume_15.pt does not match its recorded sha256: the run folder was "
+                     "changed after the point was written; start the run again"),
+    ("state-pickle-rehashed", "<run>/resume_15.pt: cannot read the resume point's tensors (UnpicklingError: "),
+    ("state-torch-pickle", "<run>/resume_15.pt: cannot read the resume point's tensors (UnpicklingError: Weights "
+                           "only load failed"),
+    ("garbage-state", "<run>/resume_15.pt: cannot read the resume point's tensors ("),
+    ("wrong-shape", "<run>/resume_15.pt: policy."),
+    ("old-zip", RUN + "an older resume point (an SB3 zip, which resuming no longer unpickles); start the run again"),
+    ("config-changed", RUN + "field 'sha256': config.yml does not match its recorded sha256"),
+    ("lost-state", RUN + "field 'sha256': names resume_15.pt, which is not in <run>"),
+    ("trust-pickle", "the run was started with --trust-pickle; --resume never takes it from resume.json: type it "
+                     "again (--resume <run> --trust-pickle)"),
+    ("import", "the run was started with --import resume_payload; --resume never takes it from resume.json: type "
+               "it again (--resume <run> --import resume_payload)"),
+    ("extra-trust", "the run was started without --trust-pickle; resume it without --trust-pickle"),
+    ("extra-import", "the run was started without --import json; resume it without it"),
+    ("other-dataset", RUN + "field 'dataset_fingerprint': the run trained on dataset "),
+    ("search", "<run>: the run's command line in resume.json is not one run's: "),
+    ("step-huge", RUN + f"field 'step': must be an integer in [1, n_timesteps=45], got {10**30}"),
+    ("bad-step", RUN + "field 'step': must be an integer in [1, n_timesteps=45], got -3"),
+    ("n-timesteps", RUN + "field 'n_timesteps': must be the run's n_timesteps (45), got 100"),
+    ("counter", RUN + "field 'counters._n_updates': must be an integer in [0, step=15], got -1"),
+    ("garbage-progress", "<run>/progress.csv: cannot read the training log (UnicodeDecodeError: "),
+    ("progress-columns", "<run>/progress.csv: has no column 'time/total_timesteps'; cannot cut it back to a resume point"),
+    ("garbage-evaluations", "<run>/evaluations.npz: cannot read the evaluations ("),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("case, message", RESUME_CASES, ids=[c[0] for c in RESUME_CASES])
+def test_resume_bad_input(env_dirs, first_run, killed_and_whole, tmp_path, capsys, monkeypatch, case, message):
+    """A damaged or changed run folder is refused with one line, exit 2, before anything is written: every file
+    keeps its bytes and no payload in it runs (``resume_payload`` would create the marker on import)."""
+    root, _ = env_dirs
+    marker = tmp_path / "PWNED"
+    (tmp_path / "resume_payload.py").write_text(f"open({str(marker)!r}, 'w').close()\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    other = make_point_dataset(40, seed=1).save(tmp_path / "other.npz")
     run = tmp_path / "iql" / "point-reach_1"
+    typed: list[str] = []
     if case == "finished":
-        run = first_run
-    elif case != "missing":
+        shutil.copytree(first_run, run)
+    elif case == "no-point":
         shutil.copytree(first_run, run)
         (run / "summary.json").unlink()
         (run / "failed.json").write_text("{}")
-        if case in ("bad-step", "lost-zip"):
-            (run / "resume_15.zip").write_bytes((run / "point-reach.zip").read_bytes())
-            point = {"step": 15, "model": "resume_15.zip", "argv": ["--env", "point-reach"], "cwd": "/",
-                     "loss_sums": None, "loss_count": 0, "best_mean_reward": None}  # fmt: skip
-            point.update({"bad-step": {"step": -3}, "lost-zip": {"model": "resume_9.zip"}}[case])
-            (run / "resume.json").write_text(json.dumps(point))
-    before = sorted(p.name for p in run.iterdir()) if run.exists() else None
-    extra = ["--seed", "3"] if case == "extra-flag" else []
-    assert zoo_cli.main(["--resume", str(run), *extra]) == 2
+    elif case != "missing":
+        shutil.copytree(root / "killed-copy", run)  # a real resume point at step 15 (failed.json: stopped)
+        point = json.loads((run / "resume.json").read_text())
+        typed = _tamper(case, run, point, marker, other)
+    before = _snapshot(tmp_path)
+    assert zoo_cli.main(["--resume", str(run), *typed]) == 2
     err = capsys.readouterr().err
-    assert message in err and "Traceback" not in err and err.count("\n") == 1
-    assert (sorted(p.name for p in run.iterdir()) if run.exists() else None) == before  # nothing written
+    assert message.replace("<run>", str(run)) in err, err
+    assert "Traceback" not in err and err.count("\n") == 1
+    after = _snapshot(tmp_path)
+    if case == "wrong-shape":  # tensors that pass the hash and the loader but fit no model: found once it is built,
+        # after the stages ran (their timings in diagnostics.json) and with the error it stopped with in failed.json
+        changed = {k for k in before.keys() | after.keys() if before.get(k) != after.get(k)}
+        assert changed == {"iql/point-reach_1/failed.json", "iql/point-reach_1/diagnostics.json"}, changed
+        assert "policy." in json.loads((run / "failed.json").read_text())["error"]
+    else:
+        assert after == before  # nothing written or changed in the run folder, and no marker
+    assert not marker.exists() and "resume_payload" not in sys.modules
 
 
 def test_benchmark_resumes_a_killed_run_from_its_resume_point(env_dirs, killed_and_whole, tmp_path, capsys):
