@@ -805,6 +805,34 @@ def test_resume_ends_with_the_weights_evaluations_and_log_of_the_uninterrupted_r
     assert sa["resumed_at_step"] is None and sb["resumed_at_step"] == 15
 
 
+def test_a_run_started_with_sb3_pref_train_resumes_to_the_uninterrupted_weights(env_dirs, killed_and_whole,
+                                                                            tmp_path, monkeypatch, capsys):
+    """``sb3-pref train`` stores its own arguments (not ``train ...``), and a flag granting trust is typed again."""
+    import functools
+
+    import torch as th
+
+    from sb3_pref import IQL
+
+    _, dataset = env_dirs
+    whole, _ = killed_and_whole
+    argv = [*_resume_args(dataset, tmp_path), "--trust-pickle"]  # an .npz dataset: the same run as `whole`
+    with monkeypatch.context() as mp:  # cli.main calls zoo_cli.run(args): kill it in its evaluation at step 30
+        mp.setattr(zoo_cli, "run", functools.partial(zoo_cli.run, after_eval=_kill_at(30)))
+        with pytest.raises(_Killed):
+            cli.main(["train", *argv])
+    run = tmp_path / "iql" / "point-reach_1"
+    assert json.loads((run / "resume.json").read_text())["argv"] == argv
+    assert zoo_cli.main(["--resume", str(run), "--verbose", "0"]) == 2
+    assert capsys.readouterr().err == (f"zoo/train.py: error: the run was started with --trust-pickle; --resume never "
+                                       f"takes it from resume.json: type it again (--resume {run} --trust-pickle)\n")  # fmt: skip
+    assert zoo_cli.main(["--resume", str(run), "--verbose", "0", "--trust-pickle"]) == 0
+    sa, sb = (IQL.load(r / "point-reach.zip").policy.state_dict() for r in (whole, run))
+    assert [k for k in sa if not th.equal(sa[k], sb[k])] == []
+    with np.load(whole / "evaluations.npz") as x, np.load(run / "evaluations.npz") as y:
+        np.testing.assert_array_equal(x["results"], y["results"])
+
+
 class _Payload:
     """A pickle whose loading would create ``marker``: resuming must never load it."""
 
