@@ -288,6 +288,9 @@ def run_job(job: Job, threads: int = 1, start_before: float | None = None) -> di
         argv = ["--resume", str(killed[-1])]
         if "--verbose" in job.argv[:-1]:
             argv += ["--verbose", job.argv[job.argv.index("--verbose") + 1]]
+        from sb3_pref.zoo.resume import trust_arguments
+
+        argv += trust_arguments(job.argv)  # the job's own trust flags: a resume never takes them from resume.json
         _say(f"[benchmark] {killed[-1]} was killed; resuming it")
     else:
         for run in killed:  # a killed run's folder without a resume point: kept for inspection, never aggregated

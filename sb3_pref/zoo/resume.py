@@ -204,6 +204,20 @@ def check_trust_flags(stored: argparse.Namespace, typed: argparse.Namespace, run
     stored.imports = typed_imports
 
 
+def trust_arguments(argv: list[str]) -> list[str]:
+    """The trust and import flags of a command line the user gave (e.g. a benchmark job's), to type them again
+    after ``--resume RUN_DIR``."""
+    out: list[str] = []
+    for i, arg in enumerate(argv):
+        if arg in TRUST_FLAGS.values():
+            out.append(arg)
+        elif arg == "--import" and i + 1 < len(argv):
+            out += [arg, argv[i + 1]]
+        elif arg.startswith("--import="):
+            out.append(arg)
+    return out
+
+
 def check_run_files(run_dir: Path) -> None:
     """``progress.csv`` and ``evaluations.npz`` can be cut back to a point (checked before anything is written)."""
     _read_progress(run_dir / PROGRESS)
