@@ -551,11 +551,16 @@ def run_state(run_dir: str | os.PathLike) -> str:
         owner = json.loads((run_dir / RUNNING).read_text())
     except (OSError, ValueError):
         return "incomplete"
+    if not isinstance(owner, dict):
+        return "incomplete"
     if owner.get("host") == socket.gethostname():
         try:
-            os.kill(int(owner["pid"]), 0)
+            pid = int(owner["pid"])
+            if pid <= 0:  # kill(0 or -1) would ask about a whole group
+                return "incomplete"
+            os.kill(pid, 0)
             return "running"
-        except (OSError, KeyError, ValueError):
+        except (OSError, KeyError, ValueError, TypeError, OverflowError):
             return "incomplete"
     return "running"  # another host's run: assume alive
 

@@ -992,6 +992,16 @@ def test_resume_bad_input(env_dirs, first_run, killed_and_whole, tmp_path, capsy
     assert not marker.exists() and "resume_payload" not in sys.modules
 
 
+@pytest.mark.parametrize("owner", ["[1]", '{"pid": 1e400}', '{"pid": 10000000000000000000000000000000}', '{"pid": 0}',
+                                   '{"pid": -1}', '{"pid": "x"}', "{not json"])
+def test_a_damaged_running_json_marks_the_run_killed(tmp_path, owner):
+    import socket
+
+    (tmp_path / "running.json").write_text(owner.replace("}", f', "host": "{socket.gethostname()}"}}', 1)
+                                           if owner.startswith('{"') else owner)  # fmt: skip
+    assert zoo_cli.run_state(tmp_path) == "incomplete"
+
+
 def test_benchmark_resumes_a_killed_run_from_its_resume_point(env_dirs, killed_and_whole, tmp_path, capsys):
     bench = _load_zoo("benchmark")
     root, dataset = env_dirs
