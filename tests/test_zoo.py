@@ -762,7 +762,7 @@ def test_a_killed_run_writes_its_last_resume_point(killed_and_whole):
     point = json.loads((killed / "resume.json").read_text())
     assert point["step"] == 15 and point["state"] == "resume_15.pt" and point["loss_count"] == 5  # steps 11-15
     assert sorted(p.name for p in killed.glob("resume_*")) == ["resume_15.pt"]  # tensors: no pickled SB3 zip
-    assert point["counters"]["num_timesteps"] == point["counters"]["_n_updates"] == 15 and point["n_timesteps"] == 45
+    assert point["attributes"]["num_timesteps"] == point["attributes"]["_n_updates"] == 15 and point["n_timesteps"] == 45
     import torch as th
 
     state = th.load(killed / "resume_15.pt", weights_only=True)  # tensors and builtin containers only
@@ -909,7 +909,7 @@ def _tamper(case: str, run: Path, point: dict, marker: Path, other_dataset: Path
     elif case == "n-timesteps":
         point["n_timesteps"] = 100
     elif case == "counter":
-        point["counters"]["_n_updates"] = -1
+        point["attributes"]["_n_updates"] = -1
     elif case == "garbage-progress":
         (run / "progress.csv").write_bytes(b"\xff\xfe" + bytes(range(256)))
     elif case == "progress-columns":
@@ -948,7 +948,7 @@ RESUME_CASES = [
     ("step-huge", RUN + f"field 'step': must be an integer in [1, n_timesteps=45], got {10**30}"),
     ("bad-step", RUN + "field 'step': must be an integer in [1, n_timesteps=45], got -3"),
     ("n-timesteps", RUN + "field 'n_timesteps': must be the run's n_timesteps (45), got 100"),
-    ("counter", RUN + "field 'counters._n_updates': must be an integer in [0, step=15], got -1"),
+    ("counter", RUN + "field 'attributes._n_updates': must be an integer in [0, step=15], got -1"),
     ("garbage-progress", "<run>/progress.csv: cannot read the training log (UnicodeDecodeError: "),
     ("progress-columns", "<run>/progress.csv: has no column 'time/total_timesteps'; cannot cut it back to a resume point"),
     ("garbage-evaluations", "<run>/evaluations.npz: cannot read the evaluations ("),

@@ -40,9 +40,13 @@ CONFIG = "config.yml"
 STEP_COLUMN = "time/total_timesteps"
 FORMAT = 2  # 1: resume_<step>.zip, an SB3 zip (pickles); no longer read
 
-#: model attributes a resume point records (SB3's training counters and the observation statistics' flag)
+#: model attributes every resume point records, checked by type and range (SB3's training counters and the
+#: observation statistics' flag); the point records every other plain-JSON attribute too (e.g. DPPO's fitted
+#: predictor's ``window_length_``), checked against the freshly built model's
 COUNTERS = {"num_timesteps": int, "_n_updates": int, "_episode_num": int, "_current_progress_remaining": float,
             "_obs_stats_fitted": bool}  # fmt: skip
+#: attributes that describe this process, not the training, or are in the tensors: never recorded or restored
+_NOT_STATE = {"verbose", "start_time", "tensorboard_log", "_total_timesteps", "_num_timesteps_at_start", "_resume_rng"}
 #: flags that grant trust or run code: a resume takes them from the user's command line, never from resume.json
 TRUST_FLAGS = {"trust_pickle": "--trust-pickle", "allow_mismatch": "--allow-mismatch"}
 _MAX_INT = 2**62
@@ -57,7 +61,7 @@ class ResumePoint:
     n_timesteps: int
     state_file: Path
     state: dict[str, Any]
-    counters: dict[str, Any]
+    attributes: dict[str, Any]
     argv: list[str]
     cwd: str
     loss_sums: list[float] | None
@@ -82,6 +86,25 @@ def _is_number(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
+def _plain(value: Any, depth: int = 0) -> bool:
+    """JSON data that reads back as it was written: None, bool, int, finite float, str, lists and str-keyed dicts."""
+    if value is None or isinstance(value, (bool, int, str)):
+        return True
+    if isinstance(value, float):
+        return math.isfinite(value)
+    if depth > 8:
+        return False
+    if isinstance(value, list):
+        return all(_plain(v, depth + 1) for v in value)
+    if isinstance(value, dict):
+        return all(isinstance(k, str) and _plain(v, depth + 1) for k, v in value.items())
+    return False
+
+
+def _no_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not a JSON number")
+
+
 def _first_line(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()
     return f"{type(exc).__name__}: {text[0][:200]}" if text else type(exc).__name__
@@ -95,7 +118,7 @@ def read_resume_point(run_dir: str | os.PathLike) -> ResumePoint | None:
     if not path.is_file():
         return None
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
+        data = json.loads(path.read_text(encoding="utf-8"), parse_constant=_no_constant)
     except (OSError, ValueError) as exc:
         raise DataError(f"cannot read the resume point ({_first_line(exc)})", path) from exc
     if not isinstance(data, dict):
@@ -125,10 +148,11 @@ def read_resume_point(run_dir: str | os.PathLike) -> ResumePoint | None:
     best = field("best_mean_reward", lambda v: v is None or _is_number(v), "null or a number")
     fp = field("dataset_fingerprint", lambda v: v is None or (isinstance(v, str) and re.fullmatch(r"[0-9a-f]{8,128}", v)),
                "null or a hex fingerprint")  # fmt: skip
-    counters = field("counters", lambda v: isinstance(v, dict) and set(v) == set(COUNTERS),
-                     f"an object with exactly the keys {sorted(COUNTERS)}")  # fmt: skip
+    attributes = field("attributes", lambda v: isinstance(v, dict) and set(COUNTERS) <= set(v) and len(v) <= 256
+                       and all(re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]{0,99}", k) and k not in _NOT_STATE for k in v),
+                       f"an object of at most 256 attribute names with at least {sorted(COUNTERS)}")  # fmt: skip
     for name, kind in COUNTERS.items():
-        value = counters[name]
+        value = attributes[name]
         if kind is bool:
             ok = isinstance(value, bool)
         elif kind is float:
@@ -139,7 +163,7 @@ def read_resume_point(run_dir: str | os.PathLike) -> ResumePoint | None:
             what = {bool: "true or false", float: "a number in [0, 1]"}.get(kind, f"an integer in [0, step={step}]")
             if name == "num_timesteps":
                 what = f"the step ({step})"
-            raise DataError(f"must be {what}, got {value!r}", path, f"counters.{name}")
+            raise DataError(f"must be {what}, got {value!r}", path, f"attributes.{name}")
     hashes = field("sha256", lambda v: isinstance(v, dict) and set(v) == {state_name, CONFIG}
                    and all(isinstance(h, str) and re.fullmatch(r"[0-9a-f]{64}", h) for h in v.values()),
                    f"an object with the sha256 of {state_name} and {CONFIG}")  # fmt: skip
@@ -151,7 +175,7 @@ def read_resume_point(run_dir: str | os.PathLike) -> ResumePoint | None:
                             "point was written; start the run again", path, "sha256")  # fmt: skip
     state = _load_state(run_dir / state_name)
     return ResumePoint(
-        run_dir, step, n_timesteps, run_dir / state_name, state, dict(counters), list(argv), cwd, sums, count,
+        run_dir, step, n_timesteps, run_dir / state_name, state, dict(attributes), list(argv), cwd, sums, count,
         -math.inf if best is None else float(best), fp,
     )  # fmt: skip
 
@@ -225,11 +249,40 @@ def check_run_files(run_dir: Path) -> None:
 
 
 def save_state(model: Any) -> tuple[dict[str, Any], dict[str, Any]]:
-    """The tensors (``get_parameters()`` and the random streams) and the counters of ``model``."""
+    """The tensors (``get_parameters()`` and the random streams) and the plain-JSON attributes of ``model`` (those
+    ``save`` would write, less the excluded ones and those of this process)."""
     rng = model._rng_state() if hasattr(model, "_rng_state") else {}
     tensors = {"parameters": model.get_parameters(), "rng": rng}
-    counters = {name: kind(getattr(model, name)) for name, kind in COUNTERS.items()}
-    return tensors, counters
+    excluded = set(model._excluded_save_params()) | _NOT_STATE
+    attributes = {name: value for name, value in vars(model).items() if name not in excluded and _plain(value)}
+    attributes.update({name: kind(getattr(model, name)) for name, kind in COUNTERS.items()})
+    return tensors, attributes
+
+
+def _as_json(value: Any) -> Any:
+    return json.loads(json.dumps(value)) if _plain(value) or isinstance(value, tuple) else value
+
+
+def _restore_attributes(model: Any, point: ResumePoint) -> None:
+    """Set the point's attributes on ``model``: each one it has must hold a plain value of the same type; one it
+    lacks must not name anything of its class (a method, a property)."""
+    where = point.run_dir / RESUME_JSON
+    fresh = vars(model)
+    for name, value in point.attributes.items():
+        if name in fresh:
+            current = fresh[name]
+            try:
+                if _as_json(current) == value:
+                    continue
+            except (TypeError, ValueError):
+                pass
+            if not _plain(current) or not (current is None or value is None or type(current) is type(value)):
+                raise DataError(f"must be like the model's {type(current).__name__} {name}, got {value!r}"[:300],
+                                where, f"attributes.{name}")  # fmt: skip
+        elif hasattr(type(model), name):
+            raise DataError(f"names {type(model).__name__}.{name}, which is not a model attribute", where,
+                            f"attributes.{name}")  # fmt: skip
+        setattr(model, name, value)
 
 
 def restore_state(model: Any, point: ResumePoint) -> None:
@@ -254,8 +307,7 @@ def restore_state(model: Any, point: ResumePoint) -> None:
         model.set_parameters(params, exact_match=True, device=model.device)
     except (RuntimeError, ValueError, KeyError, TypeError, IndexError) as exc:
         raise DataError(f"does not fit the model ({_first_line(exc)})", where) from exc
-    for name, value in point.counters.items():
-        setattr(model, name, value)
+    _restore_attributes(model, point)
     rng = dict(point.state["rng"])
     try:
         if "torch" in rng:
@@ -282,7 +334,7 @@ def write_resume_point(
 
     step = int(model.num_timesteps)
     name = f"resume_{step}.pt"
-    tensors, counters = save_state(model)
+    tensors, attributes = save_state(model)
     with atomic_path(run_dir / name) as tmp:
         torch.save(tensors, tmp)
     sums = getattr(model, "_loss_sums", None)
@@ -291,7 +343,7 @@ def write_resume_point(
         "step": step,
         "n_timesteps": int(n_timesteps),
         "state": name,
-        "counters": counters,
+        "attributes": attributes,
         "argv": list(argv),
         "cwd": cwd,
         "loss_sums": None if sums is None else [float(x) for x in sums.tolist()],
