@@ -824,8 +824,10 @@ def test_a_run_started_with_sb3_pref_train_resumes_to_the_uninterrupted_weights(
     run = tmp_path / "iql" / "point-reach_1"
     assert json.loads((run / "resume.json").read_text())["argv"] == argv
     assert zoo_cli.main(["--resume", str(run), "--verbose", "0"]) == 2
-    assert capsys.readouterr().err == (f"zoo/train.py: error: the run was started with --trust-pickle; --resume never "
-                                       f"takes it from resume.json: type it again (--resume {run} --trust-pickle)\n")  # fmt: skip
+    assert capsys.readouterr().err == (
+        "zoo/train.py: error: the run was started with --trust-pickle; --resume never takes it from resume.json: "
+        f"type it again (--resume {run} --trust-pickle)\n"
+    )
     assert zoo_cli.main(["--resume", str(run), "--verbose", "0", "--trust-pickle"]) == 0
     sa, sb = (IQL.load(r / "point-reach.zip").policy.state_dict() for r in (whole, run))
     assert [k for k in sa if not th.equal(sa[k], sb[k])] == []
@@ -910,6 +912,10 @@ def _tamper(case: str, run: Path, point: dict, marker: Path, other_dataset: Path
         point["n_timesteps"] = 100
     elif case == "counter":
         point["attributes"]["_n_updates"] = -1
+    elif case == "attribute-method":
+        point["attributes"]["learn"] = 1
+    elif case == "attribute-type":
+        point["attributes"]["batch_size"] = "256"
     elif case == "garbage-progress":
         (run / "progress.csv").write_bytes(b"\xff\xfe" + bytes(range(256)))
     elif case == "progress-columns":
@@ -949,6 +955,8 @@ RESUME_CASES = [
     ("bad-step", RUN + "field 'step': must be an integer in [1, n_timesteps=45], got -3"),
     ("n-timesteps", RUN + "field 'n_timesteps': must be the run's n_timesteps (45), got 100"),
     ("counter", RUN + "field 'attributes._n_updates': must be an integer in [0, step=15], got -1"),
+    ("attribute-method", RUN + "field 'attributes.learn': names IQL.learn, which is not a model attribute"),
+    ("attribute-type", RUN + "field 'attributes.batch_size': must be like the model's int batch_size, got '256'"),
     ("garbage-progress", "<run>/progress.csv: cannot read the training log (UnicodeDecodeError: "),
     ("progress-columns", "<run>/progress.csv: has no column 'time/total_timesteps'; cannot cut it back to a resume point"),
     ("garbage-evaluations", "<run>/evaluations.npz: cannot read the evaluations ("),
@@ -982,11 +990,11 @@ def test_resume_bad_input(env_dirs, first_run, killed_and_whole, tmp_path, capsy
     assert message.replace("<run>", str(run)) in err, err
     assert "Traceback" not in err and err.count("\n") == 1
     after = _snapshot(tmp_path)
-    if case == "wrong-shape":  # tensors that pass the hash and the loader but fit no model: found once it is built,
+    if case in ("wrong-shape", "attribute-method", "attribute-type"):  # found once the model is built,
         # after the stages ran (their timings in diagnostics.json) and with the error it stopped with in failed.json
         changed = {k for k in before.keys() | after.keys() if before.get(k) != after.get(k)}
         assert changed == {"iql/point-reach_1/failed.json", "iql/point-reach_1/diagnostics.json"}, changed
-        assert "policy." in json.loads((run / "failed.json").read_text())["error"]
+        assert message.split(": ")[-1] in json.loads((run / "failed.json").read_text())["error"]
     else:
         assert after == before  # nothing written or changed in the run folder, and no marker
     assert not marker.exists() and "resume_payload" not in sys.modules

@@ -25,6 +25,7 @@ import json
 import math
 import os
 import re
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -105,6 +106,11 @@ def _no_constant(name: str) -> Any:
     raise ValueError(f"{name} is not a JSON number")
 
 
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 200 else text[:200] + "..."
+
+
 def _first_line(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()
     return f"{type(exc).__name__}: {text[0][:200]}" if text else type(exc).__name__
@@ -133,7 +139,7 @@ def read_resume_point(run_dir: str | os.PathLike) -> ResumePoint | None:
     def field(name: str, ok: Any, what: str) -> Any:
         value = data.get(name)
         if not ok(value):
-            raise DataError(f"must be {what}, got {value!r}", path, name)
+            raise DataError(f"must be {what}, got {_short(value)}", path, name)
         return value
 
     n_timesteps = field("n_timesteps", lambda v: _is_int(v, 1), "a positive integer")
@@ -163,7 +169,7 @@ def read_resume_point(run_dir: str | os.PathLike) -> ResumePoint | None:
             what = {bool: "true or false", float: "a number in [0, 1]"}.get(kind, f"an integer in [0, step={step}]")
             if name == "num_timesteps":
                 what = f"the step ({step})"
-            raise DataError(f"must be {what}, got {value!r}", path, f"attributes.{name}")
+            raise DataError(f"must be {what}, got {_short(value)}", path, f"attributes.{name}")
     hashes = field("sha256", lambda v: isinstance(v, dict) and set(v) == {state_name, CONFIG}
                    and all(isinstance(h, str) and re.fullmatch(r"[0-9a-f]{64}", h) for h in v.values()),
                    f"an object with the sha256 of {state_name} and {CONFIG}")  # fmt: skip
@@ -185,7 +191,9 @@ def _load_state(path: Path) -> dict[str, Any]:
     import torch
 
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch warns about a foreign pickle protocol before it refuses the file
+            warnings.simplefilter("ignore")
+            state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 -- whatever the file holds, one line
         raise DataError(f"cannot read the resume point's tensors ({_first_line(exc)})", path) from exc
     if not (isinstance(state, dict) and set(state) == {"parameters", "rng"} and isinstance(state["parameters"], dict)
@@ -277,7 +285,7 @@ def _restore_attributes(model: Any, point: ResumePoint) -> None:
             except (TypeError, ValueError):
                 pass
             if not _plain(current) or not (current is None or value is None or type(current) is type(value)):
-                raise DataError(f"must be like the model's {type(current).__name__} {name}, got {value!r}"[:300],
+                raise DataError(f"must be like the model's {type(current).__name__} {name}, got {_short(value)}",
                                 where, f"attributes.{name}")  # fmt: skip
         elif hasattr(type(model), name):
             raise DataError(f"names {type(model).__name__}.{name}, which is not a model attribute", where,
