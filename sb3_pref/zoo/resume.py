@@ -402,7 +402,7 @@ def _read_evaluations(path: Path) -> dict[str, np.ndarray] | None:
     if not path.is_file():
         return None
     try:
-        with np.load(path, allow_pickle=False) as npz:
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as npz:
             data = {k: npz[k] for k in _EVAL_KEYS if k in npz}
     except Exception as exc:  # noqa: BLE001 -- a damaged zip raises many kinds; one line
         raise DataError(f"cannot read the evaluations ({_first_line(exc)})", path) from exc
