@@ -719,6 +719,8 @@ def resume_arguments(args: argparse.Namespace) -> tuple[argparse.Namespace, Resu
 
 def _command_line(args: argparse.Namespace) -> str:
     argv = _run_argv(args)
+    if getattr(args, "command", None) == "train":  # sb3-pref train: _argv holds the arguments after "train"
+        return shlex.join(["sb3-pref", "train", *argv])
     prog = sys.argv[0] if sys.argv and sys.argv[0] else "zoo/train.py"
     if Path(prog).name == "sb3-pref":
         return shlex.join(["sb3-pref", *argv])

@@ -823,6 +823,9 @@ def test_a_run_started_with_sb3_pref_train_resumes_to_the_uninterrupted_weights(
             cli.main(["train", *argv])
     run = tmp_path / "iql" / "point-reach_1"
     assert json.loads((run / "resume.json").read_text())["argv"] == argv
+    import shlex
+
+    assert (run / "command.txt").read_text() == shlex.join(["sb3-pref", "train", *argv]) + "\n"
     assert zoo_cli.main(["--resume", str(run), "--verbose", "0"]) == 2
     assert capsys.readouterr().err == (
         "zoo/train.py: error: the run was started with --trust-pickle; --resume never takes it from resume.json: "
