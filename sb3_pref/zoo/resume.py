@@ -1,9 +1,10 @@
 """Resume points of a zoo run: a killed run continues from its last one (docs/zoo.md#resuming-a-killed-run).
 
 A resume point is ``resume_<step>.pt`` (tensors only: the weights and optimizer states of ``get_parameters()``
-and the random streams' states) plus ``resume.json`` (plain JSON: the step, the training counters, the command
-line and directory the run started from, the losses summed since the last log line, the best evaluation so far,
-the dataset's fingerprint and the sha256 of ``resume_<step>.pt`` and ``config.yml``). Both are written by rename,
+and the random streams' states) plus ``resume.json`` (plain JSON: the step, the model's plain attributes such as
+its training counters, the command line and directory the run started from, the losses summed since the last log
+line, the best evaluation so far, the dataset's fingerprint and the sha256 of ``resume_<step>.pt`` and
+``config.yml``). Both are written by rename,
 the json last, so a kill at any moment leaves the previous point or the new one whole. A run writes one after
 every in-training evaluation (``--resume-freq``) and removes them when it finishes.
 
