@@ -3,7 +3,7 @@
 A learned reward collapsed towards its lower bound (MR-linear's failure mode, docs/benchmark.md part 1) leaves
 IQL almost no signal: every advantage is about 0 and its weights exp(beta * A) about 1, so the policy clones the
 whole mixed dataset. This script measures that floor on the grid's own setting: each task's dataset (as a grid
-run's ``config.yml`` resolves it) is copied with every reward set to 0, and ``sb3_pref.zoo_cli`` trains the
+run's ``config.yml`` resolves it) is copied with every reward set to 0, and ``sb3_pref.commands.train`` trains the
 grid's IQL on it (``--reward gt``: the dataset's reward, here zero; ``-conf iql_grid``, the same seed, the same
 evaluation episodes). A collapsed learned reward whose success equals this floor did nothing for its run.
 

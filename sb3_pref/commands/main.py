@@ -46,6 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    args._argv = argv[argv.index(args.command) + 1 :]  # the subcommand's own arguments (resume.json stores them)
     try:
         return int(modules[args.command].run(args) or 0)
     except (DataError, FileExistsError, FileNotFoundError, KeyError) as exc:

@@ -57,11 +57,16 @@ def run_state(run_dir: str | os.PathLike) -> str:
         owner = json.loads((run_dir / RUNNING).read_text())
     except (OSError, ValueError):
         return "incomplete"
+    if not isinstance(owner, dict):
+        return "incomplete"
     if owner.get("host") == socket.gethostname():
         try:
-            os.kill(int(owner["pid"]), 0)
+            pid = int(owner["pid"])
+            if pid <= 0:  # kill(0 or -1) would ask about a whole group
+                return "incomplete"
+            os.kill(pid, 0)
             return "running"
-        except (OSError, KeyError, ValueError):
+        except (OSError, KeyError, ValueError, TypeError, OverflowError):
             return "incomplete"
     return "running"  # another host's run: assume alive
 
@@ -95,6 +100,8 @@ def run_argv(args: argparse.Namespace) -> list[str]:
 
 def command_line(args: argparse.Namespace) -> str:
     argv = run_argv(args)
+    if getattr(args, "command", None) == "train":  # sb3-pref train: _argv holds the arguments after "train"
+        return shlex.join(["sb3-pref", "train", *argv])
     prog = sys.argv[0] if sys.argv and sys.argv[0] else "zoo/train.py"
     if Path(prog).name == "sb3-pref":
         return shlex.join(["sb3-pref", *argv])
