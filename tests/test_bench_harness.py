@@ -1,0 +1,89 @@
+"""benchmarks/speed/harness.py: the interleaving order, the summary, the CSV's columns and round trip, the machine."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def harness():
+    spec = importlib.util.spec_from_file_location("speed_harness", ROOT / "benchmarks" / "speed" / "harness.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_blocks_alternate_the_order_and_time_the_calls_that_return_none(harness):
+    calls = []
+    ticks = iter(range(100))
+
+    def case(name, seconds):
+        return lambda: calls.append(name) or seconds
+
+    cases = {"a": case("a", None), "b": case("b", 0.5), "c": case("c", None)}
+    out = harness.run_blocks(cases, blocks=3, warmup=True, clock=lambda: float(next(ticks)))
+    assert calls == ["a", "b", "c", "a", "b", "c", "c", "b", "a", "a", "b", "c"]  # warm-up, then A B C, C B A, A B C
+    assert [(m.case, m.block, m.position) for m in out] == [
+        ("a", 0, 0), ("b", 0, 1), ("c", 0, 2), ("c", 1, 0), ("b", 1, 1), ("a", 1, 2), ("a", 2, 0), ("b", 2, 1),
+        ("c", 2, 2)]  # fmt: skip
+    assert {m.seconds for m in out if m.case != "b"} == {1.0} and {m.seconds for m in out if m.case == "b"} == {0.5}
+    with pytest.raises(harness.HarnessError, match=r"^blocks must be at least 1, got 0$"):
+        harness.run_blocks(cases, blocks=0)
+
+
+def test_summary_best_median_and_the_per_block_ratio(harness):
+    M = harness.Measurement
+    rows = [M("old", 0, 0, 2.0, 0.1), M("new", 0, 1, 1.0, 0.1), M("new", 1, 0, 3.0, 0.1), M("old", 1, 1, 4.0, 0.1),
+            M("old", 2, 0, 9.0, 0.1), M("new", 2, 1, 1.5, 0.1)]  # fmt: skip
+    s = harness.summarize(rows, baseline="old")
+    assert s["new"] == {"best": 1.0, "median": 1.5, "blocks": 3.0, "ratio": 2.0}  # ratios 2, 4/3, 6: median 2
+    assert s["old"]["ratio"] == 1.0 and s["old"]["median"] == 4.0
+    with pytest.raises(harness.HarnessError, match=r"^baseline 'ref' is not a case \(cases: old, new\)$"):
+        harness.summarize(rows, baseline="ref")
+
+
+def test_csv_columns_and_round_trip(harness, tmp_path):
+    machine = {c: f"<{c}>" for c in harness.MACHINE_COLUMNS}
+    parser = argparse.ArgumentParser()
+    harness.add_arguments(parser)
+    args = parser.parse_args(["--csv", str(tmp_path / "x.csv"), "--tag", "new"])
+    rec = harness.Recorder("toy", params={"n": 3}, csv_path=args.csv, tag=args.tag, machine=machine)
+    rec.extend([harness.Measurement("a", 0, 0, 0.125, 0.5), harness.Measurement("b", 0, 1, 1 / 3, 0.5)])
+    rec.write()
+    rec.write()  # appended, the header once
+    with (tmp_path / "x.csv").open() as f:
+        assert tuple(next(csv.reader(f))) == harness.COLUMNS
+    rows = harness.read_csv(tmp_path / "x.csv")
+    assert len(rows) == 4 and [r["case"] for r in rows] == ["a", "b", "a", "b"]
+    assert float(rows[1]["seconds"]) == 1 / 3  # repr: the float comes back exactly
+    assert rows[0]["params"] == '{"n": 3}' and rows[0]["tag"] == "new" and rows[0]["cpu_flags"] == "<cpu_flags>"
+    assert "| a | 0.125 | 0.125 | 1 | 1.00x |" in rec.table(baseline="a")
+    (tmp_path / "bad.csv").write_text("case,seconds\na,1\n")
+    with pytest.raises(harness.HarnessError, match=r"bad.csv: not a speed-harness CSV \(columns missing: benchmark,"):
+        harness.write_csv(tmp_path / "bad.csv", rec.rows())
+    assert (tmp_path / "bad.csv").read_text() == "case,seconds\na,1\n"  # left as it was
+    with pytest.raises(harness.HarnessError, match=r"new.csv: a row lacks the columns cpu_model"):
+        harness.write_csv(tmp_path / "new.csv", [{c: 1 for c in harness.COLUMNS if c != "cpu_model"}])
+    assert not (tmp_path / "new.csv").exists()
+
+
+def test_machine_info_fields(harness):
+    import torch
+
+    info = harness.machine_info()
+    assert tuple(info) == harness.MACHINE_COLUMNS and all(isinstance(v, str) and v for v in info.values())
+    assert info["torch_version"] == torch.__version__ and info["cpu_count"].isdigit()
+    assert set(info["cpu_flags"].split()) <= set(harness.FLAGS) | {"none"}
+    text = "processor\t: 0\nmodel name\t: AMD EPYC 7B13\nflags\t\t: fpu sse2 avx2 fma avx512f avx512_bf16\n"
+    assert harness._cpuinfo(text) == ("AMD EPYC 7B13", {"fpu", "sse2", "avx2", "fma", "avx512f", "avx512_bf16"})
+    config = "  - CPU capability usage: AVX512\n  - Build settings: BLAS_INFO=mkl, BUILD_TYPE=Release, LAPACK_INFO=mkl"
+    assert harness.torch_build(config) == ("mkl", "AVX512") and harness.torch_build("") == ("unknown", "unknown")
