@@ -1,18 +1,23 @@
 """Time CUDA's selection step (k search, allocation, filtering) against the naive scikit-learn k search.
 
-    python benchmarks/cuda_selection.py                    # 10,000 synthetic R-hat values
-    python benchmarks/cuda_selection.py --values stats.npz # real R-hat / u (arrays R and u), e.g. from the CLI
+    python benchmarks/speed/cuda_selection.py                    # 10,000 synthetic R-hat values
+    python benchmarks/speed/cuda_selection.py --values stats.npz # real R-hat / u (arrays R and u), e.g. from the CLI
 
 Prints the naive time (KMeans + silhouette_score for every k), ours, the ratio, and checks that both pick the
-same k with the same silhouette score.
+same k with the same silhouette score. The timings go to ``benchmarks/results/speed/cuda_selection.csv``.
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from harness import Recorder, add_arguments  # noqa: E402
 
 
 def naive_search(R: np.ndarray, k_min: int, k_max: int, seed: int) -> tuple[int, dict[int, float]]:
@@ -26,7 +31,7 @@ def naive_search(R: np.ndarray, k_min: int, k_max: int, seed: int) -> tuple[int,
     return max(scores, key=scores.get), scores
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--values", default=None, help=".npz with arrays R (and u) of candidate segments")
     parser.add_argument("--n", type=int, default=10_000, help="synthetic candidates")
@@ -35,7 +40,11 @@ def main() -> None:
     parser.add_argument("--z", type=float, default=3.1)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--skip-naive", action="store_true")
-    args = parser.parse_args()
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    params = {"values": args.values, "n": args.n, "n_pairs": args.n_pairs, "k_max": args.k_max, "z": args.z}
+    rec = Recorder.from_args("cuda_selection", args, params)
+    print(rec.header())
 
     from sb3_pref.augment.cuda import allocate, sample_separated_pairs
     from sb3_pref.augment.silhouette import search_k
@@ -62,8 +71,11 @@ def main() -> None:
     ours_k, ours_total = t1 - t0, t2 - t0
     print(f"ours:  k search {ours_k:.3f} s, allocation + filtering {t2 - t1:.3f} s, total {ours_total:.3f} s "
           f"-> k = {k} (silhouette {scores[k]:.6f}), {len(a)} pairs (allocated {alloc.sum()})")
+    rec.add("ours: k search", ours_k, position=0)
+    rec.add("ours: whole selection", ours_total, position=1)
     if args.skip_naive:
-        return
+        rec.write()
+        return 0
     t0 = time.perf_counter()
     k_ref, scores_ref = naive_search(R, k_min, k_max, args.seed)
     naive = time.perf_counter() - t0
@@ -71,7 +83,10 @@ def main() -> None:
     print(f"naive: sklearn KMeans + silhouette_score {naive:.3f} s -> k = {k_ref} (silhouette {scores_ref[k_ref]:.6f})")
     print(f"speed-up of the k search: {naive / ours_k:.1f}x; of the whole selection vs the naive k search alone: "
           f"{naive / ours_total:.1f}x; same k and scores: {same}")
+    rec.add("naive: sklearn k search", naive, position=2)
+    rec.write()
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -4,23 +4,30 @@ The loop trains each member as a plain ``nn.Sequential`` with its own Adam, on t
 same per-member shuffles, with the same loss and the same best-training-loss checkpointing: identical math, so
 the final weights agree (up to float rounding, printed). Run:
 
-    python benchmarks/ensemble_speed.py            # 7 exp members, 500 pairs x 25 steps, obs 39, act 4, 3 epochs
-    python benchmarks/ensemble_speed.py --threads 1    # one torch thread (less contention on a shared machine)
+    python benchmarks/speed/ensemble_speed.py            # 7 exp members, 500 pairs x 25 steps, obs 39, act 4, 3 epochs
+    python benchmarks/speed/ensemble_speed.py --threads 1    # one torch thread (less contention on a shared machine)
+
+The two are timed in interleaved blocks (``harness.run_blocks``); the rows go to
+``benchmarks/results/speed/ensemble_speed.csv``.
 """
 
 from __future__ import annotations
 
 import argparse
-import time
+import sys
+from pathlib import Path
 
 import numpy as np
 import torch
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from harness import Recorder, add_arguments, run_blocks  # noqa: E402
+
 from sb3_pref.data import OfflineDataset, PreferenceDataset
 from sb3_pref.reward import RewardEnsemble
 from sb3_pref.reward import _common
-from sb3_pref.reward.ensemble import _pair_table
 from sb3_pref.reward.networks import output_activation, preference_loss
+from sb3_pref.utils import obs_stats
 
 
 def make_data(n_pairs: int, length: int, obs_dim: int, act_dim: int, seed: int = 0) -> PreferenceDataset:
@@ -42,17 +49,22 @@ def make_data(n_pairs: int, length: int, obs_dim: int, act_dim: int, seed: int =
 def fit_looped(model: RewardEnsemble, prefs: PreferenceDataset) -> list[torch.nn.Sequential]:
     """The same training as ``model.fit(prefs)``, one member at a time with plain ``nn.Sequential`` models."""
     generator = torch.Generator().manual_seed(_common.torch_seed(model.random_state))
-    feats, rows = _pair_table(prefs, torch.device("cpu"))
+    if model.normalize_obs:  # the features fit() trains on: observations standardised by the dataset's statistics
+        model.obs_mean_, model.obs_std_ = obs_stats(prefs.dataset.observations)
+    else:
+        model.obs_mean_ = model.obs_std_ = None
+    feats, rows = model._pair_table(prefs, torch.device("cpu"))
     mu = torch.as_tensor(prefs.mu)
     init = model._build(feats.shape[1], generator)
     n_members, n_pairs, length = init.n_members, rows.shape[0], rows.shape[2]
-    perms = [torch.argsort(torch.rand(n_members, n_pairs, generator=generator), dim=1) for _ in range(model.n_epochs)]
+    n_epochs = _common.capped_epochs(model.n_epochs, model.max_steps, n_pairs, model.batch_size)
+    perms = [torch.argsort(torch.rand(n_members, n_pairs, generator=generator), dim=1) for _ in range(n_epochs)]
     members = []
     for i in range(n_members):
         net = init.member(i)
         optimizer = torch.optim.Adam(net.parameters(), lr=model.learning_rate)
         best_loss, best_state = float("inf"), None
-        for epoch in range(model.n_epochs):
+        for epoch in range(n_epochs):
             total = torch.zeros(())
             for lo in range(0, n_pairs, model.batch_size):
                 batch = perms[epoch][i, lo : lo + model.batch_size]
@@ -71,7 +83,7 @@ def fit_looped(model: RewardEnsemble, prefs: PreferenceDataset) -> list[torch.nn
     return members
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--kind", default="exp", choices=["exp", "linear"])
     parser.add_argument("--members", type=int, default=7)
@@ -81,9 +93,10 @@ def main() -> None:
     parser.add_argument("--act-dim", type=int, default=4)
     parser.add_argument("--hidden", type=int, default=256, help="width of the two hidden layers")
     parser.add_argument("--epochs", type=int, default=3)
-    parser.add_argument("--repeats", type=int, default=2, help="best of this many timings of each")
+    parser.add_argument("--repeats", type=int, default=2, help="interleaved timed blocks of each (best is kept)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own setting)")
-    args = parser.parse_args()
+    add_arguments(parser)
+    args = parser.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
 
@@ -91,29 +104,34 @@ def main() -> None:
     model = RewardEnsemble(
         kind=args.kind, n_members=args.members, hidden_sizes=(args.hidden, args.hidden), n_epochs=args.epochs, random_state=0
     )
-    t_vec, t_loop = [], []
-    for _ in range(args.repeats):
-        t0 = time.perf_counter()
+    params = {k: getattr(args, k) for k in ("kind", "members", "pairs", "length", "obs_dim", "act_dim", "hidden",
+                                            "epochs", "repeats")}
+    rec = Recorder.from_args("ensemble_speed", args, params)
+    looped: list[torch.nn.Sequential] = []
+
+    def loop() -> None:
+        looped[:] = fit_looped(model, prefs)
+
+    def vectorized() -> None:
         model.fit(prefs)
-        t_vec.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        looped = fit_looped(model, prefs)
-        t_loop.append(time.perf_counter() - t0)
+
+    rec.extend(run_blocks({"looped": loop, "vectorized": vectorized}, blocks=args.repeats))
 
     x = torch.as_tensor(np.concatenate([prefs.dataset.observations[:2000], prefs.dataset.actions[:2000]], 1))
     with torch.no_grad():
         ref = torch.stack([output_activation(m(x).squeeze(-1), args.kind) for m in looped]).numpy()
     diff = float(np.abs(model.predict_members(x[:, : args.obs_dim].numpy(), x[:, args.obs_dim :].numpy()) - ref).max())
-    tv, tl = min(t_vec), min(t_loop)
+    print(rec.header())
     print(
         f"{args.members} {args.kind} members, {args.pairs} pairs x {args.length} steps, "
         f"obs {args.obs_dim}, act {args.act_dim}, hidden {args.hidden}x{args.hidden}, "
         f"{args.epochs} epochs, batch 32, torch threads {torch.get_num_threads()}"
     )
-    print(f"vectorized: {tv:.3f} s ({tv / args.epochs * 1000:.0f} ms/epoch)")
-    print(f"looped:     {tl:.3f} s ({tl / args.epochs * 1000:.0f} ms/epoch)")
-    print(f"speed-up:   {tl / tv:.2f}x   (max |prediction difference| after training: {diff:.2e})")
+    print(rec.table(baseline="looped"))
+    print(f"max |prediction difference| after training: {diff:.2e}")
+    rec.write()
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -1,8 +1,8 @@
 """Time a MetaWorld evaluation: today's sequential loop against the batched evaluator, in one run.
 
-    python benchmarks/eval_speed.py                        # 50 box-close episodes (500 steps each), in-process and
+    python benchmarks/speed/eval_speed.py                        # 50 box-close episodes (500 steps each), in-process and
                                                            # 2 workers (both worker modes)
-    python benchmarks/eval_speed.py --episodes 10 --n-envs 2 3
+    python benchmarks/speed/eval_speed.py --episodes 10 --n-envs 2 3
 
 The policy is an untrained IQL ``MlpPolicy`` (256-256 actor): an evaluation's cost is the env steps and one
 policy forward per step, which do not depend on the weights (MetaWorld episodes always run 500 steps); trained
@@ -23,14 +23,19 @@ A batched evaluator builds one env copy per episode slot (8 per stepping process
 it samples its 50 MT1 tasks) and starts its workers once; ``cold`` includes that, ``warm`` is a second evaluation
 with the same evaluator (the case of the evaluations during training, which reuse it). The batched rows must
 agree exactly with each other (checked) since every episode keeps its own seed; they play other episodes than the
-old loop, which seeded the first reset only.
+old loop, which seeded the first reset only. The rows go to ``benchmarks/results/speed/eval_speed.csv``
+(``harness.py``; case ``<row> | cold`` or ``<row> | warm``).
 """
 
 from __future__ import annotations
 
 import argparse
-import os
+import sys
 import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from harness import Recorder, add_arguments  # noqa: E402
 
 
 MODE_NAMES = {"episodes": "episodes", "steps": "lockstep"}
@@ -51,7 +56,7 @@ def old_sequential_loop(model, env, n_episodes: int, seed: int) -> list[float]:
     return returns
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--env", default="box-close")
     p.add_argument("--episodes", type=int, default=50)
@@ -62,7 +67,8 @@ def main() -> None:
                    help="worker modes to time for each --n-envs")  # fmt: skip
     p.add_argument("--skip-old", action="store_true", help="do not time the old loop")
     p.add_argument("--skip-in-process", action="store_true", help="do not time the in-process batched evaluator")
-    args = p.parse_args()
+    add_arguments(p)
+    args = p.parse_args(argv)
 
     import torch
 
@@ -74,17 +80,15 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     env = sb3_pref.make_env(args.env, seed=args.seed)
     model = IQL("MlpPolicy", env, seed=args.seed, device="cpu")
-    print(
-        f"{args.env}: {args.episodes} episodes, untrained IQL MlpPolicy, torch {torch.__version__} with "
-        f"{torch.get_num_threads()} thread(s), {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}",
-        flush=True,
-    )
+    rec = Recorder.from_args("eval_speed", args, {"env": args.env, "episodes": args.episodes, "seed": args.seed})
+    print(f"{args.env}: {args.episodes} episodes, untrained IQL MlpPolicy; {rec.header()}", flush=True)
     rows: list[tuple[str, float, float | None]] = []
     results: dict[str, dict] = {}
     if not args.skip_old:
         t0 = time.perf_counter()
         old_sequential_loop(model, env, args.episodes, args.seed)
         rows.append(("sequential (old loop)", time.perf_counter() - t0, None))
+        rec.add("sequential (old loop) | cold", rows[-1][1], position=len(rec.measurements))
         print(f"  {rows[-1][0]}: {rows[-1][1]:.2f} s", flush=True)
     configs = [] if args.skip_in_process else [(1, "episodes")]
     configs += [(n, mode) for n in args.n_envs for mode in args.modes]
@@ -100,6 +104,8 @@ def main() -> None:
             raise AssertionError(f"{name}: two evaluations with the same seeds differ")
         results[name] = warm
         rows.append((name, t1 - t0, t2 - t1))
+        rec.add(f"{name} | cold", t1 - t0, position=len(rec.measurements))
+        rec.add(f"{name} | warm", t2 - t1, position=len(rec.measurements))
         print(f"  {name}: cold {rows[-1][1]:.2f} s, warm {rows[-1][2]:.2f} s", flush=True)
     names = list(results)
     for name in names[1:]:
@@ -116,7 +122,9 @@ def main() -> None:
         warm_text = f"{warm_s:.2f}" if warm_s is not None else "-"
         print(f"| {name} | {cold_s:.2f} | {warm_text} | {ratio_cold if warm_s else '1.00x'} | {ratio_warm} |")
     env.close()
+    rec.write()
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -274,6 +274,42 @@ class Recorder:
         return path
 
 
-if __name__ == "__main__":  # the machine's columns, e.g. to name the machine of a shell benchmark
-    print(json.dumps(machine_info(), indent=2))
-    sys.exit(0)
+def main(argv: list[str] | None = None) -> int:
+    """``harness.py``: print the machine's columns; ``harness.py record BENCHMARK CASE SECONDS``: append one row
+    (the shell benchmarks' way into the CSVs)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="harness.py", description=main.__doc__)
+    sub = parser.add_subparsers(dest="command")
+    record = sub.add_parser("record", help="append one measurement to benchmarks/results/speed/<benchmark>.csv")
+    record.add_argument("benchmark")
+    record.add_argument("case")
+    record.add_argument("seconds", type=float)
+    record.add_argument("--params", default="{}", help="the run's settings, a JSON object")
+    add_arguments(record)
+    args = parser.parse_args(argv)
+    if args.command is None:
+        print(json.dumps(machine_info(), indent=2))
+        return 0
+    try:
+        params = json.loads(args.params)
+        if not isinstance(params, dict):
+            raise ValueError("not an object")
+    except ValueError as exc:
+        print(f"harness.py: error: --params: not a JSON object ({exc}): {args.params!r}", file=sys.stderr)
+        return 2
+    if not args.seconds >= 0 or args.seconds == float("inf"):
+        print(f"harness.py: error: seconds must be a finite number >= 0, got {args.seconds}", file=sys.stderr)
+        return 2
+    rec = Recorder.from_args(args.benchmark, args, params)
+    rec.add(args.case, args.seconds)
+    try:
+        rec.write()
+    except HarnessError as exc:
+        print(f"harness.py: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

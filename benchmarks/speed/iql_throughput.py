@@ -6,7 +6,9 @@ interleaved blocks, the straightforward update, ``sb3_pref.IQL`` (its hand-writt
 under ``torch.compile``). Prints ms per gradient step, the compute floor (FLOPs per step / sgemm rate
 measured in this run), the median ratio to the straightforward update over the blocks, and the load average.
 
-    python benchmarks/iql_throughput.py [--threads 2] [--steps 300] [--repeats 5] [--autograd] [--compile]
+    python benchmarks/speed/iql_throughput.py [--threads 2] [--steps 300] [--repeats 5] [--autograd] [--compile]
+
+Every block's seconds per gradient step go to ``benchmarks/results/speed/iql_throughput.csv`` (``harness.py``).
 """
 
 from __future__ import annotations
@@ -14,10 +16,15 @@ from __future__ import annotations
 import argparse
 import itertools
 import os
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch as th
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from harness import Recorder, add_arguments  # noqa: E402
 
 
 def linear_flops(batch: int, dims: list[int], input_grad: bool) -> tuple[int, int]:
@@ -97,7 +104,7 @@ def time_ours(model, steps: int) -> tuple[float, float]:
     return (time.perf_counter() - t0) / steps, (time.process_time() - c0) / steps
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--steps", type=int, default=300, help="gradient steps per timed block")
@@ -113,7 +120,8 @@ def main() -> None:
         "--precision", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"],
         help="precisions of sb3_pref.IQL to time (bf16: hidden-layer matmuls in bf16)",
     )  # fmt: skip
-    args = parser.parse_args()
+    add_arguments(parser)
+    args = parser.parse_args(argv)
     th.set_num_threads(args.threads)
     th.manual_seed(0)
     np.random.seed(0)
@@ -137,10 +145,15 @@ def main() -> None:
         compile_s = time.perf_counter() - t0
     ref_times: list[tuple[float, float]] = []
     times: dict[str, list[tuple[float, float]]] = {name: [] for name in models}
-    for _ in range(args.repeats):  # interleaved so load from other processes hits all alike
+    params = {k: getattr(args, k) for k in ("threads", "steps", "repeats", "batch", "obs_dim", "act_dim")}
+    rec = Recorder.from_args("iql_throughput", args, params)
+    for block in range(args.repeats):  # interleaved so load from other processes hits all alike
         ref_times.append(time_reference(data, args.steps, args.batch))
-        for name, model in models.items():
+        rec.add("straightforward (CORL-like)", ref_times[-1][0], block, 0)
+        for position, (name, model) in enumerate(models.items(), start=1):
             times[name].append(time_ours(model, args.steps))
+            rec.add(name, times[name][-1][0], block, position)
+    print(rec.header())
     print(
         f"threads {args.threads}, batch {args.batch}, obs {args.obs_dim}, act {args.act_dim}, "
         f"{args.steps} steps x {args.repeats}, load average {load_before:.2f} -> {os.getloadavg()[0]:.2f}"
@@ -170,7 +183,9 @@ def main() -> None:
     row("straightforward (CORL-like)", ref_times)
     for name in models:
         row(name, times[name], f"  (compiling took {compile_s:.0f} s)" if "compiled" in name else "")
+    rec.write()
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -6,20 +6,28 @@ bf16 in interleaved blocks, so load from other processes hits both alike; the ra
 pair is reported (median over blocks), with the best block's seconds. The issue's targets: >= 3x for the
 reward ensemble and PT epochs, >= 1.5x for the IQL step (against the fused fp32 step).
 
-    python benchmarks/precision_speed.py [--threads 2] [--repeats 3] [--pairs 2000] [--pt-pairs 256] [--iql-steps 300]
+    python benchmarks/speed/precision_speed.py [--threads 2] [--repeats 3] [--pairs 2000] [--pt-pairs 256] [--iql-steps 300]
+
+Each block's seconds go to ``benchmarks/results/speed/precision_speed.csv`` (``harness.py``), case
+``<row> | fp32`` or ``<row> | bf16``.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch as th
 
 from sb3_pref import IQL, PTReward, RewardEnsemble, ScriptedTeacher
 from sb3_pref.data.dataset import OfflineDataset
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from harness import Recorder, add_arguments, block_order  # noqa: E402
 
 
 def synthetic_dataset(n_episodes: int = 100, length: int = 500, obs_dim: int = 39, act_dim: int = 4) -> OfflineDataset:
@@ -55,7 +63,7 @@ def time_iql(model: IQL, steps: int) -> float:
     return (time.perf_counter() - t0) / steps
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3, help="interleaved timed blocks per model and precision")
@@ -63,7 +71,8 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=2, help="epochs timed per block (beyond a 1-epoch fit subtracted)")
     parser.add_argument("--pt-pairs", type=int, default=256, help="pairs per PT epoch (paper size: 3 layers x 256)")
     parser.add_argument("--iql-steps", type=int, default=300, help="IQL gradient steps per timed block")
-    args = parser.parse_args()
+    add_arguments(parser)
+    args = parser.parse_args(argv)
     th.set_num_threads(args.threads)
     load_before = os.getloadavg()[0]
 
@@ -96,10 +105,18 @@ def main() -> None:
     }  # fmt: skip
     target = {"reward": 3.0, "score": 3.0, "PT": 3.0, "IQL": 1.5}
     print(f"threads {args.threads}, {args.repeats} interleaved blocks, load average {load_before:.2f} -> ", end="")
+    params = {k: getattr(args, k) for k in ("threads", "repeats", "pairs", "epochs", "pt_pairs", "iql_steps")}
+    rec = Recorder.from_args("precision_speed", args, params)
     results = {}
     for name, run in rows.items():
         run("fp32"), run("bf16")  # warm-up: first-call imports and allocations are not what we time
-        blocks = [(run("fp32"), run("bf16")) for _ in range(args.repeats)]
+        blocks = []
+        for block in range(args.repeats):  # fp32 bf16, bf16 fp32, ...: neither always runs first
+            seconds = {}
+            for position, precision in enumerate(block_order(["fp32", "bf16"], block)):
+                seconds[precision] = run(precision)
+                rec.add(f"{name} | {precision}", seconds[precision], block, position)
+            blocks.append((seconds["fp32"], seconds["bf16"]))
         results[name] = blocks
     print(f"{os.getloadavg()[0]:.2f}")
     print(f"{'':52s}{'fp32':>10s}{'bf16':>10s}{'fp32/bf16':>11s}  target")
@@ -112,7 +129,10 @@ def main() -> None:
         print(f"{name:52s}{f32 * scale:8.2f}{unit:>2s}{b16 * scale:8.2f}{unit:>2s}{ratio:10.2f}x  >= {goal:.1f}x "
               f"{'met' if ratio >= goal else 'NOT met'}")  # fmt: skip
     print("seconds: best block; ratio: median over blocks of fp32 / bf16 timed back to back")
+    print(rec.header())
+    rec.write()
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -1,15 +1,16 @@
 #!/usr/bin/env bash
 # Time the README's main command (or any zoo/train.py arguments) from a clean clone with an empty cache.
 #
-#   bash benchmarks/time_main_command.sh [--venv PATH] [--ref COMMIT] [-- zoo/train.py arguments]
+#   bash benchmarks/speed/time_main_command.sh [--venv PATH] [--ref COMMIT] [-- zoo/train.py arguments]
 #
 # Clones this repository at COMMIT (default HEAD) into a temporary folder, makes a fresh venv there with the
 # README's install command (or uses --venv PATH, with PYTHONPATH pointing at the clone so that the clone's code is
 # what runs), points $SB3_PREF_DATA at an empty folder, and runs
 #   /usr/bin/time -v python zoo/train.py --algo iql --env box-close <arguments>
-# Prints the wall clock, the peak memory and the stage lines of the run's log; the log stays in the clone.
+# Prints the wall clock, the peak memory and the stage lines of the run's log; the log stays in the clone. The wall
+# clock and each stage's seconds go to benchmarks/results/speed/time_main_command.csv (benchmarks/speed/harness.py).
 set -euo pipefail
-repo="$(cd "$(dirname "$0")/.." && pwd)"
+repo="$(cd "$(dirname "$0")/../.." && pwd)"
 venv="" ref="HEAD"
 while [[ $# -gt 0 ]]; do
   case "$1" in
@@ -36,3 +37,17 @@ echo "clone $work/clone at $(git rev-parse --short HEAD), cache $SB3_PREF_DATA, 
 grep -E '^\[sb3-pref\] .*(done in|success_rate)' run.log
 grep -E 'Elapsed \(wall clock\)|Maximum resident' time.log
 echo "log: $work/clone/run.log, load after: $(cut -d' ' -f1-3 /proc/loadavg)"
+wall=$(python - time.log <<'PY'
+import re, sys
+h, m, s = re.search(r"Elapsed \(wall clock\).*: (?:(\d+):)?(\d+):([\d.]+)", open(sys.argv[1]).read()).groups()
+print(int(h or 0) * 3600 + int(m) * 60 + float(s))
+PY
+)
+params="{\"args\": \"$*\", \"ref\": \"$(git rev-parse --short HEAD)\"}"
+python "$repo/benchmarks/speed/harness.py" record time_main_command "main command: total" "$wall" --params "$params" \
+  --csv "$repo/benchmarks/results/speed/time_main_command.csv"
+grep -oE '^\[sb3-pref\] [a-z_ -]+: done in [0-9.]+ s' run.log | sed -E 's/^\[sb3-pref\] (.*): done in ([0-9.]+) s/\1\t\2/' |
+  while IFS=$'\t' read -r stage seconds; do
+    python "$repo/benchmarks/speed/harness.py" record time_main_command "main command: $stage" "$seconds" \
+      --params "$params" --csv "$repo/benchmarks/results/speed/time_main_command.csv"
+  done
