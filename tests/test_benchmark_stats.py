@@ -254,10 +254,10 @@ def test_aggregate_the_committed_results_csv(tmp_path, capsys):
 
 @needs_rliable
 def test_plot_benchmark_stats_match_the_benchmarks(tmp_path, capsys):
-    """benchmarks/plot_benchmark.py --stats writes the statistics zoo/benchmark.py --results does, byte for byte."""
+    """benchmarks/analysis/plot_benchmark.py --stats writes the statistics zoo/benchmark.py --results does, byte for byte."""
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("plot_benchmark_stats", ROOT / "benchmarks" / "plot_benchmark.py")
+    spec = importlib.util.spec_from_file_location("plot_benchmark_stats", ROOT / "benchmarks" / "analysis" / "plot_benchmark.py")
     script = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(script)
     folder = tmp_path / "bench"

@@ -1,5 +1,6 @@
-"""The scripts of benchmarks/ (plot_benchmark, plot_speed, plot_cuda_heatmap, plot_part1, cuda_kl_parts,
-dataset_quality, reward_correlation, surf_threshold, grid_noise, cuda_oracle, sac_threads, cut3) and their figures."""
+"""The scripts of benchmarks/analysis/ and benchmarks/speed/ (plot_benchmark, plot_speed, plot_cuda_heatmap,
+plot_grid_setup, cuda_kl_sources, dataset_quality, reward_correlation, surf_threshold, grid_noise, cuda_wrong_pairs,
+sac_threads, uncapped_reward_models, ...) and their figures."""
 
 from __future__ import annotations
 
@@ -20,7 +21,8 @@ FIGURES = ROOT / "docs" / "figures"
 
 
 def _load(name: str):
-    spec = importlib.util.spec_from_file_location(f"benchmarks_{name}", ROOT / "benchmarks" / f"{name}.py")
+    """A script of benchmarks/ by its path there without .py, e.g. ``analysis/grid_cost``."""
+    spec = importlib.util.spec_from_file_location("benchmarks_" + name.replace("/", "_"), ROOT / "benchmarks" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module
     spec.loader.exec_module(module)
@@ -30,24 +32,24 @@ def _load(name: str):
 def test_committed_figures_are_small_pngs_and_named_in_the_docs():
     pages = {p.name: p.read_text() for p in (ROOT / "docs").glob("*.md")}
     for figure, page, script in [
-        ("figures/cuda_heatmap.png", "augmentation.md", "benchmarks/plot_cuda_heatmap.py"),
-        ("figures/bucket_accuracy.png", "augmentation.md", "benchmarks/plot_cuda_heatmap.py"),
-        ("figures/speed.png", "precision.md", "benchmarks/plot_speed.py"),
-        ("benchmark/curves.png", "benchmark.md", "benchmarks/plot_benchmark.py"),
-        ("benchmark/bars.png", "benchmark.md", "benchmarks/plot_benchmark.py"),
-        ("figures/mr_linear_variants.png", "benchmark.md", "benchmarks/plot_part1.py"),
-        ("figures/gt_budget.png", "benchmark.md", "benchmarks/plot_part1.py"),
-        ("figures/surf_threshold.png", "benchmark.md", "benchmarks/plot_part1.py"),
+        ("figures/cuda_heatmap.png", "augmentation.md", "benchmarks/analysis/plot_cuda_heatmap.py"),
+        ("figures/bucket_accuracy.png", "augmentation.md", "benchmarks/analysis/plot_cuda_heatmap.py"),
+        ("figures/speed.png", "precision.md", "benchmarks/speed/plot_speed.py"),
+        ("benchmark/curves.png", "benchmark.md", "benchmarks/analysis/plot_benchmark.py"),
+        ("benchmark/bars.png", "benchmark.md", "benchmarks/analysis/plot_benchmark.py"),
+        ("figures/mr_linear_variants.png", "benchmark.md", "benchmarks/analysis/plot_grid_setup.py"),
+        ("figures/gt_budget.png", "benchmark.md", "benchmarks/analysis/plot_grid_setup.py"),
+        ("figures/surf_threshold.png", "benchmark.md", "benchmarks/analysis/plot_grid_setup.py"),
     ]:
         path = ROOT / "docs" / figure
         assert path.read_bytes()[:4] == b"\x89PNG" and path.stat().st_size < 200_000, figure
-        assert f"]({figure})" in pages[page] and script in pages[page], (figure, page)
+        assert (ROOT / script).is_file() and f"]({figure})" in pages[page] and script in pages[page], (figure, page)
 
 
 def test_plot_benchmark_from_runs_then_from_curves_csv(tmp_path, capsys):
     """Bars from results.csv alone; curves from the runs' evaluations.npz, which also writes curves.csv; then, the runs
     gone, the same curves from curves.csv; and with neither, curves.png is left alone."""
-    script = _load("plot_benchmark")
+    script = _load("analysis/plot_benchmark")
     committed = pd.read_csv(ROOT / "docs" / "benchmark" / "results.csv")
     folder = tmp_path / "bench"
     folder.mkdir()
@@ -77,26 +79,44 @@ def test_plot_benchmark_from_runs_then_from_curves_csv(tmp_path, capsys):
     assert script.main(["--dir", str(tmp_path / "missing")]) == 2
 
 
-def test_plot_speed_reads_the_tables_of_the_docs(tmp_path, capsys):
-    script = _load("plot_speed")
-    assert script.seconds("4.04 ms") == pytest.approx(0.00404)
-    assert script.seconds("~2,460 s") == 2460.0 and script.seconds("21.48") == 21.48 and script.seconds("-") is None
-    assert script.main(["--out", str(tmp_path / "speed.png")]) == 0
-    out = capsys.readouterr().out
-    lines = dict(line.split(": ", 1) for line in out.splitlines() if not line.startswith("wrote"))
-    assert set(lines) == {"precision", "stages", "main", "eval"}  # the four tables, found in the two pages
-    assert "IQL gradient step" in lines["precision"] and "batched, 2 workers" in lines["eval"]
-    assert (tmp_path / "speed.png").stat().st_size < 200_000
-    docs = tmp_path / "docs"
-    docs.mkdir()
-    (docs / "precision.md").write_text("# no tables\n")
-    (docs / "zoo.md").write_text("")
-    with pytest.raises(SystemExit, match="no table whose header starts with"):
-        script.main(["--docs", str(docs), "--out", str(tmp_path / "x.png")])
+def test_plot_speed_draws_the_latest_run_of_each_benchmark_csv(tmp_path, capsys):
+    script = _load("speed/plot_speed")
+    harness = sys.modules["harness"]  # plot_speed's own import of benchmarks/speed/harness.py
+    machine = {c: "x" for c in harness.MACHINE_COLUMNS} | {"cpu_model": "Toy CPU", "cpu_flags": "avx2", "gpu": "none"}
+    results = tmp_path / "speed"
+
+    def run(benchmark, utc, tag, blocks):
+        rec = harness.Recorder(benchmark, {"n": 1}, results / f"{benchmark}.csv", tag, machine=machine)
+        rec.extend(harness.Measurement(case, b, i, t, 0.5) for b, cases in enumerate(blocks)
+                   for i, (case, t) in enumerate(cases))  # fmt: skip
+        rows = rec.rows()
+        for row in rows:
+            row["utc"] = utc
+        harness.write_csv(rec.csv_path, rows)
+
+    run("toy_speed", "2026-01-01T00:00:00Z", "", [[("old", 9.0), ("new", 9.0)]])  # superseded by the next run
+    run("toy_speed", "2026-01-02T00:00:00Z", "", [[("old", 2.0), ("new", 1.0)], [("new", 3.0), ("old", 4.0)],
+                                                  [("old", 3.0), ("new", 2.0)]])  # fmt: skip
+    run("ab", "2026-01-01T00:00:00Z", "old@abc", [[("step", 0.002)]])
+    run("ab", "2026-01-01T00:01:00Z", "new@worktree", [[("step", 0.001)]])
+    assert script.main(["--results", str(results), "--out", str(tmp_path / "speed.png")]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "ab: step [old@abc] = 2 ms (best 2, 1 blocks); step [new@worktree] = 1 ms (best 1, 1 blocks)"
+    assert lines[1] == "toy_speed: old = 3 s (best 2, 3 blocks); new = 2 s (best 1, 3 blocks)"  # medians of the blocks
+    assert (tmp_path / "speed.png").read_bytes()[:4] == b"\x89PNG" and (tmp_path / "speed.png").stat().st_size < 200_000
+    rows = harness.read_csv(results / "toy_speed.csv")
+    assert "Toy CPU (x CPUs, avx2, BLAS x), load 0.5-0.5" == script.machine_line(rows)
+    assert script.main(["--results", str(tmp_path / "none"), "--out", str(tmp_path / "x.png")]) == 2
+    assert capsys.readouterr().err == (f"plot_speed.py: error: {tmp_path / 'none'}: no speed CSV (run a benchmark "
+                                       "of benchmarks/speed/ first)\n")  # fmt: skip
+    (results / "bad.csv").write_text("case,seconds\n")
+    assert script.main(["--results", str(results), "--out", str(tmp_path / "x.png")]) == 2
+    assert capsys.readouterr().err.startswith(f"plot_speed.py: error: {results / 'bad.csv'}: not a speed-harness CSV")
+    assert not (tmp_path / "x.png").exists()
 
 
 def test_plot_cuda_heatmap_small_run(tmp_path, one_thread):
-    script = _load("plot_cuda_heatmap")
+    script = _load("analysis/plot_cuda_heatmap")
     gt = np.array([0.0, 1.0, 2.0, 3.0])
     buckets = np.array([0, 0, 1, 1])
     acc, counts = script.bucket_pair_agreement(gt, buckets, np.array([0, 1, 3]), np.array([2, 3, 1]), 2)
@@ -113,7 +133,7 @@ def test_plot_cuda_heatmap_small_run(tmp_path, one_thread):
 
 
 def test_plot_part1_tables_and_figures_from_small_inputs(tmp_path):
-    part1 = _load("plot_part1")
+    part1 = _load("analysis/plot_grid_setup")
     base = tmp_path / "mr_linear"
     for variant, values in {"e10-raw": [0.1, 0.2, 0.3], "e200-raw": [0.3, 0.5, 0.4]}.items():
         (base / variant).mkdir(parents=True)
@@ -168,7 +188,7 @@ def test_cuda_kl_parts_shortfall_by_distance_and_margin():
     """The filter's missing pairs are split by bucket distance, and its margin is set against the bucket gap."""
     from types import SimpleNamespace
 
-    script = _load("cuda_kl_parts")
+    script = _load("analysis/cuda_kl_sources")
     k = 4
     allocation = np.triu(np.full((k, k), 10), 1)
     shortfall = np.zeros((k, k), dtype=int)
@@ -206,7 +226,7 @@ def test_dataset_quality_table(tmp_path, capsys):
                     "next_observations": np.zeros((5, 2)), "timeouts": np.r_[np.zeros(4), 1.0],
                     "successes": np.r_[np.zeros(4), float(ok)]})  # fmt: skip
     path = OfflineDataset.from_episodes(eps, metadata={"name": "toy", "env": "toy-env"}).save(tmp_path / "toy.npz")
-    script = _load("dataset_quality")
+    script = _load("analysis/dataset_quality")
     assert script.main([str(path)]) == 0
     lines = capsys.readouterr().out.splitlines()
     corr = np.corrcoef([1, 2, 3, 4], [0, 1, 0, 1])[0, 1]
@@ -216,7 +236,7 @@ def test_dataset_quality_table(tmp_path, capsys):
 
 
 def test_surf_threshold_skips_the_score_ensemble_when_every_row_is_in_the_csv(tmp_path, monkeypatch):
-    surf = _load("surf_threshold")
+    surf = _load("analysis/surf_threshold")
     calls = []
 
     def score_model(*args):
@@ -268,7 +288,7 @@ def test_reward_correlation_scores_each_runs_own_model_on_its_dataset(tmp_path, 
         (run / "config.yml").write_text(yaml.safe_dump(config))
         if model is not None:
             model.save(run / "reward_model.pt")
-    script = _load("reward_correlation")
+    script = _load("analysis/reward_correlation")
     assert script.main(["--out", str(out)]) == 0
     table = pd.read_csv(out / "reward_correlation.csv")
     assert list(zip(table.method, table.seed, strict=True)) == [("mr-linear", 0), ("mr-linear", 1)]  # gt saved no model
@@ -305,7 +325,7 @@ def test_reward_correlation_scores_each_runs_own_model_on_its_dataset(tmp_path, 
     other = tmp_path / "shape.csv"  # --envs and --results: the same rows, another file
     assert script.main(["--out", str(out), "--envs", "toy-env", "--results", str(other)]) == 0
     pd.testing.assert_frame_equal(pd.read_csv(other), table)
-    assert script.main(["--out", str(out / "runs"), "--results", str(other)]) == 0  # cuda_oracle.py's layout
+    assert script.main(["--out", str(out / "runs"), "--results", str(other)]) == 0  # cuda_wrong_pairs.py's layout
     pd.testing.assert_frame_equal(pd.read_csv(other), table)
     capsys.readouterr()
     assert script.main(["--out", str(out), "--envs", "sweep"]) == 2
@@ -318,7 +338,7 @@ def test_reward_correlation_scores_each_runs_own_model_on_its_dataset(tmp_path, 
 
 
 def test_grid_noise_z_pearson_correlation_and_last_rise(tmp_path, capsys):
-    script = _load("grid_noise")
+    script = _load("analysis/grid_noise")
     assert script.z_of_difference(0.6, 0.4, 50) == pytest.approx(0.2 / np.sqrt(0.48 / 50))
     assert script.z_of_difference(1.0, 1.0, 50) is None
     rows = []
@@ -359,7 +379,7 @@ def test_cuda_oracle_variants_and_rows(tmp_path, monkeypatch, capsys):
     from sb3_pref.data.preferences import PreferenceDataset
     from sb3_pref.data.teacher import ScriptedTeacher
 
-    script = _load("cuda_oracle")
+    script = _load("analysis/cuda_wrong_pairs")
     ds = linear_reward_dataset(n_episodes=10, length=40)
     truth = return_prefs(ds, 200, 10, seed=1)
     flipped = np.arange(200) % 5 == 0
@@ -461,7 +481,7 @@ def test_sac_threads_finds_the_first_different_step(tmp_path, monkeypatch, capsy
 
     from conftest import linear_reward_dataset
 
-    script = _load("sac_threads")
+    script = _load("speed/sac_threads")
     a = linear_reward_dataset(n_episodes=3, length=20)
     assert script.first_difference(a, a) is None
     actions = a.actions.copy()
@@ -482,7 +502,7 @@ def test_sac_threads_finds_the_first_different_step(tmp_path, monkeypatch, capsy
 
 def test_cut3_pairs_the_uncapped_runs_with_the_grids(tmp_path, capsys):
     pytest.importorskip("rliable")
-    script = _load("cut3")
+    script = _load("analysis/uncapped_reward_models")
     grid, uncapped = [], []
     rates = {"a": {"mr-linear": (0.5, 0.4, 0.3), "cuda": (0.6, 0.5, 0.2)},
              "b": {"mr-linear": (0.9, 0.8, 0.7), "cuda": (0.7, 0.6, 0.9)}}
@@ -512,7 +532,7 @@ def test_cut3_pairs_the_uncapped_runs_with_the_grids(tmp_path, capsys):
         assert paired["seeds"] == [1, 2] and paired["mean"] == pytest.approx((d1 + d2) / 2)
     assert result["per_task"]["a"]["methods"]["mr-linear"]["seeds"] == [1, 2]  # seed 0 left out: no uncapped run
     assert "CUDA, reward model uncapped" in (tmp_path / "out" / "stats.md").read_text()
-    # cuda_oracle.py's uncapped runs fill a task the uncapped results.csv lacks; its other variants, and a task and
+    # cuda_wrong_pairs.py's uncapped runs fill a task the uncapped results.csv lacks; its other variants, and a task and
     # seed the results.csv has, are not taken
     oracle = pd.DataFrame([{"env": "b", "seed": 0, "variant": "uncapped", "success_rate": 0.95},
                            {"env": "b", "seed": 0, "variant": "unchanged", "success_rate": 0.7},
@@ -527,7 +547,7 @@ def test_cut3_pairs_the_uncapped_runs_with_the_grids(tmp_path, capsys):
     oracle.drop(columns="variant").to_csv(tmp_path / "bad.csv", index=False)
     assert script.main([*argv, "--oracle", str(tmp_path / "bad.csv")]) == 2
     assert capsys.readouterr().err == (
-        f"cut3.py: error: --oracle {tmp_path / 'bad.csv'}: no column variant (cuda_oracle.py writes them)\n")
+        f"uncapped_reward_models.py: error: --oracle {tmp_path / 'bad.csv'}: no column variant (cuda_wrong_pairs.py writes them)\n")
     # the reward's shape: only cuda rows on pairs both CSVs hold; each column's means and how often it fell
     cols = {"pearson": (0.8, 0.6), "within_episode_pearson": (0.4, 0.5), "reward_p95": (0.1, 1.0)}
     capped_shape = pd.DataFrame([{"env": "a", "seed": 1, "method": "cuda", **{c: v[0] for c, v in cols.items()}},
@@ -542,19 +562,19 @@ def test_cut3_pairs_the_uncapped_runs_with_the_grids(tmp_path, capsys):
     assert "| reward, capped -> uncapped (1 pairs) | capped | uncapped | lower on |" in out
     assert "| pearson | 0.800 | 0.600 | 1 |" in out and "| within_episode_pearson | 0.400 | 0.500 | 0 |" in out
     assert script.main([*argv, shape[0], shape[1]]) == 2
-    assert capsys.readouterr().err == "cut3.py: error: --shape and --shape-uncapped go together\n"
+    assert capsys.readouterr().err == "uncapped_reward_models.py: error: --shape and --shape-uncapped go together\n"
     capped_shape.drop(columns="reward_p95").to_csv(tmp_path / "shape.csv", index=False)
     assert script.main([*argv, *shape]) == 2
-    assert capsys.readouterr().err == (f"cut3.py: error: --shape {tmp_path / 'shape.csv'}: no column reward_p95 "
+    assert capsys.readouterr().err == (f"uncapped_reward_models.py: error: --shape {tmp_path / 'shape.csv'}: no column reward_p95 "
                                        "(reward_correlation.py writes them)\n")  # fmt: skip
     uncapped.append({"env": "c", "method": "cuda", "seed": 1, "success_rate": 0.5})
     pd.DataFrame(uncapped).to_csv(tmp_path / "uncapped.csv", index=False)
     assert script.main(argv) == 2
-    assert capsys.readouterr().err == "cut3.py: error: --grid: no cuda run of c seed 1 to pair with the uncapped one\n"
+    assert capsys.readouterr().err == "uncapped_reward_models.py: error: --grid: no cuda run of c seed 1 to pair with the uncapped one\n"
 
 
 def test_reward_profile_splits_a_fit_into_matmuls_and_the_rest(capsys, one_thread):
-    script = _load("reward_profile")
+    script = _load("speed/reward_profile")
     out = script.main(["--threads", "1", "--pairs", "64", "--epochs", "1", "--precision", "fp32"])
     assert out["matmul_s"] > 0 and out["other_s"] > 0
     assert out["fused_bound"] == pytest.approx(1 / out["matmul_share"])
@@ -576,7 +596,7 @@ def test_zero_reward_zeroes_only_the_rewards_and_reuses_finished_runs(tmp_path, 
 
     from sb3_pref.data import OfflineDataset
 
-    script = _load("zero_reward")
+    script = _load("analysis/zero_reward")
     rng = np.random.default_rng(0)
     eps = [{"observations": rng.normal(size=(10, 3)).astype(np.float32), "actions": rng.normal(size=(10, 2)),
             "rewards": rng.uniform(0, 5, 10), "next_observations": rng.normal(size=(10, 3)),
@@ -623,7 +643,7 @@ def test_zero_reward_zeroes_only_the_rewards_and_reuses_finished_runs(tmp_path, 
 
 
 def test_collapse_splits_the_paired_difference_by_the_baselines_collapse(tmp_path, capsys):
-    script = _load("collapse")
+    script = _load("analysis/reward_collapse")
     shape = pd.DataFrame({"env": ["a", "a", "b", "b", "c", "c"], "method": ["cuda", "mr-linear"] * 3,
                           "seed": [1] * 6, "reward_p95": [1.2, 0.01, 0.9, 1.5, 0.05, 0.10]})  # fmt: skip
     grid = pd.DataFrame({"env": ["a", "a", "b", "b", "c", "c", "d"], "method": ["cuda", "mr-linear"] * 3 + ["gt"],
@@ -648,15 +668,15 @@ def test_collapse_splits_the_paired_difference_by_the_baselines_collapse(tmp_pat
     out = capsys.readouterr().out
     assert "| a | mr-linear | 1 | 0.010 | 0.30 | - |" in out and "| c | cuda" not in out
     assert script.main([*argv, "--threshold", "nan"]) == 2
-    assert capsys.readouterr().err == "collapse.py: error: --threshold must be a positive number, got nan\n"
+    assert capsys.readouterr().err == "reward_collapse.py: error: --threshold must be a positive number, got nan\n"
     assert script.main(["--shape", str(tmp_path / "grid.csv"), "--grid", str(tmp_path / "grid.csv")]) == 2
-    assert capsys.readouterr().err == f"collapse.py: error: {tmp_path / 'grid.csv'}: no column reward_p95\n"
+    assert capsys.readouterr().err == f"reward_collapse.py: error: {tmp_path / 'grid.csv'}: no column reward_p95\n"
     assert script.main(["--shape", str(tmp_path / "none.csv"), "--grid", str(tmp_path / "grid.csv")]) == 2
-    assert capsys.readouterr().err == f"collapse.py: error: {tmp_path / 'none.csv'}: no such file\n"
+    assert capsys.readouterr().err == f"reward_collapse.py: error: {tmp_path / 'none.csv'}: no such file\n"
 
 
 def test_grid_cost_sums_run_and_stage_times_and_marks_resumed_grids(tmp_path, capsys):
-    script = _load("grid_cost")
+    script = _load("analysis/grid_cost")
     runs = [("a", "cuda", 0, 600.0, None, None, {"score": 120.0, "reward": 60.0, "iql": 400.0, "evaluate": 20.0}),
             ("b", "cuda", 0, 1200.0, 30000, {"policy": "bf16"}, {"iql": 1100.0}),
             ("a", "gt", 1, 360.0, None, {"reward": None, "policy": "bf16"}, {"iql": 300.0, "evaluate": 60.0})]

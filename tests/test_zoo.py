@@ -155,9 +155,9 @@ def test_enjoy_with_the_final_evaluation_seeds_reproduces_the_summary(first_run,
 
 
 def test_eval_episodes_replays_both_evaluations_of_a_run(first_run, tmp_path, capsys):
-    """benchmarks/eval_episodes.py replays the final model on the in-training and the final seed sequences: the first
-    n episodes reproduce the last in-training evaluation and summary.json; rows of a run are replaced, not added."""
-    path = Path(__file__).parents[1] / "benchmarks" / "eval_episodes.py"
+    """benchmarks/analysis/eval_success_gap.py replays the final model on the in-training and the final seed sequences:
+    the first n episodes reproduce the last in-training evaluation and summary.json; rows of a run are replaced, not added."""
+    path = Path(__file__).parents[1] / "benchmarks" / "analysis" / "eval_success_gap.py"
     spec = importlib.util.spec_from_file_location("eval_episodes", path)
     script = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(script)
@@ -178,7 +178,7 @@ def test_eval_episodes_replays_both_evaluations_of_a_run(first_run, tmp_path, ca
     capsys.readouterr()
     assert script.main(["--runs", str(tmp_path)]) == 2
     assert capsys.readouterr().err == (
-        f"eval_episodes.py: error: {tmp_path / 'summary.json'}: no such file (not a finished zoo run)\n"
+        f"eval_success_gap.py: error: {tmp_path / 'summary.json'}: no such file (not a finished zoo run)\n"
     )
 
 

@@ -1,4 +1,4 @@
-"""Where CUDA's KL to random pairs comes from, task by task (issue 15: button-press-topdown-wall's 0.21).
+"""Where CUDA's KL to random pairs comes from, task by task (e.g. button-press-topdown-wall's 0.21 in the grid).
 
 For each task and seed: the grid's dataset, 500 labeled pairs and 7 x MR-exp score ensemble (from the stage cache
 when a grid run made it), then on CUDA's candidate pool (10,000 windows):
@@ -15,9 +15,9 @@ the score ensemble's margin z * (u_a + u_b) against the gap between neighbouring
 u^2 that is the members' offsets (``offset_share``: T * var(offsets) / median u^2); ``r_gt`` is the Pearson
 correlation of CUDA's R-hat with the candidates' GT segment returns.
 
-    python benchmarks/cuda_kl_parts.py --envs box-close button-press-topdown button-press-topdown-wall dial-turn \\
+    python benchmarks/analysis/cuda_kl_sources.py --envs box-close button-press-topdown button-press-topdown-wall dial-turn \\
         --seeds 0 --out benchmarks/results/cuda_kl_parts.csv
-    python benchmarks/cuda_kl_parts.py --envs ... --markdown     # the table of docs/benchmark.md from the CSV
+    python benchmarks/analysis/cuda_kl_sources.py --envs ... --markdown     # the table of docs/benchmark.md from the CSV
 """
 
 from __future__ import annotations

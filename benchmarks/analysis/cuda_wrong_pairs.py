@@ -1,4 +1,4 @@
-"""Do CUDA's wrong pairs cost it success? (issue 15: CUDA loses to MR-linear on sweep, docs/benchmark.md).
+"""Do CUDA's wrong pairs cost it success? (CUDA lost to MR-linear on sweep, docs/benchmark.md).
 
 A grid CUDA run's folder holds its 500 labeled pairs (``feedback.csv``) and CUDA's augmented pairs
 (``augmented_preferences.csv``). This script trains the grid's reward model (3 x MR-linear) and IQL again on the
@@ -13,7 +13,7 @@ same seed; the reward model's 3,200 gradient steps whatever the number of pairs,
 - ``unchanged``: the augmented pairs as they are (the control of ``uncapped``: the grid's CUDA run again, its
   pairs read back from the files);
 - ``uncapped``: the augmented pairs unchanged, the reward model trained for its 200 epochs without the 3,200-step
-  cap (``-params reward.max_steps:null``; the issue's cut 3 undone: ~20x the gradient steps on ~10k pairs).
+  cap (``-params reward.max_steps:null``; the grid's reward-model cap undone: ~20x the gradient steps on ~10k pairs).
 
 Each (task, seed, variant) is one ``zoo/train.py`` run under ``--out``; a finished one is not run again. Rows go to
 ``--results`` (atomically), beside the grid's CUDA and MR-linear success for the same seed. ``--describe`` trains
@@ -21,9 +21,9 @@ nothing and prints, per run, which of the pairs are near-ties (|dR| below the te
 wrong by GT. The grid's own run folders are needed (``zoo/benchmark.py --out``; the published ones under
 docs/benchmark/ keep no pairs)::
 
-    python benchmarks/cuda_oracle.py --grid logs/issue15/grid --envs sweep --seeds 1 2 \\
-        --variants oracle teacher-ties --out logs/issue15/oracle --results benchmarks/results/cuda_oracle.csv
-    python benchmarks/cuda_oracle.py --grid logs/issue15/grid --envs box-close dial-turn sweep --seeds 1 2 --describe
+    python benchmarks/analysis/cuda_wrong_pairs.py --grid logs/benchmark/grid --envs sweep --seeds 1 2 \\
+        --variants oracle teacher-ties --out logs/benchmark/cuda_wrong_pairs --results benchmarks/results/cuda_oracle.csv
+    python benchmarks/analysis/cuda_wrong_pairs.py --grid logs/benchmark/grid --envs box-close dial-turn sweep --seeds 1 2 --describe
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ returns are the successful ones. Per dataset file (any format ``OfflineDataset.l
 that succeed at any step, the mean return of successful and failed episodes, the success share of the 10 % of
 episodes with the highest return, and the correlation of return with success (``OfflineDataset.summary``).
 
-    python benchmarks/dataset_quality.py ~/.cache/sb3_pref/datasets/*/scripted-e300-s0.npz \\
+    python benchmarks/analysis/dataset_quality.py ~/.cache/sb3_pref/datasets/*/scripted-e300-s0.npz \\
         ~/.cache/sb3_pref/lire/button-press-topdown.npz
 """
 

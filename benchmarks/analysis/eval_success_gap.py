@@ -2,7 +2,7 @@
 final model on more episodes of both evaluations' seed sequences (episode i is reset with seed + 1000 + i during
 training, seed + 2000 + i at the end: docs/zoo.md#evaluation).
 
-    python benchmarks/eval_episodes.py --runs logs/issue15/grid/runs/dial-turn/gt/seed_1/iql/dial-turn_1 \\
+    python benchmarks/analysis/eval_success_gap.py --runs logs/benchmark/grid/runs/dial-turn/gt/seed_1/iql/dial-turn_1 \\
         --episodes 100 --results benchmarks/results/eval_episodes.csv
 
 One row per run and sequence: the first ``n`` episodes (``n`` = the run's ``eval.eval_episodes`` during training,
@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--episodes must be at least 1, got {args.episodes}")
     for run in args.runs:
         if not (run / "summary.json").exists():
-            print(f"eval_episodes.py: error: {run / 'summary.json'}: no such file (not a finished zoo run)",
+            print(f"eval_success_gap.py: error: {run / 'summary.json'}: no such file (not a finished zoo run)",
                   file=sys.stderr)  # fmt: skip
             return 2
     rows = [row for run in args.runs for row in replay(run, args.episodes)]

@@ -7,7 +7,7 @@ stage (``timings``). A run resumed after a session's end reports only its last s
 runs its sums are lower bounds; they are counted in their own column. The grids ran two at a time on 2 cores, so
 their wall time is about half the summed run time.
 
-    python benchmarks/grid_cost.py docs/benchmark/grid docs/benchmark/budget docs/benchmark/lire_bpt \\
+    python benchmarks/analysis/grid_cost.py docs/benchmark/grid docs/benchmark/budget docs/benchmark/lire_bpt \\
         docs/benchmark/walker_walk docs/benchmark/grid_uncapped
 """
 

@@ -13,7 +13,7 @@ writes them) and prints, in markdown:
 - per method, the mean rise in success over the last interval of the learning curve (intermediate evaluations):
   a curve still rising at the budget makes the final rate depend on how fast each run climbs.
 
-    python benchmarks/grid_noise.py --results docs/benchmark/grid/results.csv --method cuda --baseline mr-linear
+    python benchmarks/analysis/grid_noise.py --results docs/benchmark/grid/results.csv --method cuda --baseline mr-linear
 """
 
 from __future__ import annotations

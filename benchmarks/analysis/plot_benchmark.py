@@ -1,9 +1,9 @@
 """Redraw a benchmark's curves.png and bars.png (zoo/benchmark.py's own plotting) from its committed results.
 
-    python benchmarks/plot_benchmark.py                          # docs/benchmark/: bars.png, and curves.png if it can
-    python benchmarks/plot_benchmark.py --dir docs/benchmark/other
-    python benchmarks/plot_benchmark.py --runs /tmp/bench        # the folder the benchmark wrote its runs/ into
-    python benchmarks/plot_benchmark.py --stats                  # also stats.json, stats.md and their figures
+    python benchmarks/analysis/plot_benchmark.py                          # docs/benchmark/: bars.png, and curves.png if it can
+    python benchmarks/analysis/plot_benchmark.py --dir docs/benchmark/other
+    python benchmarks/analysis/plot_benchmark.py --runs /tmp/bench        # the folder the benchmark wrote its runs/ into
+    python benchmarks/analysis/plot_benchmark.py --stats                  # also stats.json, stats.md and their figures
 
 Reads ``<dir>/results.csv`` (one row per run, as ``zoo/benchmark.py`` writes it). The bars (final evaluation, mean
 +/- std over seeds) need nothing else. The learning curves need every run's evaluations: ``<runs>/<run>/evaluations.npz``
@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 CURVE_COLUMNS = ["env", "method", "seed", "step", "return", "success"]
 
 

@@ -1,7 +1,7 @@
 """Draw docs/figures/cuda_heatmap.png and docs/figures/bucket_accuracy.png: CUDA on a small dataset with fixed seeds.
 
-    python benchmarks/plot_cuda_heatmap.py                      # point-reach, about a minute on one CPU thread
-    python benchmarks/plot_cuda_heatmap.py --dataset box-close.npz --segment-length 25 --out /tmp/fig  # a MetaWorld file
+    python benchmarks/analysis/plot_cuda_heatmap.py                      # point-reach, about a minute on one CPU thread
+    python benchmarks/analysis/plot_cuda_heatmap.py --dataset box-close.npz --segment-length 25 --out /tmp/fig  # a MetaWorld file
 
 Steps (every seed fixed, so a rerun draws the same figures on the same machine):
 
@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def bucket_pair_agreement(

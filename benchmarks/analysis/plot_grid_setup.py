@@ -1,4 +1,4 @@
-"""Tables and figures of issue 15's part 1 (docs/benchmark.md, "Part 1: before the grid"), from committed results.
+"""Tables and figures of the checks that fixed the grid's settings (docs/benchmark.md), from committed results.
 
 - the MR-linear check: success per variant (``docs/benchmark/mr_linear/<variant>/results.csv``), with the paired
   difference to ``e10-raw`` over the seeds both finished -> ``docs/figures/mr_linear_variants.png``;
@@ -9,7 +9,7 @@
   Table 8 / 10 values -> ``docs/figures/surf_threshold.png`` (the tasks with a sweep), and Tables 8 / 10 on every
   task at tau 0.999 beside the paper's.
 
-    python benchmarks/plot_part1.py
+    python benchmarks/analysis/plot_grid_setup.py
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ import pandas as pd
 from sb3_pref.zoo import paper
 from sb3_pref.zoo.stats import _t_interval
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 VARIANTS = {  # folder -> label
     "e10-raw": "10 epochs, raw [0, 2]",
     "e10-minmax": "10 epochs, min-max [0, 1]",
@@ -178,7 +178,7 @@ def budget_figure(base: Path, fig: Path) -> str:
 def surf_figure(csv: Path, fig: Path) -> str:
     if not csv.exists():
         return "(no SURF threshold rows yet)"
-    sys.path.insert(0, str(ROOT / "benchmarks"))
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
     from surf_threshold import PAPER
 
     t = pd.read_csv(csv)

@@ -1,7 +1,7 @@
 """Draw docs/figures/pipeline.png: the pipeline's stages, what each reads from the registries, and the entry points
 that all run them through ``sb3_pref.pipeline.Pipeline``.
 
-    python benchmarks/plot_pipeline.py            # writes docs/figures/pipeline.png
+    python benchmarks/analysis/plot_pipeline.py            # writes docs/figures/pipeline.png
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ def arrow(ax, a, b, style="-|>", color="#333"):
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "docs" / "figures" / "pipeline.png")
+    p.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[2] / "docs" / "figures" / "pipeline.png")
     args = p.parse_args(argv)
     fig, ax = plt.subplots(figsize=(13, 4.6))
     ax.set_xlim(0, 14)

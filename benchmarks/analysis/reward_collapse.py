@@ -7,7 +7,7 @@ docs/benchmark.md part 1); its 95th percentile is then a small fraction of the r
 method's reward collapsed, every collapsed run beside the floor, and the challenger's paired difference to the
 baseline split by whether the baseline's reward collapsed.
 
-    python benchmarks/collapse.py --shape benchmarks/results/grid_reward_correlation.csv \\
+    python benchmarks/analysis/reward_collapse.py --shape benchmarks/results/grid_reward_correlation.csv \\
         --grid docs/benchmark/grid/results.csv --zero benchmarks/results/zero_reward.csv
 """
 
@@ -90,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
         grid = read(args.grid, [*KEYS, "success_rate"])
         zero = None if args.zero is None else read(args.zero, ["env", "seed", "success_rate"])
     except ValueError as exc:
-        print(f"collapse.py: error: {exc}", file=sys.stderr)
+        print(f"reward_collapse.py: error: {exc}", file=sys.stderr)
         return 2
     print(report(runs(shape, grid, args.threshold), zero, args.challenger, args.baseline, args.threshold))
     return 0

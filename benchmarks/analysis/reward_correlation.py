@@ -13,8 +13,8 @@ its level against other episodes), and, for an ensemble, how far its members dis
 their standard deviation). Writes ``<out>/reward_correlation.csv`` (or ``--results``) and prints mean +/- std
 over seeds per task and method.
 
-    python benchmarks/reward_correlation.py --out logs/benchmark-other
-    python benchmarks/reward_correlation.py --out logs/issue15/grid --envs sweep dial-turn --results shape.csv
+    python benchmarks/analysis/reward_correlation.py --out logs/benchmark-other
+    python benchmarks/analysis/reward_correlation.py --out logs/benchmark/grid --envs sweep dial-turn --results shape.csv
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ from sb3_pref.zoo.enjoy import run_config, run_dataset, run_dataset_key
 
 def finished_runs(out: Path) -> list[tuple[str, str, int, Path]]:
     """(env, method, seed, run folder) of every run under ``<out>/runs`` (``zoo/benchmark.py --out``), or under
-    ``<out>`` itself when it has no ``runs`` folder (``benchmarks/cuda_oracle.py --out``), with a summary and a
+    ``<out>`` itself when it has no ``runs`` folder (``benchmarks/analysis/cuda_wrong_pairs.py --out``), with a summary and a
     reward model."""
     runs = []
     root = out / "runs" if (out / "runs").is_dir() else out

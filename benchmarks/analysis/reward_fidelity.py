@@ -1,4 +1,4 @@
-"""Why MR-linear trailed MR-exp in the reduced grids: reward-model fits on each task's 500 labeled pairs (issue 15).
+"""Why MR-linear trailed MR-exp in the reduced grids: reward-model fits on each task's 500 labeled pairs.
 
 For each task and seed, the grid's dataset and labels (``data.seed`` 0, ``feedback.seed`` 0: 500 random pairs of
 the training split, scripted teacher), then a 3-member MR ensemble per variant:
@@ -14,9 +14,9 @@ Each fit records its gradient steps, held-out accuracy on 500 validation-split p
 paper's Table 12), and the learned reward's range and spread. One CSV row per fit; a row already in the CSV is
 skipped, so an interrupted study resumes. ``--summary`` prints the mean ± std over seeds.
 
-    python benchmarks/reward_fidelity.py --envs button-press-topdown dial-turn box-close --seeds 0 1 2 \\
+    python benchmarks/analysis/reward_fidelity.py --envs button-press-topdown dial-turn box-close --seeds 0 1 2 \\
         --out benchmarks/results/reward_fidelity.csv
-    python benchmarks/reward_fidelity.py --out benchmarks/results/reward_fidelity.csv --summary
+    python benchmarks/analysis/reward_fidelity.py --out benchmarks/results/reward_fidelity.csv --summary
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Which SURF confidence threshold makes the confidence baselines what the paper's Tables 8 and 10 describe? (issue 15)
+"""Which SURF confidence threshold makes the confidence baselines what the paper's Tables 8 and 10 describe?
 
 For each task and seed: the grid's dataset and 500 labeled pairs, the 7 x MR-exp score ensemble (200 epochs, from
 the stage cache when a run made it before), then on one candidate pool (10,000 windows, as CUDA):
@@ -10,7 +10,7 @@ the stage cache when a run made it before), then on one candidate pool (10,000 w
 One CSV row per augmenter: pairs, shortfall, GT agreement (Table 10) and KL to random pairs (Table 8), plus the
 score model's return range (what the threshold is measured against). Resumable (rows in the CSV are skipped).
 
-    python benchmarks/surf_threshold.py --envs button-press-topdown box-close --seeds 0 \\
+    python benchmarks/analysis/surf_threshold.py --envs button-press-topdown box-close --seeds 0 \\
         --out benchmarks/results/surf_threshold.csv
 """
 

@@ -1,19 +1,19 @@
-"""What the issue's cut 3 costs CUDA: the grid's CUDA runs against the same runs with the reward model uncapped.
+"""What the grid's reward-model cap costs CUDA: the grid's CUDA runs against the same runs with the cap lifted.
 
 The grid (``-conf iql_grid``) caps every reward model at 3,200 gradient steps, 200 epochs of the 500 labeled pairs
-but about 10 of CUDA's ~10,000; ``benchmarks/issue15_queue.sh`` reruns CUDA with the 200 epochs uncapped
-(``-params reward.max_steps:null``) into its own results.csv. This script sets those rows, as method
-``cuda-uncapped``, beside the grid's rows of the same tasks and seeds (every other method's included), and writes
+but about 10 of CUDA's ~10,000; a rerun of CUDA with the 200 epochs uncapped (``zoo/benchmark.py ... --train-args
+-params reward.max_steps:null``) writes its own results.csv. This script sets those rows, as method ``cuda-uncapped``,
+beside the grid's rows of the same tasks and seeds (every other method's included), and writes
 the grid's statistics for them under ``--out`` (``sb3_pref.zoo.stats``: stats.md and stats.json, the aggregate,
 probability-of-improvement and profile plots), with ``cuda-uncapped`` as the challenger and the grid's capped
 ``cuda`` as the per-task paired baseline::
 
-    python benchmarks/cut3.py --grid docs/benchmark/grid/results.csv \\
+    python benchmarks/analysis/uncapped_reward_models.py --grid docs/benchmark/grid/results.csv \\
         --uncapped docs/benchmark/grid_uncapped/results.csv --out docs/benchmark/grid_uncapped/cut3 \\
         --oracle benchmarks/results/cuda_oracle.csv
 
-``--oracle`` takes the rows of ``benchmarks/cuda_oracle.py``: its ``uncapped`` variant is the same experiment (the
-grid run's own CUDA pairs, trained with the 200 epochs uncapped; its ``unchanged`` variant reproduces the grid's
+``--oracle`` takes the rows of ``benchmarks/analysis/cuda_wrong_pairs.py``: its ``uncapped`` variant is the same
+experiment (the grid run's own CUDA pairs, trained with the 200 epochs uncapped; its ``unchanged`` variant reproduces the grid's
 CUDA runs to the digit), so it fills the tasks and seeds the uncapped results.csv does not hold yet.
 """
 
@@ -50,7 +50,7 @@ def paired_rows(grid: list[dict], uncapped: list[dict], methods: list[str]) -> t
 
 
 def oracle_rows(path: Path, uncapped: list[dict]) -> list[dict]:
-    """cuda_oracle.py's ``uncapped`` rows as uncapped cuda rows, for the tasks and seeds ``uncapped`` lacks."""
+    """cuda_wrong_pairs.py's ``uncapped`` rows as uncapped cuda rows, for the tasks and seeds ``uncapped`` lacks."""
     import pandas as pd
 
     if not path.is_file():
@@ -58,7 +58,7 @@ def oracle_rows(path: Path, uncapped: list[dict]) -> list[dict]:
     frame = pd.read_csv(path)
     missing = [c for c in ("env", "seed", "variant", "success_rate") if c not in frame.columns]
     if missing:
-        raise BenchmarkError(f"--oracle {path}: no column {', '.join(missing)} (cuda_oracle.py writes them)")
+        raise BenchmarkError(f"--oracle {path}: no column {', '.join(missing)} (cuda_wrong_pairs.py writes them)")
     have = {(r["env"], int(r["seed"])) for r in uncapped if r["method"] == "cuda"}
     records = [r for r in frame.to_dict("records") if r["variant"] == "uncapped"]
     return [{"env": r["env"], "method": "cuda", "seed": int(r["seed"]), "success_rate": float(r["success_rate"]),
@@ -119,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True, help="the folder of stats.md and the plots")
     p.add_argument("--methods", nargs="+", default=["gt", "mr-linear", "confidence", "cuda"],
                    help="the grid's methods set beside cuda-uncapped")  # fmt: skip
-    p.add_argument("--oracle", type=Path, help="cuda_oracle.py's rows: its uncapped runs fill what --uncapped lacks")
+    p.add_argument("--oracle", type=Path, help="cuda_wrong_pairs.py's rows: its uncapped runs fill what --uncapped lacks")
     p.add_argument("--bootstrap-reps", type=int, default=stats.DEFAULT_REPS)
     p.add_argument("--shape", type=Path, help="reward_correlation.py's CSV of the grid (capped) runs")
     p.add_argument("--shape-uncapped", type=Path, help="reward_correlation.py's CSV of the uncapped runs")
@@ -137,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
         paths = stats.write(args.out, rows, envs, methods, {e: "success_rate" for e in envs}, args.bootstrap_reps,
                             {**LABELS, UNCAPPED: LABEL}, None, UNCAPPED, "cuda")  # fmt: skip
     except (BenchmarkError, ValueError, stats.StatsUnavailable) as exc:
-        print(f"cut3.py: error: {exc}", file=sys.stderr)
+        print(f"uncapped_reward_models.py: error: {exc}", file=sys.stderr)
         return 2
     print(f"{len(envs)} tasks x seeds {', '.join(map(str, seeds))}: " + ", ".join(str(p) for p in paths.values()))
     print(pooled(rows, methods[:-1], seeds))

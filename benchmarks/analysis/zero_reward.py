@@ -7,8 +7,8 @@ run's ``config.yml`` resolves it) is copied with every reward set to 0, and ``sb
 grid's IQL on it (``--reward gt``: the dataset's reward, here zero; ``-conf iql_grid``, the same seed, the same
 evaluation episodes). A collapsed learned reward whose success equals this floor did nothing for its run.
 
-    python benchmarks/zero_reward.py --grid logs/issue15/grid --envs lever-pull sweep-into --seeds 1 \\
-        --out logs/issue15/zero-reward --results benchmarks/results/zero_reward.csv
+    python benchmarks/analysis/zero_reward.py --grid logs/benchmark/grid --envs lever-pull sweep-into --seeds 1 \\
+        --out logs/benchmark/zero_reward --results benchmarks/results/zero_reward.csv
 """
 
 from __future__ import annotations

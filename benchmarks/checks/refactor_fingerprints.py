@@ -1,8 +1,8 @@
 """Hashes of what a seed produces end to end (labels, augmented pairs, reward-model weights, IQL weights), to check
 that a refactor leaves results unchanged.
 
-    python benchmarks/refactor_fingerprints.py --out benchmarks/results/refactor_fingerprints.json   # record
-    python benchmarks/refactor_fingerprints.py --check benchmarks/results/refactor_fingerprints.json # compare
+    python benchmarks/checks/refactor_fingerprints.py --out tests/data/refactor_fingerprints.json   # record
+    python benchmarks/checks/refactor_fingerprints.py --check tests/data/refactor_fingerprints.json # compare
 
 Cases: point-reach (tiny budget) and box-close (30 scripted episodes, 100 labels, 20 epochs, 300 IQL steps), each
 through ``make_pref_env`` + ``IQL`` with CUDA, and point-reach through ``sb3-pref train`` (the zoo CLI). fp32

@@ -2,7 +2,7 @@
 # A real kill and resume on MetaWorld (docs/zoo.md#resuming-a-killed-run): the same short box-close GT run twice,
 # the second SIGKILLed just after its resume point at step 400 and continued with --resume; prints whether the
 # final weights, evaluations and final return equal the uninterrupted run's. About 3 minutes on 2 CPU cores.
-#   bash benchmarks/resume_kill_check.sh [work-dir]
+#   bash benchmarks/checks/resume_kill_check.sh [work-dir]
 set -euo pipefail
 WORK=${1:-$(mktemp -d)}
 mkdir -p "$WORK"

@@ -1,168 +1,124 @@
-"""Draw docs/figures/speed.png from the speed tables already written in docs/precision.md and docs/zoo.md.
+"""Draw docs/figures/speed.png from the speed benchmarks' CSVs (benchmarks/results/speed/*.csv, ``harness.py``).
 
-    python benchmarks/plot_speed.py            # reads the two pages, writes docs/figures/speed.png
+    python benchmarks/speed/plot_speed.py                       # every CSV there -> docs/figures/speed.png
+    python benchmarks/speed/plot_speed.py --results /tmp/speed --out /tmp/speed.png
 
-The numbers are not measured here: they are parsed from the markdown tables (found by their header row), so the
-figure follows the pages when a table is updated. Where each table comes from:
-
-- (a) docs/precision.md, "fp32 / bf16" per epoch or step: ``python benchmarks/precision_speed.py --repeats 3``;
-- (b) docs/precision.md, stage times of the parity study: ``python benchmarks/precision_parity.py --out logs/parity
-  --n-jobs 2 --params eval.eval_freq:-1 eval.n_eval_envs:1``;
-- (c) docs/zoo.md, stages of the main command: ``bash benchmarks/time_main_command.sh --venv .venv``;
-- (d) docs/zoo.md, a 50-episode box-close evaluation: ``python benchmarks/eval_speed.py --n-envs 2``.
+One panel per benchmark: its latest run (per ``--tag``, so both sides of an A/B run show), one bar per case at the
+median over the run's blocks, the best block marked, and the machine the run measured (CPU model and flags, BLAS,
+load average) in the panel's title. Nothing is measured here, and no number is taken from the docs: re-run a
+benchmark (``python benchmarks/speed/<name>.py``) and the figure follows its new rows.
 """
 
 from __future__ import annotations
 
 import argparse
-import re
+import sys
 from pathlib import Path
+from statistics import median
 
-ROOT = Path(__file__).resolve().parent.parent
-
-# (page, the start of the table's header row)
-TABLES = {
-    "precision": ("precision.md", "| what | fp32 | bf16 |"),
-    "stages": ("precision.md", "| stage (reduced budget"),
-    "main": ("zoo.md", "| stage | settings | now | before"),
-    "eval": ("zoo.md", "| path | cold s | warm s |"),
-}
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from harness import RESULTS, ROOT, HarnessError, read_csv  # noqa: E402
 
 
-def read_table(page: Path, header: str) -> list[list[str]]:
-    """The body rows (cells stripped of markdown emphasis and code marks) of the first table in ``page`` whose header
-    row starts with ``header``."""
-    lines = page.read_text().splitlines()
-    for n, line in enumerate(lines):
-        if line.startswith(header):
-            rows = []
-            for row in lines[n + 2 :]:
-                if not row.startswith("|"):
-                    break
-                rows.append([re.sub(r"[*`]", "", c).strip() for c in row.strip().strip("|").split("|")])
-            return rows
-    raise SystemExit(f"{page}: no table whose header starts with {header!r} (was the table renamed?)")
+def latest_runs(rows: list[dict[str, str]]) -> list[dict[str, str]]:
+    """The rows of the latest run of each tag (a run: the rows one ``Recorder.write`` appended, same ``utc`` and
+    ``commit``)."""
+    latest: dict[str, tuple[str, str]] = {}
+    for r in rows:
+        key = (r["utc"], r["commit"])
+        if r["tag"] not in latest or key > latest[r["tag"]]:
+            latest[r["tag"]] = key
+    return [r for r in rows if (r["utc"], r["commit"]) == latest[r["tag"]]]
 
 
-def seconds(cell: str) -> float | None:
-    """``"1.45 s"``, ``"4.04 ms"``, ``"~900 s"``, ``"1,897 s"``, ``"21.48"`` (a column in seconds) -> seconds;
-    None for ``"-"`` or an empty cell."""
-    m = re.search(r"([\d,]+(?:\.\d+)?)\s*(ms|s)?\b", cell.replace("~", ""))
-    if m is None:
-        return None
-    value = float(m.group(1).replace(",", ""))
-    return value / 1000.0 if m.group(2) == "ms" else value
+def summarize_cases(rows: list[dict[str, str]]) -> dict[str, dict[str, float]]:
+    """Per case (``case [tag]`` when the rows hold several tags), in the rows' order: ``median`` and ``best`` over
+    the blocks of each block's best seconds, and ``blocks``."""
+    tags = {r["tag"] for r in rows}
+    per_block: dict[str, dict[str, float]] = {}
+    for r in rows:
+        name = r["case"] if len(tags) == 1 else f"{r['case']} [{r['tag'] or 'untagged'}]"
+        blocks = per_block.setdefault(name, {})
+        blocks[r["block"]] = min(float(r["seconds"]), blocks.get(r["block"], float("inf")))
+    return {name: {"median": median(b.values()), "best": min(b.values()), "blocks": float(len(b))}
+            for name, b in per_block.items()}  # fmt: skip
 
 
-def short(label: str) -> str:
-    """A row's name for an axis: its text before the first comma or parenthesis, the rest on a second line."""
-    head, _, rest = re.sub(r"\s*\(.*?\)", "", label).partition(",")
-    rest = rest.strip()
-    return head if not rest else f"{head}\n{rest if len(rest) <= 36 else rest[:35] + '…'}"
+def machine_line(rows: list[dict[str, str]]) -> str:
+    """The machine of ``rows`` (one line per distinct machine), with the load average's range over the rows."""
+    machines = sorted({(r["cpu_model"], r["cpu_count"], r["cpu_flags"], r["torch_blas"], r["gpu"]) for r in rows})
+    loads = [float(r["load_1m"]) for r in rows if r["load_1m"] not in ("", "nan")]
+    load = f", load {min(loads):.1f}-{max(loads):.1f}" if loads else ""
+    parts = [f"{m} ({n} CPUs, {flags}, BLAS {blas}{'' if gpu == 'none' else ', ' + gpu})"
+             for m, n, flags, blas, gpu in machines]  # fmt: skip
+    return "; ".join(parts) + load
 
 
-def grouped_barh(ax, labels, series, unit_scale, unit, colors, fmt="{:.2f}"):
-    """Horizontal bars, one group per label, one bar per (name, values) of ``series``."""
-    import numpy as np
-
-    y = np.arange(len(labels))
-    h = 0.8 / len(series)
-    top = max(v for _, values in series for v in values if v is not None)
-    for i, ((name, values), color) in enumerate(zip(series, colors, strict=True)):
-        pos = y - 0.4 + h * (i + 0.5)
-        shown = [0.0 if v is None else v * unit_scale for v in values]
-        ax.barh(pos, shown, h, label=name, color=color)
-        for p, v in zip(pos, values, strict=True):
-            if v is not None:
-                ax.text(v * unit_scale + top * unit_scale * 0.01, p, fmt.format(v * unit_scale), va="center", fontsize=7)
-    ax.set_yticks(y, labels, fontsize=8)
-    ax.invert_yaxis()
-    ax.set_xlabel(unit, fontsize=8)
-    ax.set_xlim(0, top * unit_scale * 1.18)
-    ax.tick_params(axis="x", labelsize=7)
-    ax.legend(fontsize=7, loc="lower right")
+def read_results(folder: Path) -> dict[str, list[dict[str, str]]]:
+    """Each benchmark's rows of its latest runs, from every ``*.csv`` of ``folder``."""
+    paths = sorted(folder.glob("*.csv")) if folder.is_dir() else []
+    if not paths:
+        raise HarnessError(f"{folder}: no speed CSV (run a benchmark of benchmarks/speed/ first)")
+    out: dict[str, list[dict[str, str]]] = {}
+    for path in paths:
+        rows = read_csv(path)
+        for name in dict.fromkeys(r["benchmark"] for r in rows):
+            out[name] = latest_runs([r for r in rows if r["benchmark"] == name])
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--docs", default=str(ROOT / "docs"), help="the folder of precision.md and zoo.md")
-    parser.add_argument("--out", default=str(ROOT / "docs" / "figures" / "speed.png"))
+    parser.add_argument("--results", type=Path, default=RESULTS, help="the folder of the benchmarks' CSVs")
+    parser.add_argument("--out", type=Path, default=ROOT / "docs" / "figures" / "speed.png")
     args = parser.parse_args(argv)
-    docs = Path(args.docs)
-    tables = {key: read_table(docs / page, header) for key, (page, header) in TABLES.items()}
+    try:
+        results = read_results(args.results)
+    except HarnessError as exc:
+        print(f"plot_speed.py: error: {exc}", file=sys.stderr)
+        return 2
 
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import numpy as np
 
     from sb3_pref.utils import atomic_path
 
-    fp32, bf16 = "#4c72b0", "#dd8452"
-    fig, axes = plt.subplots(2, 2, figsize=(12, 7.2), layout="constrained")
-
-    # (a) fp32 / bf16 per epoch or step, as speed-ups against the issue's target
-    ax = axes[0][0]
-    rows = tables["precision"]
-    labels = [short(r[0]) for r in rows]
-    ratios = [float(r[3].rstrip("x")) for r in rows]  # the page's ratio: the median over interleaved blocks
-    targets = [float(m.group(1)) if (m := re.search(r">=\s*([\d.]+)x", r[4])) else None for r in rows]
-    ax.barh(range(len(rows)), ratios, 0.6, color=bf16)
-    for i, (ratio, target, r) in enumerate(zip(ratios, targets, rows, strict=True)):
-        ax.text(max(ratio, target or 0.0) + 0.06, i, f"{ratio:.2f}x\n({r[1]} -> {r[2]})", va="center", fontsize=7)
-        if target is not None:
-            ax.plot([target, target], [i - 0.38, i + 0.38], color="black", lw=1.5, ls="--")
-    ax.plot([], [], color="black", ls="--", label="the issue's target")
-    ax.axvline(1.0, color="grey", lw=0.8)
-    ax.set_yticks(range(len(rows)), labels, fontsize=8)
-    ax.invert_yaxis()
-    ax.set_xlim(0, max(max(ratios), *(t for t in targets if t)) * 1.45)
-    ax.set_xlabel("bf16 speed-up (fp32 / bf16, median over interleaved blocks)", fontsize=8)
-    ax.tick_params(axis="x", labelsize=7)
-    ax.legend(fontsize=7, loc="lower right")
-    ax.set_title("(a) bf16 vs fp32, one epoch or step\nbenchmarks/precision_speed.py (docs/precision.md)", fontsize=9)
-
-    # (b) stage times of the parity study
-    ax = axes[0][1]
-    rows = tables["stages"]
-    grouped_barh(ax, [short(r[0]) for r in rows], [("fp32", [seconds(r[1]) for r in rows]),
-                 ("bf16", [seconds(r[2]) for r in rows])], 1.0, "seconds (one torch thread per run)",
-                 [fp32, bf16], fmt="{:.0f} s")  # fmt: skip
-    ax.set_title("(b) pipeline stages at the reduced budget, fp32 vs bf16\n"
-                 "benchmarks/precision_parity.py (docs/precision.md)", fontsize=9)  # fmt: skip
-
-    # (c) the main command's stages, now vs before
-    ax = axes[1][0]
-    rows = [r for r in tables["main"] if r[0].lower() != "total"]
-    total = next((r for r in tables["main"] if r[0].lower() == "total"), None)
-    grouped_barh(ax, [short(r[0]) for r in rows], [("now (bf16, batched evaluation)", [seconds(r[2]) for r in rows]),
-                 ("before (fp32, 12 Dec)", [seconds(r[3]) for r in rows])], 1 / 60, "minutes", [bf16, fp32],
-                 fmt="{:.1f}")  # fmt: skip
-    title = "(c) zoo/train.py --algo iql --env box-close, paper settings"
-    if total is not None:
-        title += f": {total[2]} (before {total[3]})"
-    ax.set_title(title + "\nbenchmarks/time_main_command.sh (docs/zoo.md)", fontsize=9)
-
-    # (d) a 50-episode evaluation
-    ax = axes[1][1]
-    rows = tables["eval"]
-    grouped_barh(ax, [short(r[0]) for r in rows], [("cold (env copies, workers)", [seconds(r[1]) for r in rows]),
-                 ("warm (evaluator reused)", [seconds(r[2]) for r in rows])], 1.0, "seconds", [fp32, bf16],
-                 fmt="{:.1f} s")  # fmt: skip
-    ax.set_title("(d) a 50-episode box-close evaluation\nbenchmarks/eval_speed.py --n-envs 2 (docs/zoo.md)", fontsize=9)
-
-    fig.suptitle("Speed on our 2-core CPU machine (numbers from the tables of docs/precision.md and docs/zoo.md)",
-                 fontsize=10)  # fmt: skip
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(out, force=True) as tmp:
+    n_cols = 2 if len(results) > 1 else 1
+    n_rows = -(-len(results) // n_cols)
+    fig, axes = plt.subplots(n_rows, n_cols, figsize=(6.5 * n_cols, 0.6 + 2.6 * n_rows), layout="constrained",
+                             squeeze=False)  # fmt: skip
+    for ax in axes.flat[len(results) :]:
+        ax.set_visible(False)
+    for ax, (name, rows) in zip(axes.flat, results.items(), strict=False):
+        cases = summarize_cases(rows)
+        scale, unit = (1e3, "ms") if max(c["median"] for c in cases.values()) < 1.0 else (1.0, "s")
+        y = np.arange(len(cases))
+        medians = [c["median"] * scale for c in cases.values()]
+        ax.barh(y, medians, 0.6, color="#4c72b0", label="median over blocks")
+        ax.plot([c["best"] * scale for c in cases.values()], y, "k|", markersize=12, label="best block")
+        for i, value in enumerate(medians):
+            ax.text(value, i, f" {value:.3g}", va="center", fontsize=7)
+        ax.set_yticks(y, [c if len(c) <= 48 else c[:30] + "…" + c[-17:] for c in cases], fontsize=7)
+        ax.invert_yaxis()
+        ax.set_xlim(0, max(medians) * 1.2)
+        ax.set_xlabel(f"{unit} per measurement", fontsize=8)
+        ax.tick_params(axis="x", labelsize=7)
+        ax.legend(fontsize=6, loc="lower right")
+        commits = ", ".join(sorted({r["commit"] for r in rows}))
+        ax.set_title(f"{name} ({commits})\n{machine_line(rows)}", fontsize=7)
+        print(f"{name}: " + "; ".join(f"{case} = {c['median'] * scale:.3g} {unit} (best {c['best'] * scale:.3g}, "
+                                      f"{int(c['blocks'])} blocks)" for case, c in cases.items()))  # fmt: skip
+    fig.suptitle(f"Speed benchmarks (benchmarks/speed/, rows of {args.results.name}/*.csv)", fontsize=9)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(args.out, force=True) as tmp:
         fig.savefig(tmp, format="png", dpi=100)
     plt.close(fig)
-    for key, rows in tables.items():
-        print(f"{key}: " + "; ".join(f"{r[0]} = {' / '.join(r[1:4])}" for r in rows))
-    print(f"wrote {out}")
+    print(f"wrote {args.out}")
     return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(main())

@@ -13,7 +13,7 @@ setting of docs/benchmark.md), and compares per task and seed:
 Resumable: finished runs are kept (``zoo/benchmark.py`` skips them). Writes ``<out>/parity.csv`` (one row per
 task, seed and precision) and ``<out>/parity.md`` (the side-by-side table and the paired differences).
 
-    python benchmarks/precision_parity.py --out logs/parity [--envs box-close dial-turn button-press-topdown]
+    python benchmarks/speed/precision_parity.py --out logs/parity [--envs box-close dial-turn button-press-topdown]
         [--seeds 0 1 2] [--n-jobs 2] [--params eval.eval_freq:-1] [--aggregate-only]
 """
 
@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 PRECISIONS = ("fp32", "bf16")
 METRICS = ("score_val_acc", "reward_val_acc", "k", "agreement", "kl", "pearson", "success_rate")
 

@@ -3,7 +3,7 @@
 MetaWorld sizes (obs 39, act 4, 25-step segments, batch 32 pairs; IQL batch 256). An epoch's time is the
 difference between a (1 + epochs)-epoch fit and a 1-epoch fit, divided by epochs. Each model is timed in fp32 and
 bf16 in interleaved blocks, so load from other processes hits both alike; the ratio fp32 / bf16 of each block
-pair is reported (median over blocks), with the best block's seconds. The issue's targets: >= 3x for the
+pair is reported (median over blocks), with the best block's seconds. The targets: >= 3x for the
 reward ensemble and PT epochs, >= 1.5x for the IQL step (against the fused fp32 step).
 
     python benchmarks/speed/precision_speed.py [--threads 2] [--repeats 3] [--pairs 2000] [--pt-pairs 256] [--iql-steps 300]

@@ -4,7 +4,7 @@ A hand-fused reward-model update (as IQL has) could only remove the work that is
 ``total / matmul`` is the most such an update could gain. MetaWorld sizes as in precision_speed.py (obs 39,
 act 4, 25-step segments, batches of 32 pairs). The fit profiled is ``--epochs`` epochs after a 1-epoch warm-up fit.
 
-    python benchmarks/reward_profile.py [--threads 1] [--members 3] [--kind linear] [--pairs 2000] [--epochs 2]
+    python benchmarks/speed/reward_profile.py [--threads 1] [--members 3] [--kind linear] [--pairs 2000] [--epochs 2]
 """
 
 from __future__ import annotations

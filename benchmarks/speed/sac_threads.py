@@ -4,7 +4,7 @@ Collects the same seed's SAC buffer once per ``--threads`` entry (``collect_data
 into a temporary folder, nothing cached) and prints, for each, the first step whose action differs from the first
 entry's, or that the arrays are identical::
 
-    python benchmarks/sac_threads.py --env walker-walk --steps 4000 --threads 1 1 2   # ~4 min a buffer
+    python benchmarks/speed/sac_threads.py --env walker-walk --steps 4000 --threads 1 1 2   # ~4 min a buffer
 """
 
 from __future__ import annotations
