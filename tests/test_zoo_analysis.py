@@ -1,0 +1,144 @@
+"""sb3_pref.zoo.analysis (a run's reward against the ground truth, a grid's cost) and the thin scripts
+benchmarks/analysis/reward_correlation.py and grid_cost.py that print it."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from sb3_pref.zoo import analysis
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _load(name: str):
+    spec = importlib.util.spec_from_file_location(f"benchmarks_analysis_{name}", ROOT / "benchmarks" / "analysis" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_reward_correlation_scores_each_runs_own_model_on_its_dataset(tmp_path, capsys, one_thread):
+    import torch
+    import yaml
+
+    from sb3_pref.data import OfflineDataset
+    from sb3_pref.data.teacher import ScriptedTeacher
+    from sb3_pref.reward.ensemble import RewardEnsemble
+    from sb3_pref.reward.relabel import pearson, relabel
+    from sb3_pref.utils import DataError
+
+    rng = np.random.default_rng(0)
+    eps = []
+    for _ in range(24):
+        obs = rng.normal(size=(20, 3)).astype(np.float32)
+        obs[:, 0] += rng.uniform(-1, 1)
+        eps.append({"observations": obs, "actions": rng.normal(size=(20, 2)), "rewards": obs[:, 0] + 1.0,
+                    "next_observations": obs, "timeouts": np.r_[np.zeros(19), 1.0],
+                    "successes": np.full(20, float(obs[:, 0].mean() > 0))})  # fmt: skip
+    ds = OfflineDataset.from_episodes(eps, metadata={"env": "toy-env"})
+    path = ds.save(tmp_path / "toy.npz")
+    prefs = ScriptedTeacher(segment_length=5).sample(ds, 30, 5, seed=0)
+    models = [RewardEnsemble(n_members=2, n_epochs=s + 1, random_state=s).fit(prefs) for s in (0, 1)]
+    out = tmp_path / "bench"
+    for method, seed, model in [("mr-linear", 0, models[0]), ("mr-linear", 1, models[1]), ("gt", 0, None)]:
+        run = out / "runs" / "toy-env" / method / f"seed_{seed}" / "abc" / "0"
+        run.mkdir(parents=True)
+        (run / "summary.json").write_text("{}")
+        config = {"env": "toy-env", "dataset": str(path), "data": {"seed": 0}, "reward": {"model": "mr-linear"}}
+        (run / "config.yml").write_text(yaml.safe_dump(config))
+        if model is not None:
+            model.save(run / "reward_model.pt")
+    script = _load("reward_correlation")
+    assert script.main(["--out", str(out)]) == 0
+    table = pd.read_csv(out / "reward_correlation.csv")
+    assert list(zip(table.method, table.seed, strict=True)) == [("mr-linear", 0), ("mr-linear", 1)]  # gt saved no model
+    for row, model in zip(table.itertuples(), models, strict=True):
+        assert row.pearson == pytest.approx(pearson(ds, model), abs=1e-6)
+        figures = ds.return_success_figures(rewards=relabel(ds, model))
+        assert row.success_among_top_returns == pytest.approx(figures["success_among_top_returns"])
+        assert row.return_success_correlation == pytest.approx(figures["return_success_correlation"], abs=1e-6)
+        r = relabel(ds, model).astype(np.float64)
+        z = (r - r.mean()) / r.std()
+        success = ds.successes.astype(bool)  # whole episodes succeed or fail in this dataset
+        assert row.reward_std == pytest.approx(r.std()) and row.reward_p95 == pytest.approx(np.percentile(r, 95))
+        assert row.z_success_steps == pytest.approx(z[success].mean()) and row.z_success_steps > 0
+        assert row.z_failing_episodes == pytest.approx(z[~success].mean()) and row.z_failing_episodes < 0
+        per_episode = [np.corrcoef(r[e * 20 : (e + 1) * 20], ds.rewards[e * 20 : (e + 1) * 20])[0, 1] for e in range(24)]
+        assert row.within_episode_pearson == pytest.approx(np.mean(per_episode))
+        members = model.predict_members(ds.observations, ds.actions).astype(np.float64)
+        assert row.member_std == pytest.approx(members.std(0).mean()) and row.member_std > 0
+    assert table.pearson[0] != pytest.approx(table.pearson[1], abs=1e-6)
+    constant = OfflineDataset.from_episodes([{**eps[0], "rewards": np.ones(20)}, eps[1]])  # episode 0: GT constant
+    r = relabel(constant, models[0])
+    assert analysis.within_episode_pearson(constant, r) == pytest.approx(np.corrcoef(r[20:], eps[1]["rewards"])[0, 1])
+    assert np.isnan(analysis.within_episode_pearson(constant.subset(np.arange(1)), r[:20]))
+    assert np.isnan(analysis.member_std(ds, object()))
+    models[0].predict_batch_size = 64  # 480 rows: 8 batches, the last one short
+    rewards, spread = analysis.scores(ds, models[0])
+    assert rewards.dtype == np.float32 and rewards.tobytes() == relabel(ds, models[0]).tobytes()
+    assert spread == analysis.member_std(ds, models[0]) == pytest.approx(table.member_std[0])
+    broken = RewardEnsemble.load(out / "runs" / "toy-env" / "mr-linear" / "seed_0" / "abc" / "0" / "reward_model.pt")
+    with torch.no_grad():
+        next(broken.net_.parameters()).fill_(float("nan"))
+    with pytest.raises(DataError, match=r"^field 'rewards': the model returned NaN or inf at row 0$"):
+        analysis.scores(ds, broken)
+    other = tmp_path / "shape.csv"  # --envs and --results: the same rows, another file
+    assert script.main(["--out", str(out), "--envs", "toy-env", "--results", str(other)]) == 0
+    pd.testing.assert_frame_equal(pd.read_csv(other), table)
+    assert script.main(["--out", str(out / "runs"), "--results", str(other)]) == 0  # cuda_wrong_pairs.py's layout
+    pd.testing.assert_frame_equal(pd.read_csv(other), table)
+    capsys.readouterr()
+    assert script.main(["--out", str(out), "--envs", "sweep"]) == 2
+    msg = f"reward_correlation.py: error: no finished run of sweep with a reward_model.pt under {out}\n"
+    assert capsys.readouterr().err == msg
+    capsys.readouterr()
+    assert script.main(["--out", str(tmp_path / "empty")]) == 2
+    msg = f"reward_correlation.py: error: no finished run with a reward_model.pt under {tmp_path / 'empty'}\n"
+    assert capsys.readouterr().err == msg
+    with pytest.raises(ValueError, match=r"^no finished run of sweep with a reward_model.pt under "):
+        analysis.reward_correlation(out, envs=["sweep"])
+    lines = []
+    pd.testing.assert_frame_equal(analysis.reward_correlation(out, log=lines.append), table.assign(run=table.run))
+    assert lines[0].startswith("toy-env mr-linear seed 0: Pearson ") and len(lines) == 2
+    summary = analysis.summarize_correlation(table)
+    assert summary.loc[("toy-env", "mr-linear"), ("pearson", "mean")] == round(table.pearson.mean(), 3)
+
+
+def test_grid_cost_sums_run_and_stage_times_and_marks_resumed_grids(tmp_path, capsys):
+    script = _load("grid_cost")
+    runs = [("a", "cuda", 0, 600.0, None, None, {"score": 120.0, "reward": 60.0, "iql": 400.0, "evaluate": 20.0}),
+            ("b", "cuda", 0, 1200.0, 30000, {"policy": "bf16"}, {"iql": 1100.0}),
+            ("a", "gt", 1, 360.0, None, {"reward": None, "policy": "bf16"}, {"iql": 300.0, "evaluate": 60.0})]
+    for env, method, seed, seconds, resumed, precision, timings in runs:
+        folder = tmp_path / "g" / "runs" / env / method / f"seed_{seed}"
+        folder.mkdir(parents=True)
+        (folder / "summary.json").write_text(json.dumps({"total_seconds": seconds, "resumed_at_step": resumed,
+                                                         "precision": precision, "timings": timings}))  # fmt: skip
+    assert script.main([str(tmp_path / "g")]) == 0
+    out = capsys.readouterr().out
+    # cuda: 2 runs, one fp32 (no precision recorded), one resumed; median 15 min; 0.5 h; stages summed per column
+    assert "| g | cuda | 2 | 1 / 1 | 1 | 15.0 | 0.50 | 0.03 | 0.02 | 0.42 | 0.01 |" in out
+    assert "| g | gt | 1 | 0 / 1 | 0 | 6.0 | 0.10 | 0.00 | 0.00 | 0.08 | 0.02 |" in out
+    assert "| g | 3 | 1 | >= 0.6 | >= 0.3 |" in out  # a resumed run makes the sums lower bounds
+    (tmp_path / "g" / "runs" / "b" / "cuda" / "seed_0" / "summary.json").write_text('{"success_rate": 1.0}')
+    assert script.main([str(tmp_path / "g")]) == 2
+    err = capsys.readouterr().err
+    assert err == (f"grid_cost.py: error: {tmp_path / 'g/runs/b/cuda/seed_0/summary.json'}: not a run summary "
+                   "with total_seconds ('total_seconds')\n")  # fmt: skip
+    assert script.main([str(tmp_path)]) == 2
+    assert capsys.readouterr().err == (f"grid_cost.py: error: {tmp_path}: no runs/<env>/<method>/seed_<s>/summary.json"
+                                       " (not a published grid)\n")  # fmt: skip
+    (tmp_path / "g" / "runs" / "b" / "cuda" / "seed_0" / "summary.json").write_text(json.dumps({"total_seconds": 7200.0}))
+    report = analysis.grid_cost_report(analysis.read_grid_runs(tmp_path / "g"), parallel=4)
+    assert report.splitlines()[-3] == "| grid | runs | resumed | run hours | wall hours, 4 at a time |"
+    assert report.splitlines()[-1] == "| g | 3 | 0 | 2.3 | 0.6 |"  # 600 + 7200 + 360 s = 2.27 h; over 4 runs at a time
+    with pytest.raises(ValueError, match=r"^parallel must be at least 1, got 0$"):
+        analysis.grid_cost_report(analysis.read_grid_runs(tmp_path / "g"), parallel=0)
