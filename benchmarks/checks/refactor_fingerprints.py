@@ -1,8 +1,12 @@
 """Hashes of what a seed produces end to end (labels, augmented pairs, reward-model weights, IQL weights), to check
 that a refactor leaves results unchanged.
 
-    python benchmarks/checks/refactor_fingerprints.py --out tests/data/refactor_fingerprints.json   # record
     python benchmarks/checks/refactor_fingerprints.py --check tests/data/refactor_fingerprints.json # compare
+    python benchmarks/checks/refactor_fingerprints.py --out tests/data/refactor_fingerprints.json   # record anew
+    python benchmarks/checks/refactor_fingerprints.py --check tests/data/refactor_fingerprints.json --cases point-reach
+
+tests/test_fingerprints.py checks the point-reach cases against the same golden file on every test run; this script
+also runs the box-close case (minutes on a small CPU).
 
 Cases: point-reach (tiny budget) and box-close (30 scripted episodes, 100 labels, 20 epochs, 300 IQL steps), each
 through ``make_pref_env`` + ``IQL`` with CUDA, and point-reach through ``sb3-pref train`` (the zoo CLI). fp32
@@ -101,40 +105,83 @@ def cli_case(dataset_path: Path, folder: Path) -> dict[str, str]:
     }
 
 
-def fingerprints() -> dict[str, dict[str, str]]:
-    import torch
-
+def point_reach(tmp: Path) -> dict[str, dict[str, str]]:
+    """The point-reach cases: the dataset, the API pipeline and the zoo CLI (seconds)."""
     from sb3_pref import collect_dataset
+
+    point = collect_dataset("point-reach", n_episodes=40, seed=0, verbose=False, progress=False)
+    path = tmp / "point.npz"
+    point.save(path)
+    return {
+        "dataset_point_reach": {"arrays": _hash_arrays(point.observations, point.actions, point.rewards)},
+        "api_point_reach": api_case("point-reach", point, n_feedback=60, epochs=5, n_steps=200),
+        "cli_point_reach": cli_case(path, tmp / "logs"),
+    }
+
+
+def box_close(tmp: Path) -> dict[str, dict[str, str]]:
+    """The box-close cases: 30 scripted MetaWorld episodes through the API pipeline (minutes)."""
+    from sb3_pref import collect_dataset
+
+    box = collect_dataset("box-close", n_episodes=30, seed=0, verbose=False, progress=False)
+    return {
+        "dataset_box_close": {"arrays": _hash_arrays(box.observations, box.actions, box.rewards)},
+        "api_box_close": api_case("box-close", box, n_feedback=100, epochs=20, n_steps=300),
+    }
+
+
+CASES = {"point-reach": point_reach, "box-close": box_close}
+
+
+def fingerprints(cases: tuple[str, ...] = tuple(CASES)) -> dict[str, dict[str, str]]:
+    """The hashes of ``cases`` (keys of ``CASES``), each computed with an empty data cache and one torch thread."""
+    import torch
 
     torch.set_num_threads(1)
     out: dict[str, dict[str, str]] = {}
+    previous = os.environ.get("SB3_PREF_DATA")
     with tempfile.TemporaryDirectory() as tmp:
         os.environ["SB3_PREF_DATA"] = tmp  # no shared cache: every stage runs
-        point = collect_dataset("point-reach", n_episodes=40, seed=0, verbose=False, progress=False)
-        path = Path(tmp) / "point.npz"
-        point.save(path)
-        out["dataset_point_reach"] = {"arrays": _hash_arrays(point.observations, point.actions, point.rewards)}
-        out["api_point_reach"] = api_case("point-reach", point, n_feedback=60, epochs=5, n_steps=200)
-        out["cli_point_reach"] = cli_case(path, Path(tmp) / "logs")
-        box = collect_dataset("box-close", n_episodes=30, seed=0, verbose=False, progress=False)
-        out["dataset_box_close"] = {"arrays": _hash_arrays(box.observations, box.actions, box.rewards)}
-        out["api_box_close"] = api_case("box-close", box, n_feedback=100, epochs=20, n_steps=300)
+        try:
+            for case in cases:
+                out.update(CASES[case](Path(tmp)))
+        finally:
+            if previous is None:
+                os.environ.pop("SB3_PREF_DATA", None)
+            else:
+                os.environ["SB3_PREF_DATA"] = previous
     return out
+
+
+def differences(got: dict[str, dict[str, str]], want: dict[str, dict[str, str]]) -> list[str]:
+    """``case.key: recorded -> now`` for every hash of ``got`` that ``want`` records otherwise (or not at all)."""
+    return [f"{case}.{k}: {want.get(case, {}).get(k)} -> {v}" for case, d in got.items() for k, v in d.items()
+            if want.get(case, {}).get(k) != v]  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", type=Path, default=None, help="write the fingerprints here")
+    p.add_argument("--out", type=Path, default=None, help="record the fingerprints here (other cases kept)")
     p.add_argument("--check", type=Path, default=None, help="compare with fingerprints recorded earlier")
+    p.add_argument("--cases", nargs="+", choices=list(CASES), default=list(CASES), help="which cases to run")
     args = p.parse_args(argv)
-    got = fingerprints()
+    want = None
+    if args.check is not None:  # read before minutes of work
+        try:
+            want = json.loads(args.check.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            print(f"refactor_fingerprints.py: error: --check {args.check}: {exc}", file=sys.stderr)
+            return 2
+    got = fingerprints(tuple(args.cases))
     print(json.dumps(got, indent=2))
-    if args.out is not None:
-        args.out.write_text(json.dumps(got, indent=2) + "\n")
-    if args.check is not None:
-        want = json.loads(args.check.read_text())
-        diff = [f"{case}.{k}: {want[case].get(k)} -> {v}" for case, d in got.items() for k, v in d.items()
-                if want.get(case, {}).get(k) != v]  # fmt: skip
+    if args.out is not None:  # the cases run replace theirs; the file's other cases stay
+        from sb3_pref.utils import atomic_path
+
+        recorded = json.loads(args.out.read_text()) if args.out.exists() else {}
+        with atomic_path(args.out) as tmp:
+            tmp.write_text(json.dumps({**recorded, **got}, indent=2) + "\n")
+    if want is not None:
+        diff = differences(got, want)
         print("identical" if not diff else "DIFFERENT:\n  " + "\n  ".join(diff))
         return 1 if diff else 0
     return 0

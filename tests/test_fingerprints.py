@@ -1,0 +1,38 @@
+"""Regression: what a seed produces end to end (labels, augmented pairs, reward-model and IQL weights) hashes to the
+golden values of tests/data/refactor_fingerprints.json. The point-reach cases (the API pipeline and the zoo CLI) run
+here; benchmarks/checks/refactor_fingerprints.py --check runs them and the box-close case (minutes)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+GOLDEN = Path(__file__).resolve().parent / "data" / "refactor_fingerprints.json"
+
+
+@pytest.fixture(scope="module")
+def script():
+    path = ROOT / "benchmarks" / "checks" / "refactor_fingerprints.py"
+    spec = importlib.util.spec_from_file_location("refactor_fingerprints", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_point_reach_hashes_match_the_golden_file(script, one_thread):
+    want = json.loads(GOLDEN.read_text())
+    got = script.fingerprints(("point-reach",))
+    assert set(got) == {"dataset_point_reach", "api_point_reach", "cli_point_reach"}
+    assert script.differences(got, want) == []
+    assert set(want) == {*got, "dataset_box_close", "api_box_close"}  # the script's box-close case is recorded too
+
+
+def test_differences_names_each_changed_or_new_hash(script):
+    want = {"a": {"x": "1", "y": "2"}}
+    assert script.differences({"a": {"x": "1", "y": "3"}, "b": {"z": "4"}}, want) == ["a.y: 2 -> 3", "b.z: None -> 4"]
