@@ -1,6 +1,7 @@
 """Regression: what a seed produces end to end (labels, augmented pairs, reward-model and IQL weights) hashes to the
 golden values of tests/data/refactor_fingerprints.json. The point-reach cases (the API pipeline and the zoo CLI) run
-here; benchmarks/checks/refactor_fingerprints.py --check runs them and the box-close case (minutes)."""
+here on tests/data/fingerprint_point_reach.npz, the dataset the script's SAC collection writes (its hash is checked
+too); benchmarks/checks/refactor_fingerprints.py --check collects it anew and adds the box-close case (minutes)."""
 
 from __future__ import annotations
 
@@ -25,9 +26,10 @@ def script():
     return module
 
 
-def test_point_reach_hashes_match_the_golden_file(script, one_thread):
+def test_point_reach_hashes_match_the_golden_file(script, tmp_path, monkeypatch, one_thread):
+    monkeypatch.setenv("SB3_PREF_DATA", str(tmp_path / "cache"))  # no shared cache: every stage runs
     want = json.loads(GOLDEN.read_text())
-    got = script.fingerprints(("point-reach",))
+    got = script.point_reach(tmp_path, dataset=GOLDEN.parent / "fingerprint_point_reach.npz")
     assert set(got) == {"dataset_point_reach", "api_point_reach", "cli_point_reach"}
     assert script.differences(got, want) == []
     assert set(want) == {*got, "dataset_box_close", "api_box_close"}  # the script's box-close case is recorded too

@@ -105,13 +105,18 @@ def cli_case(dataset_path: Path, folder: Path) -> dict[str, str]:
     }
 
 
-def point_reach(tmp: Path) -> dict[str, dict[str, str]]:
-    """The point-reach cases: the dataset, the API pipeline and the zoo CLI (seconds)."""
-    from sb3_pref import collect_dataset
+def point_reach(tmp: Path, dataset: Path | None = None) -> dict[str, dict[str, str]]:
+    """The point-reach cases: the dataset (40 episodes of SAC, about a minute of CPU), the API pipeline and the zoo
+    CLI (seconds each). With ``dataset``, that file stands in for the collection (tests/data holds the one this
+    collection writes, so the test skips the SAC run; its hash is checked like the collection's)."""
+    from sb3_pref import OfflineDataset, collect_dataset
 
-    point = collect_dataset("point-reach", n_episodes=40, seed=0, verbose=False, progress=False)
-    path = tmp / "point.npz"
-    point.save(path)
+    if dataset is None:
+        point = collect_dataset("point-reach", n_episodes=40, seed=0, verbose=False, progress=False)
+        path = tmp / "point.npz"
+        point.save(path)
+    else:
+        path, point = Path(dataset), OfflineDataset.load(dataset)
     return {
         "dataset_point_reach": {"arrays": _hash_arrays(point.observations, point.actions, point.rewards)},
         "api_point_reach": api_case("point-reach", point, n_feedback=60, epochs=5, n_steps=200),
