@@ -87,3 +87,22 @@ def test_machine_info_fields(harness):
     assert harness._cpuinfo(text) == ("AMD EPYC 7B13", {"fpu", "sse2", "avx2", "fma", "avx512f", "avx512_bf16"})
     config = "  - CPU capability usage: AVX512\n  - Build settings: BLAS_INFO=mkl, BUILD_TYPE=Release, LAPACK_INFO=mkl"
     assert harness.torch_build(config) == ("mkl", "AVX512") and harness.torch_build("") == ("unknown", "unknown")
+
+
+def test_ensemble_speed_writes_one_row_per_block_and_case_and_matches_the_loop(harness, tmp_path, capsys, one_thread):
+    """A speed script on the harness end to end (tiny sizes): its rows, and the looped baseline is the same training."""
+    spec = importlib.util.spec_from_file_location("ensemble_speed", ROOT / "benchmarks" / "speed" / "ensemble_speed.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    out = tmp_path / "speed.csv"
+    argv = ["--members", "2", "--pairs", "16", "--length", "5", "--hidden", "8", "--epochs", "2", "--repeats", "2",
+            "--csv", str(out), "--tag", "t"]  # fmt: skip
+    assert script.main(argv) == 0
+    printed = capsys.readouterr().out
+    diff = float(printed.split("max |prediction difference| after training: ")[1].split()[0])
+    assert diff < 1e-5
+    rows = sys.modules["harness"].read_csv(out)
+    assert [(r["case"], r["block"], r["position"]) for r in rows] == [
+        ("looped", "0", "0"), ("vectorized", "0", "1"), ("vectorized", "1", "0"), ("looped", "1", "1")]  # fmt: skip
+    assert {r["benchmark"] for r in rows} == {"ensemble_speed"} and {r["tag"] for r in rows} == {"t"}
+    assert '"members": 2' in rows[0]["params"] and float(rows[0]["seconds"]) > 0

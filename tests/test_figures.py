@@ -132,14 +132,14 @@ def test_plot_cuda_heatmap_small_run(tmp_path, one_thread):
     assert all((tmp_path / p).read_bytes() == data for p, data in first.items())
 
 
-def test_plot_part1_tables_and_figures_from_small_inputs(tmp_path):
-    part1 = _load("analysis/plot_grid_setup")
+def test_plot_grid_setup_tables_and_figures_from_small_inputs(tmp_path):
+    grid_setup = _load("analysis/plot_grid_setup")
     base = tmp_path / "mr_linear"
     for variant, values in {"e10-raw": [0.1, 0.2, 0.3], "e200-raw": [0.3, 0.5, 0.4]}.items():
         (base / variant).mkdir(parents=True)
         rows = [{"env": "dial-turn", "method": "mr-linear", "seed": s, "success_rate": v} for s, v in enumerate(values)]
         pd.DataFrame(rows).to_csv(base / variant / "results.csv", index=False)
-    table = part1.mr_linear_table(base, tmp_path / "variants.png")
+    table = grid_setup.mr_linear_table(base, tmp_path / "variants.png")
     # differences 0.2, 0.3, 0.1 over the same seeds: mean 0.2, t(0.975, 2) * 0.1 / sqrt(3) = 0.248
     assert "| 200 epochs, raw [0, 2] | 0.40 ± 0.08 (n=3) | +0.20 [-0.05, +0.45] |" in table
     assert "| 10 epochs, min-max [0, 1] | - | - |" in table
@@ -152,7 +152,7 @@ def test_plot_part1_tables_and_figures_from_small_inputs(tmp_path):
         steps = np.arange(1, 7) * 50_000
         np.savez(run / "evaluations.npz", timesteps=steps, successes=np.full((6, 4), level) * (steps[:, None] / 300_000))
         (run / "summary.json").write_text(json.dumps({"success_rate": 0.3 + level}))  # the final evaluation's own
-    table = part1.budget_figure(budget, tmp_path / "budget.png")
+    table = grid_setup.budget_figure(budget, tmp_path / "budget.png")
     assert "| box-close | 2 | - | - | 0.05 | 0.10 | 0.15 | 0.20 | 0.25 | 0.30 |" in table
     # pooled over each window: 2 seeds x 4 episodes, binomial s.e. sqrt(p (1 - p) / 8); the finals' mean, Table 2's GT
     assert ("| box-close | 0.05 ± 0.08 | 0.10 ± 0.11 | 0.15 ± 0.13 | 0.20 ± 0.14 | 0.25 ± 0.15 | 0.30 ± 0.16 "
@@ -166,7 +166,7 @@ def test_plot_part1_tables_and_figures_from_small_inputs(tmp_path):
             ("dial-turn", 0, "cuda", None, 9990, 0, 0.89, 0.024), ("dial-turn", 1, "cuda", None, 9990, 0, 0.87, 0.026),
             ("dial-turn", 0, "confidence", 0.999, 10000, 0, 0.98, 0.34)]  # fmt: skip
     pd.DataFrame(rows, columns=cols).to_csv(surf, index=False)
-    table = part1.surf_figure(surf, tmp_path / "surf.png")  # dial-turn has no sweep: not in the figure or table
+    table = grid_setup.surf_figure(surf, tmp_path / "surf.png")  # dial-turn has no sweep: not in the figure or table
     assert table.splitlines()[2:] == [
         "| box-close | cuda | - | 9000 | 0 | 0.900 | 0.0300 |",
         "| box-close | confidence | 0.9 | 10000 | 0 | 0.950 | 0.2000 |",
@@ -174,7 +174,7 @@ def test_plot_part1_tables_and_figures_from_small_inputs(tmp_path):
         "| box-close | bucket_confidence | 0.9 | 8000 | 2000 | 0.930 | 0.0500 |",
     ]
     assert (tmp_path / "surf.png").read_bytes()[:4] == b"\x89PNG"
-    kl, agreement = part1.tables_8_10(surf).split("\n\n")
+    kl, agreement = grid_setup.tables_8_10(surf).split("\n\n")
     # the paper's task order; ours at tau 0.999 and z 3.1 (dial-turn: the mean of two seeds), the paper's in brackets
     assert kl.splitlines()[0] == "| KL to random pairs (Table 8) | box-close | dial-turn |"
     assert kl.splitlines()[2:] == [
@@ -293,7 +293,7 @@ def test_grid_noise_z_pearson_correlation_and_last_rise(tmp_path, capsys):
     assert capsys.readouterr().err == f"error: --results {tmp_path / 'missing.csv'}: no such file\n"
 
 
-def test_cuda_oracle_variants_and_rows(tmp_path, monkeypatch, capsys):
+def test_cuda_wrong_pairs_variants_and_rows(tmp_path, monkeypatch, capsys):
     from conftest import linear_reward_dataset, return_prefs
 
     from sb3_pref.data.preferences import PreferenceDataset
@@ -420,7 +420,7 @@ def test_sac_threads_finds_the_first_different_step(tmp_path, monkeypatch, capsy
     assert capsys.readouterr().err == "sac_threads.py: error: --threads: a thread count must be >= 1, got 0\n"
 
 
-def test_cut3_pairs_the_uncapped_runs_with_the_grids(tmp_path, capsys):
+def test_uncapped_reward_models_pairs_the_uncapped_runs_with_the_grids(tmp_path, capsys):
     pytest.importorskip("rliable")
     script = _load("analysis/uncapped_reward_models")
     grid, uncapped = [], []

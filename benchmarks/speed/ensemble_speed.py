@@ -115,7 +115,8 @@ def main(argv: list[str] | None = None) -> int:
     def vectorized() -> None:
         model.fit(prefs)
 
-    rec.extend(run_blocks({"looped": loop, "vectorized": vectorized}, blocks=args.repeats))
+    # warm-up: the first fit of each pays one-off allocations and lazy imports that are not what is timed
+    rec.extend(run_blocks({"looped": loop, "vectorized": vectorized}, blocks=args.repeats, warmup=True))
 
     x = torch.as_tensor(np.concatenate([prefs.dataset.observations[:2000], prefs.dataset.actions[:2000]], 1))
     with torch.no_grad():
