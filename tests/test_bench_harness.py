@@ -106,3 +106,19 @@ def test_ensemble_speed_writes_one_row_per_block_and_case_and_matches_the_loop(h
         ("looped", "0", "0"), ("vectorized", "0", "1"), ("vectorized", "1", "0"), ("looped", "1", "1")]  # fmt: skip
     assert {r["benchmark"] for r in rows} == {"ensemble_speed"} and {r["tag"] for r in rows} == {"t"}
     assert '"members": 2' in rows[0]["params"] and float(rows[0]["seconds"]) > 0
+
+
+def test_record_appends_one_row_and_rejects_bad_input(harness, tmp_path, capsys):
+    """``harness.py record``: the shell benchmarks' way into the CSVs."""
+    out = tmp_path / "main.csv"
+    argv = ["record", "time_main_command", "main command: iql", "12.5", "--params", '{"ref": "abc"}', "--csv", str(out)]
+    assert harness.main(argv) == 0
+    (row,) = harness.read_csv(out)
+    assert (row["benchmark"], row["case"], float(row["seconds"]), row["params"]) == (
+        "time_main_command", "main command: iql", 12.5, '{"ref": "abc"}')  # fmt: skip
+    capsys.readouterr()
+    assert harness.main(["record", "b", "c", "nan", "--csv", str(out)]) == 2
+    assert capsys.readouterr().err == "harness.py: error: seconds must be a finite number >= 0, got nan\n"
+    assert harness.main(["record", "b", "c", "1", "--params", "[1]", "--csv", str(out)]) == 2
+    assert capsys.readouterr().err == "harness.py: error: --params: not a JSON object (not an object): '[1]'\n"
+    assert len(harness.read_csv(out)) == 1  # nothing appended by the refused calls
