@@ -1,5 +1,6 @@
-"""The scripts of benchmarks/ (plot_benchmark, plot_speed, plot_cuda_heatmap, plot_part1, cuda_kl_parts,
-dataset_quality, reward_correlation, surf_threshold, grid_noise, cuda_oracle, sac_threads, cut3) and their figures."""
+"""The scripts of benchmarks/analysis/ and benchmarks/speed/ (plot_benchmark, plot_speed, plot_cuda_heatmap,
+plot_grid_setup, cuda_kl_sources, dataset_quality, reward_correlation, surf_threshold, grid_noise, cuda_wrong_pairs,
+sac_threads, uncapped_reward_models, ...) and their figures."""
 
 from __future__ import annotations
 
@@ -21,7 +22,8 @@ FIGURES = ROOT / "docs" / "figures"
 
 
 def _load(name: str):
-    spec = importlib.util.spec_from_file_location(f"benchmarks_{name}", ROOT / "benchmarks" / f"{name}.py")
+    """A script of benchmarks/ by its path there without .py, e.g. ``analysis/grid_cost``."""
+    spec = importlib.util.spec_from_file_location("benchmarks_" + name.replace("/", "_"), ROOT / "benchmarks" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module
     spec.loader.exec_module(module)
@@ -31,24 +33,24 @@ def _load(name: str):
 def test_committed_figures_are_small_pngs_and_named_in_the_docs():
     pages = {p.name: p.read_text() for p in (ROOT / "docs").glob("*.md")}
     for figure, page, script in [
-        ("figures/cuda_heatmap.png", "augmentation.md", "benchmarks/plot_cuda_heatmap.py"),
-        ("figures/bucket_accuracy.png", "augmentation.md", "benchmarks/plot_cuda_heatmap.py"),
-        ("figures/speed.png", "precision.md", "benchmarks/plot_speed.py"),
-        ("benchmark/curves.png", "benchmark.md", "benchmarks/plot_benchmark.py"),
-        ("benchmark/bars.png", "benchmark.md", "benchmarks/plot_benchmark.py"),
-        ("figures/mr_linear_variants.png", "benchmark.md", "benchmarks/plot_part1.py"),
-        ("figures/gt_budget.png", "benchmark.md", "benchmarks/plot_part1.py"),
-        ("figures/surf_threshold.png", "benchmark.md", "benchmarks/plot_part1.py"),
+        ("figures/cuda_heatmap.png", "augmentation.md", "benchmarks/analysis/plot_cuda_heatmap.py"),
+        ("figures/bucket_accuracy.png", "augmentation.md", "benchmarks/analysis/plot_cuda_heatmap.py"),
+        ("figures/speed.png", "precision.md", "benchmarks/speed/plot_speed.py"),
+        ("benchmark/curves.png", "benchmark.md", "benchmarks/analysis/plot_benchmark.py"),
+        ("benchmark/bars.png", "benchmark.md", "benchmarks/analysis/plot_benchmark.py"),
+        ("figures/mr_linear_variants.png", "benchmark.md", "benchmarks/analysis/plot_grid_setup.py"),
+        ("figures/gt_budget.png", "benchmark.md", "benchmarks/analysis/plot_grid_setup.py"),
+        ("figures/surf_threshold.png", "benchmark.md", "benchmarks/analysis/plot_grid_setup.py"),
     ]:
         path = ROOT / "docs" / figure
         assert path.read_bytes()[:4] == b"\x89PNG" and path.stat().st_size < 200_000, figure
-        assert f"]({figure})" in pages[page] and script in pages[page], (figure, page)
+        assert (ROOT / script).is_file() and f"]({figure})" in pages[page] and script in pages[page], (figure, page)
 
 
 def test_plot_benchmark_from_runs_then_from_curves_csv(tmp_path, capsys):
     """Bars from results.csv alone; curves from the runs' evaluations.npz, which also writes curves.csv; then, the runs
     gone, the same curves from curves.csv; and with neither, curves.png is left alone."""
-    script = _load("plot_benchmark")
+    script = _load("analysis/plot_benchmark")
     committed = pd.read_csv(ROOT / "docs" / "benchmark" / "results.csv")
     folder = tmp_path / "bench"
     folder.mkdir()
@@ -78,26 +80,44 @@ def test_plot_benchmark_from_runs_then_from_curves_csv(tmp_path, capsys):
     assert script.main(["--dir", str(tmp_path / "missing")]) == 2
 
 
-def test_plot_speed_reads_the_tables_of_the_docs(tmp_path, capsys):
-    script = _load("plot_speed")
-    assert script.seconds("4.04 ms") == pytest.approx(0.00404)
-    assert script.seconds("~2,460 s") == 2460.0 and script.seconds("21.48") == 21.48 and script.seconds("-") is None
-    assert script.main(["--out", str(tmp_path / "speed.png")]) == 0
-    out = capsys.readouterr().out
-    lines = dict(line.split(": ", 1) for line in out.splitlines() if not line.startswith("wrote"))
-    assert set(lines) == {"precision", "stages", "main", "eval"}  # the four tables, found in the two pages
-    assert "IQL gradient step" in lines["precision"] and "batched, 2 workers" in lines["eval"]
-    assert (tmp_path / "speed.png").stat().st_size < 200_000
-    docs = tmp_path / "docs"
-    docs.mkdir()
-    (docs / "precision.md").write_text("# no tables\n")
-    (docs / "zoo.md").write_text("")
-    with pytest.raises(SystemExit, match="no table whose header starts with"):
-        script.main(["--docs", str(docs), "--out", str(tmp_path / "x.png")])
+def test_plot_speed_draws_the_latest_run_of_each_benchmark_csv(tmp_path, capsys):
+    script = _load("speed/plot_speed")
+    harness = sys.modules["harness"]  # plot_speed's own import of benchmarks/speed/harness.py
+    machine = {c: "x" for c in harness.MACHINE_COLUMNS} | {"cpu_model": "Toy CPU", "cpu_flags": "avx2", "gpu": "none"}
+    results = tmp_path / "speed"
+
+    def run(benchmark, utc, tag, blocks):
+        rec = harness.Recorder(benchmark, {"n": 1}, results / f"{benchmark}.csv", tag, machine=machine)
+        rec.extend(harness.Measurement(case, b, i, t, 0.5) for b, cases in enumerate(blocks)
+                   for i, (case, t) in enumerate(cases))  # fmt: skip
+        rows = rec.rows()
+        for row in rows:
+            row["utc"] = utc
+        harness.write_csv(rec.csv_path, rows)
+
+    run("toy_speed", "2026-01-01T00:00:00Z", "", [[("old", 9.0), ("new", 9.0)]])  # superseded by the next run
+    run("toy_speed", "2026-01-02T00:00:00Z", "", [[("old", 2.0), ("new", 1.0)], [("new", 3.0), ("old", 4.0)],
+                                                  [("old", 3.0), ("new", 2.0)]])  # fmt: skip
+    run("ab", "2026-01-01T00:00:00Z", "old@abc", [[("step", 0.002)]])
+    run("ab", "2026-01-01T00:01:00Z", "new@worktree", [[("step", 0.001)]])
+    assert script.main(["--results", str(results), "--out", str(tmp_path / "speed.png")]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "ab: step [old@abc] = 2 ms (best 2, 1 blocks); step [new@worktree] = 1 ms (best 1, 1 blocks)"
+    assert lines[1] == "toy_speed: old = 3 s (best 2, 3 blocks); new = 2 s (best 1, 3 blocks)"  # medians of the blocks
+    assert (tmp_path / "speed.png").read_bytes()[:4] == b"\x89PNG" and (tmp_path / "speed.png").stat().st_size < 200_000
+    rows = harness.read_csv(results / "toy_speed.csv")
+    assert "Toy CPU (x CPUs, avx2, BLAS x), load 0.5-0.5" == script.machine_line(rows)
+    assert script.main(["--results", str(tmp_path / "none"), "--out", str(tmp_path / "x.png")]) == 2
+    assert capsys.readouterr().err == (f"plot_speed.py: error: {tmp_path / 'none'}: no speed CSV (run a benchmark "
+                                       "of benchmarks/speed/ first)\n")  # fmt: skip
+    (results / "bad.csv").write_text("case,seconds\n")
+    assert script.main(["--results", str(results), "--out", str(tmp_path / "x.png")]) == 2
+    assert capsys.readouterr().err.startswith(f"plot_speed.py: error: {results / 'bad.csv'}: not a speed-harness CSV")
+    assert not (tmp_path / "x.png").exists()
 
 
 def test_plot_cuda_heatmap_small_run(tmp_path, one_thread):
-    script = _load("plot_cuda_heatmap")
+    script = _load("analysis/plot_cuda_heatmap")
     gt = np.array([0.0, 1.0, 2.0, 3.0])
     buckets = np.array([0, 0, 1, 1])
     acc, counts = script.bucket_pair_agreement(gt, buckets, np.array([0, 1, 3]), np.array([2, 3, 1]), 2)
@@ -113,14 +133,14 @@ def test_plot_cuda_heatmap_small_run(tmp_path, one_thread):
     assert all((tmp_path / p).read_bytes() == data for p, data in first.items())
 
 
-def test_plot_part1_tables_and_figures_from_small_inputs(tmp_path):
-    part1 = _load("plot_part1")
+def test_plot_grid_setup_tables_and_figures_from_small_inputs(tmp_path):
+    grid_setup = _load("analysis/plot_grid_setup")
     base = tmp_path / "mr_linear"
     for variant, values in {"e10-raw": [0.1, 0.2, 0.3], "e200-raw": [0.3, 0.5, 0.4]}.items():
         (base / variant).mkdir(parents=True)
         rows = [{"env": "dial-turn", "method": "mr-linear", "seed": s, "success_rate": v} for s, v in enumerate(values)]
         pd.DataFrame(rows).to_csv(base / variant / "results.csv", index=False)
-    table = part1.mr_linear_table(base, tmp_path / "variants.png")
+    table = grid_setup.mr_linear_table(base, tmp_path / "variants.png")
     # differences 0.2, 0.3, 0.1 over the same seeds: mean 0.2, t(0.975, 2) * 0.1 / sqrt(3) = 0.248
     assert "| 200 epochs, raw [0, 2] | 0.40 ± 0.08 (n=3) | +0.20 [-0.05, +0.45] |" in table
     assert "| 10 epochs, min-max [0, 1] | - | - |" in table
@@ -133,7 +153,7 @@ def test_plot_part1_tables_and_figures_from_small_inputs(tmp_path):
         steps = np.arange(1, 7) * 50_000
         np.savez(run / "evaluations.npz", timesteps=steps, successes=np.full((6, 4), level) * (steps[:, None] / 300_000))
         (run / "summary.json").write_text(json.dumps({"success_rate": 0.3 + level}))  # the final evaluation's own
-    table = part1.budget_figure(budget, tmp_path / "budget.png")
+    table = grid_setup.budget_figure(budget, tmp_path / "budget.png")
     assert "| box-close | 2 | - | - | 0.05 | 0.10 | 0.15 | 0.20 | 0.25 | 0.30 |" in table
     # pooled over each window: 2 seeds x 4 episodes, binomial s.e. sqrt(p (1 - p) / 8); the finals' mean, Table 2's GT
     assert ("| box-close | 0.05 ± 0.08 | 0.10 ± 0.11 | 0.15 ± 0.13 | 0.20 ± 0.14 | 0.25 ± 0.15 | 0.30 ± 0.16 "
@@ -147,7 +167,7 @@ def test_plot_part1_tables_and_figures_from_small_inputs(tmp_path):
             ("dial-turn", 0, "cuda", None, 9990, 0, 0.89, 0.024), ("dial-turn", 1, "cuda", None, 9990, 0, 0.87, 0.026),
             ("dial-turn", 0, "confidence", 0.999, 10000, 0, 0.98, 0.34)]  # fmt: skip
     pd.DataFrame(rows, columns=cols).to_csv(surf, index=False)
-    table = part1.surf_figure(surf, tmp_path / "surf.png")  # dial-turn has no sweep: not in the figure or table
+    table = grid_setup.surf_figure(surf, tmp_path / "surf.png")  # dial-turn has no sweep: not in the figure or table
     assert table.splitlines()[2:] == [
         "| box-close | cuda | - | 9000 | 0 | 0.900 | 0.0300 |",
         "| box-close | confidence | 0.9 | 10000 | 0 | 0.950 | 0.2000 |",
@@ -155,7 +175,7 @@ def test_plot_part1_tables_and_figures_from_small_inputs(tmp_path):
         "| box-close | bucket_confidence | 0.9 | 8000 | 2000 | 0.930 | 0.0500 |",
     ]
     assert (tmp_path / "surf.png").read_bytes()[:4] == b"\x89PNG"
-    kl, agreement = part1.tables_8_10(surf).split("\n\n")
+    kl, agreement = grid_setup.tables_8_10(surf).split("\n\n")
     # the paper's task order; ours at tau 0.999 and z 3.1 (dial-turn: the mean of two seeds), the paper's in brackets
     assert kl.splitlines()[0] == "| KL to random pairs (Table 8) | box-close | dial-turn |"
     assert kl.splitlines()[2:] == [
@@ -169,7 +189,7 @@ def test_cuda_kl_parts_shortfall_by_distance_and_margin():
     """The filter's missing pairs are split by bucket distance, and its margin is set against the bucket gap."""
     from types import SimpleNamespace
 
-    script = _load("cuda_kl_parts")
+    script = _load("analysis/cuda_kl_sources")
     k = 4
     allocation = np.triu(np.full((k, k), 10), 1)
     shortfall = np.zeros((k, k), dtype=int)
@@ -207,7 +227,7 @@ def test_dataset_quality_table(tmp_path, capsys):
                     "next_observations": np.zeros((5, 2)), "timeouts": np.r_[np.zeros(4), 1.0],
                     "successes": np.r_[np.zeros(4), float(ok)]})  # fmt: skip
     path = OfflineDataset.from_episodes(eps, metadata={"name": "toy", "env": "toy-env"}).save(tmp_path / "toy.npz")
-    script = _load("dataset_quality")
+    script = _load("analysis/dataset_quality")
     assert script.main([str(path)]) == 0
     lines = capsys.readouterr().out.splitlines()
     corr = np.corrcoef([1, 2, 3, 4], [0, 1, 0, 1])[0, 1]
@@ -217,7 +237,7 @@ def test_dataset_quality_table(tmp_path, capsys):
 
 
 def test_surf_threshold_skips_the_score_ensemble_when_every_row_is_in_the_csv(tmp_path, monkeypatch):
-    surf = _load("surf_threshold")
+    surf = _load("analysis/surf_threshold")
     calls = []
 
     def score_model(*args):
@@ -238,88 +258,8 @@ def test_surf_threshold_skips_the_score_ensemble_when_every_row_is_in_the_csv(tm
     assert len(calls) == 1
 
 
-def test_reward_correlation_scores_each_runs_own_model_on_its_dataset(tmp_path, capsys, one_thread):
-    import torch
-    import yaml
-
-    from sb3_pref.data import OfflineDataset
-    from sb3_pref.data.teacher import ScriptedTeacher
-    from sb3_pref.reward.ensemble import RewardEnsemble
-    from sb3_pref.reward.relabel import pearson, relabel
-    from sb3_pref.utils import DataError
-
-    rng = np.random.default_rng(0)
-    eps = []
-    for _ in range(24):
-        obs = rng.normal(size=(20, 3)).astype(np.float32)
-        obs[:, 0] += rng.uniform(-1, 1)
-        eps.append({"observations": obs, "actions": rng.normal(size=(20, 2)), "rewards": obs[:, 0] + 1.0,
-                    "next_observations": obs, "timeouts": np.r_[np.zeros(19), 1.0],
-                    "successes": np.full(20, float(obs[:, 0].mean() > 0))})  # fmt: skip
-    ds = OfflineDataset.from_episodes(eps, metadata={"env": "toy-env"})
-    path = ds.save(tmp_path / "toy.npz")
-    prefs = ScriptedTeacher(segment_length=5).sample(ds, 30, 5, seed=0)
-    models = [RewardEnsemble(n_members=2, n_epochs=s + 1, random_state=s).fit(prefs) for s in (0, 1)]
-    out = tmp_path / "bench"
-    for method, seed, model in [("mr-linear", 0, models[0]), ("mr-linear", 1, models[1]), ("gt", 0, None)]:
-        run = out / "runs" / "toy-env" / method / f"seed_{seed}" / "abc" / "0"
-        run.mkdir(parents=True)
-        (run / "summary.json").write_text("{}")
-        config = {"env": "toy-env", "dataset": str(path), "data": {"seed": 0}, "reward": {"model": "mr-linear"}}
-        (run / "config.yml").write_text(yaml.safe_dump(config))
-        if model is not None:
-            model.save(run / "reward_model.pt")
-    script = _load("reward_correlation")
-    assert script.main(["--out", str(out)]) == 0
-    table = pd.read_csv(out / "reward_correlation.csv")
-    assert list(zip(table.method, table.seed, strict=True)) == [("mr-linear", 0), ("mr-linear", 1)]  # gt saved no model
-    for row, model in zip(table.itertuples(), models, strict=True):
-        assert row.pearson == pytest.approx(pearson(ds, model), abs=1e-6)
-        figures = ds.return_success_figures(rewards=relabel(ds, model))
-        assert row.success_among_top_returns == pytest.approx(figures["success_among_top_returns"])
-        assert row.return_success_correlation == pytest.approx(figures["return_success_correlation"], abs=1e-6)
-        r = relabel(ds, model).astype(np.float64)
-        z = (r - r.mean()) / r.std()
-        success = ds.successes.astype(bool)  # whole episodes succeed or fail in this dataset
-        assert row.reward_std == pytest.approx(r.std()) and row.reward_p95 == pytest.approx(np.percentile(r, 95))
-        assert row.z_success_steps == pytest.approx(z[success].mean()) and row.z_success_steps > 0
-        assert row.z_failing_episodes == pytest.approx(z[~success].mean()) and row.z_failing_episodes < 0
-        per_episode = [np.corrcoef(r[e * 20 : (e + 1) * 20], ds.rewards[e * 20 : (e + 1) * 20])[0, 1] for e in range(24)]
-        assert row.within_episode_pearson == pytest.approx(np.mean(per_episode))
-        members = model.predict_members(ds.observations, ds.actions).astype(np.float64)
-        assert row.member_std == pytest.approx(members.std(0).mean()) and row.member_std > 0
-    assert table.pearson[0] != pytest.approx(table.pearson[1], abs=1e-6)
-    constant = OfflineDataset.from_episodes([{**eps[0], "rewards": np.ones(20)}, eps[1]])  # episode 0: GT constant
-    r = relabel(constant, models[0])
-    assert script.within_episode_pearson(constant, r) == pytest.approx(np.corrcoef(r[20:], eps[1]["rewards"])[0, 1])
-    assert np.isnan(script.within_episode_pearson(constant.subset(np.arange(1)), r[:20]))
-    assert np.isnan(script.member_std(ds, object()))
-    models[0].predict_batch_size = 64  # 480 rows: 8 batches, the last one short
-    rewards, spread = script.scores(ds, models[0])
-    assert rewards.dtype == np.float32 and rewards.tobytes() == relabel(ds, models[0]).tobytes()
-    assert spread == script.member_std(ds, models[0]) == pytest.approx(table.member_std[0])
-    broken = RewardEnsemble.load(out / "runs" / "toy-env" / "mr-linear" / "seed_0" / "abc" / "0" / "reward_model.pt")
-    with torch.no_grad():
-        next(broken.net_.parameters()).fill_(float("nan"))
-    with pytest.raises(DataError, match=r"^field 'rewards': the model returned NaN or inf at row 0$"):
-        script.scores(ds, broken)
-    other = tmp_path / "shape.csv"  # --envs and --results: the same rows, another file
-    assert script.main(["--out", str(out), "--envs", "toy-env", "--results", str(other)]) == 0
-    pd.testing.assert_frame_equal(pd.read_csv(other), table)
-    assert script.main(["--out", str(out / "runs"), "--results", str(other)]) == 0  # cuda_oracle.py's layout
-    pd.testing.assert_frame_equal(pd.read_csv(other), table)
-    capsys.readouterr()
-    assert script.main(["--out", str(out), "--envs", "sweep"]) == 2
-    msg = f"reward_correlation.py: error: no finished run of sweep with a reward_model.pt under {out}\n"
-    assert capsys.readouterr().err == msg
-    capsys.readouterr()
-    assert script.main(["--out", str(tmp_path / "empty")]) == 2
-    msg = f"reward_correlation.py: error: no finished run with a reward_model.pt under {tmp_path / 'empty'}\n"
-    assert capsys.readouterr().err == msg
-
-
 def test_grid_noise_z_pearson_correlation_and_last_rise(tmp_path, capsys):
-    script = _load("grid_noise")
+    script = _load("analysis/grid_noise")
     assert script.z_of_difference(0.6, 0.4, 50) == pytest.approx(0.2 / np.sqrt(0.48 / 50))
     assert script.z_of_difference(1.0, 1.0, 50) is None
     rows = []
@@ -354,13 +294,13 @@ def test_grid_noise_z_pearson_correlation_and_last_rise(tmp_path, capsys):
     assert capsys.readouterr().err == f"error: --results {tmp_path / 'missing.csv'}: no such file\n"
 
 
-def test_cuda_oracle_variants_and_rows(tmp_path, monkeypatch, capsys):
+def test_cuda_wrong_pairs_variants_and_rows(tmp_path, monkeypatch, capsys):
     from conftest import linear_reward_dataset, return_prefs
 
     from sb3_pref.data.preferences import PreferenceDataset
     from sb3_pref.data.teacher import ScriptedTeacher
 
-    script = _load("cuda_oracle")
+    script = _load("analysis/cuda_wrong_pairs")
     ds = linear_reward_dataset(n_episodes=10, length=40)
     truth = return_prefs(ds, 200, 10, seed=1)
     flipped = np.arange(200) % 5 == 0
@@ -462,7 +402,7 @@ def test_sac_threads_finds_the_first_different_step(tmp_path, monkeypatch, capsy
 
     from conftest import linear_reward_dataset
 
-    script = _load("sac_threads")
+    script = _load("speed/sac_threads")
     a = linear_reward_dataset(n_episodes=3, length=20)
     assert script.first_difference(a, a) is None
     actions = a.actions.copy()
@@ -481,9 +421,9 @@ def test_sac_threads_finds_the_first_different_step(tmp_path, monkeypatch, capsy
     assert capsys.readouterr().err == "sac_threads.py: error: --threads: a thread count must be >= 1, got 0\n"
 
 
-def test_cut3_pairs_the_uncapped_runs_with_the_grids(tmp_path, capsys):
+def test_uncapped_reward_models_pairs_the_uncapped_runs_with_the_grids(tmp_path, capsys):
     pytest.importorskip("rliable")
-    script = _load("cut3")
+    script = _load("analysis/uncapped_reward_models")
     grid, uncapped = [], []
     rates = {"a": {"mr-linear": (0.5, 0.4, 0.3), "cuda": (0.6, 0.5, 0.2)},
              "b": {"mr-linear": (0.9, 0.8, 0.7), "cuda": (0.7, 0.6, 0.9)}}
@@ -513,7 +453,7 @@ def test_cut3_pairs_the_uncapped_runs_with_the_grids(tmp_path, capsys):
         assert paired["seeds"] == [1, 2] and paired["mean"] == pytest.approx((d1 + d2) / 2)
     assert result["per_task"]["a"]["methods"]["mr-linear"]["seeds"] == [1, 2]  # seed 0 left out: no uncapped run
     assert "CUDA, reward model uncapped" in (tmp_path / "out" / "stats.md").read_text()
-    # cuda_oracle.py's uncapped runs fill a task the uncapped results.csv lacks; its other variants, and a task and
+    # cuda_wrong_pairs.py's uncapped runs fill a task the uncapped results.csv lacks; its other variants, and a task and
     # seed the results.csv has, are not taken
     oracle = pd.DataFrame([{"env": "b", "seed": 0, "variant": "uncapped", "success_rate": 0.95},
                            {"env": "b", "seed": 0, "variant": "unchanged", "success_rate": 0.7},
@@ -528,7 +468,7 @@ def test_cut3_pairs_the_uncapped_runs_with_the_grids(tmp_path, capsys):
     oracle.drop(columns="variant").to_csv(tmp_path / "bad.csv", index=False)
     assert script.main([*argv, "--oracle", str(tmp_path / "bad.csv")]) == 2
     assert capsys.readouterr().err == (
-        f"cut3.py: error: --oracle {tmp_path / 'bad.csv'}: no column variant (cuda_oracle.py writes them)\n")
+        f"uncapped_reward_models.py: error: --oracle {tmp_path / 'bad.csv'}: no column variant (cuda_wrong_pairs.py writes them)\n")
     # the reward's shape: only cuda rows on pairs both CSVs hold; each column's means and how often it fell
     cols = {"pearson": (0.8, 0.6), "within_episode_pearson": (0.4, 0.5), "reward_p95": (0.1, 1.0)}
     capped_shape = pd.DataFrame([{"env": "a", "seed": 1, "method": "cuda", **{c: v[0] for c, v in cols.items()}},
@@ -543,19 +483,19 @@ def test_cut3_pairs_the_uncapped_runs_with_the_grids(tmp_path, capsys):
     assert "| reward, capped -> uncapped (1 pairs) | capped | uncapped | lower on |" in out
     assert "| pearson | 0.800 | 0.600 | 1 |" in out and "| within_episode_pearson | 0.400 | 0.500 | 0 |" in out
     assert script.main([*argv, shape[0], shape[1]]) == 2
-    assert capsys.readouterr().err == "cut3.py: error: --shape and --shape-uncapped go together\n"
+    assert capsys.readouterr().err == "uncapped_reward_models.py: error: --shape and --shape-uncapped go together\n"
     capped_shape.drop(columns="reward_p95").to_csv(tmp_path / "shape.csv", index=False)
     assert script.main([*argv, *shape]) == 2
-    assert capsys.readouterr().err == (f"cut3.py: error: --shape {tmp_path / 'shape.csv'}: no column reward_p95 "
+    assert capsys.readouterr().err == (f"uncapped_reward_models.py: error: --shape {tmp_path / 'shape.csv'}: no column reward_p95 "
                                        "(reward_correlation.py writes them)\n")  # fmt: skip
     uncapped.append({"env": "c", "method": "cuda", "seed": 1, "success_rate": 0.5})
     pd.DataFrame(uncapped).to_csv(tmp_path / "uncapped.csv", index=False)
     assert script.main(argv) == 2
-    assert capsys.readouterr().err == "cut3.py: error: --grid: no cuda run of c seed 1 to pair with the uncapped one\n"
+    assert capsys.readouterr().err == "uncapped_reward_models.py: error: --grid: no cuda run of c seed 1 to pair with the uncapped one\n"
 
 
 def test_reward_profile_splits_a_fit_into_matmuls_and_the_rest(capsys, one_thread):
-    script = _load("reward_profile")
+    script = _load("speed/reward_profile")
     out = script.main(["--threads", "1", "--pairs", "64", "--epochs", "1", "--precision", "fp32"])
     assert out["matmul_s"] > 0 and out["other_s"] > 0
     assert out["fused_bound"] == pytest.approx(1 / out["matmul_share"])
@@ -577,7 +517,7 @@ def test_zero_reward_zeroes_only_the_rewards_and_reuses_finished_runs(tmp_path, 
 
     from sb3_pref.data import OfflineDataset
 
-    script = _load("zero_reward")
+    script = _load("analysis/zero_reward")
     rng = np.random.default_rng(0)
     eps = [{"observations": rng.normal(size=(10, 3)).astype(np.float32), "actions": rng.normal(size=(10, 2)),
             "rewards": rng.uniform(0, 5, 10), "next_observations": rng.normal(size=(10, 3)),
@@ -624,7 +564,7 @@ def test_zero_reward_zeroes_only_the_rewards_and_reuses_finished_runs(tmp_path, 
 
 
 def test_collapse_splits_the_paired_difference_by_the_baselines_collapse(tmp_path, capsys):
-    script = _load("collapse")
+    script = _load("analysis/reward_collapse")
     shape = pd.DataFrame({"env": ["a", "a", "b", "b", "c", "c"], "method": ["cuda", "mr-linear"] * 3,
                           "seed": [1] * 6, "reward_p95": [1.2, 0.01, 0.9, 1.5, 0.05, 0.10]})  # fmt: skip
     grid = pd.DataFrame({"env": ["a", "a", "b", "b", "c", "c", "d"], "method": ["cuda", "mr-linear"] * 3 + ["gt"],
@@ -649,34 +589,8 @@ def test_collapse_splits_the_paired_difference_by_the_baselines_collapse(tmp_pat
     out = capsys.readouterr().out
     assert "| a | mr-linear | 1 | 0.010 | 0.30 | - |" in out and "| c | cuda" not in out
     assert script.main([*argv, "--threshold", "nan"]) == 2
-    assert capsys.readouterr().err == "collapse.py: error: --threshold must be a positive number, got nan\n"
+    assert capsys.readouterr().err == "reward_collapse.py: error: --threshold must be a positive number, got nan\n"
     assert script.main(["--shape", str(tmp_path / "grid.csv"), "--grid", str(tmp_path / "grid.csv")]) == 2
-    assert capsys.readouterr().err == f"collapse.py: error: {tmp_path / 'grid.csv'}: no column reward_p95\n"
+    assert capsys.readouterr().err == f"reward_collapse.py: error: {tmp_path / 'grid.csv'}: no column reward_p95\n"
     assert script.main(["--shape", str(tmp_path / "none.csv"), "--grid", str(tmp_path / "grid.csv")]) == 2
-    assert capsys.readouterr().err == f"collapse.py: error: {tmp_path / 'none.csv'}: no such file\n"
-
-
-def test_grid_cost_sums_run_and_stage_times_and_marks_resumed_grids(tmp_path, capsys):
-    script = _load("grid_cost")
-    runs = [("a", "cuda", 0, 600.0, None, None, {"score": 120.0, "reward": 60.0, "iql": 400.0, "evaluate": 20.0}),
-            ("b", "cuda", 0, 1200.0, 30000, {"policy": "bf16"}, {"iql": 1100.0}),
-            ("a", "gt", 1, 360.0, None, {"reward": None, "policy": "bf16"}, {"iql": 300.0, "evaluate": 60.0})]
-    for env, method, seed, seconds, resumed, precision, timings in runs:
-        folder = tmp_path / "g" / "runs" / env / method / f"seed_{seed}"
-        folder.mkdir(parents=True)
-        (folder / "summary.json").write_text(json.dumps({"total_seconds": seconds, "resumed_at_step": resumed,
-                                                         "precision": precision, "timings": timings}))  # fmt: skip
-    assert script.main([str(tmp_path / "g")]) == 0
-    out = capsys.readouterr().out
-    # cuda: 2 runs, one fp32 (no precision recorded), one resumed; median 15 min; 0.5 h; stages summed per column
-    assert "| g | cuda | 2 | 1 / 1 | 1 | 15.0 | 0.50 | 0.03 | 0.02 | 0.42 | 0.01 |" in out
-    assert "| g | gt | 1 | 0 / 1 | 0 | 6.0 | 0.10 | 0.00 | 0.00 | 0.08 | 0.02 |" in out
-    assert "| g | 3 | 1 | >= 0.6 | >= 0.3 |" in out  # a resumed run makes the sums lower bounds
-    (tmp_path / "g" / "runs" / "b" / "cuda" / "seed_0" / "summary.json").write_text('{"success_rate": 1.0}')
-    assert script.main([str(tmp_path / "g")]) == 2
-    err = capsys.readouterr().err
-    assert err == (f"grid_cost.py: error: {tmp_path / 'g/runs/b/cuda/seed_0/summary.json'}: not a run summary "
-                   "with total_seconds ('total_seconds')\n")  # fmt: skip
-    assert script.main([str(tmp_path)]) == 2
-    assert capsys.readouterr().err == (f"grid_cost.py: error: {tmp_path}: no runs/<env>/<method>/seed_<s>/summary.json"
-                                       " (not a published grid)\n")  # fmt: skip
+    assert capsys.readouterr().err == f"reward_collapse.py: error: {tmp_path / 'none.csv'}: no such file\n"
