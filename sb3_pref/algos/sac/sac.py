@@ -1,0 +1,131 @@
+"""SB3's SAC with its gradient step fused (fused.py): same losses and updates, about 2.5x less time per update.
+
+``SAC`` is ``stable_baselines3.SAC`` (same constructor, ``learn``, ``save``/``load``, logger keys) whose
+``train()`` runs ``FusedSACUpdate`` when the model can be fused (``fused_unsupported_reason`` is None: an
+``MlpPolicy`` of ReLU MLPs on a flat Box observation, no gSDE) and ``fused_update`` is true; otherwise it is
+SB3's ``train()``. tests/test_sac_fused.py holds the fused step to SB3's: losses and weights after several steps
+from identical weights, batches and noise, within fp32 tolerance.
+"""
+
+from __future__ import annotations
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import SAC as _SB3SAC
+from stable_baselines3.common.preprocessing import is_image_space
+from stable_baselines3.common.torch_layers import FlattenExtractor
+from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN, Actor
+
+from sb3_pref.algos.sac.fused import AdamStep, FusedSACLayout, FusedSACUpdate, _mlp_linears
+
+
+def fused_unsupported_reason(model: _SB3SAC) -> str | None:
+    """Why ``model``'s update cannot be fused, or None when it can."""
+    policy = model.policy
+    actor, critic = policy.actor, policy.critic
+    if model.use_sde:
+        return "gSDE (use_sde=True)"
+    if not isinstance(model.observation_space, spaces.Box) or is_image_space(model.observation_space):
+        return f"observation space {model.observation_space} (a flat, non-image Box is fused)"
+    if type(actor) is not Actor or not hasattr(actor, "log_std") or not isinstance(actor.log_std, th.nn.Linear):
+        return f"actor {type(actor).__name__} (SB3's Actor with a linear log-std head is fused)"
+    if type(actor.mu) is not th.nn.Linear:
+        return "actor mean head is not one nn.Linear (clip_mean?)"
+    if not isinstance(actor.features_extractor, FlattenExtractor) or not isinstance(
+        critic.features_extractor, FlattenExtractor
+    ):
+        return "features extractor (FlattenExtractor is fused)"
+    if _mlp_linears(actor.latent_pi, final_relu=True) is None:
+        return "actor net_arch (non-empty Linear/ReLU layers are fused)"
+    shapes = set()
+    for q in [*critic.q_networks, *policy.critic_target.q_networks]:
+        lins = _mlp_linears(q, final_relu=False)
+        if lins is None or len(lins) < 2:
+            return "critic net_arch (non-empty Linear/ReLU layers are fused)"
+        shapes.add(tuple(lin.weight.shape for lin in lins))
+    if len(shapes) != 1:
+        return "critics of different shapes"
+    params = [*policy.parameters()]
+    if any(p.dtype != th.float32 for p in params):
+        return "parameters not float32"
+    return None
+
+
+class SAC(_SB3SAC):
+    """``stable_baselines3.SAC`` whose ``train()`` runs the fused update (fused.py) when it can.
+
+    Everything else (constructor arguments, ``learn``, ``save``/``load``, ``predict``, the logger's ``train/``
+    keys) is SB3's. ``fused_update = False`` (or a model ``fused_unsupported_reason`` names) trains with SB3's own
+    ``train()``. The fused step computes SB3's losses and updates in a different summation order, so its weights
+    agree with SB3's to fp32 rounding, not bit for bit; at a fixed thread count it is deterministic.
+    """
+
+    #: train with ``FusedSACUpdate`` when the model can be fused; False: SB3's ``train()``
+    fused_update: bool = True
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        self._fused: tuple | None = None
+        self._fused_reason: str | None = fused_unsupported_reason(self)
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "_fused", "_fused_reason"]
+
+    def _fused_state(self, batch_size: int) -> tuple:
+        """The layout, the update for ``batch_size`` and the three Adam steps, made on first use."""
+        if self._fused is None or self._fused[1].batch_size != batch_size:
+            layout = self._fused[0] if self._fused is not None else None
+            if layout is None:
+                layout = FusedSACLayout(self.actor, self.critic, self.critic_target)
+            update = FusedSACUpdate(layout, batch_size, (LOG_STD_MIN, LOG_STD_MAX), self.actor.action_dist.epsilon)
+            actor_step = AdamStep(self.actor.optimizer, dict(layout.actor_params))
+            critic_step = AdamStep(self.critic.optimizer, dict(layout.critic_params))
+            ent = None
+            if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
+                grad = th.zeros_like(self.log_ent_coef.detach())
+                ent = (grad, AdamStep(self.ent_coef_optimizer, {self.log_ent_coef: grad}))
+            self._fused = (layout, update, actor_step, critic_step, ent)
+        return self._fused
+
+    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        if not self.fused_update or self._fused_reason is not None:
+            return super().train(gradient_steps, batch_size)
+        self.policy.set_training_mode(True)
+        optimizers = [self.actor.optimizer, self.critic.optimizer]
+        if self.ent_coef_optimizer is not None:
+            optimizers += [self.ent_coef_optimizer]
+        self._update_learning_rate(optimizers)
+
+        layout, update, actor_step, critic_step, ent = self._fused_state(batch_size)
+        steps = [actor_step, critic_step] + ([ent[1]] if ent is not None else [])
+        for step in steps:
+            step.refresh()
+        ent_grad, ent_step = ent if ent is not None else (None, None)
+        log_ent_coef = self.log_ent_coef if ent is not None else None
+        fixed = None if ent is not None else self.ent_coef_tensor
+        target_entropy = float(self.target_entropy) if ent is not None else 0.0
+        losses = th.zeros(gradient_steps, 4, device=self.device)
+        with th.no_grad():
+            for gradient_step in range(gradient_steps):
+                data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+                discounts = data.discounts if data.discounts is not None else self.gamma
+                not_done_discount = ((1 - data.dones) * discounts).view(-1)
+                update(
+                    data.observations.flatten(1).float(), data.actions, data.next_observations.flatten(1).float(),
+                    data.rewards.view(-1), not_done_discount, log_ent_coef, fixed, target_entropy, ent_grad,
+                    ent_step, critic_step, actor_step, losses[gradient_step],
+                )  # fmt: skip
+                if gradient_step % self.target_update_interval == 0:
+                    layout.polyak_(self.tau)
+
+        self._n_updates += gradient_steps
+        means = losses.mean(0).tolist()
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/ent_coef", means[0])
+        self.logger.record("train/actor_loss", means[3])
+        self.logger.record("train/critic_loss", means[2])
+        if ent is not None:
+            self.logger.record("train/ent_coef_loss", means[1])
+
+
+__all__ = ["SAC", "fused_unsupported_reason"]
