@@ -16,7 +16,7 @@ from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.torch_layers import FlattenExtractor
 from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN, Actor
 
-from sb3_pref.algos.sac.fused import AdamStep, FusedSACLayout, FusedSACUpdate, _mlp_linears
+from sb3_pref.algos.sac.fused import AdamStep, FusedSACLayout, FusedSACUpdate, _mlp_linears, adam_unsupported_reason
 
 
 def fused_unsupported_reason(model: _SB3SAC) -> str | None:
@@ -45,9 +45,16 @@ def fused_unsupported_reason(model: _SB3SAC) -> str | None:
         shapes.add(tuple(lin.weight.shape for lin in lins))
     if len(shapes) != 1:
         return "critics of different shapes"
-    params = [*policy.parameters()]
-    if any(p.dtype != th.float32 for p in params):
+    if any(p.dtype != th.float32 for p in policy.parameters()):
         return "parameters not float32"
+    for name, net in (("actor", actor), ("critic", critic)):
+        reason = adam_unsupported_reason(net.optimizer, [*net.parameters()])
+        if reason is not None:
+            return f"{name} {reason}"
+    if model.ent_coef_optimizer is not None:
+        reason = adam_unsupported_reason(model.ent_coef_optimizer, [model.log_ent_coef])
+        if reason is not None:
+            return f"entropy coefficient {reason}"
     return None
 
 
@@ -78,12 +85,13 @@ class SAC(_SB3SAC):
             if layout is None:
                 layout = FusedSACLayout(self.actor, self.critic, self.critic_target)
             update = FusedSACUpdate(layout, batch_size, (LOG_STD_MIN, LOG_STD_MAX), self.actor.action_dist.epsilon)
-            actor_step = AdamStep(self.actor.optimizer, dict(layout.actor_params))
-            critic_step = AdamStep(self.critic.optimizer, dict(layout.critic_params))
+            actor_step = AdamStep(self.actor.optimizer, layout.actor_params, layout.actor_data, layout.actor_grad)
+            critic_step = AdamStep(self.critic.optimizer, layout.critic_params,
+                                   layout.critic_data[: layout.qf_region], layout.critic_grad)  # fmt: skip
             ent = None
             if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
                 grad = th.zeros_like(self.log_ent_coef.detach())
-                ent = (grad, AdamStep(self.ent_coef_optimizer, {self.log_ent_coef: grad}))
+                ent = (grad, AdamStep(self.ent_coef_optimizer, [self.log_ent_coef], self.log_ent_coef.detach(), grad))
             self._fused = (layout, update, actor_step, critic_step, ent)
         return self._fused
 

@@ -1,0 +1,123 @@
+"""Fused SAC update (sb3_pref.algos.sac.SAC) against SB3's SAC.train(), per gradient step, measured in one run.
+
+MetaWorld sizes and collect.py's SAC setting: obs 39, act 4, SB3 SAC defaults (net_arch [256, 256], batch 256,
+2 critics, ent_coef 'auto', tau 0.005, gradient_steps 1). Both models start from the same weights and a replay
+buffer of random transitions; each round times ``--steps`` calls of ``train(1, 256)`` (what ``learn`` calls every
+env step) on SB3's model, then on the fused one, so load from other processes hits both alike. Prints the
+median ms per update of each, the ratio SB3 / fused per round (median, min, max), the CPU and the load average,
+and writes one row per round to ``--csv``.
+
+    python benchmarks/speed/sac_update.py [--threads 1] [--rounds 15] [--steps 20] [--csv PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import platform
+import subprocess
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+
+DEFAULT_CSV = Path(__file__).resolve().parents[1] / "results" / "speed" / "sac_update.csv"
+
+
+class _MetaWorldShaped(gym.Env):
+    """Only the spaces matter: the update never steps the env."""
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (39,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        return np.zeros(39, np.float32), {}
+
+    def step(self, action):
+        return np.zeros(39, np.float32), 0.0, False, False, {}
+
+
+def make_model(cls: type, n: int = 10_000, **kw):
+    """A SAC model (seed 0, the same initial weights for any ``cls``) with ``n`` random transitions buffered."""
+    from stable_baselines3.common.logger import configure
+
+    model = cls("MlpPolicy", _MetaWorldShaped(), seed=0, device="cpu", buffer_size=n, **kw)
+    model.set_logger(configure(None, [""]))
+    rng, rb = np.random.default_rng(0), model.replay_buffer
+    rb.observations[:] = rng.standard_normal(rb.observations.shape)
+    rb.next_observations[:] = rng.standard_normal(rb.next_observations.shape)
+    rb.actions[:] = rng.uniform(-1, 1, rb.actions.shape)
+    rb.rewards[:] = rng.uniform(0, 10, rb.rewards.shape)
+    rb.full = True
+    return model
+
+
+def cpu_name() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+        for line in out.splitlines():
+            if line.startswith("Model name"):
+                return line.split(":", 1)[1].strip()
+    except (OSError, subprocess.CalledProcessError):
+        pass
+    return platform.processor() or "unknown"
+
+
+def time_steps(model, steps: int, batch_size: int) -> float:
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        model.train(1, batch_size)
+    return (time.perf_counter() - t0) / steps
+
+
+def main() -> None:
+    from stable_baselines3 import SAC as SB3SAC
+
+    from sb3_pref.algos.sac import SAC
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--rounds", type=int, default=15)
+    parser.add_argument("--steps", type=int, default=20, help="train(1, batch) calls per model per round")
+    parser.add_argument("--batch-size", type=int, default=256)
+    parser.add_argument("--csv", type=Path, default=DEFAULT_CSV)
+    args = parser.parse_args()
+    for name in ("threads", "rounds", "steps", "batch_size"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    th.set_num_threads(args.threads)
+    models = {"sb3": make_model(SB3SAC), "fused": make_model(SAC)}
+    for model in models.values():  # warm-up: optimizer state, buffers, allocator
+        time_steps(model, 5, args.batch_size)
+    load_before = os.getloadavg()
+    rows = []
+    for r in range(args.rounds):
+        t = {name: time_steps(model, args.steps, args.batch_size) for name, model in models.items()}
+        rows.append({"round": r, "sb3_ms": 1e3 * t["sb3"], "fused_ms": 1e3 * t["fused"], "ratio": t["sb3"] / t["fused"]})
+    load_after = os.getloadavg()
+    cpu = cpu_name()
+    ratios = np.array([row["ratio"] for row in rows])
+    print(f"CPU: {cpu}; torch threads {args.threads}; load average before {load_before[0]:.2f}, "
+          f"after {load_after[0]:.2f} (1 min); {args.rounds} rounds x {args.steps} updates, batch {args.batch_size}")  # fmt: skip
+    print(f"SB3 SAC.train   : {np.median([r['sb3_ms'] for r in rows]):.2f} ms/update (median over rounds)")
+    print(f"fused SAC.train : {np.median([r['fused_ms'] for r in rows]):.2f} ms/update")
+    print(f"ratio SB3 / fused: {np.median(ratios):.2f}x median (min {ratios.min():.2f}, max {ratios.max():.2f})")
+    args.csv.parent.mkdir(parents=True, exist_ok=True)
+    tmp = args.csv.with_name(args.csv.name + ".tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["round", "sb3_ms", "fused_ms", "ratio", "threads", "batch_size", "cpu",
+                                          "load_before", "load_after"])  # fmt: skip
+        w.writeheader()
+        for row in rows:
+            w.writerow({**{k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()},
+                        "threads": args.threads, "batch_size": args.batch_size, "cpu": cpu,
+                        "load_before": round(load_before[0], 2), "load_after": round(load_after[0], 2)})  # fmt: skip
+    os.replace(tmp, args.csv)
+    print(f"wrote {args.csv}")
+
+
+if __name__ == "__main__":
+    main()
