@@ -29,6 +29,7 @@ from sb3_pref.envs.make import env_suite, make_env, canonical_name
 from sb3_pref.utils import DataError, atomic_path, data_root
 
 SOURCES = ("scripted", "sac", "policy")
+SAC_UPDATES = ("fused", "sb3")  # source "sac": the fused SAC update (sb3_pref.algos.sac) or SB3's own train()
 
 # Default sizes (see docs/datasets.md for why).
 DEFAULT_EPISODES = {"scripted": 300, "policy": 100}
@@ -413,7 +414,12 @@ def _collect_sac(
     window = kw.pop("success_window", 10)
     keep_last = kw.pop("keep_last", None)
     threads = kw.pop("torch_threads", 1)
+    update = kw.pop("sac_update", "fused")
     _no_unknown(kw, "sac")
+    if update not in SAC_UPDATES:
+        raise DataError(f"unknown SAC update {update!r}; expected one of {SAC_UPDATES}", field="sac_update")
+    if update == "fused":  # sb3_pref.algos.sac.SAC: SB3's SAC with its gradient step fused (same losses, faster)
+        from sb3_pref.algos.sac import SAC
     if until_success is not None and not (isinstance(until_success, (int, float)) and 0.0 < until_success <= 1.0):
         raise DataError(f"must be a success fraction in (0, 1], got {until_success!r}", field="until_success")
     for name, value in (("success_window", window), ("keep_last", keep_last), ("torch_threads", threads)):
@@ -445,6 +451,7 @@ def _collect_sac(
     params: dict[str, Any] = {
         "sac": {k: (v if isinstance(v, (int, float, str, bool)) or v is None else str(v)) for k, v in sac_kw.items()},
         "torch_threads": int(threads if threads is not None else threads_before),
+        **({"sac_update": update} if update != "sb3" else {}),  # "sb3": the params (and bytes) of before
     }
     episodes = recorder.finished_episodes()
     if stop is not None:
@@ -733,7 +740,9 @@ def collect_dataset(
         SAC runs, seeds ``seed``, ``seed + 1``, ..., each of ``n_steps`` and cached on its own, their buffers
         concatenated in seed order as LiRE's files hold 3 runs; ``force`` rewrites the output, not the cached runs)
         and ``torch_threads`` (SAC's torch threads, default 1: the buffer depends on the thread count, so a fixed
-        count makes it the seed's on any machine; restored afterwards; None keeps the caller's).
+        count makes it the seed's on any machine; restored afterwards; None keeps the caller's) and ``sac_update``
+        (``"fused"``, the default: ``sb3_pref.algos.sac.SAC``, SB3's SAC with its gradient step fused, about 2.5x
+        faster per update; ``"sb3"``: SB3's own ``train()``, the datasets, cache names and bytes of before).
     """
     suite = env_suite(env_name)
     env_name_c = canonical_name(env_name)
@@ -755,6 +764,7 @@ def collect_dataset(
         for k, v in {
             **kw,
             "runs": runs if runs > 1 else None,
+            "sac_update": kw.get("sac_update", "fused") if source == "sac" and kw.get("sac_update") != "sb3" else None,
             "env_kwargs": env_kwargs,
             "policy": None if policy_key == "random" else policy_key,
             "deterministic": deterministic if source == "policy" else None,
