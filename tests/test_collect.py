@@ -157,8 +157,9 @@ def test_sac_buffer_is_the_seeds_whatever_the_callers_thread_count(data_root, tm
     same seed gives the same arrays under a caller's 1 or 2 threads."""
     import torch
 
+    # SB3's own update: its 10 updates here act differently under 2 threads (the fused one's happen not to)
     kw = dict(n_steps=410, seed=0, progress=False, verbose=False, sac_kwargs={"learning_starts": 400},
-              env_kwargs={"max_episode_steps": 250})  # fmt: skip
+              env_kwargs={"max_episode_steps": 250}, sac_update="sb3")  # fmt: skip
     two = collect_dataset("walker-walk", torch_threads=2, out=tmp_path / "two.npz", **kw)
     assert torch.get_num_threads() == 1  # the fixture's count, restored
     torch.set_num_threads(2)
