@@ -217,3 +217,12 @@ def test_collect_uses_the_fused_update_by_default(data_root, one_thread, monkeyp
     assert len(names) == 2  # the fused and the SB3 runs are cached apart
     with pytest.raises(DataError, match=r"unknown SAC update 'fast'; expected one of \('fused', 'sb3'\)"):
         collect_dataset("Pendulum-v1", seed=0, sac_update="fast", **kw)
+
+
+def test_cli_sac_update_only_with_source_sac(data_root, capsys):
+    from sb3_pref.cli import main
+
+    assert main(["collect", "--env", "Pendulum-v1", "--source", "policy", "--episodes", "1", "--sac-update", "sb3"]) == 2
+    err = capsys.readouterr().err
+    assert "--sac-update only apply to --source sac, not --source policy" in err and "Traceback" not in err
+    assert not (data_root / "datasets").exists()

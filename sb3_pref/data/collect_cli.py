@@ -50,6 +50,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="N SAC runs (seeds --seed, --seed+1, ...), their buffers concatenated (LiRE: 3); each run is cached, so "
         "a killed collection restarts at the run it was in",
     )  # fmt: skip
+    lire.add_argument(
+        "--sac-update", choices=("fused", "sb3"), default=None,
+        help="SAC's gradient step: fused (default; sb3_pref.algos.sac, same losses, ~2.5x faster) or sb3 (SB3's own "
+        "train(): the datasets and cache names of before)",
+    )  # fmt: skip
     parser.add_argument(
         "--trust-pickle", action="store_true",
         help="load the --policy zip: an SB3 zip holds cloudpickled objects (schedules, spaces) whose loading runs code "
@@ -79,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
         if value is not None and value < 1:
             raise DataError(f"must be a positive integer, got {value}", field=flag)
     sac = {"until_success": args.until_success, "success_window": args.success_window, "keep_last": args.keep_last,
-           "runs": args.runs}  # fmt: skip
+           "runs": args.runs, "sac_update": args.sac_update}  # fmt: skip
     sac = {k: v for k, v in sac.items() if v is not None}
     if sac and source != "sac":
         flags = ", ".join("--" + k.replace("_", "-") for k in sac)
