@@ -1,0 +1,153 @@
+"""Does the fused SAC learn as SB3's SAC does? Training success against env steps, per seed, for both updates.
+
+collect.py's SAC setting (``SAC("MlpPolicy", env, seed=seed)``, SB3 defaults, ``learning_starts`` = min(1000,
+steps // 10), buffer = steps, 1 torch thread) on a MetaWorld task with its ground-truth reward, once with SB3's
+``train()`` (``sb3``) and once with the fused update (``fused``, sb3_pref.algos.sac.SAC), for each seed. Every
+``--every`` env steps a row goes to ``--csv``: the update, the seed, the step, the finished training episodes,
+the success fraction of the last ``--window`` of them (what ``collect --until-success`` stops on) and of all of
+them, and ``wall_s``, the seconds since this invocation took the run up. The two updates agree to fp32 rounding per step (tests/test_sac_fused.py), so their runs part after a
+while like two thread counts would; the question is whether success-vs-steps agrees within the seed spread.
+
+Resumable: after every ``--every`` steps each run saves its model and replay buffer under ``--state-dir``, and a
+restarted command goes on from the last saved chunk (SB3's ``load``; the RNG and the env episode in progress
+restart there, so a resumed run is a valid run, not the bytes of an uninterrupted one). Finished runs are skipped.
+
+    python benchmarks/analysis/sac_fused_parity.py [--env button-press-topdown] [--seeds 0 1 2]
+        [--steps 300000] [--every 10000] [--window 10] [--updates sb3 fused] [--csv PATH] [--state-dir DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch as th
+
+RESULTS = Path(__file__).resolve().parents[1] / "results"
+FIELDS = ["update", "seed", "step", "episodes", "success_last_window", "success_all", "window", "wall_s"]
+
+
+class _Successes:
+    """Per finished training episode: did it succeed at any step (MetaWorld's ``info['success']``)."""
+
+    def __init__(self) -> None:
+        self.done: list[bool] = []
+        self.current = False
+
+    def callback(self):
+        from stable_baselines3.common.callbacks import BaseCallback
+
+        owner = self
+
+        class Track(BaseCallback):
+            def _on_step(self) -> bool:
+                for info, done in zip(self.locals["infos"], self.locals["dones"], strict=True):
+                    owner.current |= bool(info.get("success", info.get("is_success", False)))
+                    if done:
+                        owner.done.append(owner.current)
+                        owner.current = False
+                return True
+
+        return Track()
+
+
+def _read_rows(path: Path) -> list[dict[str, str]]:
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _append_row(path: Path, row: dict) -> None:
+    new = not path.exists()
+    with open(path, "a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=FIELDS)
+        if new:
+            w.writeheader()
+        w.writerow(row)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def run_one(env_name: str, update: str, seed: int, steps: int, every: int, window: int, csv_path: Path,
+            state_dir: Path) -> None:  # fmt: skip
+    from stable_baselines3 import SAC as SB3SAC
+
+    from sb3_pref.algos.sac import SAC as FusedSAC
+    from sb3_pref.envs import make_env
+
+    cls = FusedSAC if update == "fused" else SB3SAC
+    run_dir = state_dir / f"{update}-s{seed}"
+    done_rows = [r for r in _read_rows(csv_path) if r["update"] == update and int(r["seed"]) == seed]
+    start = max((int(r["step"]) for r in done_rows), default=0)
+    if start >= steps:
+        print(f"{update} seed {seed}: done ({start} steps)")
+        return
+    env = make_env(env_name, seed=seed)
+    tracker = _Successes()
+    model_zip, buffer_pkl, meta_json = run_dir / "model.zip", run_dir / "buffer.pkl", run_dir / "successes.json"
+    if start > 0 and model_zip.exists():
+        model = cls.load(model_zip, env=env, device="cpu")
+        model.load_replay_buffer(buffer_pkl)
+        tracker.done = json.loads(meta_json.read_text())["done"]
+        if model.num_timesteps != start:
+            sys.exit(f"{run_dir}: the saved model is at step {model.num_timesteps}, the CSV at {start}; "
+                     f"remove one of them to go on")  # fmt: skip
+        print(f"{update} seed {seed}: resuming at step {start}")
+    else:
+        start = 0
+        model = cls("MlpPolicy", env, seed=seed, verbose=0, device="cpu",
+                    learning_starts=min(1000, max(1, steps // 10)), buffer_size=max(steps, 1))  # fmt: skip
+    t0 = time.perf_counter()
+    step = start
+    while step < steps:
+        chunk = min(every, steps - step)
+        model.learn(chunk, callback=tracker.callback(), reset_num_timesteps=False)
+        step = model.num_timesteps
+        run_dir.mkdir(parents=True, exist_ok=True)
+        model.save(model_zip)
+        model.save_replay_buffer(buffer_pkl)
+        meta_json.write_text(json.dumps({"done": tracker.done}))
+        last = tracker.done[-window:]
+        row = {"update": update, "seed": seed, "step": step, "episodes": len(tracker.done),
+               "success_last_window": round(float(np.mean(last)), 4) if last else "",
+               "success_all": round(float(np.mean(tracker.done)), 4) if tracker.done else "",
+               "window": window, "wall_s": round(time.perf_counter() - t0, 1)}  # fmt: skip
+        _append_row(csv_path, row)
+        print(f"{update} seed {seed}: step {step}, {row['episodes']} episodes, success (last {window}) "
+              f"{row['success_last_window']}, {row['wall_s']} s")  # fmt: skip
+    env.close()
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--env", default="button-press-topdown")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--steps", type=int, default=300_000)
+    p.add_argument("--every", type=int, default=10_000, help="env steps between CSV rows and checkpoints")
+    p.add_argument("--window", type=int, default=10, help="finished episodes the success fraction looks at")
+    p.add_argument("--updates", nargs="+", choices=("sb3", "fused"), default=["sb3", "fused"])
+    p.add_argument("--csv", type=Path, default=RESULTS / "sac_fused_parity.csv")
+    p.add_argument("--state-dir", type=Path, default=None, help="checkpoints (default: beside --csv, <csv>.state)")
+    args = p.parse_args()
+    for name in ("steps", "every", "window"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name} must be >= 1, got {getattr(args, name)}")
+    if args.csv.exists() and _read_rows(args.csv) and list(_read_rows(args.csv)[0]) != FIELDS:
+        p.error(f"{args.csv} has other columns than {FIELDS}; pass another --csv")
+    state_dir = args.state_dir or args.csv.with_name(args.csv.stem + ".state")
+    args.csv.parent.mkdir(parents=True, exist_ok=True)
+    th.set_num_threads(1)  # collect.py's count: the runs are the seeds' on any machine
+    for seed in args.seeds:
+        for update in args.updates:
+            run_one(args.env, update, seed, args.steps, args.every, args.window, args.csv, state_dir)
+
+
+if __name__ == "__main__":
+    main()
