@@ -252,8 +252,7 @@ class FusedSACUpdate:
         self.g_q = [layout.critic_block(i, grad=True) for i in range(n_hidden + 1)]
         self.d_q = buf(n, 1, b)
         self.d_h_q = [buf(n, b, w) for w in dq[1:-1]]
-        self.d_qpi = buf(n, 1, b)
-        self.d_act = buf(n, b, a)
+        self.d_act = buf(b, a)
 
     @staticmethod
     def _forward(acts: tuple, weights: list[th.Tensor]) -> None:
@@ -355,20 +354,27 @@ class FusedSACUpdate:
         xp[:, :, d:-1] = a_pi.T
         self._forward(self.q_pi, self.w_q)
         q_pi = self.q_pi[3][:, 0]
-        if n > 1:
-            q_min, k_min = q_pi.min(0)
-            self.d_qpi.zero_()
-            self.d_qpi[:, 0].scatter_(0, k_min[None], -inv_b)
-        else:
-            q_min = q_pi[0]
-            self.d_qpi.fill_(-inv_b)
+        q_min, k_min = q_pi.min(0) if n > 1 else (q_pi[0], None)
         losses[3].add_((log_prob_pi * ent_coef).sub_(q_min).sum(), alpha=inv_b)
-        # dL/da through the critics (this loss does not train their weights: no weight gradients)
+        # dL/da = -(1 / B) dQ_k/da for the critic k that is the minimum at that sample: each sample goes back
+        # through that critic only (its rows gathered), to the action only (this loss does not train the critics)
         _, _, hidden, _ = self.q_pi
-        grad = self._output_backward(self.d_qpi, self.w_q[-1], hidden[-1], self.d_h_q[-1])
-        grad = self._backward(grad, self.w_q[:-1], [xp, *hidden[:-1]], self.d_h_q, None)
-        th.bmm(grad, self.w_q[0][:, d:-1, :].transpose(1, 2), out=self.d_act)
-        d_a = (self.d_act.sum(0) if n > 1 else self.d_act[0]).T
+        d_a = self.d_act
+        for k in range(n):
+            rows = None if n == 1 else (k_min == k).nonzero()[:, 0]
+            if rows is not None and rows.numel() == 0:
+                continue
+            hs = [h[k] if rows is None else h[k].index_select(0, rows) for h in hidden]
+            grad = th.ops.aten.threshold_backward(self.w_q[-1][k, :, :-1].mul(-inv_b).expand(len(hs[-1]), -1),
+                                                   hs[-1][:, :-1], 0.0)  # fmt: skip
+            for i in range(len(hs) - 1, 0, -1):
+                grad = th.ops.aten.threshold_backward(grad.mm(self.w_q[i][k, :-1, :].T), hs[i - 1][:, :-1], 0.0)
+            d_a_k = grad.mm(self.w_q[0][k, d:-1, :].T)
+            if rows is None:
+                d_a.copy_(d_a_k)
+            else:
+                d_a.index_copy_(0, rows, d_a_k)
+        d_a = d_a.T
         # dL/du = dL/da (1 - a^2) + (alpha / B) 2 a (1 - a^2) / (1 - a^2 + epsilon)  (the squash correction)
         om = one_m_a2[:, :b]
         g_u = (a_pi * om).div_(om + self.epsilon).mul_(ent_coef * (2.0 * inv_b)).addcmul_(d_a, om)
