@@ -4,8 +4,9 @@ MetaWorld sizes and collect.py's SAC setting: obs 39, act 4, SB3 SAC defaults (n
 2 critics, ent_coef 'auto', tau 0.005, gradient_steps 1). Both models start from the same weights and a replay
 buffer of random transitions; each round times ``--steps`` calls of ``train(1, 256)`` (what ``learn`` calls every
 env step) on SB3's model, then on the fused one, so load from other processes hits both alike. Prints the
-median ms per update of each, the ratio SB3 / fused per round (median, min, max), the CPU and the load average,
-and writes one row per round to ``--csv``.
+median ms per update of each (wall, and this process's CPU time, which a shared machine's other processes
+inflate less), the ratios SB3 / fused per round (median, min, max), the CPU and the load average, and writes one
+row per round to ``--csv``.
 
     python benchmarks/speed/sac_update.py [--threads 1] [--rounds 15] [--steps 20] [--csv PATH]
 """
@@ -66,11 +67,12 @@ def cpu_name() -> str:
     return platform.processor() or "unknown"
 
 
-def time_steps(model, steps: int, batch_size: int) -> float:
-    t0 = time.perf_counter()
+def time_steps(model, steps: int, batch_size: int) -> tuple[float, float]:
+    """Wall and CPU (this process's) seconds per ``train(1, batch_size)`` call."""
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(steps):
         model.train(1, batch_size)
-    return (time.perf_counter() - t0) / steps
+    return (time.perf_counter() - t0) / steps, (time.process_time() - c0) / steps
 
 
 def main() -> None:
@@ -96,19 +98,25 @@ def main() -> None:
     rows = []
     for r in range(args.rounds):
         t = {name: time_steps(model, args.steps, args.batch_size) for name, model in models.items()}
-        rows.append({"round": r, "sb3_ms": 1e3 * t["sb3"], "fused_ms": 1e3 * t["fused"], "ratio": t["sb3"] / t["fused"]})
+        rows.append({"round": r, "sb3_ms": 1e3 * t["sb3"][0], "fused_ms": 1e3 * t["fused"][0],
+                     "ratio": t["sb3"][0] / t["fused"][0], "sb3_cpu_ms": 1e3 * t["sb3"][1],
+                     "fused_cpu_ms": 1e3 * t["fused"][1], "cpu_ratio": t["sb3"][1] / t["fused"][1]})  # fmt: skip
     load_after = os.getloadavg()
     cpu = cpu_name()
     ratios = np.array([row["ratio"] for row in rows])
+    cpu_ratios = np.array([row["cpu_ratio"] for row in rows])
     print(f"CPU: {cpu}; torch threads {args.threads}; load average before {load_before[0]:.2f}, "
           f"after {load_after[0]:.2f} (1 min); {args.rounds} rounds x {args.steps} updates, batch {args.batch_size}")  # fmt: skip
-    print(f"SB3 SAC.train   : {np.median([r['sb3_ms'] for r in rows]):.2f} ms/update (median over rounds)")
-    print(f"fused SAC.train : {np.median([r['fused_ms'] for r in rows]):.2f} ms/update")
-    print(f"ratio SB3 / fused: {np.median(ratios):.2f}x median (min {ratios.min():.2f}, max {ratios.max():.2f})")
+    for name, label in (("sb3", "SB3 SAC.train  "), ("fused", "fused SAC.train")):
+        print(f"{label}: {np.median([r[name + '_ms'] for r in rows]):.2f} ms/update wall, "
+              f"{np.median([r[name + '_cpu_ms'] for r in rows]):.2f} ms CPU (medians over rounds)")  # fmt: skip
+    print(f"ratio SB3 / fused, wall: {np.median(ratios):.2f}x median (min {ratios.min():.2f}, max {ratios.max():.2f})")
+    print(f"ratio SB3 / fused, CPU : {np.median(cpu_ratios):.2f}x median (min {cpu_ratios.min():.2f}, "
+          f"max {cpu_ratios.max():.2f})")  # fmt: skip
     args.csv.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.csv.with_name(args.csv.name + ".tmp")
     with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=["round", "sb3_ms", "fused_ms", "ratio", "threads", "batch_size", "cpu",
+        w = csv.DictWriter(f, fieldnames=["round", "sb3_ms", "fused_ms", "ratio", "sb3_cpu_ms", "fused_cpu_ms", "cpu_ratio", "threads", "batch_size", "cpu",
                                           "load_before", "load_after"])  # fmt: skip
         w.writeheader()
         for row in rows:

@@ -162,6 +162,8 @@ class AdamStep:
         self.optimizer, self.params, self.data, self.grad = optimizer, params, data, grad
         self.exp_avg, self.exp_avg_sq = th.zeros_like(data), th.zeros_like(data)
         self.steps: list[th.Tensor] = []
+        self._views: list[tuple[th.Tensor, th.Tensor]] = []
+        self._state: dict | None = None
 
     def _view(self, flat: th.Tensor, p: th.Tensor) -> th.Tensor:
         return flat.as_strided(p.shape, p.stride(), flat.storage_offset() + p.storage_offset() - self.data.storage_offset())
@@ -170,6 +172,10 @@ class AdamStep:
         """Point the optimizer's state at the flat moments (copying in any it holds, e.g. after
         ``load_state_dict``); call once per ``train()``."""
         state = self.optimizer.state
+        if state is self._state and all(state[p].get("exp_avg") is m and state[p].get("exp_avg_sq") is v
+                                        for p, (m, v) in zip(self.params[:1], self._views, strict=False)):  # fmt: skip
+            return  # as the last call left it (load_state_dict makes a new state dict)
+        self._state, self._views = state, []
         for p in self.params:
             st = state[p]
             if "step" not in st:
@@ -181,6 +187,7 @@ class AdamStep:
                 elif held.data_ptr() != view.data_ptr() or held.stride() != view.stride():
                     view.copy_(held)
                 st[key] = view
+            self._views.append((st["exp_avg"], st["exp_avg_sq"]))
         self.steps = [state[p]["step"] for p in self.params]
         if len({float(s) for s in self.steps}) != 1:
             raise RuntimeError(f"the parameters of {type(self.optimizer).__name__} hold different step counts")
@@ -247,6 +254,11 @@ class FusedSACUpdate:
                     [_with_ones(members, b, w + 1, like=like) for w in dq[1:-1]], buf(members, 1, b))  # fmt: skip
 
         self.q_target, self.q_online, self.q_pi = acts(n), acts(n), acts(n)
+        # where each forward's inputs go: (obs or next_obs part, action part) of the first layer's input
+        self.in_target = (self.q_target[0][:, :, :d], self.q_target[0][:, :, d:-1])
+        self.in_online = (self.q_online[0][:, :, :d], self.q_online[0][:, :, d:-1])
+        self.in_pi = (self.q_pi[0][:, :, :d], self.q_pi[0][:, :, d:-1])
+        self.in_actor = (self.x_pi[:b, :d], self.x_pi[b:, :d])
         self.w_q = [layout.critic_block(i) for i in range(n_hidden + 1)]
         self.w_q_target = [layout.critic_block(i, target=True) for i in range(n_hidden + 1)]
         self.g_q = [layout.critic_block(i, grad=True) for i in range(n_hidden + 1)]
@@ -297,8 +309,8 @@ class FusedSACUpdate:
         inv_b = 1.0 / b
 
         # actor on [obs; next_obs]; u = mean + std * eps, a = tanh(u); (act, 2 B) layout
-        self.x_pi[:b, :d].copy_(obs)
-        self.x_pi[b:, :d].copy_(next_obs)
+        self.in_actor[0].copy_(obs)
+        self.in_actor[1].copy_(next_obs)
         x_pi = (self.x_pi, self.pre_pi, self.h_pi, self.heads_out)
         self._forward(x_pi, [*self.w_pi, self.heads])
         mean, log_std_raw = self.heads_out[:a], self.heads_out[a:]
@@ -327,11 +339,10 @@ class FusedSACUpdate:
         losses[0].add_(ent_coef.view(-1)[0])
 
         # critics: y = r + (1 - done) gamma (min_k Q_target_k(s', a') - alpha log_prob(a' | s'))
-        xt, xo = self.q_target[0], self.q_online[0]
-        xt[:, :, :d] = next_obs
-        xt[:, :, d:-1] = act[:, b:].T
-        xo[:, :, :d] = obs
-        xo[:, :, d:-1] = actions
+        self.in_target[0].copy_(next_obs)
+        self.in_target[1].copy_(act[:, b:].T)
+        self.in_online[0].copy_(obs)
+        self.in_online[1].copy_(actions)
         self._forward(self.q_target, self.w_q_target)
         self._forward(self.q_online, self.w_q)
         q_t = self.q_target[3][:, 0]
@@ -349,9 +360,8 @@ class FusedSACUpdate:
 
         # actor: L = mean(alpha log_prob(a | s) - min_k Q_k(s, a)), a = tanh(mean + std eps), critics updated
         a_pi = act[:, :b]
-        xp = self.q_pi[0]
-        xp[:, :, :d] = obs
-        xp[:, :, d:-1] = a_pi.T
+        self.in_pi[0].copy_(obs)
+        self.in_pi[1].copy_(a_pi.T)
         self._forward(self.q_pi, self.w_q)
         q_pi = self.q_pi[3][:, 0]
         q_min, k_min = q_pi.min(0) if n > 1 else (q_pi[0], None)

@@ -92,19 +92,21 @@ class SAC(_SB3SAC):
             if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
                 grad = th.zeros_like(self.log_ent_coef.detach())
                 ent = (grad, AdamStep(self.ent_coef_optimizer, [self.log_ent_coef], self.log_ent_coef.detach(), grad))
-            self._fused = (layout, update, actor_step, critic_step, ent)
+            modules = [self.policy, *self.actor.modules(), *self.critic.modules()]
+            self._fused = (layout, update, actor_step, critic_step, ent, modules)
         return self._fused
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         if not self.fused_update or self._fused_reason is not None:
             return super().train(gradient_steps, batch_size)
-        self.policy.set_training_mode(True)
+        layout, update, actor_step, critic_step, ent, modules = self._fused_state(batch_size)
+        for module in modules:  # SACPolicy.set_training_mode(True) without its recursion (no module reads it)
+            module.__dict__["training"] = True
         optimizers = [self.actor.optimizer, self.critic.optimizer]
         if self.ent_coef_optimizer is not None:
             optimizers += [self.ent_coef_optimizer]
         self._update_learning_rate(optimizers)
 
-        layout, update, actor_step, critic_step, ent = self._fused_state(batch_size)
         steps = [actor_step, critic_step] + ([ent[1]] if ent is not None else [])
         for step in steps:
             step.refresh()
