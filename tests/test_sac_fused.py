@@ -77,7 +77,8 @@ def test_fused_losses_and_weights_match_sb3(kw, one_thread):
         assert th.equal(value, w0[key]), key
     for k in range(6):
         losses_ref, losses_fused = _train(ref, k, gradient_steps=2), _train(fused, k, gradient_steps=2)
-        assert losses_ref.keys() == losses_fused.keys() and len(losses_ref) == (3 if "ent_coef" in kw and kw["ent_coef"] == 0.2 else 4)
+        assert losses_ref.keys() == losses_fused.keys()
+        assert len(losses_ref) == (3 if kw.get("ent_coef") == 0.2 else 4)  # no ent_coef_loss for a fixed one
         for key, value in losses_ref.items():
             assert losses_fused[key] == pytest.approx(value, rel=1e-5, abs=1e-6), (k, key)
     assert fused._n_updates == ref._n_updates == 12
@@ -170,7 +171,8 @@ def test_unsupported_models_train_with_sb3s_update(one_thread):
     assert fused_unsupported_reason(model) == "gSDE (use_sde=True)"
     before = _weights(model)
     _train(model, 0)
-    assert model._fused is None and not th.equal(_weights(model)["actor.latent_pi.0.weight"], before["actor.latent_pi.0.weight"])
+    key = "actor.latent_pi.0.weight"
+    assert model._fused is None and not th.equal(_weights(model)[key], before[key])
     model = _model(SAC, policy_kwargs={"net_arch": [16], "activation_fn": th.nn.Tanh})
     assert fused_unsupported_reason(model) == "actor net_arch (non-empty Linear/ReLU layers are fused)"
 

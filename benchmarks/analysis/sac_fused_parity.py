@@ -5,12 +5,14 @@ steps // 10), buffer = steps, 1 torch thread) on a MetaWorld task with its groun
 ``train()`` (``sb3``) and once with the fused update (``fused``, sb3_pref.algos.sac.SAC), for each seed. Every
 ``--every`` env steps a row goes to ``--csv``: the update, the seed, the step, the finished training episodes,
 the success fraction of the last ``--window`` of them (what ``collect --until-success`` stops on) and of all of
-them, and ``wall_s``, the seconds since this invocation took the run up. The two updates agree to fp32 rounding per step (tests/test_sac_fused.py), so their runs part after a
-while like two thread counts would; the question is whether success-vs-steps agrees within the seed spread.
+them, and ``wall_s``, the seconds since this invocation took the run up. The two updates agree to fp32 rounding
+per step (tests/test_sac_fused.py), so their runs part after a while, as two thread counts' would; the question
+is whether success against steps agrees within the spread over seeds.
 
-Resumable: after every ``--every`` steps each run saves its model and replay buffer under ``--state-dir``, and a
-restarted command goes on from the last saved chunk (SB3's ``load``; the RNG and the env episode in progress
-restart there, so a resumed run is a valid run, not the bytes of an uninterrupted one). Finished runs are skipped.
+Resumable: after every ``--every`` steps each run saves its model and replay buffer under ``--state-dir`` (a
+kill at any point leaves a whole checkpoint), and a restarted command goes on from the last one (SB3's ``load``;
+the RNG and the env episode in progress restart there, so a resumed run is a valid run, not the bytes of an
+uninterrupted one). Finished runs are skipped.
 
     python benchmarks/analysis/sac_fused_parity.py [--env button-press-topdown] [--seeds 0 1 2]
         [--steps 300000] [--every 10000] [--window 10] [--updates sb3 fused] [--csv PATH] [--state-dir DIR]
@@ -22,6 +24,7 @@ import argparse
 import csv
 import json
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -75,6 +78,29 @@ def _append_row(path: Path, row: dict) -> None:
         os.fsync(f.fileno())
 
 
+def _row(update: str, seed: int, step: int, done: list[bool], window: int, wall: float | str) -> dict:
+    last = done[-window:]
+    return {"update": update, "seed": seed, "step": step, "episodes": len(done),
+            "success_last_window": round(float(np.mean(last)), 4) if last else "",
+            "success_all": round(float(np.mean(done)), 4) if done else "", "window": window, "wall_s": wall}  # fmt: skip
+
+
+def _save_chunk(run_dir: Path, model, done: list[bool]) -> None:
+    """The model, its replay buffer and the episode successes in ``chunk-<step>/``, then ``latest`` (written to a
+    temporary name and renamed) names it: a kill at any point leaves the previous chunk as the one to resume."""
+    chunk = run_dir / f"chunk-{model.num_timesteps}"
+    chunk.mkdir(parents=True, exist_ok=True)
+    model.save(chunk / "model.zip")
+    model.save_replay_buffer(chunk / "buffer.pkl")
+    (chunk / "successes.json").write_text(json.dumps({"done": done}))
+    tmp = run_dir / "latest.tmp"
+    tmp.write_text(chunk.name)
+    os.replace(tmp, run_dir / "latest")
+    for old in run_dir.glob("chunk-*"):
+        if old != chunk:
+            shutil.rmtree(old)
+
+
 def run_one(env_name: str, update: str, seed: int, steps: int, every: int, window: int, csv_path: Path,
             state_dir: Path) -> None:  # fmt: skip
     from stable_baselines3 import SAC as SB3SAC
@@ -85,42 +111,36 @@ def run_one(env_name: str, update: str, seed: int, steps: int, every: int, windo
     cls = FusedSAC if update == "fused" else SB3SAC
     run_dir = state_dir / f"{update}-s{seed}"
     done_rows = [r for r in _read_rows(csv_path) if r["update"] == update and int(r["seed"]) == seed]
-    start = max((int(r["step"]) for r in done_rows), default=0)
-    if start >= steps:
-        print(f"{update} seed {seed}: done ({start} steps)")
+    logged = max((int(r["step"]) for r in done_rows), default=0)
+    if logged >= steps:
+        print(f"{update} seed {seed}: done ({logged} steps)")
         return
     env = make_env(env_name, seed=seed)
     tracker = _Successes()
-    model_zip, buffer_pkl, meta_json = run_dir / "model.zip", run_dir / "buffer.pkl", run_dir / "successes.json"
-    if start > 0 and model_zip.exists():
-        model = cls.load(model_zip, env=env, device="cpu")
-        model.load_replay_buffer(buffer_pkl)
-        tracker.done = json.loads(meta_json.read_text())["done"]
-        if model.num_timesteps != start:
-            sys.exit(f"{run_dir}: the saved model is at step {model.num_timesteps}, the CSV at {start}; "
-                     f"remove one of them to go on")  # fmt: skip
-        print(f"{update} seed {seed}: resuming at step {start}")
+    latest = run_dir / "latest"
+    if latest.exists():
+        chunk = run_dir / latest.read_text().strip()
+        model = cls.load(chunk / "model.zip", env=env, device="cpu")
+        model.load_replay_buffer(chunk / "buffer.pkl")
+        tracker.done = json.loads((chunk / "successes.json").read_text())["done"]
+        if model.num_timesteps < logged:
+            sys.exit(f"{chunk}: the saved run is at step {model.num_timesteps}, {csv_path} at {logged}; remove the "
+                     f"run's rows or {run_dir} to go on")  # fmt: skip
+        if model.num_timesteps > logged:  # killed between the checkpoint and its row
+            _append_row(csv_path, _row(update, seed, model.num_timesteps, tracker.done, window, ""))
+        print(f"{update} seed {seed}: resuming at step {model.num_timesteps}")
     else:
-        start = 0
+        if logged:
+            sys.exit(f"{csv_path} has rows of {update} seed {seed} but {run_dir} holds no checkpoint; remove them")
         model = cls("MlpPolicy", env, seed=seed, verbose=0, device="cpu",
                     learning_starts=min(1000, max(1, steps // 10)), buffer_size=max(steps, 1))  # fmt: skip
     t0 = time.perf_counter()
-    step = start
-    while step < steps:
-        chunk = min(every, steps - step)
-        model.learn(chunk, callback=tracker.callback(), reset_num_timesteps=False)
-        step = model.num_timesteps
-        run_dir.mkdir(parents=True, exist_ok=True)
-        model.save(model_zip)
-        model.save_replay_buffer(buffer_pkl)
-        meta_json.write_text(json.dumps({"done": tracker.done}))
-        last = tracker.done[-window:]
-        row = {"update": update, "seed": seed, "step": step, "episodes": len(tracker.done),
-               "success_last_window": round(float(np.mean(last)), 4) if last else "",
-               "success_all": round(float(np.mean(tracker.done)), 4) if tracker.done else "",
-               "window": window, "wall_s": round(time.perf_counter() - t0, 1)}  # fmt: skip
+    while model.num_timesteps < steps:
+        model.learn(min(every, steps - model.num_timesteps), callback=tracker.callback(), reset_num_timesteps=False)
+        _save_chunk(run_dir, model, tracker.done)
+        row = _row(update, seed, model.num_timesteps, tracker.done, window, round(time.perf_counter() - t0, 1))
         _append_row(csv_path, row)
-        print(f"{update} seed {seed}: step {step}, {row['episodes']} episodes, success (last {window}) "
+        print(f"{update} seed {seed}: step {row['step']}, {row['episodes']} episodes, success (last {window}) "
               f"{row['success_last_window']}, {row['wall_s']} s")  # fmt: skip
     env.close()
 

@@ -106,7 +106,8 @@ def main() -> None:
     ratios = np.array([row["ratio"] for row in rows])
     cpu_ratios = np.array([row["cpu_ratio"] for row in rows])
     print(f"CPU: {cpu}; torch threads {args.threads}; load average before {load_before[0]:.2f}, "
-          f"after {load_after[0]:.2f} (1 min); {args.rounds} rounds x {args.steps} updates, batch {args.batch_size}")  # fmt: skip
+          f"after {load_after[0]:.2f} (1 min); {args.rounds} rounds x {args.steps} updates, "
+          f"batch {args.batch_size}")  # fmt: skip
     for name, label in (("sb3", "SB3 SAC.train  "), ("fused", "fused SAC.train")):
         print(f"{label}: {np.median([r[name + '_ms'] for r in rows]):.2f} ms/update wall, "
               f"{np.median([r[name + '_cpu_ms'] for r in rows]):.2f} ms CPU (medians over rounds)")  # fmt: skip
@@ -116,7 +117,8 @@ def main() -> None:
     args.csv.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.csv.with_name(args.csv.name + ".tmp")
     with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=["round", "sb3_ms", "fused_ms", "ratio", "sb3_cpu_ms", "fused_cpu_ms", "cpu_ratio", "threads", "batch_size", "cpu",
+        w = csv.DictWriter(f, fieldnames=["round", "sb3_ms", "fused_ms", "ratio", "sb3_cpu_ms", "fused_cpu_ms", "cpu_ratio",
+                                          "threads", "batch_size", "cpu",
                                           "load_before", "load_after"])  # fmt: skip
         w.writeheader()
         for row in rows:

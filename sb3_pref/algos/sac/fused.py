@@ -305,7 +305,7 @@ class FusedSACUpdate:
                  target_entropy: float, ent_coef_grad: th.Tensor | None, ent_coef_step, critic_step, actor_step,
                  losses: th.Tensor) -> None:  # fmt: skip
         """One gradient step; adds (ent_coef, ent_coef_loss, critic_loss, actor_loss) to ``losses``."""
-        lay, b, n, d, a = self.layout, self.batch_size, self.layout.n_critics, self.layout.obs_dim, self.layout.act_dim
+        b, n, d, a = self.batch_size, self.layout.n_critics, self.layout.obs_dim, self.layout.act_dim
         inv_b = 1.0 / b
 
         # actor on [obs; next_obs]; u = mean + std * eps, a = tanh(u); (act, 2 B) layout

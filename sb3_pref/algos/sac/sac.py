@@ -25,6 +25,8 @@ def fused_unsupported_reason(model: _SB3SAC) -> str | None:
     actor, critic = policy.actor, policy.critic
     if model.use_sde:
         return "gSDE (use_sde=True)"
+    if model.device.type != "cpu":
+        return f"device {model.device} (the fused update is written and tested for the CPU)"
     if not isinstance(model.observation_space, spaces.Box) or is_image_space(model.observation_space):
         return f"observation space {model.observation_space} (a flat, non-image Box is fused)"
     if type(actor) is not Actor or not hasattr(actor, "log_std") or not isinstance(actor.log_std, th.nn.Linear):
