@@ -741,8 +741,8 @@ def collect_dataset(
         concatenated in seed order as LiRE's files hold 3 runs; ``force`` rewrites the output, not the cached runs)
         and ``torch_threads`` (SAC's torch threads, default 1: the buffer depends on the thread count, so a fixed
         count makes it the seed's on any machine; restored afterwards; None keeps the caller's) and ``sac_update``
-        (``"fused"``, the default: ``sb3_pref.algos.sac.SAC``, SB3's SAC with its gradient step fused, about 2.5x
-        faster per update; ``"sb3"``: SB3's own ``train()``, the datasets, cache names and bytes of before).
+        (``"fused"``, the default: ``sb3_pref.algos.sac.SAC``, SB3's SAC with its gradient step fused, about 1.6x
+        faster per update on our shared CPU; ``"sb3"``: SB3's own ``train()``, the datasets, cache names and bytes of before).
     """
     suite = env_suite(env_name)
     env_name_c = canonical_name(env_name)

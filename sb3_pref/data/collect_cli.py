@@ -52,8 +52,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     lire.add_argument(
         "--sac-update", choices=("fused", "sb3"), default=None,
-        help="SAC's gradient step: fused (default; sb3_pref.algos.sac, same losses, ~2.5x faster) or sb3 (SB3's own "
-        "train(): the datasets and cache names of before)",
+        help="SAC's gradient step: fused (default; sb3_pref.algos.sac, same losses, ~1.6x faster per update) or sb3 "
+        "(SB3's own train(): the datasets and cache names of before)",
     )  # fmt: skip
     parser.add_argument(
         "--trust-pickle", action="store_true",

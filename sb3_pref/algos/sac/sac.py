@@ -1,4 +1,4 @@
-"""SB3's SAC with its gradient step fused (fused.py): same losses and updates, about 2.5x less time per update.
+"""SB3's SAC with its gradient step fused (fused.py): same losses and updates in less time (docs/datasets.md).
 
 ``SAC`` is ``stable_baselines3.SAC`` (same constructor, ``learn``, ``save``/``load``, logger keys) whose
 ``train()`` runs ``FusedSACUpdate`` when the model can be fused (``fused_unsupported_reason`` is None: an
