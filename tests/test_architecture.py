@@ -32,9 +32,9 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("reward", ("sb3_pref.reward",)),
     # make_env, MuJoCo state access, and the wrappers (LearnedRewardWrapper relabels with a reward model)
     ("envs", ("sb3_pref.envs",)),
-    # rolling policies out in environments to make datasets: data's collectors, above envs
-    ("collection", ("sb3_pref.data.collect",)),
     ("augment and algos", ("sb3_pref.augment", "sb3_pref.algos")),
+    # rolling policies out in environments to make datasets: above envs, and above algos for the fused SAC
+    ("collection", ("sb3_pref.data.collect",)),
     ("evaluation and label", ("sb3_pref.evaluation", "sb3_pref.label")),
     ("pipeline", ("sb3_pref.pipeline",)),
     # the experiment, its config sections, the search, enjoy, the benchmark

@@ -128,7 +128,9 @@ def collect_dataset(
         SAC runs, seeds ``seed``, ``seed + 1``, ..., each of ``n_steps`` and cached on its own, their buffers
         concatenated in seed order as LiRE's files hold 3 runs; ``force`` rewrites the output, not the cached runs)
         and ``torch_threads`` (SAC's torch threads, default 1: the buffer depends on the thread count, so a fixed
-        count makes it the seed's on any machine; restored afterwards; None keeps the caller's).
+        count makes it the seed's on any machine; restored afterwards; None keeps the caller's) and ``sac_update``
+        (``"fused"``, the default: ``sb3_pref.algos.sac.SAC``, SB3's SAC with its gradient step fused, about 1.6x
+        faster per update on our shared CPU; ``"sb3"``: SB3's own ``train()``, the datasets, cache names and bytes of before).
     """
     suite = env_suite(env_name)
     env_name_c = canonical_name(env_name)
@@ -150,6 +152,7 @@ def collect_dataset(
         for k, v in {
             **kw,
             "runs": runs if runs > 1 else None,
+            "sac_update": kw.get("sac_update", "fused") if source == "sac" and kw.get("sac_update") != "sb3" else None,
             "env_kwargs": env_kwargs,
             "policy": None if policy_key == "random" else policy_key,
             "deterministic": deterministic if source == "policy" else None,

@@ -12,12 +12,14 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from sb3_pref.algos.sac import SAC as FusedSAC
 from sb3_pref.data.collect.rollouts import Policy, _episode_steps, _progress_bar, _Recorder, rollout
 from sb3_pref.envs.make import canonical_name, env_suite
 from sb3_pref.utils import DataError
 
 
 SOURCES = ("scripted", "sac", "policy")
+SAC_UPDATES = ("fused", "sb3")  # source "sac": the fused SAC update (sb3_pref.algos.sac) or SB3's own train()
 
 # Default sizes (see docs/datasets.md for why).
 DEFAULT_EPISODES = {"scripted": 300, "policy": 100}
@@ -152,7 +154,10 @@ def _collect_sac(
     window = kw.pop("success_window", 10)
     keep_last = kw.pop("keep_last", None)
     threads = kw.pop("torch_threads", 1)
+    update = kw.pop("sac_update", "fused")
     _no_unknown(kw, "sac")
+    if update not in SAC_UPDATES:
+        raise DataError(f"unknown SAC update {update!r}; expected one of {SAC_UPDATES}", field="sac_update")
     if until_success is not None and not (isinstance(until_success, (int, float)) and 0.0 < until_success <= 1.0):
         raise DataError(f"must be a success fraction in (0, 1], got {until_success!r}", field="until_success")
     for name, value in (("success_window", window), ("keep_last", keep_last), ("torch_threads", threads)):
@@ -171,7 +176,9 @@ def _collect_sac(
     # Our own bar, not SB3's progress_bar=True (rich, which shows nothing when stderr is not a terminal).
     bar = _progress_bar(n_steps, f"sac {_env_id(env)}", progress, unit="step")
     try:
-        model = SAC("MlpPolicy", recorder, seed=seed, verbose=0, **sac_kw)
+        # FusedSAC: SB3's SAC with its gradient step fused (the same losses, held to SB3's by tests/test_sac_fused.py)
+        sac_cls = FusedSAC if update == "fused" else SAC
+        model = sac_cls("MlpPolicy", recorder, seed=seed, verbose=0, **sac_kw)
         callbacks = [_sac_progress_callback(bar, recorder)] if progress else []
         stop = None
         if until_success is not None:
@@ -184,6 +191,7 @@ def _collect_sac(
     params: dict[str, Any] = {
         "sac": {k: (v if isinstance(v, (int, float, str, bool)) or v is None else str(v)) for k, v in sac_kw.items()},
         "torch_threads": int(threads if threads is not None else threads_before),
+        **({"sac_update": update} if update != "sb3" else {}),  # "sb3": the params (and bytes) of before
     }
     episodes = recorder.finished_episodes()
     if stop is not None:
