@@ -222,7 +222,7 @@ def test_collect_uses_the_fused_update_by_default(data_root, one_thread, monkeyp
 
 
 def test_cli_sac_update_only_with_source_sac(data_root, capsys):
-    from sb3_pref.cli import main
+    from sb3_pref.commands.main import main
 
     assert main(["collect", "--env", "Pendulum-v1", "--source", "policy", "--episodes", "1", "--sac-update", "sb3"]) == 2
     err = capsys.readouterr().err

@@ -45,7 +45,7 @@ from sb3_pref.zoo.results import (
     run_row,
     to_markdown,
 )
-from sb3_pref.zoo.resume import RESUME_JSON
+from sb3_pref.zoo.resume import RESUME_JSON, trust_arguments
 from sb3_pref.zoo.run_folder import run_state
 from sb3_pref.zoo.stats import DEFAULT_REPS as DEFAULT_BOOTSTRAP_REPS
 
@@ -187,8 +187,6 @@ def run_job(job: Job, threads: int = 1) -> dict[str, Any]:
         argv = ["--resume", str(killed[-1])]
         if "--verbose" in job.argv[:-1]:
             argv += ["--verbose", job.argv[job.argv.index("--verbose") + 1]]
-        from sb3_pref.zoo.resume import trust_arguments
-
         argv += trust_arguments(job.argv)  # the job's own trust flags: a resume never takes them from resume.json
         _say(f"[benchmark] {killed[-1]} was killed; resuming it")
     else:
