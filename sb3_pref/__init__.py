@@ -1,7 +1,9 @@
 """sb3-pref: offline preference-based RL for Stable-Baselines3.
 
 Public names are imported lazily so that ``import sb3_pref`` stays cheap (torch and the
-simulators load only when a name that needs them is first used).
+simulators load only when a name that needs them is first used). Importing registers the
+``sb3_pref/<task>-v0`` gymnasium ids (``gym.make("sb3_pref/point-reach-v0")``, ``gym.register_envs(sb3_pref)``);
+that imports gymnasium, not a simulator.
 """
 
 from __future__ import annotations
@@ -46,3 +48,7 @@ def __getattr__(name: str) -> Any:
 
 def __dir__() -> list[str]:
     return sorted(set(globals()) | set(_EXPORTS))
+
+
+# Register the gymnasium ids (string entry points: no simulator is imported until an env is made).
+importlib.import_module("sb3_pref.envs")

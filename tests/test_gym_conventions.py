@@ -185,12 +185,69 @@ def test_every_wrapper_records_its_constructor_arguments():
 
 
 def test_import_stays_cheap():
-    """``import sb3_pref`` does not import sb3_pref.envs; ``import sb3_pref.envs`` registers without simulators."""
+    """``import sb3_pref`` registers our ids (gymnasium is imported) without importing a simulator or torch."""
     code = (
-        "import sys, sb3_pref; assert 'sb3_pref.envs' not in sys.modules and 'gymnasium' not in sys.modules\n"
-        "import gymnasium as gym, sb3_pref.envs\n"
+        "import sys, sb3_pref, gymnasium as gym\n"
         "assert 'sb3_pref/box-close-v0' in gym.registry and 'sb3_pref/walker-walk-v0' in gym.registry\n"
-        "heavy = [m for m in ('metaworld', 'dm_control', 'mujoco', 'shimmy', 'torch') if m in sys.modules]\n"
+        "assert 'sb3_pref/point-reach-v0' in gym.registry\n"
+        "heavy = [m for m in ('metaworld', 'dm_control', 'mujoco', 'shimmy', 'torch', 'sb3_pref.envs.point') if m in sys.modules]\n"
         "assert not heavy, heavy\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+def _episode(env: gym.Env, seed: int) -> tuple[list[np.ndarray], bool, bool]:
+    """Observations of one episode with a fixed action sequence, and its last terminated/truncated flags."""
+    rng = np.random.default_rng(seed)
+    obs = [env.reset(seed=seed)[0]]
+    while True:
+        o, _, terminated, truncated, _ = env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+        obs.append(o)
+        if terminated or truncated:
+            return obs, terminated, truncated
+
+
+def test_gym_make_right_after_import_sb3_pref():
+    """In a fresh interpreter: ``import sb3_pref`` then ``gym.make`` (and ``gym.register_envs(sb3_pref)``); the spec
+    carries the episode length and there is one TimeLimit, outermost."""
+    code = (
+        "import gymnasium as gym, sb3_pref\n"
+        "gym.register_envs(sb3_pref)\n"
+        "env = gym.make('sb3_pref/box-close-v0')\n"
+        "env.reset(seed=0)\n"
+        "n = 0\n"
+        "while True:\n"
+        "    n += 1\n"
+        "    if any(env.step(env.action_space.sample())[2:4]): break\n"
+        "chain, e = [], env\n"
+        "while isinstance(e, gym.Wrapper): chain.append(type(e).__name__); e = e.env\n"
+        "print(env.spec.max_episode_steps, n, chain.count('TimeLimit'), chain[0])\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], check=True, timeout=120, capture_output=True, text=True)
+    assert out.stdout.split() == ["500", "500", "1", "TimeLimit"]
+
+
+@pytest.mark.parametrize(("name", "length"), [("point-reach", 50), ("box-close", 500)])
+def test_registered_spec_carries_the_episode_length(name, length):
+    assert gym.spec(f"sb3_pref/{name}-v0").max_episode_steps == length
+    ref = make_env(name, seed=4, **({"terminate_on_success": False} if name == "point-reach" else {}))
+    assert ref.spec.max_episode_steps == length
+    env = gym.make(ref.spec)
+    assert env.spec.max_episode_steps == length and env.spec.kwargs == ref.spec.kwargs
+    got, want = _episode(env, 4), _episode(ref, 4)
+    assert len(got[0]) == len(want[0]) == length + 1 and got[1:] == want[1:] == (False, True)
+    np.testing.assert_array_equal(np.stack(got[0]), np.stack(want[0]))
+    # A shorter limit: one TimeLimit of that length, spec and episodes alike.
+    short = make_env(name, seed=4, max_episode_steps=7)
+    assert short.spec.max_episode_steps == 7
+    again = gym.make(short.spec)
+    assert again.spec.max_episode_steps == 7
+    assert len(_episode(again, 1)[0]) == 8 and len(_episode(short, 1)[0]) == 8
+    wrappers, e = [], again
+    while isinstance(e, gym.Wrapper):
+        wrappers.append(type(e).__name__)
+        e = e.env
+    assert wrappers.count("TimeLimit") == 1 and wrappers[0] == "TimeLimit"
+    from sb3_pref.envs.point import MAX_EPISODE_STEPS
+
+    assert gym.spec("sb3_pref/point-reach-v0").max_episode_steps == MAX_EPISODE_STEPS

@@ -2,7 +2,7 @@
 
 Importing this package registers ``sb3_pref/<name>-v0`` gymnasium ids for ``point-reach`` and the paper's tasks
 (``gym.make("sb3_pref/box-close-v0")``; ``register_envs(all_tasks=True)`` registers every installed MetaWorld and
-DMControl task). Registering imports no simulator: ``import sb3_pref`` does not import this package at all.
+DMControl task). Registering imports no simulator; ``import sb3_pref`` imports this package, so it registers too.
 """
 
 from sb3_pref.envs.make import (

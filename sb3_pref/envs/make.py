@@ -56,9 +56,12 @@ Suite = Literal["metaworld", "dmc", "gym"]
 ObsOrder = Literal["dm_control", "alphabetical"]
 Goals = Literal["random", "mt1"]
 
-# Environments of our own: name -> (module, class); imported lazily and only if the module exists.
-# Each factory takes ``max_episode_steps`` (optional) and the env's own keyword arguments.
-_LOCAL_ENVS = {"point-reach": ("sb3_pref.envs.point", "make_point_env")}
+# Environments of our own: name -> (module, factory, env class); imported lazily and only if the module exists.
+# Each factory takes ``max_episode_steps`` (optional) and the env's own keyword arguments and applies the TimeLimit;
+# the class takes the env's own keyword arguments (the registered id's entry point uses it: gym.make adds the limit).
+_LOCAL_ENVS = {"point-reach": ("sb3_pref.envs.point", "make_point_env", "PointReach")}
+# Default episode length of each local env (sb3_pref.envs.point.MAX_EPISODE_STEPS), registered without importing it.
+_LOCAL_EPISODE_STEPS = {"point-reach": 50}
 # Optional packages that register gymnasium ids on import.
 _GYM_PLUGINS = ("shimmy", "gymnasium_robotics", "metaworld")
 
@@ -82,7 +85,7 @@ def _dmc_tasks() -> list[tuple[str, str]]:
     return list(suite.ALL_TASKS)
 
 
-def _local_env(name: str) -> tuple[str, str] | None:
+def _local_env(name: str) -> tuple[str, str, str] | None:
     spec = _LOCAL_ENVS.get(name)
     if spec is None or importlib.util.find_spec(spec[0]) is None:
         return None
@@ -312,39 +315,74 @@ class DMCAdapter(gym.Wrapper, RecordConstructorArgs):
 
 
 # ---------------------------------------------------------------------------------------------- make_env
-def _make_metaworld(name: str, seed: int | None, goals: Goals, max_episode_steps: int | None, **kwargs: Any) -> gym.Env:
+def _drop_time_limit(env: gym.Env) -> gym.Env:
+    """``env`` without the (first) ``TimeLimit`` in its wrapper chain: the wrapper above it wraps what it wrapped."""
+    outer: gym.Env | None = None
+    inner = env
+    while isinstance(inner, gym.Wrapper):
+        if isinstance(inner, gym.wrappers.TimeLimit):
+            if outer is None:
+                return inner.env
+            outer.env = inner.env  # type: ignore[attr-defined]
+            return env
+        outer, inner = inner, inner.env
+    return env
+
+
+def _make_metaworld(
+    name: str, seed: int | None, goals: Goals, max_episode_steps: int | None, time_limit: bool, **kwargs: Any
+) -> gym.Env:
     import metaworld
 
     gym.register_envs(metaworld)
     steps = METAWORLD_EPISODE_STEPS if max_episode_steps is None else int(max_episode_steps)
     if not 0 < steps <= METAWORLD_EPISODE_STEPS:
         raise ValueError(f"max_episode_steps must be in [1, {METAWORLD_EPISODE_STEPS}] for MetaWorld, got {steps}")
-    if steps != METAWORLD_EPISODE_STEPS:
+    if steps != METAWORLD_EPISODE_STEPS and time_limit:
         kwargs["max_episode_steps"] = steps
     env = gym.make("Meta-World/MT1", env_name=name + "-v3", seed=seed, disable_env_checker=True, **kwargs)
+    if not time_limit:
+        # MetaWorld's own TimeLimit(500) goes; the task still truncates itself at max_path_length (500).
+        env = _drop_time_limit(env)
     return SuccessInfo(MetaWorldAdapter(env, goals=goals))
 
 
-def _make_dmc(name: str, obs_order: ObsOrder, max_episode_steps: int | None, **kwargs: Any) -> gym.Env:
+def _make_dmc(name: str, obs_order: ObsOrder, max_episode_steps: int | None, time_limit: bool, **kwargs: Any) -> gym.Env:
     import shimmy
 
     gym.register_envs(shimmy)
     env = gym.make(f"dm_control/{name}-v0", disable_env_checker=True, **kwargs)
     env = DMCAdapter(env, obs_order=obs_order)
-    env = gym.wrappers.TimeLimit(env, DMC_EPISODE_STEPS if max_episode_steps is None else int(max_episode_steps))
+    if time_limit:
+        env = gym.wrappers.TimeLimit(env, DMC_EPISODE_STEPS if max_episode_steps is None else int(max_episode_steps))
     return SuccessInfo(env)
 
 
-def _make_gym(name: str, max_episode_steps: int | None, **kwargs: Any) -> gym.Env:
+def _make_gym(name: str, max_episode_steps: int | None, time_limit: bool, **kwargs: Any) -> gym.Env:
     local = _local_env(name)
     if local is not None:
-        factory: Callable[..., gym.Env] = getattr(importlib.import_module(local[0]), local[1])
-        if max_episode_steps is not None:
-            kwargs["max_episode_steps"] = int(max_episode_steps)
-        env = factory(**kwargs)
+        module = importlib.import_module(local[0])
+        if time_limit:
+            factory: Callable[..., gym.Env] = getattr(module, local[1])
+            if max_episode_steps is not None:
+                kwargs["max_episode_steps"] = int(max_episode_steps)
+            env = factory(**kwargs)
+        else:
+            env = getattr(module, local[2])(**kwargs)
     else:
         env = gym.make(name, max_episode_steps=max_episode_steps, **kwargs)
     return SuccessInfo(env)
+
+
+def _episode_limit(suite: str, canon: str, max_episode_steps: int | None) -> int | None:
+    """The episode length of a registrable task made with ``max_episode_steps`` (its suite's default for None)."""
+    if max_episode_steps is not None:
+        return int(max_episode_steps)
+    if suite == "metaworld":
+        return METAWORLD_EPISODE_STEPS
+    if suite == "dmc":
+        return DMC_EPISODE_STEPS
+    return _LOCAL_EPISODE_STEPS.get(canon)
 
 
 def make_env(
@@ -368,13 +406,26 @@ def make_env(
     :param max_episode_steps: episode length (default 500 for MetaWorld, 1000 for DMControl, the id's own otherwise).
     :param kwargs: passed to the underlying constructor (``gym.make`` / shimmy / MetaWorld), e.g. ``render_mode``.
     """
+    return _make(name, seed, obs_order, goals, max_episode_steps, True, kwargs)
+
+
+def _make(
+    name: str,
+    seed: int | None,
+    obs_order: ObsOrder,
+    goals: Goals,
+    max_episode_steps: int | None,
+    time_limit: bool,
+    kwargs: dict[str, Any],
+) -> gym.Env:
+    """``make_env``; ``time_limit=False`` leaves the episode limit out (``gym.make`` of our ids adds it outermost)."""
     suite, canon = _resolve(name)
     if suite == "metaworld":
-        env = _make_metaworld(canon, seed, goals, max_episode_steps, **kwargs)
+        env = _make_metaworld(canon, seed, goals, max_episode_steps, time_limit, **kwargs)
     elif suite == "dmc":
-        env = _make_dmc(canon, obs_order, max_episode_steps, **kwargs)
+        env = _make_dmc(canon, obs_order, max_episode_steps, time_limit, **kwargs)
     else:
-        env = _make_gym(canon, max_episode_steps, **kwargs)
+        env = _make_gym(canon, max_episode_steps, time_limit, **kwargs)
     if seed is not None:
         env.action_space.seed(int(seed))
     seed = None if seed is None else int(seed)
@@ -382,8 +433,9 @@ def make_env(
     spec = None
     if _registrable(suite, canon):
         # The registered id with these arguments: gym.make(env.spec) calls make_env(canon, seed, **options) again.
-        spec = deepcopy(gym.spec(register_envs([canon])[0]))
+        spec = deepcopy(gym.spec(_register(canon, _episode_limit(suite, canon, None))))
         spec.kwargs = {**spec.kwargs, "seed": seed, **options}
+        spec.max_episode_steps = _episode_limit(suite, canon, max_episode_steps)
     out = SeedOnFirstReset(env, seed, spec)
     # How this env was made, so that sb3_pref.evaluate can build more copies of it (in this process or in
     # worker processes: a recipe pickles, a MetaWorld env does not).
@@ -411,32 +463,61 @@ def _registrable(suite: str, canon: str) -> bool:
     return suite != "gym" or canon in _LOCAL_ENVS
 
 
-def make_registered_env(task: str, **kwargs: Any) -> gym.Env:
-    """The entry point of every ``sb3_pref/<task>-v0`` id: ``make_env(task, **kwargs)``."""
-    return make_env(task, **kwargs)
+def make_registered_env(
+    task: str,
+    seed: int | None = None,
+    *,
+    obs_order: ObsOrder = "dm_control",
+    goals: Goals = "random",
+    max_episode_steps: int | None = None,
+    **kwargs: Any,
+) -> gym.Env:
+    """The entry point of every ``sb3_pref/<task>-v0`` id: ``make_env(task, ...)`` without its ``TimeLimit``.
+
+    The id is registered with the task's ``max_episode_steps``, so ``gym.make`` adds the one ``TimeLimit``
+    (outermost, as for gymnasium's own ids) and ``gym.make(id).spec.max_episode_steps`` is the episode length.
+    MetaWorld's own ``TimeLimit`` is taken out too (its task truncates itself at 500 steps); the episodes are
+    step for step those of ``make_env(task, ...)``.
+    """
+    return _make(task, seed, obs_order, goals, max_episode_steps, False, kwargs)
 
 
 def register_envs(names: Sequence[str] | None = None, *, all_tasks: bool = False) -> list[str]:
     """Register ``sb3_pref/<name>-v0`` with gymnasium for ``names``; return their ids. Idempotent and cheap.
 
     With ``names=None``: ``point-reach`` and the paper's MetaWorld and DMControl tasks; ``all_tasks=True`` adds
-    every installed MetaWorld v3 task and dm_control suite task (this imports MetaWorld and dm_control). The names
-    are not checked here (``sb3_pref/box-close-v0`` is registered without MetaWorld; making it then fails as
-    ``make_env("box-close")`` does). ``import sb3_pref.envs`` registers the default names; ``make_env``
-    registers the name it makes. Each id's entry point is ``make_registered_env`` (``make_env``) with
-    ``kwargs={"task": name}``; ``gym.make(id, seed=..., render_mode=...)`` passes the rest to ``make_env``.
+    every installed MetaWorld v3 task and dm_control suite task (this imports MetaWorld and dm_control). The
+    default names are not checked (``sb3_pref/box-close-v0`` is registered without MetaWorld; making it then fails
+    as ``make_env("box-close")`` does); another name is resolved to find its suite's episode length. ``import
+    sb3_pref`` registers the default names; ``make_env`` registers the name it makes. Each id's entry point is
+    ``make_registered_env`` (``make_env`` without the time limit) with ``kwargs={"task": name}`` and the task's
+    ``max_episode_steps`` (500 MetaWorld, 1000 DMControl, 50 ``point-reach``), so ``gym.make`` adds the one
+    ``TimeLimit``; ``gym.make(id, seed=..., render_mode=...)`` passes the rest to ``make_env``.
     """
+    metaworld, dmc = list(PAPER_METAWORLD_TASKS), list(PAPER_DMC_TASKS)
     if names is None:
-        names = [*_LOCAL_ENVS, *PAPER_METAWORLD_TASKS, *PAPER_DMC_TASKS]
         if all_tasks:
-            names += [n[: -len("-v3")] for n in _metaworld_names()] + [f"{d}-{t}" for d, t in _dmc_tasks()]
+            metaworld += [n[: -len("-v3")] for n in _metaworld_names()]
+            dmc += [f"{d}-{t}" for d, t in _dmc_tasks()]
+        names = [*_LOCAL_ENVS, *metaworld, *dmc]
+    # Each id carries its episode length (gym.make adds the TimeLimit); a name outside these lists is resolved.
+    steps = {**dict.fromkeys(metaworld, METAWORLD_EPISODE_STEPS), **dict.fromkeys(dmc, DMC_EPISODE_STEPS), **_LOCAL_EPISODE_STEPS}
     ids = []
     for name in dict.fromkeys(names):
-        env_id_ = f"{ENV_NAMESPACE}/{name}-v0"
-        if env_id_ not in gym.registry:
-            gym.register(id=env_id_, entry_point=_ENTRY_POINT, kwargs={"task": name})
-        ids.append(env_id_)
+        if name not in steps and f"{ENV_NAMESPACE}/{name}-v0" not in gym.registry:
+            try:
+                steps[name] = _episode_limit(*_resolve(name), None)  # type: ignore[arg-type]
+            except DataError:
+                steps[name] = None
+        ids.append(_register(name, steps.get(name)))
     return ids
+
+
+def _register(name: str, max_episode_steps: int | None) -> str:
+    env_id_ = f"{ENV_NAMESPACE}/{name}-v0"
+    if env_id_ not in gym.registry:
+        gym.register(id=env_id_, entry_point=_ENTRY_POINT, kwargs={"task": name}, max_episode_steps=max_episode_steps)
+    return env_id_
 
 
 @dataclasses.dataclass(frozen=True)
