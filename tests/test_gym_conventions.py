@@ -190,7 +190,8 @@ def test_import_stays_cheap():
         "import sys, sb3_pref, gymnasium as gym\n"
         "assert 'sb3_pref/box-close-v0' in gym.registry and 'sb3_pref/walker-walk-v0' in gym.registry\n"
         "assert 'sb3_pref/point-reach-v0' in gym.registry\n"
-        "heavy = [m for m in ('metaworld', 'dm_control', 'mujoco', 'shimmy', 'torch', 'sb3_pref.envs.point') if m in sys.modules]\n"
+        "heavy = ('metaworld', 'dm_control', 'mujoco', 'shimmy', 'torch', 'sb3_pref.envs.point')\n"
+        "heavy = [m for m in heavy if m in sys.modules]\n"
         "assert not heavy, heavy\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)

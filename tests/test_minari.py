@@ -50,7 +50,7 @@ def test_round_trip_by_id(point, minari_root):
     for key in ("name", "env", "seed", "noise"):
         assert back.metadata[key] == point.metadata[key], key
     assert back.metadata["source"] == "minari" and back.metadata["dataset_id"] == "point/mixed-v0"
-    assert back.metadata["source_path"] == str(folder) and back.metadata["env_name"] == "sb3_pref/PointReach-v0"
+    assert back.metadata["source_path"] == str(folder) and back.metadata["env_name"] == "sb3_pref/point-reach-v0"
     # The same dataset by path, with the minari: prefix, and without the version (the highest local one).
     for source in (folder, str(folder / "data"), folder / "data" / "main_data.hdf5", "minari:point/mixed-v0", "point/mixed"):
         assert_same_arrays(point, OfflineDataset.from_minari(source))
@@ -61,7 +61,7 @@ def test_minari_reads_what_we_write(point):
     point.to_minari("point/mixed-v0", author="sb3-pref tests", description="PointReach, mixed quality")
     mds = minari.load_dataset("point/mixed-v0")
     assert mds.total_episodes == point.n_episodes and mds.total_steps == len(point)
-    assert mds.spec.env_spec.id == "sb3_pref/PointReach-v0"
+    assert mds.spec.env_spec.id == "sb3_pref/point-reach-v0"
     meta = mds.storage.metadata
     assert meta["author"] == {"sb3-pref tests"} and meta["description"] == "PointReach, mixed quality"
     assert meta["algorithm_name"] == point.metadata["source"]
@@ -77,6 +77,50 @@ def test_minari_reads_what_we_write(point):
     env = mds.recover_environment()
     assert env.observation_space.shape == (4,) and env.action_space.shape == (2,)
     assert json.loads(json.loads((mds.storage.data_path / "metadata.json").read_text())["sb3_pref_metadata"])["seed"] == 0
+
+
+def _same_env(env, ref) -> None:
+    """Same spec (id, kwargs, max_episode_steps) and the same observations for the same seed and actions."""
+    for key in ("id", "kwargs", "max_episode_steps"):
+        assert getattr(env.spec, key) == getattr(ref.spec, key), key
+    rng = np.random.default_rng(0)
+    np.testing.assert_array_equal(env.reset(seed=5)[0], ref.reset(seed=5)[0])
+    for _ in range(60):
+        a = rng.uniform(-1, 1, 2).astype(np.float32)
+        got, want = env.step(a), ref.step(a)
+        np.testing.assert_array_equal(got[0], want[0])
+        assert got[2:4] == want[2:4]
+        if any(want[2:4]):
+            break
+
+
+@pytest.mark.parametrize("env_kwargs", [{"terminate_on_success": False}, {"goal": None, "max_episode_steps": 20}, {}])
+def test_recover_environment_is_the_env_the_dataset_came_from(env_kwargs):
+    import sb3_pref
+
+    ds = make_point_dataset(6, seed=0, **env_kwargs)
+    ds.to_minari("point/kwargs-v0")
+    mds = minari.load_dataset("point/kwargs-v0")
+    assert mds.spec.env_spec.id == "sb3_pref/point-reach-v0"
+    ref = sb3_pref.make_env("point-reach", **env_kwargs)
+    env = mds.recover_environment()
+    _same_env(env, ref)
+    if env_kwargs.get("terminate_on_success") is False:
+        assert env.spec.kwargs["terminate_on_success"] is False
+    assert env.spec.max_episode_steps == env_kwargs.get("max_episode_steps", 50)
+
+
+def test_recover_environment_of_a_collected_dataset(tmp_path):
+    import sb3_pref
+
+    ds = sb3_pref.collect_dataset(
+        "point-reach", source="policy", policy="random", n_episodes=3, seed=2, verbose=False, progress=False,
+        env_kwargs={"terminate_on_success": False}, out=tmp_path / "d.npz",
+    )  # fmt: skip
+    ds.to_minari("point/collected-v0")
+    env = minari.load_dataset("point/collected-v0").recover_environment()
+    _same_env(env, sb3_pref.make_env("point-reach", seed=2, terminate_on_success=False))
+    assert env.spec.kwargs["seed"] == 2 and env.spec.kwargs["terminate_on_success"] is False
 
 
 def test_env_by_make_env_name_records_our_spec(point):

@@ -534,8 +534,9 @@ def _minari_env(env: Any, metadata: Mapping[str, Any]) -> Any:
     """The gymnasium env to record in a Minari dataset: ``env`` itself, or made from an id / ``EnvSpec`` (``env``,
     else ``metadata["env"]`` or ``["env_name"]``); None when there is none or it cannot be made (with a warning).
 
-    A name is made with ``gym.make``: a registered gymnasium id as it is, else our task id ``sb3_pref/<name>-v0``
-    (registered by ``import sb3_pref.envs``; this layer does not import it).
+    A dataset of ours without ``env`` is made as it was collected (``_metadata_env``: the real id and kwargs).
+    Another name is made with ``gym.make``: a registered gymnasium id as it is, else our task id
+    ``sb3_pref/<name>-v0`` (registered by ``import sb3_pref``).
     """
     import warnings
 
@@ -549,6 +550,8 @@ def _minari_env(env: Any, metadata: Mapping[str, Any]) -> Any:
     try:
         if isinstance(name, gym.envs.registration.EnvSpec):
             return gym.make(name)
+        if env is None and (made := _metadata_env(metadata)) is not None:
+            return made
         ids = [str(name), f"sb3_pref/{name}-v0"]
         registered = next((i for i in ids if i in gym.registry), None)
         if registered is None:
@@ -563,6 +566,38 @@ def _minari_env(env: Any, metadata: Mapping[str, Any]) -> Any:
             stacklevel=3,
         )
         return None
+
+
+# make_point_dataset's PointReach arguments, which it records flat in the metadata when they are given.
+_POINT_ENV_ARGS = ("goal", "step_size", "success_radius", "success_bonus", "terminate_on_success")
+_POINT_SOURCE = "sb3_pref.envs.point.make_point_dataset"
+_COLLECT_SOURCES = ("scripted", "sac", "policy")
+
+
+def _metadata_env(metadata: Mapping[str, Any]) -> Any:
+    """The env a dataset of ours came from, rebuilt from its metadata with the same arguments, or None.
+
+    ``collect_dataset``: ``make_env(env, seed=seed, **env_kwargs)``, the env it stepped. ``make_point_dataset``
+    (``env`` is ``sb3_pref/PointReach-v0``, the raw class): ``make_env("point-reach", **its PointReach arguments)``,
+    so the recorded spec is ``sb3_pref/point-reach-v0`` with e.g. ``terminate_on_success=False``.
+    """
+    from sb3_pref.envs.make import make_env
+
+    source = metadata.get("source")
+    if source == _POINT_SOURCE:
+        from sb3_pref.envs.point import MAX_EPISODE_STEPS
+
+        kwargs = {k: metadata[k] for k in _POINT_ENV_ARGS if k in metadata}
+        steps = metadata.get("max_episode_steps", MAX_EPISODE_STEPS)
+        if steps != MAX_EPISODE_STEPS:
+            kwargs["max_episode_steps"] = steps
+        if isinstance(kwargs.get("goal"), list):
+            kwargs["goal"] = tuple(kwargs["goal"])
+        return make_env("point-reach", **kwargs)
+    if source in _COLLECT_SOURCES and isinstance(metadata.get("env_kwargs"), Mapping) and "env" in metadata:
+        seed = metadata.get("seed")
+        return make_env(str(metadata["env"]), seed=None if seed is None else int(seed), **dict(metadata["env_kwargs"]))
+    return None
 
 
 def write_minari(

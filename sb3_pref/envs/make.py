@@ -501,7 +501,11 @@ def register_envs(names: Sequence[str] | None = None, *, all_tasks: bool = False
             dmc += [f"{d}-{t}" for d, t in _dmc_tasks()]
         names = [*_LOCAL_ENVS, *metaworld, *dmc]
     # Each id carries its episode length (gym.make adds the TimeLimit); a name outside these lists is resolved.
-    steps = {**dict.fromkeys(metaworld, METAWORLD_EPISODE_STEPS), **dict.fromkeys(dmc, DMC_EPISODE_STEPS), **_LOCAL_EPISODE_STEPS}
+    steps = {
+        **dict.fromkeys(metaworld, METAWORLD_EPISODE_STEPS),
+        **dict.fromkeys(dmc, DMC_EPISODE_STEPS),
+        **_LOCAL_EPISODE_STEPS,
+    }
     ids = []
     for name in dict.fromkeys(names):
         if name not in steps and f"{ENV_NAMESPACE}/{name}-v0" not in gym.registry:
