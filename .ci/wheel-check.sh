@@ -6,6 +6,17 @@ cd "$(dirname "$0")/.."
 repo="$(pwd)"
 work="$(mktemp -d)"
 python -m pip wheel -q --no-deps -w "$work/dist" .
+# The MIT LICENSE ships in the wheel's dist-info (PEP 639: .dist-info/licenses/LICENSE) and the metadata names it.
+python - "$work"/dist/sb3_pref-*.whl <<'PY'
+import sys, zipfile
+names = zipfile.ZipFile(sys.argv[1]).namelist()
+lic = [n for n in names if n.endswith(".dist-info/licenses/LICENSE")]
+assert lic, f"no LICENSE in the wheel's dist-info: {[n for n in names if '.dist-info/' in n]}"
+text = zipfile.ZipFile(sys.argv[1]).read(lic[0]).decode()
+assert text.startswith("MIT License") and "the sb3-pref authors" in text, text[:200]
+meta = zipfile.ZipFile(sys.argv[1]).read(next(n for n in names if n.endswith(".dist-info/METADATA"))).decode()
+assert "License-Expression: MIT" in meta and "License-File: LICENSE" in meta, meta[:800]
+PY
 python3 -m venv "$work/venv"
 "$work/venv/bin/python" -m pip install -q --upgrade pip
 "$work/venv/bin/pip" install -q "torch==2.13.0" "$work"/dist/sb3_pref-*.whl
