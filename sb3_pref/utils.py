@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import os
 import pickle
 import tempfile
+import threading
+import weakref
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -201,4 +205,37 @@ def read_pickle(path: str | os.PathLike, trust: bool = False) -> object:
     except Exception as exc:
         raise DataError(f"not a readable pickle file ({type(exc).__name__}: {exc})", path) from exc
 
+
+# ---------------------------------------------------------------------- closing renderers before teardown
+_TO_CLOSE: weakref.WeakSet[Any] = weakref.WeakSet()  # objects that rendered and are not closed yet
+_EXIT_HOOK: list[bool] = []
+
+
+def _close_pending() -> None:
+    for obj in list(_TO_CLOSE):
+        try:
+            obj.close()
+        except Exception:  # noqa: BLE001 - best effort at exit; the process is ending anyway
+            pass
+
+
+def close_at_exit(obj: Any, pending: bool = True) -> None:
+    """Close ``obj`` (an env or renderer holding MuJoCo GL contexts) before interpreter teardown if it is still open
+    then; ``pending=False`` (from its ``close``) forgets it.
+
+    Without this, something that rendered and was never closed prints teardown tracebacks at exit under osmesa
+    (mujoco's and dm_control's context destructors run after the modules they call are gone). The hook runs with
+    ``threading``'s exit callbacks, before ``concurrent.futures`` stops the thread dm_control renders on.
+    """
+    if not pending:
+        _TO_CLOSE.discard(obj)
+        return
+    if not _EXIT_HOOK:
+        register = getattr(threading, "_register_atexit", atexit.register)
+        try:
+            register(_close_pending)
+        except RuntimeError:  # already shutting down
+            return
+        _EXIT_HOOK.append(True)
+    _TO_CLOSE.add(obj)
 

@@ -7,6 +7,7 @@ that render skip with the reason (the point env renders with numpy and never ski
 
 from __future__ import annotations
 
+import json
 import os
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")  # before anything imports mujoco
@@ -95,6 +96,37 @@ def test_rgb_array_rendering(name):
     if name != "point-reach":
         assert frame.shape[:2] == (48, 48)
     env.close()
+
+
+RENDER_AND_EXIT = """
+import json, os, sys
+import sb3_pref
+from sb3_pref.label.render import make_renderer
+env = sb3_pref.make_env(sys.argv[1], seed=0, render_mode="rgb_array", **json.loads(sys.argv[2]))
+env.reset()
+assert env.render().ndim == 3
+if sys.argv[1] == "box-close":  # the labeling renderer too, left open like the env
+    ds = sb3_pref.collect_dataset("box-close", n_episodes=1, env_kwargs={"max_episode_steps": 5}, progress=False,
+                                  verbose=False, out=os.path.join(sys.argv[3], "d.npz"))
+    assert make_renderer(ds, "mujoco", width=32, height=32).render(0, 0, 2).shape == (2, 32, 32, 3)
+print("rendered")
+"""
+
+
+@pytest.mark.parametrize("name", ["box-close", "walker-walk"])
+def test_rendering_then_exiting_prints_nothing_under_osmesa(name, tmp_path):
+    """An env (and a labeling renderer) that rendered a frame and was never closed: the process still exits with
+    an empty stderr (the GL contexts are freed before teardown)."""
+    if os.environ.get("MUJOCO_GL") != "osmesa":
+        pytest.skip("checks MUJOCO_GL=osmesa")
+    needs_render(name)
+    env = {**os.environ, "MUJOCO_GL": "osmesa", "PYTHONWARNINGS": "ignore"}
+    out = subprocess.run(
+        [sys.executable, "-c", RENDER_AND_EXIT, name, json.dumps(SMALL[name]), str(tmp_path)],
+        capture_output=True, text=True, timeout=300, env=env,
+    )  # fmt: skip
+    assert out.returncode == 0 and out.stdout.strip() == "rendered", out.stderr[-3000:]
+    assert out.stderr == ""
 
 
 def test_point_env_draws_the_point_and_the_goal():

@@ -34,7 +34,7 @@ import numpy as np
 from gymnasium.envs.registration import EnvSpec
 from gymnasium.utils import RecordConstructorArgs
 
-from sb3_pref.utils import DataError
+from sb3_pref.utils import DataError, close_at_exit
 
 # The paper's MetaWorld tasks (Table 1) and DMControl tasks.
 PAPER_METAWORLD_TASKS = (
@@ -264,6 +264,22 @@ class MetaWorldAdapter(gym.Wrapper, RecordConstructorArgs):
         space = base.sawyer_observation_space  # recomputed by set_task; the env's own attribute still hides the goal
         self.observation_space = gym.spaces.Box(space.low.astype(np.float32), space.high.astype(np.float32), dtype=np.float32)
 
+    def render(self) -> Any:
+        frame = self.env.render()
+        close_at_exit(self)
+        return frame
+
+    def close(self) -> None:
+        # MujocoRenderer.close frees the GL contexts but keeps the viewers, whose __del__ frees them again at
+        # interpreter teardown, when mujoco.osmesa's globals are gone (an AttributeError traceback on stderr).
+        # Dropping the viewers now runs those destructors while the modules still exist.
+        close_at_exit(self, False)
+        renderer = getattr(self.env.unwrapped, "mujoco_renderer", None)
+        super().close()
+        if renderer is not None:
+            getattr(renderer, "_viewers", {}).clear()
+            renderer.viewer = None
+
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         if seed is not None:
             self.env.unwrapped.seed(int(seed))
@@ -296,6 +312,15 @@ class DMCAdapter(gym.Wrapper, RecordConstructorArgs):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(size,), dtype=np.float32)
         act = env.action_space
         self.action_space = gym.spaces.Box(act.low.astype(np.float32), act.high.astype(np.float32), dtype=np.float32)
+
+    def render(self) -> Any:
+        frame = self.env.render()
+        close_at_exit(self)
+        return frame
+
+    def close(self) -> None:
+        close_at_exit(self, False)
+        super().close()
 
     def _flatten(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         return np.concatenate([np.asarray(obs[k], dtype=np.float32).reshape(-1) for k, _ in self.obs_keys])

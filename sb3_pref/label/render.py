@@ -27,7 +27,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from sb3_pref.data.dataset import OfflineDataset
-from sb3_pref.utils import DataError
+from sb3_pref.utils import DataError, close_at_exit
 
 # MuJoCo picks its GL backend when first imported: on a machine without a display use OSMesa (CPU).
 if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
@@ -171,6 +171,7 @@ class MetaWorldRenderer:
         if quality == "fast":
             self._u.model.vis.quality.offsamples = 0  # read when the GL context is made, so set it first
         self._renderer = mujoco.Renderer(self._u.model, self.height, self.width)
+        close_at_exit(self)
         self._flags = (
             {mujoco.mjtRndFlag.mjRND_SHADOW: False, mujoco.mjtRndFlag.mjRND_REFLECTION: False} if quality == "fast" else {}
         )
@@ -329,6 +330,7 @@ class MetaWorldRenderer:
         return frames
 
     def close(self) -> None:
+        close_at_exit(self, False)
         with self._lock:
             self._renderer.close()
             self._env.close()
@@ -393,6 +395,7 @@ class PhysicsRenderer:
             model.vis.global_.offheight = max(int(model.vis.global_.offheight), self.height)
             self.camera_ = self._camera(camera)
             self._renderer = mujoco.Renderer(model, self.height, self.width)
+            close_at_exit(self)
         except BaseException:
             self._env.close()
             raise
@@ -464,6 +467,7 @@ class PhysicsRenderer:
         return frames
 
     def close(self) -> None:
+        close_at_exit(self, False)
         with self._lock:
             self._renderer.close()
             self._env.close()
@@ -558,7 +562,11 @@ def render_pair(
         raise DataError(f"unknown video type {ext!r}; use .gif or .mp4", path)
     e1, s1, e2, s2 = (int(x) for x in np.asarray(pair).reshape(4))
     r = make_renderer(dataset, renderer, width, height) if isinstance(renderer, str) else renderer
-    left, right = r.render(e1, s1, segment_length), r.render(e2, s2, segment_length)
+    try:
+        left, right = r.render(e1, s1, segment_length), r.render(e2, s2, segment_length)
+    finally:
+        if isinstance(renderer, str) and hasattr(r, "close"):
+            r.close()  # made here: free its GL context now
     gap = np.full((segment_length, left.shape[1], 6, 3), 255, dtype=np.uint8)
     frames = np.concatenate([left, gap, right], axis=2)
     with atomic_path(path) as tmp:
