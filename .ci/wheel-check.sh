@@ -33,7 +33,7 @@ PY
   augmentation.n_pairs:50 augmentation.n_candidates:100 augmentation.k_max:6 final_eval_episodes:2
 test -f logs/iql/point-reach_1/summary.json
 grep -q "n_timesteps: 50" logs/iql/point-reach_1/config.yml
-grep -q "iql.yml:default" logs/iql/point-reach_1/config.yml   # the packaged paper defaults were read
+grep -q "iql.yml:point-reach" logs/iql/point-reach_1/config.yml   # the packaged hyperparameters were read
 "$work/venv/bin/sb3-pref" enjoy --run logs/iql/point-reach_1 --n-episodes 2 --no-render
 "$work/venv/bin/sb3-pref" benchmark --envs point-reach --methods cuda gt --seeds 0 --out bench --dry-run \
   --train-args -conf cpu_grid | grep -c "\[pending\]" | grep -qx 2

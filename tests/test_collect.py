@@ -352,8 +352,28 @@ def test_dmc_metadata_records_key_order():
     assert ds.observations.shape == (60, 24) and ds.episode_lengths.tolist() == [30, 30]
 
 
+def test_scripted_point_reach(tmp_path):
+    """point-reach has a scripted source too (the zoo's default dataset for it): seeded, consistent, mixed quality."""
+    from sb3_pref.envs.point import PointReachExpert
+
+    kw = {"n_episodes": 40, "progress": False, "verbose": False, "env_kwargs": {"terminate_on_success": False}}
+    a = collect_dataset("point-reach", source="scripted", seed=1, out=tmp_path / "a.npz", **kw)
+    assert_same(a, collect_dataset("point-reach", source="scripted", seed=1, out=tmp_path / "b.npz", **kw))
+    c = collect_dataset("point-reach", source="scripted", seed=2, out=tmp_path / "c.npz", **kw)
+    assert not np.array_equal(a.actions, c.actions)
+    assert_consistent_episodes(a)
+    assert a.n_episodes == 40 and len(a) == 40 * 50 and a.actions.shape == (len(a), 2)
+    assert a.metadata["source"] == "scripted" and a.metadata["env_kwargs"] == {"terminate_on_success": False}
+    assert 0.3 < a.episode_successes.mean() < 1.0
+    returns = np.array([a.episode(i)["rewards"].sum() for i in range(a.n_episodes)])
+    early, late = returns[:10].mean(), returns[-10:].mean()  # quality rises over the dataset
+    assert late > early + 5, (early, late)
+    expert = PointReachExpert(step_size=0.1)
+    np.testing.assert_allclose(expert.get_action(np.array([0.0, 0.0, 0.05, -1.0])), [0.5, -1.0])
+
+
 def test_bad_requests_fail_cleanly(tmp_path):
-    with pytest.raises(DataError, match="source 'scripted' needs a MetaWorld task"):
+    with pytest.raises(DataError, match="source 'scripted' needs a MetaWorld task or point-reach"):
         collect_dataset("Pendulum-v1", source="scripted", n_episodes=1, progress=False)
     with pytest.raises(DataError, match=r"unknown source 'expert'; expected one of \('scripted', 'sac', 'policy'\)"):
         collect_dataset("box-close", source="expert")

@@ -663,7 +663,7 @@ def test_hyperparams_file_covers_the_papers_tasks():
     table = yaml.safe_load((ZOO / "hyperparams" / "iql.yml").read_text())
     tasks = ["box-close", "button-press-topdown", "button-press-topdown-wall", "dial-turn", "sweep", "sweep-into",
              "drawer-open", "lever-pull", "hopper-hop", "walker-walk", "humanoid-walk"]  # fmt: skip
-    assert set(tasks) | {"default"} == set(table)
+    assert set(tasks) | {"default", "point-reach"} == set(table)
     default = table["default"]
     assert default["iql"]["n_timesteps"] == 300_000 and default["feedback"]["n_feedback"] == 500
     assert default["augmentation"]["n_pairs"] == 10_000 and default["augmentation"]["z"] == 3.1

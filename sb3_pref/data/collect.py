@@ -59,7 +59,8 @@ def quality_schedule(n_episodes: int, rng: np.random.Generator, jitter: float = 
 
 
 class ScriptedMixture:
-    """A MetaWorld expert degraded by a quality ``q`` in [0, 1] (``q = 1``: the expert with small noise).
+    """A MetaWorld expert (or ``point-reach``'s, which heads straight for the goal) degraded by a quality ``q`` in
+    [0, 1] (``q = 1``: the expert with small noise).
 
     Three kinds of mistakes, all scaled by ``1 - q``:
 
@@ -80,17 +81,22 @@ class ScriptedMixture:
         noise_min: float = 0.1,
         noise_max: float = 0.5,
         correlation: float = 0.9,
+        expert: Any = None,
     ):
         import warnings
 
-        from metaworld.policies import ENV_POLICY_MAP
+        if expert is not None:  # point-reach's: observation [x, y, goal_x, goal_y], actions (2,)
+            self.expert, self._biased, self._act_dim = expert, (slice(0, 2),), 2
+        else:
+            from metaworld.policies import ENV_POLICY_MAP
 
-        # MetaWorld warns that its experts' gains exceed the [-1, 1] action range; actions are clipped anyway.
-        warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high", category=UserWarning)
-        key = task if task.endswith("-v3") else task + "-v3"
-        if key not in ENV_POLICY_MAP:
-            raise DataError(f"MetaWorld has no scripted expert for {task!r}", field="env")
-        self.expert = ENV_POLICY_MAP[key]()
+            # MetaWorld warns that its experts' gains exceed the [-1, 1] action range; actions are clipped anyway.
+            warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high", category=UserWarning)
+            key = task if task.endswith("-v3") else task + "-v3"
+            if key not in ENV_POLICY_MAP:
+                raise DataError(f"MetaWorld has no scripted expert for {task!r}", field="env")
+            # the hand and the object positions are what the bias shifts
+            self.expert, self._biased, self._act_dim = ENV_POLICY_MAP[key](), (slice(0, 3), slice(18, 21)), 4
         self.rng = rng
         self.bias, self.novice, self.chunk = bias, novice, chunk
         self.noise_min, self.noise_max, self.correlation = noise_min, noise_max, correlation
@@ -98,10 +104,10 @@ class ScriptedMixture:
 
     def begin_episode(self, quality: float) -> None:
         self.quality = float(quality)
-        self.offset = self.rng.normal(0.0, self.bias * (1.0 - self.quality), 3)
+        self.offset = self.rng.normal(0.0, self.bias * (1.0 - self.quality), self._biased[0].stop - self._biased[0].start)
         self.t = 0
         self.in_novice = False
-        self.novice_action = self.rng.uniform(-1.0, 1.0, 4)
+        self.novice_action = self.rng.uniform(-1.0, 1.0, self._act_dim)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         bad = 1.0 - self.quality
@@ -110,15 +116,15 @@ class ScriptedMixture:
         self.t += 1
         if self.in_novice:
             c = self.correlation
-            self.novice_action = c * self.novice_action + np.sqrt(1 - c * c) * self.rng.normal(0.0, 1.0, 4)
+            self.novice_action = c * self.novice_action + np.sqrt(1 - c * c) * self.rng.normal(0.0, 1.0, self._act_dim)
             action = self.novice_action
         else:
             seen = np.asarray(obs, dtype=np.float64).copy()
-            seen[0:3] += self.offset
-            seen[18:21] += self.offset
+            for part in self._biased:
+                seen[part] += self.offset
             action = self.expert.get_action(seen)
         sigma = self.noise_min + (self.noise_max - self.noise_min) * bad
-        return np.clip(action + self.rng.normal(0.0, sigma, 4), -1.0, 1.0).astype(np.float32)
+        return np.clip(action + self.rng.normal(0.0, sigma, self._act_dim), -1.0, 1.0).astype(np.float32)
 
 
 # ---------------------------------------------------------------------------------------------- rollouts
@@ -370,9 +376,10 @@ class _PhysicsStateRecorder(gym.Wrapper):
 def _collect_scripted(
     env_name: str, env: gym.Env, n_episodes: int | None, n_steps: int | None, seed: int, progress: bool, kw: dict[str, Any]
 ) -> tuple[list[dict[str, np.ndarray]], dict[str, Any]]:
-    if env_suite(env_name) != "metaworld":
+    point = canonical_name(env_name) == "point-reach"
+    if env_suite(env_name) != "metaworld" and not point:
         raise DataError(
-            f"source 'scripted' needs a MetaWorld task (scripted experts); {env_name!r} is not one; "
+            f"source 'scripted' needs a MetaWorld task or point-reach (scripted experts); {env_name!r} is neither; "
             "use source='sac' or 'policy'",
             field="source",
         )
@@ -382,6 +389,10 @@ def _collect_scripted(
     mix_keys = ("bias", "novice", "chunk", "noise_min", "noise_max", "correlation")
     mix_kw = {k: kw.pop(k) for k in mix_keys if k in kw}
     _no_unknown(kw, "scripted")
+    if point:
+        from sb3_pref.envs.point import PointReachExpert
+
+        mix_kw["expert"] = PointReachExpert(env.unwrapped.step_size)
     mixture = ScriptedMixture(canonical_name(env_name), rng, **mix_kw)
     n_eps = n_episodes if n_episodes is not None else -(-n_steps // _episode_steps(env))  # type: ignore[operator]
     quality = quality_schedule(n_eps, rng, **sched)

@@ -122,6 +122,18 @@ def _dynamics(
     return new_pos, reward, success
 
 
+class PointReachExpert:
+    """The scripted expert of ``PointReach`` (as MetaWorld's policies: ``get_action(obs)``): full speed straight at
+    the goal, slowing to land on it. ``collect_dataset("point-reach", source="scripted")`` degrades it."""
+
+    def __init__(self, step_size: float = 0.1) -> None:
+        self.step_size = float(step_size)
+
+    def get_action(self, obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs, dtype=np.float64)
+        return np.clip((obs[2:4] - obs[0:2]) / self.step_size, -1.0, 1.0)
+
+
 def make_point_env(max_episode_steps: int = MAX_EPISODE_STEPS, **kwargs: Any) -> gym.Env:
     """``PointReach(**kwargs)`` under a ``TimeLimit`` of ``max_episode_steps``."""
     return TimeLimit(PointReach(**kwargs), max_episode_steps=max_episode_steps)

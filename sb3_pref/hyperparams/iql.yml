@@ -109,3 +109,36 @@ humanoid-walk:
     eval_freq: 5000
     eval_episodes: 10
     final_eval_episodes: 10
+
+# ---- point-reach (sb3_pref.envs.point: a 2-D point reaching a goal in at most 50 steps): the first run, not a
+# benchmark task. `sb3-pref train --algo iql --env point-reach` from an empty folder finishes in about a minute
+# on 2 CPU cores (docs/zoo.md): a small scripted dataset instead of the 100k-step SAC buffer of a non-MetaWorld
+# task (which would take an hour), and budgets sized to the task.
+point-reach:
+  <<: *default
+  data:
+    source: scripted      # the point's scripted expert mixed with novice behaviour (collect_dataset), in seconds
+    n_episodes: 200       # 10k transitions; ~80 % of the episodes reach the goal
+    # Episodes run on past the goal, as MetaWorld's do: the learned rewards are positive ([0, 2]), so data whose
+    # episodes end at the goal would teach IQL to stay away from it (evaluation still stops at the goal).
+    env_kwargs: {terminate_on_success: false}
+  feedback:
+    n_feedback: 100
+    segment_length: 10
+  score:
+    n_members: 3
+    n_epochs: 30
+  augmentation:
+    n_pairs: 500
+    n_candidates: 1000
+    k_max: 10
+  reward:
+    n_epochs: 20
+  iql:
+    n_timesteps: 5000
+    policy_kwargs: "dict(net_arch=[64, 64])"   # a 4-D observation needs no 256-unit layers
+    log_interval: 500
+  eval:
+    eval_freq: 1000
+    eval_episodes: 10
+    final_eval_episodes: 20
