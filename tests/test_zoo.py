@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import re
 import shutil
 import sys
 from pathlib import Path
@@ -57,6 +58,20 @@ def first_run(env_dirs):
     root, dataset = env_dirs
     assert zoo_cli.main(tiny_args(dataset, root / "logs")) == 0
     return root / "logs" / "iql" / "point-reach_1"
+
+
+def test_one_progress_bar_style_and_no_wrapping_message(env_dirs, capfd):
+    """-P: the IQL steps get the same tqdm bar as the reward models (not SB3's rich bar), and SB3 does not announce
+    a Monitor for the training env, which offline training never steps."""
+    root, dataset = env_dirs
+    args = tiny_args(dataset, root / "logs_bars")
+    args[args.index("--verbose") + 1] = "1"
+    assert zoo_cli.main([*args, "-P"]) == 0
+    out, err = capfd.readouterr()
+    assert "Wrapping the env" not in out + err
+    assert re.search(r"\riql: 100%\|[^\r\n]*\| 30/30 \[[^\r\n]*step/s\]\n", err), err[-2000:]
+    assert re.search(r"\rMR-linear x 3: 100%\|[^\r\n]*\| 1/1 \[[^\r\n]*epoch/s", err), err[-2000:]  # same tqdm style
+    assert "\u2501" not in out + err  # rich's bar glyph
 
 
 def test_train_writes_every_file_of_the_run_folder(first_run):

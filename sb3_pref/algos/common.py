@@ -17,8 +17,9 @@ from gymnasium import spaces
 from stable_baselines3.common import utils
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.precision import DEFAULT_PRECISION, autocast, check_precision, resolve_precision
@@ -140,6 +141,36 @@ def spaces_from_data(transitions: dict[str, np.ndarray]) -> tuple[spaces.Box, sp
         spaces.Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float32),
         spaces.Box(-1.0, 1.0, shape=(act_dim,), dtype=np.float32),
     )
+
+
+
+# Seconds between two progress lines when stderr is not a terminal (as sb3_pref.data.collect and the reward models).
+PROGRESS_INTERVAL_S = 15.0
+
+
+class StepProgressBar(BaseCallback):
+    """Gradient steps done out of the run's total: a tqdm bar on stderr, redrawn in place on a terminal (and erased
+    at the end), else a line every ``PROGRESS_INTERVAL_S`` seconds, as the reward models' and the collection's bars.
+    ``learn(progress_bar=True)`` adds it."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.bar: Any = None
+
+    def _on_training_start(self) -> None:
+        from tqdm.auto import tqdm
+
+        tty = hasattr(sys.stderr, "isatty") and sys.stderr.isatty()
+        total = self.locals["total_timesteps"] - self.model.num_timesteps
+        self.bar = tqdm(total=total, desc=type(self.model).__name__.lower(), unit="step", leave=not tty,
+                        mininterval=0.5 if tty else PROGRESS_INTERVAL_S, dynamic_ncols=tty)  # fmt: skip
+
+    def _on_step(self) -> bool:
+        self.bar.update(1)
+        return True
+
+    def _on_training_end(self) -> None:
+        self.bar.close()
 
 
 class TransitionSampler:
@@ -396,10 +427,24 @@ class OfflineAlgorithm(BaseAlgorithm):
         self._num_timesteps_at_start = self.num_timesteps
         if not self._custom_logger:
             self._logger = utils.configure_logger(self.verbose, self.tensorboard_log, tb_log_name, reset_num_timesteps)
-        if progress_bar and self.env is None:
-            warnings.warn("progress_bar needs an env (SB3's ProgressBarCallback reads its num_envs); disabled", stacklevel=3)
-            progress_bar = False
         return total_timesteps, self._init_callback(callback, progress_bar)
+
+    @staticmethod
+    def _wrap_env(env: GymEnv, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
+        """SB3's wrapping (a ``DummyVecEnv``) without a ``Monitor`` and without its messages: offline training never
+        steps this env (it gives the spaces; evaluation makes its own envs), so there is nothing to monitor."""
+        return BaseAlgorithm._wrap_env(env, 0, monitor_wrapper=False)
+
+    def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
+        """SB3's, with our tqdm bar (the style of every other long stage) instead of SB3's rich one."""
+        if isinstance(callback, list):
+            callback = CallbackList(callback)
+        if not isinstance(callback, BaseCallback):
+            callback = ConvertCallback(callback)
+        if progress_bar:
+            callback = CallbackList([callback, StepProgressBar()])
+        callback.init_callback(self)
+        return callback
 
     def learn(
         self: SelfOfflineAlgorithm,
