@@ -60,11 +60,12 @@ def first_run(env_dirs):
     return root / "logs" / "iql" / "point-reach_1"
 
 
-def test_one_progress_bar_style_and_no_wrapping_message(env_dirs, capfd):
+def test_one_progress_bar_style_and_no_wrapping_message(env_dirs, capfd, tmp_path, monkeypatch):
     """-P: the IQL steps get the same tqdm bar as the reward models (not SB3's rich bar), and SB3 does not announce
     a Monitor for the training env, which offline training never steps."""
-    root, dataset = env_dirs
-    args = tiny_args(dataset, root / "logs_bars")
+    _, dataset = env_dirs
+    monkeypatch.setenv("SB3_PREF_DATA", str(tmp_path / "data"))  # its own cache: the shared one is the first run's
+    args = tiny_args(dataset, tmp_path / "logs")
     args[args.index("--verbose") + 1] = "1"
     assert zoo_cli.main([*args, "-P"]) == 0
     out, err = capfd.readouterr()
