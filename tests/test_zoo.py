@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import re
 import shutil
 import sys
 from pathlib import Path
@@ -61,6 +62,21 @@ def first_run(env_dirs):
     root, dataset = env_dirs
     assert train_cmd.main(tiny_args(dataset, root / "logs")) == 0
     return root / "logs" / "iql" / "point-reach_1"
+
+
+def test_one_progress_bar_style_and_no_wrapping_message(env_dirs, capfd, tmp_path, monkeypatch):
+    """-P: the IQL steps get the same tqdm bar as the reward models (not SB3's rich bar), and SB3 does not announce
+    a Monitor for the training env, which offline training never steps."""
+    _, dataset = env_dirs
+    monkeypatch.setenv("SB3_PREF_DATA", str(tmp_path / "data"))  # its own cache: the shared one is the first run's
+    args = tiny_args(dataset, tmp_path / "logs")
+    args[args.index("--verbose") + 1] = "1"
+    assert zoo_cli.main([*args, "-P"]) == 0
+    out, err = capfd.readouterr()
+    assert "Wrapping the env" not in out + err
+    assert re.search(r"\riql: 100%\|[^\r\n]*\| 30/30 \[[^\r\n]*step/s\]\n", err), err[-2000:]
+    assert re.search(r"\rMR-linear x 3: 100%\|[^\r\n]*\| 1/1 \[[^\r\n]*epoch/s", err), err[-2000:]  # same tqdm style
+    assert "\u2501" not in out + err  # rich's bar glyph
 
 
 def test_train_writes_every_file_of_the_run_folder(first_run):
@@ -613,7 +629,7 @@ def test_hyperparams_file_covers_the_papers_tasks():
     table = yaml.safe_load((ZOO / "hyperparams" / "iql.yml").read_text())
     tasks = ["box-close", "button-press-topdown", "button-press-topdown-wall", "dial-turn", "sweep", "sweep-into",
              "drawer-open", "lever-pull", "hopper-hop", "walker-walk", "humanoid-walk"]  # fmt: skip
-    assert set(tasks) | {"default"} == set(table)
+    assert set(tasks) | {"default", "point-reach"} == set(table)
     default = table["default"]
     assert default["iql"]["n_timesteps"] == 300_000 and default["feedback"]["n_feedback"] == 500
     assert default["augmentation"]["n_pairs"] == 10_000 and default["augmentation"]["z"] == 3.1

@@ -22,7 +22,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-import sb3_pref
+from sb3_pref._version import __version__
 from sb3_pref.data.collect.cache import card_path, dataset_card, dataset_path, format_card, write_card
 from sb3_pref.data.collect.rollouts import PROGRESS_INTERVAL_S, Policy, _episode_steps, _PhysicsStateRecorder, rollout
 from sb3_pref.data.collect.sources import (
@@ -216,7 +216,7 @@ def collect_dataset(
         "max_episode_steps": episode_steps,
         "env_kwargs": env_kwargs,
         "params": params,
-        "sb3_pref_version": sb3_pref.__version__,
+        "sb3_pref_version": __version__,
     }
     if flattened:
         metadata["obs_flattened"] = True

@@ -184,8 +184,9 @@ def _minari_env(env: Any, metadata: Mapping[str, Any]) -> Any:
     """The gymnasium env to record in a Minari dataset: ``env`` itself, or made from an id / ``EnvSpec`` (``env``,
     else ``metadata["env"]`` or ``["env_name"]``); None when there is none or it cannot be made (with a warning).
 
-    A name is made with ``gym.make``: a registered gymnasium id as it is, else our task id ``sb3_pref/<name>-v0``
-    (registered by ``import sb3_pref.envs``; this layer does not import it).
+    A dataset of ours without ``env`` is made as it was collected (``_metadata_env``: the real id and kwargs).
+    Another name is made with ``gym.make``: a registered gymnasium id as it is, else our task id
+    ``sb3_pref/<name>-v0`` (registered by ``import sb3_pref``).
     """
     import warnings
 
@@ -199,6 +200,8 @@ def _minari_env(env: Any, metadata: Mapping[str, Any]) -> Any:
     try:
         if isinstance(name, gym.envs.registration.EnvSpec):
             return gym.make(name)
+        if env is None and (made := _metadata_env(metadata)) is not None:
+            return made
         ids = [str(name), f"sb3_pref/{name}-v0"]
         registered = next((i for i in ids if i in gym.registry), None)
         if registered is None:
@@ -213,6 +216,42 @@ def _minari_env(env: Any, metadata: Mapping[str, Any]) -> Any:
             stacklevel=3,
         )
         return None
+
+# make_point_dataset's PointReach arguments, which it records flat in the metadata when they are given.
+_POINT_ENV_ARGS = ("goal", "step_size", "success_radius", "success_bonus", "terminate_on_success")
+_POINT_SOURCE = "sb3_pref.envs.point.make_point_dataset"
+_COLLECT_SOURCES = ("scripted", "sac", "policy")
+
+
+def _metadata_env(metadata: Mapping[str, Any]) -> Any:
+    """The env a dataset of ours came from, rebuilt from its metadata with the same arguments, or None.
+
+    ``collect_dataset``: its registered id ``sb3_pref/<env>-v0`` with the ``env_kwargs`` and seed it stepped with.
+    ``make_point_dataset`` (``env`` is ``sb3_pref/PointReach-v0``, the raw class): ``sb3_pref/point-reach-v0`` with
+    its PointReach arguments, e.g. ``terminate_on_success=False``. The ids are registered by ``import sb3_pref``,
+    so this layer makes them with ``gym.make`` without importing ``sb3_pref.envs``.
+    """
+    import gymnasium as gym
+
+    source = metadata.get("source")
+    if source == _POINT_SOURCE:
+        name, kwargs = "point-reach", {k: metadata[k] for k in _POINT_ENV_ARGS if k in metadata}
+        if isinstance(kwargs.get("goal"), list):
+            kwargs["goal"] = tuple(kwargs["goal"])
+    elif source in _COLLECT_SOURCES and isinstance(metadata.get("env_kwargs"), Mapping) and "env" in metadata:
+        name, kwargs = str(metadata["env"]), dict(metadata["env_kwargs"])
+        if metadata.get("seed") is not None:
+            kwargs["seed"] = int(metadata["seed"])
+    else:
+        return None
+    env_id = f"sb3_pref/{name}-v0"
+    if env_id not in gym.registry:
+        return None
+    steps = kwargs.pop("max_episode_steps", metadata.get("max_episode_steps"))
+    if steps is not None and int(steps) != gym.registry[env_id].max_episode_steps:
+        kwargs["max_episode_steps"] = int(steps)
+    return gym.make(env_id, **kwargs)
+
 
 def write_minari(
     dataset: Any,
