@@ -174,3 +174,11 @@ def test_errors(point, minari_root):
         OfflineDataset.from_minari("gone.hdf5")
     with pytest.raises(DataError, match=r"gone: file not found"):
         OfflineDataset.from_minari(minari_root / "gone")
+
+
+def test_the_data_layer_knows_point_reach_episode_length():
+    from sb3_pref.data.dataset_readers import minari
+    from sb3_pref.envs import point
+
+    assert minari._POINT_EPISODE_STEPS == point.MAX_EPISODE_STEPS
+    assert minari.MAKE_ENV is not None  # set by import sb3_pref (sb3_pref.envs)

@@ -5,6 +5,7 @@ Importing this package registers ``sb3_pref/<name>-v0`` gymnasium ids for ``poin
 DMControl task). Registering imports no simulator; ``import sb3_pref`` imports this package, so it registers too.
 """
 
+from sb3_pref.data.dataset_readers import minari as _minari
 from sb3_pref.envs.make import (
     ENV_NAMESPACE,
     PAPER_DMC_TASKS,
@@ -18,6 +19,7 @@ from sb3_pref.envs.make import (
 )
 
 register_envs()
+_minari.MAKE_ENV = make_env  # to_minari records the env a dataset came from (the data layer cannot import envs)
 
 __all__ = [
     "ENV_NAMESPACE",

@@ -221,36 +221,36 @@ def _minari_env(env: Any, metadata: Mapping[str, Any]) -> Any:
 _POINT_ENV_ARGS = ("goal", "step_size", "success_radius", "success_bonus", "terminate_on_success")
 _POINT_SOURCE = "sb3_pref.envs.point.make_point_dataset"
 _COLLECT_SOURCES = ("scripted", "sac", "policy")
+_POINT_EPISODE_STEPS = 50  # sb3_pref.envs.point.MAX_EPISODE_STEPS (tests/test_minari.py checks they agree)
+
+
+# sb3_pref.envs sets this to make_env when it is imported (``import sb3_pref`` imports it): this layer sits below
+# the envs, so it is handed the factory instead of importing it.
+MAKE_ENV: Any = None
 
 
 def _metadata_env(metadata: Mapping[str, Any]) -> Any:
     """The env a dataset of ours came from, rebuilt from its metadata with the same arguments, or None.
 
-    ``collect_dataset``: its registered id ``sb3_pref/<env>-v0`` with the ``env_kwargs`` and seed it stepped with.
-    ``make_point_dataset`` (``env`` is ``sb3_pref/PointReach-v0``, the raw class): ``sb3_pref/point-reach-v0`` with
-    its PointReach arguments, e.g. ``terminate_on_success=False``. The ids are registered by ``import sb3_pref``,
-    so this layer makes them with ``gym.make`` without importing ``sb3_pref.envs``.
+    ``collect_dataset``: ``make_env(env, seed=seed, **env_kwargs)``, the env it stepped. ``make_point_dataset``
+    (``env`` is ``sb3_pref/PointReach-v0``, the raw class): ``make_env("point-reach", **its PointReach arguments)``,
+    so the recorded spec is ``sb3_pref/point-reach-v0`` with e.g. ``terminate_on_success=False``.
     """
-    import gymnasium as gym
-
+    if MAKE_ENV is None:
+        return None
     source = metadata.get("source")
     if source == _POINT_SOURCE:
-        name, kwargs = "point-reach", {k: metadata[k] for k in _POINT_ENV_ARGS if k in metadata}
+        kwargs = {k: metadata[k] for k in _POINT_ENV_ARGS if k in metadata}
+        steps = metadata.get("max_episode_steps", _POINT_EPISODE_STEPS)
+        if steps != _POINT_EPISODE_STEPS:
+            kwargs["max_episode_steps"] = steps
         if isinstance(kwargs.get("goal"), list):
             kwargs["goal"] = tuple(kwargs["goal"])
-    elif source in _COLLECT_SOURCES and isinstance(metadata.get("env_kwargs"), Mapping) and "env" in metadata:
-        name, kwargs = str(metadata["env"]), dict(metadata["env_kwargs"])
-        if metadata.get("seed") is not None:
-            kwargs["seed"] = int(metadata["seed"])
-    else:
-        return None
-    env_id = f"sb3_pref/{name}-v0"
-    if env_id not in gym.registry:
-        return None
-    steps = kwargs.pop("max_episode_steps", metadata.get("max_episode_steps"))
-    if steps is not None and int(steps) != gym.registry[env_id].max_episode_steps:
-        kwargs["max_episode_steps"] = int(steps)
-    return gym.make(env_id, **kwargs)
+        return MAKE_ENV("point-reach", **kwargs)
+    if source in _COLLECT_SOURCES and isinstance(metadata.get("env_kwargs"), Mapping) and "env" in metadata:
+        seed = metadata.get("seed")
+        return MAKE_ENV(str(metadata["env"]), seed=None if seed is None else int(seed), **dict(metadata["env_kwargs"]))
+    return None
 
 
 def write_minari(
