@@ -26,6 +26,8 @@ import torch as th
 import torch.optim.optimizer as _optim
 from torch import nn
 
+from sb3_pref.gemm import bind_bmm, resolve_gemm
+
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)  # the Gaussian's log normaliser, as in GaussianActor.log_prob
 
 # Parameters of the fused layout are strided views (a critic's output weights skip padding rows), so autograd's
@@ -161,6 +163,7 @@ class FusedUpdate:
         beta: float,
         max_exp_adv: float,
         precision: str = "fp32",
+        gemm: str | None = None,
     ) -> None:
         self.batch_size, self.gamma, self.expectile = batch_size, gamma, expectile
         self.beta, self.max_exp_adv, self.precision = beta, max_exp_adv, precision
@@ -170,6 +173,8 @@ class FusedUpdate:
         # activations; the output layer, its input, the losses and every gradient written to the layout stay fp32
         self._w_low = th.empty_like(data, dtype=th.bfloat16) if precision == "bf16" else None
         low = data.dtype if self._w_low is None else th.bfloat16
+        # the library that runs the matmuls (sb3_pref/gemm.py); bf16 and GPU tensors always take torch's own
+        self.gemm = resolve_gemm(gemm, data.device, low)
         n_hidden = len(dims) - 2
 
         def buf(*shape: int, dtype: th.dtype = data.dtype) -> th.Tensor:
@@ -192,21 +197,31 @@ class FusedUpdate:
         # gradient w.r.t. each hidden layer's output; the last one comes from the fp32 output layer
         self.d_h = [buf(n, b, w, dtype=act_dtypes[i + 1]) for i, w in enumerate(dims[1:-1])]
         no_grad_weights = self._weights(layout, TARGET_Q, 3, out_rows=1)
-        self._fwd_no_grad = self._forward_plan(no_grad_weights, self.acts_no_grad, self.out_no_grad)
-        self._fwd = self._forward_plan(self._weights(layout, VALUE, n), self.acts, self.out)
-        # backward, last layer first: (input, weight, weight grad, d_h or None, ReLU mask of the input, low-precision
-        # copy of the incoming gradient or None)
+        self._fwd_no_grad = self._forward_plan(self.gemm, no_grad_weights, self.acts_no_grad, self.out_no_grad)
+        self._fwd = self._forward_plan(self.gemm, self._weights(layout, VALUE, n), self.acts, self.out)
+        # backward, last layer first: (source and low-precision copy of the incoming gradient or None, weight-gradient
+        # product, weight grad, its contiguous buffer, input-gradient product or None, d_h, ReLU mask of the input)
         weights, grads = self._weights(layout, VALUE, n), layout.stacked(VALUE, n, grad=True)
         self._bwd = []
+        grad = self.d_out
         for i in range(len(weights) - 1, -1, -1):
             last, width = i == len(weights) - 1, dims[i]
-            w = weights[i][..., :width] if last else weights[i][:, :width, :].transpose(1, 2)
+            x, w = self.acts[i], weights[i][..., :width] if last else weights[i][:, :width, :].transpose(1, 2)
             # the weight gradient goes through a contiguous buffer (bmm writing a strided view loops over members)
-            g_w = (grads[i], buf(*grads[i].shape, dtype=w.dtype))
+            g_tmp = buf(*grads[i].shape, dtype=w.dtype)
             d_h = self.d_h[i - 1] if i else None
             incoming = self.d_h[i] if not last else None
             grad_low = buf(*incoming.shape, dtype=low) if incoming is not None and incoming.dtype != low else None
-            self._bwd.append((self.acts[i], w, g_w, d_h, self.acts[i][..., :width], grad_low))
+            copy = (grad, grad_low) if grad_low is not None else None
+            grad = grad_low if grad_low is not None else grad
+            if last:  # the transposed output layer
+                w_grad = bind_bmm(self.gemm, grad, x, g_tmp)
+                in_grad = bind_bmm(self.gemm, grad.transpose(1, 2), w, d_h) if d_h is not None else None
+            else:
+                w_grad = bind_bmm(self.gemm, x.transpose(1, 2), grad, g_tmp)
+                in_grad = bind_bmm(self.gemm, grad, w, d_h) if d_h is not None else None
+            self._bwd.append((copy, w_grad, grads[i], g_tmp, in_grad, d_h, x[..., :width]))
+            grad = d_h
         # views of the outputs and output gradients used by the losses
         o, o_ng, g = self.out, self.out_no_grad, self.d_out
         self.v, self.q, self.pre_mean = o[0, 0], o[1:3, 0], o[-1]
@@ -224,19 +239,20 @@ class FusedUpdate:
         return [*layout.stacked(first, n, out_rows=out_rows, source=self._w_low)[:-1], full[-1]]
 
     @staticmethod
-    def _forward_plan(layers: list[th.Tensor], acts: list[th.Tensor], out: th.Tensor) -> list[tuple[th.Tensor, ...]]:
+    def _forward_plan(gemm: str, layers: list[th.Tensor], acts: list[th.Tensor], out: th.Tensor) -> list[tuple]:
         # A hidden layer's matmul writes a contiguous buffer and its ReLU writes the next input (which skips the
         # ones column): bmm into a strided output falls back to one gemm per member, which scales worse with threads.
         plan = []
         for i, w in enumerate(layers[:-1]):
             relu_out = acts[i + 1][..., :-1]
-            plan.append((acts[i], w, relu_out.new_empty(relu_out.shape, dtype=w.dtype), relu_out))
-        return [*plan, (layers[-1], acts[-1].transpose(1, 2), out, None)]
+            h = relu_out.new_empty(relu_out.shape, dtype=w.dtype)
+            plan.append((bind_bmm(gemm, acts[i], w, h), h, relu_out))
+        return [*plan, (bind_bmm(gemm, layers[-1], acts[-1].transpose(1, 2), out), out, None)]
 
     @staticmethod
-    def _forward(plan: list[tuple[th.Tensor, ...]]) -> None:
-        for a, b, out, relu_out in plan:
-            th.bmm(a, b, out=out)
+    def _forward(plan: list[tuple]) -> None:
+        for matmul, out, relu_out in plan:
+            matmul()
             if relu_out is None:
                 continue
             if relu_out.dtype == out.dtype:
@@ -293,21 +309,15 @@ class FusedUpdate:
         th.mul(ew_z2.sub_(ew_sum), -inv_b, out=self.log_std_grad).mul_(log_std == self.log_std)
 
         # backward through the gradient members; bias gradients come with the weights (the ones column)
-        grad = self.d_out
-        for i, (x, w, (g_w, g_tmp), d_h, mask, grad_low) in enumerate(self._bwd):
-            if grad_low is not None:  # bf16: the fp32 gradient from the output layer, rounded for the bf16 matmuls
-                grad = grad_low.copy_(grad)
-            if i == 0:  # the transposed output layer
-                th.bmm(grad, x, out=g_tmp)
-                if d_h is not None:
-                    grad = th.bmm(grad.transpose(1, 2), w, out=d_h)
-            else:
-                th.bmm(x.transpose(1, 2), grad, out=g_tmp)
-                if d_h is not None:
-                    grad = th.bmm(grad, w, out=d_h)
+        for copy, w_grad, g_w, g_tmp, in_grad, d_h, mask in self._bwd:
+            if copy is not None:  # bf16: the fp32 gradient from the output layer, rounded for the bf16 matmuls
+                copy[1].copy_(copy[0])
+            w_grad()
+            if in_grad is not None:
+                in_grad()
             g_w.copy_(g_tmp)
             if d_h is not None:
-                grad = th.ops.aten.threshold_backward.grad_input(grad, mask, 0.0, grad_input=grad)
+                th.ops.aten.threshold_backward.grad_input(d_h, mask, 0.0, grad_input=d_h)
 
 
 # ---------------------------------------------------------------------- the optimizer step
