@@ -18,10 +18,13 @@ from sklearn.base import BaseEstimator
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.data.preferences import PreferenceDataset
 from sb3_pref.precision import DEFAULT_PRECISION, autocast, check_precision, resolve_precision
+from sb3_pref.gemm import check_gemm
 from sb3_pref.reward import _common
+from sb3_pref.reward.fused import FusedRewardStep
 from sb3_pref.reward.networks import KINDS, EnsembleMLP, preference_loss, preference_prob
 from sb3_pref.utils import check_array, obs_stats
 
+UPDATES = ("autograd", "fused")
 DEFAULT_MEMBERS = {"exp": 7, "linear": 3}  # Table 7: 7 score models on labeled pairs, 3 reward models on augmented
 
 
@@ -45,6 +48,11 @@ class RewardEnsemble(BaseEstimator):
     :param precision: ``"fp32"``, ``"bf16"`` (hidden-layer matmuls of training in bf16; weights, Adam, the output
         layer, segment sums and the loss in fp32) or ``"auto"`` (bf16 where the device has fast bf16 matmuls);
         prediction always runs in fp32. The resolved choice is ``precision_``.
+    :param update: ``"autograd"`` (the readable step: ``net(x)``, the loss, ``backward``) or ``"fused"`` (the same
+        step written out by hand in fused.py, fp32 only: with ``precision="auto"`` resolved to bf16 the autograd
+        bf16 step runs). What ran is ``update_``.
+    :param gemm: the library for the fused step's matmuls: ``"mkl"``, ``"openblas"``, ``"onednn"``, ``"auto"``, or
+        ``None`` for the environment variable ``SB3_PREF_GEMM`` (see sb3_pref/gemm.py); the route is ``gemm_``.
     :param verbose: 0 silent, 1 a progress bar over epochs (loss and accuracy), 2 also a line every 10 epochs.
     """
 
@@ -62,6 +70,8 @@ class RewardEnsemble(BaseEstimator):
         normalize_obs: bool = False,
         predict_batch_size: int = 16384,
         precision: str = DEFAULT_PRECISION,
+        update: str = "autograd",
+        gemm: str | None = None,
         verbose: int = 0,
     ):
         self.kind = kind
@@ -76,6 +86,8 @@ class RewardEnsemble(BaseEstimator):
         self.normalize_obs = normalize_obs
         self.predict_batch_size = predict_batch_size
         self.precision = precision
+        self.update = update
+        self.gemm = gemm
         self.verbose = verbose
 
     # ------------------------------------------------------------------ fitting
@@ -92,6 +104,12 @@ class RewardEnsemble(BaseEstimator):
         if not self.learning_rate > 0:
             raise ValueError(f"learning_rate must be positive, got {self.learning_rate!r}")
         check_precision(self.precision, "precision")
+        if self.update not in UPDATES:
+            raise ValueError(f"update must be one of {', '.join(UPDATES)}, got {self.update!r}")
+        if self.update == "fused" and self.precision == "bf16":
+            raise ValueError("update='fused' runs in fp32; use precision='fp32' (or 'auto') with it, or update='autograd'")
+        if self.gemm is not None:
+            check_gemm(self.gemm, "gemm")
         if not isinstance(self.normalize_obs, (bool, np.bool_)):
             raise ValueError(f"normalize_obs must be true or false, got {self.normalize_obs!r}")
 
@@ -125,7 +143,9 @@ class RewardEnsemble(BaseEstimator):
         n_members, n_pairs, length = net.n_members, rows.shape[0], rows.shape[2]
         # fp32 keeps the single-tensor Adam it always had (bit-identical results); the bf16 path takes the fused
         # kernel, one call instead of ~10 small ops per parameter tensor
-        optimizer = torch.optim.Adam(net.parameters(), lr=self.learning_rate, fused=True if precision == "bf16" else None)
+        fused_step = FusedRewardStep(net, length, self.gemm) if self.update == "fused" and precision == "fp32" else None
+        fused_adam = precision == "bf16" or fused_step is not None
+        optimizer = torch.optim.Adam(net.parameters(), lr=self.learning_rate, fused=True if fused_adam else None)
         best_loss = torch.full((n_members,), float("inf"), device=device)
         best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
         best_epoch = np.zeros(n_members, dtype=np.int64)
@@ -143,6 +163,13 @@ class RewardEnsemble(BaseEstimator):
             epoch_correct = torch.zeros(n_members, device=device) if not bar.disable else None
             for lo in range(0, n_pairs, self.batch_size):
                 batch = perms[:, lo : lo + self.batch_size]  # (E, B)
+                if fused_step is not None:  # the same step by hand (fused.py), gradients written into .grad
+                    losses, ret = fused_step(train_feats, rows[batch], mu[batch])
+                    optimizer.step()
+                    epoch_loss += losses.sum(1)
+                    if epoch_correct is not None:
+                        epoch_correct += _common.n_ordered(ret[..., 0], ret[..., 1], mu[batch])
+                    continue
                 x = train_feats[rows[batch].reshape(n_members, -1)]  # (E, B * 2 * L, F)
                 with autocast(precision, device):
                     ret = net(x).reshape(n_members, batch.shape[1], 2, length).sum(-1)
@@ -181,6 +208,8 @@ class RewardEnsemble(BaseEstimator):
         self.net_ = net
         self.device_ = device
         self.precision_ = precision
+        self.update_ = "fused" if fused_step is not None else "autograd"
+        self.gemm_ = fused_step.gemm if fused_step is not None else "mkl"
         self.n_members_ = n_members
         self.n_epochs_ = n_epochs
         self.obs_dim_, self.act_dim_ = dataset.obs_dim, dataset.act_dim
@@ -293,6 +322,8 @@ class RewardEnsemble(BaseEstimator):
             "n_members": self.n_members_,
             "segment_length": self.segment_length_,
             "precision_": self.precision_,
+            "update_": self.update_,
+            "gemm_": self.gemm_,
             "obs_mean": None if self.obs_mean_ is None else torch.as_tensor(self.obs_mean_),
             "obs_std": None if self.obs_std_ is None else torch.as_tensor(self.obs_std_),
             "state_dict": {k: v.detach().cpu() for k, v in self.net_.state_dict().items()},
@@ -316,6 +347,7 @@ class RewardEnsemble(BaseEstimator):
         model = cls(**params)
         model.device_ = _common.resolve_device(model.device)
         model.precision_ = obj.get("precision_", "fp32")
+        model.update_, model.gemm_ = obj.get("update_", "autograd"), obj.get("gemm_", "mkl")
         stats = obj.get("obs_mean"), obj.get("obs_std")
         model.obs_mean_, model.obs_std_ = (None, None) if stats[0] is None else (stats[0].numpy(), stats[1].numpy())
         model.net_ = model._build(obj["obs_dim"] + obj["act_dim"], None)
