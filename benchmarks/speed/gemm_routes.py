@@ -1,0 +1,234 @@
+"""fp32 GEMM routes (sb3_pref/gemm.py) against the compute floor: IQL's fused gradient step and the MR ensemble's step.
+
+For each route (mkl, openblas, onednn) times, in interleaved blocks on the CPU:
+
+- the IQL gradient step (batch 256, obs 39, act 4, 256 x 256; batch sampling and Adam included): the
+  straightforward CORL-like update (``ReferenceIQL``) and ``sb3_pref.IQL``'s fused update on each route;
+- the reward-model step (3 x MR-linear, 32 pairs of 25-step segments, 43 features, 256 x 256; gather, loss, backward,
+  Adam): the readable autograd step of ``RewardEnsemble.fit`` and ``FusedRewardStep`` on each route. An epoch on
+  10,500 pairs is ceil(10,500 / 32) = 329 such steps.
+
+The floor of a step is its matmul FLOPs at the best rate of a 1024^3 fp32 matmul measured in this run (torch.mm or
+numpy.matmul, whichever is faster). Prints the CPU, the load average and the thread count; writes a CSV.
+
+    python benchmarks/speed/gemm_routes.py [--threads 1] [--repeats 5] [--out benchmarks/results/speed/gemm_routes.csv]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import itertools
+import math
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from iql_throughput import iql_step_flops, make_data  # noqa: E402
+
+from sb3_pref.gemm import ROUTES  # noqa: E402
+
+REWARD = {"members": 3, "batch": 32, "length": 25, "features": 43, "hidden": 256, "pairs_per_epoch": 10_500}
+
+
+def cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def big_gemm_rate(n: int = 1024, seconds: float = 1.0) -> dict[str, float]:
+    """Best FLOP/s of an n^3 fp32 matmul through torch.mm (MKL) and numpy.matmul (OpenBLAS), interleaved."""
+    from sb3_pref.gemm import _openblas_threads
+
+    _openblas_threads(torch.get_num_threads())
+    a, b, out = torch.randn(n, n), torch.randn(n, n), torch.empty(n, n)
+    an, bn, on = a.numpy(), b.numpy(), out.numpy()
+    runs = {"torch.mm": lambda: torch.mm(a, b, out=out), "numpy.matmul": lambda: np.matmul(an, bn, out=on)}
+    best = dict.fromkeys(runs, 0.0)
+    for fn in runs.values():
+        fn()
+    t_end = time.perf_counter() + seconds
+    while time.perf_counter() < t_end:
+        for name, fn in runs.items():
+            t0 = time.perf_counter()
+            for _ in range(3):
+                fn()
+            best[name] = max(best[name], 3 * 2 * n**3 / (time.perf_counter() - t0))
+    return best
+
+
+def reward_step_flops(members: int, batch: int, length: int, features: int, hidden: int, **_: int) -> int:
+    """Matmul FLOPs of one step: forward, weight gradients of every layer, input gradients of all but the first."""
+    rows = members * batch * 2 * length
+    dims = [features, hidden, hidden, 1]
+    fwd = sum(2 * rows * a * b for a, b in itertools.pairwise(dims))
+    return 2 * fwd + sum(2 * rows * a * b for a, b in itertools.pairwise(dims[1:]))
+
+
+# ---------------------------------------------------------------------- IQL
+def iql_variants(steps: int) -> dict[str, callable]:
+    from sb3_pref import IQL
+    from sb3_pref.algos.iql.reference import ReferenceIQL
+
+    data = make_data(20_000, 39, 4)
+    ref = ReferenceIQL(39, 4)
+    tensors = {k: torch.as_tensor(v) for k, v in data.items()}
+
+    def run_ref() -> None:
+        for _ in range(steps):
+            ref.update(*ref.sample(tensors, 256))
+
+    variants = {"straightforward (ReferenceIQL)": run_ref}
+    for route in ROUTES:
+        os.environ["SB3_PREF_GEMM"] = route  # read when the fused update is built, in the first learn()
+        model = IQL("MlpPolicy", None, dataset=data, batch_size=256, seed=0, device="cpu", precision="fp32")
+        model.learn(20, log_interval=0)
+        assert model._fused_update is not None and model._fused_update.gemm == route
+
+        def run(model=model) -> None:
+            model.learn(steps, log_interval=0, reset_num_timesteps=False)
+
+        variants[f"fused, {route}"] = run
+    os.environ.pop("SB3_PREF_GEMM")
+    return variants
+
+
+# ---------------------------------------------------------------------- reward models
+def reward_variants(steps: int) -> dict[str, callable]:
+    from sb3_pref.reward.fused import FusedRewardStep
+    from sb3_pref.reward.networks import EnsembleMLP, preference_loss
+
+    cfg = REWARD
+    e, b, length = cfg["members"], cfg["batch"], cfg["length"]
+    gen = torch.Generator().manual_seed(0)
+    n_pairs = 2_000
+    feats = torch.randn(n_pairs * 2 * length, cfg["features"], generator=gen)
+    rows = torch.randperm(len(feats), generator=gen).view(n_pairs, 2, length)
+    mu = (torch.rand(n_pairs, generator=gen) < 0.5).float()
+
+    def batches():
+        while True:
+            perms = torch.argsort(torch.rand(e, n_pairs, generator=gen), dim=1)
+            for lo in range(0, n_pairs - b + 1, b):
+                yield perms[:, lo : lo + b]
+
+    def readable() -> callable:
+        net = EnsembleMLP(e, cfg["features"], (cfg["hidden"],) * 2, "linear", torch.Generator().manual_seed(1))
+        opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+        it = batches()
+
+        def run() -> None:
+            for _ in range(steps):
+                batch = next(it)
+                x = feats[rows[batch].reshape(e, -1)]
+                ret = net(x).reshape(e, b, 2, length).sum(-1)
+                losses = preference_loss(ret[..., 0], ret[..., 1], mu[batch], "linear")
+                opt.zero_grad(set_to_none=True)
+                losses.mean(1).sum().backward()
+                opt.step()
+                losses.detach().sum(1)
+
+        return run
+
+    def fused(route: str) -> callable:
+        net = EnsembleMLP(e, cfg["features"], (cfg["hidden"],) * 2, "linear", torch.Generator().manual_seed(1))
+        step = FusedRewardStep(net, length, route)
+        opt = torch.optim.Adam(net.parameters(), lr=1e-3, fused=True)
+        it = batches()
+
+        def run() -> None:
+            for _ in range(steps):
+                batch = next(it)
+                losses, _ = step(feats, rows[batch], mu[batch])
+                opt.step()
+                losses.sum(1)
+
+        return run
+
+    return {"readable autograd step": readable(), **{f"fused, {r}": fused(r) for r in ROUTES}}
+
+
+def interleaved(variants: dict[str, callable], steps: int, repeats: int) -> dict[str, list[float]]:
+    """Seconds per step of each variant in each block (every variant once per block, in turn)."""
+    for fn in variants.values():
+        fn()  # warm-up block
+    times = {k: [] for k in variants}
+    for _ in range(repeats):
+        for name, fn in variants.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append((time.perf_counter() - t0) / steps)
+    return times
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=5, help="interleaved blocks")
+    parser.add_argument("--iql-steps", type=int, default=200, help="IQL steps per block")
+    parser.add_argument("--reward-steps", type=int, default=20, help="reward-model steps per block")
+    parser.add_argument("--out", default=str(ROOT / "benchmarks/results/speed/gemm_routes.csv"))
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+
+    load_start = os.getloadavg()
+    rates = big_gemm_rate()
+    rate = max(rates.values())
+    print(f"CPU: {cpu_name()}; torch {torch.__version__}, {args.threads} thread(s); load average {load_start[0]:.2f}")
+    print("1024^3 fp32 matmul: " + ", ".join(f"{k} {v / 1e9:.1f} GFLOP/s" for k, v in rates.items()))
+
+    workloads = [
+        ("IQL gradient step", iql_step_flops(256, 39, 4), iql_variants(args.iql_steps), args.iql_steps, 1),
+        ("reward-model step (3 x MR-linear)", reward_step_flops(**REWARD), reward_variants(args.reward_steps),
+         args.reward_steps, math.ceil(REWARD["pairs_per_epoch"] / REWARD["batch"])),
+    ]  # fmt: skip
+    rows = []
+    for title, flops, variants, steps, per_epoch in workloads:
+        floor = flops / rate
+        times = interleaved(variants, steps, args.repeats)
+        base_name = next(iter(variants))
+        base = times[base_name]
+        print(f"\n{title}: {flops / 1e9:.3f} GFLOP, floor {floor * 1e3:.2f} ms at {rate / 1e9:.1f} GFLOP/s")
+        if per_epoch > 1:
+            print(f"  (an epoch on {REWARD['pairs_per_epoch']:,} pairs = {per_epoch} steps: floor {floor * per_epoch:.2f} s)")
+        print(f"  {'variant':34s} {'median ms':>10s} {'best ms':>9s} {'x floor':>8s} {'x ' + base_name.split()[0]:>18s}")
+        for name, ts in times.items():
+            med, best = statistics.median(ts), min(ts)
+            ratio = statistics.median(b / t for b, t in zip(base, ts, strict=True))
+            print(f"  {name:34s} {med * 1e3:10.2f} {best * 1e3:9.2f} {med / floor:8.2f} {ratio:17.2f}x")
+            rows.append({"cpu": cpu_name(), "threads": args.threads, "load_avg_1min": f"{load_start[0]:.2f}",
+                         "workload": title, "variant": name, "median_ms": f"{med * 1e3:.3f}", "best_ms": f"{best * 1e3:.3f}",
+                         "floor_ms": f"{floor * 1e3:.3f}", "x_floor_median": f"{med / floor:.3f}",
+                         "x_floor_best": f"{best / floor:.3f}", "speedup_vs_straightforward": f"{ratio:.3f}",
+                         "epoch_s_median": f"{med * per_epoch:.3f}" if per_epoch > 1 else ""})  # fmt: skip
+    load_end = os.getloadavg()
+    print(f"\nload average at the end: {load_end[0]:.2f} (1 min), {load_end[1]:.2f} (5 min)")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".tmp")
+    with open(tmp, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(tmp, out)
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
