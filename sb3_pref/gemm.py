@@ -111,6 +111,14 @@ _PROBE_SHAPES = (
 )
 
 
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            return next((ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")), "")
+    except OSError:
+        return ""
+
+
 def _machine_key() -> str:
     model, flags = "", ""
     try:
@@ -160,8 +168,9 @@ def auto_route() -> str:
     path, key = gemm_cache_path(), _machine_key()
     try:
         cached = json.loads(path.read_text())
-        if cached.get(key) in ROUTES:
-            return cached[key]
+        entry = cached.get(key)
+        if isinstance(entry, dict) and entry.get("route") in ROUTES:
+            return entry["route"]
     except (OSError, ValueError, AttributeError):
         cached = {}
     times = time_routes()
@@ -169,7 +178,9 @@ def auto_route() -> str:
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         cached = cached if isinstance(cached, dict) else {}
-        cached[key] = route
+        # the timings and the load they were taken under, for whoever wonders why (delete the entry to time again)
+        cached[key] = {"route": route, "seconds": {k: round(v, 6) for k, v in times.items()}, "cpu": _cpu_model(),
+                       "threads": torch.get_num_threads(), "load_avg_1min": round(os.getloadavg()[0], 2)}  # fmt: skip
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".gemm_routes.")
         with os.fdopen(fd, "w") as fh:
             json.dump(cached, fh, indent=1)

@@ -49,9 +49,11 @@ def test_auto_reads_the_machine_cache_and_writes_it_once(monkeypatch, tmp_path):
         monkeypatch.setattr(gemm_mod, "time_routes", lambda: {"mkl": 3.0, "openblas": 1.0, "onednn": 2.0})
         assert resolve_gemm("auto") == "openblas"
         key = gemm_mod._machine_key()
-        assert json.loads(cache.read_text()) == {key: "openblas"}
+        entry = json.loads(cache.read_text())[key]
+        assert entry["route"] == "openblas" and entry["seconds"] == {"mkl": 3.0, "openblas": 1.0, "onednn": 2.0}
+        assert entry["threads"] == th.get_num_threads() == 1
         # a cached choice is used as it is, without timing again (same route on every run of this machine)
-        cache.write_text(json.dumps({key: "onednn"}))
+        cache.write_text(json.dumps({key: {"route": "onednn"}, "another machine": {"route": "mkl"}}))
         gemm_mod.auto_route.cache_clear()
         monkeypatch.setattr(gemm_mod, "time_routes", lambda: pytest.fail("timed although cached"))
         assert resolve_gemm("auto") == "onednn"
