@@ -8,8 +8,9 @@ For each route (mkl, openblas, onednn) times, in interleaved blocks on the CPU:
   Adam): the readable autograd step of ``RewardEnsemble.fit`` and ``FusedRewardStep`` on each route. An epoch on
   10,500 pairs is ceil(10,500 / 32) = 329 such steps.
 
-The floor of a step is its matmul FLOPs at the best rate of a 1024^3 fp32 matmul measured in this run (torch.mm or
-numpy.matmul, whichever is faster). Prints the CPU, the load average and the thread count; writes a CSV.
+The floor of a step is its matmul FLOPs at the rate of a 1024^3 fp32 matmul (torch.mm or numpy.matmul, whichever is
+faster), measured at the start of every block: "x floor" is the median over blocks of step time / that block's floor
+(a shared machine's load moves both), "best x floor" the best step time over the best rate of the run. Prints the CPU, the load average and the thread count; writes a CSV.
 
     python benchmarks/speed/gemm_routes.py [--threads 1] [--repeats 5] [--out benchmarks/results/speed/gemm_routes.csv]
 """
@@ -53,7 +54,8 @@ def cpu_name() -> str:
 
 
 def big_gemm_rate(n: int = 1024, seconds: float = 1.0) -> dict[str, float]:
-    """Best FLOP/s of an n^3 fp32 matmul through torch.mm (MKL) and numpy.matmul (OpenBLAS), interleaved."""
+    """Best FLOP/s of an n^3 fp32 matmul through torch.mm (MKL) and numpy.matmul (OpenBLAS), interleaved, over
+    ``seconds`` (at least one round)."""
     from sb3_pref.gemm import _openblas_threads
 
     _openblas_threads(torch.get_num_threads())
@@ -64,7 +66,7 @@ def big_gemm_rate(n: int = 1024, seconds: float = 1.0) -> dict[str, float]:
     for fn in runs.values():
         fn()
     t_end = time.perf_counter() + seconds
-    while time.perf_counter() < t_end:
+    while time.perf_counter() < t_end or not all(best.values()):
         for name, fn in runs.items():
             t0 = time.perf_counter()
             for _ in range(3):
@@ -164,17 +166,19 @@ def reward_variants(steps: int) -> dict[str, callable]:
     return {"readable autograd step": readable(), **{f"fused, {r}": fused(r) for r in ROUTES}}
 
 
-def interleaved(variants: dict[str, callable], steps: int, repeats: int) -> dict[str, list[float]]:
-    """Seconds per step of each variant in each block (every variant once per block, in turn)."""
+def interleaved(variants: dict[str, callable], steps: int, repeats: int) -> tuple[dict[str, list[float]], list[float]]:
+    """Seconds per step of each variant in each block (every variant once per block, in turn), and the big-GEMM
+    rate measured at the start of each block (the floor moves with the machine's load, so each block has its own)."""
     for fn in variants.values():
         fn()  # warm-up block
-    times = {k: [] for k in variants}
+    times, rates = {k: [] for k in variants}, []
     for _ in range(repeats):
+        rates.append(max(big_gemm_rate(seconds=0.2).values()))
         for name, fn in variants.items():
             t0 = time.perf_counter()
             fn()
             times[name].append((time.perf_counter() - t0) / steps)
-    return times
+    return times, rates
 
 
 def main() -> None:
@@ -200,21 +204,25 @@ def main() -> None:
     ]  # fmt: skip
     rows = []
     for title, flops, variants, steps, per_epoch in workloads:
-        floor = flops / rate
-        times = interleaved(variants, steps, args.repeats)
+        times, rates = interleaved(variants, steps, args.repeats)
+        floors = [flops / r for r in rates]
+        floor = flops / max(rate, *rates)
         base_name = next(iter(variants))
         base = times[base_name]
-        print(f"\n{title}: {flops / 1e9:.3f} GFLOP, floor {floor * 1e3:.2f} ms at {rate / 1e9:.1f} GFLOP/s")
+        print(f"\n{title}: {flops / 1e9:.3f} GFLOP, floor {floor * 1e3:.2f} ms at the best rate {max(rate, *rates) / 1e9:.1f}"
+              f" GFLOP/s (per block: {', '.join(f'{r / 1e9:.0f}' for r in rates)})")
         if per_epoch > 1:
             print(f"  (an epoch on {REWARD['pairs_per_epoch']:,} pairs = {per_epoch} steps: floor {floor * per_epoch:.2f} s)")
-        print(f"  {'variant':34s} {'median ms':>10s} {'best ms':>9s} {'x floor':>8s} {'x ' + base_name.split()[0]:>18s}")
+        print(f"  {'variant':34s} {'median ms':>10s} {'best ms':>9s} {'x floor':>8s} {'best x floor':>13s}"
+              f" {'x ' + base_name.split()[0]:>18s}")
         for name, ts in times.items():
             med, best = statistics.median(ts), min(ts)
             ratio = statistics.median(b / t for b, t in zip(base, ts, strict=True))
-            print(f"  {name:34s} {med * 1e3:10.2f} {best * 1e3:9.2f} {med / floor:8.2f} {ratio:17.2f}x")
+            x_floor = statistics.median(t / f for t, f in zip(ts, floors, strict=True))  # against its own block's floor
+            print(f"  {name:34s} {med * 1e3:10.2f} {best * 1e3:9.2f} {x_floor:8.2f} {best / floor:13.2f} {ratio:17.2f}x")
             rows.append({"cpu": cpu_name(), "threads": args.threads, "load_avg_1min": f"{load_start[0]:.2f}",
                          "workload": title, "variant": name, "median_ms": f"{med * 1e3:.3f}", "best_ms": f"{best * 1e3:.3f}",
-                         "floor_ms": f"{floor * 1e3:.3f}", "x_floor_median": f"{med / floor:.3f}",
+                         "floor_ms": f"{floor * 1e3:.3f}", "x_floor_median": f"{x_floor:.3f}",
                          "x_floor_best": f"{best / floor:.3f}", "speedup_vs_straightforward": f"{ratio:.3f}",
                          "epoch_s_median": f"{med * per_epoch:.3f}" if per_epoch > 1 else ""})  # fmt: skip
     load_end = os.getloadavg()
