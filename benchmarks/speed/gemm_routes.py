@@ -227,6 +227,8 @@ def main() -> None:
                          "epoch_s_median": f"{med * per_epoch:.3f}" if per_epoch > 1 else ""})  # fmt: skip
     load_end = os.getloadavg()
     print(f"\nload average at the end: {load_end[0]:.2f} (1 min), {load_end[1]:.2f} (5 min)")
+    for row in rows:
+        row["load_avg_1min_end"] = f"{load_end[0]:.2f}"
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(".tmp")
