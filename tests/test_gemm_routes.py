@@ -35,7 +35,8 @@ def test_route_from_argument_and_environment(monkeypatch):
     assert resolve_gemm("openblas", "cpu", th.bfloat16) == "mkl"
     assert resolve_gemm("openblas", "cuda") == "mkl"
     monkeypatch.setenv("SB3_PREF_GEMM", "blis")
-    with pytest.raises(ValueError, match=r"^environment variable SB3_PREF_GEMM must be one of mkl, openblas, onednn, auto, got 'blis'$"):
+    msg = r"^environment variable SB3_PREF_GEMM must be one of mkl, openblas, onednn, auto, got 'blis'$"
+    with pytest.raises(ValueError, match=msg):
         resolve_gemm()
     with pytest.raises(ValueError, match=r"^gemm must be one of mkl, openblas, onednn, auto, got 'MKL'$"):
         resolve_gemm("MKL")
@@ -182,7 +183,8 @@ def test_fused_ensemble_fit_selects_the_same_checkpoints(prefs, kind):
 
 
 def test_fused_ensemble_rejects_bf16_and_unknown_updates(prefs):
-    with pytest.raises(ValueError, match=r"^update='fused' runs in fp32; use precision='fp32' \(or 'auto'\) with it, or update='autograd'$"):
+    msg = r"^update='fused' runs in fp32; use precision='fp32' \(or 'auto'\) with it, or update='autograd'$"
+    with pytest.raises(ValueError, match=msg):
         RewardEnsemble(update="fused", precision="bf16").fit(prefs[0])
     with pytest.raises(ValueError, match=r"^update must be one of autograd, fused, got 'hand'$"):
         RewardEnsemble(update="hand").fit(prefs[0])

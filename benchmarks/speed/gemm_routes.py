@@ -10,9 +10,11 @@ For each route (mkl, openblas, onednn) times, in interleaved blocks on the CPU:
 
 The floor of a step is its matmul FLOPs at the rate of a 1024^3 fp32 matmul (torch.mm or numpy.matmul, whichever is
 faster), measured at the start of every block: "x floor" is the median over blocks of step time / that block's floor
-(a shared machine's load moves both), "best x floor" the best step time over the best rate of the run. Prints the CPU, the load average and the thread count; writes a CSV.
+(a shared machine's load moves both), "best x floor" the best step time over the best rate of the run. Prints the
+CPU, the load average and the thread count; writes a CSV.
 
-    python benchmarks/speed/gemm_routes.py [--threads 1] [--repeats 5] [--out benchmarks/results/speed/gemm_routes.csv]
+    python benchmarks/speed/gemm_routes.py [--threads 1] [--repeats 5] [--iql-steps 200] [--reward-steps 20]
+        [--out benchmarks/results/speed/gemm_routes.csv]
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import platform
 import statistics
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -84,7 +87,7 @@ def reward_step_flops(members: int, batch: int, length: int, features: int, hidd
 
 
 # ---------------------------------------------------------------------- IQL
-def iql_variants(steps: int) -> dict[str, callable]:
+def iql_variants(steps: int) -> dict[str, Callable[[], None]]:
     from sb3_pref import IQL
     from sb3_pref.algos.iql.reference import ReferenceIQL
 
@@ -112,7 +115,7 @@ def iql_variants(steps: int) -> dict[str, callable]:
 
 
 # ---------------------------------------------------------------------- reward models
-def reward_variants(steps: int) -> dict[str, callable]:
+def reward_variants(steps: int) -> dict[str, Callable[[], None]]:
     from sb3_pref.reward.fused import FusedRewardStep
     from sb3_pref.reward.networks import EnsembleMLP, preference_loss
 
@@ -130,7 +133,7 @@ def reward_variants(steps: int) -> dict[str, callable]:
             for lo in range(0, n_pairs - b + 1, b):
                 yield perms[:, lo : lo + b]
 
-    def readable() -> callable:
+    def readable() -> Callable[[], None]:
         net = EnsembleMLP(e, cfg["features"], (cfg["hidden"],) * 2, "linear", torch.Generator().manual_seed(1))
         opt = torch.optim.Adam(net.parameters(), lr=1e-3)
         it = batches()
@@ -148,7 +151,7 @@ def reward_variants(steps: int) -> dict[str, callable]:
 
         return run
 
-    def fused(route: str) -> callable:
+    def fused(route: str) -> Callable[[], None]:
         net = EnsembleMLP(e, cfg["features"], (cfg["hidden"],) * 2, "linear", torch.Generator().manual_seed(1))
         step = FusedRewardStep(net, length, route)
         opt = torch.optim.Adam(net.parameters(), lr=1e-3, fused=True)
@@ -166,7 +169,9 @@ def reward_variants(steps: int) -> dict[str, callable]:
     return {"readable autograd step": readable(), **{f"fused, {r}": fused(r) for r in ROUTES}}
 
 
-def interleaved(variants: dict[str, callable], steps: int, repeats: int) -> tuple[dict[str, list[float]], list[float]]:
+def interleaved(
+    variants: dict[str, Callable[[], None]], steps: int, repeats: int
+) -> tuple[dict[str, list[float]], list[float]]:
     """Seconds per step of each variant in each block (every variant once per block, in turn), and the big-GEMM
     rate measured at the start of each block (the floor moves with the machine's load, so each block has its own)."""
     for fn in variants.values():
