@@ -11,7 +11,8 @@ direct step to ``optimizer.step``. docs/iql.md explains why (speed) and how.
   ``net_arch``): six same-shape MLPs and the actor's log std in one flat buffer, the networks' parameters views
   of it.
 - ``FusedUpdate``: two batched forwards, the loss gradients written out, one batched backward into the
-  layout's gradient buffer.
+  layout's gradient buffer. Its matmuls are bound once to a GEMM route (sb3_pref/gemm.py: ``gemm=``, else
+  ``SB3_PREF_GEMM``); the ``"mkl"`` route is the plain ``torch.bmm`` calls, bit for bit.
 - ``direct_adam_step``: one ``torch._fused_adam_`` call per parameter group.
 """
 
