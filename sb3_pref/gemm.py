@@ -60,7 +60,7 @@ def resolve_gemm(gemm: str | None = None, device: str | torch.device = "cpu", dt
     if gemm == "onednn" and not torch.backends.mkldnn.is_available():
         raise ValueError("gemm='onednn' needs a torch built with oneDNN (torch.backends.mkldnn.is_available() is False)")
     if gemm == "auto":
-        return auto_route()
+        return auto_route(torch.get_num_threads())
     return gemm
 
 
@@ -163,8 +163,9 @@ def time_routes(repeats: int = 3, routes: tuple[str, ...] = ROUTES) -> dict[str,
 
 
 @functools.cache
-def auto_route() -> str:
-    """The fastest route on this machine and thread count: read from ``gemm_cache_path()``, else timed and stored."""
+def auto_route(threads: int) -> str:
+    """The fastest route on this machine at ``threads`` torch threads (the current count): read from
+    ``gemm_cache_path()``, else timed and stored."""
     path, key = gemm_cache_path(), _machine_key()
     try:
         cached = json.loads(path.read_text())
