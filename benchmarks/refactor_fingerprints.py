@@ -6,7 +6,8 @@ that a refactor leaves results unchanged.
 
 Cases: point-reach (tiny budget) and box-close (30 scripted episodes, 100 labels, 20 epochs, 300 IQL steps), each
 through ``make_pref_env`` + ``IQL`` with CUDA, and point-reach through ``sb3-pref train`` (the zoo CLI). fp32
-throughout, so the hashes do not depend on whether the CPU has bf16 units.
+throughout, so the hashes do not depend on whether the CPU has bf16 units, and on the ``mkl`` GEMM route
+(``SB3_PREF_GEMM=mkl``, sb3_pref/gemm.py), so they do not depend on which route ``auto`` picks on the machine.
 """
 
 from __future__ import annotations
@@ -127,6 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=None, help="write the fingerprints here")
     p.add_argument("--check", type=Path, default=None, help="compare with fingerprints recorded earlier")
     args = p.parse_args(argv)
+    os.environ["SB3_PREF_GEMM"] = "mkl"  # the route the recorded hashes were made on (before routes existed)
     got = fingerprints()
     print(json.dumps(got, indent=2))
     if args.out is not None:
