@@ -10,7 +10,8 @@ also runs the box-close case (minutes on a small CPU).
 
 Cases: point-reach (tiny budget) and box-close (30 scripted episodes, 100 labels, 20 epochs, 300 IQL steps), each
 through ``make_pref_env`` + ``IQL`` with CUDA, and point-reach through ``sb3-pref train`` (the zoo CLI). fp32
-throughout, so the hashes do not depend on whether the CPU has bf16 units.
+throughout, so the hashes do not depend on whether the CPU has bf16 units, and on the ``mkl`` GEMM route
+(``SB3_PREF_GEMM=mkl``, sb3_pref/gemm.py), so they do not depend on which route ``auto`` picks on the machine.
 """
 
 from __future__ import annotations
