@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1] / PACKAGE
 # (``sb3_pref.data.collect`` is in "collection", the rest of ``sb3_pref.data`` in "data"); it may import modules of
 # its own layer and lower ones.
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
-    ("base", ("sb3_pref._version", "sb3_pref.utils", "sb3_pref.precision", "sb3_pref.registry", "sb3_pref.safe_yaml")),
+    ("base", ("sb3_pref._version", "sb3_pref.gemm", "sb3_pref.utils", "sb3_pref.precision", "sb3_pref.registry", "sb3_pref.safe_yaml")),
     # datasets, their readers, preference pairs, the scripted teacher
     ("data", ("sb3_pref.data",)),
     # reward models fit on data

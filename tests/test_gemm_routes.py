@@ -74,7 +74,7 @@ def test_bound_products_on_strided_views(route):
 
 def test_mkl_route_is_the_plain_torch_bmm_call():
     """The MKL route calls torch.bmm on the same operands as before routes existed (the golden fingerprints of
-    benchmarks/results/refactor_fingerprints.json check the end-to-end bytes)."""
+    tests/data/refactor_fingerprints.json check the end-to-end bytes)."""
     a, b, out = th.randn(2, 3, 4), th.randn(2, 4, 5), th.empty(2, 3, 5)
     fn = bind_bmm("mkl", a, b, out)
     assert isinstance(fn, functools.partial) and fn.func is th.bmm and fn.args == (a, b) and fn.keywords == {"out": out}

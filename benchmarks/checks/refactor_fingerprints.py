@@ -90,6 +90,9 @@ def cli_case(dataset_path: Path, folder: Path) -> dict[str, str]:
         "--n-eval-envs", "1",
         "-params", "score.n_epochs:5", "reward.n_epochs:5", "score.n_members:3", "augmentation.n_pairs:300",
         "augmentation.n_candidates:600", "iql.batch_size:64", "eval.final_eval_episodes:3",
+        # the defaults the golden hashes were recorded with, before point-reach had its own iql.yml entry
+        "feedback.segment_length:25", "augmentation.k_max:20", "iql.policy_kwargs:dict(net_arch=[256, 256])",
+        "iql.log_interval:1000", "eval.eval_episodes:50",
     ]  # fmt: skip
     if main(argv) != 0:
         raise SystemExit("zoo CLI run failed")
