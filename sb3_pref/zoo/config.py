@@ -144,7 +144,8 @@ class EvalConfig:
 
 
 # Top-level keys of a run's config.yml besides the sections; -conf accepts them back.
-RUN_KEYS = ("algo", "env", "seed", "device", "dataset", "feedback_file", "feedback_format", "hyperparams_origin", "ignored")
+RUN_KEYS = ("algo", "env", "seed", "device", "dataset", "feedback_file", "feedback_format", "hyperparams_origin", "ignored",
+            "env_kwargs", "eval_env_kwargs", "trained_agent")
 
 
 @dataclass

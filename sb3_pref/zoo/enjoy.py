@@ -8,7 +8,9 @@
 rl-zoo's flags: ``-n`` counts timesteps (the episodes that finish within them are reported), ``--n-episodes``
 counts episodes; ``--load-best`` loads ``<run>/best_model.zip``, ``--load-checkpoint N`` loads
 ``<run>/rl_model_N_steps.zip`` (SB3's ``CheckpointCallback`` names), ``--load-last-checkpoint`` the latest one;
-``--stochastic`` samples actions (the default is deterministic); ``--no-render`` skips the video.
+``--stochastic`` samples actions (the default is deterministic, as rl-zoo outside Atari; ``--deterministic`` says so
+explicitly); ``--no-render`` skips the video. The env is built as the run trained it (``config.yml``'s
+``env_kwargs``), updated with ``--env-kwargs``.
 
 Every env that renders (``render_mode="rgb_array"``: MetaWorld, DMControl, the point env, most gymnasium ids) is
 recorded. MuJoCo renders offscreen with ``MUJOCO_GL=osmesa`` (``apt-get install -y libosmesa6``) when no display is
@@ -22,80 +24,51 @@ import json
 import os
 import re
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from sb3_pref.algos import ALGOS as ALGO_CLASSES
 from sb3_pref.envs.make import canonical_name, env_suite, make_env
 from sb3_pref.evaluation import evaluate
 from sb3_pref.pipeline import load_dataset
+from sb3_pref.zoo.hyperparams import check_env, load_parts, parse_env_kwargs
+from sb3_pref.zoo.run_folder import run_id_pattern
 
 ALGOS = ("iql", "ipl", "dppo")
 DEFAULT_EPISODES = 5  # when neither -n nor --n-episodes is given
 CHECKPOINT_RE = re.compile(r"^rl_model_(\d+)_steps\.zip$")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="zoo/enjoy.py", description="Evaluate a trained run and record a video.")
-    add_arguments(p)
-    return p
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    """The flags (``sb3-pref enjoy`` and ``zoo/enjoy.py``)."""
-    p.add_argument("--algo", type=str, default="iql")
-    p.add_argument("--env", type=str, default=None, help="env of the run (with -f and --exp-id)")
-    p.add_argument("-f", "--folder", type=str, default="logs", help="log folder")
-    p.add_argument("--exp-id", type=int, default=0, help="run id (0: the latest)")
-    p.add_argument("--run", type=str, default=None, help="a run folder (instead of --env/-f/--exp-id)")
-    p.add_argument(
-        "-n", "--n-timesteps", type=int, default=None,
-        help="evaluate for this many timesteps, one episode after another (as rl-zoo); the finished episodes are reported",
-    )  # fmt: skip
-    p.add_argument(
-        "--n-episodes", type=int, default=None,
-        help=f"evaluate this many episodes (default {DEFAULT_EPISODES} without -n; with -n: stop at whichever comes first)",
-    )  # fmt: skip
-    which = p.add_mutually_exclusive_group()
-    which.add_argument("--load-best", action="store_true", help="load best_model.zip of the run (the best evaluation)")
-    which.add_argument(
-        "--load-checkpoint", type=int, default=None, metavar="N", help="load the checkpoint rl_model_N_steps.zip of the run"
-    )
-    which.add_argument("--load-last-checkpoint", action="store_true", help="load the run's latest rl_model_N_steps.zip")
-    p.add_argument("--stochastic", action="store_true", help="sample actions instead of the deterministic policy")
-    p.add_argument("--seed", type=int, default=0, help="episode i is reset with seed + i (evaluation and video)")
-    p.add_argument(
-        "--n-envs", type=int, default=1,
-        help="evaluation worker processes for --n-episodes (1: in this process); the episodes run side by side either way",
-    )  # fmt: skip
-    p.add_argument(
-        "--video", type=str, default=None, help="video path (.gif or .mp4); default <run>/videos/<env>[-<model>].gif"
-    )
-    p.add_argument("--video-episodes", type=int, default=1, help="episodes recorded in the video")
-    p.add_argument("--fps", type=int, default=30)
-    p.add_argument(
-        "--max-frames", type=int, default=500, help="at most this many frames (rendering costs ~0.25 s/frame on CPU)"
-    )
-    p.add_argument("--size", type=int, default=240, help="frame width and height (MetaWorld, DMControl, the point env)")
-    p.add_argument("--camera", type=str, default=None, help="MetaWorld camera name (default: the env's; 'corner' is flipped)")
-    p.add_argument("--no-render", action="store_true", help="evaluate only, no video")
-    p.add_argument("--device", type=str, default="auto")
-
-
 def find_run(folder: str | os.PathLike, algo: str, env: str, exp_id: int = 0) -> Path:
-    """``<folder>/<algo>/<env>_<id>``; ``exp_id=0`` picks the largest id."""
+    """``<folder>/<algo>/<env>_<id>`` (or ``<env>_<id>_<uuid>``, ``-uuid``); ``exp_id=0`` picks the largest id,
+    ``exp_id=-1`` is rl-zoo's "no run folder": ``<folder>/<algo>`` itself."""
     base = Path(folder) / algo
-    pattern = re.compile(rf"^{re.escape(env)}_(\d+)$")
-    runs = {int(m.group(1)): p for p in base.glob(f"{env}_*") if (m := pattern.match(p.name))} if base.exists() else {}
+    if exp_id == -1:
+        if not base.is_dir():
+            raise FileNotFoundError(f"{base} not found (--exp-id -1 reads the run from <folder>/<algo> itself)")
+        if not (base / "config.yml").exists():
+            raise FileNotFoundError(f"--exp-id -1 reads the run from <folder>/<algo> itself, and {base} has no config.yml")
+        return base
+    if exp_id < -1:
+        raise ValueError(f"--exp-id must be a run id >= 1, 0 (the latest) or -1 (no run folder), got {exp_id}")
+    pattern = run_id_pattern(env)
+    runs: dict[int, list[Path]] = {}
+    for p in base.glob(f"{env}_*") if base.exists() else ():
+        if (m := pattern.match(p.name)) and p.is_dir():
+            runs.setdefault(int(m.group(1)), []).append(p)
     if not runs:
         raise FileNotFoundError(f"no run of {env!r} under {base}")
-    if exp_id == 0:
-        return runs[max(runs)]
-    if exp_id not in runs:
+    run_id = max(runs) if exp_id == 0 else exp_id
+    if run_id not in runs:
         raise FileNotFoundError(f"run {env}_{exp_id} not found under {base}; found ids {sorted(runs)}")
-    return runs[exp_id]
+    if len(runs[run_id]) > 1:  # -uuid runs started at the same time can share an id
+        names = ", ".join(sorted(p.name for p in runs[run_id]))
+        raise FileNotFoundError(f"several runs under {base} have id {run_id} ({names}); give one with --run")
+    return runs[run_id][0]
 
 
 def checkpoints(run: Path) -> dict[int, Path]:
@@ -150,15 +123,30 @@ def run_config(run: Path) -> dict[str, Any]:
     return config
 
 
-def load_run(run: Path, device: str = "auto", **which: Any) -> tuple[Any, dict[str, Any]]:
-    """The trained model and the run's resolved config; ``which``: ``model_path``'s ``load_*`` arguments.
+# rl-zoo's --custom-objects: the pickled schedules are replaced, not unpickled (they are not needed to act)
+CUSTOM_OBJECTS = {"learning_rate": 0.0, "lr_schedule": lambda _: 0.0}
+
+
+def load_run(run: Path, device: str = "auto", custom_objects: bool = False, **which: Any) -> tuple[Any, dict[str, Any]]:
+    """The trained model and the run's resolved config; ``which``: ``model_path``'s ``load_*`` arguments;
+    ``custom_objects``: rl-zoo's ``--custom-objects`` (``CUSTOM_OBJECTS``).
 
     The config gets ``model_path`` (the zip loaded) added.
     """
     config = run_config(run)
     path = model_path(run, config["env"], **which)
     config["model_path"] = str(path)
-    return ALGO_CLASSES[config.get("algo", "iql")].load(path, env=None, device=device), config
+    objects = dict(CUSTOM_OBJECTS) if custom_objects else None
+    return ALGO_CLASSES[config.get("algo", "iql")].load(path, env=None, device=device, custom_objects=objects), config
+
+
+def run_env_kwargs(config: dict[str, Any], override: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The ``make_env`` arguments of a run's env as it trained (``config.yml``'s ``env_kwargs``), updated with
+    ``override`` (``--env-kwargs``, as rl-zoo's enjoy updates the run's)."""
+    kwargs = config.get("env_kwargs") or {}
+    if not isinstance(kwargs, dict):
+        raise ValueError(f"config.yml: env_kwargs must be a mapping, got {kwargs!r}")
+    return {**kwargs, **(override or {})}
 
 
 def run_dataset(config: dict[str, Any], trust_pickle: bool = False) -> Any:
@@ -173,15 +161,23 @@ def run_dataset_key(config: dict[str, Any]) -> tuple[Any, ...]:
 
 
 def rollout_timesteps(
-    model: Any, env: Any, n_timesteps: int, seed: int = 0, deterministic: bool = True, max_episodes: int | None = None
+    model: Any, env: Any, n_timesteps: int, seed: int = 0, deterministic: bool = True, max_episodes: int | None = None,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """rl-zoo's ``-n``: step ``env`` for ``n_timesteps`` (or until ``max_episodes`` episodes end), one episode after
     another, episode ``i`` reset with ``seed + i`` (the same episodes as ``evaluate``).
 
     Returns ``evaluate``'s keys over the finished episodes (``success_rate`` and the means are None when no episode
     finished), ``n_timesteps`` (the steps taken) and ``unfinished_episode`` (length and return of the episode cut off
-    by the step budget, or None).
+    by the step budget, or None). ``progress``: a tqdm bar over the timesteps (rl-zoo's ``-P``).
     """
+    bar = None
+    if progress:
+        from stable_baselines3.common.callbacks import tqdm
+
+        if tqdm is None:
+            raise ValueError("-P needs tqdm and rich: pip install tqdm rich")
+        bar = tqdm(total=n_timesteps)
     returns: list[float] = []
     lengths: list[int] = []
     successes: list[bool] = []
@@ -193,6 +189,8 @@ def rollout_timesteps(
         action, _ = model.predict(obs, deterministic=deterministic)
         obs, reward, terminated, truncated, info = env.step(action)
         steps += 1
+        if bar is not None:
+            bar.update(1)
         ep_return += float(reward)
         ep_len += 1
         ep_success = ep_success or bool(info.get("is_success", False))
@@ -204,6 +202,8 @@ def rollout_timesteps(
             ep_return, ep_len, ep_success = 0.0, 0, False
             if steps < n_timesteps and (max_episodes is None or len(returns) < max_episodes):
                 obs, _ = env.reset(seed=seed + len(seeds))
+    if bar is not None:
+        bar.close()
     finished = len(returns) > 0
     return {
         "success_rate": float(np.mean(successes)) if finished else None,
@@ -244,14 +244,16 @@ def record_video(
     size: int = 240,
     camera: str | None = None,
     deterministic: bool = True,
+    env_kwargs: dict[str, Any] | None = None,
 ) -> Path:
     """Roll out episodes with ``render_mode="rgb_array"`` and write up to ``max_frames`` frames (the first frame of each
-    episode is its reset state; the last episode's final state closes the video)."""
+    episode is its reset state; the last episode's final state closes the video); ``env_kwargs``: the run's
+    ``make_env`` arguments (``run_env_kwargs``)."""
     if "DISPLAY" not in os.environ:
         os.environ.setdefault("MUJOCO_GL", "osmesa")
     import imageio
 
-    env = make_env(env_name, seed=seed, **render_kwargs(env_name, size, camera))
+    env = make_env(env_name, seed=seed, **{**(env_kwargs or {}), **render_kwargs(env_name, size, camera)})
     # MetaWorld's corner camera renders upside down; its default camera is upright.
     flip = camera == "corner"
     frames: list[np.ndarray] = []
@@ -288,17 +290,35 @@ def record_video(
     return path
 
 
-def _error(message: str) -> int:
-    print(f"zoo/enjoy.py: error: {message}", file=sys.stderr)
-    return 2
+def write_reward_log(folder: str | os.PathLike, env_name: str, scores: dict[str, Any], t_start: float) -> Path:
+    """rl-zoo's ``--reward-log DIR``: the episodes in ``DIR/0.monitor.csv``, SB3 ``Monitor``'s format (a JSON
+    header line, then ``r,l,t`` per episode) plus ``is_success`` and ``seed``. The episodes run side by side, so
+    ``t`` is the time at which the evaluation returned, for every row."""
+    from stable_baselines3.common.monitor import ResultsWriter
 
-
-def main(argv: list[str] | None = None) -> int:
-    return run(build_parser().parse_args(argv))
-
-
-def run(args: argparse.Namespace) -> int:
+    path = Path(folder)
+    path.mkdir(parents=True, exist_ok=True)
+    writer = ResultsWriter(str(path / "0"), header={"t_start": t_start, "env_id": env_name},
+                           extra_keys=("is_success", "seed"))  # fmt: skip
+    elapsed = round(time.time() - t_start, 6)
     try:
+        for r, n, ok, s in zip(scores["episode_returns"], scores["episode_lengths"], scores["episode_successes"],
+                               scores["episode_seeds"]):  # fmt: skip
+            writer.write_row({"r": round(float(r), 6), "l": int(n), "t": elapsed, "is_success": bool(ok), "seed": int(s)})
+    finally:
+        writer.close()
+    return path / "0.monitor.csv"
+
+
+def run(args: argparse.Namespace, prog: str = "zoo/enjoy.py") -> int:
+    """Evaluate a run as ``args`` say (``sb3_pref.commands.enjoy``'s flags); errors are one line prefixed ``prog``."""
+
+    def error(message: str) -> int:
+        print(f"{prog}: error: {message}", file=sys.stderr)
+        return 2
+
+    try:
+        load_parts(getattr(args, "imports", None))  # --import / --gym-packages
         if args.algo not in ALGOS:
             raise ValueError(f"unknown algo {args.algo!r}; available: {', '.join(ALGOS)}")
         if args.run is None and args.env is None:
@@ -306,26 +326,41 @@ def run(args: argparse.Namespace) -> int:
         for flag, value in (("-n", args.n_timesteps), ("--n-episodes", args.n_episodes)):
             if value is not None and value < 1:
                 raise ValueError(f"{flag} must be >= 1, got {value}")
+        if args.num_threads == 0 or args.num_threads < -1:
+            raise ValueError(f"--num-threads must be a positive integer or -1 (torch's default), got {args.num_threads}")
+        if args.stochastic and args.deterministic:
+            raise ValueError("--stochastic and --deterministic contradict each other (deterministic is the default)")
+        override = parse_env_kwargs(args.env_kwargs)
         run = Path(args.run) if args.run is not None else find_run(args.folder, args.algo, args.env, args.exp_id)
+        if args.num_threads > 0:
+            torch.set_num_threads(args.num_threads)
         which = {"load_best": args.load_best, "load_checkpoint": args.load_checkpoint, "load_last": args.load_last_checkpoint}
-        model, config = load_run(run, args.device, **which)
+        model, config = load_run(run, args.device, custom_objects=args.custom_objects, **which)
+        env_name = config["env"]
+        env_kwargs = run_env_kwargs(config, override)
+        check_env(env_name, env_kwargs)  # a bad --env-kwargs: one line naming it
     except (ValueError, FileNotFoundError) as exc:
-        return _error(str(exc))
-    env_name = config["env"]
+        return error(str(exc))
+    if args.verbose:
+        print(f"Loading {config['model_path']}", file=sys.stderr)
     deterministic = not args.stochastic
-    env = make_env(env_name, seed=args.seed)
+    env = make_env(env_name, seed=args.seed, **env_kwargs)
+    t_start = time.time()
     try:  # the same episodes as the video: episode i is reset with seed + i
         if args.n_timesteps is not None:
-            scores = rollout_timesteps(model, env, args.n_timesteps, args.seed, deterministic, args.n_episodes)
+            scores = rollout_timesteps(
+                model, env, args.n_timesteps, args.seed, deterministic, args.n_episodes, progress=args.progress
+            )
             if not scores["episode_returns"]:
                 print(f"no episode finished within -n {args.n_timesteps} timesteps", file=sys.stderr)
         else:
             n_episodes = DEFAULT_EPISODES if args.n_episodes is None else args.n_episodes
             scores = evaluate(
-                model, env, n_episodes=n_episodes, deterministic=deterministic, seed=args.seed, n_envs=args.n_envs
-            )
+                model, env, n_episodes=n_episodes, deterministic=deterministic, seed=args.seed, n_envs=args.n_envs,
+                progress=args.progress,
+            )  # fmt: skip
     except ValueError as exc:  # a bad --n-envs
-        return _error(str(exc))
+        return error(str(exc))
     finally:
         env.close()
     scores = {k: (float(v) if isinstance(v, (float, np.floating, int, np.integer)) else v) for k, v in scores.items()}
@@ -334,14 +369,17 @@ def run(args: argparse.Namespace) -> int:
     tag = model_tag(Path(config["model_path"]))
     header = {"run": str(run), "env": env_name, "model": tag, "model_path": config["model_path"]}
     header["deterministic"] = deterministic
+    header["env_kwargs"] = env_kwargs
     print(json.dumps({**header, **scores}, indent=2, default=str))
+    if args.reward_log:
+        print(f"reward log: {write_reward_log(args.reward_log, env_name, scores, t_start)}", file=sys.stderr)
     if not args.no_render:
         default_name = f"{env_name}.gif" if tag == "final" else f"{env_name}-{tag}.gif"
         path = Path(args.video) if args.video else run / "videos" / default_name
         try:
             record_video(
                 model, env_name, path, args.video_episodes, args.seed, args.fps, args.max_frames, args.size, args.camera,
-                deterministic,
+                deterministic, env_kwargs,
             )  # fmt: skip
             print(f"video: {path}")
         except Exception as exc:  # rendering depends on the machine (GL, codecs) and the env

@@ -26,6 +26,8 @@ import shlex
 import shutil
 import socket
 import time
+import uuid
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -50,7 +52,7 @@ from sb3_pref.zoo.hyperparams import (
     parse_env_kwargs,
     resolve_config,
 )
-from sb3_pref.zoo.optimize import optimize
+from sb3_pref.zoo.optimize import optimize, trial_hyperparams
 from sb3_pref.zoo.resume import (
     RESUME_JSON,
     ResumePoint,
@@ -90,6 +92,8 @@ class Experiment:
         self.config: RunConfig | None = None
         self.origin = ""
         self.env_kwargs: dict[str, Any] = {}
+        self.eval_env_kwargs: dict[str, Any] = {}
+        self.trained_agent: TrainedAgent | None = None
         self.pipeline: Any = None
         self.feedback_format: str | None = None
         self.run_dir: Path | None = None
@@ -106,6 +110,10 @@ class Experiment:
             self.args, self.point = resume_arguments(self.args, self.parser)
         elif self.args.env is None:
             raise ConfigError("the following arguments are required: --env (or --resume RUN_DIR)")
+        check_flags(self.args)
+        num_threads = getattr(self.args, "num_threads", -1)
+        if num_threads > 0:  # rl-zoo sets it before anything else; -1 keeps torch's default
+            torch.set_num_threads(num_threads)
         # Every check of the input runs before the run folder is made and before any long stage.
         load_parts(getattr(self.args, "imports", None))
         if getattr(self.args, "optimize_hyperparameters", False):
@@ -116,7 +124,7 @@ class Experiment:
         try:
             model, train_env = self.setup_experiment()
             evaluator = Evaluator(
-                EnvRecipe(self.args.env, self.config.pipeline.seed + EVAL_SEED_OFFSET, self.env_kwargs),
+                EnvRecipe(self.args.env, self.config.pipeline.seed + EVAL_SEED_OFFSET, self.eval_env_kwargs),
                 n_envs=n_eval_envs(self.config.eval.n_eval_envs, self.args.env),
             )  # make_env(...) in the evaluator; its copies (and workers) serve every evaluation and the final one
             try:
@@ -140,15 +148,26 @@ class Experiment:
     def read_hyperparameters(self) -> RunConfig:
         """The run's typed config, checked in full; the flags, the data folder and the env are checked too."""
         args = self.args
-        self.env_kwargs = parse_env_kwargs(getattr(args, "env_kwargs", None))
-        for flag in ("save_freq", "resume_freq"):
-            value = getattr(args, flag, -1)
-            if value is not None and value != -1 and value < 1:
-                raise ConfigError(f"--{flag.replace('_', '-')} must be a positive integer or -1 (none), got {value}")
+        parse_env_kwargs(getattr(args, "env_kwargs", None))  # the syntax first, before the yml files are read
+        parse_env_kwargs(getattr(args, "eval_env_kwargs", None), "--eval-env-kwargs")
         check_algo(args.algo)
+        if getattr(args, "trial_id", None) is not None:  # rl-zoo: the trial's values, then -params
+            args.hyperparams = [*trial_hyperparams(args.storage, args.study_name, args.trial_id), *(args.hyperparams or [])]
         self.config, self.origin = resolve_config(args)
+        # rl-zoo: --env-kwargs replace the config's env_kwargs; the evaluation env takes --eval-env-kwargs, else those
+        given = getattr(args, "env_kwargs", None)
+        self.env_kwargs = parse_env_kwargs(given) if given else dict(getattr(args, "_conf_env_kwargs", None) or {})
+        given = getattr(args, "eval_env_kwargs", None)
+        conf_eval = getattr(args, "_conf_eval_env_kwargs", None)
+        self.eval_env_kwargs = (
+            parse_env_kwargs(given, "--eval-env-kwargs") if given else dict(conf_eval or self.env_kwargs)
+        )
         data_root()  # $SB3_PREF_DATA must be a folder (the dataset and stage cache)
-        check_env(args.env, self.env_kwargs)
+        spaces = check_env(args.env, self.env_kwargs)
+        if self.eval_env_kwargs != self.env_kwargs:
+            check_env(args.env, self.eval_env_kwargs, "--eval-env-kwargs")
+        if getattr(args, "trained_agent", ""):
+            self.trained_agent = TrainedAgent.check(args.trained_agent, self.config.algo, *spaces)
         return self.config
 
     def build_pipeline(self) -> Any:
@@ -189,13 +208,18 @@ class Experiment:
             write_json(self.run_dir / RUNNING, owner)
             self.log(f"resuming {self.run_dir} at step {point.step}")
             return
-        self.run_dir = new_run_dir(args.log_folder, args.algo, args.env)
+        uuid_str = f"_{uuid.uuid4()}" if getattr(args, "uuid", False) else ""  # rl-zoo's -uuid
+        self.run_dir = new_run_dir(args.log_folder, args.algo, args.env, uuid_str)
         write_json(self.run_dir / RUNNING, owner)
         self.log(f"run folder {self.run_dir} (hyperparameters from {self.origin})")
         (self.run_dir / "command.txt").write_text(command_line(args) + "\n")
         resolved = {**self.config.to_dict(), "feedback_format": self.feedback_format, "hyperparams_origin": self.origin}
         if self.env_kwargs:
             resolved["env_kwargs"] = self.env_kwargs
+        if self.eval_env_kwargs != self.env_kwargs:
+            resolved["eval_env_kwargs"] = self.eval_env_kwargs
+        if self.trained_agent is not None:
+            resolved["trained_agent"] = str(self.trained_agent.path)
         write_yaml(self.run_dir / "config.yml", resolved)
         write_zoo_params(self.run_dir / args.env, resolved[args.algo], args)
 
@@ -226,6 +250,8 @@ class Experiment:
                 algo_cfg.policy, train_env, seed=pc.seed, device=pc.device, verbose=args.verbose,
                 policy_kwargs=eval_policy_kwargs(algo_cfg.policy_kwargs, args.algo), **algo_kwargs,
             )  # fmt: skip
+            if self.trained_agent is not None:  # -i: its weights and optimizer state, this run's hyperparameters
+                self.trained_agent.load_into(model)
         else:  # weights, optimizer and random streams as at the resume point (OfflineAlgorithm.load)
             data = {k: algo_kwargs[k] for k in ("preferences", "dataset") if k in algo_kwargs}
             model = algo_cls.load(point.model, env=train_env, device=pc.device, **data)
@@ -294,7 +320,10 @@ class Experiment:
         t0 = time.perf_counter()
         if point is None:
             torch.manual_seed(self.config.pipeline.seed)
-        log_interval = max(1, min(algo_cfg.log_interval, n_timesteps))
+        # --log-interval -2 (rl-zoo: any value below -1): no training rows in progress.csv
+        no_log = getattr(args, "log_interval", -1) < -1
+        log_interval = 0 if no_log else max(1, min(algo_cfg.log_interval, n_timesteps))
+        self.num_threads = torch.get_num_threads()
         model.learn(total_timesteps=n_timesteps - done, callback=callback, log_interval=log_interval,
                     progress_bar=args.progress, reset_num_timesteps=point is None)  # fmt: skip
         if eval_callback is not None and eval_callback.stopped:
@@ -330,6 +359,8 @@ class Experiment:
             # what ran, not what was asked: "auto" is bf16 on a CPU with fast bf16 matmuls and fp32 elsewhere
             "precision": {"reward": getattr(result.reward_model, "precision_", None),
                           "policy": getattr(model, "precision_", None)},
+            "num_threads": self.num_threads,  # torch's intra-op threads while training (--num-threads)
+            "trained_agent": None if self.trained_agent is None else str(self.trained_agent.path),
             "timings": result.timings,
         }  # fmt: skip
 
@@ -378,7 +409,7 @@ def resume_arguments(
         resumed = parser.parse_args(point.argv)
     except SystemExit as exc:
         raise DataError(f"the run's command line in {RESUME_JSON} does not parse: {shlex.join(point.argv)}", run_dir) from exc
-    for name in ("dataset", "feedback_file", "tensorboard_log"):
+    for name in ("dataset", "feedback_file", "tensorboard_log", "trained_agent"):
         value = getattr(resumed, name, None)
         if value and not value.startswith("minari:") and not Path(value).is_absolute():
             setattr(resumed, name, str(Path(point.cwd) / value))
@@ -390,6 +421,68 @@ def resume_arguments(
     return resumed, point
 
 
+# ---------------------------------------------------------------------------------------------- flags
+def check_flags(args: argparse.Namespace) -> None:
+    """The numeric flags of rl-zoo's train.py, checked before anything is read or written."""
+    for flag in ("save_freq", "resume_freq"):
+        value = getattr(args, flag, -1)
+        if value is not None and value != -1 and value < 1:
+            raise ConfigError(f"--{flag.replace('_', '-')} must be a positive integer or -1 (none), got {value}")
+    value = getattr(args, "num_threads", -1)
+    if value == 0 or value < -1:
+        raise ConfigError(f"--num-threads must be a positive integer or -1 (torch's default), got {value}")
+    if getattr(args, "log_interval", -1) == 0:
+        raise ConfigError("--log-interval must be a positive number of gradient steps, -1 (the yml's "
+                          "<algo>.log_interval) or -2 (no training rows), got 0")  # fmt: skip
+    agent = getattr(args, "trained_agent", "")
+    if agent and getattr(args, "optimize_hyperparameters", False):
+        raise ConfigError("-i/--trained-agent continues one run; it cannot be combined with -optimize")
+
+
+class TrainedAgent:
+    """``-i/--trained-agent PATH.zip``: a saved model whose weights (and optimizer state) a run starts from, as
+    rl-zoo's ``-i`` continues training. The zip is checked against the run's algorithm and env before any work, from
+    its JSON (no pickle is loaded); the weights go in with ``set_parameters`` (tensors only)."""
+
+    def __init__(self, path: Path, obs_stats_fitted: bool) -> None:
+        self.path = path
+        self.obs_stats_fitted = obs_stats_fitted
+
+    @classmethod
+    def check(cls, path_text: str, algo_cfg: Any, observation_space: Any, action_space: Any) -> TrainedAgent:
+        path = Path(path_text)
+        if path.suffix != ".zip" or not path.is_file():
+            raise DataError("-i/--trained-agent must be a saved model (.zip file)", path)
+        try:
+            with zipfile.ZipFile(path) as archive:
+                names = set(archive.namelist())
+                data = json.loads(archive.read("data")) if "data" in names else None
+        except (zipfile.BadZipFile, ValueError) as exc:
+            raise DataError(f"-i/--trained-agent: not a model zip ({exc})", path) from exc
+        if not isinstance(data, dict) or "policy.pth" not in names:
+            raise DataError("-i/--trained-agent: not a model zip (no data or policy.pth)", path)
+        policy_cls = algo_cfg.algo_class().policy_aliases.get(algo_cfg.policy)
+        saved = str((data.get("policy_class") or {}).get("__init__", "")).split(".__init__")[0].rsplit(" ", 1)[-1]
+        if policy_cls is not None and saved and saved != policy_cls.__name__:
+            raise DataError(f"-i/--trained-agent holds a {saved}, not --algo {algo_cfg.name}'s {policy_cls.__name__}", path)
+        for name, space in (("observation", observation_space), ("action", action_space)):
+            shape = (data.get(f"{name}_space") or {}).get("_shape")
+            if shape is not None and tuple(shape) != tuple(space.shape):
+                raise DataError(f"-i/--trained-agent: its {name} space has shape {tuple(shape)}, the env's is "
+                                f"{tuple(space.shape)}", path)  # fmt: skip
+        return cls(path, bool(data.get("_obs_stats_fitted", False)))
+
+    def load_into(self, model: Any) -> None:
+        try:
+            model.set_parameters(str(self.path), exact_match=True, device=model.device)
+        except (RuntimeError, ValueError, KeyError) as exc:
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise DataError(f"-i/--trained-agent: its weights do not fit this run's policy ({first})", self.path) from exc
+        # the weights were trained on the zip's observation statistics: keep them rather than refit on this dataset
+        if self.obs_stats_fitted and hasattr(model, "_obs_stats_fitted"):
+            model._obs_stats_fitted = True
+
+
 # ---------------------------------------------------------------------------------------------- pieces
 def _logger(args: argparse.Namespace, run_dir: Path, resumed: bool = False) -> Any:
     """SB3's logger: stdout (when verbose) and progress.csv in the run folder (continued when ``resumed``),
@@ -398,7 +491,8 @@ def _logger(args: argparse.Namespace, run_dir: Path, resumed: bool = False) -> A
     if args.verbose:
         formats.insert(0, make_output_format("stdout", str(run_dir)))
     if args.tensorboard_log:
-        tb = Path(args.tensorboard_log) / args.env / f"{args.algo}_{run_dir.name.rsplit('_', 1)[-1]}"
+        run_id = run_dir.name[len(args.env) + 1 :].split("_", 1)[0]  # <env>_<id>[_<uuid>]
+        tb = Path(args.tensorboard_log) / args.env / f"{args.algo}_{run_id}"
         formats.append(make_output_format("tensorboard", str(tb)))
     return Logger(str(run_dir), formats)
 

@@ -248,6 +248,7 @@ def resolve_config(args: argparse.Namespace) -> tuple[RunConfig, str]:
         ("reward", "model"): None if reward_free else args.reward,
         ("feedback", "n_feedback"): args.n_feedback,
         ("feedback", "query"): getattr(args, "query", None),
+        (args.algo, "log_interval"): _positive_or_none(getattr(args, "log_interval", None)),
         ("score", "precision"): getattr(args, "precision", None),
         ("reward", "precision"): None if reward_free else getattr(args, "precision", None),
         (args.algo, "precision"): getattr(args, "precision", None),
@@ -271,12 +272,23 @@ def resolve_config(args: argparse.Namespace) -> tuple[RunConfig, str]:
     if args.feedback_file is None and run_keys.get("feedback_file"):
         args.feedback_file = run_keys["feedback_file"]
     args.seed, args.device = seed, device
+    # a run's config.yml given back with -conf: its env kwargs and trained agent, unless the flags are given
+    for key in ("env_kwargs", "eval_env_kwargs"):
+        if not getattr(args, key, None) and run_keys.get(key):
+            setattr(args, f"_conf_{key}", dict(run_keys[key]))
+    if not getattr(args, "trained_agent", "") and run_keys.get("trained_agent"):
+        args.trained_agent = run_keys["trained_agent"]
     run_config = RunConfig.from_dict(
         args.algo, args.env, config, seed=seed, device=device, dataset=args.dataset, feedback_file=args.feedback_file,
         cache=not args.no_cache,
     ).validate()  # fmt: skip
     eval_policy_kwargs(run_config.algo.policy_kwargs, args.algo)  # fails here, not after the reward model
     return run_config, origin
+
+
+def _positive_or_none(value: Any) -> Any:
+    """``--log-interval``: a positive value overrides ``<algo>.log_interval``; -1 (keep) and -2 (none) do not."""
+    return value if value is not None and value > 0 else None
 
 
 def n_eval_envs(value: Any, env: str) -> int:
@@ -313,14 +325,15 @@ def check_algo(algo: str) -> None:
         raise ConfigError(ALGOS.unknown_message(algo))
 
 
-def check_env(env: str, env_kwargs: dict[str, Any] | None = None) -> None:
-    """Build the env once (cheap) so an unknown name (or a bad --env-kwargs) fails before any long stage."""
+def check_env(env: str, env_kwargs: dict[str, Any] | None = None, flag: str = "--env-kwargs") -> tuple[Any, Any]:
+    """Build the env once (cheap) so an unknown name (or a bad --env-kwargs) fails before any long stage; returns
+    its observation and action spaces."""
     try:
         e = make_env(env, **(env_kwargs or {}))
     except DataError:
         raise  # already names the env and the closest known names
     except TypeError as exc:
-        raise ConfigError(f"--env-kwargs {env_kwargs}: {exc}") from exc
+        raise ConfigError(f"{flag} {env_kwargs}: {exc}") from exc
     except (KeyError, ValueError) as exc:
         msg = exc.args[0] if exc.args else str(exc)
         raise ConfigError(f"unknown env {env!r}: {msg}") from exc
@@ -328,15 +341,17 @@ def check_env(env: str, env_kwargs: dict[str, Any] | None = None) -> None:
         if type(exc).__module__.startswith("gymnasium"):
             raise ConfigError(f"unknown env {env!r}: {exc}") from exc
         raise
+    spaces = (e.observation_space, e.action_space)
     e.close()
+    return spaces
 
 
-def parse_env_kwargs(items: list[str] | None) -> dict[str, Any]:
+def parse_env_kwargs(items: list[str] | None, flag: str = "--env-kwargs") -> dict[str, Any]:
     """``--env-kwargs key:value ...`` (values as in -params: numbers, booleans, null, YAML lists and dicts)."""
     out: dict[str, Any] = {}
     for item in items or []:
         if ":" not in item:
-            raise ConfigError(f"--env-kwargs {item!r} must look like key:value (e.g. max_episode_steps:200)")
+            raise ConfigError(f"{flag} {item!r} must look like key:value (e.g. max_episode_steps:200)")
         key, text = item.split(":", 1)
         out[key] = parse_value(text)
     return out

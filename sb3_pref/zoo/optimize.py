@@ -99,27 +99,25 @@ def optimize(args: argparse.Namespace, resolve_config: Callable[..., Any], run: 
     except ImportError as exc:
         raise DataError("-optimize needs optuna: pip install 'sb3-pref[optuna]'") from exc
 
-    for flag in ("n_trials", "n_jobs", "n_startup_trials"):
-        if getattr(args, flag) < 1:
-            raise DataError(f"must be a positive integer, got {getattr(args, flag)}", field=f"--{flag.replace('_', '-')}")
+    for flag in ("n_trials", "n_jobs", "n_startup_trials", "max_total_trials", "n_evaluations"):
+        value = getattr(args, flag, None)
+        if value is not None and value < 1:
+            raise DataError(f"must be a positive integer, got {value}", field=f"--{flag.replace('_', '-')}")
     base = copy.copy(args)
     base.optimize_hyperparameters = False
     config, _ = resolve_config(copy.copy(base))
+    n_evaluations = getattr(args, "n_evaluations", None)
+    if n_evaluations is not None:  # rl-zoo: every n_timesteps // n_evaluations steps, instead of --eval-freq
+        base.eval_freq = max(1, config.algo.n_timesteps // n_evaluations)
+        config, _ = resolve_config(copy.copy(base))
     if config.eval.eval_freq <= 0:
         raise DataError("-optimize prunes on the in-training evaluations: set --eval-freq (or eval.eval_freq) > 0")
     params = applicable(SEARCH_SPACE, config)
     folder = Path(args.log_folder) / args.algo / f"{args.env}_optimize"
+    trials_folder = Path(args.optimization_log_path) if getattr(args, "optimization_log_path", None) else folder
     name = args.study_name or f"{args.algo}_{args.env}_{config.pipeline.augmentation.method}"
-    sampler = (
-        optuna.samplers.TPESampler(n_startup_trials=args.n_startup_trials, seed=args.seed or 0)
-        if args.sampler == "tpe"
-        else optuna.samplers.RandomSampler(seed=args.seed or 0)
-    )
-    pruner = (
-        optuna.pruners.MedianPruner(n_startup_trials=args.n_startup_trials, n_warmup_steps=config.eval.eval_freq)
-        if args.pruner == "median"
-        else optuna.pruners.NopPruner()
-    )
+    sampler = make_sampler(args.sampler, args.n_startup_trials, args.seed or 0)
+    pruner = make_pruner(args.pruner, args.n_startup_trials, config.eval.eval_freq)
     study = optuna.create_study(
         study_name=name, storage=args.storage, sampler=sampler, pruner=pruner, direction="maximize", load_if_exists=True
     )
@@ -127,7 +125,7 @@ def optimize(args: argparse.Namespace, resolve_config: Callable[..., Any], run: 
     def objective(trial: Any) -> float:
         trial_args = copy.copy(base)
         trial_args.hyperparams = [*list(base.hyperparams or []), *suggest(trial, params)]
-        trial_args.log_folder = str(folder / f"trial_{trial.number}")
+        trial_args.log_folder = str(trials_folder / f"trial_{trial.number}")
         trial_args.verbose = 0
 
         def report(step: int, scores: dict[str, Any]) -> bool:
@@ -142,7 +140,14 @@ def optimize(args: argparse.Namespace, resolve_config: Callable[..., Any], run: 
         return _metric(json.loads((run_dir / "summary.json").read_text()))
 
     optuna.logging.set_verbosity(optuna.logging.WARNING if not args.verbose else optuna.logging.INFO)
-    study.optimize(objective, n_trials=args.n_trials, n_jobs=args.n_jobs)
+    max_total = getattr(args, "max_total_trials", None)
+    if max_total is not None:  # rl-zoo: counted over the whole study, running trials of other processes included
+        counted = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.RUNNING, optuna.trial.TrialState.PRUNED)
+        if len(study.get_trials(deepcopy=False, states=counted)) < max_total:
+            stop = optuna.study.MaxTrialsCallback(max_total, states=counted)
+            study.optimize(objective, n_jobs=args.n_jobs, callbacks=[stop])
+    else:
+        study.optimize(objective, n_trials=args.n_trials, n_jobs=args.n_jobs)
     complete = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     if not complete:
         raise DataError(f"no trial of study {name!r} completed (all pruned or failed)")
@@ -153,5 +158,85 @@ def optimize(args: argparse.Namespace, resolve_config: Callable[..., Any], run: 
                "n_trials": len(study.trials), "n_complete": len(complete),
                "n_pruned": sum(t.state == optuna.trial.TrialState.PRUNED for t in study.trials)}  # fmt: skip
     (folder / "study.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if not getattr(args, "no_optim_plots", False):
+        write_plots(study, folder)
     print(f"[sb3-pref] best trial {best.number}: {best.value:.3f} with {best.params}; -conf {folder / 'best.yml'}")
     return 0
+
+
+def make_sampler(name: str, n_startup_trials: int, seed: int) -> Any:
+    """rl-zoo's samplers: ``tpe`` (multivariate TPE), ``random``, ``auto`` (OptunaHub's AutoSampler)."""
+    import optuna
+
+    if name == "tpe":
+        return optuna.samplers.TPESampler(n_startup_trials=n_startup_trials, seed=seed, multivariate=True)
+    if name == "random":
+        return optuna.samplers.RandomSampler(seed=seed)
+    if name == "auto":  # not part of optuna: rl-zoo loads it from the OptunaHub registry, so do we
+        try:
+            import optunahub
+        except ImportError as exc:
+            raise DataError("--sampler auto is OptunaHub's AutoSampler (as in rl-zoo): pip install optunahub") from exc
+        try:
+            return optunahub.load_module("samplers/auto_sampler").AutoSampler(seed=seed)
+        except Exception as exc:  # it is downloaded from github.com/optuna/optunahub-registry on first use
+            raise DataError(f"--sampler auto: OptunaHub's AutoSampler could not be loaded ({type(exc).__name__}: "
+                            f"{str(exc).splitlines()[0] if str(exc) else ''})") from exc  # fmt: skip
+    raise DataError(f"unknown sampler {name!r}; choose one of tpe, random, auto", field="--sampler")
+
+
+def make_pruner(name: str, n_startup_trials: int, eval_freq: int) -> Any:
+    """rl-zoo's pruners, counted in gradient steps (a trial reports at every evaluation, every ``eval_freq``
+    steps): ``median`` after ``n_startup_trials`` trials, ``halving`` (successive halving from the first evaluation,
+    reduction factor 4), ``none``."""
+    import optuna
+
+    if name == "median":
+        return optuna.pruners.MedianPruner(n_startup_trials=n_startup_trials, n_warmup_steps=eval_freq)
+    if name == "halving":
+        return optuna.pruners.SuccessiveHalvingPruner(min_resource=eval_freq, reduction_factor=4, min_early_stopping_rate=0)
+    if name == "none":
+        return optuna.pruners.NopPruner()
+    raise DataError(f"unknown pruner {name!r}; choose one of halving, median, none", field="--pruner")
+
+
+def write_plots(study: Any, folder: Path) -> list[Path]:
+    """rl-zoo's two plots of a study (it shows them; here they are saved): ``optimization_history.png`` and
+    ``param_importances.png``. One that cannot be made (too few complete trials) is skipped with a note."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from optuna.visualization import matplotlib as optuna_plots
+
+    written = []
+    for name, plot in (("optimization_history", optuna_plots.plot_optimization_history),
+                       ("param_importances", optuna_plots.plot_param_importances)):  # fmt: skip
+        try:
+            ax = plot(study)
+        except (ValueError, RuntimeError, ImportError) as exc:
+            print(f"[sb3-pref] no {name}.png: {exc}")
+            continue
+        path = folder / f"{name}.png"
+        ax.figure.savefig(path, dpi=100, bbox_inches="tight")
+        plt.close(ax.figure)
+        written.append(path)
+    return written
+
+
+def trial_hyperparams(storage: str | None, study_name: str | None, trial_id: int) -> list[str]:
+    """``--trial-id N``: trial N's values of a stored study as ``-params`` overrides (rl-zoo's ``load_trial``)."""
+    if storage is None or study_name is None:
+        raise DataError("--trial-id needs --storage and --study-name (the study that holds the trial)")
+    try:
+        import optuna
+    except ImportError as exc:
+        raise DataError("--trial-id needs optuna: pip install 'sb3-pref[optuna]'") from exc
+    try:
+        study = optuna.load_study(study_name=study_name, storage=storage)
+    except KeyError as exc:
+        raise DataError(f"no study {study_name!r} in {storage}", field="--study-name") from exc
+    trials = {t.number: t for t in study.get_trials(deepcopy=False)}
+    if trial_id not in trials:
+        raise DataError(f"study {study_name!r} has no trial {trial_id}; trials 0..{len(trials) - 1}", field="--trial-id")
+    return [f"{k}:{v!r}" if isinstance(v, float) else f"{k}:{v}" for k, v in trials[trial_id].params.items()]

@@ -20,14 +20,24 @@ import yaml
 
 from sb3_pref.utils import DataError, atomic_path, make_dirs, to_json
 
-def new_run_dir(log_folder: str | os.PathLike, algo: str, env: str) -> Path:
-    """``<log_folder>/<algo>/<env>_<id>`` with id = 1 + the largest existing id; created, never reused."""
+# rl-zoo's -uuid appends "_<uuid4>" to the folder name
+UUID_SUFFIX = r"(?:_[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12})?"
+
+
+def run_id_pattern(env: str) -> re.Pattern[str]:
+    """``<env>_<id>`` or ``<env>_<id>_<uuid>`` (``-uuid``); group 1 is the id."""
+    return re.compile(rf"^{re.escape(env)}_(\d+){UUID_SUFFIX}$")
+
+
+def new_run_dir(log_folder: str | os.PathLike, algo: str, env: str, uuid_str: str = "") -> Path:
+    """``<log_folder>/<algo>/<env>_<id>`` with id = 1 + the largest existing id; created, never reused.
+    ``uuid_str`` (``-uuid``: ``_<uuid4>``) is appended to the name, as rl-zoo does."""
     base = make_dirs(Path(log_folder) / algo)
-    pattern = re.compile(rf"^{re.escape(env)}_(\d+)$")
+    pattern = run_id_pattern(env)
     ids = [int(m.group(1)) for p in base.iterdir() if (m := pattern.match(p.name))]
     run_id = max(ids, default=0) + 1
     while True:
-        path = base / f"{env}_{run_id}"
+        path = base / f"{env}_{run_id}{uuid_str}"
         try:
             path.mkdir()
             return path
