@@ -154,3 +154,132 @@ def test_mujoco_videos(tmp_path, name, act_dim):
     path = enjoy.record_video(Zeros(act_dim), name, tmp_path / f"{name}.gif", max_frames=3, size=32)
     with Image.open(path) as gif:
         assert gif.size == (32, 32) and gif.n_frames == 3
+
+
+# ---------------------------------------------------------------------- rl-zoo's other enjoy flags
+@pytest.fixture(scope="module")
+def kw_run(tmp_path_factory, one_thread_module) -> Path:
+    """A run trained on point-reach episodes of exactly 20 steps (env_kwargs: no termination on success)."""
+    root = tmp_path_factory.mktemp("enjoy_kw")
+    dataset = make_point_dataset(40, seed=0).save(root / "point.npz")
+    args = [
+        "--env", "point-reach", "--dataset", str(dataset), "-n", "20", "--eval-freq", "10", "--eval-episodes", "2",
+        "--n-feedback", "30", "--seed", "0", "-f", str(root / "logs"), "--verbose", "0",
+        "--env-kwargs", "terminate_on_success:false", "max_episode_steps:20", "-params", *TINY,
+    ]  # fmt: skip
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("SB3_PREF_DATA", str(root / "data"))
+        assert train_cmd.main(args) == 0
+    return root / "logs" / "iql" / "point-reach_1"
+
+
+def _one_line_error(capsys, argv: list[str], main=enjoy_main) -> str:
+    capsys.readouterr()
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err, err
+    return err
+
+
+def test_enjoy_plays_the_env_the_run_trained_on(kw_run, capsys):
+    with np.load(kw_run / "evaluations.npz") as npz:
+        trained = sorted(set(npz["ep_lengths"].ravel().tolist()))
+    assert trained == [20]  # the training evaluations' episodes, with the run's env_kwargs
+    out = _enjoy(capsys, "--run", str(kw_run), "--n-episodes", "3", "--no-render")
+    assert out["episode_lengths"] == [20, 20, 20]
+    assert out["env_kwargs"] == {"terminate_on_success": False, "max_episode_steps": 20}
+    # -n too: 45 steps are two whole episodes and 5 steps of a third
+    steps = _enjoy(capsys, "--run", str(kw_run), "-n", "45", "--no-render")
+    assert steps["episode_lengths"] == [20, 20] and steps["unfinished_episode"]["length"] == 5
+
+
+def test_env_kwargs_update_the_runs_own(kw_run, capsys):
+    out = _enjoy(capsys, "--run", str(kw_run), "--n-episodes", "2", "--no-render", "--env-kwargs", "max_episode_steps:9")
+    assert out["episode_lengths"] == [9, 9]
+    assert out["env_kwargs"] == {"terminate_on_success": False, "max_episode_steps": 9}
+    err = _one_line_error(capsys, ["--run", str(kw_run), "--no-render", "--env-kwargs", "colour:1"])
+    assert err.startswith("zoo/enjoy.py: error: --env-kwargs {") and "unexpected keyword argument 'colour'" in err
+    err = _one_line_error(capsys, ["--run", str(kw_run), "--no-render", "--env-kwargs", "max_episode_steps"])
+    assert err == "zoo/enjoy.py: error: --env-kwargs 'max_episode_steps' must look like key:value (e.g. max_episode_steps:200)"
+
+
+def test_deterministic_is_the_default(run, capsys):
+    default = _enjoy(capsys, "--run", str(run), "--n-episodes", "2", "--no-render")
+    explicit = _enjoy(capsys, "--run", str(run), "--n-episodes", "2", "--no-render", "--deterministic")
+    assert explicit["deterministic"] is True and explicit["episode_returns"] == default["episode_returns"]
+    err = _one_line_error(capsys, ["--run", str(run), "--no-render", "--deterministic", "--stochastic"])
+    assert err == "zoo/enjoy.py: error: --stochastic and --deterministic contradict each other (deterministic is the default)"
+
+
+def test_errors_name_the_command_that_was_run(run, capsys):
+    from sb3_pref.commands.main import main as cli_main
+
+    err = _one_line_error(capsys, ["enjoy", "--run", str(run), "--no-render", "-n", "0"], cli_main)
+    assert err == "sb3-pref enjoy: error: -n must be >= 1, got 0"
+    assert _one_line_error(capsys, ["--run", str(run), "-n", "0"]) == "zoo/enjoy.py: error: -n must be >= 1, got 0"
+    err = _one_line_error(capsys, ["enjoy", "--run", str(run), "--norm-reward"], cli_main)
+    assert err.startswith("sb3-pref enjoy: error: --norm-reward does not apply: no run is trained with VecNormalize")
+
+
+def test_num_threads_reward_log_and_custom_objects(run, tmp_path, capsys):
+    import pandas as pd
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)  # nothing runs before enjoy sets it back to 1
+    try:
+        out = _enjoy(capsys, "--run", str(run), "--n-episodes", "3", "--no-render", "--num-threads", "1",
+                     "--reward-log", str(tmp_path / "rewards"))  # fmt: skip
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+    log = tmp_path / "rewards" / "0.monitor.csv"
+    assert json.loads(log.read_text().splitlines()[0][1:])["env_id"] == "point-reach"  # SB3 Monitor's header line
+    rows = pd.read_csv(log, skiprows=1)
+    assert rows["l"].tolist() == out["episode_lengths"] and rows["seed"].tolist() == [0, 1, 2]
+    np.testing.assert_allclose(rows["r"], out["episode_returns"], atol=1e-5)
+    assert rows["is_success"].tolist() == out["episode_successes"]
+    # --custom-objects: the pickled schedules are replaced; the policy plays the same episodes
+    custom = _enjoy(capsys, "--run", str(run), "--n-episodes", "3", "--no-render", "--custom-objects")
+    assert custom["episode_returns"] == out["episode_returns"]
+    model, _ = enjoy.load_run(run, custom_objects=True)
+    assert model.lr_schedule(1.0) == 0.0
+    assert _one_line_error(capsys, ["--run", str(run), "--num-threads", "0"]).endswith(
+        "--num-threads must be a positive integer or -1 (torch's default), got 0"
+    )
+
+
+def test_progress_bar_and_gym_packages(run, tmp_path, monkeypatch, capsys):
+    import gymnasium as gym
+
+    (tmp_path / "flag_envs.py").write_text(
+        "import gymnasium as gym\n"
+        "gym.register(id='EnjoyFlagTest-v0', entry_point='sb3_pref.envs.point:PointReach', max_episode_steps=5)\n"
+    )  # fmt: skip
+    monkeypatch.syspath_prepend(str(tmp_path))
+    capsys.readouterr()
+    assert enjoy_main(["--run", str(run), "-n", "40", "--no-render", "-P", "--gym-packages", "flag_envs"]) == 0
+    err = capsys.readouterr().err
+    assert "40/40" in err  # tqdm's bar over the timesteps
+    assert "EnjoyFlagTest-v0" in gym.registry
+    gym.registry.pop("EnjoyFlagTest-v0")
+    err = _one_line_error(capsys, ["--run", str(run), "--no-render", "--gym-packages", "no_such_module_xyz"])
+    assert err.startswith("zoo/enjoy.py: error: field '--import': cannot import plugin module 'no_such_module_xyz'")
+
+
+def test_exp_id(run, tmp_path, capsys):
+    # -1: rl-zoo's "no run folder", the run's files directly in <folder>/<algo>
+    flat = tmp_path / "flat"
+    shutil.copytree(run, flat / "iql", ignore=shutil.ignore_patterns("videos"))
+    out = _enjoy(capsys, "--env", "point-reach", "-f", str(flat), "--exp-id", "-1", "--n-episodes", "1", "--no-render")
+    assert out["run"] == str(flat / "iql")
+    err = _one_line_error(capsys, ["--env", "point-reach", "-f", str(run.parents[1]), "--exp-id", "-1"])
+    assert err.endswith(f"--exp-id -1 reads the run from <folder>/<algo> itself, and {run.parent} has no config.yml")
+    err = _one_line_error(capsys, ["--env", "point-reach", "-f", str(flat), "--exp-id", "-2"])
+    assert err == "zoo/enjoy.py: error: --exp-id must be a run id >= 1, 0 (the latest) or -1 (no run folder), got -2"
+    # -uuid folders (<env>_<id>_<uuid>) are found by their id
+    logs = tmp_path / "logs" / "iql"
+    shutil.copytree(run, logs / "point-reach_3_0c8a5d4e-1f2b-4c3d-9e8f-0a1b2c3d4e5f", ignore=shutil.ignore_patterns("videos"))
+    shutil.copytree(run, logs / "point-reach_1", ignore=shutil.ignore_patterns("videos"))
+    latest = _enjoy(capsys, "--env", "point-reach", "-f", str(tmp_path / "logs"), "--n-episodes", "1", "--no-render")
+    assert latest["run"].endswith("point-reach_3_0c8a5d4e-1f2b-4c3d-9e8f-0a1b2c3d4e5f")

@@ -173,11 +173,11 @@ def rollout_timesteps(
     """
     bar = None
     if progress:
-        from stable_baselines3.common.callbacks import tqdm
-
-        if tqdm is None:
-            raise ValueError("-P needs tqdm and rich: pip install tqdm rich")
-        bar = tqdm(total=n_timesteps)
+        try:
+            from tqdm import tqdm
+        except ImportError as exc:
+            raise ValueError("-P needs tqdm: pip install tqdm") from exc
+        bar = tqdm(total=n_timesteps, unit="step", file=sys.stderr)
     returns: list[float] = []
     lengths: list[int] = []
     successes: list[bool] = []

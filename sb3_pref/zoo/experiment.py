@@ -20,8 +20,10 @@ the first long stage.
 from __future__ import annotations
 
 import argparse
+import base64
 import json
 import os
+import pickletools
 import shlex
 import shutil
 import socket
@@ -462,9 +464,10 @@ class TrainedAgent:
         if not isinstance(data, dict) or "policy.pth" not in names:
             raise DataError("-i/--trained-agent: not a model zip (no data or policy.pth)", path)
         policy_cls = algo_cfg.algo_class().policy_aliases.get(algo_cfg.policy)
-        saved = str((data.get("policy_class") or {}).get("__init__", "")).split(".__init__")[0].rsplit(" ", 1)[-1]
-        if policy_cls is not None and saved and saved != policy_cls.__name__:
-            raise DataError(f"-i/--trained-agent holds a {saved}, not --algo {algo_cfg.name}'s {policy_cls.__name__}", path)
+        saved = _pickled_class_name((data.get("policy_class") or {}).get(":serialized:"))
+        if policy_cls is not None and saved is not None and saved != f"{policy_cls.__module__}.{policy_cls.__qualname__}":
+            raise DataError(f"-i/--trained-agent holds a {saved.rsplit('.', 1)[-1]}, not --algo {algo_cfg.name}'s "
+                            f"{policy_cls.__name__}", path)  # fmt: skip
         for name, space in (("observation", observation_space), ("action", action_space)):
             shape = (data.get(f"{name}_space") or {}).get("_shape")
             if shape is not None and tuple(shape) != tuple(space.shape):
@@ -481,6 +484,22 @@ class TrainedAgent:
         # the weights were trained on the zip's observation statistics: keep them rather than refit on this dataset
         if self.obs_stats_fitted and hasattr(model, "_obs_stats_fitted"):
             model._obs_stats_fitted = True
+
+
+def _pickled_class_name(serialized: Any) -> str | None:
+    """``module.Name`` of a class that SB3 saved pickled by reference, read from the opcodes (nothing is run)."""
+    try:
+        strings: list[str] = []
+        for op, arg, _ in pickletools.genops(base64.b64decode(serialized)):
+            if op.name in ("SHORT_BINUNICODE", "BINUNICODE", "UNICODE"):
+                strings.append(arg)
+            elif op.name == "STACK_GLOBAL" and len(strings) >= 2:
+                return f"{strings[-2]}.{strings[-1]}"
+            elif op.name == "GLOBAL":
+                return str(arg).replace(" ", ".")
+    except (TypeError, ValueError):
+        return None
+    return None
 
 
 # ---------------------------------------------------------------------------------------------- pieces
