@@ -847,3 +847,126 @@ def test_benchmark_worker_lines_are_single_writes(monkeypatch):
     bench._say("[benchmark] a")
     bench._say("[benchmark] b")
     assert writes == ["[benchmark] a\n", "[benchmark] b\n"]
+
+
+# ---------------------------------------------------------------------- rl-zoo's other train.py flags
+@pytest.fixture(scope="module")
+def flags_run(env_dirs):
+    """One tiny run with --num-threads 1, --log-interval 5, --eval-env-kwargs and -uuid."""
+    import torch
+
+    root, dataset = env_dirs
+    torch.set_num_threads(2)  # nothing runs before the run sets --num-threads (one_thread_module restores it)
+    argv = [*tiny_args(dataset, root / "flag_logs"), "--num-threads", "1", "--log-interval", "5", "-uuid",
+            "--eval-env-kwargs", "terminate_on_success:false", "max_episode_steps:7"]  # fmt: skip
+    assert train_cmd.main(argv) == 0
+    assert torch.get_num_threads() == 1
+    (run,) = (root / "flag_logs" / "iql").iterdir()
+    return run
+
+
+def test_num_threads_sets_torch_threads_and_is_recorded(flags_run, first_run):
+    import torch
+
+    assert json.loads((flags_run / "summary.json").read_text())["num_threads"] == 1
+    assert json.loads((first_run / "summary.json").read_text())["num_threads"] == torch.get_num_threads()
+
+
+def test_log_interval_sets_the_training_rows(flags_run, first_run):
+    def train_rows(run: Path) -> list[int]:
+        progress = pd.read_csv(run / "progress.csv")
+        return progress["train/n_updates"].dropna().astype(int).tolist()
+
+    assert train_rows(first_run) == [15, 30]  # the yml's log_interval (here -params log_interval:15)
+    assert train_rows(flags_run) == [5, 10, 15, 20, 25, 30]
+    assert yaml.safe_load((flags_run / "config.yml").read_text())["iql"]["log_interval"] == 5
+
+
+def test_eval_env_kwargs_reach_the_evaluation_env_only(flags_run, first_run):
+    with np.load(flags_run / "evaluations.npz") as npz:
+        assert npz["ep_lengths"].ravel().tolist() == [7, 7]  # no termination on success, 7-step time limit
+    config = yaml.safe_load((flags_run / "config.yml").read_text())
+    assert config["eval_env_kwargs"] == {"terminate_on_success": False, "max_episode_steps": 7}
+    assert "env_kwargs" not in config  # the training env is the default one
+    with np.load(first_run / "evaluations.npz") as npz:
+        assert max(npz["ep_lengths"].ravel()) <= 50
+
+
+def test_uuid_appends_a_uuid_to_the_run_folder(flags_run):
+    import re
+    import uuid
+
+    m = re.fullmatch(r"point-reach_1_([0-9a-f-]{36})", flags_run.name)
+    assert m is not None and str(uuid.UUID(m.group(1))) == m.group(1)
+    assert run_folder.new_run_dir(flags_run.parent.parent, "iql", "point-reach").name == "point-reach_2"
+
+
+def test_gym_packages_is_import():
+    args = train_cmd.build_parser().parse_args(["--gym-packages", "a", "b", "--import", "c"])
+    assert args.imports == ["a", "b", "c"]
+
+
+def _weights_and_adam(model) -> dict:
+    import torch
+
+    state = {f"policy.{k}": v.detach().clone() for k, v in model.policy.state_dict().items()}
+    for i, entry in model.policy.optimizer.state_dict()["state"].items():
+        state.update({f"adam.{i}.{k}": torch.as_tensor(v).clone() for k, v in entry.items()})
+    return state
+
+
+def test_trained_agent_continues_from_the_zips_weights(env_dirs, first_run, tmp_path):
+    import torch
+
+    from sb3_pref import IQL
+    from sb3_pref.zoo.experiment import Experiment
+
+    _, dataset = env_dirs
+    agent = first_run / "point-reach.zip"  # a fresh start with tiny_args ends with these weights
+    argv = [*tiny_args(dataset, tmp_path / "step0"), "-i", str(agent)]
+    parser = train_cmd.build_parser()
+    exp = Experiment(parser.parse_args(argv), parser)
+    exp.read_hyperparameters()
+    exp.build_pipeline()
+    model, _ = exp.setup_experiment()  # step 0 of the continued run
+    start, saved = _weights_and_adam(model), _weights_and_adam(IQL.load(agent))
+    assert start.keys() == saved.keys() and all(torch.equal(start[k], saved[k]) for k in saved)
+    # the whole run: trained on from the zip, so its weights differ from the fresh start's
+    assert train_cmd.main([*tiny_args(dataset, tmp_path / "logs"), "-i", str(agent), "--log-interval", "-2"]) == 0
+    run = tmp_path / "logs" / "iql" / "point-reach_1"
+    after = _weights_and_adam(IQL.load(run / "point-reach.zip"))
+    assert any(not torch.equal(after[k], saved[k]) for k in saved if k.startswith("policy."))
+    assert yaml.safe_load((run / "config.yml").read_text())["trained_agent"] == str(agent)
+    assert json.loads((run / "summary.json").read_text())["trained_agent"] == str(agent)
+    progress = pd.read_csv(run / "progress.csv")  # --log-interval -2: the evaluation rows only
+    assert "train/n_updates" not in progress or progress["train/n_updates"].isna().all()
+    assert progress["eval/mean_reward"].notna().sum() == 2
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--vec-env", "subproc"], "--vec-env does not apply: training is offline: the policy learns from the dataset "
+         "and no env is stepped while it learns (evaluation workers: --n-eval-envs)"),
+        (["--save-replay-buffer"], "--save-replay-buffer does not apply: training is offline"),
+        (["--truncate-last-trajectory", "False"], "--truncate-last-trajectory does not apply: training is offline"),
+        (["--track"], "--track does not apply: Weights & Biases tracking is not built in; -tb DIR writes TensorBoard logs"),
+        (["--num-threads", "0"], "--num-threads must be a positive integer or -1 (torch's default), got 0"),
+        (["--log-interval", "0"], "--log-interval must be a positive number of gradient steps, -1 (the yml's "
+         "<algo>.log_interval) or -2 (no training rows), got 0"),
+        (["--eval-env-kwargs", "max_episode_steps"], "--eval-env-kwargs 'max_episode_steps' must look like key:value"),
+        (["--eval-env-kwargs", "colour:1"], "--eval-env-kwargs {'colour': 1}: PointReach.__init__() got an unexpected"),
+        (["-i", "missing.zip"], "missing.zip: -i/--trained-agent must be a saved model (.zip file)"),
+        (["--algo", "ipl", "--augment", "none", "-i", "FIRST"], "-i/--trained-agent holds a IQLPolicy, not --algo ipl's "
+         "IPLPolicy"),
+        (["-i", "FIRST", "-optimize"], "-i/--trained-agent continues one run; it cannot be combined with -optimize"),
+    ],
+)
+def test_train_flags_bad_values_exit_2_with_one_line(env_dirs, first_run, tmp_path, capsys, extra, message):
+    _, dataset = env_dirs
+    extra = [str(first_run / "point-reach.zip") if e == "FIRST" else e for e in extra]
+    capsys.readouterr()
+    assert cli.main(["train", *tiny_args(dataset, tmp_path / "logs"), *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and err.startswith("sb3-pref train: error: ") and message in err, err
+    assert not (tmp_path / "logs").exists()
