@@ -4,7 +4,9 @@ second process continuing the same study through shared storage."""
 from __future__ import annotations
 
 import json
+import sys
 
+import numpy as np
 import pytest
 import yaml
 
@@ -53,9 +55,61 @@ def test_three_trial_study(tmp_path, monkeypatch, one_thread):
     assert train_cmd.main(again) == 0
     run = next((tmp_path / "best" / "iql").glob("point-reach_*"))
     assert yaml.safe_load((run / "config.yml").read_text())["iql"]["expectile"] == pytest.approx(params["iql.expectile"])
+    # rl-zoo's two plots of the study, saved next to study.json
+    assert (folder / "optimization_history.png").stat().st_size > 0 and (folder / "param_importances.png").exists()
     # A second process on the same storage continues the study (Optuna's distributed mode).
     assert train_cmd.main([*argv[: argv.index("--n-trials") + 1], "1", *argv[argv.index("--n-trials") + 2 :]]) == 0
     assert len(optuna.load_study(study_name="s", storage=storage).trials) == 4
+    # --max-total-trials counts the whole study: 4 trials exist, so one more runs despite --n-trials 3
+    more = ["--max-total-trials", "5", "--pruner", "halving", "--no-optim-plots", "--optimization-log-path",
+            str(tmp_path / "trials"), "--n-evaluations", "1"]  # fmt: skip
+    for png in folder.glob("*.png"):
+        png.unlink()
+    assert train_cmd.main([*argv, *more]) == 0
+    study = optuna.load_study(study_name="s", storage=storage)
+    assert len(study.trials) == 5 and not list(folder.glob("*.png"))
+    (trial,) = (tmp_path / "trials").iterdir()
+    assert trial.name == "trial_4"
+    with np.load(next((trial / "iql").glob("point-reach_*")) / "evaluations.npz") as npz:
+        assert npz["timesteps"].tolist() == [40]  # --n-evaluations 1: every 40 // 1 steps instead of --eval-freq 20
+    assert train_cmd.main([*argv, *more]) == 0  # the study is full: no trial runs
+    assert len(optuna.load_study(study_name="s", storage=storage).trials) == 5
+    # --trial-id: one plain run with a stored trial's values
+    plain = ["--env", "point-reach", "--dataset", str(dataset), "-n", "10", "--eval-freq", "-1", "--n-feedback", "30",
+             "-f", str(tmp_path / "from_trial"), "--verbose", "0", "--storage", storage, "--study-name", "s",
+             "--trial-id", "2", "-params", *TINY]  # fmt: skip
+    assert train_cmd.main(plain) == 0
+    config = yaml.safe_load((tmp_path / "from_trial" / "iql" / "point-reach_1" / "config.yml").read_text())
+    assert config["iql"]["beta"] == pytest.approx(study.trials[2].params["iql.beta"])
+    assert config["augmentation"]["z"] == pytest.approx(study.trials[2].params["augmentation.z"])
+
+
+def test_sampler_auto_needs_optunahub(tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "optunahub", None)  # as if it were not installed
+    argv = ["--env", "point-reach", "-f", str(tmp_path / "logs"), "-optimize", "--sampler", "auto", "--verbose", "0"]
+    assert train_cmd.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "zoo/train.py: error: --sampler auto is OptunaHub's AutoSampler (as in rl-zoo): pip install optunahub"
+    assert not (tmp_path / "logs").exists()
+
+
+def test_trial_id_needs_a_study(tmp_path, capsys):
+    argv = ["--env", "point-reach", "-f", str(tmp_path / "logs"), "--trial-id", "0", "--verbose", "0"]
+    assert train_cmd.main(argv) == 2
+    assert capsys.readouterr().err.strip() == (
+        "zoo/train.py: error: --trial-id needs --storage and --study-name (the study that holds the trial)"
+    )
+    storage = f"sqlite:///{tmp_path / 'empty.db'}"
+    optuna.create_study(study_name="e", storage=storage)
+    assert train_cmd.main([*argv, "--storage", storage, "--study-name", "e"]) == 2
+    assert capsys.readouterr().err.strip() == "zoo/train.py: error: field '--trial-id': study 'e' has no trial 0 (no trials)"
+
+
+def test_make_pruner_follows_rl_zoo():
+    halving = opt.make_pruner("halving", 3, 20)
+    assert isinstance(halving, optuna.pruners.SuccessiveHalvingPruner)
+    assert (halving._min_resource, halving._reduction_factor, halving._min_early_stopping_rate) == (20, 4, 0)
+    assert isinstance(opt.make_sampler("tpe", 3, 0), optuna.samplers.TPESampler)
 
 
 def test_search_space_follows_the_method():

@@ -17,6 +17,7 @@ import argparse
 import copy
 import json
 import shutil
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -204,6 +205,7 @@ def write_plots(study: Any, folder: Path) -> list[Path]:
     """rl-zoo's two plots of a study (it shows them; here they are saved): ``optimization_history.png`` and
     ``param_importances.png``. One that cannot be made (too few complete trials) is skipped with a note."""
     import matplotlib
+    import optuna
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -213,7 +215,9 @@ def write_plots(study: Any, folder: Path) -> list[Path]:
     for name, plot in (("optimization_history", optuna_plots.plot_optimization_history),
                        ("param_importances", optuna_plots.plot_param_importances)):  # fmt: skip
         try:
-            ax = plot(study)
+            with warnings.catch_warnings():  # optuna marks its matplotlib plots experimental
+                warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+                ax = plot(study)
         except (ValueError, RuntimeError, ImportError) as exc:
             print(f"[sb3-pref] no {name}.png: {exc}")
             continue
@@ -238,5 +242,6 @@ def trial_hyperparams(storage: str | None, study_name: str | None, trial_id: int
         raise DataError(f"no study {study_name!r} in {storage}", field="--study-name") from exc
     trials = {t.number: t for t in study.get_trials(deepcopy=False)}
     if trial_id not in trials:
-        raise DataError(f"study {study_name!r} has no trial {trial_id}; trials 0..{len(trials) - 1}", field="--trial-id")
+        held = f"trials 0..{max(trials)}" if trials else "no trials"
+        raise DataError(f"study {study_name!r} has no trial {trial_id} ({held})", field="--trial-id")
     return [f"{k}:{v!r}" if isinstance(v, float) else f"{k}:{v}" for k, v in trials[trial_id].params.items()]
