@@ -25,6 +25,7 @@ class NotApplicable(argparse.Action):
     def __init__(self, option_strings: list[str], dest: str, reason: str = "", **kwargs: Any) -> None:
         self.reason = reason
         kwargs.setdefault("nargs", "?")
+        kwargs.setdefault("metavar", "VALUE")
         super().__init__(option_strings, dest, default=None, help=f"not applicable: {reason}", **kwargs)
 
     def __call__(self, parser: Any, namespace: argparse.Namespace, values: Any, option_string: str | None = None) -> None:
