@@ -970,3 +970,25 @@ def test_train_flags_bad_values_exit_2_with_one_line(env_dirs, first_run, tmp_pa
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and err.startswith("sb3-pref train: error: ") and message in err, err
     assert not (tmp_path / "logs").exists()
+
+
+def test_a_run_config_given_back_keeps_its_env_kwargs(env_dirs, first_run, tmp_path):
+    from sb3_pref.zoo.experiment import Experiment
+
+    _, dataset = env_dirs
+    config = yaml.safe_load((first_run / "config.yml").read_text())
+    config["env_kwargs"] = {"max_episode_steps": 9}  # as a run trained with --env-kwargs max_episode_steps:9 writes it
+    (tmp_path / "run.yml").write_text(yaml.safe_dump(config))
+    parser = train_cmd.build_parser()
+
+    def resolved(*extra: str) -> Experiment:
+        exp = Experiment(parser.parse_args([*tiny_args(dataset, tmp_path / "logs"), "-conf", str(tmp_path / "run.yml"),
+                                            *extra]), parser)  # fmt: skip
+        exp.read_hyperparameters()
+        return exp
+
+    exp = resolved()
+    assert exp.env_kwargs == exp.eval_env_kwargs == {"max_episode_steps": 9}
+    exp = resolved("--env-kwargs", "max_episode_steps:5")  # rl-zoo: the command line replaces the config's
+    assert exp.env_kwargs == exp.eval_env_kwargs == {"max_episode_steps": 5}
+    assert not (tmp_path / "logs").exists()
