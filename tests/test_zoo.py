@@ -71,7 +71,7 @@ def test_one_progress_bar_style_and_no_wrapping_message(env_dirs, capfd, tmp_pat
     monkeypatch.setenv("SB3_PREF_DATA", str(tmp_path / "data"))  # its own cache: the shared one is the first run's
     args = tiny_args(dataset, tmp_path / "logs")
     args[args.index("--verbose") + 1] = "1"
-    assert zoo_cli.main([*args, "-P"]) == 0
+    assert train_cmd.main([*args, "-P"]) == 0
     out, err = capfd.readouterr()
     assert "Wrapping the env" not in out + err
     assert re.search(r"\riql: 100%\|[^\r\n]*\| 30/30 \[[^\r\n]*step/s\]\n", err), err[-2000:]
