@@ -259,9 +259,9 @@ class Experiment:
         )  # fmt: skip
         if point is not None:  # weights, optimizer states, counters and random streams as at the point (no unpickling)
             restore_state(model, point)
+            _restore_losses(model, point, cut_progress(run_dir, point.step))
         elif self.trained_agent is not None:  # -i: its weights and optimizer state, this run's hyperparameters
             self.trained_agent.load_into(model)
-            _restore_losses(model, point, cut_progress(run_dir, point.step))
         model.set_logger(_logger(args, run_dir, resumed=point is not None))
         return model, train_env
 
