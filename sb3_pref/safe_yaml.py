@@ -95,7 +95,7 @@ def loads(text: str) -> Any:
     """Parse ``text`` as plain YAML. A refused construct raises ``YAMLRefused`` (a ``DataError``) naming the text;
     a syntax error raises ``yaml.YAMLError`` as ``yaml.safe_load`` does."""
     try:
-        return yaml.load(text, Loader=_Loader)  # noqa: S506 - _Loader is a SafeLoader
+        return yaml.load(text, Loader=_Loader)
     except YAMLRefused as exc:
         raise YAMLRefused(f"{shorten(text, 60)!r}: {exc}") from None
 
@@ -119,7 +119,7 @@ def load_file(path: str | os.PathLike) -> Any:
         line = raw[: exc.start].count(b"\n") + 1
         raise DataError(f"is not UTF-8 text (byte 0x{raw[exc.start]:02x} on line {line}); save it as UTF-8", path) from None
     try:
-        return yaml.load(text, Loader=_Loader)  # noqa: S506 - _Loader is a SafeLoader
+        return yaml.load(text, Loader=_Loader)
     except YAMLRefused as exc:
         raise DataError(str(exc), path) from None
     except yaml.YAMLError as exc:

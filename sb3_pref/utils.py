@@ -331,7 +331,7 @@ def _close_pending() -> None:
     for obj in list(_TO_CLOSE):
         try:
             obj.close()
-        except Exception:  # noqa: BLE001 - best effort at exit; the process is ending anyway
+        except Exception:
             pass
 
 

@@ -97,7 +97,6 @@ def test_killed_run_is_marked_incomplete(tmp_path):
 
 
 def test_benchmark_sorts_runs_by_number_and_sees_killed_ones(tmp_path):
-    from sb3_pref.commands.benchmark import main as bench_main
     from sb3_pref.zoo import benchmark as bench
 
     folder = tmp_path / "runs" / "point-reach" / "cuda" / "seed_0"

@@ -138,7 +138,6 @@ def test_user_augmenter_runs_through_train_augment_and_benchmark(plugin, dataset
     assert stats["method"] == "extremes" and stats["n_pairs"] == 25 and stats["score_cache_hit"] is True  # train's fit
 
     from sb3_pref.commands.benchmark import main as bench_main
-    from sb3_pref.zoo import benchmark as bench
 
     capsys.readouterr()
     argv = ["--envs", "point-reach", "--methods", "extremes", "mr-exp+extremes", "--seeds", "0", "--out",

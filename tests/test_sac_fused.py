@@ -84,7 +84,7 @@ def test_fused_losses_and_weights_match_sb3(kw, one_thread):
     assert fused._n_updates == ref._n_updates == 12
     w_ref, w_fused = _weights(ref), _weights(fused)
     for key, value in w_ref.items():
-        assert not th.equal(value, w0[key]) or key.startswith("critic_target") and kw.get("tau") is None, key
+        assert not th.equal(value, w0[key]) or (key.startswith("critic_target") and kw.get("tau") is None), key
         th.testing.assert_close(w_fused[key], value, rtol=1e-4, atol=2e-5, msg=key)
     # the optimizer moments too (the fused step keeps them in the optimizers' own state)
     for ref_opt, fused_opt in ((ref.actor.optimizer, fused.actor.optimizer), (ref.critic.optimizer, fused.critic.optimizer)):

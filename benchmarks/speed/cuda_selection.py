@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import Recorder, add_arguments  # noqa: E402
+from harness import Recorder, add_arguments
 
 
 def naive_search(R: np.ndarray, k_min: int, k_max: int, seed: int) -> tuple[int, dict[int, float]]:

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import Recorder, add_arguments, run_blocks  # noqa: E402
+from harness import Recorder, add_arguments, run_blocks
 
 from sb3_pref.data import OfflineDataset, PreferenceDataset
 from sb3_pref.reward import RewardEnsemble

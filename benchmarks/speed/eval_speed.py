@@ -35,7 +35,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import Recorder, add_arguments  # noqa: E402
+from harness import Recorder, add_arguments
 
 
 MODE_NAMES = {"episodes": "episodes", "steps": "lockstep"}

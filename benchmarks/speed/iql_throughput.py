@@ -24,7 +24,7 @@ import numpy as np
 import torch as th
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import Recorder, add_arguments  # noqa: E402
+from harness import Recorder, add_arguments
 
 
 def linear_flops(batch: int, dims: list[int], input_grad: bool) -> tuple[int, int]:

@@ -17,7 +17,7 @@ from pathlib import Path
 from statistics import median
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import RESULTS, ROOT, HarnessError, read_csv  # noqa: E402
+from harness import RESULTS, ROOT, HarnessError, read_csv
 
 
 def latest_runs(rows: list[dict[str, str]]) -> list[dict[str, str]]:

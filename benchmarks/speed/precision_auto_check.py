@@ -21,7 +21,7 @@ from sb3_pref.envs.point import make_point_dataset
 from sb3_pref.precision import fast_bf16, resolve_precision
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import Recorder, add_arguments, run_blocks  # noqa: E402
+from harness import Recorder, add_arguments, run_blocks
 
 
 def main(argv: list[str] | None = None) -> int:

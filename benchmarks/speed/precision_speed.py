@@ -27,7 +27,7 @@ from sb3_pref import IQL, PTReward, RewardEnsemble, ScriptedTeacher
 from sb3_pref.data.dataset import OfflineDataset
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import Recorder, add_arguments, block_order  # noqa: E402
+from harness import Recorder, add_arguments, block_order
 
 
 def synthetic_dataset(n_episodes: int = 100, length: int = 500, obs_dim: int = 39, act_dim: int = 4) -> OfflineDataset:

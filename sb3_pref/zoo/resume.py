@@ -195,7 +195,7 @@ def _load_state(path: Path) -> dict[str, Any]:
         with warnings.catch_warnings():  # torch warns about a foreign pickle protocol before it refuses the file
             warnings.simplefilter("ignore")
             state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 -- whatever the file holds, one line
+    except Exception as exc:
         raise DataError(f"cannot read the resume point's tensors ({_first_line(exc)})", path) from exc
     if not (isinstance(state, dict) and set(state) == {"parameters", "rng"} and isinstance(state["parameters"], dict)
             and all(isinstance(k, str) and isinstance(v, dict) for k, v in state["parameters"].items())
@@ -405,7 +405,7 @@ def _read_evaluations(path: Path) -> dict[str, np.ndarray] | None:
     try:
         with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as npz:
             data = {k: npz[k] for k in _EVAL_KEYS if k in npz}
-    except Exception as exc:  # noqa: BLE001 -- a damaged zip raises many kinds; one line
+    except Exception as exc:
         raise DataError(f"cannot read the evaluations ({_first_line(exc)})", path) from exc
     if "timesteps" not in data:
         raise DataError("has no array 'timesteps'", path, "timesteps")

@@ -44,9 +44,22 @@ from sb3_pref.envs.make import canonical_name, env_suite, make_env
 from sb3_pref.utils import DataError
 
 __all__ = [
-    "DEFAULT_EPISODES", "DEFAULT_SAC_STEPS", "PROGRESS_INTERVAL_S", "SCRIPTED_POWER", "SOURCE_KEYWORDS", "SOURCES",
-    "Policy", "ScriptedMixture", "card_path", "collect_dataset", "dataset_card", "dataset_path", "format_card",
-    "quality_schedule", "rollout", "write_card",
+    "DEFAULT_EPISODES",
+    "DEFAULT_SAC_STEPS",
+    "PROGRESS_INTERVAL_S",
+    "SCRIPTED_POWER",
+    "SOURCES",
+    "SOURCE_KEYWORDS",
+    "Policy",
+    "ScriptedMixture",
+    "card_path",
+    "collect_dataset",
+    "dataset_card",
+    "dataset_path",
+    "format_card",
+    "quality_schedule",
+    "rollout",
+    "write_card",
 ]  # fmt: skip
 
 

@@ -9,7 +9,6 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from sb3_pref.envs.make import make_env
 from sb3_pref.envs.physics import PhysicsAccess, physics_access
 
 
