@@ -37,6 +37,15 @@ grep -q "iql.yml:point-reach" logs/iql/point-reach_1/config.yml   # the packaged
 "$work/venv/bin/sb3-pref" enjoy --run logs/iql/point-reach_1 --n-episodes 2 --no-render
 "$work/venv/bin/sb3-pref" benchmark --envs point-reach --methods cuda gt --seeds 0 --out bench --dry-run \
   --train-args -conf cpu_grid | grep -c "\[pending\]" | grep -qx 2
+# A new user's first run: the README's quick start from an empty folder, on the packaged point-reach defaults
+# (a scripted dataset in seconds, no SAC collection), within 2 minutes on 2 cores.
+mkdir "$work/first" && cd "$work/first"
+start=$(date +%s)
+"$work/venv/bin/sb3-pref" train --env point-reach --verbose 0
+took=$(( $(date +%s) - start ))
+test -f logs/iql/point-reach_1/summary.json
+echo "wheel check: sb3-pref train --env point-reach from an empty folder took ${took} s"
+[ "$took" -le 120 ] || { echo "wheel check: the quick start took ${took} s, over 120 s" >&2; exit 1; }
 echo "wheel check: ok ($work)"
 cd "$repo"
 rm -rf "$work"
