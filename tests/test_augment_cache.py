@@ -140,7 +140,7 @@ def test_score_key_ignores_spelled_out_defaults(fits):
 
 # ---------------------------------------------------------------------------------------------- with sb3-pref train
 TRAIN_PARAMS = [
-    "feedback.segment_length:10", "score.n_epochs:1", "reward.n_epochs:1", "augmentation.n_pairs:150",
+    "feedback.segment_length:10", "score.n_epochs:1", "score.n_members:7", "reward.n_epochs:1", "augmentation.n_pairs:150",
     "augmentation.n_candidates:150", "augmentation.k_max:6", "log_interval:15", "final_eval_episodes:1",
 ]  # fmt: skip
 
