@@ -146,6 +146,37 @@ CASES = [
     ([*AUGMENT, "--z", "nan"], "augmentation.z must be a finite number, got nan"),
     ([*AUGMENT, "--n-feedback", "0"], "feedback.n_feedback must be a positive integer, got 0"),
     ([*AUGMENT, "--method", "cdua"], "unknown augmentation.method 'cdua' (did you mean 'cuda'?)"),
+    # values that would reach a stage unchecked
+    ([*TRAIN, "--dataset", "point.npz", "-params", "iql.policy_kwargs:dict(net_arch=[-1, 4])"],
+     "error: iql.policy_kwargs.net_arch must hold positive integer widths of at most 65536, got -1 in [-1, 4]\n"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", "iql.policy_kwargs:dict(net_arch=[0])"],
+     "iql.policy_kwargs.net_arch must hold positive integer widths of at most 65536, got 0 in [0]"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", "iql.policy_kwargs:dict(net_arch=[1000000000000])"],
+     "iql.policy_kwargs.net_arch must hold positive integer widths of at most 65536, got 1000000000000"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", "iql.policy_kwargs:{net_arch: [.inf]}"],
+     "iql.policy_kwargs.net_arch must hold positive integer widths of at most 65536, got inf in [inf]"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", "iql.policy_kwargs:dict(net_arch=dict(pi=[4], qf=[4]))"],
+     "iql.policy_kwargs.net_arch as a dict needs the keys pi, qf and vf, got ['pi', 'qf']"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", "iql.policy_kwargs:dict(n_layers=3)"],
+     "unknown iql.policy_kwargs key 'n_layers' (the policy takes net_arch, activation_fn, optimizer_class, "
+     "optimizer_kwargs)"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", "iql.policy_kwargs:dict(activation_fn='relu')"],
+     "iql.policy_kwargs.activation_fn must be one of nn.ReLU, nn.Tanh, nn.ELU, nn.LeakyReLU, nn.GELU, nn.SiLU, "
+     "nn.Sigmoid, nn.Softplus, nn.Mish, nn.SELU, nn.Identity, got 'relu'; did you mean 'nn.ReLU'?"),
+    # "key: value" inside the value: YAML reads a mapping, which is checked as the dict(...) string is
+    ([*TRAIN, "--dataset", "point.npz", "-params", "iql.policy_kwargs:{net_arch: [64], activation_fn: tanh}"],
+     "iql.policy_kwargs.activation_fn must be one of nn.ReLU, nn.Tanh,"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", "iql.policy_kwargs:{optimizer_class: torch.optim.Nadam}"],
+     "iql.policy_kwargs.optimizer_class must be one of torch.optim.Adam, torch.optim.AdamW, torch.optim.SGD, "
+     "torch.optim.RMSprop, got 'torch.optim.Nadam'"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", "score.hidden_sizes:[64, -1]"],
+     "score.hidden_sizes must hold positive integer widths of at most 65536, got -1 in [64, -1]"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", "score.hidden_sizes:64"],
+     "score.hidden_sizes must be a list of layer widths such as [256, 256], got 64"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", "iql.batch_size:100000000000"],
+     "iql.batch_size must be at most 2**31 - 1, got 100000000000"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", f"feedback.segment_length:{2**62}"],
+     f"feedback.segment_length must be at most 2**31 - 1, got {2**62}"),
 ]  # fmt: skip
 
 

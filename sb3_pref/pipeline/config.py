@@ -51,6 +51,12 @@ POSITIVE_INT = frozenset(
      "n_timesteps", "n_feedback", "segment_length", "eval_episodes", "final_eval_episodes", "log_interval",
      "n_rounds", "n_episodes", "n_steps", "n_init", "n_layers", "n_heads", "embed_dim", "q_budget"}
 )  # fmt: skip
+# Counts and sizes stay below 2**31: a larger one overflows int64 arithmetic (2**62-step segments) or memory.
+MAX_COUNT = 2**31 - 1
+# Keys whose value is a list of layer widths (the score/reward MLPs, policy_kwargs' net_arch); each width at most
+# MAX_WIDTH units.
+LAYER_SIZES = frozenset({"hidden_sizes", "net_arch", "predictor_arch"})
+MAX_WIDTH = 65536
 POSITIVE = frozenset({"learning_rate", "beta", "max_exp_adv", "temperature"})
 UNIT_INTERVAL = frozenset({"gamma", "tau", "expectile", "dropout", "tie_ratio", "eps_mistake", "flip_rate"})
 
@@ -113,10 +119,26 @@ def check_value(where: str, key: str, value: Any, param: inspect.Parameter | Non
         raise ConfigError(f"{where}.{key} must be a finite number, got {value!r}")
     if key in POSITIVE_INT and (not isinstance(value, int) or value < 1):
         raise ConfigError(f"{where}.{key} must be a positive integer, got {value!r}")
+    if key in POSITIVE_INT and value > MAX_COUNT:
+        raise ConfigError(f"{where}.{key} must be at most 2**31 - 1, got {value!r}")
+    if key in LAYER_SIZES:
+        check_layer_sizes(f"{where}.{key}", value)
     if key in POSITIVE and isinstance(value, (int, float)) and not value > 0:
         raise ConfigError(f"{where}.{key} must be positive, got {value!r}")
     if key in UNIT_INTERVAL and isinstance(value, (int, float)) and not 0 <= value <= 1:
         raise ConfigError(f"{where}.{key} must lie in [0, 1], got {value!r}")
+
+
+def check_layer_sizes(where: str, value: Any) -> None:
+    """A list (or tuple) of layer widths, each a positive integer of at most ``MAX_WIDTH``; an empty list is no
+    hidden layer."""
+    if not isinstance(value, (list, tuple)):
+        raise ConfigError(f"{where} must be a list of layer widths such as [256, 256], got {value!r}")
+    for width in value:
+        if isinstance(width, bool) or not isinstance(width, int) or not 1 <= width <= MAX_WIDTH:
+            raise ConfigError(
+                f"{where} must hold positive integer widths of at most {MAX_WIDTH}, got {width!r} in {list(value)!r}"
+            )
 
 
 def check_kwargs(where: str, kwargs: dict[str, Any], target: Any, reserved: frozenset[str] = RESERVED) -> None:

@@ -22,7 +22,9 @@ from sb3_pref.pipeline.config import (
     _split,
     _with_defaults,
     check_kwargs,
+    check_layer_sizes,
     check_value,
+    parameters,
     suggest,
 )
 
@@ -62,6 +64,15 @@ class AlgoConfig:
         if lr is not None:
             parse_learning_rate(f"{self.name}.learning_rate", lr)
         check_kwargs(self.name, kwargs, self.algo_class(), RESERVED | self.SET_BY_ZOO)
+        self.resolved_policy_kwargs()
+
+    def resolved_policy_kwargs(self) -> dict[str, Any]:
+        """``policy_kwargs`` parsed (``parse_policy_kwargs``) and checked against the policy class's arguments, with
+        ``nn.<activation>`` / ``torch.optim.<optimizer>`` names resolved to their classes."""
+        where = f"{self.name}.policy_kwargs"
+        kwargs = parse_policy_kwargs(self.policy_kwargs, where)
+        policy_cls = getattr(self.algo_class(), "policy_aliases", {}).get(self.policy)
+        return check_policy_kwargs(kwargs, policy_cls, where)
 
     def algo_kwargs(self) -> dict[str, Any]:
         kwargs = dict(self.kwargs)
@@ -227,6 +238,53 @@ POLICY_NAMES = tuple(
 )
 
 
+_POLICY_OWN = frozenset({"self", "observation_space", "action_space", "lr_schedule"})
+_NET_ARCH_KEYS = ("pi", "qf", "vf")
+
+
+def check_policy_kwargs(kwargs: dict[str, Any], policy_cls: type | None, where: str = "policy_kwargs") -> dict[str, Any]:
+    """``kwargs`` with every key an argument of ``policy_cls`` (when known), layer widths checked
+    (``check_layer_sizes``; ``net_arch`` may also be a dict of ``pi``/``qf``/``vf`` lists), ``activation_fn`` /
+    ``optimizer_class`` a torch class or one of ``POLICY_NAMES`` (resolved), ``optimizer_kwargs`` a mapping, and the
+    other values checked as config values are."""
+    params = {} if policy_cls is None else {n: p for n, p in parameters(policy_cls).items() if n not in _POLICY_OWN}
+    out = dict(kwargs)
+    for key, value in kwargs.items():
+        if not isinstance(key, str):
+            raise ConfigError(f"{where}: keys must be names, got {key!r}")
+        if params and key not in params:
+            raise ConfigError(f"unknown {where} key {key!r} (the policy takes {', '.join(params)}){suggest(key, params)}")
+        if key == "net_arch" and isinstance(value, dict):
+            if "dict" not in str(getattr(params.get(key), "annotation", "dict")):
+                raise ConfigError(f"{where}.net_arch must be a list of layer widths such as [256, 256], got {value!r}")
+            if sorted(map(str, value)) != sorted(_NET_ARCH_KEYS):
+                raise ConfigError(f"{where}.net_arch as a dict needs the keys pi, qf and vf, got {sorted(map(str, value))}")
+            for part in _NET_ARCH_KEYS:
+                check_layer_sizes(f"{where}.net_arch.{part}", value[part])
+        elif key in ("activation_fn", "optimizer_class"):
+            base = torch.nn.Module if key == "activation_fn" else torch.optim.Optimizer
+            out[key] = _policy_class(f"{where}.{key}", value, base)
+        elif key == "optimizer_kwargs":
+            if value is not None and not isinstance(value, dict):
+                raise ConfigError(f"{where}.optimizer_kwargs must be a mapping, got {value!r}")
+        else:
+            check_value(where, key, value, params.get(key))
+    return out
+
+
+def _policy_class(where: str, value: Any, base: type) -> type:
+    """A torch class for ``activation_fn`` / ``optimizer_class``: the class itself, or its name as rl-zoo writes it."""
+    optim = base is torch.optim.Optimizer
+    names = [f"torch.optim.{n}" for n in _OPTIMIZERS] if optim else [f"nn.{n}" for n in _ACTIVATIONS]
+    if isinstance(value, type) and issubclass(value, base):
+        return value
+    if isinstance(value, str) and value in POLICY_NAMES and value.rpartition(".")[0].endswith("optim") == optim:
+        return getattr(torch.optim if optim else torch.nn, value.rpartition(".")[2])
+    close = [n for n in names if n.rpartition(".")[2].lower() == str(value).rpartition(".")[2].lower()]
+    hint = f"; did you mean {close[0]!r}?" if close else ""
+    raise ConfigError(f"{where} must be one of {', '.join(names)}, got {value!r}{hint}")
+
+
 def parse_policy_kwargs(value: Any, where: str = "policy_kwargs") -> dict[str, Any]:
     """rl-zoo's ``policy_kwargs``: a mapping, or a string such as ``"dict(net_arch=[256, 256], activation_fn=nn.ReLU)"``.
 
@@ -280,7 +338,7 @@ def parse_policy_kwargs(value: Any, where: str = "policy_kwargs") -> dict[str, A
         token = ast.get_source_segment(value.strip(), culprit) or type(culprit).__name__
         raise ConfigError(
             f"{where}: {token!r} is not allowed in {value!r}; use literals, dict(...), nn.<activation> and "
-            "torch.optim.<optimizer> (the names in sb3_pref.pipeline.config.POLICY_NAMES)"
+            "torch.optim.<optimizer> (the names in sb3_pref.zoo.config.POLICY_NAMES)"
         )
 
     result = build(tree.body)

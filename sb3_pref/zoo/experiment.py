@@ -44,7 +44,6 @@ from sb3_pref.zoo.hyperparams import (
     _suite,
     check_algo,
     check_env,
-    eval_policy_kwargs,
     load_parts,
     n_eval_envs,
     parse_env_kwargs,
@@ -229,7 +228,7 @@ class Experiment:
                 algo_kwargs.setdefault("segment_length", pc.feedback.segment_length)
         model = algo_cls(
             algo_cfg.policy, train_env, seed=pc.seed, device=pc.device, verbose=args.verbose,
-            policy_kwargs=eval_policy_kwargs(algo_cfg.policy_kwargs, args.algo), **algo_kwargs,
+            policy_kwargs=algo_cfg.resolved_policy_kwargs(), **algo_kwargs,
         )  # fmt: skip
         if point is not None:  # weights, optimizer states, counters and random streams as at the point (no unpickling)
             restore_state(model, point)

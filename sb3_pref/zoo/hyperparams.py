@@ -271,7 +271,6 @@ def resolve_config(args: argparse.Namespace) -> tuple[RunConfig, str]:
         args.algo, args.env, config, seed=seed, device=device, dataset=args.dataset, feedback_file=args.feedback_file,
         cache=not args.no_cache,
     ).validate()  # fmt: skip
-    eval_policy_kwargs(run_config.algo.policy_kwargs, args.algo)  # fails here, not after the reward model
     return run_config, origin
 
 
