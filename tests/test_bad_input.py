@@ -47,6 +47,9 @@ def _make_inputs(folder: Path) -> None:
     huge = arrays["rewards"].astype(np.float64)
     huge[3] = 1e300  # finite as float64, inf as float32
     np.savez(folder / "huge.npz", **{**arrays, "rewards": huge})
+    wide = {**arrays, "observations": np.pad(arrays["observations"], ((0, 0), (0, 1))),
+            "next_observations": np.pad(arrays["next_observations"], ((0, 0), (0, 1)))}
+    np.savez(folder / "wide.npz", **wide)  # one observation column more than point-reach has
     (folder / "lire.txt").write_text(f"{10**30} 5 1\n")
     (folder / "ranked.txt").write_text(f"0 [3, {10**30}]\n1 [7]\n")
     (folder / "empty.hdf5").write_bytes(b"")
@@ -147,6 +150,10 @@ CASES = [
     ([*AUGMENT, "--n-feedback", "0"], "feedback.n_feedback must be a positive integer, got 0"),
     ([*AUGMENT, "--method", "cdua"], "unknown augmentation.method 'cdua' (did you mean 'cuda'?)"),
     # values that would reach a stage unchecked
+    ([*TRAIN, "--dataset", "wide.npz"],
+     "wide.npz: field 'observations': width 5 does not match point-reach's observation space of shape (4,); the "
+     "dataset was made on another env"),
+    ([*AUGMENT[:4], "wide.npz", *AUGMENT[5:]], "wide.npz: field 'observations': width 5 does not match"),
     ([*TRAIN, "--dataset", "point.npz", "-params", "iql.policy_kwargs:dict(net_arch=[-1, 4])"],
      "error: iql.policy_kwargs.net_arch must hold positive integer widths of at most 65536, got -1 in [-1, 4]\n"),
     ([*TRAIN, "--dataset", "point.npz", "-params", "iql.policy_kwargs:dict(net_arch=[0])"],

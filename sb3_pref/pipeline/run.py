@@ -120,6 +120,8 @@ class Pipeline:
             else:
                 what = "loading" if given is not None else f"collecting or loading the cached {self.config.env} dataset"
                 self._run("dataset", what, stages.dataset_stage, self.config, given, self.trust_pickle)
+                if given is not None:  # a file: made on this env? (a collected dataset is)
+                    stages.check_dataset_env(self.result.stages["dataset"].output, self.config.env, given)
             self.result.dataset = self.result.stages["dataset"].output
         return self.result.dataset
 

@@ -26,6 +26,7 @@ from sb3_pref.data.collect import collect_dataset
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.data.preferences import PreferenceDataset
 from sb3_pref.data.teacher import ScriptedTeacher
+from sb3_pref.envs.make import make_env
 from sb3_pref.pipeline.cache import (
     CacheInfo,
     cache_dir,
@@ -409,6 +410,28 @@ def dataset_stage(
     """The offline dataset: given, read from a file, or collected (and cached) with the ``data`` section."""
     ds, seconds = _timed(load_dataset, config.env, dataset, trust_pickle, **config.data.collect_kwargs())
     return StageResult("dataset", ds, seconds, info=f"{ds.n_episodes} episodes, {len(ds)} transitions")
+
+
+def check_dataset_env(dataset: OfflineDataset, env_name: str, source: str | os.PathLike | None = None) -> None:
+    """The dataset's observation and action widths against ``env_name``'s spaces, right after the dataset is read
+    (before any stage trains on it); an env that cannot be built here is left to the caller to report."""
+    try:
+        env = make_env(env_name)
+    except Exception:
+        return
+    try:
+        spaces = {"observations": env.observation_space, "actions": env.action_space}
+    finally:
+        env.close()
+    widths = {"observations": dataset.obs_dim, "actions": dataset.act_dim}
+    for name, space in spaces.items():
+        shape = getattr(space, "shape", None)
+        if shape is not None and len(shape) == 1 and int(shape[0]) != widths[name]:
+            raise DataError(
+                f"width {widths[name]} does not match {env_name}'s {name[:-1]} "
+                f"space of shape {tuple(shape)}; the dataset was made on another env",
+                source, field=name,
+            )  # fmt: skip
 
 
 def labels_stage(
