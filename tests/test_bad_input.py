@@ -327,3 +327,44 @@ def test_safe_yaml_reads_the_packaged_files_as_safe_load_does(tmp_path):
                                         r"'tag:yaml.org,2002:python/object/apply:os.system'\)$"):
         safe_yaml.load_file(tmp_path / "tag.yml")
     assert not Path("PWNED").exists()
+
+
+def test_seed_minus_one_draws_a_seed_and_records_it(inputs, tmp_path, monkeypatch, capsys):
+    """rl-zoo's --seed -1: a random seed, recorded in config.yml, summary.json and command.txt; passing the recorded
+    seed back gives the same weights."""
+    import json
+    import zipfile
+
+    import yaml
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("SB3_PREF_DATA", str(tmp_path / "cache"))
+    shutil.copy(inputs / "point.npz", tmp_path / "point.npz")
+    argv = ["train", "--env", "point-reach", "-n", "5", "--eval-freq", "-1", "--eval-episodes", "1", "--dataset",
+            "point.npz", "--reward", "gt", "-f", "logs", "--verbose", "0"]  # fmt: skip
+    for _ in range(2):
+        assert main([*argv, "--seed", "-1"]) == 0
+    seeds = []
+    for k in (1, 2):
+        run = tmp_path / "logs" / "iql" / f"point-reach_{k}"
+        seed = yaml.safe_load((run / "config.yml").read_text())["seed"]
+        assert isinstance(seed, int) and seed >= 0
+        assert json.loads((run / "summary.json").read_text())["seed"] == seed
+        assert f"--seed {seed}" in (run / "command.txt").read_text()
+        seeds.append(seed)
+    assert main([*argv, "--seed", str(seeds[0])]) == 0
+
+    def weights(k: int) -> bytes:
+        with zipfile.ZipFile(tmp_path / "logs" / "iql" / f"point-reach_{k}" / "point-reach.zip") as zf:
+            return zf.read("policy.pth")
+
+    assert weights(3) == weights(1) and weights(2) != weights(1)
+    capsys.readouterr()
+
+    monkeypatch.setattr("sys.argv", ["sb3-pref", "collect"])
+    assert main(["collect", "--env", "point-reach", "--source", "policy", "--policy", "random", "--episodes", "2",
+                 "--seed", "-1", "--out", "c.npz", "--no-progress"]) == 0  # fmt: skip
+    from sb3_pref.data import OfflineDataset
+
+    drawn = OfflineDataset.load(tmp_path / "c.npz").metadata["seed"]
+    assert isinstance(drawn, int) and drawn >= 0 and f"--seed -1: drew seed {drawn}" in capsys.readouterr().out

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from sb3_pref.commands.common import RANDOM_SEED_HELP, resolve_seed
 from sb3_pref.data.collect import SOURCES, collect_dataset
 from sb3_pref.utils import DataError
 
@@ -23,7 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     size = parser.add_mutually_exclusive_group()
     size.add_argument("--episodes", type=int, default=None, help="number of episodes (scripted 300, policy 100)")
     size.add_argument("--steps", type=int, default=None, help="number of transitions (sac default 100000)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help=f"seed (default 0; {RANDOM_SEED_HELP})")
     parser.add_argument("--out", default=None, help="write the .npz here instead of the cache ($SB3_PREF_DATA/datasets)")
     parser.add_argument("--force", action="store_true", help="collect again and overwrite an existing file")
     parser.add_argument("--policy", default=None, help="an SB3 model .zip or 'random' (implies --source policy)")
@@ -64,6 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    resolve_seed(args)
     env_kwargs = {}
     if args.max_episode_steps is not None:
         env_kwargs["max_episode_steps"] = args.max_episode_steps

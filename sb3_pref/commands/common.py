@@ -25,3 +25,30 @@ def add_trust_arguments(parser: Any, mismatch: bool = True) -> None:
             "--allow-mismatch", action="store_true", default=False,
             help="use a labels file although it records another dataset's fingerprint",
         )  # fmt: skip
+
+
+# rl-zoo's --seed -1 (any negative value): a random seed, drawn here and recorded as the run's seed.
+RANDOM_SEED_HELP = "-1: a random seed, drawn once and recorded (pass it back to repeat the run)"
+MAX_RANDOM_SEED = 2**31
+
+
+def resolve_seed(args: argparse.Namespace, verbose: bool = True) -> None:
+    """``--seed -1`` (rl-zoo: any negative seed) draws a random seed in [0, 2**31) and puts it into ``args.seed``
+    and into the recorded command line (``args._argv``), so that config.yml, summary.json, command.txt and a
+    resume point all hold the seed that ran."""
+    if args.seed is None or args.seed >= 0:
+        return
+    import random
+
+    seed = random.SystemRandom().randrange(MAX_RANDOM_SEED)
+    argv = list(getattr(args, "_argv", None) or [])
+    for i, token in enumerate(argv):
+        if token == "--seed" and i + 1 < len(argv):
+            argv[i + 1] = str(seed)
+        elif token.startswith("--seed="):
+            argv[i] = f"--seed={seed}"
+    if argv:
+        args._argv = argv
+    args.seed = seed
+    if verbose:
+        print(f"[sb3-pref] --seed -1: drew seed {seed}", flush=True)

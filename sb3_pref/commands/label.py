@@ -12,6 +12,7 @@ import webbrowser
 from pathlib import Path
 from typing import Any
 
+from sb3_pref.commands.common import RANDOM_SEED_HELP, resolve_seed
 from sb3_pref.label.render import RENDERERS, metaworld_env_name, physics_env_name
 from sb3_pref.label.select import SELECT_METHODS
 from sb3_pref.label.server import LabelServer, _loopback, resolve_bind_address
@@ -35,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--score-labels", default=None,
                         help="labels (any importable format) to fit the score ensemble on, for --select disagreement: "
                              "the pipeline's score stage (7 x MR-exp, 200 epochs; shared cache with sb3-pref train)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help=f"seed (default 0; {RANDOM_SEED_HELP})")
     parser.add_argument("--segment-length", type=int, default=25)
     parser.add_argument("--split", default="train", choices=("train", "val", "test", "all"),
                         help="episodes to draw pairs from (default train, as the paper)")
@@ -116,6 +117,7 @@ def run(args: argparse.Namespace) -> int:
     """Validate every input, then bind the socket, then open the session (the first write): a start that fails
     leaves no file behind, and a resumed session's files unchanged."""
     check_arguments(args)
+    resolve_seed(args)
     _, address = resolve_bind_address(args.host)
     dataset = load_dataset(args.env or "", args.dataset, trust_pickle=args.trust_pickle)
     if args.env:

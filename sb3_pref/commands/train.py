@@ -9,7 +9,7 @@ import sys
 from typing import Any
 
 from sb3_pref.algos import ALGOS
-from sb3_pref.commands.common import add_import_argument, add_trust_arguments
+from sb3_pref.commands.common import RANDOM_SEED_HELP, add_import_argument, add_trust_arguments, resolve_seed
 from sb3_pref.precision import PRECISIONS
 from sb3_pref.utils import DataError, one_line
 from sb3_pref.zoo.experiment import Experiment
@@ -24,7 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("-n", "--n-timesteps", type=int, default=None, help="gradient steps (overrides iql.n_timesteps)")
     parser.add_argument(
-        "--seed", type=int, default=None, help="seed of the score/reward models, augmenter and policy (default 0)"
+        "--seed", type=int, default=None,
+        help=f"seed of the score/reward models, augmenter and policy (default 0; {RANDOM_SEED_HELP})",
     )
     parser.add_argument("-f", "--log-folder", type=str, default="logs", help="log folder")
     parser.add_argument("--eval-freq", type=int, default=None, help="evaluate every N gradient steps (-1: no evaluation)")
@@ -127,6 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
 def run(args: argparse.Namespace, after_eval: Any = None) -> int:
     """Hand the parsed arguments to the zoo: ``Experiment(args, build_parser(), after_eval).run()``.
     ``after_eval(step, scores)`` is called after every evaluation (False stops)."""
+    resolve_seed(args, verbose=bool(args.verbose))
     return Experiment(args, build_parser(), after_eval).run()
 
 
