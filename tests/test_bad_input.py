@@ -368,3 +368,21 @@ def test_seed_minus_one_draws_a_seed_and_records_it(inputs, tmp_path, monkeypatc
 
     drawn = OfflineDataset.load(tmp_path / "c.npz").metadata["seed"]
     assert isinstance(drawn, int) and drawn >= 0 and f"--seed -1: drew seed {drawn}" in capsys.readouterr().out
+
+
+def test_tensorboard_flag_without_tensorboard(inputs, tmp_path, monkeypatch, capsys):
+    """-tb with tensorboard unimportable fails before the run folder, the cache or any stage."""
+    import sys
+
+    work = tmp_path / "work"
+    shutil.copytree(inputs, work)
+    monkeypatch.chdir(work)
+    monkeypatch.setenv("SB3_PREF_DATA", str(tmp_path / "cache"))
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)  # import raises ImportError
+    before = _snapshot(work)
+    assert main([*TRAIN, "--dataset", "point.npz", "-tb", "tb"]) == 2
+    err = capsys.readouterr().err
+    assert "error: -tb/--tensorboard-log needs the tensorboard package (import of torch.utils.tensorboard halted; " \
+           "None in sys.modules); pip install tensorboard, or leave -tb out\n" in err, err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert _snapshot(work) == before and not (tmp_path / "cache").exists()

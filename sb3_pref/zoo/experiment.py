@@ -20,6 +20,7 @@ the first long stage.
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 import shlex
@@ -38,7 +39,7 @@ from sb3_pref.envs.make import EnvRecipe, make_env
 from sb3_pref.evaluation import BatchedEvalCallback, Evaluator
 from sb3_pref.pipeline import Pipeline, StageResult, detect_feedback_format, wrap_env
 from sb3_pref.pipeline.config import ConfigError, parameters
-from sb3_pref.utils import DataError, data_root
+from sb3_pref.utils import DataError, data_root, one_line
 from sb3_pref.zoo.config import RunConfig
 from sb3_pref.zoo.hyperparams import (
     _suite,
@@ -148,6 +149,8 @@ class Experiment:
             value = getattr(args, flag, -1)
             if value is not None and value != -1 and value < 1:
                 raise ConfigError(f"--{flag.replace('_', '-')} must be a positive integer or -1 (none), got {value}")
+        if getattr(args, "tensorboard_log", ""):
+            check_tensorboard()
         check_algo(args.algo)
         self.config, self.origin = resolve_config(args)
         data_root()  # $SB3_PREF_DATA must be a folder (the dataset and stage cache)
@@ -410,6 +413,17 @@ def _logger(args: argparse.Namespace, run_dir: Path, resumed: bool = False) -> A
         tb = Path(args.tensorboard_log) / args.env / f"{args.algo}_{run_dir.name.rsplit('_', 1)[-1]}"
         formats.append(make_output_format("tensorboard", str(tb)))
     return Logger(str(run_dir), formats)
+
+
+def check_tensorboard() -> None:
+    """``-tb`` needs the tensorboard package (SB3's logger writes through ``torch.utils.tensorboard``)."""
+    try:
+        importlib.import_module("torch.utils.tensorboard")
+    except ImportError as exc:
+        raise ConfigError(
+            f"-tb/--tensorboard-log needs the tensorboard package ({one_line(exc, 120)}); pip install tensorboard, "
+            "or leave -tb out"
+        ) from exc
 
 
 def reward_pearson(result: Any) -> float | None:
