@@ -87,6 +87,18 @@ def make_dirs(path: str | os.PathLike) -> Path:
     return path
 
 
+def check_folder_target(path: str | os.PathLike, field: str | None = None) -> Path:
+    """``path`` is a folder, or can become one: no file stands at it or at one of its parents. Writes nothing."""
+    path = Path(path)
+    for p in (path, *path.parents):
+        if p.exists() or p.is_symlink():
+            if not p.is_dir():
+                what = "is a file, not a folder" if p == path else f"cannot become a folder: {p} is a file"
+                raise DataError(what, path, field)
+            break
+    return path
+
+
 # Temporary files of atomic_path: ".<name>.<random>.tmp<suffix>" beside the target.
 TMP_SUFFIX = ".tmp"
 STALE_SECONDS = 3600.0

@@ -56,6 +56,8 @@ def _make_inputs(folder: Path) -> None:
     (folder / "garbage.hdf5").write_bytes(b"garbage" * 10)
     (folder / "afile").write_text("x")
     (folder / "adir").mkdir()
+    (folder / "dir.npz").mkdir()
+    (folder / "dir.npz" / "keep").write_text("x")
     (folder / "latin.yml").write_bytes("default:\n  iql:\n    n_timesteps: 5  # caf\xe9\n".encode("latin-1"))
     (folder / "deep.yml").write_text("a: " + "[" * 5000 + "]" * 5000 + "\n")
     (folder / "bomb.yml").write_text("a: &a [1, 1, 1, 1, 1, 1, 1, 1, 1]\n" + "".join(
@@ -149,6 +151,13 @@ CASES = [
     ([*AUGMENT, "--z", "nan"], "augmentation.z must be a finite number, got nan"),
     ([*AUGMENT, "--n-feedback", "0"], "feedback.n_feedback must be a positive integer, got 0"),
     ([*AUGMENT, "--method", "cdua"], "unknown augmentation.method 'cdua' (did you mean 'cuda'?)"),
+    # outputs that are in the way, found before any stage
+    ([*AUGMENT[:-1], "afile"], "afile: field '--out': is a file, not a folder"),
+    ([*AUGMENT[:-1], "afile/sub", "--force"], "afile/sub: field '--out': cannot become a folder: afile is a file"),
+    (["collect", "--env", "point-reach", "--episodes", "2", "--out", "adir", "--force"],
+     "adir: field 'out': is a folder; out names the .npz file to write (e.g. out/data.npz)"),
+    (["collect", "--env", "point-reach", "--episodes", "2", "--out", "dir", "--force"],
+     "dir.npz: field 'out': is a folder, not a dataset file; it is never replaced"),
     # values that would reach a stage unchecked
     ([*TRAIN, "--dataset", "wide.npz"],
      "wide.npz: field 'observations': width 5 does not match point-reach's observation space of shape (4,); the "

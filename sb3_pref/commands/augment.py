@@ -26,7 +26,7 @@ from sb3_pref.data.teacher import ScriptedTeacher
 from sb3_pref.pipeline import AugmentConfig, DataConfig, FeedbackConfig, Pipeline, PipelineConfig, ScoreConfig
 from sb3_pref.precision import PRECISIONS
 from sb3_pref.reward.ensemble import RewardEnsemble
-from sb3_pref.utils import DataError, atomic_path, data_root, to_json
+from sb3_pref.utils import DataError, atomic_path, check_folder_target, data_root, to_json
 from sb3_pref.zoo.hyperparams import load_parts
 
 OUTPUTS = ("labeled.csv", "pairs.csv", "refined.csv", "diagnostics.json", "heatmap.png", "score_model.pt")
@@ -138,7 +138,7 @@ def _file_sha256(path: str | Path) -> str:
 def run(args: argparse.Namespace) -> int:
     load_parts(args.imports)
     default_out = Path("augment") / f"{args.env}-{args.method.replace('+', '-')}-s{args.seed}"
-    out = Path(args.out) if args.out is not None else default_out
+    out = check_folder_target(Path(args.out) if args.out is not None else default_out, "--out")
     existing = [name for name in OUTPUTS if (out / name).exists()]
     if existing and not args.force:
         raise FileExistsError(f"{out} already holds {', '.join(existing)}; pass --force to overwrite")

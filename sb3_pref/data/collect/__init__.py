@@ -41,7 +41,7 @@ from sb3_pref.data.collect.sources import (
 )
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.envs.make import canonical_name, env_suite, make_env
-from sb3_pref.utils import DataError
+from sb3_pref.utils import DataError, check_folder_target
 
 __all__ = [
     "DEFAULT_EPISODES", "DEFAULT_SAC_STEPS", "PROGRESS_INTERVAL_S", "SCRIPTED_POWER", "SOURCE_KEYWORDS", "SOURCES",
@@ -162,8 +162,13 @@ def collect_dataset(
 
     if out is not None:
         path = Path(out)
+        if path.is_dir():  # never replaced, --force or not
+            raise DataError("is a folder; out names the .npz file to write (e.g. out/data.npz)", path, "out")
         if path.suffix != ".npz":
             path = path.with_name(path.name + ".npz")
+        if path.is_dir():
+            raise DataError("is a folder, not a dataset file; it is never replaced", path, "out")
+        check_folder_target(path.parent, "out")
         if path.exists() and not force:
             raise FileExistsError(f"{path} already exists; pass force=True (--force on the command line) to overwrite it")
     else:
