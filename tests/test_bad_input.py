@@ -57,6 +57,9 @@ def _make_inputs(folder: Path) -> None:
     (folder / "afile").write_text("x")
     (folder / "adir").mkdir()
     (folder / "dir.npz").mkdir()
+    run = folder / "bench" / "runs" / "point-reach" / "gt" / "seed_0" / "iql" / "point-reach_1"
+    run.mkdir(parents=True)
+    (run / "summary.json").write_text('{"success_rate": 0.5, "mean_ret')  # cut by a full disk or a kill
     (folder / "dir.npz" / "keep").write_text("x")
     (folder / "latin.yml").write_bytes("default:\n  iql:\n    n_timesteps: 5  # caf\xe9\n".encode("latin-1"))
     (folder / "deep.yml").write_text("a: " + "[" * 5000 + "]" * 5000 + "\n")
@@ -158,6 +161,14 @@ CASES = [
      "adir: field 'out': is a folder; out names the .npz file to write (e.g. out/data.npz)"),
     (["collect", "--env", "point-reach", "--episodes", "2", "--out", "dir", "--force"],
      "dir.npz: field 'out': is a folder, not a dataset file; it is never replaced"),
+    # the benchmark grid
+    (["benchmark", "--envs", "../../x", "--methods", "gt", "--seeds", "0", "--out", "bench", "--aggregate-only"],
+     "error: --envs '../../x' is not a task name (a run folder under --out is named after it)"),
+    (["benchmark", "--envs", "point-reach", "--methods", "gt", "--seeds", "-1", "--out", "bench", "--dry-run"],
+     "error: --seeds must be integers >= 0 (a grid's seeds are fixed), got -1"),
+    (["benchmark", "--envs", "point-reach", "--methods", "gt", "--seeds", "0", "--out", "bench", "--aggregate-only"],
+     "bench/runs/point-reach/gt/seed_0/iql/point-reach_1/summary.json: not valid JSON (Unterminated string starting "
+     "at: line 1, column 23); delete the run folder to rerun it"),
     # values that would reach a stage unchecked
     ([*TRAIN, "--dataset", "wide.npz"],
      "wide.npz: field 'observations': width 5 does not match point-reach's observation space of shape (4,); the "

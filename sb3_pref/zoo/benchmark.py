@@ -148,6 +148,12 @@ def make_jobs(args: argparse.Namespace) -> list[Job]:
     load_plugins(getattr(args, "imports", None))
     for method in args.methods:
         parse_method(method)
+    for env in args.envs:  # each names a folder under --out
+        if not env or env in (".", "..") or any(c in env for c in "/\\\0") or env != env.strip():
+            raise BenchmarkError(f"--envs {env!r} is not a task name (a run folder under --out is named after it)")
+    for seed in args.seeds:  # a grid's seeds are fixed: a drawn seed (train --seed -1) would not resume or aggregate
+        if seed < 0:
+            raise BenchmarkError(f"--seeds must be integers >= 0 (a grid's seeds are fixed), got {seed}")
     out = Path(args.out)
     jobs = []
     # Seed-major order: the first finished runs already fill a whole table row by row.
@@ -356,11 +362,11 @@ def run(args: argparse.Namespace) -> int:
             failed = [s for s in statuses if s["rc"] != 0]
             if failed:
                 print(f"[benchmark] {len(failed)} run(s) failed; rerun the same command to retry them", flush=True)
+        if rows is None:
+            rows = collect_results(jobs)
     except BenchmarkError as exc:
         print(f"zoo/benchmark.py: error: {one_line(exc)}", file=sys.stderr)
         return 2
-    if rows is None:
-        rows = collect_results(jobs)
     methods = [m for m in method_names() if m in args.methods]  # the paper's row order, whatever order the jobs ran in
     methods += [m for m in args.methods if m not in methods]
     paths = write_outputs(Path(args.out), rows, list(args.envs), methods, args.metric, reps,

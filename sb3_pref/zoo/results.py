@@ -47,7 +47,13 @@ def collect_results(jobs: list[Any]) -> list[dict[str, Any]]:
 def run_row(env: str, method: str, seed: int, run: Path, name: str | None = None) -> dict[str, Any]:
     """The results row of the run in folder ``run`` (its summary.json, and its curve from evaluations.npz if there);
     ``name``: the "run" column (default: the folder)."""
-    summary = json.loads((run / "summary.json").read_text())
+    try:
+        summary = json.loads((run / "summary.json").read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        why = f"{exc.msg}: line {exc.lineno}, column {exc.colno}" if isinstance(exc, json.JSONDecodeError) else exc
+        raise BenchmarkError(f"{run / 'summary.json'}: not valid JSON ({why}); delete the run folder to rerun it") from exc
+    if not isinstance(summary, dict):
+        raise BenchmarkError(f"{run / 'summary.json'}: not a JSON object; delete the run folder to rerun it")
     row = {"env": env, "method": method, "seed": seed, "run": str(run) if name is None else name}
     for key in ("success_rate", "mean_return", "std_return", "agreement", "kl", "n_timesteps", "reward_pearson"):
         row[key] = summary.get(key)
