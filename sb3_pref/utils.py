@@ -172,10 +172,19 @@ def check_array(
 ) -> np.ndarray:
     """Convert ``value`` to an array and check its rank, length and finiteness, naming ``field`` on failure."""
     try:
-        with np.errstate(over="ignore", invalid="ignore"):  # an overflowing cast becomes inf, refused below
-            arr = np.asarray(value) if dtype is None else np.asarray(value, dtype=dtype)
+        arr = np.asarray(value)
     except (TypeError, ValueError) as exc:
         raise DataError(f"cannot convert to a numeric array ({exc})", path, field) from exc
+    if arr.dtype.kind == "c":  # a cast to float would drop the imaginary part without a word
+        raise DataError(f"holds complex numbers (dtype {arr.dtype}); store real numbers", path, field)
+    if dtype is not None and arr.dtype.kind in "SUV":  # a cast would parse b"1.5" as a number, or fail
+        raise DataError(f"holds text or raw bytes (dtype {arr.dtype}), not numbers", path, field)
+    if dtype is not None:
+        try:
+            with np.errstate(over="ignore", invalid="ignore"):  # an overflowing cast becomes inf, refused below
+                arr = arr.astype(dtype, copy=False)
+        except (TypeError, ValueError) as exc:
+            raise DataError(f"cannot convert to a numeric array ({exc})", path, field) from exc
     if arr.dtype == object:
         raise DataError("holds non-numeric values (dtype object)", path, field)
     if ndim is not None and arr.ndim != ndim:

@@ -50,6 +50,14 @@ def _make_inputs(folder: Path) -> None:
     wide = {**arrays, "observations": np.pad(arrays["observations"], ((0, 0), (0, 1))),
             "next_observations": np.pad(arrays["next_observations"], ((0, 0), (0, 1)))}
     np.savez(folder / "wide.npz", **wide)  # one observation column more than point-reach has
+    np.savez(folder / "complex.npz", **{**arrays, "observations": arrays["observations"] + 1j})
+    as_text = arrays["next_observations"].astype("S12")  # b"0.12345": parsed as a number by a float cast
+    np.savez(folder / "bytes.npz", **{**arrays, "next_observations": as_text})
+    np.savez(folder / "words.npz", **{**arrays, "next_observations": np.full(as_text.shape, b"abc")})
+    with open(folder / "complex.pkl", "wb") as fh:  # a LiRE buffer
+        pickle.dump({"observations": arrays["observations"] + 1j, "next_observations": arrays["next_observations"],
+                     "actions": arrays["actions"], "rewards": arrays["rewards"],
+                     "dones": arrays["terminals"] | arrays["timeouts"]}, fh)  # fmt: skip
     (folder / "lire.txt").write_text(f"{10**30} 5 1\n")
     (folder / "ranked.txt").write_text(f"0 [3, {10**30}]\n1 [7]\n")
     (folder / "empty.hdf5").write_bytes(b"")
@@ -132,6 +140,13 @@ CASES = [
      "object.npz: field 'actions': holds a non-numeric (object) array, which needs pickle to load"),
     ([*TRAIN, "--dataset", "badmeta.npz"], "badmeta.npz: field 'metadata': is not valid JSON"),
     ([*TRAIN, "--dataset", "huge.npz"], "huge.npz: field 'rewards': contains NaN or inf (first at index (3,))"),
+    ([*TRAIN, "--dataset", "complex.npz"],
+     "complex.npz: field 'observations': holds complex numbers (dtype complex64); store real numbers"),
+    ([*TRAIN, "--dataset", "complex.pkl"],
+     "complex.pkl: field 'observations': holds complex numbers (dtype complex64); store real numbers"),
+    ([*TRAIN, "--dataset", "bytes.npz"], "bytes.npz: field 'next_observations': holds text or raw bytes (dtype |S12), "
+                                         "not numbers"),
+    ([*TRAIN, "--dataset", "words.npz"], "words.npz: field 'next_observations': holds text or raw bytes"),
     ([*TRAIN, "--dataset", "empty.hdf5"], "empty.hdf5: not a readable HDF5 file"),
     ([*TRAIN, "--dataset", "garbage.hdf5"], "garbage.hdf5: not a readable HDF5 file"),
     ([*TRAIN, "--dataset", "point.npz", "--feedback-file", "lire.txt"],

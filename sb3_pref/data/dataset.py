@@ -118,8 +118,8 @@ class OfflineDataset:
             raise DataError("dataset has no transitions", path, "observations")
         self.actions = check_array(self.actions, "actions", ndim=2, length=n, path=path, dtype=np.float32)
         self.rewards = check_array(self.rewards, "rewards", ndim=1, length=n, path=path, dtype=np.float32)
-        self.next_observations = check_array(self.next_observations, "next_observations", ndim=2, length=n, path=path).astype(
-            np.float32, copy=False
+        self.next_observations = check_array(
+            self.next_observations, "next_observations", ndim=2, length=n, path=path, dtype=np.float32
         )
         if self.next_observations.shape[1] != self.observations.shape[1]:
             raise DataError(
