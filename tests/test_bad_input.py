@@ -421,3 +421,34 @@ def test_tensorboard_flag_without_tensorboard(inputs, tmp_path, monkeypatch, cap
            "None in sys.modules); pip install tensorboard, or leave -tb out\n" in err, err
     assert err.count("\n") == 1 and "Traceback" not in err
     assert _snapshot(work) == before and not (tmp_path / "cache").exists()
+
+
+def test_full_disk_leaves_no_partial_file_and_says_so(inputs, tmp_path, monkeypatch, capsys):
+    """ENOSPC while the model zip is written: no 0-byte or partial zip at its final path, failed.json (not
+    running.json) with the message, one line on stderr, exit 2."""
+    import errno
+    import json
+
+    from stable_baselines3.common import base_class
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("SB3_PREF_DATA", str(tmp_path / "cache"))
+    shutil.copy(inputs / "point.npz", tmp_path / "point.npz")
+
+    def full_disk(save_path, *args, **kwargs):
+        Path(save_path).write_bytes(b"PK\x03\x04partial")  # what a write cut short leaves
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(base_class, "save_to_zip_file", full_disk)
+    argv = ["train", "--env", "point-reach", "-n", "5", "--eval-freq", "-1", "--eval-episodes", "1", "--dataset",
+            "point.npz", "--reward", "gt", "-f", "logs", "--verbose", "0"]  # fmt: skip
+    assert main(argv) == 2
+    run = tmp_path / "logs" / "iql" / "point-reach_1"
+    message = (f"{run.relative_to(tmp_path)}: no space left on device; the run stopped and no partial file was left in "
+               "place (failed.json records this); free some space and start it again")  # fmt: skip
+    err = capsys.readouterr().err
+    assert err == f"sb3-pref train: error: {message}\n", err
+    assert json.loads((run / "failed.json").read_text()) == {"error": message}
+    assert sorted(p.name for p in run.iterdir()) == ["command.txt", "config.yml", "diagnostics.json", "failed.json",
+                                                     "point-reach", "progress.csv"]  # fmt: skip
+    assert not any(p.stat().st_size == 0 for p in run.rglob("*") if p.is_file() and p.name != "progress.csv")

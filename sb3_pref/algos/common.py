@@ -4,11 +4,13 @@ SB3 ``BaseAlgorithm`` whose ``learn()`` runs gradient steps on a fixed dataset i
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 import warnings
 from collections import deque
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
@@ -22,7 +24,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.precision import DEFAULT_PRECISION, autocast, check_precision, resolve_precision
-from sb3_pref.utils import DataError, check_array, obs_stats
+from sb3_pref.utils import DataError, atomic_path, check_array, obs_stats
 
 OfflineData = OfflineDataset | Mapping | ReplayBuffer
 SelfOfflineAlgorithm = TypeVar("SelfOfflineAlgorithm", bound="OfflineAlgorithm")
@@ -278,10 +280,19 @@ class OfflineAlgorithm(BaseAlgorithm):
         return state if device_type == th.device(self.device).type else None
 
     def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
+        """SB3's ``save``, atomic for a path: the zip is written to a temp file beside it and renamed into place, so
+        a full disk or a kill never leaves a partial zip at ``path`` (SB3 adds ``.zip`` to a path without suffix)."""
         pending = self._resume_rng
         self._resume_rng = self._rng_state()
         try:
-            super().save(path, exclude, include)
+            if isinstance(path, (str, os.PathLike)):
+                final = Path(path)
+                if final.suffix == "":
+                    final = final.with_suffix(".zip")
+                with atomic_path(final) as tmp:
+                    super().save(tmp, exclude, include)
+            else:
+                super().save(path, exclude, include)
         finally:
             self._resume_rng = pending
 

@@ -10,6 +10,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_pref.evaluation.evaluator import Evaluator
 from sb3_pref.evaluation.workers import EnvSource, _check_count
+from sb3_pref.utils import atomic_path
 
 
 class BatchedEvalCallback(BaseCallback):
@@ -89,13 +90,14 @@ class BatchedEvalCallback(BaseCallback):
         self.evaluations_length.append(scores["episode_lengths"])
         self.evaluations_successes.append(scores["episode_successes"])
         if self.log_path is not None:
-            np.savez(
-                self.log_path,
-                timesteps=self.evaluations_timesteps,
-                results=self.evaluations_results,
-                ep_lengths=self.evaluations_length,
-                successes=self.evaluations_successes,
-            )
+            with atomic_path(self.log_path + ".npz") as tmp:  # a full disk leaves the last complete file
+                np.savez(
+                    tmp,
+                    timesteps=self.evaluations_timesteps,
+                    results=self.evaluations_results,
+                    ep_lengths=self.evaluations_length,
+                    successes=self.evaluations_successes,
+                )
         mean_reward, std_reward = scores["mean_return"], scores["std_return"]
         mean_length, std_length = float(np.mean(scores["episode_lengths"])), float(np.std(scores["episode_lengths"]))
         self.last_mean_reward = mean_reward

@@ -20,6 +20,7 @@ the first long stage.
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import json
 import os
@@ -39,7 +40,7 @@ from sb3_pref.envs.make import EnvRecipe, make_env
 from sb3_pref.evaluation import BatchedEvalCallback, Evaluator
 from sb3_pref.pipeline import Pipeline, StageResult, detect_feedback_format, wrap_env
 from sb3_pref.pipeline.config import ConfigError, parameters
-from sb3_pref.utils import DataError, data_root, one_line
+from sb3_pref.utils import DataError, atomic_path, data_root, one_line
 from sb3_pref.zoo.config import RunConfig
 from sb3_pref.zoo.hyperparams import (
     _suite,
@@ -129,17 +130,29 @@ class Experiment:
                 summary = self.save(model, evaluator)
             finally:
                 evaluator.close()
+            summary["total_seconds"] = time.perf_counter() - t_start
+            write_json(run_dir / "summary.json", summary)
         except BaseException as exc:
-            write_json(run_dir / "failed.json", {"error": f"{type(exc).__name__}: {exc}"})
-            (run_dir / RUNNING).unlink(missing_ok=True)
+            self._fail(exc)
             raise
-        summary["total_seconds"] = time.perf_counter() - t_start
-        write_json(run_dir / "summary.json", summary)
         (run_dir / RUNNING).unlink(missing_ok=True)
         remove_resume_points(run_dir)
         success = "n/a" if summary["success_rate"] is None else f"{summary['success_rate']:.3f}"
         self.log(f"success_rate {success}, mean_return {summary['mean_return']:.2f} -> {run_dir}")
         return 0
+
+    def _fail(self, exc: BaseException) -> None:
+        """failed.json (what stopped the run) in place of running.json; a full disk becomes one ``DataError``."""
+        run_dir = self.run_dir
+        full = isinstance(exc, OSError) and exc.errno in DISK_FULL
+        error = disk_full_message(exc, run_dir) if full else f"{type(exc).__name__}: {exc}"
+        try:
+            write_json(run_dir / "failed.json", {"error": error})
+        except (OSError, DataError):  # the disk may be too full even for this; the message still goes out
+            pass
+        (run_dir / RUNNING).unlink(missing_ok=True)
+        if full:
+            raise DataError(error) from exc
 
     def read_hyperparameters(self) -> RunConfig:
         """The run's typed config, checked in full; the flags, the data folder and the env are checked too."""
@@ -198,14 +211,20 @@ class Experiment:
             self.log(f"resuming {self.run_dir} at step {point.step}")
             return
         self.run_dir = new_run_dir(args.log_folder, args.algo, args.env)
-        write_json(self.run_dir / RUNNING, owner)
-        self.log(f"run folder {self.run_dir} (hyperparameters from {self.origin})")
-        (self.run_dir / "command.txt").write_text(command_line(args) + "\n")
-        resolved = {**self.config.to_dict(), "feedback_format": self.feedback_format, "hyperparams_origin": self.origin}
-        if self.env_kwargs:
-            resolved["env_kwargs"] = self.env_kwargs
-        write_yaml(self.run_dir / "config.yml", resolved)
-        write_zoo_params(self.run_dir / args.env, resolved[args.algo], args)
+        try:
+            write_json(self.run_dir / RUNNING, owner)
+            self.log(f"run folder {self.run_dir} (hyperparameters from {self.origin})")
+            with atomic_path(self.run_dir / "command.txt") as tmp:
+                tmp.write_text(command_line(args) + "\n")
+            resolved = {**self.config.to_dict(), "feedback_format": self.feedback_format,
+                        "hyperparams_origin": self.origin}  # fmt: skip
+            if self.env_kwargs:
+                resolved["env_kwargs"] = self.env_kwargs
+            write_yaml(self.run_dir / "config.yml", resolved)
+            write_zoo_params(self.run_dir / args.env, resolved[args.algo], args)
+        except BaseException as exc:
+            self._fail(exc)
+            raise
 
     def setup_experiment(self) -> tuple[Any, Any]:
         """The pipeline's stages, their outputs in the run folder, the training env and the model (new, or loaded
@@ -250,7 +269,8 @@ class Experiment:
         diagnostics = dict(result.diagnostics)
         heatmap = diagnostics.get("heatmap")
         if heatmap and Path(heatmap).exists():
-            shutil.copyfile(heatmap, run_dir / "heatmap.png")
+            with atomic_path(run_dir / "heatmap.png") as tmp:
+                shutil.copyfile(heatmap, tmp)
             diagnostics["heatmap"] = "heatmap.png"
         diagnostics.update(_model_diagnostics(result))
         diagnostics["reward_pearson"] = reward_pearson(result)
@@ -413,6 +433,18 @@ def _logger(args: argparse.Namespace, run_dir: Path, resumed: bool = False) -> A
         tb = Path(args.tensorboard_log) / args.env / f"{args.algo}_{run_dir.name.rsplit('_', 1)[-1]}"
         formats.append(make_output_format("tensorboard", str(tb)))
     return Logger(str(run_dir), formats)
+
+
+# A write that failed because the disk (or the quota) is full.
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
+
+
+def disk_full_message(exc: OSError, run_dir: Path) -> str:
+    """One line for a write that found the disk full; every file of the run is written atomically, so none is
+    left partial at its final path."""
+    what = f" (writing {exc.filename})" if exc.filename else ""
+    return (f"{run_dir}: no space left on device{what}; the run stopped and no partial file was left in place "
+            "(failed.json records this); free some space and start it again")
 
 
 def check_tensorboard() -> None:
