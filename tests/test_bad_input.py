@@ -217,6 +217,8 @@ CASES = [
      "score.hidden_sizes must be a list of layer widths such as [256, 256], got 64"),
     ([*TRAIN, "--dataset", "point.npz", "-params", "iql.batch_size:100000000000"],
      "iql.batch_size must be at most 2**31 - 1, got 100000000000"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", "iql.batch_size:1000000"],
+     "error: iql.batch_size 1000000 is more than the dataset's 433 transitions; use at most 433\n"),
     ([*TRAIN, "--dataset", "point.npz", "-params", f"feedback.segment_length:{2**62}"],
      f"feedback.segment_length must be at most 2**31 - 1, got {2**62}"),
 ]  # fmt: skip

@@ -192,7 +192,7 @@ class Experiment:
             pc, args.dataset, args.feedback_file, trust_pickle=args.trust_pickle, allow_mismatch=args.allow_mismatch,
             verbose=args.verbose,
         )  # fmt: skip
-        self.pipeline.dataset()
+        check_batch_size(self.config.algo, len(self.pipeline.dataset()))
         if self.point is not None:  # the point fits this run: its length, its dataset
             check_point(self.point, self.config.algo.n_timesteps, self.pipeline.dataset_fp)
         self.pipeline.labels()  # a feedback file is read and checked against the dataset here
@@ -445,6 +445,19 @@ def disk_full_message(exc: OSError, run_dir: Path) -> str:
     what = f" (writing {exc.filename})" if exc.filename else ""
     return (f"{run_dir}: no space left on device{what}; the run stopped and no partial file was left in place "
             "(failed.json records this); free some space and start it again")
+
+
+def check_batch_size(algo_cfg: Any, n_transitions: int) -> None:
+    """A batch of transitions (IQL's and IPL's ``batch_size``) is drawn with replacement: more rows than the dataset
+    holds would repeat transitions in every step (and a huge one would not fit in memory)."""
+    if algo_cfg.name == "dppo":  # DPPO's batch_size counts windows of pairs, not transitions
+        return
+    batch = algo_cfg.kwargs.get("batch_size")
+    if isinstance(batch, int) and not isinstance(batch, bool) and batch > n_transitions:
+        raise ConfigError(
+            f"{algo_cfg.name}.batch_size {batch} is more than the dataset's {n_transitions} transitions; use at most "
+            f"{n_transitions}"
+        )
 
 
 def check_tensorboard() -> None:
