@@ -454,3 +454,25 @@ def test_full_disk_leaves_no_partial_file_and_says_so(inputs, tmp_path, monkeypa
     assert sorted(p.name for p in run.iterdir()) == ["command.txt", "config.yml", "diagnostics.json", "failed.json",
                                                      "point-reach", "progress.csv"]  # fmt: skip
     assert not any(p.stat().st_size == 0 for p in run.rglob("*") if p.is_file() and p.name != "progress.csv")
+
+
+def test_resolve_seed_rewrites_the_recorded_command_line(capsys):
+    """--seed -1 and --seed=-1: the drawn seed replaces -1 in args.seed and in the arguments a run records; label
+    and collect say so in --help."""
+    import argparse
+
+    from sb3_pref.commands.common import MAX_RANDOM_SEED, resolve_seed
+    from sb3_pref.commands.main import build_parser
+
+    for argv in (["--env", "x", "--seed", "-1"], ["--env", "x", "--seed=-1"]):
+        args = argparse.Namespace(seed=-1, _argv=list(argv))
+        resolve_seed(args)
+        assert 0 <= args.seed < MAX_RANDOM_SEED and str(args.seed) in args._argv[-1] and "-1" not in args._argv
+    kept = argparse.Namespace(seed=7, _argv=["--seed", "7"])
+    resolve_seed(kept)
+    assert kept.seed == 7 and kept._argv == ["--seed", "7"]
+    for command in ("label", "collect", "train"):
+        parser, _ = build_parser([command])
+        with pytest.raises(SystemExit):
+            parser.parse_args([command, "--help"])
+        assert "-1: a random seed, drawn once and recorded" in " ".join(capsys.readouterr().out.split())
