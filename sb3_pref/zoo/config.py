@@ -248,6 +248,8 @@ def check_policy_kwargs(kwargs: dict[str, Any], policy_cls: type | None, where: 
     ``optimizer_class`` a torch class or one of ``POLICY_NAMES`` (resolved), ``optimizer_kwargs`` a mapping, and the
     other values checked as config values are."""
     params = {} if policy_cls is None else {n: p for n, p in parameters(policy_cls).items() if n not in _POLICY_OWN}
+    if policy_cls is not None and any(p.kind is p.VAR_KEYWORD for p in inspect.signature(policy_cls).parameters.values()):
+        params = {}  # a policy taking **kwargs: any key may be its own
     out = dict(kwargs)
     for key, value in kwargs.items():
         if not isinstance(key, str):
