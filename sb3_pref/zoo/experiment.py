@@ -450,7 +450,7 @@ def disk_full_message(exc: OSError, run_dir: Path) -> str:
 def check_batch_size(algo_cfg: Any, n_transitions: int) -> None:
     """A batch of transitions (IQL's and IPL's ``batch_size``) is drawn with replacement: more rows than the dataset
     holds would repeat transitions in every step (and a huge one would not fit in memory)."""
-    if algo_cfg.name == "dppo":  # DPPO's batch_size counts windows of pairs, not transitions
+    if algo_cfg.name not in ("iql", "ipl"):  # DPPO's batch_size counts windows; another algorithm's is its own
         return
     batch = algo_cfg.kwargs.get("batch_size")
     if isinstance(batch, int) and not isinstance(batch, bool) and batch > n_transitions:
