@@ -91,6 +91,18 @@ def make_dirs(path: str | os.PathLike) -> Path:
     return path
 
 
+def check_folder_target(path: str | os.PathLike, field: str | None = None) -> Path:
+    """``path`` is a folder, or can become one: no file stands at it or at one of its parents. Writes nothing."""
+    path = Path(path)
+    for p in (path, *path.parents):
+        if p.exists() or p.is_symlink():
+            if not p.is_dir():
+                what = "is a file, not a folder" if p == path else f"cannot become a folder: {p} is a file"
+                raise DataError(what, path, field)
+            break
+    return path
+
+
 # Temporary files of atomic_path: ".<name>.<random>.tmp<suffix>" beside the target.
 TMP_SUFFIX = ".tmp"
 STALE_SECONDS = 3600.0
@@ -164,10 +176,19 @@ def check_array(
 ) -> np.ndarray:
     """Convert ``value`` to an array and check its rank, length and finiteness, naming ``field`` on failure."""
     try:
-        with np.errstate(over="ignore", invalid="ignore"):  # an overflowing cast becomes inf, refused below
-            arr = np.asarray(value) if dtype is None else np.asarray(value, dtype=dtype)
+        arr = np.asarray(value)
     except (TypeError, ValueError) as exc:
         raise DataError(f"cannot convert to a numeric array ({exc})", path, field) from exc
+    if arr.dtype.kind == "c":  # a cast to float would drop the imaginary part without a word
+        raise DataError(f"holds complex numbers (dtype {arr.dtype}); store real numbers", path, field)
+    if dtype is not None and arr.dtype.kind in "SUV":  # a cast would parse b"1.5" as a number, or fail
+        raise DataError(f"holds text or raw bytes (dtype {arr.dtype}), not numbers", path, field)
+    if dtype is not None:
+        try:
+            with np.errstate(over="ignore", invalid="ignore"):  # an overflowing cast becomes inf, refused below
+                arr = arr.astype(dtype, copy=False)
+        except (TypeError, ValueError) as exc:
+            raise DataError(f"cannot convert to a numeric array ({exc})", path, field) from exc
     if arr.dtype == object:
         raise DataError("holds non-numeric values (dtype object)", path, field)
     if ndim is not None and arr.ndim != ndim:

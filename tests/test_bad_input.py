@@ -47,12 +47,28 @@ def _make_inputs(folder: Path) -> None:
     huge = arrays["rewards"].astype(np.float64)
     huge[3] = 1e300  # finite as float64, inf as float32
     np.savez(folder / "huge.npz", **{**arrays, "rewards": huge})
+    wide = {**arrays, "observations": np.pad(arrays["observations"], ((0, 0), (0, 1))),
+            "next_observations": np.pad(arrays["next_observations"], ((0, 0), (0, 1)))}
+    np.savez(folder / "wide.npz", **wide)  # one observation column more than point-reach has
+    np.savez(folder / "complex.npz", **{**arrays, "observations": arrays["observations"] + 1j})
+    as_text = arrays["next_observations"].astype("S12")  # b"0.12345": parsed as a number by a float cast
+    np.savez(folder / "bytes.npz", **{**arrays, "next_observations": as_text})
+    np.savez(folder / "words.npz", **{**arrays, "next_observations": np.full(as_text.shape, b"abc")})
+    with open(folder / "complex.pkl", "wb") as fh:  # a LiRE buffer
+        pickle.dump({"observations": arrays["observations"] + 1j, "next_observations": arrays["next_observations"],
+                     "actions": arrays["actions"], "rewards": arrays["rewards"],
+                     "dones": arrays["terminals"] | arrays["timeouts"]}, fh)  # fmt: skip
     (folder / "lire.txt").write_text(f"{10**30} 5 1\n")
     (folder / "ranked.txt").write_text(f"0 [3, {10**30}]\n1 [7]\n")
     (folder / "empty.hdf5").write_bytes(b"")
     (folder / "garbage.hdf5").write_bytes(b"garbage" * 10)
     (folder / "afile").write_text("x")
     (folder / "adir").mkdir()
+    (folder / "dir.npz").mkdir()
+    run = folder / "bench" / "runs" / "point-reach" / "gt" / "seed_0" / "iql" / "point-reach_1"
+    run.mkdir(parents=True)
+    (run / "summary.json").write_text('{"success_rate": 0.5, "mean_ret')  # cut by a full disk or a kill
+    (folder / "dir.npz" / "keep").write_text("x")
     (folder / "latin.yml").write_bytes("default:\n  iql:\n    n_timesteps: 5  # caf\xe9\n".encode("latin-1"))
     (folder / "deep.yml").write_text("a: " + "[" * 5000 + "]" * 5000 + "\n")
     (folder / "bomb.yml").write_text("a: &a [1, 1, 1, 1, 1, 1, 1, 1, 1]\n" + "".join(
@@ -124,6 +140,13 @@ CASES = [
      "object.npz: field 'actions': holds a non-numeric (object) array, which needs pickle to load"),
     ([*TRAIN, "--dataset", "badmeta.npz"], "badmeta.npz: field 'metadata': is not valid JSON"),
     ([*TRAIN, "--dataset", "huge.npz"], "huge.npz: field 'rewards': contains NaN or inf (first at index (3,))"),
+    ([*TRAIN, "--dataset", "complex.npz"],
+     "complex.npz: field 'observations': holds complex numbers (dtype complex64); store real numbers"),
+    ([*TRAIN, "--dataset", "complex.pkl"],
+     "complex.pkl: field 'observations': holds complex numbers (dtype complex64); store real numbers"),
+    ([*TRAIN, "--dataset", "bytes.npz"], "bytes.npz: field 'next_observations': holds text or raw bytes (dtype |S12), "
+                                         "not numbers"),
+    ([*TRAIN, "--dataset", "words.npz"], "words.npz: field 'next_observations': holds text or raw bytes"),
     ([*TRAIN, "--dataset", "empty.hdf5"], "empty.hdf5: not a readable HDF5 file"),
     ([*TRAIN, "--dataset", "garbage.hdf5"], "garbage.hdf5: not a readable HDF5 file"),
     ([*TRAIN, "--dataset", "point.npz", "--feedback-file", "lire.txt"],
@@ -146,6 +169,58 @@ CASES = [
     ([*AUGMENT, "--z", "nan"], "augmentation.z must be a finite number, got nan"),
     ([*AUGMENT, "--n-feedback", "0"], "feedback.n_feedback must be a positive integer, got 0"),
     ([*AUGMENT, "--method", "cdua"], "unknown augmentation.method 'cdua' (did you mean 'cuda'?)"),
+    # outputs that are in the way, found before any stage
+    ([*AUGMENT[:-1], "afile"], "afile: field '--out': is a file, not a folder"),
+    ([*AUGMENT[:-1], "afile/sub", "--force"], "afile/sub: field '--out': cannot become a folder: afile is a file"),
+    (["collect", "--env", "point-reach", "--episodes", "2", "--out", "adir", "--force"],
+     "adir: field 'out': is a folder; out names the .npz file to write (e.g. out/data.npz)"),
+    (["collect", "--env", "point-reach", "--episodes", "2", "--out", "dir", "--force"],
+     "dir.npz: field 'out': is a folder, not a dataset file; it is never replaced"),
+    # the benchmark grid
+    (["benchmark", "--envs", "../../x", "--methods", "gt", "--seeds", "0", "--out", "bench", "--aggregate-only"],
+     "error: --envs '../../x' is not a task name (a run folder under --out is named after it)"),
+    (["benchmark", "--envs", "point-reach", "--methods", "gt", "--seeds", "-1", "--out", "bench", "--dry-run"],
+     "error: --seeds must be integers >= 0 (a grid's seeds are fixed), got -1"),
+    (["benchmark", "--envs", "point-reach", "--methods", "gt", "--seeds", "0", "--out", "bench", "--aggregate-only"],
+     "bench/runs/point-reach/gt/seed_0/iql/point-reach_1/summary.json: not valid JSON (Unterminated string starting "
+     "at: line 1, column 23); delete the run folder to rerun it"),
+    # values that would reach a stage unchecked
+    ([*TRAIN, "--dataset", "wide.npz"],
+     "wide.npz: field 'observations': width 5 does not match point-reach's observation space of shape (4,); the "
+     "dataset was made on another env"),
+    ([*AUGMENT[:4], "wide.npz", *AUGMENT[5:]], "wide.npz: field 'observations': width 5 does not match"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", "iql.policy_kwargs:dict(net_arch=[-1, 4])"],
+     "error: iql.policy_kwargs.net_arch must hold positive integer widths of at most 65536, got -1 in [-1, 4]\n"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", "iql.policy_kwargs:dict(net_arch=[0])"],
+     "iql.policy_kwargs.net_arch must hold positive integer widths of at most 65536, got 0 in [0]"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", "iql.policy_kwargs:dict(net_arch=[1000000000000])"],
+     "iql.policy_kwargs.net_arch must hold positive integer widths of at most 65536, got 1000000000000"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", "iql.policy_kwargs:{net_arch: [.inf]}"],
+     "iql.policy_kwargs.net_arch must hold positive integer widths of at most 65536, got inf in [inf]"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", "iql.policy_kwargs:dict(net_arch=dict(pi=[4], qf=[4]))"],
+     "iql.policy_kwargs.net_arch as a dict needs the keys pi, qf and vf, got ['pi', 'qf']"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", "iql.policy_kwargs:dict(n_layers=3)"],
+     "unknown iql.policy_kwargs key 'n_layers' (the policy takes net_arch, activation_fn, optimizer_class, "
+     "optimizer_kwargs)"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", "iql.policy_kwargs:dict(activation_fn='relu')"],
+     "iql.policy_kwargs.activation_fn must be one of nn.ReLU, nn.Tanh, nn.ELU, nn.LeakyReLU, nn.GELU, nn.SiLU, "
+     "nn.Sigmoid, nn.Softplus, nn.Mish, nn.SELU, nn.Identity, got 'relu'; did you mean 'nn.ReLU'?"),
+    # "key: value" inside the value: YAML reads a mapping, which is checked as the dict(...) string is
+    ([*TRAIN, "--dataset", "point.npz", "-params", "iql.policy_kwargs:{net_arch: [64], activation_fn: tanh}"],
+     "iql.policy_kwargs.activation_fn must be one of nn.ReLU, nn.Tanh,"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", "iql.policy_kwargs:{optimizer_class: torch.optim.Nadam}"],
+     "iql.policy_kwargs.optimizer_class must be one of torch.optim.Adam, torch.optim.AdamW, torch.optim.SGD, "
+     "torch.optim.RMSprop, got 'torch.optim.Nadam'"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", "score.hidden_sizes:[64, -1]"],
+     "score.hidden_sizes must hold positive integer widths of at most 65536, got -1 in [64, -1]"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", "score.hidden_sizes:64"],
+     "score.hidden_sizes must be a list of layer widths such as [256, 256], got 64"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", "iql.batch_size:100000000000"],
+     "iql.batch_size must be at most 2**31 - 1, got 100000000000"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", "iql.batch_size:1000000"],
+     "error: iql.batch_size 1000000 is more than the dataset's 433 transitions; use at most 433\n"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", f"feedback.segment_length:{2**62}"],
+     f"feedback.segment_length must be at most 2**31 - 1, got {2**62}"),
 ]  # fmt: skip
 
 
@@ -289,3 +364,115 @@ def test_safe_yaml_reads_the_packaged_files_as_safe_load_does(tmp_path):
                                         r"'tag:yaml.org,2002:python/object/apply:os.system'\)$"):
         safe_yaml.load_file(tmp_path / "tag.yml")
     assert not Path("PWNED").exists()
+
+
+def test_seed_minus_one_draws_a_seed_and_records_it(inputs, tmp_path, monkeypatch, capsys):
+    """rl-zoo's --seed -1: a random seed, recorded in config.yml, summary.json and command.txt; passing the recorded
+    seed back gives the same weights."""
+    import json
+    import zipfile
+
+    import yaml
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("SB3_PREF_DATA", str(tmp_path / "cache"))
+    shutil.copy(inputs / "point.npz", tmp_path / "point.npz")
+    argv = ["train", "--env", "point-reach", "-n", "5", "--eval-freq", "-1", "--eval-episodes", "1", "--dataset",
+            "point.npz", "--reward", "gt", "-f", "logs", "--verbose", "0"]  # fmt: skip
+    for _ in range(2):
+        assert main([*argv, "--seed", "-1"]) == 0
+    seeds = []
+    for k in (1, 2):
+        run = tmp_path / "logs" / "iql" / f"point-reach_{k}"
+        seed = yaml.safe_load((run / "config.yml").read_text())["seed"]
+        assert isinstance(seed, int) and seed >= 0
+        assert json.loads((run / "summary.json").read_text())["seed"] == seed
+        assert f"--seed {seed}" in (run / "command.txt").read_text()
+        seeds.append(seed)
+    assert main([*argv, "--seed", str(seeds[0])]) == 0
+
+    def weights(k: int) -> bytes:
+        with zipfile.ZipFile(tmp_path / "logs" / "iql" / f"point-reach_{k}" / "point-reach.zip") as zf:
+            return zf.read("policy.pth")
+
+    assert weights(3) == weights(1) and weights(2) != weights(1)
+    capsys.readouterr()
+
+    monkeypatch.setattr("sys.argv", ["sb3-pref", "collect"])
+    assert main(["collect", "--env", "point-reach", "--source", "policy", "--policy", "random", "--episodes", "2",
+                 "--seed", "-1", "--out", "c.npz", "--no-progress"]) == 0  # fmt: skip
+    from sb3_pref.data import OfflineDataset
+
+    drawn = OfflineDataset.load(tmp_path / "c.npz").metadata["seed"]
+    assert isinstance(drawn, int) and drawn >= 0 and f"--seed -1: drew seed {drawn}" in capsys.readouterr().out
+
+
+def test_tensorboard_flag_without_tensorboard(inputs, tmp_path, monkeypatch, capsys):
+    """-tb with tensorboard unimportable fails before the run folder, the cache or any stage."""
+    import sys
+
+    work = tmp_path / "work"
+    shutil.copytree(inputs, work)
+    monkeypatch.chdir(work)
+    monkeypatch.setenv("SB3_PREF_DATA", str(tmp_path / "cache"))
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)  # import raises ImportError
+    before = _snapshot(work)
+    assert main([*TRAIN, "--dataset", "point.npz", "-tb", "tb"]) == 2
+    err = capsys.readouterr().err
+    assert "error: -tb/--tensorboard-log needs the tensorboard package (import of torch.utils.tensorboard halted; " \
+           "None in sys.modules); pip install tensorboard, or leave -tb out\n" in err, err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert _snapshot(work) == before and not (tmp_path / "cache").exists()
+
+
+def test_full_disk_leaves_no_partial_file_and_says_so(inputs, tmp_path, monkeypatch, capsys):
+    """ENOSPC while the model zip is written: no 0-byte or partial zip at its final path, failed.json (not
+    running.json) with the message, one line on stderr, exit 2."""
+    import errno
+    import json
+
+    from stable_baselines3.common import base_class
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("SB3_PREF_DATA", str(tmp_path / "cache"))
+    shutil.copy(inputs / "point.npz", tmp_path / "point.npz")
+
+    def full_disk(save_path, *args, **kwargs):
+        Path(save_path).write_bytes(b"PK\x03\x04partial")  # what a write cut short leaves
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(base_class, "save_to_zip_file", full_disk)
+    argv = ["train", "--env", "point-reach", "-n", "5", "--eval-freq", "-1", "--eval-episodes", "1", "--dataset",
+            "point.npz", "--reward", "gt", "-f", "logs", "--verbose", "0"]  # fmt: skip
+    assert main(argv) == 2
+    run = tmp_path / "logs" / "iql" / "point-reach_1"
+    message = (f"{run.relative_to(tmp_path)}: no space left on device; the run stopped and no partial file was left in "
+               "place (failed.json records this); free some space and start it again")  # fmt: skip
+    err = capsys.readouterr().err
+    assert err == f"sb3-pref train: error: {message}\n", err
+    assert json.loads((run / "failed.json").read_text()) == {"error": message}
+    assert sorted(p.name for p in run.iterdir()) == ["command.txt", "config.yml", "diagnostics.json", "failed.json",
+                                                     "point-reach", "progress.csv"]  # fmt: skip
+    assert not any(p.stat().st_size == 0 for p in run.rglob("*") if p.is_file() and p.name != "progress.csv")
+
+
+def test_resolve_seed_rewrites_the_recorded_command_line(capsys):
+    """--seed -1 and --seed=-1: the drawn seed replaces -1 in args.seed and in the arguments a run records; label
+    and collect say so in --help."""
+    import argparse
+
+    from sb3_pref.commands.common import MAX_RANDOM_SEED, resolve_seed
+    from sb3_pref.commands.main import build_parser
+
+    for argv in (["--env", "x", "--seed", "-1"], ["--env", "x", "--seed=-1"]):
+        args = argparse.Namespace(seed=-1, _argv=list(argv))
+        resolve_seed(args)
+        assert 0 <= args.seed < MAX_RANDOM_SEED and str(args.seed) in args._argv[-1] and "-1" not in args._argv
+    kept = argparse.Namespace(seed=7, _argv=["--seed", "7"])
+    resolve_seed(kept)
+    assert kept.seed == 7 and kept._argv == ["--seed", "7"]
+    for command in ("label", "collect", "train"):
+        parser, _ = build_parser([command])
+        with pytest.raises(SystemExit):
+            parser.parse_args([command, "--help"])
+        assert "-1: a random seed, drawn once and recorded" in " ".join(capsys.readouterr().out.split())

@@ -9,7 +9,14 @@ import sys
 from typing import Any
 
 from sb3_pref.algos import ALGOS
-from sb3_pref.commands.common import NotApplicable, add_import_argument, add_trust_arguments, refuse_not_applicable
+from sb3_pref.commands.common import (
+    RANDOM_SEED_HELP,
+    NotApplicable,
+    add_import_argument,
+    add_trust_arguments,
+    refuse_not_applicable,
+    resolve_seed,
+)
 from sb3_pref.precision import PRECISIONS
 from sb3_pref.pipeline.config import ConfigError
 from sb3_pref.utils import DataError, one_line
@@ -41,7 +48,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "<algo>.log_interval from the yml, -2: no training rows)",
     )  # fmt: skip
     parser.add_argument(
-        "--seed", type=int, default=None, help="seed of the score/reward models, augmenter and policy (default 0)"
+        "--seed", type=int, default=None,
+        help=f"seed of the score/reward models, augmenter and policy (default 0; {RANDOM_SEED_HELP})",
     )
     parser.add_argument("-f", "--log-folder", type=str, default="logs", help="log folder")
     parser.add_argument(
@@ -206,6 +214,7 @@ def run(args: argparse.Namespace, after_eval: Any = None) -> int:
     refused = refuse_not_applicable(args)
     if refused is not None:
         raise ConfigError(refused)
+    resolve_seed(args, verbose=bool(args.verbose))
     return Experiment(args, build_parser(), after_eval).run()
 
 

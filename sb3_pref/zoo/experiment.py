@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import argparse
 import base64
+import errno
+import importlib
 import json
 import os
 import pickletools
@@ -42,13 +44,12 @@ from sb3_pref.envs.make import EnvRecipe, make_env
 from sb3_pref.evaluation import BatchedEvalCallback, Evaluator
 from sb3_pref.pipeline import Pipeline, StageResult, detect_feedback_format, wrap_env
 from sb3_pref.pipeline.config import ConfigError, parameters
-from sb3_pref.utils import DataError, data_root
+from sb3_pref.utils import DataError, atomic_path, data_root, one_line
 from sb3_pref.zoo.config import RunConfig
 from sb3_pref.zoo.hyperparams import (
     _suite,
     check_algo,
     check_env,
-    eval_policy_kwargs,
     load_parts,
     n_eval_envs,
     parse_env_kwargs,
@@ -139,23 +140,41 @@ class Experiment:
                 summary = self.save(model, evaluator)
             finally:
                 evaluator.close()
+            summary["total_seconds"] = time.perf_counter() - t_start
+            write_json(run_dir / "summary.json", summary)
         except BaseException as exc:
-            write_json(run_dir / "failed.json", {"error": f"{type(exc).__name__}: {exc}"})
-            (run_dir / RUNNING).unlink(missing_ok=True)
+            self._fail(exc)
             raise
-        summary["total_seconds"] = time.perf_counter() - t_start
-        write_json(run_dir / "summary.json", summary)
         (run_dir / RUNNING).unlink(missing_ok=True)
         remove_resume_points(run_dir)
         success = "n/a" if summary["success_rate"] is None else f"{summary['success_rate']:.3f}"
         self.log(f"success_rate {success}, mean_return {summary['mean_return']:.2f} -> {run_dir}")
         return 0
 
+    def _fail(self, exc: BaseException) -> None:
+        """failed.json (what stopped the run) in place of running.json; a full disk becomes one ``DataError``."""
+        run_dir = self.run_dir
+        full = isinstance(exc, OSError) and exc.errno in DISK_FULL
+        error = disk_full_message(exc, run_dir) if full else f"{type(exc).__name__}: {exc}"
+        try:
+            write_json(run_dir / "failed.json", {"error": error})
+        except (OSError, DataError):  # the disk may be too full even for this; the message still goes out
+            pass
+        (run_dir / RUNNING).unlink(missing_ok=True)
+        if full:
+            raise DataError(error) from exc
+
     def read_hyperparameters(self) -> RunConfig:
         """The run's typed config, checked in full; the flags, the data folder and the env are checked too."""
         args = self.args
         parse_env_kwargs(getattr(args, "env_kwargs", None))  # the syntax first, before the yml files are read
         parse_env_kwargs(getattr(args, "eval_env_kwargs", None), "--eval-env-kwargs")
+        for flag in ("save_freq", "resume_freq"):
+            value = getattr(args, flag, -1)
+            if value is not None and value != -1 and value < 1:
+                raise ConfigError(f"--{flag.replace('_', '-')} must be a positive integer or -1 (none), got {value}")
+        if getattr(args, "tensorboard_log", ""):
+            check_tensorboard()
         check_algo(args.algo)
         if getattr(args, "trial_id", None) is not None:  # rl-zoo: the trial's values, then -params
             args.hyperparams = [*trial_hyperparams(args.storage, args.study_name, args.trial_id), *(args.hyperparams or [])]
@@ -198,7 +217,7 @@ class Experiment:
             pc, args.dataset, args.feedback_file, trust_pickle=args.trust_pickle, allow_mismatch=args.allow_mismatch,
             verbose=args.verbose,
         )  # fmt: skip
-        self.pipeline.dataset()
+        check_batch_size(self.config.algo, len(self.pipeline.dataset()))
         if self.point is not None:  # the point fits this run: its length, its dataset
             check_point(self.point, self.config.algo.n_timesteps, self.pipeline.dataset_fp)
         self.pipeline.labels()  # a feedback file is read and checked against the dataset here
@@ -218,18 +237,24 @@ class Experiment:
             return
         uuid_str = f"_{uuid.uuid4()}" if getattr(args, "uuid", False) else ""  # rl-zoo's -uuid
         self.run_dir = new_run_dir(args.log_folder, args.algo, args.env, uuid_str)
-        write_json(self.run_dir / RUNNING, owner)
-        self.log(f"run folder {self.run_dir} (hyperparameters from {self.origin})")
-        (self.run_dir / "command.txt").write_text(command_line(args) + "\n")
-        resolved = {**self.config.to_dict(), "feedback_format": self.feedback_format, "hyperparams_origin": self.origin}
-        if self.env_kwargs:
-            resolved["env_kwargs"] = self.env_kwargs
-        if self.eval_env_kwargs != self.env_kwargs:
-            resolved["eval_env_kwargs"] = self.eval_env_kwargs
-        if self.trained_agent is not None:
-            resolved["trained_agent"] = str(self.trained_agent.path)
-        write_yaml(self.run_dir / "config.yml", resolved)
-        write_zoo_params(self.run_dir / args.env, resolved[args.algo], args)
+        try:
+            write_json(self.run_dir / RUNNING, owner)
+            self.log(f"run folder {self.run_dir} (hyperparameters from {self.origin})")
+            with atomic_path(self.run_dir / "command.txt") as tmp:
+                tmp.write_text(command_line(args) + "\n")
+            resolved = {**self.config.to_dict(), "feedback_format": self.feedback_format,
+                        "hyperparams_origin": self.origin}  # fmt: skip
+            if self.env_kwargs:
+                resolved["env_kwargs"] = self.env_kwargs
+            if self.eval_env_kwargs != self.env_kwargs:
+                resolved["eval_env_kwargs"] = self.eval_env_kwargs
+            if self.trained_agent is not None:
+                resolved["trained_agent"] = str(self.trained_agent.path)
+            write_yaml(self.run_dir / "config.yml", resolved)
+            write_zoo_params(self.run_dir / args.env, resolved[args.algo], args)
+        except BaseException as exc:
+            self._fail(exc)
+            raise
 
     def setup_experiment(self) -> tuple[Any, Any]:
         """The pipeline's stages, their outputs in the run folder, the training env and the model (new, or loaded
@@ -255,7 +280,7 @@ class Experiment:
                 algo_kwargs.setdefault("segment_length", pc.feedback.segment_length)
         model = algo_cls(
             algo_cfg.policy, train_env, seed=pc.seed, device=pc.device, verbose=args.verbose,
-            policy_kwargs=eval_policy_kwargs(algo_cfg.policy_kwargs, args.algo), **algo_kwargs,
+            policy_kwargs=algo_cfg.resolved_policy_kwargs(), **algo_kwargs,
         )  # fmt: skip
         if point is not None:  # weights, optimizer states, counters and random streams as at the point (no unpickling)
             restore_state(model, point)
@@ -276,7 +301,8 @@ class Experiment:
         diagnostics = dict(result.diagnostics)
         heatmap = diagnostics.get("heatmap")
         if heatmap and Path(heatmap).exists():
-            shutil.copyfile(heatmap, run_dir / "heatmap.png")
+            with atomic_path(run_dir / "heatmap.png") as tmp:
+                shutil.copyfile(heatmap, tmp)
             diagnostics["heatmap"] = "heatmap.png"
         diagnostics.update(_model_diagnostics(result))
         diagnostics["reward_pearson"] = reward_pearson(result)
@@ -524,6 +550,42 @@ def _logger(args: argparse.Namespace, run_dir: Path, resumed: bool = False) -> A
         tb = Path(args.tensorboard_log) / args.env / f"{args.algo}_{run_id}"
         formats.append(make_output_format("tensorboard", str(tb)))
     return Logger(str(run_dir), formats)
+
+
+# A write that failed because the disk (or the quota) is full.
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
+
+
+def disk_full_message(exc: OSError, run_dir: Path) -> str:
+    """One line for a write that found the disk full; every file of the run is written atomically, so none is
+    left partial at its final path."""
+    what = f" (writing {exc.filename})" if exc.filename else ""
+    return (f"{run_dir}: no space left on device{what}; the run stopped and no partial file was left in place "
+            "(failed.json records this); free some space and start it again")
+
+
+def check_batch_size(algo_cfg: Any, n_transitions: int) -> None:
+    """A batch of transitions (IQL's and IPL's ``batch_size``) is drawn with replacement: more rows than the dataset
+    holds would repeat transitions in every step (and a huge one would not fit in memory)."""
+    if algo_cfg.name not in ("iql", "ipl"):  # DPPO's batch_size counts windows; another algorithm's is its own
+        return
+    batch = algo_cfg.kwargs.get("batch_size")
+    if isinstance(batch, int) and not isinstance(batch, bool) and batch > n_transitions:
+        raise ConfigError(
+            f"{algo_cfg.name}.batch_size {batch} is more than the dataset's {n_transitions} transitions; use at most "
+            f"{n_transitions}"
+        )
+
+
+def check_tensorboard() -> None:
+    """``-tb`` needs the tensorboard package (SB3's logger writes through ``torch.utils.tensorboard``)."""
+    try:
+        importlib.import_module("torch.utils.tensorboard")
+    except ImportError as exc:
+        raise ConfigError(
+            f"-tb/--tensorboard-log needs the tensorboard package ({one_line(exc, 120)}); pip install tensorboard, "
+            "or leave -tb out"
+        ) from exc
 
 
 def reward_pearson(result: Any) -> float | None:
