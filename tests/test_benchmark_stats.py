@@ -140,7 +140,7 @@ def test_results_seeds_filter_keeps_only_those_seeds(tmp_path, capsys):
     out = tmp_path / "agg"
     argv = ["--envs", "box-close", "--methods", "cuda", "--seeds", "0", "1", "--out", str(out), "--results", str(csv),
             "--bootstrap-reps", "10"]  # fmt: skip
-    assert bench.main(argv) == 0
+    assert bench_main(argv) == 0
     assert "(1 other rows left out: not in --envs, --methods, --seeds)" in capsys.readouterr().out
     assert "| CUDA | 0.30 ± 0.14 (n=2) | 0.30 | 0.90 | 0.020 |" in (out / "table.md").read_text()
 
@@ -319,17 +319,17 @@ def test_paper_md_puts_our_runs_next_to_the_papers_tables():
     text = paper.to_markdown(rows, ["box-close", "dial-turn", "walker-walk"], ["gt", "cuda", "confidence"], LABELS)
     lines = text.splitlines()
     assert "| method |  | box-close | dial-turn | avg |" in lines  # walker-walk is not one of the paper's tasks
-    # Table 2: our mean ± population std, then the paper's row with its average over the same tasks
-    i = lines.index("| CUDA | ours | 0.60 ± 0.10 (n=2) | 0.10 ± 0.00 (n=1) | 0.35 |")
+    # Table 2: our mean ± sample std (ddof=1; no spread for one run), then the paper's row with its average over the same tasks
+    i = lines.index("| CUDA | ours | 0.60 ± 0.14 (n=2) | 0.10 (n=1) | 0.35 |")
     assert lines[i + 1] == "|  | paper | 0.64 ± 0.23 | 0.90 ± 0.06 | 0.77 |"
-    assert "| Ground Truth | ours | 0.25 ± 0.00 (n=1) | - | - |" in lines  # no dial-turn run: no average
+    assert "| Ground Truth | ours | 0.25 (n=1) | - | - |" in lines  # no dial-turn run: no average
     # Tables 8 and 10: a method without runs still shows the paper's row
     assert "| CUDA | ours | 0.0300 (n=2) | - | - |" in lines
     assert "|  | paper (BS+UF) | 0.0124 | 0.0138 | 0.0131 |" in lines
     assert "| Confidence (SURF offline) | paper (CS) | 0.9853 | 0.9621 | 0.9737 |" in lines
     assert "| CUDA | ours | 0.8500 (n=2) | - | - |" in lines
     # Table 12: ours per task, the paper's box-close values in the note
-    assert "| CUDA | ours | 0.70 ± 0.10 (n=2) | - |" in lines
+    assert "| CUDA | ours | 0.70 ± 0.14 (n=2) | - |" in lines
     assert "500 labels 0.75" in text and "10,000 labels 0.95" in text
     assert paper.paper_value(paper.TABLE2, "lire", "lever-pull") == (0.82, 0.28)
     assert paper.paper_value(paper.TABLE2, "cuda", "walker-walk") is None
@@ -345,7 +345,7 @@ def test_paper_md_table3_alone():
             for m, s, r in (("cuda", 0, 700.0), ("cuda", 1, 800.0), ("gt", 0, 900.0))]  # fmt: skip
     text = paper.to_markdown(rows, ["walker-walk"], ["gt", "mr-linear", "cuda"], {"gt": "GT", "cuda": "CUDA"})
     lines = text.splitlines()
-    assert lines[lines.index("| CUDA | ours | 750.0 ± 50.0 (n=2) |") + 1] == "|  | paper | 784.6 ± 34.2 |"
+    assert lines[lines.index("| CUDA | ours | 750.0 ± 70.7 (n=2) |") + 1] == "|  | paper | 784.6 ± 34.2 |"
     assert "| mr-linear | paper | 635.0 ± 94.3 |" in lines and "## Success rate (Table 2)" not in text
     assert len(paper.TASKS) == 8 and all(len(v) == 8 for t in (paper.TABLE2, paper.TABLE8, paper.TABLE10) for v in t.values())
 
