@@ -54,7 +54,8 @@ def args_for(dataset: Path, logs: Path, *extra: str, params: tuple[str, ...] = (
         ((), ("score.n_member:3",), r"unknown hyperparameter score\.n_member; did you mean 'n_members'\?"),
         ((), ("iql.policy_kwargs:dict(net_arch=[64,",), r"iql\.policy_kwargs .* cannot be parsed \(\S+ was never closed\)"),
         (("--device", "tpu9"), (), r"unknown --device 'tpu9'; choose auto, cpu, cuda, cuda:N or mps"),
-        ((), ("data.foo:1",), r"unknown hyperparameter data\.foo for source 'sac' \(it takes sac_kwargs\)"),
+        ((), ("data.foo:1",), r"unknown hyperparameter data\.foo for source 'scripted' \(it takes jitter, power, bias, novice, chunk, "
+         r"noise_min, noise_max, correlation\)"),
         ((), ("data.source:scriptd",), r"unknown data\.source 'scriptd' \(did you mean 'scripted'\?\)"),
         (("--augment", "cdua"), (), r"unknown augmentation\.method 'cdua' \(did you mean 'cuda'\?\)"),
         (("--reward", "mr-lin"), (), r"unknown reward\.model 'mr-lin' \(did you mean 'mr-linear'\?\)"),

@@ -123,7 +123,7 @@ def test_user_augmenter_runs_through_train_augment_and_benchmark(plugin, dataset
     run = tmp_path / "logs" / "iql" / "point-reach_1"
     assert json.loads((run / "diagnostics.json").read_text())["augment"] == "extremes"
     config = yaml.safe_load((run / "config.yml").read_text())
-    assert config["augmentation"] == {"method": "extremes", "n_pairs": 40, "n_candidates": 100, "z": 3.1, "k_max": 20}
+    assert config["augmentation"] == {"method": "extremes", "n_pairs": 40, "n_candidates": 100, "z": 3.1, "k_max": 10}  # iql.yml's point-reach entry
     why = "not an argument of extremes"
     assert config["ignored"] == {"augmentation.z": why, "augmentation.k_max": why}
     lines = (run / "augmented_preferences.csv").read_text().splitlines()
