@@ -374,3 +374,55 @@ def test_callback_writes_evaluations_npz_like_eval_callback(tmp_path, data):
     assert rows["eval/success_rate"].iloc[-1] == final["success_rate"]
     assert callback.evaluator._closed  # the callback made its evaluator, so it closed it at the end of training
     assert os.path.exists(tmp_path / "evaluations.npz")
+
+
+def _train_with_evaluations(tmp_path, data, overlap, n_steps=40):
+    """IQL on point-reach, evaluated every 10 steps by two worker processes (``overlap``: beside the training)."""
+    env = point()
+    model = IQL("MlpPolicy", LearnedRewardWrapper(env, None, dataset=data), seed=0, device="cpu",
+                policy_kwargs={"net_arch": [32, 32]})  # fmt: skip
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    with Evaluator(point(), n_envs=2) as evaluator:
+        callback = BatchedEvalCallback(evaluator, n_eval_episodes=4, eval_freq=10, log_path=tmp_path, seed=100,
+                                       verbose=0, best_model_save_path=tmp_path, overlap=overlap)  # fmt: skip
+        submitted = []
+        submit = callback._submit
+        callback._submit = lambda: submitted.append(submit()) or submitted[-1]
+        model.learn(n_steps, callback=callback, log_interval=10)
+    return model, callback, submitted
+
+
+def test_overlapped_evaluation_records_what_a_synchronous_one_gives(tmp_path, data):
+    """Evaluating a snapshot in the workers while training goes on gives the bytes of evaluations.npz, the eval
+    rows of progress.csv, the best model and the final weights of evaluating at the step itself."""
+    sync_dir, over_dir = tmp_path / "sync", tmp_path / "overlap"
+    a, cb_a, sub_a = _train_with_evaluations(sync_dir, data, overlap=False)
+    b, cb_b, sub_b = _train_with_evaluations(over_dir, data, overlap=True)
+    assert sub_a == [] and sub_b == [True] * 4  # every evaluation of b ran in the workers beside the training
+    assert cb_b.in_flight is None  # the last one was collected at the end of training
+    assert (sync_dir / "evaluations.npz").read_bytes() == (over_dir / "evaluations.npz").read_bytes()
+    with np.load(over_dir / "evaluations.npz") as npz:
+        np.testing.assert_array_equal(npz["timesteps"], [10, 20, 30, 40])
+        assert len(set(map(tuple, npz["results"].tolist()))) > 1  # the policy changed between evaluations
+    sa, sb = a.policy.state_dict(), b.policy.state_dict()
+    assert [k for k in sa if not th.equal(sa[k], sb[k])] == []
+    assert cb_a.best_mean_reward == cb_b.best_mean_reward
+    best_a, best_b = IQL.load(sync_dir / "best_model.zip"), IQL.load(over_dir / "best_model.zip")
+    assert best_a.num_timesteps == best_b.num_timesteps
+    ba, bb = best_a.policy.state_dict(), best_b.policy.state_dict()
+    assert [k for k in ba if not th.equal(ba[k], bb[k])] == []
+    cols = ["time/total_timesteps", "eval/mean_reward", "eval/mean_ep_length", "eval/success_rate"]
+    rows = [pd.read_csv(d / "progress.csv").dropna(subset=["eval/mean_reward"])[cols].reset_index(drop=True)
+            for d in (sync_dir, over_dir)]  # fmt: skip
+    pd.testing.assert_frame_equal(rows[0], rows[1])
+
+
+def test_an_evaluation_in_flight_must_be_collected_first(model):
+    with Evaluator(point(), n_envs=2) as evaluator:
+        pending = evaluator.submit(model, 3, seed=5)
+        with pytest.raises(RuntimeError, match="an evaluation is in flight in this Evaluator; collect its result"):
+            evaluator.evaluate(model, 3, seed=5)
+        assert pending.result() == evaluate(model, point(), 3, seed=5)
+        assert pending.ready() and evaluator.evaluate(model, 3, seed=5) == pending.result()
+    with Evaluator(point(), n_envs=1) as evaluator:
+        assert evaluator.submit(model, 3, seed=5) is None  # one process: nothing beside this one

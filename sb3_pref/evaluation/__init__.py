@@ -19,7 +19,8 @@ Several episodes at once need several env instances. ``evaluate`` takes
 
 A copy of a MetaWorld env takes about a second to build (MetaWorld samples its 50 MT1 tasks), so code that evaluates
 repeatedly keeps an ``Evaluator`` (its env copies and worker processes live until ``close()``), as
-``BatchedEvalCallback`` does during training.
+``BatchedEvalCallback`` does during training. ``Evaluator.submit`` starts an evaluation of a snapshot of the model in
+the workers and returns at once (``PendingEvaluation.result()`` collects it), so training goes on meanwhile.
 
 This module imports neither torch nor Stable-Baselines3 at import time, so worker processes start quickly;
 ``BatchedEvalCallback`` (an SB3 callback) is created on first access.
@@ -30,12 +31,12 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from sb3_pref.evaluation.evaluator import SLOTS_PER_PROCESS, Evaluator, default_n_envs, evaluate
+from sb3_pref.evaluation.evaluator import SLOTS_PER_PROCESS, Evaluator, PendingEvaluation, default_n_envs, evaluate
 from sb3_pref.evaluation.workers import PROGRESS_INTERVAL_S, START_METHODS, WORKER_MODES, env_recipe, episode_seeds
 
 __all__ = [
     "PROGRESS_INTERVAL_S", "SLOTS_PER_PROCESS", "START_METHODS", "WORKER_MODES", "BatchedEvalCallback", "Evaluator",
-    "default_n_envs", "env_recipe", "episode_seeds", "evaluate",
+    "PendingEvaluation", "default_n_envs", "env_recipe", "episode_seeds", "evaluate",
 ]  # fmt: skip
 
 

@@ -1,15 +1,30 @@
-"""``BatchedEvalCallback``: SB3's ``EvalCallback`` on the batched evaluator."""
+"""``BatchedEvalCallback``: SB3's ``EvalCallback`` on the batched evaluator, optionally beside the training."""
 
 from __future__ import annotations
 
+import io
 import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
-from sb3_pref.evaluation.evaluator import Evaluator
+from sb3_pref.evaluation.evaluator import Evaluator, PendingEvaluation
 from sb3_pref.evaluation.workers import EnvSource, _check_count
+from sb3_pref.utils import atomic_path
+
+
+@dataclass
+class _InFlight:
+    """An evaluation started at ``step`` and not yet recorded: its result, the model zip of that step (for
+    ``best_model.zip``) and what waits for the result (``then``)."""
+
+    step: int
+    pending: PendingEvaluation
+    model_zip: bytes | None
+    waiting: list[Callable[[], None]] = field(default_factory=list)
 
 
 class BatchedEvalCallback(BaseCallback):
@@ -30,6 +45,14 @@ class BatchedEvalCallback(BaseCallback):
         best mean return so far (``EvalCallback``'s rule)
     :param after_eval: called as ``after_eval(num_timesteps, scores)`` after every evaluation; returning False
         stops training (a hyperparameter search's pruner)
+    :param overlap: evaluate beside the training where the evaluator has worker processes that play whole
+        episodes (``n_envs > 1``): at an evaluation step the policy's weights (and, for ``best_model.zip``, the
+        model zip) are copied, the workers play the episodes with that copy while the gradient steps go on, and the
+        result is recorded as soon as every worker has answered, at the latest at the next evaluation or at the end
+        of training. The recorded results are those of a synchronous evaluation of the same weights, bit for bit;
+        rows of ``progress.csv`` can come after training rows of later steps (each row carries its step).
+        Synchronous anyway with ``after_eval`` (its stop must come at the evaluated step), in one process, or for
+        a model the workers cannot copy
     """
 
     def __init__(
@@ -45,9 +68,12 @@ class BatchedEvalCallback(BaseCallback):
         verbose: int = 1,
         best_model_save_path: str | os.PathLike | None = None,
         after_eval: Any = None,
+        overlap: bool = True,
     ) -> None:
         super().__init__(verbose=verbose)
         self.after_eval = after_eval
+        self.overlap = bool(overlap) and after_eval is None
+        self.in_flight: _InFlight | None = None
         self.stopped = False
         self.best_model_save_path = None if best_model_save_path is None else os.fspath(best_model_save_path)
         _check_count("n_eval_episodes", n_eval_episodes)
@@ -71,20 +97,65 @@ class BatchedEvalCallback(BaseCallback):
             os.makedirs(os.path.dirname(self.log_path), exist_ok=True)
 
     def _on_step(self) -> bool:
+        if self.in_flight is not None and self.in_flight.pending.ready():
+            self._collect()
         if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
+            self._collect()  # at the latest here: one evaluation in flight at a time
+            if self.overlap and self._submit():
+                return True
             scores = self.evaluate_now()
             if self.after_eval is not None and self.after_eval(self.num_timesteps, scores) is False:
                 self.stopped = True
                 return False
         return True
 
+    def _submit(self) -> bool:
+        """Start this step's evaluation in the workers; False if they cannot run it on their own."""
+        pending = self.evaluator.submit(self.model, self.n_eval_episodes, self.deterministic, self.seed)
+        if pending is None:
+            return False
+        model_zip = None
+        if self.best_model_save_path is not None:  # the model of this step, should its result be the best
+            buffer = io.BytesIO()
+            self.model.save(buffer)
+            model_zip = buffer.getvalue()
+        self.in_flight = _InFlight(self.num_timesteps, pending, model_zip)
+        return True
+
+    def _collect(self) -> None:
+        """Wait for the evaluation in flight (if any), record it, then run what waited for it."""
+        flight, self.in_flight = self.in_flight, None
+        if flight is None:
+            return
+        scores = flight.pending.result(progress=self.verbose >= 2)
+        self._record(flight.step, scores, flight.model_zip)
+        for call in flight.waiting:
+            call()
+
+    def then(self, call: Callable[[], None]) -> None:
+        """Run ``call`` once every evaluation so far is recorded: now, after waiting for one in flight from an
+        earlier step, or (one started at this very step) as soon as its result is recorded. A resume point uses
+        this, so that the best evaluation it records is that of a synchronous run."""
+        if self.in_flight is not None and self.in_flight.step == self.num_timesteps:
+            self.in_flight.waiting.append(call)
+            return
+        self._collect()
+        call()
+
     def evaluate_now(self) -> dict[str, Any]:
         """One evaluation of the current model: recorded, saved and logged."""
+        self._collect()
         scores = self.evaluator.evaluate(
             self.model, self.n_eval_episodes, self.deterministic, self.seed, progress=self.verbose >= 2
         )
+        self._record(self.num_timesteps, scores)
+        return scores
+
+    def _record(self, step: int, scores: dict[str, Any], model_zip: bytes | None = None) -> None:
+        """The evaluation of ``step``: in the arrays, ``evaluations.npz``, the log and ``best_model.zip`` (the
+        current model's, or ``model_zip``, that of ``step``)."""
         self.last_scores = scores
-        self.evaluations_timesteps.append(self.num_timesteps)
+        self.evaluations_timesteps.append(step)
         self.evaluations_results.append(scores["episode_returns"])
         self.evaluations_length.append(scores["episode_lengths"])
         self.evaluations_successes.append(scores["episode_successes"])
@@ -100,22 +171,27 @@ class BatchedEvalCallback(BaseCallback):
         mean_length, std_length = float(np.mean(scores["episode_lengths"])), float(np.std(scores["episode_lengths"]))
         self.last_mean_reward = mean_reward
         if self.verbose >= 1:
-            print(f"Eval num_timesteps={self.num_timesteps}, episode_reward={mean_reward:.2f} +/- {std_reward:.2f}")
+            print(f"Eval num_timesteps={step}, episode_reward={mean_reward:.2f} +/- {std_reward:.2f}")
             print(f"Episode length: {mean_length:.2f} +/- {std_length:.2f}")
             print(f"Success rate: {100 * scores['success_rate']:.2f}%")
         self.logger.record("eval/mean_reward", float(mean_reward))
         self.logger.record("eval/mean_ep_length", mean_length)
         self.logger.record("eval/success_rate", scores["success_rate"])
-        self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
-        self.logger.dump(self.num_timesteps)
+        self.logger.record("time/total_timesteps", step, exclude="tensorboard")
+        self.logger.dump(step)
         if mean_reward > self.best_mean_reward:
             self.best_mean_reward = mean_reward
             if self.best_model_save_path is not None:
                 if self.verbose >= 1:
                     print("New best mean reward!")
-                self.model.save(os.path.join(self.best_model_save_path, "best_model"))
-        return scores
+                path = os.path.join(self.best_model_save_path, "best_model")
+                if model_zip is None:
+                    self.model.save(path)
+                else:
+                    with atomic_path(path + ".zip") as tmp:
+                        tmp.write_bytes(model_zip)
 
     def _on_training_end(self) -> None:
+        self._collect()
         if self.owns_evaluator:
             self.evaluator.close()

@@ -168,6 +168,7 @@ class Evaluator:
         self._workers: list[_Worker] = []
         self._slots: list[tuple[int, int]] = []  # worker slots: (worker, index in the worker)
         self._payload: bytes | None = None  # the pickled recipe
+        self._in_flight: PendingEvaluation | None = None  # submitted, not yet collected
         self._closed = False
 
     # ------------------------------------------------------------------ slots
@@ -239,24 +240,31 @@ class Evaluator:
         _check_count("n_episodes", n_episodes)
         if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))):
             raise ValueError(f"seed must be an integer or None, got {seed!r}")
+        if self._in_flight is not None:
+            raise RuntimeError("an evaluation is in flight in this Evaluator; collect its result() first")
         n_episodes = int(n_episodes)
-        seeds = episode_seeds(n_episodes, seed)
-        n_slots = self.n_slots(n_episodes)
+        seeds = None
         if self.n_envs > 1 and self.worker_mode == "episodes":
-            payload = _model_payload(model)
-            if payload is not None:
-                bar = _progress_bar(n_episodes, progress)
-                try:
-                    out = self._evaluate_in_workers(payload, deterministic, seeds, n_slots, bar)
-                finally:
-                    bar.close()
+            pending = self.submit(model, n_episodes, deterministic, seed)
+            if pending is not None:
+                out = pending.result(progress=progress, rebuild=False)
                 if out is not None:
                     return out
+                seeds = pending.seeds
             warnings.warn(
                 f"{type(model).__name__} cannot be copied to the evaluation workers exactly (see "
                 "sb3_pref.evaluation._model_payload): they step the envs in lockstep and this process predicts",
                 stacklevel=2,
             )
+        if seeds is None:
+            seeds = episode_seeds(n_episodes, seed)
+        return self._evaluate_here(model, n_episodes, deterministic, seeds, progress)
+
+    def _evaluate_here(
+        self, model: Any, n_episodes: int, deterministic: bool, seeds: list[int], progress: bool
+    ) -> dict[str, Any]:
+        """This process predicts every action; the envs step here (``n_envs=1``) or in the workers in lockstep."""
+        n_slots = self.n_slots(n_episodes)
         self._ensure_slots(n_slots)
         torch = sys.modules.get("torch")
         threads = None if torch is None or self.torch_threads is None else torch.get_num_threads()
@@ -272,37 +280,36 @@ class Evaluator:
             if threads is not None and threads != self.torch_threads:
                 torch.set_num_threads(threads)  # type: ignore[union-attr]
 
-    def _evaluate_in_workers(
-        self, payload: tuple[str, bytes], deterministic: bool, seeds: list[int], n_slots: int, bar: Any
-    ) -> dict[str, Any] | None:
-        """``worker_mode="episodes"``: worker w plays the w-th contiguous block of the episodes with its copy of the
-        model; None if a worker could not rebuild the model (every worker is answered first, so all stay in step)."""
+    def submit(
+        self, model: Any, n_episodes: int = 10, deterministic: bool = True, seed: int | None = None
+    ) -> PendingEvaluation | None:
+        """Start an evaluation of a snapshot of ``model`` (its weights as they are now) in the worker processes and
+        return at once; ``PendingEvaluation.result()`` gives what ``evaluate`` would have returned for that
+        snapshot. None (nothing started) where the workers cannot play the episodes on their own: ``n_envs=1``,
+        ``worker_mode="steps"``, or a model ``_model_payload`` cannot copy exactly; then call ``evaluate``.
+        One evaluation at a time: collect the result before the next call."""
+        _check_count("n_episodes", n_episodes)
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))):
+            raise ValueError(f"seed must be an integer or None, got {seed!r}")
         if self._closed:
             raise RuntimeError("this Evaluator is closed")
+        if self._in_flight is not None:
+            raise RuntimeError("an evaluation is in flight in this Evaluator; collect its result() first")
+        if self.n_envs == 1 or self.worker_mode != "episodes":
+            return None
+        payload = _model_payload(model)
+        if payload is None:
+            return None
+        seeds = episode_seeds(int(n_episodes), seed)
+        n_slots = self.n_slots(len(seeds))
         n_workers = min(self.n_envs, n_slots)  # max_parallel caps the episodes at a time over all workers
         self._start_workers(n_workers)
         blocks = [b.tolist() for b in np.array_split(np.arange(len(seeds)), n_workers)]
         slots = [len(b) for b in np.array_split(np.arange(n_slots), n_workers)]  # n_slots in all, never more
         for worker, block, n in zip(self._workers, blocks, slots, strict=False):
             worker.send("episodes", (payload, [seeds[i] for i in block], deterministic, min(n, len(block))))
-        parts: list[dict[str, Any] | None] = []
-        n_success = n_done = 0
-        for worker, block in zip(self._workers, blocks, strict=False):
-            answer = worker.recv()
-            if answer is None:
-                parts.append(None)
-                continue
-            part, worker.n_envs = answer
-            parts.append(part)
-            n_done += len(block)
-            n_success += sum(part["episode_successes"])
-            bar.set_postfix(success=f"{n_success / n_done:.2f}", refresh=False)
-            bar.update(len(block))
-        if any(part is None for part in parts):
-            return None
-        merged = {key: [v for part in parts for v in part[key]] for key in parts[0] if key.startswith("episode_")}  # type: ignore[union-attr]
-        gt = merged.get("episode_gt_returns") if all("episode_gt_returns" in part for part in parts) else None  # type: ignore[operator]
-        return _summary(merged["episode_returns"], merged["episode_lengths"], merged["episode_successes"], seeds, gt)
+        self._in_flight = PendingEvaluation(self, payload, deterministic, seeds, blocks)
+        return self._in_flight
 
     def _evaluate(
         self, model: Any, n_episodes: int, deterministic: bool, seeds: list[int], n_slots: int, bar: Any
@@ -370,6 +377,7 @@ class Evaluator:
         if self._closed:
             return
         self._closed = True
+        self._in_flight = None
         for worker in self._workers:
             worker.close()
         for env in self._local:
@@ -390,6 +398,68 @@ class Evaluator:
                     worker.process.terminate()
         except Exception:
             pass
+
+
+class PendingEvaluation:
+    """An evaluation ``Evaluator.submit`` started in the workers: ``ready()`` says whether every worker has
+    answered, ``result()`` waits for them and returns what ``Evaluator.evaluate`` returns for the snapshot."""
+
+    def __init__(
+        self, evaluator: Evaluator, payload: tuple[str, bytes], deterministic: bool, seeds: list[int],
+        blocks: list[list[int]],
+    ) -> None:  # fmt: skip
+        self.evaluator = evaluator
+        self.payload = payload
+        self.deterministic = deterministic
+        self.seeds = seeds
+        self.blocks = blocks  # worker w plays the episodes blocks[w]
+        self._done = False
+        self._result: dict[str, Any] | None = None
+
+    def ready(self) -> bool:
+        return self._done or all(w.ready() for w, _ in zip(self.evaluator._workers, self.blocks, strict=False))
+
+    def result(self, progress: bool = False, rebuild: bool = True) -> dict[str, Any] | None:
+        """The scores (waiting for the workers if need be). If a worker could not rebuild the model from its
+        bytes, this process rebuilds it and steps the workers' envs in lockstep (``rebuild=False``: None instead,
+        for a caller that still holds the model as it was)."""
+        if not self._done:
+            bar = _progress_bar(len(self.seeds), progress)
+            try:
+                self._result = self._collect(bar)
+            finally:
+                bar.close()
+                self._done = True
+                self.evaluator._in_flight = None
+            if self._result is None and rebuild:
+                warnings.warn("an evaluation worker could not rebuild the model: this process predicts, the "
+                              "workers step the envs in lockstep", stacklevel=2)  # fmt: skip
+                model = _load_model(*self.payload)
+                self._result = self.evaluator._evaluate_here(
+                    model, len(self.seeds), self.deterministic, self.seeds, progress
+                )
+        return self._result
+
+    def _collect(self, bar: Any) -> dict[str, Any] | None:
+        """Every worker's answer (all are read, so that all stay in step); None if one could not rebuild the model."""
+        parts: list[dict[str, Any] | None] = []
+        n_success = n_done = 0
+        for worker, block in zip(self.evaluator._workers, self.blocks, strict=False):
+            answer = worker.recv()
+            if answer is None:
+                parts.append(None)
+                continue
+            part, worker.n_envs = answer
+            parts.append(part)
+            n_done += len(block)
+            n_success += sum(part["episode_successes"])
+            bar.set_postfix(success=f"{n_success / n_done:.2f}", refresh=False)
+            bar.update(len(block))
+        if any(part is None for part in parts):
+            return None
+        merged = {key: [v for part in parts for v in part[key]] for key in parts[0] if key.startswith("episode_")}  # type: ignore[union-attr]
+        gt = merged.get("episode_gt_returns") if all("episode_gt_returns" in part for part in parts) else None  # type: ignore[operator]
+        return _summary(merged["episode_returns"], merged["episode_lengths"], merged["episode_successes"], self.seeds, gt)
 
 
 def evaluate(

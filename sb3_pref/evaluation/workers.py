@@ -184,7 +184,17 @@ class _Worker:
     def recv(self) -> Any:
         if not self._started:  # the start-up message comes before the first answer
             self._started = True
-            self.recv()
+            self._receive()
+        return self._receive()
+
+    def ready(self) -> bool:
+        """Whether an answer is waiting (``recv`` will not block); a death counts as one (``recv`` reports it)."""
+        if not self._started and self.conn.poll():
+            self._started = True
+            self._receive()
+        return self._started and self.conn.poll()
+
+    def _receive(self) -> Any:
         try:
             status, value = self.conn.recv()
         except (EOFError, OSError):

@@ -9,7 +9,7 @@ Sections (the keys of ``zoo/hyperparams/*.yml``)::
     augmentation  method, then the augmenter's arguments
     reward        model, normalize, the MR ensemble's arguments, and <model>: {...} for other models (pt: {...})
     <algo>        the policy learner (n_timesteps, policy, policy_kwargs, log_interval, then the class's arguments)
-    eval          eval_freq, eval_episodes, final_eval_episodes, n_eval_envs
+    eval          eval_freq, eval_episodes, final_eval_episodes, n_eval_envs, overlap
 
 Every key is checked: an unknown key fails with the closest names; a value of the wrong type or out of range fails
 naming ``section.key``; a key that only another method takes (``augmentation.z`` with ``method: confidence``) is

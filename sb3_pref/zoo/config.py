@@ -115,12 +115,15 @@ def parse_learning_rate(where: str, value: Any) -> float | LinearSchedule:
 
 @dataclass
 class EvalConfig:
-    """Evaluation during training (every ``eval_freq`` gradient steps; -1: none) and after it."""
+    """Evaluation during training (every ``eval_freq`` gradient steps; -1: none) and after it. ``overlap``: the
+    in-training evaluations run in the evaluation workers beside the gradient steps (``BatchedEvalCallback``); no
+    effect with one process (``n_eval_envs: 1``)."""
 
     eval_freq: int = 5000
     eval_episodes: int = 10
     final_eval_episodes: int | None = None
     n_eval_envs: int | str = "auto"
+    overlap: bool = True
 
     def validate(self) -> None:
         if isinstance(self.eval_freq, bool) or not isinstance(self.eval_freq, int) or self.eval_freq < -1:
@@ -133,6 +136,8 @@ class EvalConfig:
         value = self.n_eval_envs
         if value is not None and value != "auto" and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
             raise ConfigError(f"eval.n_eval_envs must be a positive integer or 'auto', got {value!r}")
+        if not isinstance(self.overlap, bool):
+            raise ConfigError(f"eval.overlap must be true or false, got {self.overlap!r}")
 
     @property
     def n_final(self) -> int:
@@ -140,7 +145,8 @@ class EvalConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return {"eval_freq": self.eval_freq, "eval_episodes": self.eval_episodes,
-                "final_eval_episodes": self.final_eval_episodes, "n_eval_envs": self.n_eval_envs}  # fmt: skip
+                "final_eval_episodes": self.final_eval_episodes, "n_eval_envs": self.n_eval_envs,
+                "overlap": self.overlap}  # fmt: skip
 
 
 # Top-level keys of a run's config.yml besides the sections; -conf accepts them back.

@@ -272,7 +272,7 @@ class Experiment:
             eval_callback = BatchedEvalCallback(
                 evaluator, n_eval_episodes=eval_cfg.eval_episodes, eval_freq=eval_freq,
                 log_path=str(run_dir), deterministic=True, seed=seed + EVAL_SEED_OFFSET, verbose=args.verbose,
-                best_model_save_path=str(run_dir), after_eval=self.after_eval,
+                best_model_save_path=str(run_dir), after_eval=self.after_eval, overlap=eval_cfg.overlap,
             )  # fmt: skip
             callbacks.append(eval_callback)
         resume_freq = eval_freq if getattr(args, "resume_freq", None) is None else args.resume_freq

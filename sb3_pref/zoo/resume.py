@@ -19,6 +19,7 @@ with the weights and evaluations of a run that was never interrupted.
 from __future__ import annotations
 
 import argparse
+import copy
 import csv
 import hashlib
 import io
@@ -333,30 +334,42 @@ def restore_state(model: Any, point: ResumePoint) -> None:
     model._resume_rng = rng or None
 
 
+def point_state(model: Any) -> dict[str, Any]:
+    """What a resume point of ``model`` holds, copied as it is now (the model may train on before it is written):
+    its step, tensors, attributes and the losses summed since the last log line."""
+    tensors, attributes = save_state(model)
+    sums = getattr(model, "_loss_sums", None)
+    return {
+        "step": int(model.num_timesteps),
+        "tensors": copy.deepcopy(tensors),  # one deepcopy: parameters sharing a storage share the copy's
+        "attributes": copy.deepcopy(attributes),
+        "loss_sums": None if sums is None else [float(x) for x in sums.tolist()],
+        "loss_count": int(getattr(model, "_loss_count", 0)),
+    }
+
+
 def write_resume_point(
-    run_dir: Path, model: Any, argv: list[str], cwd: str, best_mean_reward: float, n_timesteps: int,
+    run_dir: Path, state: dict[str, Any], argv: list[str], cwd: str, best_mean_reward: float, n_timesteps: int,
     dataset_fingerprint: str | None = None,
 ) -> Path:  # fmt: skip
-    """Save ``model``'s tensors as ``resume_<step>.pt`` and point ``resume.json`` at them; older points are then
-    removed."""
+    """Save a model's ``point_state`` as ``resume_<step>.pt`` and point ``resume.json`` at it; older points are
+    then removed."""
     import torch
 
-    step = int(model.num_timesteps)
+    step = state["step"]
     name = f"resume_{step}.pt"
-    tensors, attributes = save_state(model)
     with atomic_path(run_dir / name) as tmp:
-        torch.save(tensors, tmp)
-    sums = getattr(model, "_loss_sums", None)
+        torch.save(state["tensors"], tmp)
     data = {
         "format": FORMAT,
         "step": step,
         "n_timesteps": int(n_timesteps),
         "state": name,
-        "attributes": attributes,
+        "attributes": state["attributes"],
         "argv": list(argv),
         "cwd": cwd,
-        "loss_sums": None if sums is None else [float(x) for x in sums.tolist()],
-        "loss_count": int(getattr(model, "_loss_count", 0)),
+        "loss_sums": state["loss_sums"],
+        "loss_count": state["loss_count"],
         "best_mean_reward": float(best_mean_reward) if math.isfinite(best_mean_reward) else None,
         "dataset_fingerprint": dataset_fingerprint,
         "sha256": {name: _sha256(run_dir / name), CONFIG: _sha256(run_dir / CONFIG)},
@@ -381,14 +394,24 @@ def make_resume_callback(
     dataset_fingerprint: str | None = None,
 ) -> Any:  # fmt: skip
     """An SB3 callback writing a resume point every ``freq`` gradient steps. Put it after ``eval_callback`` (whose
-    best mean return it records) in the callback list, so a point taken at an evaluation step includes it."""
+    best mean return it records) in the callback list, so a point taken at an evaluation step includes it; an
+    evaluation of this step that runs beside the training is waited for (``BatchedEvalCallback.then``): the point,
+    its state taken now, is written once the result is recorded."""
     from stable_baselines3.common.callbacks import BaseCallback
 
     class ResumeCallback(BaseCallback):
         def _on_step(self) -> bool:
             if self.n_calls % freq == 0:
-                best = -math.inf if eval_callback is None else float(eval_callback.best_mean_reward)
-                write_resume_point(run_dir, self.model, argv, cwd, best, n_timesteps, dataset_fingerprint)
+                state = point_state(self.model)
+
+                def write() -> None:
+                    best = -math.inf if eval_callback is None else float(eval_callback.best_mean_reward)
+                    write_resume_point(run_dir, state, argv, cwd, best, n_timesteps, dataset_fingerprint)
+
+                if eval_callback is None:
+                    write()
+                else:
+                    eval_callback.then(write)
             return True
 
     return ResumeCallback()
