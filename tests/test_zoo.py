@@ -1027,3 +1027,58 @@ def test_benchmark_worker_lines_are_single_writes(monkeypatch):
     bench._say("[benchmark] a")
     bench._say("[benchmark] b")
     assert writes == ["[benchmark] a\n", "[benchmark] b\n"]
+
+
+def test_an_overlapped_run_killed_and_resumed_ends_as_the_synchronous_run(env_dirs, tmp_path, monkeypatch):
+    """Evaluations beside the training (two workers), killed after its evaluation at 30 and resumed, end with the
+    weights, evaluations.npz bytes and eval rows of a run that evaluated synchronously and was never stopped; the
+    resume point written for an evaluation step records that step's result."""
+    import torch as th
+
+    from sb3_pref import IQL
+    from sb3_pref.evaluation import BatchedEvalCallback
+
+    _, dataset = env_dirs
+    runs = {}
+    for name, overlap in (("whole", "false"), ("killed", "true")):
+        argv = [*tiny_args(dataset, tmp_path / name, "log_interval:10", f"eval.overlap:{overlap}"), *RESUME_PARAMS,
+                "--n-eval-envs", "2"]  # fmt: skip
+        args = train_cmd.build_parser().parse_args(argv)
+        args._argv = argv
+        runs[name] = tmp_path / name / "iql" / "point-reach_1"
+        if name == "whole":
+            assert train_cmd.run(args) == 0
+            continue
+        with monkeypatch.context() as mp:
+            train = IQL.train
+
+            def killed_train(self, *a, **kw):
+                if self.num_timesteps == 40:
+                    raise _Killed("killed at step 40")
+                return train(self, *a, **kw)
+
+            mp.setattr(IQL, "train", killed_train)
+            submitted = []
+            submit = BatchedEvalCallback._submit
+            mp.setattr(BatchedEvalCallback, "_submit", lambda cb: submitted.append(submit(cb)) or submitted[-1])
+            with pytest.raises(_Killed):
+                train_cmd.run(args)
+            assert submitted == [True, True]  # the evaluations at 15 and 30 ran beside the training
+    whole, killed = runs["whole"], runs["killed"]
+    point = json.loads((killed / "resume.json").read_text())
+    assert point["step"] in (15, 30)  # 30's is written once its evaluation is recorded
+    with np.load(whole / "evaluations.npz") as npz:
+        means = npz["results"].mean(axis=1)[npz["timesteps"] <= point["step"]]
+    assert point["best_mean_reward"] == float(max(means))
+    _mark_killed(killed)
+    assert train_cmd.main(["--resume", str(killed), "--verbose", "0"]) == 0
+    a, b = IQL.load(whole / "point-reach.zip"), IQL.load(killed / "point-reach.zip")
+    sa, sb = a.policy.state_dict(), b.policy.state_dict()
+    assert [k for k in sa if not th.equal(sa[k], sb[k])] == []
+    assert (whole / "evaluations.npz").read_bytes() == (killed / "evaluations.npz").read_bytes()
+    cols = ["time/total_timesteps", "eval/mean_reward", "eval/success_rate"]
+    rows = [pd.read_csv(run / "progress.csv").dropna(subset=["eval/mean_reward"])[cols].reset_index(drop=True)
+            for run in (whole, killed)]  # fmt: skip
+    pd.testing.assert_frame_equal(rows[0], rows[1])
+    sa, sb = (json.loads((run / "summary.json").read_text()) for run in (whole, killed))
+    assert (sb["success_rate"], sb["mean_return"]) == (sa["success_rate"], sa["mean_return"])
