@@ -378,3 +378,42 @@ def test_cli_policy_implies_source(tmp_path, capsys):
     capsys.readouterr()
     assert main(["collect", "--env", "Pendulum-v1", "--source", "sac", "--policy", "random"]) == 2
     assert "--policy is only used with --source policy, not --source sac" in capsys.readouterr().err
+
+
+def _npz_bytes_equal(a, b) -> None:
+    assert a.read_bytes() == b.read_bytes()
+
+
+def test_parallel_scripted_collection_has_the_bytes_of_one_process(tmp_path, one_thread):
+    kw = {"n_episodes": 4, "seed": 2, "progress": False, "verbose": False, "env_kwargs": {"max_episode_steps": 60}}
+    one = collect_dataset("box-close", out=tmp_path / "one" / "d.npz", n_jobs=1, **kw)
+    two = collect_dataset("box-close", out=tmp_path / "two" / "d.npz", n_jobs=2, **kw)
+    assert_same(one, two)
+    _npz_bytes_equal(tmp_path / "one" / "d.npz", tmp_path / "two" / "d.npz")  # the name is in the metadata
+    assert one.n_episodes == 4 and len({tuple(o) for o in one.observations[one.episode_starts[:-1]]}) == 4
+
+
+def test_parallel_policy_collection_has_the_bytes_of_one_process(tmp_path, one_thread):
+    """A random policy (the action space's draws) and a stochastic SB3 policy (torch's draws)."""
+    from stable_baselines3 import TD3
+
+    TD3("MlpPolicy", make_env("Pendulum-v1"), seed=0, device="cpu").save(tmp_path / "td3.zip")
+    for policy in ("random", tmp_path / "td3.zip"):
+        kw = {"source": "policy", "policy": policy, "n_episodes": 3, "seed": 1, "progress": False, "verbose": False,
+              "deterministic": False, "env_kwargs": {"max_episode_steps": 40}}  # fmt: skip
+        one = collect_dataset("Pendulum-v1", out=tmp_path / "one" / "d.npz", force=True, n_jobs=1, **kw)
+        two = collect_dataset("Pendulum-v1", out=tmp_path / "two" / "d.npz", force=True, n_jobs=2, **kw)
+        assert_same(one, two)
+        _npz_bytes_equal(tmp_path / "one" / "d.npz", tmp_path / "two" / "d.npz")
+
+
+def test_parallel_collection_falls_back_to_one_process_when_the_blocks_do_not_join(tmp_path, one_thread):
+    """CartPole's episodes end early: a worker that skips episodes of the time limit's length starts elsewhere."""
+    kw = {"source": "policy", "policy": "random", "n_episodes": 4, "seed": 0, "progress": False, "verbose": False}
+    one = collect_dataset("CartPole-v1", out=tmp_path / "one.npz", n_jobs=1, **kw)
+    with pytest.warns(UserWarning, match="the workers' episode blocks do not join up"):
+        two = collect_dataset("CartPole-v1", out=tmp_path / "two.npz", n_jobs=2, **kw)
+    assert_same(one, two)
+    with pytest.raises(DataError, match=r"field 'n_jobs': must be a positive integer or None, got 0"):
+        collect_dataset("CartPole-v1", out=tmp_path / "x.npz", n_jobs=0, **kw)
+    assert not (tmp_path / "x.npz").exists()

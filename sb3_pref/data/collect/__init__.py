@@ -24,7 +24,16 @@ import numpy as np
 
 import sb3_pref
 from sb3_pref.data.collect.cache import card_path, dataset_card, dataset_path, format_card, write_card
-from sb3_pref.data.collect.rollouts import PROGRESS_INTERVAL_S, Policy, _episode_steps, _PhysicsStateRecorder, rollout
+from sb3_pref.data.collect.parallel import Recipe, collect_in_workers, torch_threads
+from sb3_pref.data.collect.rollouts import (
+    PROGRESS_INTERVAL_S,
+    Policy,
+    _episode_steps,
+    _PhysicsStateRecorder,
+    _progress_bar,
+    open_env,
+    rollout,
+)
 from sb3_pref.data.collect.sources import (
     DEFAULT_EPISODES,
     DEFAULT_SAC_STEPS,
@@ -33,24 +42,36 @@ from sb3_pref.data.collect.sources import (
     SOURCES,
     ScriptedMixture,
     _collect_sac,
-    _collect_scripted,
-    _load_policy,
-    _no_unknown,
     _policy_cache_key,
+    episode_plan,
     quality_schedule,
 )
 from sb3_pref.data.dataset import OfflineDataset
-from sb3_pref.envs.make import canonical_name, env_suite, make_env
+from sb3_pref.envs.make import canonical_name, env_suite
 from sb3_pref.utils import DataError
 
 __all__ = [
-    "DEFAULT_EPISODES", "DEFAULT_SAC_STEPS", "PROGRESS_INTERVAL_S", "SCRIPTED_POWER", "SOURCE_KEYWORDS", "SOURCES",
+    "DEFAULT_EPISODES", "DEFAULT_SAC_STEPS", "EPISODES_PER_JOB", "PROGRESS_INTERVAL_S", "SCRIPTED_POWER", "SOURCE_KEYWORDS", "SOURCES",
     "Policy", "ScriptedMixture", "card_path", "collect_dataset", "dataset_card", "dataset_path", "format_card",
     "quality_schedule", "rollout", "write_card",
 ]  # fmt: skip
 
 
+#: ``n_jobs=None`` starts a worker per this many episodes at most: a worker's start (imports, a MetaWorld env's
+#: ~1.4 s build) costs a few seconds, about what 10 MetaWorld episodes of 500 steps take to play
+EPISODES_PER_JOB = 10
+
+
 # ---------------------------------------------------------------------------------------------- entry point
+def _n_jobs(n_jobs: Any, n_episodes: int | None) -> int:
+    if n_jobs is None:
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        return max(1, min(cpus, (n_episodes or 0) // EPISODES_PER_JOB))
+    if isinstance(n_jobs, bool) or not isinstance(n_jobs, (int, np.integer)) or n_jobs < 1:
+        raise DataError(f"must be a positive integer or None, got {n_jobs!r}", field="n_jobs")
+    return int(n_jobs) if n_episodes is None else max(1, min(int(n_jobs), n_episodes))
+
+
 def _check_sizes(n_episodes: Any, n_steps: Any) -> None:
     if n_episodes is not None and n_steps is not None:
         raise ValueError("give n_episodes or n_steps, not both")
@@ -107,6 +128,7 @@ def collect_dataset(
     deterministic: bool = False,
     env_kwargs: dict[str, Any] | None = None,
     verbose: bool = True,
+    n_jobs: int | None = None,
     **kw: Any,
 ) -> OfflineDataset:
     """Collect (or load from the cache) an offline dataset of ``env_name``.
@@ -120,6 +142,10 @@ def collect_dataset(
     :param policy: for ``source="policy"``: ``"random"``, a path to an SB3 zip, a loaded model or a callable.
     :param deterministic: for SB3 policies, roll out deterministic actions.
     :param env_kwargs: passed to ``make_env`` (e.g. ``max_episode_steps``, ``obs_order``).
+    :param n_jobs: ``scripted`` and ``policy`` (with ``n_episodes``; not a model object): play the episodes in this
+        many worker processes, with the bytes of one process (``sb3_pref.data.collect.parallel``); None: the cores
+        available, at most one worker per ``EPISODES_PER_JOB`` episodes; 1: in this process. ``sac`` is one online
+        run, in this process. Not part of the cache name: it does not change the dataset.
     :param kw: ``scripted``: ``bias, novice, chunk, noise_min, noise_max, correlation`` (``ScriptedMixture``) and
         ``jitter, power`` (``quality_schedule``); ``sac``: ``sac_kwargs`` (passed to ``SAC``), ``until_success``
         (stop once the last ``success_window`` episodes, default 10, succeed at this fraction; ``n_steps`` is then
@@ -139,6 +165,8 @@ def collect_dataset(
     if source not in SOURCES:
         raise DataError(f"unknown source {source!r}; expected one of {SOURCES}", field="source")
     _check_sizes(n_episodes, n_steps)
+    if n_jobs is not None:
+        _n_jobs(n_jobs, None)  # checked before any work
     if n_episodes is None and n_steps is None:
         if source == "sac":
             n_steps = DEFAULT_SAC_STEPS
@@ -180,28 +208,34 @@ def collect_dataset(
     if runs > 1:
         return _concatenate_runs(env_name, path, runs, seed, n_episodes, n_steps, progress, env_kwargs, verbose, kw)
     start = time.perf_counter()
-    env = make_env(env_name, seed=seed, **env_kwargs)
-    flattened = not isinstance(env.observation_space, gym.spaces.Box)
-    if flattened:
-        # Dict observations (e.g. gymnasium-robotics goal envs) are stored flat, in gymnasium's key order.
-        env = gym.wrappers.FlattenObservation(env)
-    env, state_recorder = _PhysicsStateRecorder.wrap(env, suite)
+    env, flattened, state_recorder = open_env(env_name, seed, env_kwargs)
     try:
-        if source == "scripted":
-            episodes, params = _collect_scripted(env_name_c, env, n_episodes, n_steps, seed, progress, kw)
-        elif source == "sac":
+        if source == "sac":
             steps = n_steps if n_steps is not None else n_episodes * _episode_steps(env)  # type: ignore[operator]
             episodes, params = _collect_sac(env, steps, seed, progress, kw)
+            physics_meta = _PhysicsStateRecorder.attach_to(state_recorder, episodes)
         else:
-            _no_unknown(kw, "policy")
-            act, name = _load_policy(policy, env, seed, deterministic)
-            episodes = rollout(
-                env, act, n_episodes=n_episodes, n_steps=n_steps, progress=progress, desc=f"policy {env_name_c}"
-            )
-            params = {"policy": name, "deterministic": deterministic}
+            recipe_kw = dict(kw)  # the plan takes its keywords out of kw
+            plan = episode_plan(source, env_name_c, env, n_episodes, n_steps, seed, kw, policy, deterministic)
+            params = plan.params
+            jobs = _n_jobs(n_jobs, plan.n_episodes)
+            parallel = jobs > 1 and plan.n_episodes is not None and plan.rng_state() is not None
+            if parallel and source == "policy" and policy_key is None:
+                parallel = False  # a model object stays in this process
+            collected = None
+            if parallel:
+                recipe = Recipe(env_name, source, plan.n_episodes, seed, env_kwargs, recipe_kw,  # type: ignore[arg-type]
+                                policy, deterministic, torch_threads())  # fmt: skip
+                with _progress_bar(plan.n_episodes, f"{plan.desc} ({jobs} workers)", progress) as bar:
+                    collected = collect_in_workers(recipe, jobs, bar)
+            if collected is not None:
+                episodes, physics_meta = collected
+            else:
+                episodes = rollout(env, plan.policy, n_episodes=plan.n_episodes, n_steps=plan.n_steps,
+                                   begin_episode=plan.begin_episode, progress=progress, desc=plan.desc)  # fmt: skip
+                physics_meta = _PhysicsStateRecorder.attach_to(state_recorder, episodes)
         obs_keys = env.get_wrapper_attr("obs_keys") if env.has_wrapper_attr("obs_keys") else None
         episode_steps = _episode_steps(env)
-        physics_meta = _PhysicsStateRecorder.attach_to(state_recorder, episodes)
     finally:
         env.close()
 

@@ -9,7 +9,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from sb3_pref.envs.make import make_env
+from sb3_pref.envs.make import env_suite, make_env
 from sb3_pref.envs.physics import PhysicsAccess, physics_access
 
 
@@ -176,3 +176,14 @@ def _episode_steps(env: gym.Env) -> int:
     except AttributeError:
         steps = spec_steps
     return int(steps or 1000)
+
+
+def open_env(env_name: str, seed: int, env_kwargs: dict[str, Any]) -> tuple[gym.Env, bool, _PhysicsStateRecorder | None]:
+    """The env a dataset is collected in: seeded, Dict observations flattened (in gymnasium's key order; True when
+    they were), and the physics-state recorder around a MuJoCo env (else None)."""
+    env = make_env(env_name, seed=seed, **env_kwargs)
+    flattened = not isinstance(env.observation_space, gym.spaces.Box)
+    if flattened:  # e.g. gymnasium-robotics goal envs
+        env = gym.wrappers.FlattenObservation(env)
+    env, recorder = _PhysicsStateRecorder.wrap(env, env_suite(env_name))
+    return env, flattened, recorder

@@ -6,6 +6,8 @@ from __future__ import annotations
 import hashlib
 import os
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -92,26 +94,60 @@ class ScriptedMixture:
         self.novice_action = self.rng.uniform(-1.0, 1.0, 4)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        bad = 1.0 - self.quality
-        if self.t % self.chunk == 0:
-            self.in_novice = bool(self.rng.random() < self.novice * bad)
-        self.t += 1
-        if self.in_novice:
-            c = self.correlation
-            self.novice_action = c * self.novice_action + np.sqrt(1 - c * c) * self.rng.normal(0.0, 1.0, 4)
-            action = self.novice_action
+        novice, noise = self._draw()
+        if novice is not None:
+            action = novice
         else:
             seen = np.asarray(obs, dtype=np.float64).copy()
             seen[0:3] += self.offset
             seen[18:21] += self.offset
             action = self.expert.get_action(seen)
+        return np.clip(action + noise, -1.0, 1.0).astype(np.float32)
+
+    def _draw(self) -> tuple[np.ndarray | None, np.ndarray]:
+        """One step's random draws: the novice action (None: the expert acts) and the action noise. They do not
+        depend on the observation, so ``skip_episode`` can draw an episode's worth without an env."""
+        bad = 1.0 - self.quality
+        if self.t % self.chunk == 0:
+            self.in_novice = bool(self.rng.random() < self.novice * bad)
+        self.t += 1
+        novice = None
+        if self.in_novice:
+            c = self.correlation
+            self.novice_action = c * self.novice_action + np.sqrt(1 - c * c) * self.rng.normal(0.0, 1.0, 4)
+            novice = self.novice_action
         sigma = self.noise_min + (self.noise_max - self.noise_min) * bad
-        return np.clip(action + self.rng.normal(0.0, sigma, 4), -1.0, 1.0).astype(np.float32)
+        return novice, self.rng.normal(0.0, sigma, 4)
+
+    def skip_episode(self, quality: float, n_steps: int) -> None:
+        """Draw what an episode of ``n_steps`` steps at ``quality`` draws, without playing it."""
+        self.begin_episode(quality)
+        for _ in range(n_steps):
+            self._draw()
 
 # ---------------------------------------------------------------------------------------------- sources
-def _collect_scripted(
-    env_name: str, env: gym.Env, n_episodes: int | None, n_steps: int | None, seed: int, progress: bool, kw: dict[str, Any]
-) -> tuple[list[dict[str, np.ndarray]], dict[str, Any]]:
+@dataclass
+class EpisodePlan:
+    """The episodes a source plays in a seeded env: ``rollout(env, policy, n_episodes, begin_episode=...)``.
+
+    ``skip(i, n_steps)`` draws what episode ``i`` draws on the policy's side when it lasts ``n_steps``, without an
+    env, and ``rng_state()`` is that side's random state (None: unknown): a worker starting at episode ``k`` skips
+    the first ``k`` (``sb3_pref.data.collect.parallel``).
+    """
+
+    n_episodes: int | None
+    n_steps: int | None
+    policy: Policy
+    params: dict[str, Any]
+    desc: str
+    begin_episode: Callable[[int], None] | None = None
+    skip: Callable[[int, int], None] | None = None
+    rng_state: Callable[[], Any] = lambda: None
+
+
+def scripted_plan(
+    env_name: str, env: gym.Env, n_episodes: int | None, n_steps: int | None, seed: int, kw: dict[str, Any]
+) -> EpisodePlan:
     if env_suite(env_name) != "metaworld":
         raise DataError(
             f"source 'scripted' needs a MetaWorld task (scripted experts); {env_name!r} is not one; "
@@ -127,20 +163,44 @@ def _collect_scripted(
     mixture = ScriptedMixture(canonical_name(env_name), rng, **mix_kw)
     n_eps = n_episodes if n_episodes is not None else -(-n_steps // _episode_steps(env))  # type: ignore[operator]
     quality = quality_schedule(n_eps, rng, **sched)
-    episodes = rollout(
-        env,
-        mixture,
-        n_episodes=n_eps,
-        begin_episode=lambda i: mixture.begin_episode(quality[i]),
-        progress=progress,
-        desc=f"scripted {env_name}",
-    )
     params = {
         "schedule": sched,
         "mixture": {k: getattr(mixture, k) for k in mix_keys},
         "quality": [round(float(q), 4) for q in quality],
     }
-    return episodes, params
+    return EpisodePlan(
+        n_eps, None, mixture, params, f"scripted {env_name}",
+        begin_episode=lambda i: mixture.begin_episode(quality[i]),
+        skip=lambda i, n: mixture.skip_episode(quality[i], n),
+        rng_state=lambda: rng.bit_generator.state,
+    )  # fmt: skip
+
+
+def policy_plan(
+    env_name: str, env: gym.Env, n_episodes: int | None, n_steps: int | None, seed: int, policy: Any,
+    deterministic: bool, kw: dict[str, Any],
+) -> EpisodePlan:  # fmt: skip
+    _no_unknown(kw, "policy")
+    act, name, rng_state = _load_policy(policy, env, seed, deterministic)
+    blank = np.zeros(env.observation_space.shape, dtype=env.observation_space.dtype)
+
+    def skip(i: int, n: int) -> None:  # the policy's draws do not depend on the observation
+        for _ in range(n):
+            act(blank)
+
+    params = {"policy": name, "deterministic": deterministic}
+    return EpisodePlan(n_episodes, n_steps, act, params, f"policy {env_name}", skip=skip, rng_state=rng_state)
+
+
+def episode_plan(
+    source: str, env_name: str, env: gym.Env, n_episodes: int | None, n_steps: int | None, seed: int, kw: dict[str, Any],
+    policy: Any = None, deterministic: bool = False,
+) -> EpisodePlan:  # fmt: skip
+    """The plan of source ``scripted`` or ``policy`` (``kw``: the source's keywords, taken out of it)."""
+    if source == "scripted":
+        return scripted_plan(env_name, env, n_episodes, n_steps, seed, kw)
+    return policy_plan(env_name, env, n_episodes, n_steps, seed, policy, deterministic, kw)
+
 
 def _collect_sac(
     env: gym.Env, n_steps: int, seed: int, progress: bool, kw: dict[str, Any]
@@ -259,28 +319,37 @@ def _sac_progress_callback(bar: Any, recorder: _Recorder) -> Any:
 
     return SACProgress()
 
-def _load_policy(policy: Any, env: gym.Env, seed: int, deterministic: bool) -> tuple[Policy, str]:
+def _load_policy(policy: Any, env: gym.Env, seed: int, deterministic: bool) -> tuple[Policy, str, Callable[[], Any]]:
+    """The policy as a function of the observation, its name, and its random state (a function; None: unknown)."""
     if policy is None or (isinstance(policy, str) and policy == "random"):
         space = env.action_space
         space.seed(seed)
-        return (lambda obs: space.sample()), "random"
+        return (lambda obs: space.sample()), "random", lambda: space.np_random.bit_generator.state
     if isinstance(policy, (str, os.PathLike)):
         model, name = _load_sb3_model(Path(policy)), Path(policy).stem
     elif hasattr(policy, "predict"):
         model, name = policy, type(policy).__name__
     elif callable(policy):
-        return policy, getattr(policy, "__name__", type(policy).__name__)
+        return policy, getattr(policy, "__name__", type(policy).__name__), lambda: None
     else:
         raise DataError(
             f"policy must be 'random', a path to an SB3 .zip, a model or a callable; got {policy!r}", field="policy"
         )
-    if hasattr(model, "set_random_seed"):
-        model.set_random_seed(seed)
-
     def act(obs: np.ndarray) -> np.ndarray:
         return model.predict(obs, deterministic=deterministic)[0]
 
-    return act, name
+    if not hasattr(model, "set_random_seed"):
+        return act, name, lambda: None
+    model.set_random_seed(seed)
+
+    def rng_state() -> Any:  # what SB3's set_random_seed seeds: torch's, numpy's and the action space's streams
+        import torch
+
+        space = model.action_space.np_random.bit_generator.state if model.action_space is not None else None
+        return torch.get_rng_state().numpy().tobytes(), np.random.get_state(), space
+
+    return act, name, rng_state
+
 
 def _load_sb3_model(path: Path) -> Any:
     """Load an SB3 zip with the algorithm class its policy class belongs to, else try the common ones."""
