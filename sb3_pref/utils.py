@@ -1,4 +1,4 @@
-"""Small helpers shared by every stage: atomic writes, input checks, cache paths."""
+"""Small helpers shared by every stage: atomic writes, input checks, cache paths, the stage estimate line."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import contextlib
 import os
 import pickle
 import tempfile
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from types import FunctionType
@@ -67,6 +68,45 @@ def to_json(value: object) -> object:
     if isinstance(value, os.PathLike):
         return os.fspath(value)
     return repr(value)
+
+
+def duration(seconds: float) -> str:
+    """``12 s``, ``3.4 min``, ``2.1 h``."""
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    return f"{seconds / 60:.1f} min" if seconds < 5400 else f"{seconds / 3600:.1f} h"
+
+
+class StageEstimate:
+    """The one line a long stage prints at its start: what it is and how long it should take, from the rate of its
+    first ``units`` (``tick``; the line comes once ``min_seconds`` have passed, or at the end). ``verbose=False``:
+    nothing.
+
+    ``[sb3-pref] iql: 50000 gradient steps, about 4.2 min (198 steps/s over the first 204)``
+    """
+
+    def __init__(self, name: str, what: str, total: int, unit: str, verbose: object = True, min_seconds: float = 2.0):
+        self.name, self.what, self.total, self.unit = name, what, int(total), unit
+        self.enabled = bool(verbose) and self.total > 0
+        self.min_seconds = min_seconds
+        self.done = 0
+        self.start = time.perf_counter()
+
+    def tick(self, n: int = 1) -> None:
+        if not self.enabled:
+            return
+        self.done += n
+        elapsed = time.perf_counter() - self.start
+        if elapsed >= self.min_seconds or self.done >= self.total:
+            rate = self.done / max(elapsed, 1e-9)
+            total = elapsed + (self.total - self.done) / rate
+            self.say(f"about {duration(total)} ({rate:.3g} {self.unit}/s over the first {self.done})")
+
+    def say(self, estimate: str) -> None:
+        """Print the line with this estimate now (once)."""
+        if self.enabled:
+            self.enabled = False
+            print(f"[sb3-pref] {self.name}: {self.what}, {estimate}", flush=True)
 
 
 def data_root() -> Path:

@@ -417,3 +417,13 @@ def test_parallel_collection_falls_back_to_one_process_when_the_blocks_do_not_jo
     with pytest.raises(DataError, match=r"field 'n_jobs': must be a positive integer or None, got 0"):
         collect_dataset("CartPole-v1", out=tmp_path / "x.npz", n_jobs=0, **kw)
     assert not (tmp_path / "x.npz").exists()
+
+
+def test_collection_says_how_long_it_will_take(tmp_path, capsys):
+    kw = {"source": "policy", "policy": "random", "n_episodes": 3, "seed": 0, "progress": False}
+    collect_dataset("Pendulum-v1", out=tmp_path / "a.npz", n_jobs=1, verbose=True, **kw)
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("[sb3-pref] collect:")]
+    assert len(lines) == 1 and lines[0].startswith("[sb3-pref] collect: policy Pendulum-v1, 3 episodes, about ")
+    assert lines[0].endswith(" episodes/s over the first 3)")
+    collect_dataset("Pendulum-v1", out=tmp_path / "b.npz", n_jobs=1, verbose=False, **kw)
+    assert "[sb3-pref]" not in capsys.readouterr().out

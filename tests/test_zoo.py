@@ -1082,3 +1082,17 @@ def test_an_overlapped_run_killed_and_resumed_ends_as_the_synchronous_run(env_di
     pd.testing.assert_frame_equal(rows[0], rows[1])
     sa, sb = (json.loads((run / "summary.json").read_text()) for run in (whole, killed))
     assert (sb["success_rate"], sb["mean_return"]) == (sa["success_rate"], sa["mean_return"])
+
+
+def test_long_stages_say_how_long_they_will_take(env_dirs, tmp_path, capsys):
+    """One line per long stage: the training's from its first steps, the final evaluation's from the last one;
+    none with --verbose 0."""
+    _, dataset = env_dirs
+    argv = [*tiny_args(dataset, tmp_path / "loud"), "--verbose", "1"]
+    assert train_cmd.main(argv) == 0
+    out = capsys.readouterr().out
+    lines = [line for line in out.splitlines() if line.startswith("[sb3-pref] iql: 30 gradient steps, about ")]
+    assert len(lines) == 1 and lines[0].endswith(" steps/s over the first 30)"), out  # 30 steps take under 2 s
+    assert len([line for line in out.splitlines() if line.startswith("[sb3-pref] evaluate: 2 episodes, about ")]) == 1
+    assert train_cmd.main(tiny_args(dataset, tmp_path / "quiet")) == 0
+    assert "[sb3-pref]" not in capsys.readouterr().out

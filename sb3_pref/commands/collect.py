@@ -36,6 +36,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="DMControl observation key order (default dm_control, as dmc2gym and LiRE's files)",
     )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    parser.add_argument(
+        "--n-jobs", type=int, default=None, metavar="N",
+        help="worker processes playing the scripted/policy episodes (same bytes as 1; default: the cores available, "
+        "one per 10 episodes at most)",
+    )  # fmt: skip
     lire = parser.add_argument_group("SAC replay buffers as LiRE's (--source sac)")
     lire.add_argument(
         "--until-success", type=float, default=None, metavar="F",
@@ -112,6 +117,7 @@ def run(args: argparse.Namespace) -> int:
         policy=policy,
         deterministic=args.deterministic,
         env_kwargs=env_kwargs,
+        n_jobs=args.n_jobs,
         **sac,
     )
     return 0

@@ -5,6 +5,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import sys
+import time
 import traceback
 import warnings
 from typing import Any
@@ -169,6 +170,7 @@ class Evaluator:
         self._slots: list[tuple[int, int]] = []  # worker slots: (worker, index in the worker)
         self._payload: bytes | None = None  # the pickled recipe
         self._in_flight: PendingEvaluation | None = None  # submitted, not yet collected
+        self.seconds_per_episode: float | None = None  # of the last evaluation (in the workers: until it was seen done)
         self._closed = False
 
     # ------------------------------------------------------------------ slots
@@ -272,10 +274,13 @@ class Evaluator:
             torch.set_num_threads(self.torch_threads)  # type: ignore[union-attr]
         try:
             bar = _progress_bar(n_episodes, progress)
+            start = time.perf_counter()
             try:
-                return self._evaluate(model, n_episodes, deterministic, seeds, n_slots, bar)
+                out = self._evaluate(model, n_episodes, deterministic, seeds, n_slots, bar)
             finally:
                 bar.close()
+            self.seconds_per_episode = (time.perf_counter() - start) / n_episodes
+            return out
         finally:
             if threads is not None and threads != self.torch_threads:
                 torch.set_num_threads(threads)  # type: ignore[union-attr]
@@ -415,9 +420,15 @@ class PendingEvaluation:
         self.blocks = blocks  # worker w plays the episodes blocks[w]
         self._done = False
         self._result: dict[str, Any] | None = None
+        self._start = time.perf_counter()
+        self._seen_ready: float | None = None
 
     def ready(self) -> bool:
-        return self._done or all(w.ready() for w, _ in zip(self.evaluator._workers, self.blocks, strict=False))
+        if self._done or self._seen_ready is not None:
+            return True
+        if all(w.ready() for w, _ in zip(self.evaluator._workers, self.blocks, strict=False)):
+            self._seen_ready = time.perf_counter()
+        return self._seen_ready is not None
 
     def result(self, progress: bool = False, rebuild: bool = True) -> dict[str, Any] | None:
         """The scores (waiting for the workers if need be). If a worker could not rebuild the model from its
@@ -431,6 +442,8 @@ class PendingEvaluation:
                 bar.close()
                 self._done = True
                 self.evaluator._in_flight = None
+            end = self._seen_ready if self._seen_ready is not None else time.perf_counter()
+            self.evaluator.seconds_per_episode = (end - self._start) / len(self.seeds)
             if self._result is None and rebuild:
                 warnings.warn("an evaluation worker could not rebuild the model: this process predicts, the "
                               "workers step the envs in lockstep", stacklevel=2)  # fmt: skip

@@ -31,14 +31,14 @@ from typing import Any
 
 import numpy as np
 import torch
-from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
 from stable_baselines3.common.logger import Logger, make_output_format
 
 from sb3_pref.envs.make import EnvRecipe, make_env
 from sb3_pref.evaluation import BatchedEvalCallback, Evaluator
 from sb3_pref.pipeline import Pipeline, StageResult, detect_feedback_format, wrap_env
 from sb3_pref.pipeline.config import ConfigError, parameters
-from sb3_pref.utils import DataError, data_root
+from sb3_pref.utils import DataError, StageEstimate, data_root, duration
 from sb3_pref.zoo.config import RunConfig
 from sb3_pref.zoo.hyperparams import (
     _suite,
@@ -295,7 +295,9 @@ class Experiment:
         args, algo_cfg, point = self.args, self.config.algo, self.point
         n_timesteps = algo_cfg.n_timesteps
         done = 0 if point is None else point.step
-        self.log(f"{args.algo}: {n_timesteps - done} gradient steps ...")
+        estimate = StageEstimate(args.algo, f"{n_timesteps - done} gradient steps", n_timesteps - done, "steps",
+                                 args.verbose)  # fmt: skip
+        callback = CallbackList([_EstimateCallback(estimate), *([callback] if callback is not None else [])])
         t0 = time.perf_counter()
         if point is None:
             torch.manual_seed(self.config.pipeline.seed)
@@ -313,7 +315,9 @@ class Experiment:
         pc, eval_cfg = config.pipeline, config.eval
         model.save(self.run_dir / f"{args.env}.zip")
         n_final = eval_cfg.n_final
-        self.log(f"evaluate: {n_final} episodes ...")
+        per_episode = evaluator.seconds_per_episode  # of the last in-training evaluation
+        estimate = "" if per_episode is None else f", about {duration(per_episode * n_final)} (as the last evaluation)"
+        self.log(f"evaluate: {n_final} episodes{estimate} ...")
         t0 = time.perf_counter()
         scores = evaluator.evaluate(model, n_episodes=n_final, seed=pc.seed + FINAL_SEED_OFFSET)
         success = scores.get("success_rate", float("nan"))
@@ -437,6 +441,19 @@ def _restore_losses(model: Any, point: ResumePoint, logged_at_point: bool) -> No
     else:
         sums.copy_(torch.tensor(point.loss_sums, dtype=sums.dtype))
         model._loss_count = point.loss_count
+
+
+class _EstimateCallback(BaseCallback):
+    """Ticks the training's ``StageEstimate`` once per gradient step until it has printed its line."""
+
+    def __init__(self, estimate: StageEstimate) -> None:
+        super().__init__(verbose=0)
+        self.estimate = estimate
+
+    def _on_step(self) -> bool:
+        if self.estimate.enabled:
+            self.estimate.tick()
+        return True
 
 
 def _model_diagnostics(result: Any) -> dict[str, Any]:

@@ -48,7 +48,7 @@ from sb3_pref.data.collect.sources import (
 )
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.envs.make import canonical_name, env_suite
-from sb3_pref.utils import DataError
+from sb3_pref.utils import DataError, StageEstimate
 
 __all__ = [
     "DEFAULT_EPISODES", "DEFAULT_SAC_STEPS", "EPISODES_PER_JOB", "PROGRESS_INTERVAL_S", "SCRIPTED_POWER", "SOURCE_KEYWORDS", "SOURCES",
@@ -223,16 +223,22 @@ def collect_dataset(
             if parallel and source == "policy" and policy_key is None:
                 parallel = False  # a model object stays in this process
             collected = None
+            size = f"{plan.n_episodes} episodes" if plan.n_episodes is not None else f"{plan.n_steps} steps"
             if parallel:
                 recipe = Recipe(env_name, source, plan.n_episodes, seed, env_kwargs, recipe_kw,  # type: ignore[arg-type]
                                 policy, deterministic, torch_threads())  # fmt: skip
+                estimate = StageEstimate("collect", f"{plan.desc}, {size} in {jobs} workers", plan.n_episodes,
+                                         "episodes", verbose)  # fmt: skip
                 with _progress_bar(plan.n_episodes, f"{plan.desc} ({jobs} workers)", progress) as bar:
-                    collected = collect_in_workers(recipe, jobs, bar)
+                    collected = collect_in_workers(recipe, jobs, bar, estimate)
             if collected is not None:
                 episodes, physics_meta = collected
             else:
+                total = plan.n_episodes or -(-plan.n_steps // _episode_steps(env))  # type: ignore[operator]
+                estimate = StageEstimate("collect", f"{plan.desc}, {size}", total, "episodes", verbose)
                 episodes = rollout(env, plan.policy, n_episodes=plan.n_episodes, n_steps=plan.n_steps,
-                                   begin_episode=plan.begin_episode, progress=progress, desc=plan.desc)  # fmt: skip
+                                   begin_episode=plan.begin_episode, progress=progress, desc=plan.desc,
+                                   on_episode=estimate.tick)  # fmt: skip
                 physics_meta = _PhysicsStateRecorder.attach_to(state_recorder, episodes)
         obs_keys = env.get_wrapper_attr("obs_keys") if env.has_wrapper_attr("obs_keys") else None
         episode_steps = _episode_steps(env)

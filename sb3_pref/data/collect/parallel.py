@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import multiprocessing as mp
 import pickle
+import queue
 import sys
 import warnings
 from concurrent.futures import ProcessPoolExecutor
@@ -27,6 +28,7 @@ import numpy as np
 
 from sb3_pref.data.collect.rollouts import _episode_steps, _PhysicsStateRecorder, open_env, rollout
 from sb3_pref.data.collect.sources import EpisodePlan, episode_plan
+from sb3_pref.utils import StageEstimate
 
 
 @dataclass(frozen=True)
@@ -61,6 +63,14 @@ def random_state(plan: EpisodePlan, env: gym.Env) -> str | None:
     return hashlib.sha256(pickle.dumps(states)).hexdigest()
 
 
+_done: Any = None  # in a worker: the queue it reports each finished episode to
+
+
+def _init_worker(done: Any) -> None:
+    global _done
+    _done = done
+
+
 def _play_block(recipe: Recipe, first: int, last: int) -> tuple[list[dict[str, np.ndarray]], dict[str, Any], str, str]:
     """Episodes ``first`` to ``last - 1``: (episodes, physics metadata, random state at the start, at the end)."""
     if recipe.torch_threads is not None:
@@ -78,7 +88,8 @@ def _play_block(recipe: Recipe, first: int, last: int) -> tuple[list[dict[str, n
         start = random_state(plan, env)
         offset = plan.begin_episode
         begin = None if offset is None else (lambda i: offset(first + i))
-        episodes = rollout(env, plan.policy, n_episodes=last - first, begin_episode=begin)
+        episodes = rollout(env, plan.policy, n_episodes=last - first, begin_episode=begin,
+                           on_episode=lambda: _done.put(1))  # fmt: skip
         end = random_state(plan, env)
         meta = _PhysicsStateRecorder.attach_to(recorder, episodes)
     finally:
@@ -86,17 +97,26 @@ def _play_block(recipe: Recipe, first: int, last: int) -> tuple[list[dict[str, n
     return episodes, meta, start, end  # type: ignore[return-value]
 
 
-def collect_in_workers(recipe: Recipe, n_jobs: int, bar: Any) -> tuple[list[dict[str, np.ndarray]], dict[str, Any]] | None:
+def collect_in_workers(
+    recipe: Recipe, n_jobs: int, bar: Any, estimate: StageEstimate | None = None
+) -> tuple[list[dict[str, np.ndarray]], dict[str, Any]] | None:
     """The episodes (and physics metadata) of ``recipe`` played by ``n_jobs`` spawned workers, or None if the
-    blocks do not join up (see the module's docstring)."""
+    blocks do not join up (see the module's docstring). ``bar`` and ``estimate`` move with each finished episode."""
     bounds = np.linspace(0, recipe.n_episodes, n_jobs + 1).round().astype(int)
     blocks = [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
-    with ProcessPoolExecutor(len(blocks), mp_context=mp.get_context("spawn")) as pool:
+    ctx = mp.get_context("spawn")
+    done = ctx.Queue()
+    with ProcessPoolExecutor(len(blocks), mp_context=ctx, initializer=_init_worker, initargs=(done,)) as pool:
         futures = [pool.submit(_play_block, recipe, a, b) for a, b in blocks]
-        parts = []
-        for future, (a, b) in zip(futures, blocks, strict=True):
-            parts.append(future.result())
-            bar.update(b - a)
+        while not all(f.done() for f in futures):
+            try:
+                done.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            bar.update(1)
+            if estimate is not None:
+                estimate.tick()
+        parts = [f.result() for f in futures]
     if any(part[3] is None for part in parts) or any(
         before[3] != after[2] for before, after in zip(parts[:-1], parts[1:], strict=True)
     ):

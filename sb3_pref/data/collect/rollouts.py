@@ -39,10 +39,12 @@ def rollout(
     begin_episode: Callable[[int], None] | None = None,
     progress: bool = False,
     desc: str = "collect",
+    on_episode: Callable[[], None] | None = None,
 ) -> list[dict[str, np.ndarray]]:
     """Roll out ``policy`` for ``n_episodes`` whole episodes (or until ``n_steps`` transitions, in whole episodes).
 
-    ``env`` must already be seeded (``make_env(name, seed=...)``); ``begin_episode(i)`` is called before episode ``i``.
+    ``env`` must already be seeded (``make_env(name, seed=...)``); ``begin_episode(i)`` is called before episode ``i``,
+    ``on_episode()`` after each one (a ``StageEstimate``'s tick, a worker's progress message).
     """
     if (n_episodes is None) == (n_steps is None):
         raise ValueError("give exactly one of n_episodes and n_steps")
@@ -79,6 +81,8 @@ def rollout(
             # the postfix is drawn by the update (a refresh of its own would ignore the bar's interval)
             bar.set_postfix(steps=total, success=f"{n_success / len(episodes):.2f}", refresh=False)
             bar.update(1)
+            if on_episode is not None:
+                on_episode()
     finally:
         bar.close()
     return episodes
