@@ -79,28 +79,36 @@ def duration(seconds: float) -> str:
 
 class StageEstimate:
     """The one line a long stage prints at its start: what it is and how long it should take, from the rate of its
-    first ``units`` (``tick``; the line comes once ``min_seconds`` have passed, or at the end). ``verbose=False``:
-    nothing.
+    first units (``tick``; the line comes once ``min_seconds`` have passed, or at the end). The first ``warmup``
+    units are not timed (worker processes starting up). ``verbose=False``: nothing.
 
-    ``[sb3-pref] iql: 50000 gradient steps, about 4.2 min (198 steps/s over the first 204)``
+    ``[sb3-pref] iql: 50000 gradient steps, about 4.2 min (198 steps/s over 204 steps)``
     """
 
-    def __init__(self, name: str, what: str, total: int, unit: str, verbose: object = True, min_seconds: float = 2.0):
+    def __init__(
+        self, name: str, what: str, total: int, unit: str, verbose: object = True, min_seconds: float = 2.0,
+        warmup: int = 0,
+    ) -> None:  # fmt: skip
         self.name, self.what, self.total, self.unit = name, what, int(total), unit
         self.enabled = bool(verbose) and self.total > 0
         self.min_seconds = min_seconds
+        self.warmup = warmup if warmup < self.total else 0  # something must be left to time
         self.done = 0
-        self.start = time.perf_counter()
+        self.start = self.clock = time.perf_counter()
 
     def tick(self, n: int = 1) -> None:
         if not self.enabled:
             return
         self.done += n
-        elapsed = time.perf_counter() - self.start
-        if elapsed >= self.min_seconds or self.done >= self.total:
-            rate = self.done / max(elapsed, 1e-9)
-            total = elapsed + (self.total - self.done) / rate
-            self.say(f"about {duration(total)} ({rate:.3g} {self.unit}/s over the first {self.done})")
+        now = time.perf_counter()
+        if self.done <= self.warmup:
+            self.clock = now  # the timed units start after the warm-up
+            return
+        timed = self.done - self.warmup
+        if now - self.clock >= self.min_seconds or self.done >= self.total:
+            rate = timed / max(now - self.clock, 1e-9)
+            total = now - self.start + (self.total - self.done) / rate
+            self.say(f"about {duration(total)} ({rate:.3g} {self.unit}/s over {timed} {self.unit})")
 
     def say(self, estimate: str) -> None:
         """Print the line with this estimate now (once)."""

@@ -424,6 +424,6 @@ def test_collection_says_how_long_it_will_take(tmp_path, capsys):
     collect_dataset("Pendulum-v1", out=tmp_path / "a.npz", n_jobs=1, verbose=True, **kw)
     lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("[sb3-pref] collect:")]
     assert len(lines) == 1 and lines[0].startswith("[sb3-pref] collect: policy Pendulum-v1, 3 episodes, about ")
-    assert lines[0].endswith(" episodes/s over the first 3)")
+    assert lines[0].endswith(" episodes/s over 3 episodes)")
     collect_dataset("Pendulum-v1", out=tmp_path / "b.npz", n_jobs=1, verbose=False, **kw)
     assert "[sb3-pref]" not in capsys.readouterr().out

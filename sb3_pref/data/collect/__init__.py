@@ -228,7 +228,7 @@ def collect_dataset(
                 recipe = Recipe(env_name, source, plan.n_episodes, seed, env_kwargs, recipe_kw,  # type: ignore[arg-type]
                                 policy, deterministic, torch_threads())  # fmt: skip
                 estimate = StageEstimate("collect", f"{plan.desc}, {size} in {jobs} workers", plan.n_episodes,
-                                         "episodes", verbose)  # fmt: skip
+                                         "episodes", verbose, warmup=jobs)  # fmt: skip
                 with _progress_bar(plan.n_episodes, f"{plan.desc} ({jobs} workers)", progress) as bar:
                     collected = collect_in_workers(recipe, jobs, bar, estimate)
             if collected is not None:
