@@ -20,6 +20,7 @@ import queue
 import sys
 import warnings
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any
 
@@ -106,17 +107,22 @@ def collect_in_workers(
     blocks = [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
     ctx = mp.get_context("spawn")
     done = ctx.Queue()
-    with ProcessPoolExecutor(len(blocks), mp_context=ctx, initializer=_init_worker, initargs=(done,)) as pool:
-        futures = [pool.submit(_play_block, recipe, a, b) for a, b in blocks]
-        while not all(f.done() for f in futures):
-            try:
-                done.get(timeout=0.2)
-            except queue.Empty:
-                continue
-            bar.update(1)
-            if estimate is not None:
-                estimate.tick()
-        parts = [f.result() for f in futures]
+    try:
+        with ProcessPoolExecutor(len(blocks), mp_context=ctx, initializer=_init_worker, initargs=(done,)) as pool:
+            futures = [pool.submit(_play_block, recipe, a, b) for a, b in blocks]
+            while not all(f.done() for f in futures):
+                try:
+                    done.get(timeout=0.2)
+                except queue.Empty:
+                    continue
+                bar.update(1)
+                if estimate is not None:
+                    estimate.tick()
+            parts = [f.result() for f in futures]
+    except BrokenProcessPool:
+        warnings.warn("a collection worker died (with the 'spawn' start method a script must guard its code with "
+                      "`if __name__ == '__main__':`): collecting in one process", stacklevel=3)  # fmt: skip
+        return None
     if any(part[3] is None for part in parts) or any(
         before[3] != after[2] for before, after in zip(parts[:-1], parts[1:], strict=True)
     ):
