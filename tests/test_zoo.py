@@ -1029,6 +1029,23 @@ def test_benchmark_worker_lines_are_single_writes(monkeypatch):
     assert writes == ["[benchmark] a\n", "[benchmark] b\n"]
 
 
+def _killed_at_40(train):
+    def killed_train(self, *args, **kwargs):
+        if self.num_timesteps == 40:
+            raise _Killed("killed at step 40")
+        return train(self, *args, **kwargs)
+
+    return killed_train
+
+
+def _recorded(method, out: list):
+    def recorded(self):
+        out.append(method(self))
+        return out[-1]
+
+    return recorded
+
+
 def test_an_overlapped_run_killed_and_resumed_ends_as_the_synchronous_run(env_dirs, tmp_path, monkeypatch):
     """Evaluations beside the training (two workers), killed after its evaluation at 30 and resumed, end with the
     weights, evaluations.npz bytes and eval rows of a run that evaluated synchronously and was never stopped; the
@@ -1049,21 +1066,13 @@ def test_an_overlapped_run_killed_and_resumed_ends_as_the_synchronous_run(env_di
         if name == "whole":
             assert train_cmd.run(args) == 0
             continue
+        submitted = []
         with monkeypatch.context() as mp:
-            train = IQL.train
-
-            def killed_train(self, *a, **kw):
-                if self.num_timesteps == 40:
-                    raise _Killed("killed at step 40")
-                return train(self, *a, **kw)
-
-            mp.setattr(IQL, "train", killed_train)
-            submitted = []
-            submit = BatchedEvalCallback._submit
-            mp.setattr(BatchedEvalCallback, "_submit", lambda cb: submitted.append(submit(cb)) or submitted[-1])
+            mp.setattr(IQL, "train", _killed_at_40(IQL.train))
+            mp.setattr(BatchedEvalCallback, "_submit", _recorded(BatchedEvalCallback._submit, submitted))
             with pytest.raises(_Killed):
                 train_cmd.run(args)
-            assert submitted == [True, True]  # the evaluations at 15 and 30 ran beside the training
+        assert submitted == [True, True]  # the evaluations at 15 and 30 ran beside the training
     whole, killed = runs["whole"], runs["killed"]
     point = json.loads((killed / "resume.json").read_text())
     assert point["step"] in (15, 30)  # 30's is written once its evaluation is recorded

@@ -5,8 +5,9 @@
 #
 # Runs the same small box-close run REPS times (default 2) in each of three ways, interleaved: no in-training
 # evaluation (the training alone), eval.overlap:false and eval.overlap:true (two evaluation workers), and prints the
-# training phase's seconds ("iql: done in"), the command's wall clock, their ratio to the training alone, and the
-# load average before each run. The first run collects the dataset and fills the stage cache ($SB3_PREF_DATA).
+# training phase's seconds ("iql: done in"), the seconds the evaluations held it (at evaluation steps and waiting
+# for the last result), the command's wall clock, its ratio to the training alone, and the load average before
+# each run. The first run collects the dataset and fills the stage cache ($SB3_PREF_DATA).
 set -euo pipefail
 reps="${1:-2}"; shift || true
 [[ "${1:-}" == "--" ]] && shift
@@ -17,7 +18,7 @@ params=(data.n_episodes:20 feedback.segment_length:25 score.n_epochs:1 reward.n_
         augmentation.n_candidates:200 final_eval_episodes:4 log_interval:250)
 echo "$(lscpu | grep 'Model name' | sed 's/  */ /g'), $(python -c 'import os; print(len(os.sched_getaffinity(0)))') cores"
 python zoo/train.py "${base[@]}" "$@" -params "${params[@]}" eval.eval_freq:-1 > "$out/warm.log" 2>&1  # the cache
-printf "%-8s %4s %10s %10s %12s %s\n" mode rep train_s wall_s wall/train0 load
+printf "%-8s %4s %10s %8s %10s %12s %s\n" mode rep train_s held_s wall_s wall/train0 load
 declare -A train0
 for rep in $(seq "$reps"); do
   for mode in none sync overlap; do
@@ -31,9 +32,10 @@ for rep in $(seq "$reps"); do
     python zoo/train.py "${base[@]}" "$@" -params "${params[@]}" "${extra[@]}" > "$out/$mode-$rep.log" 2>&1
     wall=$(python -c "import time; print(f'{time.time() - $start:.1f}')")
     train=$(grep -oE '^\[sb3-pref\] iql: done in [0-9.]+' "$out/$mode-$rep.log" | grep -oE '[0-9.]+$')
+    held=$(grep -oE 'evaluations held it [0-9.]+' "$out/$mode-$rep.log" | grep -oE '[0-9.]+$' || echo 0)
     [[ "$mode" == none ]] && train0[$rep]="$train"
     ratio=$(python -c "print(f'{$wall / ${train0[$rep]}:.3f}')")
-    printf "%-8s %4s %10s %10s %12s %s\n" "$mode" "$rep" "$train" "$wall" "$ratio" "$load"
+    printf "%-8s %4s %10s %8s %10s %12s %s\n" "$mode" "$rep" "$train" "$held" "$wall" "$ratio" "$load"
   done
 done
 echo "logs: $out"

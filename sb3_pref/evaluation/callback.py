@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import os
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -74,6 +75,7 @@ class BatchedEvalCallback(BaseCallback):
         self.after_eval = after_eval
         self.overlap = bool(overlap) and after_eval is None
         self.in_flight: _InFlight | None = None
+        self.wait_seconds = 0.0  # the training's time at evaluation steps (and waiting for the last result)
         self.stopped = False
         self.best_model_save_path = None if best_model_save_path is None else os.fspath(best_model_save_path)
         _check_count("n_eval_episodes", n_eval_episodes)
@@ -100,10 +102,14 @@ class BatchedEvalCallback(BaseCallback):
         if self.in_flight is not None and self.in_flight.pending.ready():
             self._collect()
         if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
-            self._collect()  # at the latest here: one evaluation in flight at a time
-            if self.overlap and self._submit():
-                return True
-            scores = self.evaluate_now()
+            start = time.perf_counter()
+            try:
+                self._collect()  # at the latest here: one evaluation in flight at a time
+                if self.overlap and self._submit():
+                    return True
+                scores = self.evaluate_now()
+            finally:
+                self.wait_seconds += time.perf_counter() - start
             if self.after_eval is not None and self.after_eval(self.num_timesteps, scores) is False:
                 self.stopped = True
                 return False
@@ -192,6 +198,8 @@ class BatchedEvalCallback(BaseCallback):
                         tmp.write_bytes(model_zip)
 
     def _on_training_end(self) -> None:
+        start = time.perf_counter()
         self._collect()
+        self.wait_seconds += time.perf_counter() - start
         if self.owns_evaluator:
             self.evaluator.close()

@@ -307,7 +307,8 @@ class Experiment:
         if eval_callback is not None and eval_callback.stopped:
             self.log(f"{args.algo}: stopped after {model.num_timesteps} steps (the search pruned this trial)")
         self.pipeline.record(StageResult(args.algo, model, time.perf_counter() - t0))
-        self.log(f"{args.algo}: done in {time.perf_counter() - t0:.1f} s")
+        held = "" if eval_callback is None else f" (evaluations held it {eval_callback.wait_seconds:.1f} s)"
+        self.log(f"{args.algo}: done in {time.perf_counter() - t0:.1f} s{held}")
 
     def save(self, model: Any, evaluator: Evaluator) -> dict[str, Any]:
         """The model zip, then the final evaluation; returns the summary."""

@@ -19,7 +19,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 
 import sb3_pref
@@ -51,9 +50,9 @@ from sb3_pref.envs.make import canonical_name, env_suite
 from sb3_pref.utils import DataError, StageEstimate
 
 __all__ = [
-    "DEFAULT_EPISODES", "DEFAULT_SAC_STEPS", "EPISODES_PER_JOB", "PROGRESS_INTERVAL_S", "SCRIPTED_POWER", "SOURCE_KEYWORDS", "SOURCES",
-    "Policy", "ScriptedMixture", "card_path", "collect_dataset", "dataset_card", "dataset_path", "format_card",
-    "quality_schedule", "rollout", "write_card",
+    "DEFAULT_EPISODES", "DEFAULT_SAC_STEPS", "EPISODES_PER_JOB", "PROGRESS_INTERVAL_S", "SCRIPTED_POWER",
+    "SOURCE_KEYWORDS", "SOURCES", "Policy", "ScriptedMixture", "card_path", "collect_dataset", "dataset_card",
+    "dataset_path", "format_card", "quality_schedule", "rollout", "write_card",
 ]  # fmt: skip
 
 

@@ -14,6 +14,7 @@ before the time limit, an env that draws while it steps) the episodes are collec
 from __future__ import annotations
 
 import hashlib
+import itertools
 import multiprocessing as mp
 import pickle
 import queue
@@ -104,7 +105,7 @@ def collect_in_workers(
     """The episodes (and physics metadata) of ``recipe`` played by ``n_jobs`` spawned workers, or None if the
     blocks do not join up (see the module's docstring). ``bar`` and ``estimate`` move with each finished episode."""
     bounds = np.linspace(0, recipe.n_episodes, n_jobs + 1).round().astype(int)
-    blocks = [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
+    blocks = [(int(a), int(b)) for a, b in itertools.pairwise(bounds) if b > a]
     ctx = mp.get_context("spawn")
     done = ctx.Queue()
     try:
@@ -124,7 +125,7 @@ def collect_in_workers(
                       "`if __name__ == '__main__':`): collecting in one process", stacklevel=3)  # fmt: skip
         return None
     if any(part[3] is None for part in parts) or any(
-        before[3] != after[2] for before, after in zip(parts[:-1], parts[1:], strict=True)
+        before[3] != after[2] for before, after in itertools.pairwise(parts)
     ):
         warnings.warn("the workers' episode blocks do not join up (an episode ended before the time limit, or the env "
                       "draws random numbers while it steps): collecting in one process", stacklevel=3)  # fmt: skip

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,7 +14,7 @@ import gymnasium as gym
 import numpy as np
 
 from sb3_pref.algos.sac import SAC as FusedSAC
-from sb3_pref.data.collect.rollouts import Policy, _episode_steps, _progress_bar, _Recorder, rollout
+from sb3_pref.data.collect.rollouts import Policy, _episode_steps, _progress_bar, _Recorder
 from sb3_pref.envs.make import canonical_name, env_suite
 from sb3_pref.utils import DataError
 
