@@ -12,24 +12,24 @@ set -euo pipefail
 reps="${1:-2}"; shift || true
 [[ "${1:-}" == "--" ]] && shift
 out="$(mktemp -d)"
-base=(--env box-close -n 1000 --eval-freq 250 --eval-episodes 4 --n-eval-envs 2 --n-feedback 50 --seed 0
-      --verbose 1 -f "$out")
+base=(--env box-close --eval-episodes 4 --n-eval-envs 2 --n-feedback 50 --seed 0 --verbose 1 -f "$out")
 params=(data.n_episodes:20 feedback.segment_length:25 score.n_epochs:1 reward.n_epochs:1 augmentation.n_pairs:200
         augmentation.n_candidates:200 final_eval_episodes:4 log_interval:250)
 echo "$(lscpu | grep 'Model name' | sed 's/  */ /g'), $(python -c 'import os; print(len(os.sched_getaffinity(0)))') cores"
-python zoo/train.py "${base[@]}" "$@" -params "${params[@]}" eval.eval_freq:-1 > "$out/warm.log" 2>&1  # the cache
+python zoo/train.py "${base[@]}" -n 10 --eval-freq -1 "$@" -params "${params[@]}" > "$out/warm.log" 2>&1  # the cache
 printf "%-8s %4s %10s %8s %10s %12s %s\n" mode rep train_s held_s wall_s wall/train0 load
 declare -A train0
 for rep in $(seq "$reps"); do
   for mode in none sync overlap; do
     case "$mode" in
-      none) extra=(eval.eval_freq:-1) ;;
-      sync) extra=(eval.overlap:false) ;;
-      overlap) extra=(eval.overlap:true) ;;
+      none) freq=-1 extra=() ;;
+      sync) freq=250 extra=(eval.overlap:false) ;;
+      overlap) freq=250 extra=(eval.overlap:true) ;;
     esac
     load="$(cut -d' ' -f1-3 /proc/loadavg)"
     start=$(date +%s.%N)
-    python zoo/train.py "${base[@]}" "$@" -params "${params[@]}" "${extra[@]}" > "$out/$mode-$rep.log" 2>&1
+    python zoo/train.py "${base[@]}" -n 1000 --eval-freq "$freq" "$@" -params "${params[@]}" "${extra[@]}" \
+      > "$out/$mode-$rep.log" 2>&1
     wall=$(python -c "import time; print(f'{time.time() - $start:.1f}')")
     train=$(grep -oE '^\[sb3-pref\] iql: done in [0-9.]+' "$out/$mode-$rep.log" | grep -oE '[0-9.]+$')
     held=$(grep -oE 'evaluations held it [0-9.]+' "$out/$mode-$rep.log" | grep -oE '[0-9.]+$' || echo 0)
