@@ -39,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--n-jobs", type=int, default=None, metavar="N",
         help="worker processes playing the scripted/policy episodes (same bytes as 1; default: the cores available, "
-        "one per 10 episodes at most)",
+        "one per 50 episodes at most)",
     )  # fmt: skip
     lire = parser.add_argument_group("SAC replay buffers as LiRE's (--source sac)")
     lire.add_argument(

@@ -56,9 +56,10 @@ __all__ = [
 ]  # fmt: skip
 
 
-#: ``n_jobs=None`` starts a worker per this many episodes at most: a worker's start (imports, a MetaWorld env's
-#: ~1.4 s build) costs a few seconds, about what 10 MetaWorld episodes of 500 steps take to play
-EPISODES_PER_JOB = 10
+#: ``n_jobs=None`` starts a worker per this many episodes at most: a worker's start (spawn and imports, 3.4 s
+#: alone; a MetaWorld env's ~1.4 s build) cost 20-25 s on our loaded 2-core machine, 20-70 episodes' worth
+#: (docs/zoo.md#dataset-collection-in-workers)
+EPISODES_PER_JOB = 50
 
 
 # ---------------------------------------------------------------------------------------------- entry point
