@@ -1188,3 +1188,81 @@ def test_a_run_config_given_back_keeps_its_env_kwargs(env_dirs, first_run, tmp_p
     exp = resolved("--env-kwargs", "max_episode_steps:5")  # rl-zoo: the command line replaces the config's
     assert exp.env_kwargs == exp.eval_env_kwargs == {"max_episode_steps": 5}
     assert not (tmp_path / "logs").exists()
+
+
+def _killed_at_40(train):
+    def killed_train(self, *args, **kwargs):
+        if self.num_timesteps == 40:
+            raise _Killed("killed at step 40")
+        return train(self, *args, **kwargs)
+
+    return killed_train
+
+
+def _recorded(method, out: list):
+    def recorded(self):
+        out.append(method(self))
+        return out[-1]
+
+    return recorded
+
+
+def test_an_overlapped_run_killed_and_resumed_ends_as_the_synchronous_run(env_dirs, tmp_path, monkeypatch):
+    """Evaluations beside the training (two workers), killed after its evaluation at 30 and resumed, end with the
+    weights, evaluations.npz bytes and eval rows of a run that evaluated synchronously and was never stopped; the
+    resume point written for an evaluation step records that step's result."""
+    import torch as th
+
+    from sb3_pref import IQL
+    from sb3_pref.evaluation import BatchedEvalCallback
+
+    _, dataset = env_dirs
+    runs = {}
+    for name, overlap in (("whole", "false"), ("killed", "true")):
+        argv = [*tiny_args(dataset, tmp_path / name, "log_interval:10", f"eval.overlap:{overlap}"), *RESUME_PARAMS,
+                "--n-eval-envs", "2"]  # fmt: skip
+        args = train_cmd.build_parser().parse_args(argv)
+        args._argv = argv
+        runs[name] = tmp_path / name / "iql" / "point-reach_1"
+        if name == "whole":
+            assert train_cmd.run(args) == 0
+            continue
+        submitted = []
+        with monkeypatch.context() as mp:
+            mp.setattr(IQL, "train", _killed_at_40(IQL.train))
+            mp.setattr(BatchedEvalCallback, "_submit", _recorded(BatchedEvalCallback._submit, submitted))
+            with pytest.raises(_Killed):
+                train_cmd.run(args)
+        assert submitted == [True, True]  # the evaluations at 15 and 30 ran beside the training
+    whole, killed = runs["whole"], runs["killed"]
+    point = json.loads((killed / "resume.json").read_text())
+    assert point["step"] in (15, 30)  # 30's is written once its evaluation is recorded
+    with np.load(whole / "evaluations.npz") as npz:
+        means = npz["results"].mean(axis=1)[npz["timesteps"] <= point["step"]]
+    assert point["best_mean_reward"] == float(max(means))
+    _mark_killed(killed)
+    assert train_cmd.main(["--resume", str(killed), "--verbose", "0"]) == 0
+    a, b = IQL.load(whole / "point-reach.zip"), IQL.load(killed / "point-reach.zip")
+    sa, sb = a.policy.state_dict(), b.policy.state_dict()
+    assert [k for k in sa if not th.equal(sa[k], sb[k])] == []
+    assert (whole / "evaluations.npz").read_bytes() == (killed / "evaluations.npz").read_bytes()
+    cols = ["time/total_timesteps", "eval/mean_reward", "eval/success_rate"]
+    rows = [pd.read_csv(run / "progress.csv").dropna(subset=["eval/mean_reward"])[cols].reset_index(drop=True)
+            for run in (whole, killed)]  # fmt: skip
+    pd.testing.assert_frame_equal(rows[0], rows[1])
+    sa, sb = (json.loads((run / "summary.json").read_text()) for run in (whole, killed))
+    assert (sb["success_rate"], sb["mean_return"]) == (sa["success_rate"], sa["mean_return"])
+
+
+def test_long_stages_say_how_long_they_will_take(env_dirs, tmp_path, capsys):
+    """One line per long stage: the training's from its first steps, the final evaluation's from the last one;
+    none with --verbose 0."""
+    _, dataset = env_dirs
+    argv = [*tiny_args(dataset, tmp_path / "loud"), "--verbose", "1"]
+    assert train_cmd.main(argv) == 0
+    out = capsys.readouterr().out
+    lines = [line for line in out.splitlines() if line.startswith("[sb3-pref] iql: 30 gradient steps, about ")]
+    assert len(lines) == 1 and lines[0].endswith(" steps/s over 30 steps)"), out  # 30 steps take under 2 s
+    assert len([line for line in out.splitlines() if line.startswith("[sb3-pref] evaluate: 2 episodes, about ")]) == 1
+    assert train_cmd.main(tiny_args(dataset, tmp_path / "quiet")) == 0
+    assert "[sb3-pref]" not in capsys.readouterr().out

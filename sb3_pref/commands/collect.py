@@ -37,6 +37,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="DMControl observation key order (default dm_control, as dmc2gym and LiRE's files)",
     )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    parser.add_argument(
+        "--n-jobs", type=int, default=None, metavar="N",
+        help="worker processes playing the scripted/policy episodes (the same bytes as 1; default 1, which measured "
+        "faster than 2 on our 2-core machines; -1: the cores available, one per 50 episodes at most)",
+    )  # fmt: skip
     lire = parser.add_argument_group("SAC replay buffers as LiRE's (--source sac)")
     lire.add_argument(
         "--until-success", type=float, default=None, metavar="F",
@@ -114,6 +119,7 @@ def run(args: argparse.Namespace) -> int:
         policy=policy,
         deterministic=args.deterministic,
         env_kwargs=env_kwargs,
+        n_jobs=args.n_jobs,
         **sac,
     )
     return 0

@@ -37,14 +37,14 @@ from typing import Any
 
 import numpy as np
 import torch
-from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
 from stable_baselines3.common.logger import Logger, make_output_format
 
 from sb3_pref.envs.make import EnvRecipe, make_env
 from sb3_pref.evaluation import BatchedEvalCallback, Evaluator
 from sb3_pref.pipeline import Pipeline, StageResult, detect_feedback_format, wrap_env
 from sb3_pref.pipeline.config import ConfigError, parameters
-from sb3_pref.utils import DataError, atomic_path, data_root, one_line
+from sb3_pref.utils import DataError, StageEstimate, atomic_path, data_root, duration, one_line
 from sb3_pref.zoo.config import RunConfig
 from sb3_pref.zoo.hyperparams import (
     _suite,
@@ -326,7 +326,7 @@ class Experiment:
             eval_callback = BatchedEvalCallback(
                 evaluator, n_eval_episodes=eval_cfg.eval_episodes, eval_freq=eval_freq,
                 log_path=str(run_dir), deterministic=True, seed=seed + EVAL_SEED_OFFSET, verbose=args.verbose,
-                best_model_save_path=str(run_dir), after_eval=self.after_eval,
+                best_model_save_path=str(run_dir), after_eval=self.after_eval, overlap=eval_cfg.overlap,
             )  # fmt: skip
             callbacks.append(eval_callback)
         resume_freq = eval_freq if getattr(args, "resume_freq", None) is None else args.resume_freq
@@ -349,7 +349,9 @@ class Experiment:
         args, algo_cfg, point = self.args, self.config.algo, self.point
         n_timesteps = algo_cfg.n_timesteps
         done = 0 if point is None else point.step
-        self.log(f"{args.algo}: {n_timesteps - done} gradient steps ...")
+        estimate = StageEstimate(args.algo, f"{n_timesteps - done} gradient steps", n_timesteps - done, "steps",
+                                 args.verbose)  # fmt: skip
+        callback = CallbackList([_EstimateCallback(estimate), *([callback] if callback is not None else [])])
         t0 = time.perf_counter()
         if point is None:
             torch.manual_seed(self.config.pipeline.seed)
@@ -362,7 +364,8 @@ class Experiment:
         if eval_callback is not None and eval_callback.stopped:
             self.log(f"{args.algo}: stopped after {model.num_timesteps} steps (the search pruned this trial)")
         self.pipeline.record(StageResult(args.algo, model, time.perf_counter() - t0))
-        self.log(f"{args.algo}: done in {time.perf_counter() - t0:.1f} s")
+        held = "" if eval_callback is None else f" (evaluations held it {eval_callback.wait_seconds:.1f} s)"
+        self.log(f"{args.algo}: done in {time.perf_counter() - t0:.1f} s{held}")
 
     def save(self, model: Any, evaluator: Evaluator) -> dict[str, Any]:
         """The model zip, then the final evaluation; returns the summary."""
@@ -370,7 +373,9 @@ class Experiment:
         pc, eval_cfg = config.pipeline, config.eval
         model.save(self.run_dir / f"{args.env}.zip")
         n_final = eval_cfg.n_final
-        self.log(f"evaluate: {n_final} episodes ...")
+        per_episode = evaluator.seconds_per_episode  # of the last in-training evaluation
+        estimate = "" if per_episode is None else f", about {duration(per_episode * n_final)} (as the last evaluation)"
+        self.log(f"evaluate: {n_final} episodes{estimate} ...")
         t0 = time.perf_counter()
         scores = evaluator.evaluate(model, n_episodes=n_final, seed=pc.seed + FINAL_SEED_OFFSET)
         success = scores.get("success_rate", float("nan"))
@@ -612,6 +617,19 @@ def _restore_losses(model: Any, point: ResumePoint, logged_at_point: bool) -> No
     else:
         sums.copy_(torch.tensor(point.loss_sums, dtype=sums.dtype))
         model._loss_count = point.loss_count
+
+
+class _EstimateCallback(BaseCallback):
+    """Ticks the training's ``StageEstimate`` once per gradient step until it has printed its line."""
+
+    def __init__(self, estimate: StageEstimate) -> None:
+        super().__init__(verbose=0)
+        self.estimate = estimate
+
+    def _on_step(self) -> bool:
+        if self.estimate.enabled:
+            self.estimate.tick()
+        return True
 
 
 def _model_diagnostics(result: Any) -> dict[str, Any]:

@@ -9,6 +9,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from sb3_pref.envs.make import env_suite, make_env
 from sb3_pref.envs.physics import PhysicsAccess, physics_access
 
 
@@ -38,10 +39,12 @@ def rollout(
     begin_episode: Callable[[int], None] | None = None,
     progress: bool = False,
     desc: str = "collect",
+    on_episode: Callable[[], None] | None = None,
 ) -> list[dict[str, np.ndarray]]:
     """Roll out ``policy`` for ``n_episodes`` whole episodes (or until ``n_steps`` transitions, in whole episodes).
 
-    ``env`` must already be seeded (``make_env(name, seed=...)``); ``begin_episode(i)`` is called before episode ``i``.
+    ``env`` must already be seeded (``make_env(name, seed=...)``); ``begin_episode(i)`` is called before episode ``i``,
+    ``on_episode()`` after each one (a ``StageEstimate``'s tick, a worker's progress message).
     """
     if (n_episodes is None) == (n_steps is None):
         raise ValueError("give exactly one of n_episodes and n_steps")
@@ -78,6 +81,8 @@ def rollout(
             # the postfix is drawn by the update (a refresh of its own would ignore the bar's interval)
             bar.set_postfix(steps=total, success=f"{n_success / len(episodes):.2f}", refresh=False)
             bar.update(1)
+            if on_episode is not None:
+                on_episode()
     finally:
         bar.close()
     return episodes
@@ -175,3 +180,14 @@ def _episode_steps(env: gym.Env) -> int:
     except AttributeError:
         steps = spec_steps
     return int(steps or 1000)
+
+
+def open_env(env_name: str, seed: int, env_kwargs: dict[str, Any]) -> tuple[gym.Env, bool, _PhysicsStateRecorder | None]:
+    """The env a dataset is collected in: seeded, Dict observations flattened (in gymnasium's key order; True when
+    they were), and the physics-state recorder around a MuJoCo env (else None)."""
+    env = make_env(env_name, seed=seed, **env_kwargs)
+    flattened = not isinstance(env.observation_space, gym.spaces.Box)
+    if flattened:  # e.g. gymnasium-robotics goal envs
+        env = gym.wrappers.FlattenObservation(env)
+    env, recorder = _PhysicsStateRecorder.wrap(env, env_suite(env_name))
+    return env, flattened, recorder
