@@ -351,6 +351,29 @@ def test_query_oprl_bad_input_is_refused_before_any_work(env_dirs, first_run, tm
     assert not (tmp_path / "logs").exists()
 
 
+def test_disjoint_seed_scheme_evaluates_the_seeds_block_and_records_it(env_dirs, first_run, tmp_path, capsys):
+    """eval.seed_scheme disjoint: run seed 1 plays its final episodes from 1 * 100000 + 2000 (enjoy.py with that seed
+    reproduces the summary), its in-training ones from 101000; summary.json names the scheme, the first final seed
+    and the pair set's seed (feedback.seed, 0 whatever the run seed)."""
+    root, dataset = env_dirs
+    args = tiny_args(dataset, tmp_path / "logs", "eval.seed_scheme:disjoint")
+    args[args.index("--seed") + 1] = "1"
+    assert train_cmd.main(args) == 0
+    run = tmp_path / "logs" / "iql" / "point-reach_1"
+    summary = json.loads((run / "summary.json").read_text())
+    assert (summary["eval_seed_scheme"], summary["final_eval_seed"], summary["feedback_seed"]) == ("disjoint", 102000, 0)
+    assert yaml.safe_load((run / "config.yml").read_text())["eval"]["seed_scheme"] == "disjoint"
+    first = json.loads((first_run / "summary.json").read_text())
+    assert (first["eval_seed_scheme"], first["final_eval_seed"]) == ("shifted", 2000)
+    capsys.readouterr()
+    n = str(summary["n_eval_episodes"])
+    assert enjoy_main(["--run", str(run), "--n-episodes", n, "--seed", "102000", "--no-render"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["episode_seeds"] == [102000, 102001] and out["mean_return"] == summary["mean_return"]
+    assert enjoy_main(["--run", str(run), "--n-episodes", n, "--seed", "2001", "--no-render"]) == 0  # shifted's
+    assert json.loads(capsys.readouterr().out)["mean_return"] != summary["mean_return"]
+
+
 def test_one_conf_file_serves_every_algorithm(tmp_path):
     grid = ZOO / "hyperparams" / "cpu_grid.yml"
     steps = {}
@@ -359,7 +382,8 @@ def test_one_conf_file_serves_every_algorithm(tmp_path):
         config, _ = hyperparams.resolve_config(args)
         resolved = config.to_dict()
         steps[algo] = resolved[algo]["n_timesteps"]
-        assert resolved["eval"] == {"eval_freq": 5000, "eval_episodes": 10, "final_eval_episodes": 10, "n_eval_envs": "auto"}
+        assert resolved["eval"] == {"eval_freq": 5000, "eval_episodes": 10, "final_eval_episodes": 10, "n_eval_envs": "auto",
+                                   "seed_scheme": "shifted"}
         assert not set(resolved) & (set(hyperparams.ALGOS) - {algo})  # the other algorithms' sections are dropped
     assert steps == {"iql": 10000, "ipl": 10000, "dppo": 10000}
     # The IQL-only file does not silently give IPL the paper's 300k steps.

@@ -20,11 +20,13 @@ from sb3_pref.pipeline.config import (
     ConfigError,
     PipelineConfig,
     _split,
+    check_choice,
     _with_defaults,
     check_kwargs,
     check_value,
     suggest,
 )
+from sb3_pref.zoo.run_folder import MAX_EVAL_EPISODES, MAX_FINAL_EPISODES, SEED_SCHEMES
 
 
 @dataclass
@@ -121,6 +123,7 @@ class EvalConfig:
     eval_episodes: int = 10
     final_eval_episodes: int | None = None
     n_eval_envs: int | str = "auto"
+    seed_scheme: str = "shifted"  # run_folder.SEED_SCHEMES: which start states each run seed evaluates on
 
     def validate(self) -> None:
         if isinstance(self.eval_freq, bool) or not isinstance(self.eval_freq, int) or self.eval_freq < -1:
@@ -133,6 +136,13 @@ class EvalConfig:
         value = self.n_eval_envs
         if value is not None and value != "auto" and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
             raise ConfigError(f"eval.n_eval_envs must be a positive integer or 'auto', got {value!r}")
+        check_choice("eval.seed_scheme", self.seed_scheme, SEED_SCHEMES)
+        if self.seed_scheme == "disjoint":
+            for key, most in (("eval_episodes", MAX_EVAL_EPISODES), ("final_eval_episodes", MAX_FINAL_EPISODES)):
+                value = getattr(self, key)
+                if value is not None and value > most:
+                    raise ConfigError(f"eval.{key} must be at most {most} with eval.seed_scheme disjoint (its "
+                                      f"episodes would reach the next block of start states), got {value}")  # fmt: skip
 
     @property
     def n_final(self) -> int:
@@ -140,7 +150,8 @@ class EvalConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return {"eval_freq": self.eval_freq, "eval_episodes": self.eval_episodes,
-                "final_eval_episodes": self.final_eval_episodes, "n_eval_envs": self.n_eval_envs}  # fmt: skip
+                "final_eval_episodes": self.final_eval_episodes, "n_eval_envs": self.n_eval_envs,
+                "seed_scheme": self.seed_scheme}  # fmt: skip
 
 
 # Top-level keys of a run's config.yml besides the sections; -conf accepts them back.
@@ -199,6 +210,8 @@ class RunConfig:
         self.pipeline.validate()
         self.algo.validate()
         self.eval.validate()
+        if self.eval.seed_scheme == "disjoint" and self.pipeline.seed < 0:
+            raise ConfigError(f"eval.seed_scheme disjoint needs a seed >= 0, got {self.pipeline.seed}")
         return self
 
     @property

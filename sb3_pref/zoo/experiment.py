@@ -66,10 +66,9 @@ from sb3_pref.zoo.resume import (
     restore_state,
 )
 from sb3_pref.zoo.run_folder import (
-    EVAL_SEED_OFFSET,
-    FINAL_SEED_OFFSET,
     RUNNING,
     command_line,
+    eval_seeds,
     new_run_dir,
     run_argv,
     run_state,
@@ -98,6 +97,11 @@ class Experiment:
         self.feedback_format: str | None = None
         self.run_dir: Path | None = None
 
+    @property
+    def eval_seeds(self) -> tuple[int, int]:
+        """The first reset seed of the in-training evaluations and of the final one (``run_folder.eval_seeds``)."""
+        return eval_seeds(self.config.pipeline.seed, self.config.eval.seed_scheme)
+
     def log(self, text: str) -> None:
         if self.args.verbose:
             print(f"[sb3-pref] {text}", flush=True)
@@ -120,7 +124,7 @@ class Experiment:
         try:
             model, train_env = self.setup_experiment()
             evaluator = Evaluator(
-                EnvRecipe(self.args.env, self.config.pipeline.seed + EVAL_SEED_OFFSET, self.env_kwargs),
+                EnvRecipe(self.args.env, self.eval_seeds[0], self.env_kwargs),
                 n_envs=n_eval_envs(self.config.eval.n_eval_envs, self.args.env),
             )  # make_env(...) in the evaluator; its copies (and workers) serve every evaluation and the final one
             try:
@@ -262,16 +266,15 @@ class Experiment:
 
     def create_callbacks(self, model: Any, evaluator: Evaluator) -> tuple[Any, Any]:
         """(the callback ``learn`` gets, the evaluation callback or None). Every evaluation during training plays
-        the same episodes (EVAL_SEED_OFFSET), the final one others (FINAL_SEED_OFFSET)."""
+        the same episodes, the final one others (``eval_seeds``: by ``eval.seed_scheme``)."""
         args, eval_cfg, point, run_dir = self.args, self.config.eval, self.point, self.run_dir
-        seed = self.config.pipeline.seed
         eval_freq = eval_cfg.eval_freq if eval_cfg.eval_freq > 0 else -1
         callbacks: list[Any] = []
         eval_callback = None
         if eval_freq > 0:
             eval_callback = BatchedEvalCallback(
                 evaluator, n_eval_episodes=eval_cfg.eval_episodes, eval_freq=eval_freq,
-                log_path=str(run_dir), deterministic=True, seed=seed + EVAL_SEED_OFFSET, verbose=args.verbose,
+                log_path=str(run_dir), deterministic=True, seed=self.eval_seeds[0], verbose=args.verbose,
                 best_model_save_path=str(run_dir), after_eval=self.after_eval,
             )  # fmt: skip
             callbacks.append(eval_callback)
@@ -315,7 +318,7 @@ class Experiment:
         n_final = eval_cfg.n_final
         self.log(f"evaluate: {n_final} episodes ...")
         t0 = time.perf_counter()
-        scores = evaluator.evaluate(model, n_episodes=n_final, seed=pc.seed + FINAL_SEED_OFFSET)
+        scores = evaluator.evaluate(model, n_episodes=n_final, seed=self.eval_seeds[1])
         success = scores.get("success_rate", float("nan"))
         self.pipeline.record(StageResult("evaluate", scores, time.perf_counter() - t0))
         self.log(f"evaluate: done in {time.perf_counter() - t0:.1f} s "
@@ -330,6 +333,9 @@ class Experiment:
             "n_timesteps": config.algo.n_timesteps, "resumed_at_step": None if point is None else point.step,
             "success_rate": success_rate, "mean_return": float(scores["mean_return"]),
             "std_return": float(scores.get("std_return", float("nan"))), "n_eval_episodes": n_final,
+            # the start states: final episode i was reset with final_eval_seed + i; the labeled pairs' draw
+            "eval_seed_scheme": eval_cfg.seed_scheme, "final_eval_seed": self.eval_seeds[1],
+            "feedback_seed": pc.feedback.seed,
             "agreement": diagnostics.get("agreement"), "kl": diagnostics.get("kl"),
             "reward_pearson": diagnostics["reward_pearson"], "dataset_fingerprint": self.pipeline.dataset_fp,
             # what ran, not what was asked: "auto" is bf16 on a CPU with fast bf16 matmuls and fp32 elsewhere

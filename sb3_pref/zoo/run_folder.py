@@ -43,6 +43,29 @@ RUNNING = "running.json"
 # episode i of every evaluation during training is reset with seed + EVAL_SEED_OFFSET + i, of the final one with
 # seed + FINAL_SEED_OFFSET + i (docs/zoo.md#evaluation)
 EVAL_SEED_OFFSET, FINAL_SEED_OFFSET = 1000, 2000
+# eval.seed_scheme: "shifted" (the offsets above added to the run seed: runs of seeds 0, 1, 2 share 48 of their 50
+# final start states; the scheme of the committed grids) or "disjoint" (each run seed owns the block
+# [seed * SEED_BLOCK, (seed + 1) * SEED_BLOCK): no start state is shared between run seeds, and every method of
+# one seed plays the same ones)
+SEED_SCHEMES = ("shifted", "disjoint")
+SEED_BLOCK = 100_000
+# disjoint: at most this many episodes per evaluation, so that the in-training block (offset 1000) stays below the
+# final one (offset 2000) and the final one inside the seed's block
+MAX_EVAL_EPISODES, MAX_FINAL_EPISODES = FINAL_SEED_OFFSET - EVAL_SEED_OFFSET, SEED_BLOCK - FINAL_SEED_OFFSET
+
+
+def eval_seeds(seed: int, scheme: str = "shifted") -> tuple[int, int]:
+    """(the first reset seed of every in-training evaluation, that of the final one) of run seed ``seed``: episode
+    i of an evaluation is reset with ``first + i``."""
+    if scheme == "shifted":
+        base = seed
+    elif scheme == "disjoint":
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise DataError(f"eval.seed_scheme 'disjoint' needs a run seed >= 0, got {seed!r}", field="seed")
+        base = seed * SEED_BLOCK
+    else:
+        raise DataError(f"unknown seed scheme {scheme!r}; expected one of {SEED_SCHEMES}", field="eval.seed_scheme")
+    return base + EVAL_SEED_OFFSET, base + FINAL_SEED_OFFSET
 
 
 def run_state(run_dir: str | os.PathLike) -> str:

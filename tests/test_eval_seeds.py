@@ -1,0 +1,51 @@
+"""eval.seed_scheme: which start states each run seed evaluates on (sb3_pref.zoo.run_folder.eval_seeds)."""
+
+import pytest
+
+from sb3_pref.pipeline.config import ConfigError
+from sb3_pref.utils import DataError
+from sb3_pref.zoo.config import EvalConfig, RunConfig
+from sb3_pref.zoo.run_folder import EVAL_SEED_OFFSET, FINAL_SEED_OFFSET, eval_seeds
+
+
+def _final_states(seed: int, scheme: str, n: int = 50) -> set[int]:
+    first = eval_seeds(seed, scheme)[1]
+    return set(range(first, first + n))
+
+
+def test_shifted_is_the_committed_arithmetic():
+    for seed in (0, 1, 7):
+        assert eval_seeds(seed) == eval_seeds(seed, "shifted") == (seed + EVAL_SEED_OFFSET, seed + FINAL_SEED_OFFSET)
+    # the overlap the issue names: seeds 0, 1 and 2 share 48 of their 50 final start states
+    assert len(_final_states(0, "shifted") & _final_states(1, "shifted") & _final_states(2, "shifted")) == 48
+
+
+def test_disjoint_blocks_share_no_start_state_between_seeds():
+    assert eval_seeds(0, "disjoint") == (1000, 2000) and eval_seeds(3, "disjoint") == (301000, 302000)
+    seen: set[int] = set()
+    for seed in range(5):
+        training = set(range(eval_seeds(seed, "disjoint")[0], eval_seeds(seed, "disjoint")[0] + 1000))
+        final = _final_states(seed, "disjoint", 98000)
+        assert not training & final and not (training | final) & seen
+        seen |= training | final
+
+
+def test_bad_schemes_and_seeds_are_one_line():
+    with pytest.raises(DataError, match=r"unknown seed scheme 'blocks'; expected one of \('shifted', 'disjoint'\)"):
+        eval_seeds(0, "blocks")
+    with pytest.raises(DataError, match="eval.seed_scheme 'disjoint' needs a run seed >= 0, got -1"):
+        eval_seeds(-1, "disjoint")
+    with pytest.raises(ConfigError, match="eval.seed_scheme"):
+        EvalConfig(seed_scheme="blocks").validate()
+    with pytest.raises(ConfigError, match=r"eval.final_eval_episodes must be at most 98000 with eval.seed_scheme "
+                                          r"disjoint \(its episodes would reach the next block of start states\), got 98001"):
+        EvalConfig(seed_scheme="disjoint", final_eval_episodes=98001).validate()
+    with pytest.raises(ConfigError, match="eval.eval_episodes must be at most 1000"):
+        EvalConfig(seed_scheme="disjoint", eval_episodes=1001).validate()
+    EvalConfig(seed_scheme="disjoint", eval_episodes=1000, final_eval_episodes=98000).validate()
+
+
+def test_the_scheme_round_trips_through_the_run_config():
+    config = RunConfig.from_dict("iql", "point-reach", {"eval": {"seed_scheme": "disjoint"}}, seed=2).validate()
+    assert config.to_dict()["eval"]["seed_scheme"] == "disjoint"
+    assert RunConfig.from_dict("iql", "point-reach", {}, seed=2).to_dict()["eval"]["seed_scheme"] == "shifted"
