@@ -407,3 +407,28 @@ def test_challenger_and_baseline_pick_the_compared_methods(tmp_path, capsys):
     bad = tmp_path / "bad"
     assert bench_main([*argv, "--out", str(bad), "--challenger", "cuda"]) == 2
     assert "--challenger 'cuda' is not one of --methods (pt, pt+cuda)" in capsys.readouterr().err and not bad.exists()
+
+
+@needs_rliable
+def test_stats_hold_the_task_level_comparison_of_challenger_and_baseline(tmp_path):
+    """stats.json's "task_level" is task_stats.compute_task_level of cuda against mr-linear on the same scores (one
+    entry per metric); stats.md shows it under "Tasks as the unit"; no entry when the baseline has no rows."""
+    from sb3_pref.zoo import task_stats
+
+    rows = _rows(GRID)
+    bench.write_outputs(tmp_path, rows, ["a", "b"], ["gt", "mr-linear", "cuda"], bootstrap_reps=REPS)
+    saved = json.loads((tmp_path / "stats.json").read_text())
+    want = task_stats.compute_task_level(stats.scores_by_seed(rows, METRIC), ["a", "b"], "cuda", "mr-linear", REPS)
+    assert saved["task_level"] == [json.loads(json.dumps({"metric": "success_rate", **want}))]
+    level = saved["task_level"][0]
+    assert level["wilcoxon"]["up"] == 2 and level["mean_difference"]["unit"] == "hierarchical"
+    # seed 3 is missing on b for cuda: the paired difference uses the shared seeds 0-2 there
+    assert level["mean_difference"]["value"] == pytest.approx(np.mean([0.2, np.mean([0.2, 0.2, 0.3])]))
+    md = (tmp_path / "stats.md").read_text()
+    assert "## Tasks as the unit" in md and "### Success rate: CUDA against MR-linear" in md
+    assert "| Wilcoxon signed-rank over 2 task means (two-sided) | p = 0.500" in md
+    assert md.index("## Tasks as the unit") < md.index("## Notes")
+    bench.write_outputs(tmp_path / "nob", [r for r in rows if r["method"] != "mr-linear"], ["a", "b"], ["gt", "cuda"],
+                        bootstrap_reps=REPS)  # fmt: skip
+    assert json.loads((tmp_path / "nob" / "stats.json").read_text())["task_level"] == []
+    assert "Tasks as the unit" not in (tmp_path / "nob" / "stats.md").read_text()

@@ -46,10 +46,9 @@ from typing import Any
 
 import numpy as np
 from sb3_pref.utils import atomic_path
+from sb3_pref.zoo import task_stats
+from sb3_pref.zoo.task_stats import BOOTSTRAP_SEED, CONFIDENCE, DEFAULT_REPS, Scores
 
-DEFAULT_REPS = 2000
-BOOTSTRAP_SEED = 0
-CONFIDENCE = 0.95
 CHALLENGER = "cuda"  # the method whose probability of improvement over the others is reported
 BASELINE = "mr-linear"  # the per-task paired differences are against this method
 PROFILE_POINTS = 101
@@ -164,7 +163,6 @@ def _t_interval(d: np.ndarray) -> tuple[float, float]:
     return float(d.mean()) - half, float(d.mean()) + half
 
 
-Scores = dict[tuple[str, str], dict[int, float]]
 
 
 def _matrix(scores: Scores, envs: list[str], method: str, seeds: list[int]) -> np.ndarray:
@@ -304,7 +302,22 @@ def compute(
         },
         "metric": {e: metric_of[e] for e in envs}, "methods": methods, "aggregate": groups,
         "per_task": {e: _per_task(scores, e, metric_of[e], methods, baseline) for e in envs}, "notes": notes,
+        "task_level": _task_level(scores, envs, metric_of, methods, reps, seed, challenger, baseline),
     })  # fmt: skip
+
+
+def _task_level(scores: Scores, envs: list[str], metric_of: Mapping[str, str], methods: list[str], reps: int,
+                seed: int, challenger: str, baseline: str) -> list[dict[str, Any]]:  # fmt: skip
+    """``task_stats.compute_task_level`` of challenger against baseline, per metric (the tasks of one metric form
+    one population); none when either method is not in the grid."""
+    if challenger not in methods or baseline not in methods or challenger == baseline:
+        return []
+    out = []
+    for key in dict.fromkeys(metric_of[e] for e in envs):
+        result = task_stats.compute_task_level(scores, [e for e in envs if metric_of[e] == key], challenger, baseline,
+                                               reps, seed)  # fmt: skip
+        out.append({"metric": key, **result})
+    return out
 
 
 # ------------------------------------------------------------------------------------------------------ tables
@@ -402,6 +415,16 @@ def to_markdown(stats: Mapping[str, Any], labels: Mapping[str, str] | None = Non
                     cells.append(f"{p['mean']:+.{d}f} {ci} (n={p['n']})")
                 lines.append(f"| {name(m)} | " + " | ".join(cells) + " |")
         lines.append("")
+    if stats.get("task_level"):
+        lines += ["## Tasks as the unit", "",
+                  "The intervals above resample seeds within each task and keep the tasks fixed (rliable's stratified "
+                  "bootstrap): they cover other training seeds on these tasks. Below, the tasks are the random unit: "
+                  "a hierarchical bootstrap (tasks, then seeds within each drawn task) and a Wilcoxon signed-rank "
+                  "test over the per-task means (sb3_pref/zoo/task_stats.py).", ""]  # fmt: skip
+        for t in stats["task_level"]:
+            body = task_stats.to_markdown({**t, "challenger": name(t["challenger"]), "baseline": name(t["baseline"])})
+            mname = METRIC_NAMES.get(t["metric"], t["metric"])
+            lines += [body.replace("### Tasks as the unit:", f"### {mname.capitalize()}:", 1)]
     lines += ["## Notes", ""]
     lines += [f"- {n}" for n in stats["notes"]] or ["- Every method finished every seed on every task: no run was left out."]
     return "\n".join(lines) + "\n"

@@ -22,7 +22,12 @@ from typing import Any
 
 import numpy as np
 
-from sb3_pref.zoo.stats import BOOTSTRAP_SEED, CONFIDENCE, DEFAULT_REPS, Scores
+# The bootstrap's defaults, shared with (and re-exported by) sb3_pref.zoo.stats, which writes this module's results
+# into stats.json and stats.md.
+DEFAULT_REPS = 2000
+BOOTSTRAP_SEED = 0
+CONFIDENCE = 0.95
+Scores = dict[tuple[str, str], dict[int, float]]  # (env, method) -> {seed: score}
 
 UNITS = {
     "stratified": "seeds within each task (tasks fixed): covers other training seeds on these tasks",
