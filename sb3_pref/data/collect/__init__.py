@@ -15,6 +15,7 @@ The package: ``rollouts`` (episodes of a policy, the recorders), ``sources`` (sc
 from __future__ import annotations
 
 import os
+import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -147,10 +148,14 @@ def collect_dataset(
     runs = _check_runs(kw.pop("runs", 1), source)
     env_kwargs = dict(env_kwargs or {})
     policy_key = _policy_cache_key(policy) if source == "policy" else None
+    resumable = kw.get("checkpoint_every") is not None
+    if resumable and source != "sac":
+        raise DataError(f"only applies to source 'sac', not {source!r}", field="checkpoint_every")
     extra = {
         k: v
         for k, v in {
-            **kw,
+            # checkpoints change where a run can stop, not what it collects: not part of the cache name
+            **{k: v for k, v in kw.items() if k not in ("checkpoint_dir", "checkpoint_every")},
             "runs": runs if runs > 1 else None,
             "sac_update": kw.get("sac_update", "fused") if source == "sac" and kw.get("sac_update") != "sb3" else None,
             "env_kwargs": env_kwargs,
@@ -178,6 +183,8 @@ def collect_dataset(
             return dataset
 
     if runs > 1:
+        if resumable and kw.get("checkpoint_dir") is not None:  # one folder per run
+            kw = {**kw, "checkpoint_dir": Path(kw["checkpoint_dir"])}
         return _concatenate_runs(env_name, path, runs, seed, n_episodes, n_steps, progress, env_kwargs, verbose, kw)
     start = time.perf_counter()
     env = make_env(env_name, seed=seed, **env_kwargs)
@@ -191,6 +198,9 @@ def collect_dataset(
             episodes, params = _collect_scripted(env_name_c, env, n_episodes, n_steps, seed, progress, kw)
         elif source == "sac":
             steps = n_steps if n_steps is not None else n_episodes * _episode_steps(env)  # type: ignore[operator]
+            if resumable:
+                ckpt_dir = checkpoint_folder(path, kw.get("checkpoint_dir"), seed)
+                kw = {**kw, "checkpoint_dir": ckpt_dir}
             episodes, params = _collect_sac(env, steps, seed, progress, kw)
         else:
             _no_unknown(kw, "policy")
@@ -224,4 +234,15 @@ def collect_dataset(
     if obs_keys is not None:
         metadata["obs_order"] = env_kwargs.get("obs_order", "dm_control")
         metadata["obs_keys"] = [[k, n] for k, n in obs_keys]
-    return _save(OfflineDataset.from_episodes(episodes, metadata=metadata), path, start, verbose)
+    dataset = _save(OfflineDataset.from_episodes(episodes, metadata=metadata), path, start, verbose)
+    if resumable:  # the dataset is saved: its checkpoints are spent
+        shutil.rmtree(ckpt_dir, ignore_errors=True)
+    return dataset
+
+
+def checkpoint_folder(path: Path, given: str | os.PathLike | None, seed: int) -> Path:
+    """Where a resumable SAC collection of ``path`` keeps its checkpoints: ``<path>.ckpt/`` beside the dataset, or
+    ``<given>/seed_<seed>/``."""
+    if given is not None:
+        return Path(given) / f"seed_{seed}"
+    return path.with_name(path.name[: -len(".npz")] + ".ckpt")

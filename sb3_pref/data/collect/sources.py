@@ -13,7 +13,15 @@ import gymnasium as gym
 import numpy as np
 
 from sb3_pref.algos.sac import SAC as FusedSAC
-from sb3_pref.data.collect.rollouts import Policy, _episode_steps, _progress_bar, _Recorder, rollout
+from sb3_pref.data.collect import checkpoint
+from sb3_pref.data.collect.rollouts import (
+    Policy,
+    _episode_steps,
+    _PhysicsStateRecorder,
+    _progress_bar,
+    _Recorder,
+    rollout,
+)
 from sb3_pref.envs.make import canonical_name, env_suite
 from sb3_pref.utils import DataError
 
@@ -155,18 +163,25 @@ def _collect_sac(
     keep_last = kw.pop("keep_last", None)
     threads = kw.pop("torch_threads", 1)
     update = kw.pop("sac_update", "fused")
+    checkpoint_dir = kw.pop("checkpoint_dir", None)
+    every = kw.pop("checkpoint_every", None)
     _no_unknown(kw, "sac")
     if update not in SAC_UPDATES:
         raise DataError(f"unknown SAC update {update!r}; expected one of {SAC_UPDATES}", field="sac_update")
     if until_success is not None and not (isinstance(until_success, (int, float)) and 0.0 < until_success <= 1.0):
         raise DataError(f"must be a success fraction in (0, 1], got {until_success!r}", field="until_success")
-    for name, value in (("success_window", window), ("keep_last", keep_last), ("torch_threads", threads)):
+    if (every is None) != (checkpoint_dir is None):
+        raise DataError("checkpoint_every and checkpoint_dir go together", field="checkpoint_every")
+    for name, value in (("success_window", window), ("keep_last", keep_last), ("torch_threads", threads),
+                        ("checkpoint_every", every)):  # fmt: skip
         if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1):
             raise DataError(f"must be a positive integer, got {value!r}", field=name)
     sac_kw.setdefault("learning_starts", min(1000, max(1, n_steps // 10)))
     sac_kw.setdefault("buffer_size", max(n_steps, 1))
     sac_kw.setdefault("device", "cpu")
+    physics = env if isinstance(env, _PhysicsStateRecorder) else None
     recorder = _Recorder(env)
+    reset_rng = checkpoint.ResetRNG(recorder) if every is not None else None
     # The buffer is a function of the seed only at a fixed torch thread count: matmuls split their sums by thread,
     # so SAC's first updates differ in the last bits and its episodes part (walker-walk, 1 against 2 threads: from
     # step 403 on; the same count twice: the same bytes).
@@ -178,13 +193,20 @@ def _collect_sac(
     try:
         # FusedSAC: SB3's SAC with its gradient step fused (the same losses, held to SB3's by tests/test_sac_fused.py)
         sac_cls = FusedSAC if update == "fused" else SAC
-        model = sac_cls("MlpPolicy", recorder, seed=seed, verbose=0, **sac_kw)
+        model = sac_cls("MlpPolicy", reset_rng or recorder, seed=seed, verbose=0, **sac_kw)
         callbacks = [_sac_progress_callback(bar, recorder)] if progress else []
         stop = None
         if until_success is not None:
             stop = _stop_at_success(recorder, float(until_success), int(window))
             callbacks.append(stop)
-        model.learn(total_timesteps=n_steps, callback=CallbackList(callbacks) if callbacks else None)
+        if every is None:
+            model.learn(total_timesteps=n_steps, callback=CallbackList(callbacks) if callbacks else None)
+        else:
+            settings = {"env": _env_id(env), "n_steps": int(n_steps), "seed": int(seed), "sac": dict(sac_kw),
+                        "sac_update": update, "until_success": until_success, "success_window": int(window),
+                        "torch_threads": threads, "checkpoint_every": int(every)}  # fmt: skip
+            _learn_in_chunks(model, n_steps, int(every), Path(checkpoint_dir), settings, callbacks, stop, recorder,
+                             reset_rng, physics, bar)  # fmt: skip
     finally:
         bar.close()
         torch.set_num_threads(threads_before)
@@ -207,6 +229,28 @@ def _collect_sac(
         if not episodes:
             raise DataError(f"keeps no whole episode (episodes are longer than {keep_last} steps)", field="keep_last")
     return episodes, params
+
+def _learn_in_chunks(model: Any, n_steps: int, every: int, folder: Path, settings: dict[str, Any], callbacks: list,
+                     stop: Any, recorder: _Recorder, reset_rng: Any, physics: Any, bar: Any) -> None:  # fmt: skip
+    """``model.learn(n_steps)`` as chunks of ``every`` steps with a checkpoint after each (checkpoint.py), resuming
+    from the folder's latest checkpoint if it has one. The chunks make the same steps and updates as one call (a
+    constant learning rate: SB3's default; a schedule would see each chunk as a whole run); the result is that of
+    ``learn(n_steps)``, bit for bit."""
+    from stable_baselines3.common.callbacks import CallbackList
+
+    folder.mkdir(parents=True, exist_ok=True)
+    ckpt = checkpoint.latest(folder, settings)
+    if ckpt is not None:
+        checkpoint.restore(ckpt, model, recorder, model.get_env(), reset_rng, physics)
+        bar.update(model.num_timesteps)
+    callback = CallbackList(callbacks) if callbacks else None
+    while model.num_timesteps < n_steps:
+        chunk = min(every - model.num_timesteps % every, n_steps - model.num_timesteps)
+        model.learn(total_timesteps=chunk, callback=callback, reset_num_timesteps=model.num_timesteps == 0)
+        if stop is not None and stop.reached:
+            break
+        if model.num_timesteps < n_steps:
+            checkpoint.save(folder, settings, model, recorder, reset_rng, physics)
 
 def _stop_at_success(recorder: _Recorder, target: float, window: int) -> Any:
     """An SB3 callback that stops SAC once the success fraction of its last ``window`` finished episodes reaches

@@ -1,0 +1,90 @@
+"""A resumable SAC collection (source sac, checkpoint_every): killed with SIGKILL after a checkpoint and resumed,
+it gives the bytes of an uninterrupted collection, which are those of the plain one (no checkpoints)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from sb3_pref.data.collect import checkpoint, collect_dataset
+from sb3_pref.utils import DataError
+
+ROOT = Path(__file__).resolve().parent.parent
+# tiny: Pendulum's 200-step episodes, a small SAC; a checkpoint at steps 200 and 400 of 600
+SAC = {"policy_kwargs": {"net_arch": [32, 32]}, "batch_size": 32, "learning_starts": 50}
+N, EVERY = 600, 200
+SCRIPT = """
+import sys
+from sb3_pref.data.collect import collect_dataset
+collect_dataset("Pendulum-v1", "sac", n_steps={n}, seed=3, out=sys.argv[1], progress=False, verbose=False,
+                checkpoint_every={every}, checkpoint_dir=sys.argv[2], sac_kwargs={sac!r})
+"""
+
+
+def _collect(out: Path, **kw):
+    return collect_dataset("Pendulum-v1", "sac", n_steps=N, seed=3, out=out, progress=False, verbose=False,
+                           sac_kwargs=dict(SAC), **kw)  # fmt: skip
+
+
+def test_killed_collection_resumes_bit_identically(tmp_path, monkeypatch):
+    ckpt_root = tmp_path / "ckpt"
+    folder = ckpt_root / "seed_3"
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-c", SCRIPT.format(n=N, every=EVERY, sac=SAC), str(tmp_path / "k.npz"),
+                             str(ckpt_root)], env=env)  # fmt: skip
+    deadline = time.time() + 240
+    try:
+        while not (folder / checkpoint.LATEST).is_file():
+            assert proc.poll() is None and time.time() < deadline, "no checkpoint before the collection ended"
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGKILL)  # mid-run: after the step-200 checkpoint, before the end
+    finally:
+        proc.wait()
+    assert not (tmp_path / "k.npz").exists()
+    killed_at = json.loads((folder / checkpoint.LATEST).read_text())["step"]
+    assert killed_at in (200, 400)
+
+    restored = []
+    real_restore = checkpoint.restore
+    monkeypatch.setattr(checkpoint, "restore", lambda ckpt, *a: restored.append(ckpt.name) or real_restore(ckpt, *a))
+    resumed = _collect(tmp_path / "k.npz", checkpoint_every=EVERY, checkpoint_dir=ckpt_root)
+    assert restored == [f"ckpt_{killed_at}"]  # it continued, it did not start again
+    assert not folder.exists()  # the spent checkpoints are removed
+    plain = _collect(tmp_path / "plain.npz")
+    assert resumed.fingerprint() == plain.fingerprint() and len(resumed) == N
+    assert resumed.metadata["params"] == plain.metadata["params"]
+
+
+def test_a_checkpoint_of_another_collection_or_changed_files_is_refused(tmp_path):
+    folder = tmp_path / "ck"
+    folder.mkdir()
+    settings = {"env": "Pendulum-v1", "seed": 0}
+    (folder / "ckpt_200").mkdir()
+    (folder / "ckpt_200" / "state.json").write_text("{}")
+    digest = checkpoint._sha256(folder / "ckpt_200" / "state.json")
+    (folder / checkpoint.LATEST).write_text(json.dumps({"checkpoint": "ckpt_200", "step": 200, "settings": settings,
+                                                        "files": {"state.json": digest}}))  # fmt: skip
+    assert checkpoint.latest(folder, settings) == folder / "ckpt_200"
+    with pytest.raises(DataError, match=r"the checkpoint is of another collection \(differs in seed\)"):
+        checkpoint.latest(folder, {**settings, "seed": 1})
+    (folder / "ckpt_200" / "state.json").write_text("{} ")
+    with pytest.raises(DataError, match=r"checkpoint file state.json is missing or changed \(SHA-256 mismatch\)"):
+        checkpoint.latest(folder, settings)
+    assert checkpoint.latest(tmp_path / "none", settings) is None
+
+
+def test_checkpoints_need_both_settings_and_source_sac(tmp_path):
+    with pytest.raises(DataError, match="only applies to source 'sac', not 'policy'"):
+        collect_dataset("Pendulum-v1", "policy", n_episodes=1, out=tmp_path / "p.npz", checkpoint_every=10,
+                        progress=False, verbose=False)  # fmt: skip
+    with pytest.raises(DataError, match="must be a positive integer, got 0"):
+        collect_dataset("Pendulum-v1", "sac", n_steps=10, out=tmp_path / "s.npz", checkpoint_every=0,
+                        progress=False, verbose=False)  # fmt: skip
+    assert not (tmp_path / "p.npz").exists() and not (tmp_path / "s.npz").exists()
