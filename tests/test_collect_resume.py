@@ -88,3 +88,33 @@ def test_checkpoints_need_both_settings_and_source_sac(tmp_path):
         collect_dataset("Pendulum-v1", "sac", n_steps=10, out=tmp_path / "s.npz", checkpoint_every=0,
                         progress=False, verbose=False)  # fmt: skip
     assert not (tmp_path / "p.npz").exists() and not (tmp_path / "s.npz").exists()
+
+
+class _Killed(Exception):
+    pass
+
+
+def test_metaworld_collection_interrupted_after_a_checkpoint_resumes_bit_identically(tmp_path, monkeypatch):
+    """The MetaWorld case (a goal drawn from the env's RNG at every reset; make_env's seed applied at the first
+    reset): stopped right after its first checkpoint, as a kill there would, and resumed."""
+    kw = {"n_steps": 200, "seed": 1, "progress": False, "verbose": False, "env_kwargs": {"max_episode_steps": 50},
+          "sac_kwargs": dict(SAC, learning_starts=20)}  # fmt: skip
+    real_save = checkpoint.save
+
+    def save_then_die(*a, **k):
+        real_save(*a, **k)
+        raise _Killed
+
+    monkeypatch.setattr(checkpoint, "save", save_then_die)
+    with pytest.raises(_Killed):
+        collect_dataset("button-press-topdown", "sac", out=tmp_path / "m.npz", checkpoint_every=100,
+                        checkpoint_dir=tmp_path / "ck", **kw)  # fmt: skip
+    assert json.loads((tmp_path / "ck" / "seed_1" / checkpoint.LATEST).read_text())["step"] == 100
+    monkeypatch.setattr(checkpoint, "save", real_save)
+    restored = []
+    real_restore = checkpoint.restore
+    monkeypatch.setattr(checkpoint, "restore", lambda ckpt, *a: restored.append(ckpt.name) or real_restore(ckpt, *a))
+    resumed = collect_dataset("button-press-topdown", "sac", out=tmp_path / "m.npz", checkpoint_every=100,
+                              checkpoint_dir=tmp_path / "ck", **kw)  # fmt: skip
+    plain = collect_dataset("button-press-topdown", "sac", out=tmp_path / "p.npz", **kw)
+    assert restored == ["ckpt_100"] and resumed.fingerprint() == plain.fingerprint() and len(resumed) == 200

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 
 from sb3_pref.data.collect import SOURCES, collect_dataset
+from sb3_pref.data.collect.lire import DEFAULT_CHECKPOINT_EVERY, lire_buffer, lire_steps
+from sb3_pref.envs.make import env_suite
 from sb3_pref.utils import DataError
 
 
@@ -56,6 +58,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="SAC's gradient step: fused (default; sb3_pref.algos.sac, same losses, ~1.6x faster per update) or sb3 "
         "(SB3's own train(): the datasets and cache names of before)",
     )  # fmt: skip
+    lire.add_argument(
+        "--lire", action="store_true",
+        help="LiRE's protocol: the first q x 100k transitions of SAC on the task (q per task: sb3_pref.data.collect.lire."
+        "LIRE_Q), resumable; the card gets steps, success fraction, return histogram and fingerprint. One run unless "
+        "--runs (LiRE: 3)",
+    )  # fmt: skip
+    lire.add_argument(
+        "--checkpoint-every", type=int, default=None, metavar="N",
+        help="checkpoint SAC every N steps (a multiple of the episode length) so that a killed collection resumes "
+        "bit for bit (rerun the same command); --lire: 10000",
+    )  # fmt: skip
+    lire.add_argument("--checkpoint-dir", default=None, help="where the checkpoints go (default: <dataset>.ckpt/ beside it)")
     parser.add_argument(
         "--trust-pickle", action="store_true",
         help="load the --policy zip: an SB3 zip holds cloudpickled objects (schedules, spaces) whose loading runs code "
@@ -88,6 +102,27 @@ def run(args: argparse.Namespace) -> int:
         raise DataError(f"{flags} only apply to --source sac, not --source {source}", field="source")
     if args.success_window is not None and args.until_success is None:
         raise DataError("--success-window needs --until-success", field="success_window")
+    resume = {"checkpoint_every": args.checkpoint_every, "checkpoint_dir": args.checkpoint_dir}
+    resume = {k: v for k, v in resume.items() if v is not None}
+    if resume and source not in (None, "sac") or (resume and source is None and not args.lire and env_suite(args.env) == "metaworld"):
+        raise DataError(f"--checkpoint-every and --checkpoint-dir only apply to --source sac, not --source {source or 'scripted'}",
+                        field="source")  # fmt: skip
+    if args.checkpoint_dir is not None and args.checkpoint_every is None and not args.lire:
+        raise DataError("--checkpoint-dir needs --checkpoint-every", field="checkpoint_dir")
+    if args.lire:
+        given = [f for f, v in (("--steps", args.steps), ("--episodes", args.episodes), ("--until-success",
+                 args.until_success), ("--keep-last", args.keep_last), ("--policy", policy),
+                 ("--max-episode-steps", args.max_episode_steps)) if v is not None]  # fmt: skip
+        if source not in (None, "sac"):
+            given.insert(0, f"--source {source}")
+        if given:
+            raise DataError(f"--lire fixes the data ({', '.join(given)} cannot be given with it)", field="lire")
+        lire_steps(args.env)  # a task of LiRE's, before anything runs
+        lire_buffer(args.env, seed=args.seed, runs=args.runs or 1, out=args.out, force=args.force,
+                    progress=not args.no_progress,
+                    checkpoint_every=args.checkpoint_every or DEFAULT_CHECKPOINT_EVERY,
+                    checkpoint_dir=args.checkpoint_dir, **({"sac_update": args.sac_update} if args.sac_update else {}))
+        return 0
     if policy not in (None, "random"):
         from pathlib import Path
 
@@ -113,5 +148,6 @@ def run(args: argparse.Namespace) -> int:
         deterministic=args.deterministic,
         env_kwargs=env_kwargs,
         **sac,
+        **resume,
     )
     return 0
