@@ -118,3 +118,34 @@ def test_metaworld_collection_interrupted_after_a_checkpoint_resumes_bit_identic
                               checkpoint_dir=tmp_path / "ck", **kw)  # fmt: skip
     plain = collect_dataset("button-press-topdown", "sac", out=tmp_path / "p.npz", **kw)
     assert restored == ["ckpt_100"] and resumed.fingerprint() == plain.fingerprint() and len(resumed) == 200
+
+
+def test_lire_protocol_steps_card_and_bad_flags(tmp_path, capsys):
+    from sb3_pref.commands.main import main
+    from sb3_pref.data.collect.lire import LIRE_Q, lire_card, lire_steps
+    from sb3_pref.envs.point import make_point_dataset
+
+    assert {t: lire_steps(t) for t in LIRE_Q} == {
+        "box-close": 800_000, "button-press-topdown": 100_000, "button-press-topdown-wall": 150_000,
+        "dial-turn": 300_000, "drawer-open": 100_000, "lever-pull": 300_000, "sweep-into": 100_000, "sweep": 700_000,
+    }  # fmt: skip
+    data = make_point_dataset(20, seed=0)
+    card = lire_card(data, "box-close", runs=1)
+    assert card["steps_per_run"] == 800_000 and card["cut"] == "1 SAC run(s) instead of LiRE's 3"
+    assert sum(card["return_histogram"]["counts"]) == data.n_episodes == card["episodes"]
+    assert card["return_histogram"]["edges"][0] == data.episode_returns.min() and card["fingerprint"] == data.fingerprint()
+    assert card["success_fraction"] == pytest.approx(data.episode_successes.mean())
+    assert lire_card(data, "box-close", runs=3)["cut"] is None
+    for argv, message in (
+        (["--env", "walker-walk", "--lire"], "field 'env': LiRE's protocol has no q for 'walker-walk'"),
+        (["--env", "box-close", "--lire", "--steps", "5", "--keep-last", "9"],
+         "--lire fixes the data (--steps, --keep-last cannot be given with it)"),
+        (["--env", "box-close", "--lire", "--source", "scripted"], "--lire fixes the data (--source scripted cannot"),
+        (["--env", "box-close", "--checkpoint-every", "500"],
+         "--checkpoint-every and --checkpoint-dir only apply to --source sac, not --source scripted"),
+        (["--env", "Pendulum-v1", "--checkpoint-dir", str(tmp_path)], "--checkpoint-dir needs --checkpoint-every"),
+    ):  # fmt: skip
+        assert main(["collect", *argv]) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1, err
+    assert not any(tmp_path.iterdir())

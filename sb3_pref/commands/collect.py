@@ -94,24 +94,9 @@ def run(args: argparse.Namespace) -> int:
     for flag, value in sizes.items():
         if value is not None and value < 1:
             raise DataError(f"must be a positive integer, got {value}", field=flag)
-    sac = {"until_success": args.until_success, "success_window": args.success_window, "keep_last": args.keep_last,
-           "runs": args.runs, "sac_update": args.sac_update}  # fmt: skip
-    sac = {k: v for k, v in sac.items() if v is not None}
-    if sac and source != "sac":
-        flags = ", ".join("--" + k.replace("_", "-") for k in sac)
-        raise DataError(f"{flags} only apply to --source sac, not --source {source}", field="source")
-    if args.success_window is not None and args.until_success is None:
-        raise DataError("--success-window needs --until-success", field="success_window")
-    resume = {"checkpoint_every": args.checkpoint_every, "checkpoint_dir": args.checkpoint_dir}
-    resume = {k: v for k, v in resume.items() if v is not None}
-    if resume and source not in (None, "sac") or (resume and source is None and not args.lire and env_suite(args.env) == "metaworld"):
-        raise DataError(f"--checkpoint-every and --checkpoint-dir only apply to --source sac, not --source {source or 'scripted'}",
-                        field="source")  # fmt: skip
-    if args.checkpoint_dir is not None and args.checkpoint_every is None and not args.lire:
-        raise DataError("--checkpoint-dir needs --checkpoint-every", field="checkpoint_dir")
     if args.lire:
         given = [f for f, v in (("--steps", args.steps), ("--episodes", args.episodes), ("--until-success",
-                 args.until_success), ("--keep-last", args.keep_last), ("--policy", policy),
+                 args.until_success), ("--success-window", args.success_window), ("--keep-last", args.keep_last), ("--policy", policy),
                  ("--max-episode-steps", args.max_episode_steps)) if v is not None]  # fmt: skip
         if source not in (None, "sac"):
             given.insert(0, f"--source {source}")
@@ -123,6 +108,22 @@ def run(args: argparse.Namespace) -> int:
                     checkpoint_every=args.checkpoint_every or DEFAULT_CHECKPOINT_EVERY,
                     checkpoint_dir=args.checkpoint_dir, **({"sac_update": args.sac_update} if args.sac_update else {}))
         return 0
+    sac = {"until_success": args.until_success, "success_window": args.success_window, "keep_last": args.keep_last,
+           "runs": args.runs, "sac_update": args.sac_update}  # fmt: skip
+    sac = {k: v for k, v in sac.items() if v is not None}
+    if sac and source != "sac":
+        flags = ", ".join("--" + k.replace("_", "-") for k in sac)
+        raise DataError(f"{flags} only apply to --source sac, not --source {source}", field="source")
+    if args.success_window is not None and args.until_success is None:
+        raise DataError("--success-window needs --until-success", field="success_window")
+    resume = {"checkpoint_every": args.checkpoint_every, "checkpoint_dir": args.checkpoint_dir}
+    resume = {k: v for k, v in resume.items() if v is not None}
+    effective = source or ("scripted" if env_suite(args.env) == "metaworld" else "sac")
+    if resume and effective != "sac":
+        raise DataError(f"--checkpoint-every and --checkpoint-dir only apply to --source sac, not --source {effective}",
+                        field="source")  # fmt: skip
+    if args.checkpoint_dir is not None and args.checkpoint_every is None:
+        raise DataError("--checkpoint-dir needs --checkpoint-every", field="checkpoint_dir")
     if policy not in (None, "random"):
         from pathlib import Path
 
