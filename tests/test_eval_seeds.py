@@ -49,3 +49,17 @@ def test_the_scheme_round_trips_through_the_run_config():
     config = RunConfig.from_dict("iql", "point-reach", {"eval": {"seed_scheme": "disjoint"}}, seed=2).validate()
     assert config.to_dict()["eval"]["seed_scheme"] == "disjoint"
     assert RunConfig.from_dict("iql", "point-reach", {}, seed=2).to_dict()["eval"]["seed_scheme"] == "shifted"
+
+
+def test_the_lire_grid_config_resolves_with_disjoint_evaluation_and_one_pair_set():
+    from sb3_pref.commands import train as train_cmd
+    from sb3_pref.zoo import hyperparams
+
+    for seed in ("0", "4"):
+        args = train_cmd.build_parser().parse_args(["--algo", "iql", "--env", "box-close", "--seed", seed,
+                                                    "-conf", "iql_lire_grid"])  # fmt: skip
+        config, _ = hyperparams.resolve_config(args)
+        resolved = config.validate().to_dict()
+        assert resolved["eval"]["seed_scheme"] == "disjoint" and resolved["eval"]["final_eval_episodes"] == 50
+        assert resolved["feedback"]["seed"] == 0 and resolved["feedback"]["n_feedback"] == 500
+        assert resolved["reward"]["max_steps"] == 3200 and resolved["iql"]["n_timesteps"] == 50000
