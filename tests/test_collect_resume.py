@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from sb3_pref.data.collect import checkpoint, collect_dataset
@@ -135,7 +136,14 @@ def test_lire_protocol_steps_card_and_bad_flags(tmp_path, capsys):
     assert sum(card["return_histogram"]["counts"]) == data.n_episodes == card["episodes"]
     assert card["return_histogram"]["edges"][0] == data.episode_returns.min() and card["fingerprint"] == data.fingerprint()
     assert card["success_fraction"] == pytest.approx(data.episode_successes.mean())
-    assert lire_card(data, "box-close", runs=3)["cut"] is None
+    assert lire_card(data, "box-close", runs=3)["cut"] is None and lire_card(data, "box-close", runs=3)["success_50_step"] is None
+    from sb3_pref.data.collect.lire import success_step
+
+    ends = np.cumsum(data.episode_lengths)
+    rate = np.array([data.episode_successes[max(0, i - 9): i + 1].mean() if i >= 9 else 0 for i in range(data.n_episodes)])
+    want = int(ends[np.flatnonzero(rate >= 0.5)[0]]) if (rate >= 0.5).any() else None
+    assert card["success_50_step"] == success_step(data) == want
+    assert success_step(data, target=1.01) is None
     for argv, message in (
         (["--env", "walker-walk", "--lire"], "field 'env': LiRE's protocol has no q for 'walker-walk'"),
         (["--env", "box-close", "--lire", "--steps", "5", "--keep-last", "9"],

@@ -49,8 +49,24 @@ def lire_card(dataset: OfflineDataset, task: str, runs: int) -> dict[str, Any]:
         "transitions": len(dataset), "episodes": dataset.n_episodes,
         "success_fraction": float(dataset.episode_successes.mean()),
         "return_histogram": {"counts": counts.tolist(), "edges": [float(e) for e in edges]},
+        # where this buffer's SAC reaches LiRE's "about 50 % success" (the last 10 episodes): the other cut the
+        # protocol allows when our SAC learns faster or slower than PEBBLE's (one run only)
+        "success_50_step": success_step(dataset) if runs == 1 else None,
         "fingerprint": dataset.fingerprint(),
     }  # fmt: skip
+
+
+def success_step(dataset: OfflineDataset, target: float = 0.5, window: int = 10) -> int | None:
+    """The transitions up to the end of the first episode at which the last ``window`` episodes succeed at
+    ``target`` or more (None: never within the buffer)."""
+    success = dataset.episode_successes.astype(np.float64)
+    if success.size < window:
+        return None
+    rate = np.convolve(success, np.ones(window) / window, mode="valid")  # rate[j]: episodes j .. j + window - 1
+    hits = np.flatnonzero(rate >= target - 1e-12)
+    if hits.size == 0:
+        return None
+    return int(np.cumsum(dataset.episode_lengths)[hits[0] + window - 1])
 
 
 def lire_buffer(
