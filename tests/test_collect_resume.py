@@ -157,3 +157,36 @@ def test_lire_protocol_steps_card_and_bad_flags(tmp_path, capsys):
         err = capsys.readouterr().err
         assert message in err and len(err.strip().splitlines()) == 1, err
     assert not any(tmp_path.iterdir())
+
+
+def test_lire_buffers_script_records_a_row_and_checks_the_fingerprint(tmp_path, monkeypatch, capsys):
+    import importlib.util
+
+    from sb3_pref.data.collect import write_card
+    from sb3_pref.data.collect.lire import lire_card
+    from sb3_pref.envs.point import make_point_dataset
+
+    spec = importlib.util.spec_from_file_location("lire_buffers", ROOT / "benchmarks" / "analysis" / "lire_buffers.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    monkeypatch.setattr(script, "CSV", tmp_path / "lire_buffers.csv")
+    data = make_point_dataset(20, seed=0)
+    data.metadata.update(env="box-close", seed=0)
+    path = data.save(tmp_path / "b.npz")
+    assert script.main(["record", str(path)]) == 2
+    assert "no dataset card beside the buffer" in capsys.readouterr().err
+    write_card(data, path)
+    assert script.main(["record", str(path)]) == 2
+    assert "the card has no 'lire' block (not made by sb3-pref collect --lire)" in capsys.readouterr().err
+    assert not (tmp_path / "lire_buffers.csv").exists()
+    write_card(data, path, collect_seconds=12.0, lire=lire_card(data, "box-close", 1))
+    assert script.main(["record", str(path), "--machine", "EPYC"]) == 0
+    assert script.main(["record", str(path), "--machine", "EPYC"]) == 0  # replaced, not added
+    rows = script._read()
+    assert len(rows) == 1 and rows[0]["fingerprint"] == data.fingerprint() and rows[0]["collect_seconds"] == "12"
+    assert rows[0]["lire_transitions"] == "2400000" and rows[0]["lire_success_fraction"] == "0.08"
+    assert script.main(["check", str(path)]) == 0
+    other = make_point_dataset(20, seed=1)
+    other.metadata.update(env="box-close", seed=0)
+    assert script.main(["check", str(other.save(tmp_path / "c.npz"))]) == 1
+    assert "DIFFERS" in capsys.readouterr().out
