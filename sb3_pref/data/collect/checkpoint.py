@@ -20,6 +20,7 @@ import hashlib
 import json
 import random
 import shutil
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -193,8 +194,6 @@ def restore(ckpt: Path, model: Any, recorder: Any, vec_env: Any, reset_rng: Rese
     if physics is not None:
         bounds = np.concatenate([[0], np.cumsum(arrays["physics_lengths"])])
         physics.episodes = [list(arrays["physics_states"][a:b]) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
-    from collections import deque
-
     model.ep_info_buffer = deque(state["ep_info_buffer"], maxlen=model._stats_window_size)
     model.ep_success_buffer = deque(state["ep_success_buffer"], maxlen=model._stats_window_size)
     # the current episode's reset, replayed from the env RNG's state before it

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from sb3_pref.data.collect import collect_dataset
 from sb3_pref.data.collect.cache import card_path, dataset_card, format_card, write_card
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.envs.make import canonical_name
@@ -84,8 +85,6 @@ def lire_buffer(
     """The LiRE-style buffer of ``task``: ``runs`` SAC runs (seeds ``seed``, ``seed + 1``, ...) of q x 100k
     transitions each, resumable; its card gets the ``lire`` block of ``lire_card``. ``kw`` goes to
     ``collect_dataset`` (e.g. ``sac_kwargs``)."""
-    from sb3_pref.data.collect import collect_dataset
-
     steps = lire_steps(task)
     target = lire_path(task, seed, runs) if out is None else Path(out)
     if target.suffix != ".npz":
