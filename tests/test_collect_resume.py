@@ -190,3 +190,20 @@ def test_lire_buffers_script_records_a_row_and_checks_the_fingerprint(tmp_path, 
     other.metadata.update(env="box-close", seed=0)
     assert script.main(["check", str(other.save(tmp_path / "c.npz"))]) == 1
     assert "DIFFERS" in capsys.readouterr().out
+
+
+def test_lire_buffer_writes_the_protocols_card_and_loads_it_back(tmp_path, monkeypatch, capsys):
+    """lire_buffer end to end at a tiny scale (LIRE_UNIT 200 instead of 100k: q = 1 gives 200 steps)."""
+    from sb3_pref.data.collect import card_path, lire
+
+    monkeypatch.setattr(lire, "LIRE_UNIT", 200)
+    monkeypatch.setenv("SB3_PREF_DATA", str(tmp_path / "data"))
+    kw = {"env_kwargs": {"max_episode_steps": 50}, "sac_kwargs": dict(SAC, learning_starts=20), "progress": False}
+    data = lire.lire_buffer("button-press-topdown", seed=2, checkpoint_every=100, verbose=False, **kw)
+    path = tmp_path / "data" / "datasets" / "button-press-topdown" / "lire-q1-r1-s2.npz"
+    assert path.is_file() and not path.with_name("lire-q1-r1-s2.ckpt").exists() and len(data) == 200
+    card = json.loads(card_path(path).read_text())
+    assert card["lire"]["steps_per_run"] == 200 and card["lire"]["fingerprint"] == data.fingerprint()
+    assert card["lire"]["cut"] == "1 SAC run(s) instead of LiRE's 3" and "collect_seconds" in card
+    again = lire.lire_buffer("button-press-topdown", seed=2, checkpoint_every=100, verbose=True, **kw)
+    assert again.fingerprint() == data.fingerprint() and "Loaded LiRE-style buffer" in capsys.readouterr().out
