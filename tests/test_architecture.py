@@ -24,8 +24,7 @@ ROOT = Path(__file__).resolve().parents[1] / PACKAGE
 # (``sb3_pref.data.collect`` is in "collection", the rest of ``sb3_pref.data`` in "data"); it may import modules of
 # its own layer and lower ones.
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
-    # the root package holds __version__ and a table of lazily imported names; it imports no stage
-    ("base", ("sb3_pref", "sb3_pref.utils", "sb3_pref.precision", "sb3_pref.registry", "sb3_pref.safe_yaml")),
+    ("base", ("sb3_pref._version", "sb3_pref.gemm", "sb3_pref.utils", "sb3_pref.precision", "sb3_pref.registry", "sb3_pref.safe_yaml")),
     # datasets, their readers, preference pairs, the scripted teacher
     ("data", ("sb3_pref.data",)),
     # reward models fit on data
@@ -41,6 +40,9 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("zoo", ("sb3_pref.zoo",)),
     # argument parsing only, each command handing over to the layers below
     ("commands", ("sb3_pref.commands",)),
+    # the package facade: lazily imported public names, and the gymnasium ids registered on import (sb3_pref.envs);
+    # no module of the package imports it (the version is sb3_pref._version's)
+    ("package", ("sb3_pref",)),
 ]
 
 # Algorithm packages are siblings; one imports another only where it extends it.

@@ -10,7 +10,8 @@ also runs the box-close case (minutes on a small CPU).
 
 Cases: point-reach (tiny budget) and box-close (30 scripted episodes, 100 labels, 20 epochs, 300 IQL steps), each
 through ``make_pref_env`` + ``IQL`` with CUDA, and point-reach through ``sb3-pref train`` (the zoo CLI). fp32
-throughout, so the hashes do not depend on whether the CPU has bf16 units.
+throughout, so the hashes do not depend on whether the CPU has bf16 units, and on the ``mkl`` GEMM route
+(``SB3_PREF_GEMM=mkl``, sb3_pref/gemm.py), so they do not depend on which route ``auto`` picks on the machine.
 """
 
 from __future__ import annotations
@@ -89,6 +90,9 @@ def cli_case(dataset_path: Path, folder: Path) -> dict[str, str]:
         "--n-eval-envs", "1",
         "-params", "score.n_epochs:5", "reward.n_epochs:5", "score.n_members:3", "augmentation.n_pairs:300",
         "augmentation.n_candidates:600", "iql.batch_size:64", "eval.final_eval_episodes:3",
+        # the defaults the golden hashes were recorded with, before point-reach had its own iql.yml entry
+        "feedback.segment_length:25", "augmentation.k_max:20", "iql.policy_kwargs:dict(net_arch=[256, 256])",
+        "iql.log_interval:1000", "eval.eval_episodes:50",
     ]  # fmt: skip
     if main(argv) != 0:
         raise SystemExit("zoo CLI run failed")

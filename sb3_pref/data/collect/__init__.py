@@ -23,7 +23,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-import sb3_pref
+from sb3_pref._version import __version__
 from sb3_pref.data.collect.cache import card_path, dataset_card, dataset_path, format_card, write_card
 from sb3_pref.data.collect.rollouts import PROGRESS_INTERVAL_S, Policy, _episode_steps, _PhysicsStateRecorder, rollout
 from sb3_pref.data.collect.sources import (
@@ -45,9 +45,22 @@ from sb3_pref.envs.make import canonical_name, env_suite, make_env
 from sb3_pref.utils import DataError
 
 __all__ = [
-    "DEFAULT_EPISODES", "DEFAULT_SAC_STEPS", "PROGRESS_INTERVAL_S", "SCRIPTED_POWER", "SOURCE_KEYWORDS", "SOURCES",
-    "Policy", "ScriptedMixture", "card_path", "collect_dataset", "dataset_card", "dataset_path", "format_card",
-    "quality_schedule", "rollout", "write_card",
+    "DEFAULT_EPISODES",
+    "DEFAULT_SAC_STEPS",
+    "PROGRESS_INTERVAL_S",
+    "SCRIPTED_POWER",
+    "SOURCES",
+    "SOURCE_KEYWORDS",
+    "Policy",
+    "ScriptedMixture",
+    "card_path",
+    "collect_dataset",
+    "dataset_card",
+    "dataset_path",
+    "format_card",
+    "quality_schedule",
+    "rollout",
+    "write_card",
 ]  # fmt: skip
 
 
@@ -226,7 +239,7 @@ def collect_dataset(
         "max_episode_steps": episode_steps,
         "env_kwargs": env_kwargs,
         "params": params,
-        "sb3_pref_version": sb3_pref.__version__,
+        "sb3_pref_version": __version__,
     }
     if flattened:
         metadata["obs_flattened"] = True
