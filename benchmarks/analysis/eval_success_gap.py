@@ -25,7 +25,7 @@ from sb3_pref.envs.make import EnvRecipe
 from sb3_pref.evaluation import Evaluator
 from sb3_pref.utils import atomic_path
 from sb3_pref.zoo.enjoy import load_run
-from sb3_pref.zoo.run_folder import EVAL_SEED_OFFSET, FINAL_SEED_OFFSET
+from sb3_pref.zoo.run_folder import eval_seeds
 
 
 def recorded(run: Path, summary: dict) -> dict[str, tuple[int, float | None, float]]:
@@ -50,16 +50,17 @@ def replay(run: Path, n_episodes: int) -> list[dict]:
     counts = {"training": int(config["eval"]["eval_episodes"]), "final": int(summary["n_eval_episodes"])}
     records = recorded(run, summary)
     rows = []
-    with Evaluator(EnvRecipe(env, seed + EVAL_SEED_OFFSET, config.get("env_kwargs") or {})) as evaluator:
-        for which, offset in (("training", EVAL_SEED_OFFSET), ("final", FINAL_SEED_OFFSET)):
+    first = dict(zip(("training", "final"), eval_seeds(seed, config["eval"].get("seed_scheme", "shifted")), strict=True))
+    with Evaluator(EnvRecipe(env, first["training"], config.get("env_kwargs") or {})) as evaluator:
+        for which in ("training", "final"):
             n = counts[which]
-            scores = evaluator.evaluate(model, n_episodes=max(n_episodes, n), seed=seed + offset)
+            scores = evaluator.evaluate(model, n_episodes=max(n_episodes, n), seed=first[which])
             success = np.asarray(scores["episode_successes"], dtype=float)
             returns = np.asarray(scores["episode_returns"], dtype=float)
             n_rec, success_rec, return_rec = records.get(which, (n, None, float("nan")))
             rows.append({
                 "env": env, "reward": summary["reward"], "augment": summary["augment"], "seed": seed,
-                "episodes": which, "first_seed": seed + offset, "n": n,
+                "episodes": which, "first_seed": first[which], "n": n,
                 "recorded_success": success_rec, "replayed_success": success[:n].mean(),
                 "recorded_return": return_rec, "replayed_return": returns[:n].mean(),
                 "recorded_matches": n_rec == n and bool(np.isclose(returns[:n].mean(), return_rec, rtol=1e-6)),
