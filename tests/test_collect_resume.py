@@ -185,6 +185,9 @@ def test_lire_buffers_script_records_a_row_and_checks_the_fingerprint(tmp_path, 
     rows = script._read()
     assert len(rows) == 1 and rows[0]["fingerprint"] == data.fingerprint() and rows[0]["collect_seconds"] == "12"
     assert rows[0]["lire_transitions"] == "2400000" and rows[0]["lire_success_fraction"] == "0.08"
+    n = int(rows[0]["cut50_episodes"])
+    assert int(np.cumsum(data.episode_lengths)[n - 1]) == int(rows[0]["success_50_step"])
+    assert float(rows[0]["cut50_success_fraction"]) == pytest.approx(data.episode_successes[:n].mean(), abs=1e-4)
     assert script.main(["check", str(path)]) == 0
     other = make_point_dataset(20, seed=1)
     other.metadata.update(env="box-close", seed=0)

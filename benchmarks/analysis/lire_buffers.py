@@ -18,6 +18,8 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from sb3_pref.data import OfflineDataset
 from sb3_pref.data.collect.cache import card_path
 from sb3_pref.data.collect.lire import LIRE_Q, LIRE_RUNS, LIRE_UNIT
@@ -25,7 +27,8 @@ from sb3_pref.utils import DataError, atomic_path
 
 CSV = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "lire_buffers.csv"
 COLUMNS = ["env", "seed", "runs", "q", "transitions", "episodes", "success_fraction", "success_50_step",
-           "return_hist_counts", "return_hist_edges", "fingerprint", "collect_seconds", "machine",
+           "return_hist_counts", "return_hist_edges", "fingerprint", "cut50_episodes", "cut50_success_fraction",
+           "cut50_fingerprint", "collect_seconds", "machine",
            "lire_transitions", "lire_success_fraction"]  # fmt: skip
 LIRE_SUCCESS = {"box-close": 0.08}  # "only ~8 % of episodes reach success at any step"
 
@@ -40,6 +43,14 @@ def _row(npz: Path, seconds: float | None, machine: str) -> dict[str, str]:
         raise DataError("the card has no 'lire' block (not made by sb3-pref collect --lire)", card_file)
     env = card["env"]
     hist = lire["return_histogram"]
+    # the protocol's other cut: the buffer up to its SAC's 50 % point (the episodes ending there)
+    cut = {"cut50_episodes": "", "cut50_success_fraction": "", "cut50_fingerprint": ""}
+    if lire["success_50_step"] is not None:
+        data = OfflineDataset.load(npz)
+        n = int(np.searchsorted(np.cumsum(data.episode_lengths), lire["success_50_step"]) + 1)
+        part = data.subset(np.arange(n))
+        cut = {"cut50_episodes": str(n), "cut50_success_fraction": f"{part.episode_successes.mean():.4f}",
+               "cut50_fingerprint": part.fingerprint()}  # fmt: skip
     return {
         "env": env, "seed": str(card["seed"]), "runs": str(lire["runs"]), "q": f"{lire['q']:g}",
         "transitions": str(lire["transitions"]), "episodes": str(lire["episodes"]),
@@ -47,7 +58,7 @@ def _row(npz: Path, seconds: float | None, machine: str) -> dict[str, str]:
         "success_50_step": "" if lire["success_50_step"] is None else str(lire["success_50_step"]),
         "return_hist_counts": " ".join(map(str, hist["counts"])),
         "return_hist_edges": " ".join(f"{e:.1f}" for e in hist["edges"]),
-        "fingerprint": lire["fingerprint"],
+        "fingerprint": lire["fingerprint"], **cut,
         "collect_seconds": "" if seconds is None else f"{seconds:.0f}", "machine": machine,
         "lire_transitions": str(int(LIRE_Q[env] * LIRE_UNIT * LIRE_RUNS)),
         "lire_success_fraction": "" if env not in LIRE_SUCCESS else f"{LIRE_SUCCESS[env]:.2f}",
