@@ -136,7 +136,8 @@ def test_lire_protocol_steps_card_and_bad_flags(tmp_path, capsys):
     assert sum(card["return_histogram"]["counts"]) == data.n_episodes == card["episodes"]
     assert card["return_histogram"]["edges"][0] == data.episode_returns.min() and card["fingerprint"] == data.fingerprint()
     assert card["success_fraction"] == pytest.approx(data.episode_successes.mean())
-    assert lire_card(data, "box-close", runs=3)["cut"] is None and lire_card(data, "box-close", runs=3)["success_50_step"] is None
+    three = lire_card(data, "box-close", runs=3)
+    assert three["cut"] is None and three["success_50_step"] is None
     from sb3_pref.data.collect.lire import success_step
 
     ends = np.cumsum(data.episode_lengths)

@@ -33,14 +33,14 @@ def test_disjoint_blocks_share_no_start_state_between_seeds():
 def test_bad_schemes_and_seeds_are_one_line():
     with pytest.raises(DataError, match=r"unknown seed scheme 'blocks'; expected one of \('shifted', 'disjoint'\)"):
         eval_seeds(0, "blocks")
-    with pytest.raises(DataError, match="eval.seed_scheme 'disjoint' needs a run seed >= 0, got -1"):
+    with pytest.raises(DataError, match=r"eval\.seed_scheme 'disjoint' needs a run seed >= 0, got -1"):
         eval_seeds(-1, "disjoint")
-    with pytest.raises(ConfigError, match="eval.seed_scheme"):
+    with pytest.raises(ConfigError, match=r"eval\.seed_scheme"):
         EvalConfig(seed_scheme="blocks").validate()
     with pytest.raises(ConfigError, match=r"eval.final_eval_episodes must be at most 98000 with eval.seed_scheme "
                                           r"disjoint \(its episodes would reach the next block of start states\), got 98001"):
         EvalConfig(seed_scheme="disjoint", final_eval_episodes=98001).validate()
-    with pytest.raises(ConfigError, match="eval.eval_episodes must be at most 1000"):
+    with pytest.raises(ConfigError, match=r"eval\.eval_episodes must be at most 1000"):
         EvalConfig(seed_scheme="disjoint", eval_episodes=1001).validate()
     EvalConfig(seed_scheme="disjoint", eval_episodes=1000, final_eval_episodes=98000).validate()
 

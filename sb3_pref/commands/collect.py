@@ -95,9 +95,10 @@ def run(args: argparse.Namespace) -> int:
         if value is not None and value < 1:
             raise DataError(f"must be a positive integer, got {value}", field=flag)
     if args.lire:
-        given = [f for f, v in (("--steps", args.steps), ("--episodes", args.episodes), ("--until-success",
-                 args.until_success), ("--success-window", args.success_window), ("--keep-last", args.keep_last), ("--policy", policy),
-                 ("--max-episode-steps", args.max_episode_steps)) if v is not None]  # fmt: skip
+        fixed = {"--steps": args.steps, "--episodes": args.episodes, "--until-success": args.until_success,
+                 "--success-window": args.success_window, "--keep-last": args.keep_last, "--policy": policy,
+                 "--max-episode-steps": args.max_episode_steps}  # fmt: skip
+        given = [flag for flag, value in fixed.items() if value is not None]
         if source not in (None, "sac"):
             given.insert(0, f"--source {source}")
         if given:
@@ -120,8 +121,8 @@ def run(args: argparse.Namespace) -> int:
     resume = {k: v for k, v in resume.items() if v is not None}
     effective = source or ("scripted" if env_suite(args.env) == "metaworld" else "sac")
     if resume and effective != "sac":
-        raise DataError(f"--checkpoint-every and --checkpoint-dir only apply to --source sac, not --source {effective}",
-                        field="source")  # fmt: skip
+        raise DataError("--checkpoint-every and --checkpoint-dir only apply to --source sac, not --source "
+                        f"{effective}", field="source")  # fmt: skip
     if args.checkpoint_dir is not None and args.checkpoint_every is None:
         raise DataError("--checkpoint-dir needs --checkpoint-every", field="checkpoint_dir")
     if policy not in (None, "random"):

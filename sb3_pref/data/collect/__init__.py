@@ -79,6 +79,13 @@ def _check_runs(runs: Any, source: str) -> int:
         raise DataError(f"only applies to source 'sac', not {source!r}", field="runs")
     return int(runs)
 
+def _check_resumable(kw: dict[str, Any], source: str) -> bool:
+    """Whether the collection checkpoints (``checkpoint_every``), which only source ``sac`` can."""
+    resumable = kw.get("checkpoint_every") is not None
+    if resumable and source != "sac":
+        raise DataError(f"only applies to source 'sac', not {source!r}", field="checkpoint_every")
+    return resumable
+
 def _concatenate_runs(
     env_name: str, path: Path, runs: int, seed: int, n_episodes: int | None, n_steps: int | None, progress: bool,
     env_kwargs: dict[str, Any], verbose: bool, kw: dict[str, Any],
@@ -161,9 +168,7 @@ def collect_dataset(
     runs = _check_runs(kw.pop("runs", 1), source)
     env_kwargs = dict(env_kwargs or {})
     policy_key = _policy_cache_key(policy) if source == "policy" else None
-    resumable = kw.get("checkpoint_every") is not None
-    if resumable and source != "sac":
-        raise DataError(f"only applies to source 'sac', not {source!r}", field="checkpoint_every")
+    resumable = _check_resumable(kw, source)
     extra = {
         k: v
         for k, v in {

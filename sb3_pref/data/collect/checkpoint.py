@@ -21,6 +21,7 @@ import json
 import random
 import shutil
 from collections import deque
+from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
@@ -88,7 +89,7 @@ def _split_episodes(arrays: Any) -> list[dict[str, np.ndarray]]:
     lengths = arrays["episode_lengths"]
     bounds = np.concatenate([[0], np.cumsum(lengths)])
     columns = {key: arrays[f"ep_{key}"] for key in _EPISODE_KEYS}
-    return [{key: columns[key][a:b] for key in _EPISODE_KEYS} for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+    return [{key: columns[key][a:b] for key in _EPISODE_KEYS} for a, b in pairwise(bounds)]
 
 
 def save(folder: Path, settings: dict[str, Any], model: Any, recorder: Any, reset_rng: ResetRNG, physics: Any) -> Path:
@@ -158,8 +159,9 @@ def latest(folder: Path, settings: dict[str, Any]) -> Path | None:
         saved = info["settings"]
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise DataError(f"unreadable checkpoint pointer ({exc})", pointer) from exc
-    if json.loads(json.dumps(settings, default=str)) != saved:
-        diff = sorted(k for k in set(saved) | set(settings) if saved.get(k) != json.loads(json.dumps(settings, default=str)).get(k))
+    wanted = json.loads(json.dumps(settings, default=str))
+    if wanted != saved:
+        diff = sorted(k for k in set(saved) | set(wanted) if saved.get(k) != wanted.get(k))
         raise DataError(f"the checkpoint is of another collection (differs in {', '.join(diff)}); remove the folder "
                         "or pass its own settings", folder, "checkpoint_dir")  # fmt: skip
     for name, digest in files.items():
@@ -193,7 +195,7 @@ def restore(ckpt: Path, model: Any, recorder: Any, vec_env: Any, reset_rng: Rese
     recorder.episodes = [{k: list(v) for k, v in ep.items()} for ep in _split_episodes(arrays)]  # as recorded: lists
     if physics is not None:
         bounds = np.concatenate([[0], np.cumsum(arrays["physics_lengths"])])
-        physics.episodes = [list(arrays["physics_states"][a:b]) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+        physics.episodes = [list(arrays["physics_states"][a:b]) for a, b in pairwise(bounds)]
     model.ep_info_buffer = deque(state["ep_info_buffer"], maxlen=model._stats_window_size)
     model.ep_success_buffer = deque(state["ep_success_buffer"], maxlen=model._stats_window_size)
     # the current episode's reset, replayed from the env RNG's state before it

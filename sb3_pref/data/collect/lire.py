@@ -37,7 +37,7 @@ def lire_steps(task: str) -> int:
     name = canonical_name(task)
     if name not in LIRE_Q:
         raise DataError(f"LiRE's protocol has no q for {task!r}; its tasks: {', '.join(LIRE_Q)}", field="env")
-    return int(round(LIRE_Q[name] * LIRE_UNIT))
+    return round(LIRE_Q[name] * LIRE_UNIT)
 
 
 def lire_card(dataset: OfflineDataset, task: str, runs: int) -> dict[str, Any]:
