@@ -20,6 +20,7 @@ from sb3_pref.pipeline.config import (
     ConfigError,
     PipelineConfig,
     _split,
+    check_choice,
     _with_defaults,
     check_kwargs,
     check_layer_sizes,
@@ -27,6 +28,7 @@ from sb3_pref.pipeline.config import (
     parameters,
     suggest,
 )
+from sb3_pref.zoo.run_folder import MAX_EVAL_EPISODES, MAX_FINAL_EPISODES, SEED_SCHEMES
 
 
 @dataclass
@@ -135,6 +137,7 @@ class EvalConfig:
     final_eval_episodes: int | None = None
     n_eval_envs: int | str = "auto"
     overlap: bool = True
+    seed_scheme: str = "shifted"  # run_folder.SEED_SCHEMES: which start states each run seed evaluates on
 
     def validate(self) -> None:
         if isinstance(self.eval_freq, bool) or not isinstance(self.eval_freq, int) or self.eval_freq < -1:
@@ -149,6 +152,13 @@ class EvalConfig:
             raise ConfigError(f"eval.n_eval_envs must be a positive integer or 'auto', got {value!r}")
         if not isinstance(self.overlap, bool):
             raise ConfigError(f"eval.overlap must be true or false, got {self.overlap!r}")
+        check_choice("eval.seed_scheme", self.seed_scheme, SEED_SCHEMES)
+        if self.seed_scheme == "disjoint":
+            for key, most in (("eval_episodes", MAX_EVAL_EPISODES), ("final_eval_episodes", MAX_FINAL_EPISODES)):
+                value = getattr(self, key)
+                if value is not None and value > most:
+                    raise ConfigError(f"eval.{key} must be at most {most} with eval.seed_scheme disjoint (its "
+                                      f"episodes would reach the next block of start states), got {value}")  # fmt: skip
 
     @property
     def n_final(self) -> int:
@@ -157,7 +167,7 @@ class EvalConfig:
     def to_dict(self) -> dict[str, Any]:
         return {"eval_freq": self.eval_freq, "eval_episodes": self.eval_episodes,
                 "final_eval_episodes": self.final_eval_episodes, "n_eval_envs": self.n_eval_envs,
-                "overlap": self.overlap}  # fmt: skip
+                "overlap": self.overlap, "seed_scheme": self.seed_scheme}  # fmt: skip
 
 
 # Top-level keys of a run's config.yml besides the sections; -conf accepts them back.
@@ -217,6 +227,8 @@ class RunConfig:
         self.pipeline.validate()
         self.algo.validate()
         self.eval.validate()
+        if self.eval.seed_scheme == "disjoint" and self.pipeline.seed < 0:
+            raise ConfigError(f"eval.seed_scheme disjoint needs a seed >= 0, got {self.pipeline.seed}")
         return self
 
     @property

@@ -1,0 +1,213 @@
+"""A resumable SAC collection (source sac, checkpoint_every): killed with SIGKILL after a checkpoint and resumed,
+it gives the bytes of an uninterrupted collection, which are those of the plain one (no checkpoints)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sb3_pref.data.collect import checkpoint, collect_dataset
+from sb3_pref.utils import DataError
+
+ROOT = Path(__file__).resolve().parent.parent
+# tiny: Pendulum's 200-step episodes, a small SAC; a checkpoint at steps 200 and 400 of 600
+SAC = {"policy_kwargs": {"net_arch": [32, 32]}, "batch_size": 32, "learning_starts": 50}
+N, EVERY = 600, 200
+SCRIPT = """
+import sys
+from sb3_pref.data.collect import collect_dataset
+collect_dataset("Pendulum-v1", "sac", n_steps={n}, seed=3, out=sys.argv[1], progress=False, verbose=False,
+                checkpoint_every={every}, checkpoint_dir=sys.argv[2], sac_kwargs={sac!r})
+"""
+
+
+def _collect(out: Path, **kw):
+    return collect_dataset("Pendulum-v1", "sac", n_steps=N, seed=3, out=out, progress=False, verbose=False,
+                           sac_kwargs=dict(SAC), **kw)  # fmt: skip
+
+
+def test_killed_collection_resumes_bit_identically(tmp_path, monkeypatch):
+    ckpt_root = tmp_path / "ckpt"
+    folder = ckpt_root / "seed_3"
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-c", SCRIPT.format(n=N, every=EVERY, sac=SAC), str(tmp_path / "k.npz"),
+                             str(ckpt_root)], env=env)  # fmt: skip
+    deadline = time.time() + 240
+    try:
+        while not (folder / checkpoint.LATEST).is_file():
+            assert proc.poll() is None and time.time() < deadline, "no checkpoint before the collection ended"
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGKILL)  # mid-run: after the step-200 checkpoint, before the end
+    finally:
+        proc.wait()
+    assert not (tmp_path / "k.npz").exists()
+    killed_at = json.loads((folder / checkpoint.LATEST).read_text())["step"]
+    assert killed_at in (200, 400)
+
+    restored = []
+    real_restore = checkpoint.restore
+    monkeypatch.setattr(checkpoint, "restore", lambda ckpt, *a: restored.append(ckpt.name) or real_restore(ckpt, *a))
+    resumed = _collect(tmp_path / "k.npz", checkpoint_every=EVERY, checkpoint_dir=ckpt_root)
+    assert restored == [f"ckpt_{killed_at}"]  # it continued, it did not start again
+    assert not folder.exists()  # the spent checkpoints are removed
+    plain = _collect(tmp_path / "plain.npz")
+    assert resumed.fingerprint() == plain.fingerprint() and len(resumed) == N
+    assert resumed.metadata["params"] == plain.metadata["params"]
+
+
+def test_a_checkpoint_of_another_collection_or_changed_files_is_refused(tmp_path):
+    folder = tmp_path / "ck"
+    folder.mkdir()
+    settings = {"env": "Pendulum-v1", "seed": 0}
+    (folder / "ckpt_200").mkdir()
+    (folder / "ckpt_200" / "state.json").write_text("{}")
+    digest = checkpoint._sha256(folder / "ckpt_200" / "state.json")
+    (folder / checkpoint.LATEST).write_text(json.dumps({"checkpoint": "ckpt_200", "step": 200, "settings": settings,
+                                                        "files": {"state.json": digest}}))  # fmt: skip
+    assert checkpoint.latest(folder, settings) == folder / "ckpt_200"
+    with pytest.raises(DataError, match=r"the checkpoint is of another collection \(differs in seed\)"):
+        checkpoint.latest(folder, {**settings, "seed": 1})
+    (folder / "ckpt_200" / "state.json").write_text("{} ")
+    with pytest.raises(DataError, match=r"checkpoint file state.json is missing or changed \(SHA-256 mismatch\)"):
+        checkpoint.latest(folder, settings)
+    assert checkpoint.latest(tmp_path / "none", settings) is None
+
+
+def test_checkpoints_need_both_settings_and_source_sac(tmp_path):
+    with pytest.raises(DataError, match="only applies to source 'sac', not 'policy'"):
+        collect_dataset("Pendulum-v1", "policy", n_episodes=1, out=tmp_path / "p.npz", checkpoint_every=10,
+                        progress=False, verbose=False)  # fmt: skip
+    with pytest.raises(DataError, match="must be a positive integer, got 0"):
+        collect_dataset("Pendulum-v1", "sac", n_steps=10, out=tmp_path / "s.npz", checkpoint_every=0,
+                        progress=False, verbose=False)  # fmt: skip
+    assert not (tmp_path / "p.npz").exists() and not (tmp_path / "s.npz").exists()
+
+
+class _Killed(Exception):
+    pass
+
+
+def test_metaworld_collection_interrupted_after_a_checkpoint_resumes_bit_identically(tmp_path, monkeypatch):
+    """The MetaWorld case (a goal drawn from the env's RNG at every reset; make_env's seed applied at the first
+    reset): stopped right after its first checkpoint, as a kill there would, and resumed."""
+    kw = {"n_steps": 200, "seed": 1, "progress": False, "verbose": False, "env_kwargs": {"max_episode_steps": 50},
+          "sac_kwargs": dict(SAC, learning_starts=20)}  # fmt: skip
+    real_save = checkpoint.save
+
+    def save_then_die(*a, **k):
+        real_save(*a, **k)
+        raise _Killed
+
+    monkeypatch.setattr(checkpoint, "save", save_then_die)
+    with pytest.raises(_Killed):
+        collect_dataset("button-press-topdown", "sac", out=tmp_path / "m.npz", checkpoint_every=100,
+                        checkpoint_dir=tmp_path / "ck", **kw)  # fmt: skip
+    assert json.loads((tmp_path / "ck" / "seed_1" / checkpoint.LATEST).read_text())["step"] == 100
+    monkeypatch.setattr(checkpoint, "save", real_save)
+    restored = []
+    real_restore = checkpoint.restore
+    monkeypatch.setattr(checkpoint, "restore", lambda ckpt, *a: restored.append(ckpt.name) or real_restore(ckpt, *a))
+    resumed = collect_dataset("button-press-topdown", "sac", out=tmp_path / "m.npz", checkpoint_every=100,
+                              checkpoint_dir=tmp_path / "ck", **kw)  # fmt: skip
+    plain = collect_dataset("button-press-topdown", "sac", out=tmp_path / "p.npz", **kw)
+    assert restored == ["ckpt_100"] and resumed.fingerprint() == plain.fingerprint() and len(resumed) == 200
+
+
+def test_lire_protocol_steps_card_and_bad_flags(tmp_path, capsys):
+    from sb3_pref.commands.main import main
+    from sb3_pref.data.collect.lire import LIRE_Q, lire_card, lire_steps
+    from sb3_pref.envs.point import make_point_dataset
+
+    assert {t: lire_steps(t) for t in LIRE_Q} == {
+        "box-close": 800_000, "button-press-topdown": 100_000, "button-press-topdown-wall": 150_000,
+        "dial-turn": 300_000, "drawer-open": 100_000, "lever-pull": 300_000, "sweep-into": 100_000, "sweep": 700_000,
+    }  # fmt: skip
+    data = make_point_dataset(20, seed=0)
+    card = lire_card(data, "box-close", runs=1)
+    assert card["steps_per_run"] == 800_000 and card["cut"] == "1 SAC run(s) instead of LiRE's 3"
+    assert sum(card["return_histogram"]["counts"]) == data.n_episodes == card["episodes"]
+    assert card["return_histogram"]["edges"][0] == data.episode_returns.min() and card["fingerprint"] == data.fingerprint()
+    assert card["success_fraction"] == pytest.approx(data.episode_successes.mean())
+    three = lire_card(data, "box-close", runs=3)
+    assert three["cut"] is None and three["success_50_step"] is None
+    from sb3_pref.data.collect.lire import success_step
+
+    ends = np.cumsum(data.episode_lengths)
+    rate = np.array([data.episode_successes[max(0, i - 9): i + 1].mean() if i >= 9 else 0 for i in range(data.n_episodes)])
+    want = int(ends[np.flatnonzero(rate >= 0.5)[0]]) if (rate >= 0.5).any() else None
+    assert card["success_50_step"] == success_step(data) == want
+    assert success_step(data, target=1.01) is None
+    for argv, message in (
+        (["--env", "walker-walk", "--lire"], "field 'env': LiRE's protocol has no q for 'walker-walk'"),
+        (["--env", "box-close", "--lire", "--steps", "5", "--keep-last", "9"],
+         "--lire fixes the data (--steps, --keep-last cannot be given with it)"),
+        (["--env", "box-close", "--lire", "--source", "scripted"], "--lire fixes the data (--source scripted cannot"),
+        (["--env", "box-close", "--checkpoint-every", "500"],
+         "--checkpoint-every and --checkpoint-dir only apply to --source sac, not --source scripted"),
+        (["--env", "Pendulum-v1", "--checkpoint-dir", str(tmp_path)], "--checkpoint-dir needs --checkpoint-every"),
+    ):  # fmt: skip
+        assert main(["collect", *argv]) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1, err
+    assert not any(tmp_path.iterdir())
+
+
+def test_lire_buffers_script_records_a_row_and_checks_the_fingerprint(tmp_path, monkeypatch, capsys):
+    import importlib.util
+
+    from sb3_pref.data.collect import write_card
+    from sb3_pref.data.collect.lire import lire_card
+    from sb3_pref.envs.point import make_point_dataset
+
+    spec = importlib.util.spec_from_file_location("lire_buffers", ROOT / "benchmarks" / "analysis" / "lire_buffers.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    monkeypatch.setattr(script, "CSV", tmp_path / "lire_buffers.csv")
+    data = make_point_dataset(20, seed=0)
+    data.metadata.update(env="box-close", seed=0)
+    path = data.save(tmp_path / "b.npz")
+    assert script.main(["record", str(path)]) == 2
+    assert "no dataset card beside the buffer" in capsys.readouterr().err
+    write_card(data, path)
+    assert script.main(["record", str(path)]) == 2
+    assert "the card has no 'lire' block (not made by sb3-pref collect --lire)" in capsys.readouterr().err
+    assert not (tmp_path / "lire_buffers.csv").exists()
+    write_card(data, path, collect_seconds=12.0, lire=lire_card(data, "box-close", 1))
+    assert script.main(["record", str(path), "--machine", "EPYC"]) == 0
+    assert script.main(["record", str(path), "--machine", "EPYC"]) == 0  # replaced, not added
+    rows = script._read()
+    assert len(rows) == 1 and rows[0]["fingerprint"] == data.fingerprint() and rows[0]["collect_seconds"] == "12"
+    assert rows[0]["lire_transitions"] == "2400000" and rows[0]["lire_success_fraction"] == "0.08"
+    n = int(rows[0]["cut50_episodes"])
+    assert int(np.cumsum(data.episode_lengths)[n - 1]) == int(rows[0]["success_50_step"])
+    assert float(rows[0]["cut50_success_fraction"]) == pytest.approx(data.episode_successes[:n].mean(), abs=1e-4)
+    assert script.main(["check", str(path)]) == 0
+    other = make_point_dataset(20, seed=1)
+    other.metadata.update(env="box-close", seed=0)
+    assert script.main(["check", str(other.save(tmp_path / "c.npz"))]) == 1
+    assert "DIFFERS" in capsys.readouterr().out
+
+
+def test_lire_buffer_writes_the_protocols_card_and_loads_it_back(tmp_path, monkeypatch, capsys):
+    """lire_buffer end to end at a tiny scale (LIRE_UNIT 200 instead of 100k: q = 1 gives 200 steps)."""
+    from sb3_pref.data.collect import card_path, lire
+
+    monkeypatch.setattr(lire, "LIRE_UNIT", 200)
+    monkeypatch.setenv("SB3_PREF_DATA", str(tmp_path / "data"))
+    kw = {"env_kwargs": {"max_episode_steps": 50}, "sac_kwargs": dict(SAC, learning_starts=20), "progress": False}
+    data = lire.lire_buffer("button-press-topdown", seed=2, checkpoint_every=100, verbose=False, **kw)
+    path = tmp_path / "data" / "datasets" / "button-press-topdown" / "lire-q1-r1-s2.npz"
+    assert path.is_file() and not path.with_name("lire-q1-r1-s2.ckpt").exists() and len(data) == 200
+    card = json.loads(card_path(path).read_text())
+    assert card["lire"]["steps_per_run"] == 200 and card["lire"]["fingerprint"] == data.fingerprint()
+    assert card["lire"]["cut"] == "1 SAC run(s) instead of LiRE's 3" and "collect_seconds" in card
+    again = lire.lire_buffer("button-press-topdown", seed=2, checkpoint_every=100, verbose=True, **kw)
+    assert again.fingerprint() == data.fingerprint() and "Loaded LiRE-style buffer" in capsys.readouterr().out
