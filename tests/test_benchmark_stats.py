@@ -420,13 +420,12 @@ def test_stats_hold_the_task_level_comparison_of_challenger_and_baseline(tmp_pat
     saved = json.loads((tmp_path / "stats.json").read_text())
     want = task_stats.compute_task_level(stats.scores_by_seed(rows, METRIC), ["a", "b"], "cuda", "mr-linear", REPS)
     assert saved["task_level"] == [json.loads(json.dumps({"metric": "success_rate", **want}))]
-    level = saved["task_level"][0]
-    assert level["wilcoxon"]["up"] == 2 and level["mean_difference"]["unit"] == "hierarchical"
-    # seed 3 is missing on b for cuda: the paired difference uses the shared seeds 0-2 there
-    assert level["mean_difference"]["value"] == pytest.approx(np.mean([0.2, np.mean([0.2, 0.2, 0.3])]))
+    level = saved["task_level"][0]  # two tasks: too few for tasks as the unit, and stats.md says so
+    assert "wilcoxon" not in level and "mean_difference" not in level
+    assert level["note"] == "2 task(s) with runs of both: a comparison with tasks as the unit needs at least 3"
     md = (tmp_path / "stats.md").read_text()
     assert "## Tasks as the unit" in md and "### Success rate: CUDA against MR-linear" in md
-    assert "| Wilcoxon signed-rank over 2 task means (two-sided) | p = 0.500" in md
+    assert "2 task(s) with runs of both: a comparison with tasks as the unit needs at least 3." in md
     assert md.index("## Tasks as the unit") < md.index("## Notes")
     bench.write_outputs(tmp_path / "nob", [r for r in rows if r["method"] != "mr-linear"], ["a", "b"], ["gt", "cuda"],
                         bootstrap_reps=REPS)  # fmt: skip

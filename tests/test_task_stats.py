@@ -59,15 +59,23 @@ def test_hierarchical_interval_covers_task_spread_that_the_stratified_one_does_n
 
 
 def test_deterministic_and_missing_tasks_are_listed():
-    scores = _scores([0.1, -0.05, 0.2])
-    del scores[("task-2", "cuda")]
-    envs = ["task-0", "task-1", "task-2"]
+    scores = _scores([0.1, -0.05, 0.2, 0.3])
+    del scores[("task-3", "cuda")]
+    envs = ["task-0", "task-1", "task-2", "task-3"]
     a = task_stats.compute_task_level(scores, envs, "cuda", "mr-linear", reps=100, seed=3)
     b = task_stats.compute_task_level(scores, envs, "cuda", "mr-linear", reps=100, seed=3)
     assert a == b
-    assert a["envs"] == ["task-0", "task-1"] and a["left_out"] == ["task-2"]
+    assert a["envs"] == ["task-0", "task-1", "task-2"] and a["left_out"] == ["task-3"]
     text = task_stats.to_markdown(a)
-    assert "left out (no run of both): task-2" in text and "Wilcoxon signed-rank over 2 task means" in text
+    assert "left out (no run of both): task-3" in text and "Wilcoxon signed-rank over 3 task means" in text
+
+
+def test_fewer_than_three_tasks_get_no_task_level_comparison():
+    result = task_stats.compute_task_level(_scores([0.3]), ["task-0"], "cuda", "mr-linear", reps=20)
+    assert "mean_difference" not in result and "wilcoxon" not in result
+    assert result["note"] == "1 task(s) with runs of both: a comparison with tasks as the unit needs at least 3"
+    assert task_stats.to_markdown(result).splitlines()[-1] == (
+        "1 task(s) with runs of both: a comparison with tasks as the unit needs at least 3.")
 
 
 def test_paired_bootstrap_needs_equal_seed_counts():

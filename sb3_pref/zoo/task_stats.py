@@ -29,6 +29,8 @@ BOOTSTRAP_SEED = 0
 CONFIDENCE = 0.95
 Scores = dict[tuple[str, str], dict[int, float]]  # (env, method) -> {seed: score}
 
+MIN_TASKS = 3  # fewer tasks: no task-level comparison (stats.md says so)
+
 UNITS = {
     "stratified": "seeds within each task (tasks fixed): covers other training seeds on these tasks",
     "hierarchical": "tasks, then seeds within each task: covers other tasks of this kind and other seeds",
@@ -132,7 +134,9 @@ def compute_task_level(
         unpaired_tasks.append((np.array([x[s] for s in sorted(x)]), np.array([y[s] for s in sorted(y)])))
     out: dict[str, Any] = {"challenger": challenger, "baseline": baseline, "envs": used, "left_out": missing,
                            "bootstrap": {"reps": reps, "seed": seed, "confidence": confidence}, "units": UNITS}  # fmt: skip
-    if not used:
+    if len(used) < MIN_TASKS:  # a population of one or two tasks: resampling them says nothing about others
+        out["note"] = (f"{len(used)} task(s) with runs of both: a comparison with tasks as the unit needs at least "
+                       f"{MIN_TASKS}")  # fmt: skip
         return out
     diff, diff_ci = hierarchical_bootstrap(_mean_difference, paired_tasks, reps, seed, confidence, paired=True)
     poi, poi_ci = hierarchical_bootstrap(_improvement, unpaired_tasks, reps, seed, confidence)
@@ -154,7 +158,7 @@ def to_markdown(result: Mapping[str, Any]) -> str:
     c, b = result["challenger"], result["baseline"]
     lines = [f"### Tasks as the unit: {c} against {b}", ""]
     if "mean_difference" not in result:
-        return "\n".join([*lines, f"No task with runs of both {c} and {b}.", ""])
+        return "\n".join([*lines, result.get("note", f"No task with runs of both {c} and {b}.") + ".", ""])
     conf = int(round(100 * result["bootstrap"]["confidence"]))
     d, p, w = result["mean_difference"], result["probability_of_improvement"], result["wilcoxon"]
     lines += [
