@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import hashlib
 import os
 import pickle
 import tempfile
@@ -175,6 +176,15 @@ def remove_stale_temps(folder: str | os.PathLike, older_than: float = STALE_SECO
         except OSError:
             continue
     return removed
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """The sha256 hex digest of the file at ``path``, read in 1 MiB blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 @contextlib.contextmanager

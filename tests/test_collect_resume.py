@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from sb3_pref.data.collect import checkpoint, collect_dataset
-from sb3_pref.utils import DataError
+from sb3_pref.utils import DataError, file_sha256
 
 ROOT = Path(__file__).resolve().parent.parent
 # tiny: Pendulum's 200-step episodes, a small SAC; a checkpoint at steps 200 and 400 of 600
@@ -69,7 +69,7 @@ def test_a_checkpoint_of_another_collection_or_changed_files_is_refused(tmp_path
     settings = {"env": "Pendulum-v1", "seed": 0}
     (folder / "ckpt_200").mkdir()
     (folder / "ckpt_200" / "state.json").write_text("{}")
-    digest = checkpoint._sha256(folder / "ckpt_200" / "state.json")
+    digest = file_sha256(folder / "ckpt_200" / "state.json")
     (folder / checkpoint.LATEST).write_text(json.dumps({"checkpoint": "ckpt_200", "step": 200, "settings": settings,
                                                         "files": {"state.json": digest}}))  # fmt: skip
     assert checkpoint.latest(folder, settings) == folder / "ckpt_200"

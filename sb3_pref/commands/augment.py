@@ -26,7 +26,7 @@ from sb3_pref.data.teacher import ScriptedTeacher
 from sb3_pref.pipeline import AugmentConfig, DataConfig, FeedbackConfig, Pipeline, PipelineConfig, ScoreConfig
 from sb3_pref.precision import PRECISIONS
 from sb3_pref.reward.ensemble import RewardEnsemble
-from sb3_pref.utils import DataError, atomic_path, check_folder_target, data_root, to_json
+from sb3_pref.utils import DataError, atomic_path, check_folder_target, data_root, file_sha256, to_json
 from sb3_pref.zoo.hyperparams import load_parts
 
 OUTPUTS = ("labeled.csv", "pairs.csv", "refined.csv", "diagnostics.json", "heatmap.png", "score_model.pt")
@@ -125,16 +125,6 @@ def _seeds(args: argparse.Namespace) -> tuple[int, int]:
     return int(data_seed), int(feedback_seed)
 
 
-def _file_sha256(path: str | Path) -> str:
-    import hashlib
-
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()[:20]
-
-
 def run(args: argparse.Namespace) -> int:
     load_parts(args.imports)
     default_out = Path("augment") / f"{args.env}-{args.method.replace('+', '-')}-s{args.seed}"
@@ -155,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
     score_model = score_key = None
     if args.score_model is not None and config.uses_score_model:
         score_model = RewardEnsemble.load(args.score_model)
-        score_key = "file:" + _file_sha256(args.score_model)  # the augmentation's cache key names the file
+        score_key = "file:" + file_sha256(args.score_model)[:20]  # the augmentation's cache key names the file
         print(f"Loaded score models from {args.score_model}")
     heatmap = None if config.cache else out / "heatmap.png"
     pipeline = Pipeline(

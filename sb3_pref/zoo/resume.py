@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import copy
 import csv
-import hashlib
 import io
 import json
 import math
@@ -34,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_pref.utils import DataError, atomic_path
+from sb3_pref.utils import DataError, atomic_path, file_sha256
 
 RESUME_JSON = "resume.json"
 EVALUATIONS = "evaluations.npz"
@@ -71,14 +70,6 @@ class ResumePoint:
     loss_count: int
     best_mean_reward: float
     dataset_fingerprint: str | None
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _is_int(value: Any, low: int = 0, high: int = _MAX_INT) -> bool:
@@ -178,7 +169,7 @@ def read_resume_point(run_dir: str | os.PathLike) -> ResumePoint | None:
     for name, digest in hashes.items():
         if not (run_dir / name).is_file():
             raise DataError(f"names {name}, which is not in {run_dir}", path, "sha256")
-        if _sha256(run_dir / name) != digest:
+        if file_sha256(run_dir / name) != digest:
             raise DataError(f"{name} does not match its recorded sha256: the run folder was changed after the "
                             "point was written; start the run again", path, "sha256")  # fmt: skip
     state = _load_state(run_dir / state_name)
@@ -372,7 +363,7 @@ def write_resume_point(
         "loss_count": state["loss_count"],
         "best_mean_reward": float(best_mean_reward) if math.isfinite(best_mean_reward) else None,
         "dataset_fingerprint": dataset_fingerprint,
-        "sha256": {name: _sha256(run_dir / name), CONFIG: _sha256(run_dir / CONFIG)},
+        "sha256": {name: file_sha256(run_dir / name), CONFIG: file_sha256(run_dir / CONFIG)},
     }
     with atomic_path(run_dir / RESUME_JSON) as tmp:
         tmp.write_text(json.dumps(data, indent=2) + "\n")

@@ -16,7 +16,6 @@ No pickle is read back.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import random
 import shutil
@@ -28,7 +27,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from sb3_pref.utils import DataError, atomic_path
+from sb3_pref.utils import DataError, atomic_path, file_sha256
 
 LATEST = "latest.json"
 VERSION = 1
@@ -67,14 +66,6 @@ def _spaces(model: Any, env: gym.Env) -> list[gym.Space]:
         if isinstance(space, gym.Space) and not any(space is s for s in found):
             found.append(space)
     return found
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _stack_episodes(episodes: list[dict[str, Any]]) -> dict[str, np.ndarray]:
@@ -136,7 +127,7 @@ def save(folder: Path, settings: dict[str, Any], model: Any, recorder: Any, rese
     (tmp / "state.json").write_text(json.dumps(state, default=float) + "\n")
     shutil.rmtree(final, ignore_errors=True)
     tmp.rename(final)
-    files = {p.name: _sha256(p) for p in sorted(final.iterdir())}
+    files = {p.name: file_sha256(p) for p in sorted(final.iterdir())}
     with atomic_path(folder / LATEST) as out:
         out.write_text(json.dumps({"checkpoint": final.name, "step": step, "settings": settings, "files": files},
                                   indent=1) + "\n")  # fmt: skip
@@ -166,7 +157,7 @@ def latest(folder: Path, settings: dict[str, Any]) -> Path | None:
                         "or pass its own settings", folder, "checkpoint_dir")  # fmt: skip
     for name, digest in files.items():
         path = ckpt / name
-        if not path.is_file() or _sha256(path) != digest:
+        if not path.is_file() or file_sha256(path) != digest:
             raise DataError(f"checkpoint file {name} is missing or changed (SHA-256 mismatch)", ckpt, "checkpoint_dir")
     return ckpt
 
