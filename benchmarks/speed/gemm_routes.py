@@ -11,7 +11,12 @@ For each route (mkl, openblas, onednn) times, in interleaved blocks on the CPU:
 The floor of a step is its matmul FLOPs at the rate of a 1024^3 fp32 matmul (torch.mm or numpy.matmul, whichever is
 faster), measured at the start of every block: "x floor" is the median over blocks of step time / that block's floor
 (a shared machine's load moves both), "best x floor" the best step time over the best rate of the run. Prints the
-CPU, the load average and the thread count; writes a CSV.
+CPU, the load average and the thread count; writes a CSV (the rows of other thread counts are kept).
+
+Then where a fused step's time goes: the batched products one step runs (their shapes and strides recorded by
+wrapping ``bind_bmm`` in an untimed instance), each timed alone on every route with its operands warm in cache,
+summed per route and at the best route per product. "Shape floor" is the step's FLOPs at the rate that best sum
+achieves: what the products at their own (small) shapes allow, before any elementwise work or cache misses.
 
     python benchmarks/speed/gemm_routes.py [--threads 1] [--repeats 5] [--iql-steps 200] [--reward-steps 20]
         [--out benchmarks/results/speed/gemm_routes.csv]
@@ -169,6 +174,88 @@ def reward_variants(steps: int) -> dict[str, Callable[[], None]]:
     return {"readable autograd step": readable(), **{f"fused, {r}": fused(r) for r in ROUTES}}
 
 
+# ---------------------------------------------------------------------- where a step's time goes
+def _signature(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor) -> tuple:
+    return tuple((tuple(t.shape), tuple(t.stride())) for t in (a, b, out))
+
+
+def _operands(sig: tuple) -> list[torch.Tensor]:
+    gen = torch.Generator().manual_seed(0)
+    return [torch.empty_strided(shape, stride).normal_(generator=gen) for shape, stride in sig]
+
+
+def step_products(workload: str) -> tuple[dict[tuple, float], int]:
+    """The batched products one step of the fused ``workload`` ("iql" or "reward") runs, as operand shapes and
+    strides with their calls per step, recorded by wrapping ``bind_bmm`` in an instance built for this (never the
+    timed one), and the products that stay in torch and bypass the routes (counted, not timed)."""
+    import sb3_pref.algos.iql.fused as iql_fused
+    import sb3_pref.reward.fused as reward_fused
+
+    calls: dict[tuple, float] = {}
+    original = iql_fused.bind_bmm
+
+    def recording(route, a, b, out):
+        fn, sig = original(route, a, b, out), _signature(a, b, out)
+        calls.setdefault(sig, 0)
+        if workload == "reward":  # the reward step's plan is bound once and runs each product once per step
+            calls[sig] += 1
+            return fn
+
+        def counted() -> None:
+            calls[sig] += 1
+            fn()
+
+        return counted
+
+    iql_fused.bind_bmm = reward_fused.bind_bmm = recording
+    try:
+        if workload == "iql":
+            from sb3_pref import IQL
+
+            os.environ["SB3_PREF_GEMM"] = "openblas"  # a route that goes through bind_bmm for every product
+            model = IQL("MlpPolicy", None, dataset=make_data(2_000, 39, 4), batch_size=256, seed=0, device="cpu",
+                        precision="fp32")  # fmt: skip
+            model.learn(10, log_interval=0)
+            os.environ.pop("SB3_PREF_GEMM")
+            calls = {k: v / 10 for k, v in calls.items()}
+        else:
+            reward_variants(1)["fused, openblas"]()
+    finally:
+        iql_fused.bind_bmm = reward_fused.bind_bmm = original
+    return calls
+
+
+def product_seconds(sig: tuple, route: str, calls: int = 30) -> float:
+    a, b, out = _operands(sig)
+    if route == "openblas" and not out.is_contiguous():
+        return float("nan")
+    from sb3_pref.gemm import bind_bmm
+
+    fn = bind_bmm(route, a, b, out)
+    fn()
+    best = float("inf")
+    for _ in range(3):
+        t0 = time.perf_counter()
+        for _ in range(calls):
+            fn()
+        best = min(best, (time.perf_counter() - t0) / calls)
+    return best
+
+
+def gemm_breakdown(workload: str) -> dict[str, float]:
+    """Seconds per step spent in the routed products on each route and at the best route per product."""
+    products = step_products(workload)
+    per_route = {r: {sig: product_seconds(sig, r) for sig in products} for r in ROUTES}
+    out = {r: sum(n * per_route[r][sig] for sig, n in products.items()) for r in ROUTES}
+    out["best route per product"] = sum(
+        n * min(t for t in (per_route[r][sig] for r in ROUTES) if not math.isnan(t)) for sig, n in products.items()
+    )
+    out["flops"] = sum(
+        n * 2 * math.prod(sig[2][0]) * (sig[0][0][-1]) for sig, n in products.items()
+    )  # out elements x inner dimension x 2
+    return out
+
+
 def interleaved(
     variants: dict[str, Callable[[], None]], steps: int, repeats: int
 ) -> tuple[dict[str, list[float]], list[float]]:
@@ -203,12 +290,12 @@ def main() -> None:
     print("1024^3 fp32 matmul: " + ", ".join(f"{k} {v / 1e9:.1f} GFLOP/s" for k, v in rates.items()))
 
     workloads = [
-        ("IQL gradient step", iql_step_flops(256, 39, 4), iql_variants(args.iql_steps), args.iql_steps, 1),
+        ("IQL gradient step", iql_step_flops(256, 39, 4), iql_variants(args.iql_steps), args.iql_steps, 1, "iql"),
         ("reward-model step (3 x MR-linear)", reward_step_flops(**REWARD), reward_variants(args.reward_steps),
-         args.reward_steps, math.ceil(REWARD["pairs_per_epoch"] / REWARD["batch"])),
+         args.reward_steps, math.ceil(REWARD["pairs_per_epoch"] / REWARD["batch"]), "reward"),
     ]  # fmt: skip
     rows = []
-    for title, flops, variants, steps, per_epoch in workloads:
+    for title, flops, variants, steps, per_epoch, kind in workloads:
         times, rates = interleaved(variants, steps, args.repeats)
         floors = [flops / r for r in rates]
         floor = flops / max(rate, *rates)
@@ -230,17 +317,36 @@ def main() -> None:
                          "floor_ms": f"{floor * 1e3:.3f}", "x_floor_median": f"{x_floor:.3f}",
                          "x_floor_best": f"{best / floor:.3f}", "speedup_vs_straightforward": f"{ratio:.3f}",
                          "epoch_s_median": f"{med * per_epoch:.3f}" if per_epoch > 1 else ""})  # fmt: skip
+        gemm = gemm_breakdown(kind)
+        best_fused = min(statistics.median(ts) for name, ts in times.items() if name.startswith("fused"))
+        print(f"  where the time goes: the step's routed products ({gemm['flops'] / 1e9:.3f} of its "
+              f"{flops / 1e9:.3f} GFLOP), each timed alone, ms per step")
+        for route in (*ROUTES, "best route per product"):
+            fused_med = statistics.median(times[f"fused, {route}"]) if f"fused, {route}" in times else best_fused
+            print(f"    {route:32s} {gemm[route] * 1e3:8.2f}  ({gemm['flops'] / gemm[route] / 1e9:5.1f} GFLOP/s;"
+                  f" rest of the step {max(fused_med - gemm[route], 0) * 1e3:.2f} ms)")
+        shape_floor = gemm["best route per product"] * flops / gemm["flops"]
+        print(f"  shape floor (every product at its best route's rate at its own shape): {shape_floor * 1e3:.2f} ms;"
+              f" the best fused step is {best_fused / shape_floor:.2f} x that, {best_fused / floor:.2f} x the 1024^3 floor")
+        for row in rows:
+            if row["workload"] == title:
+                row["shape_floor_ms"] = f"{shape_floor * 1e3:.3f}"
     load_end = os.getloadavg()
     print(f"\nload average at the end: {load_end[0]:.2f} (1 min), {load_end[1]:.2f} (5 min)")
     for row in rows:
         row["load_avg_1min_end"] = f"{load_end[0]:.2f}"
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    kept = []  # the rows of other thread counts stay
+    if out.is_file():
+        with open(out, newline="") as fh:
+            kept = [row for row in csv.DictReader(fh) if row.get("threads") != str(args.threads)]
+    fields = list(rows[0])
     tmp = out.with_suffix(".tmp")
     with open(tmp, "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer = csv.DictWriter(fh, fieldnames=fields, restval="", extrasaction="ignore")
         writer.writeheader()
-        writer.writerows(rows)
+        writer.writerows([*kept, *rows])
     os.replace(tmp, out)
     print(f"wrote {out}")
 

@@ -3,10 +3,13 @@
 Batch 256, obs 39, act 4 (MetaWorld sizes), float32 on the CPU, batch sampling included. Times, in
 interleaved blocks, the straightforward update, ``sb3_pref.IQL`` (its hand-written fused update) and, with
 ``--autograd``, ``sb3_pref.IQL`` on its autograd path (``fused_update = False``; ``--compile`` also that path
-under ``torch.compile``). Prints ms per gradient step, the compute floor (FLOPs per step / sgemm rate
-measured in this run), the median ratio to the straightforward update over the blocks, and the load average.
+under ``torch.compile``) and, with ``--d3rlpy-python``, d3rlpy 2.8.1's IQL (``d3rlpy_worker.py``, run by that
+interpreter: d3rlpy pins gymnasium 1.0, so it needs a venv of its own). Prints ms per gradient step, the compute
+floor (FLOPs per step / sgemm rate measured in this run), the median ratio to the straightforward update over the blocks, and the load average.
 
     python benchmarks/speed/iql_throughput.py [--threads 2] [--steps 300] [--repeats 5] [--autograd] [--compile]
+    python -m venv /tmp/d3 && /tmp/d3/bin/pip install torch==2.13.0 d3rlpy==2.8.1
+    python benchmarks/speed/iql_throughput.py --precision fp32 --d3rlpy-python /tmp/d3/bin/python
 
 Every block's seconds per gradient step go to ``benchmarks/results/speed/iql_throughput.csv`` (``harness.py``).
 """
@@ -104,6 +107,35 @@ def time_ours(model, steps: int) -> tuple[float, float]:
     return (time.perf_counter() - t0) / steps, (time.process_time() - c0) / steps
 
 
+class D3rlpyWorker:
+    """d3rlpy's IQL in its own interpreter (``d3rlpy_worker.py``), asked for N timed gradient steps at a time."""
+
+    def __init__(self, python: str, args) -> None:
+        import subprocess
+
+        worker = Path(__file__).resolve().parent / "d3rlpy_worker.py"
+        cmd = [python, str(worker), "--threads", str(args.threads), "--batch", str(args.batch),
+               "--obs-dim", str(args.obs_dim), "--act-dim", str(args.act_dim)]  # fmt: skip
+        env = {**os.environ, "OMP_NUM_THREADS": str(args.threads), "MKL_NUM_THREADS": str(args.threads)}
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
+        ready = self.proc.stdout.readline()
+        while ready and not ready.startswith("ready"):  # d3rlpy logs its build to stdout
+            ready = self.proc.stdout.readline()
+        if not ready:
+            raise SystemExit(f"--d3rlpy-python {python}: d3rlpy_worker.py did not start (is d3rlpy installed there?)")
+        self.version = ready.split()[2]
+
+    def time(self, steps: int) -> tuple[float, float]:
+        self.proc.stdin.write(f"{steps}\n")
+        self.proc.stdin.flush()
+        wall, cpu = self.proc.stdout.readline().split()
+        return float(wall), float(cpu)
+
+    def close(self) -> None:
+        self.proc.stdin.close()
+        self.proc.wait()
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=2)
@@ -119,6 +151,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--precision", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"],
         help="precisions of sb3_pref.IQL to time (bf16: hidden-layer matmuls in bf16)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--d3rlpy-python", metavar="PYTHON",
+        help="also time d3rlpy's IQL, run by this interpreter (a venv with d3rlpy 2.8.1 and torch)",
     )  # fmt: skip
     add_arguments(parser)
     args = parser.parse_args(argv)
@@ -143,6 +179,9 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         models["sb3_pref.IQL (autograd, compiled)"] = make_ours(data, args.batch, compile=True, fused=False)
         compile_s = time.perf_counter() - t0
+    d3rlpy = D3rlpyWorker(args.d3rlpy_python, args) if args.d3rlpy_python else None
+    if d3rlpy is not None:
+        models[f"d3rlpy {d3rlpy.version} IQL"] = d3rlpy
     ref_times: list[tuple[float, float]] = []
     times: dict[str, list[tuple[float, float]]] = {name: [] for name in models}
     params = {k: getattr(args, k) for k in ("threads", "steps", "repeats", "batch", "obs_dim", "act_dim")}
@@ -151,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
         ref_times.append(time_reference(data, args.steps, args.batch))
         rec.add("straightforward (CORL-like)", ref_times[-1][0], block, 0)
         for position, (name, model) in enumerate(models.items(), start=1):
-            times[name].append(time_ours(model, args.steps))
+            times[name].append(model.time(args.steps) if model is d3rlpy else time_ours(model, args.steps))
             rec.add(name, times[name][-1][0], block, position)
     print(rec.header())
     print(
@@ -183,6 +222,13 @@ def main(argv: list[str] | None = None) -> int:
     row("straightforward (CORL-like)", ref_times)
     for name in models:
         row(name, times[name], f"  (compiling took {compile_s:.0f} s)" if "compiled" in name else "")
+    if d3rlpy is not None:
+        d3_name = f"d3rlpy {d3rlpy.version} IQL"
+        for name in models:
+            if name != d3_name:
+                speedup = np.median([d[0] / t[0] for t, d in zip(times[name], times[d3_name], strict=True)])
+                print(f"{name:34s}{speedup:5.2f} x faster than d3rlpy (median over blocks)")
+        d3rlpy.close()
     rec.write()
     return 0
 

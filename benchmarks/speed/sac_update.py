@@ -5,8 +5,10 @@ MetaWorld sizes and collect.py's SAC setting: obs 39, act 4, SB3 SAC defaults (n
 buffer of random transitions; each round times ``--steps`` calls of ``train(1, 256)`` (what ``learn`` calls every
 env step) on SB3's model, then on the fused one, so load from other processes hits both alike. Prints the
 median ms per update of each (wall, and this process's CPU time, which a shared machine's other processes
-inflate less), the ratios SB3 / fused per round (median, min, max), the CPU and the load average, and writes one
-row per round to ``--csv``.
+inflate less), the ratios SB3 / fused per round (median, min, max), the compute floor (the fused step's matmul
+FLOPs, ``sac_step_flops``, over the rate of a 1024^3 fp32 ``torch.mm`` at the same thread count, measured before
+and after the rounds), the CPU and the load average, and adds one row per round to ``--csv`` (rows of other thread
+counts are kept).
 
     python benchmarks/speed/sac_update.py [--threads 1] [--rounds 15] [--steps 20] [--csv PATH]
 """
@@ -26,6 +28,22 @@ import numpy as np
 import torch as th
 
 DEFAULT_CSV = Path(__file__).resolve().parents[1] / "results" / "speed" / "sac_update.csv"
+FIELDS = ["round", "sb3_ms", "fused_ms", "ratio", "sb3_cpu_ms", "fused_cpu_ms", "cpu_ratio", "threads", "batch_size",
+          "cpu", "load_before", "load_after", "floor_ms"]  # fmt: skip
+
+
+def sac_step_flops(batch: int, obs_dim: int, act_dim: int, hidden: int = 256, n_critics: int = 2) -> int:
+    """Matmul FLOPs of the least work one SAC update needs (what the fused update does): the actor on obs and
+    next_obs, the target critics, the online critics forward and backward, the updated critics on the actor's
+    actions and their backward to the action only (one critic per sample: the minimum), the actor's backward."""
+    from iql_throughput import linear_flops
+
+    q, pi = [obs_dim + act_dim, hidden, hidden, 1], [obs_dim, hidden, hidden, 2 * act_dim]
+    q_f, q_b = linear_flops(batch, q, False)
+    pi_f2, _ = linear_flops(2 * batch, pi, False)
+    _, pi_b = linear_flops(batch, pi, False)
+    to_action = 2 * batch * (hidden + hidden * hidden + hidden * act_dim)
+    return pi_f2 + n_critics * (q_f + (q_f + q_b) + q_f) + to_action + pi_b
 
 
 class _MetaWorldShaped(gym.Env):
@@ -94,6 +112,9 @@ def main() -> None:
     models = {"sb3": make_model(SB3SAC), "fused": make_model(SAC)}
     for model in models.values():  # warm-up: optimizer state, buffers, allocator
         time_steps(model, 5, args.batch_size)
+    from iql_throughput import sgemm_rate
+
+    rate = sgemm_rate()
     load_before = os.getloadavg()
     rows = []
     for r in range(args.rounds):
@@ -102,6 +123,8 @@ def main() -> None:
                      "ratio": t["sb3"][0] / t["fused"][0], "sb3_cpu_ms": 1e3 * t["sb3"][1],
                      "fused_cpu_ms": 1e3 * t["fused"][1], "cpu_ratio": t["sb3"][1] / t["fused"][1]})  # fmt: skip
     load_after = os.getloadavg()
+    rate = max(rate, sgemm_rate())
+    floor = sac_step_flops(args.batch_size, 39, 4) / rate
     cpu = cpu_name()
     ratios = np.array([row["ratio"] for row in rows])
     cpu_ratios = np.array([row["cpu_ratio"] for row in rows])
@@ -114,17 +137,25 @@ def main() -> None:
     print(f"ratio SB3 / fused, wall: {np.median(ratios):.2f}x median (min {ratios.min():.2f}, max {ratios.max():.2f})")
     print(f"ratio SB3 / fused, CPU : {np.median(cpu_ratios):.2f}x median (min {cpu_ratios.min():.2f}, "
           f"max {cpu_ratios.max():.2f})")  # fmt: skip
+    fused_ms = np.median([r["fused_ms"] for r in rows])
+    print(f"compute floor: {sac_step_flops(args.batch_size, 39, 4) / 1e9:.3f} GFLOP at {rate / 1e9:.1f} GFLOP/s = "
+          f"{floor * 1e3:.2f} ms; fused {fused_ms / (floor * 1e3):.2f} x floor; SB3 / floor = "
+          f"{np.median([r['sb3_ms'] for r in rows]) / (floor * 1e3):.2f} (the most any update can gain here)")
     args.csv.parent.mkdir(parents=True, exist_ok=True)
+    kept = []
+    if args.csv.is_file():
+        with open(args.csv, newline="") as f:
+            kept = [row for row in csv.DictReader(f) if row.get("threads") != str(args.threads)]
     tmp = args.csv.with_name(args.csv.name + ".tmp")
     with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=["round", "sb3_ms", "fused_ms", "ratio", "sb3_cpu_ms", "fused_cpu_ms", "cpu_ratio",
-                                          "threads", "batch_size", "cpu",
-                                          "load_before", "load_after"])  # fmt: skip
+        w = csv.DictWriter(f, fieldnames=FIELDS, restval="")
         w.writeheader()
+        w.writerows({k: row.get(k, "") for k in FIELDS} for row in kept)
         for row in rows:
             w.writerow({**{k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()},
                         "threads": args.threads, "batch_size": args.batch_size, "cpu": cpu,
-                        "load_before": round(load_before[0], 2), "load_after": round(load_after[0], 2)})  # fmt: skip
+                        "load_before": round(load_before[0], 2), "load_after": round(load_after[0], 2),
+                        "floor_ms": round(floor * 1e3, 4)})  # fmt: skip
     os.replace(tmp, args.csv)
     print(f"wrote {args.csv}")
 
