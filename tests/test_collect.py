@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+import torch as th
 
 from sb3_pref.commands.main import main
 from sb3_pref.data.collect import ScriptedMixture, card_path, collect_dataset, rollout
@@ -427,6 +428,21 @@ def test_parallel_policy_collection_has_the_bytes_of_one_process(tmp_path, one_t
         _npz_bytes_equal(tmp_path / "one" / "d.npz", tmp_path / "two" / "d.npz")
 
 
+def test_default_workers_follow_torch_threads_and_the_episode_count(monkeypatch):
+    """None: this process's torch threads (at most the cores), -1: every core; one worker per 50 episodes at most."""
+    import sb3_pref.data.collect as collect
+
+    monkeypatch.setattr(collect, "_cores", lambda: 2)
+    threads = th.get_num_threads()
+    try:
+        th.set_num_threads(2)
+        assert [collect._n_jobs(None, n) for n in (10, 99, 100, 300)] == [1, 1, 2, 2]
+        th.set_num_threads(1)  # a grid job's share: one process
+        assert collect._n_jobs(None, 300) == 1 and collect._n_jobs(-1, 300) == 2 and collect._n_jobs(3, 2) == 2
+    finally:
+        th.set_num_threads(threads)
+
+
 def test_parallel_collection_falls_back_to_one_process_when_the_blocks_do_not_join(tmp_path, one_thread):
     """CartPole's episodes end early: a worker that skips episodes of the time limit's length starts elsewhere."""
     kw = {"source": "policy", "policy": "random", "n_episodes": 4, "seed": 0, "progress": False, "verbose": False}
@@ -434,7 +450,8 @@ def test_parallel_collection_falls_back_to_one_process_when_the_blocks_do_not_jo
     with pytest.warns(UserWarning, match="the workers' episode blocks do not join up"):
         two = collect_dataset("CartPole-v1", out=tmp_path / "two.npz", n_jobs=2, **kw)
     assert_same(one, two)
-    with pytest.raises(DataError, match=r"field 'n_jobs': must be a positive integer, -1 \(the cores available\) or None \(1\), got 0"):
+    message = r"field 'n_jobs': must be a positive integer, -1 \(every core\) or None \(this process's torch threads\), got 0"
+    with pytest.raises(DataError, match=message):
         collect_dataset("CartPole-v1", out=tmp_path / "x.npz", n_jobs=0, **kw)
     assert not (tmp_path / "x.npz").exists()
 

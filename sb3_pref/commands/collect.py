@@ -41,8 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.add_argument(
         "--n-jobs", type=int, default=None, metavar="N",
-        help="worker processes playing the scripted/policy episodes (the same bytes as 1; default 1, which measured "
-        "faster than 2 on our 2-core machines; -1: the cores available, one per 50 episodes at most)",
+        help="worker processes playing the scripted/policy episodes (the same bytes as 1; default: as many as torch "
+        "threads, -1: every core, both one per 50 episodes at most; 1: this process)",
     )  # fmt: skip
     lire = parser.add_argument_group("SAC replay buffers as LiRE's (--source sac)")
     lire.add_argument(

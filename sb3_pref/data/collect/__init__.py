@@ -71,23 +71,26 @@ __all__ = [
 ]  # fmt: skip
 
 
-#: ``n_jobs=None`` starts a worker per this many episodes at most: a worker's start (spawn and imports, 3.4 s
-#: alone; a MetaWorld env's ~1.4 s build) cost 20-25 s on our loaded 2-core machine, 20-70 episodes' worth
-#: (docs/zoo.md#dataset-collection-in-workers)
+#: the default and ``-1`` start a worker per this many episodes at most: a worker's start (spawn and imports, 3.4 s
+#: alone; a MetaWorld env's ~1.4 s build) costs more than a few dozen episodes save (docs/zoo.md#dataset-collection-in-workers)
 EPISODES_PER_JOB = 50
 
 
 # ---------------------------------------------------------------------------------------------- entry point
+def _cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 def _n_jobs(n_jobs: Any, n_episodes: int | None) -> int:
-    # None: one process. Two workers measured slower than one on our shared 2-core machines (docs/zoo.md,
-    # "Parallel collection"); -1: the cores available, one worker per EPISODES_PER_JOB episodes at most.
-    if n_jobs is None:
-        return 1
-    if n_jobs == -1 and not isinstance(n_jobs, bool):
-        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-        return max(1, min(cpus, (n_episodes or 0) // EPISODES_PER_JOB))
+    # None: this process's share of the cores (its torch threads, so a grid that runs 2 jobs of 1 thread each keeps
+    # one process per job); -1: every core. Both start one worker per EPISODES_PER_JOB episodes at most. Measured on
+    # a free 2-core AVX2 EPYC, 300 box-close episodes took 105 s in one process and 64 s in 2 workers (docs/zoo.md).
+    if n_jobs is None or (n_jobs == -1 and not isinstance(n_jobs, bool)):
+        cores = _cores() if n_jobs == -1 else min(_cores(), torch_threads() or _cores())
+        return max(1, min(cores, (n_episodes or 0) // EPISODES_PER_JOB))
     if isinstance(n_jobs, bool) or not isinstance(n_jobs, (int, np.integer)) or n_jobs < 1:
-        raise DataError(f"must be a positive integer, -1 (the cores available) or None (1), got {n_jobs!r}", field="n_jobs")
+        raise DataError(f"must be a positive integer, -1 (every core) or None (this process's torch threads), got {n_jobs!r}",
+                        field="n_jobs")  # fmt: skip
     return int(n_jobs) if n_episodes is None else max(1, min(int(n_jobs), n_episodes))
 
 
@@ -169,10 +172,10 @@ def collect_dataset(
     :param deterministic: for SB3 policies, roll out deterministic actions.
     :param env_kwargs: passed to ``make_env`` (e.g. ``max_episode_steps``, ``obs_order``).
     :param n_jobs: ``scripted`` and ``policy`` (with ``n_episodes``; not a model object): play the episodes in this
-        many worker processes, with the bytes of one process (``sb3_pref.data.collect.parallel``); -1: the cores
-        available, at most one worker per ``EPISODES_PER_JOB`` episodes; None or 1: in this process (two workers
-        measured slower than one on our shared 2-core machines, docs/zoo.md). ``sac`` is one online
-        run, in this process. Not part of the cache name: it does not change the dataset.
+        many worker processes, with the bytes of one process (``sb3_pref.data.collect.parallel``); None (the
+        default): as many as this process has torch threads (at most the cores), -1: every core, both at most one
+        worker per ``EPISODES_PER_JOB`` episodes; 1: in this process. ``sac`` is one online run, in this process.
+        Not part of the cache name: it does not change the dataset.
     :param kw: ``scripted``: ``bias, novice, chunk, noise_min, noise_max, correlation`` (``ScriptedMixture``) and
         ``jitter, power`` (``quality_schedule``); ``sac``: ``sac_kwargs`` (passed to ``SAC``), ``until_success``
         (stop once the last ``success_window`` episodes, default 10, succeed at this fraction; ``n_steps`` is then
