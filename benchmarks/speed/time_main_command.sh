@@ -14,7 +14,7 @@ repo="$(cd "$(dirname "$0")/../.." && pwd)"
 venv="" ref="HEAD"
 while [[ $# -gt 0 ]]; do
   case "$1" in
-    --venv) venv="$2"; shift 2 ;;
+    --venv) venv="$(cd "$2" && pwd)"; shift 2 ;;  # absolute: the run happens in the clone
     --ref) ref="$2"; shift 2 ;;
     --) shift; break ;;
     *) echo "unknown option $1" >&2; exit 2 ;;
