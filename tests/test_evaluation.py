@@ -426,3 +426,19 @@ def test_an_evaluation_in_flight_must_be_collected_first(model):
         assert pending.ready() and evaluator.evaluate(model, 3, seed=5) == pending.result()
     with Evaluator(point(), n_envs=1) as evaluator:
         assert evaluator.submit(model, 3, seed=5) is None  # one process: nothing beside this one
+
+
+def test_overlap_auto_needs_a_core_for_every_training_thread_and_worker():
+    """On 2 cores, 2 evaluation workers beside 2 training threads made the paper's setting slower (docs/zoo.md):
+    ``auto`` evaluates synchronously there and beside the training where the cores hold both."""
+    from sb3_pref.pipeline.config import ConfigError
+    from sb3_pref.zoo.config import EvalConfig
+
+    auto = EvalConfig()
+    assert auto.overlap == "auto"
+    assert [auto.overlap_for(threads, 2, cores) for threads, cores in ((2, 2), (1, 2), (2, 3), (2, 4), (1, 3))] == [
+        False, False, False, True, True]  # fmt: skip
+    assert not auto.overlap_for(1, 1, 16)  # one process: nothing to overlap with
+    assert EvalConfig(overlap=True).overlap_for(2, 2, 2) and not EvalConfig(overlap=False).overlap_for(1, 2, 16)
+    with pytest.raises(ConfigError, match=r"eval.overlap must be true, false or 'auto', got 'yes'"):
+        EvalConfig(overlap="yes").validate()

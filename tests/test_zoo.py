@@ -399,7 +399,7 @@ def test_one_conf_file_serves_every_algorithm(tmp_path):
         resolved = config.to_dict()
         steps[algo] = resolved[algo]["n_timesteps"]
         assert resolved["eval"] == {"eval_freq": 5000, "eval_episodes": 10, "final_eval_episodes": 10, "n_eval_envs": "auto",
-                                   "overlap": True, "seed_scheme": "shifted"}
+                                   "overlap": "auto", "seed_scheme": "shifted"}
         assert not set(resolved) & (set(hyperparams.ALGOS) - {algo})  # the other algorithms' sections are dropped
     assert steps == {"iql": 10000, "ipl": 10000, "dppo": 10000}
     # The IQL-only file does not silently give IPL the paper's 300k steps.

@@ -31,6 +31,7 @@ from sb3_pref.evaluation.workers import (
     env_recipe,
     episode_seeds,
 )
+from sb3_pref.utils import available_cores
 
 
 # ---------------------------------------------------------------------------------------------- the evaluator
@@ -527,6 +528,5 @@ def default_n_envs(env_name: str | None = None) -> int:
     if env_name is not None:
         if env_suite(env_name) == "gym":
             return 1
-    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return 1 if cpus < 2 else 2
+    return 1 if available_cores() < 2 else 2
 

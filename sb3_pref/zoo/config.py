@@ -130,13 +130,15 @@ def parse_learning_rate(where: str, value: Any) -> float | LinearSchedule:
 class EvalConfig:
     """Evaluation during training (every ``eval_freq`` gradient steps; -1: none) and after it. ``overlap``: the
     in-training evaluations run in the evaluation workers beside the gradient steps (``BatchedEvalCallback``); no
-    effect with one process (``n_eval_envs: 1``)."""
+    effect with one process (``n_eval_envs: 1``). ``"auto"``: only where the machine has a core for every torch
+    thread and every worker (``overlap_for``): on 2 cores the workers beside 2 training threads made the paper's
+    setting slower, not faster (docs/zoo.md#overlapped-evaluation)."""
 
     eval_freq: int = 5000
     eval_episodes: int = 10
     final_eval_episodes: int | None = None
     n_eval_envs: int | str = "auto"
-    overlap: bool = True
+    overlap: bool | str = "auto"
     seed_scheme: str = "shifted"  # run_folder.SEED_SCHEMES: which start states each run seed evaluates on
 
     def validate(self) -> None:
@@ -150,8 +152,8 @@ class EvalConfig:
         value = self.n_eval_envs
         if value is not None and value != "auto" and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
             raise ConfigError(f"eval.n_eval_envs must be a positive integer or 'auto', got {value!r}")
-        if not isinstance(self.overlap, bool):
-            raise ConfigError(f"eval.overlap must be true or false, got {self.overlap!r}")
+        if not isinstance(self.overlap, bool) and self.overlap != "auto":
+            raise ConfigError(f"eval.overlap must be true, false or 'auto', got {self.overlap!r}")
         check_choice("eval.seed_scheme", self.seed_scheme, SEED_SCHEMES)
         if self.seed_scheme == "disjoint":
             for key, most in (("eval_episodes", MAX_EVAL_EPISODES), ("final_eval_episodes", MAX_FINAL_EPISODES)):
@@ -159,6 +161,12 @@ class EvalConfig:
                 if value is not None and value > most:
                     raise ConfigError(f"eval.{key} must be at most {most} with eval.seed_scheme disjoint (its "
                                       f"episodes would reach the next block of start states), got {value}")  # fmt: skip
+
+    def overlap_for(self, torch_threads: int, workers: int, cores: int) -> bool:
+        """``overlap`` resolved: ``"auto"`` overlaps when ``cores`` hold the training's threads and the workers."""
+        if self.overlap == "auto":
+            return workers > 1 and cores >= torch_threads + workers
+        return bool(self.overlap)
 
     @property
     def n_final(self) -> int:

@@ -44,7 +44,7 @@ from sb3_pref.envs.make import EnvRecipe, make_env
 from sb3_pref.evaluation import BatchedEvalCallback, Evaluator
 from sb3_pref.pipeline import Pipeline, StageResult, detect_feedback_format, wrap_env
 from sb3_pref.pipeline.config import ConfigError, parameters
-from sb3_pref.utils import DataError, StageEstimate, atomic_path, data_root, duration, one_line
+from sb3_pref.utils import DataError, StageEstimate, atomic_path, available_cores, data_root, duration, one_line
 from sb3_pref.zoo.config import RunConfig
 from sb3_pref.zoo.hyperparams import (
     _suite,
@@ -326,10 +326,15 @@ class Experiment:
         callbacks: list[Any] = []
         eval_callback = None
         if eval_freq > 0:
+            threads, cores = torch.get_num_threads(), available_cores()
+            overlap = eval_cfg.overlap_for(threads, evaluator.n_envs, cores)
+            if eval_cfg.overlap == "auto" and evaluator.n_envs > 1:
+                self.log(f"evaluation: {'beside the training' if overlap else 'synchronous'} (eval.overlap auto: "
+                         f"{cores} cores for {threads} torch threads and {evaluator.n_envs} workers)")  # fmt: skip
             eval_callback = BatchedEvalCallback(
                 evaluator, n_eval_episodes=eval_cfg.eval_episodes, eval_freq=eval_freq,
                 log_path=str(run_dir), deterministic=True, seed=self.eval_seeds[0], verbose=args.verbose,
-                best_model_save_path=str(run_dir), after_eval=self.after_eval, overlap=eval_cfg.overlap,
+                best_model_save_path=str(run_dir), after_eval=self.after_eval, overlap=overlap,
             )  # fmt: skip
             callbacks.append(eval_callback)
         resume_freq = eval_freq if getattr(args, "resume_freq", None) is None else args.resume_freq

@@ -48,7 +48,7 @@ from sb3_pref.data.collect.sources import (
 )
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.envs.make import canonical_name, env_suite
-from sb3_pref.utils import DataError, StageEstimate, check_folder_target
+from sb3_pref.utils import DataError, StageEstimate, available_cores, check_folder_target
 
 __all__ = [
     "DEFAULT_EPISODES",
@@ -78,7 +78,7 @@ EPISODES_PER_JOB = 50
 
 # ---------------------------------------------------------------------------------------------- entry point
 def _cores() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return available_cores()
 
 
 def _n_jobs(n_jobs: Any, n_episodes: int | None) -> int:
