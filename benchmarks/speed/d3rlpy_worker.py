@@ -2,10 +2,10 @@
 
 d3rlpy 2.8.1 pins gymnasium 1.0, which our environment cannot take, so it lives in a venv of its own and this
 script runs there (it imports nothing from sb3_pref). It builds ``d3rlpy.algos.IQL`` with d3rlpy's defaults, which
-are the paper's (2 x 256 MLPs, lr 3e-4, batch 256, expectile 0.7, temperature 3, 2 critics), on the same random
-dataset as ``iql_throughput.make_data`` (same numpy seed and draws), then answers each line ``N`` on stdin with
-one line ``wall_s_per_step cpu_s_per_step`` for N gradient steps (batch sampling included, as in
-``algo.fit``). Between requests it waits on stdin, so it takes no CPU while the other implementation is timed.
+are the paper's (2 x 256 MLPs, lr 3e-4, batch 256, expectile 0.7, temperature 3, 2 critics), on the random dataset
+of ``iql_throughput.make_data``, then answers each line ``N`` on stdin with one line ``wall_s_per_step
+cpu_s_per_step`` for N gradient steps (batch sampling included, as in ``algo.fit``). Between requests it waits on
+stdin, so it takes no CPU while the other implementation is timed.
 
     python benchmarks/speed/d3rlpy_worker.py --threads 2 [--batch 256 --obs-dim 39 --act-dim 4]
 """
@@ -15,20 +15,13 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch as th
 
-
-def make_data(n: int, obs_dim: int, act_dim: int, seed: int = 0) -> dict[str, np.ndarray]:
-    rng = np.random.default_rng(seed)  # the draws of iql_throughput.make_data, in its order
-    return {
-        "observations": rng.standard_normal((n, obs_dim)).astype(np.float32),
-        "actions": rng.uniform(-1, 1, (n, act_dim)).astype(np.float32),
-        "rewards": rng.uniform(0, 2, n).astype(np.float32),
-        "next_observations": rng.standard_normal((n, obs_dim)).astype(np.float32),
-        "terminals": (rng.random(n) < 0.01).astype(np.float32),
-    }
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from iql_throughput import make_data  # numpy and torch only: importable from d3rlpy's venv
 
 
 def main() -> int:

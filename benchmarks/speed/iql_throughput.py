@@ -5,7 +5,8 @@ interleaved blocks, the straightforward update, ``sb3_pref.IQL`` (its hand-writt
 ``--autograd``, ``sb3_pref.IQL`` on its autograd path (``fused_update = False``; ``--compile`` also that path
 under ``torch.compile``) and, with ``--d3rlpy-python``, d3rlpy 2.8.1's IQL (``d3rlpy_worker.py``, run by that
 interpreter: d3rlpy pins gymnasium 1.0, so it needs a venv of its own). Prints ms per gradient step, the compute
-floor (FLOPs per step / sgemm rate measured in this run), the median ratio to the straightforward update over the blocks, and the load average.
+floor (FLOPs per step / sgemm rate measured in this run), the median ratio to the straightforward update over the
+blocks, and the load average.
 
     python benchmarks/speed/iql_throughput.py [--threads 2] [--steps 300] [--repeats 5] [--autograd] [--compile]
     python -m venv /tmp/d3 && /tmp/d3/bin/pip install torch==2.13.0 d3rlpy==2.8.1

@@ -21,10 +21,12 @@ Then each stage at a ratio to its floor (``--*-ratio``: the issue's targets by d
 and the sum. With ``--sample``, each stage's own code is also timed on a small sample (best of ``--repeats``) and
 scaled to the config's size: an epoch of the score and reward ensembles (``RewardEnsemble.fit`` of 2 epochs minus 1
 epoch, on 320 random pairs, with the config's ``update`` and ``precision``), 200 fused IQL steps, an evaluation of
-``2 x workers`` episodes of an untrained policy on warm workers, and 4 scripted episodes in one process (divided by
-the workers the config's ``data.n_jobs`` gives; their start is not counted). The sum is an estimate of the command's
-wall time without imports, CUDA's augmentation and relabeling (seconds each), not a measurement of it. Evaluation counts in full: with training on both cores, evaluation beside it takes cores from it, so
-on 2 cores it can hide behind training only where training leaves a core idle. Nothing here is taken from the docs.
+``2 x workers`` episodes of an untrained policy on warm workers, and a scripted episode in one process (6 episodes
+minus 2, over 4; divided by the workers the config's ``data.n_jobs`` gives, whose start is not counted). The sum is
+an estimate of the command's wall time without imports, CUDA's augmentation and relabeling (seconds each), not a
+measurement of it. Evaluation counts in full: with training on both cores, evaluation beside it takes cores from
+it, so on 2 cores it can hide behind training only where training leaves a core idle. Nothing here is taken from
+the docs.
 """
 
 from __future__ import annotations
@@ -148,13 +150,13 @@ def sample_seconds(config: dict, env_id: str, n_eval_envs: int, repeats: int) ->
         out["evaluation"] = _best(run, repeats)
     env.close()
     with tempfile.TemporaryDirectory() as tmp:
-        def collect() -> float:
+        def collect(n: int) -> float:
             t0 = time.perf_counter()
-            collect_dataset(env_id, n_episodes=4, seed=0, n_jobs=1, out=Path(tmp) / "d.npz", force=True,
+            collect_dataset(env_id, n_episodes=n, seed=0, n_jobs=1, out=Path(tmp) / f"d{n}.npz", force=True,
                             progress=False, verbose=False)  # fmt: skip
-            return (time.perf_counter() - t0) / 4
+            return time.perf_counter() - t0
 
-        out["dataset"] = _best(collect, 1)
+        out["dataset"] = (collect(6) - collect(2)) / 4  # the env's build and the file's writing cancel out
     return out
 
 
