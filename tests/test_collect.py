@@ -429,14 +429,15 @@ def test_parallel_policy_collection_has_the_bytes_of_one_process(tmp_path, one_t
 
 
 def test_default_workers_follow_torch_threads_and_the_episode_count(monkeypatch):
-    """None: this process's torch threads (at most the cores), -1: every core; one worker per 50 episodes at most."""
+    """None: this process's torch threads (at most the cores), -1: every core; one worker per 25,000 steps at most."""
     import sb3_pref.data.collect as collect
 
     monkeypatch.setattr(collect, "_cores", lambda: 2)
     threads = th.get_num_threads()
     try:
         th.set_num_threads(2)
-        assert [collect._n_jobs(None, n) for n in (10, 99, 100, 300)] == [1, 1, 2, 2]
+        assert [collect._n_jobs(None, n) for n in (10, 99, 100, 300)] == [1, 1, 2, 2]  # 500-step episodes
+        assert collect._n_jobs(None, 200, 50) == 1  # point-reach's 200 short episodes: 10k steps, one process
         th.set_num_threads(1)  # a grid job's share: one process
         assert collect._n_jobs(None, 300) == 1 and collect._n_jobs(-1, 300) == 2 and collect._n_jobs(3, 2) == 2
     finally:

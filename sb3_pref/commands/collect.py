@@ -42,7 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--n-jobs", type=int, default=None, metavar="N",
         help="worker processes playing the scripted/policy episodes (the same bytes as 1; default: as many as torch "
-        "threads, -1: every core, both one per 50 episodes at most; 1: this process)",
+        "threads, -1: every core, both one per 25,000 steps at most; 1: this process)",
     )  # fmt: skip
     lire = parser.add_argument_group("SAC replay buffers as LiRE's (--source sac)")
     lire.add_argument(

@@ -53,7 +53,7 @@ from sb3_pref.utils import DataError, StageEstimate, available_cores, check_fold
 __all__ = [
     "DEFAULT_EPISODES",
     "DEFAULT_SAC_STEPS",
-    "EPISODES_PER_JOB",
+    "STEPS_PER_JOB",
     "PROGRESS_INTERVAL_S",
     "SCRIPTED_POWER",
     "SOURCES",
@@ -71,9 +71,10 @@ __all__ = [
 ]  # fmt: skip
 
 
-#: the default and ``-1`` start a worker per this many episodes at most: a worker's start (spawn and imports, 3.4 s
-#: alone; a MetaWorld env's ~1.4 s build) costs more than a few dozen episodes save (docs/zoo.md#dataset-collection-in-workers)
-EPISODES_PER_JOB = 50
+#: the default and ``-1`` start a worker per this many env steps at most (50 MetaWorld episodes): a worker's start
+#: (spawn and imports, 3.4 s alone; a MetaWorld env's ~1.4 s build) costs more than fewer steps save
+#: (docs/zoo.md#dataset-collection-in-workers)
+STEPS_PER_JOB = 25_000
 
 
 # ---------------------------------------------------------------------------------------------- entry point
@@ -81,13 +82,13 @@ def _cores() -> int:
     return available_cores()
 
 
-def _n_jobs(n_jobs: Any, n_episodes: int | None) -> int:
+def _n_jobs(n_jobs: Any, n_episodes: int | None, episode_steps: int = 500) -> int:
     # None: this process's share of the cores (its torch threads, so a grid that runs 2 jobs of 1 thread each keeps
-    # one process per job); -1: every core. Both start one worker per EPISODES_PER_JOB episodes at most. Measured on
-    # a free 2-core AVX2 EPYC, 300 box-close episodes took 105 s in one process and 64 s in 2 workers (docs/zoo.md).
+    # one process per job); -1: every core. Both start one worker per STEPS_PER_JOB steps at most. Measured on a free
+    # 2-core AVX2 EPYC, 300 box-close episodes took 105 s in one process and 64 s in 2 workers (docs/zoo.md).
     if n_jobs is None or (n_jobs == -1 and not isinstance(n_jobs, bool)):
         cores = _cores() if n_jobs == -1 else min(_cores(), torch_threads() or _cores())
-        return max(1, min(cores, (n_episodes or 0) // EPISODES_PER_JOB))
+        return max(1, min(cores, (n_episodes or 0) * episode_steps // STEPS_PER_JOB))
     if isinstance(n_jobs, bool) or not isinstance(n_jobs, (int, np.integer)) or n_jobs < 1:
         raise DataError(f"must be a positive integer, -1 (every core) or None (this process's torch threads), got {n_jobs!r}",
                         field="n_jobs")  # fmt: skip
@@ -174,7 +175,7 @@ def collect_dataset(
     :param n_jobs: ``scripted`` and ``policy`` (with ``n_episodes``; not a model object): play the episodes in this
         many worker processes, with the bytes of one process (``sb3_pref.data.collect.parallel``); None (the
         default): as many as this process has torch threads (at most the cores), -1: every core, both at most one
-        worker per ``EPISODES_PER_JOB`` episodes; 1: in this process. ``sac`` is one online run, in this process.
+        worker per ``STEPS_PER_JOB`` env steps (50 MetaWorld episodes); 1: in this process. ``sac`` is one online run, in this process.
         Not part of the cache name: it does not change the dataset.
     :param kw: ``scripted``: ``bias, novice, chunk, noise_min, noise_max, correlation`` (``ScriptedMixture``) and
         ``jitter, power`` (``quality_schedule``); ``sac``: ``sac_kwargs`` (passed to ``SAC``), ``until_success``
@@ -260,7 +261,7 @@ def collect_dataset(
             recipe_kw = dict(kw)  # the plan takes its keywords out of kw
             plan = episode_plan(source, env_name_c, env, n_episodes, n_steps, seed, kw, policy, deterministic)
             params = plan.params
-            jobs = _n_jobs(n_jobs, plan.n_episodes)
+            jobs = _n_jobs(n_jobs, plan.n_episodes, _episode_steps(env))
             parallel = jobs > 1 and plan.n_episodes is not None and plan.rng_state() is not None
             if parallel and source == "policy" and policy_key is None:
                 parallel = False  # a model object stays in this process
