@@ -122,3 +122,9 @@ def test_record_appends_one_row_and_rejects_bad_input(harness, tmp_path, capsys)
     assert harness.main(["record", "b", "c", "1", "--params", "[1]", "--csv", str(out)]) == 2
     assert capsys.readouterr().err == "harness.py: error: --params: not a JSON object (not an object): '[1]'\n"
     assert len(harness.read_csv(out)) == 1  # nothing appended by the refused calls
+    assert harness.main(["record", "b", "c", "1", "d", "--csv", str(out)]) == 2
+    assert capsys.readouterr().err == "harness.py: error: record takes CASE SECONDS pairs, got 3 values\n"
+    assert harness.main(["record", "t", "total", "3.5", "stage", "1.25", "--csv", str(out)]) == 0  # one run, one stamp
+    total, stage = harness.read_csv(out)[1:]
+    assert (total["case"], stage["case"], float(stage["seconds"])) == ("total", "stage", 1.25)
+    assert total["utc"] == stage["utc"]

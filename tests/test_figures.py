@@ -35,7 +35,7 @@ def test_committed_figures_are_small_pngs_and_named_in_the_docs():
     for figure, page, script in [
         ("figures/cuda_heatmap.png", "augmentation.md", "benchmarks/analysis/plot_cuda_heatmap.py"),
         ("figures/bucket_accuracy.png", "augmentation.md", "benchmarks/analysis/plot_cuda_heatmap.py"),
-        ("figures/speed.png", "precision.md", "benchmarks/speed/plot_speed.py"),
+        ("figures/speed.png", "zoo.md", "benchmarks/speed/plot_speed.py"),
         ("benchmark/curves.png", "benchmark.md", "benchmarks/analysis/plot_benchmark.py"),
         ("benchmark/bars.png", "benchmark.md", "benchmarks/analysis/plot_benchmark.py"),
         ("figures/mr_linear_variants.png", "benchmark.md", "benchmarks/analysis/plot_grid_setup.py"),
@@ -110,6 +110,9 @@ def test_plot_speed_draws_the_latest_run_of_each_benchmark_csv(tmp_path, capsys)
     assert script.main(["--results", str(tmp_path / "none"), "--out", str(tmp_path / "x.png")]) == 2
     assert capsys.readouterr().err == (f"plot_speed.py: error: {tmp_path / 'none'}: no speed CSV (run a benchmark "
                                        "of benchmarks/speed/ first)\n")  # fmt: skip
+    (results / "gemm_routes.csv").write_text("cpu,threads\n")  # a table of its own script: skipped, said so
+    assert script.main(["--results", str(results), "--out", str(tmp_path / "y.png")]) == 0
+    assert "gemm_routes.csv skipped (its script writes a table of its own)" in capsys.readouterr().err
     (results / "bad.csv").write_text("case,seconds\n")
     assert script.main(["--results", str(results), "--out", str(tmp_path / "x.png")]) == 2
     assert capsys.readouterr().err.startswith(f"plot_speed.py: error: {results / 'bad.csv'}: not a speed-harness CSV")

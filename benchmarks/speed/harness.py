@@ -275,16 +275,15 @@ class Recorder:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``harness.py``: print the machine's columns; ``harness.py record BENCHMARK CASE SECONDS``: append one row
-    (the shell benchmarks' way into the CSVs)."""
+    """``harness.py``: print the machine's columns; ``harness.py record BENCHMARK CASE SECONDS [CASE SECONDS ...]``:
+    append one run of one or more rows (the shell benchmarks' way into the CSVs)."""
     import argparse
 
     parser = argparse.ArgumentParser(prog="harness.py", description=main.__doc__)
     sub = parser.add_subparsers(dest="command")
-    record = sub.add_parser("record", help="append one measurement to benchmarks/results/speed/<benchmark>.csv")
+    record = sub.add_parser("record", help="append one run to benchmarks/results/speed/<benchmark>.csv")
     record.add_argument("benchmark")
-    record.add_argument("case")
-    record.add_argument("seconds", type=float)
+    record.add_argument("measurements", nargs="+", metavar="CASE SECONDS", help="pairs of a case and its seconds")
     record.add_argument("--params", default="{}", help="the run's settings, a JSON object")
     add_arguments(record)
     args = parser.parse_args(argv)
@@ -298,11 +297,20 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"harness.py: error: --params: not a JSON object ({exc}): {args.params!r}", file=sys.stderr)
         return 2
-    if not args.seconds >= 0 or args.seconds == float("inf"):
-        print(f"harness.py: error: seconds must be a finite number >= 0, got {args.seconds}", file=sys.stderr)
+    items = args.measurements
+    if len(items) % 2:
+        print(f"harness.py: error: record takes CASE SECONDS pairs, got {len(items)} values", file=sys.stderr)
         return 2
     rec = Recorder.from_args(args.benchmark, args, params)
-    rec.add(args.case, args.seconds)
+    for case, text in zip(items[::2], items[1::2], strict=True):
+        try:
+            seconds = float(text)
+        except ValueError:
+            seconds = float("nan")
+        if not seconds >= 0 or seconds == float("inf"):
+            print(f"harness.py: error: seconds must be a finite number >= 0, got {text}", file=sys.stderr)
+            return 2
+        rec.add(case, seconds)
     try:
         rec.write()
     except HarnessError as exc:

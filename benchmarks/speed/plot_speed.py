@@ -20,19 +20,19 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from harness import RESULTS, ROOT, HarnessError, read_csv
 
 
+#: the benchmarks that write their own tables rather than harness rows (their scripts print their results)
+OWN_FORMAT = ("gemm_routes.csv", "sac_update.csv")
+
+
 def latest_runs(rows: list[dict[str, str]]) -> list[dict[str, str]]:
-    """The rows of the latest run of each tag: a run is the rows of one commit and one ``params`` (a benchmark's
-    ``Recorder.write``, or the stage rows ``time_main_command.sh`` records one by one), the latest the one whose
-    newest row is newest."""
-    newest: dict[tuple[str, str, str], str] = {}
+    """The rows of the latest run of each tag (a run: the rows one ``Recorder.write`` appended, same ``utc`` and
+    ``commit``)."""
+    latest: dict[str, tuple[str, str]] = {}
     for r in rows:
-        run = (r["tag"], r["commit"], r["params"])
-        newest[run] = max(newest.get(run, ""), r["utc"])
-    latest: dict[str, tuple[str, str, str]] = {}
-    for run, utc in newest.items():
-        if run[0] not in latest or utc > newest[latest[run[0]]]:
-            latest[run[0]] = run
-    return [r for r in rows if (r["tag"], r["commit"], r["params"]) == latest[r["tag"]]]
+        key = (r["utc"], r["commit"])
+        if r["tag"] not in latest or key > latest[r["tag"]]:
+            latest[r["tag"]] = key
+    return [r for r in rows if (r["utc"], r["commit"]) == latest[r["tag"]]]
 
 
 def summarize_cases(rows: list[dict[str, str]]) -> dict[str, dict[str, float]]:
@@ -65,10 +65,8 @@ def read_results(folder: Path) -> dict[str, list[dict[str, str]]]:
         raise HarnessError(f"{folder}: no speed CSV (run a benchmark of benchmarks/speed/ first)")
     out: dict[str, list[dict[str, str]]] = {}
     for path in paths:
-        with open(path, newline="") as fh:
-            header = fh.readline().strip().split(",")
-        if "benchmark" not in header:  # gemm_routes.py and sac_update.py write tables of their own, not harness rows
-            print(f"plot_speed.py: {path.name} skipped (not written by harness.py)", file=sys.stderr)
+        if path.name in OWN_FORMAT:
+            print(f"plot_speed.py: {path.name} skipped (its script writes a table of its own)", file=sys.stderr)
             continue
         rows = read_csv(path)
         for name in dict.fromkeys(r["benchmark"] for r in rows):

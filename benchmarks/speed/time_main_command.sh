@@ -44,10 +44,9 @@ print(int(h or 0) * 3600 + int(m) * 60 + float(s))
 PY
 )
 params="{\"args\": \"$*\", \"ref\": \"$(git rev-parse --short HEAD)\"}"
-python "$repo/benchmarks/speed/harness.py" record time_main_command "main command: total" "$wall" --params "$params" \
-  --csv "$repo/benchmarks/results/speed/time_main_command.csv"
-grep -oE '^\[sb3-pref\] [a-z_ -]+: done in [0-9.]+ s' run.log | sed -E 's/^\[sb3-pref\] (.*): done in ([0-9.]+) s/\1\t\2/' |
-  while IFS=$'\t' read -r stage seconds; do
-    python "$repo/benchmarks/speed/harness.py" record time_main_command "main command: $stage" "$seconds" \
-      --params "$params" --csv "$repo/benchmarks/results/speed/time_main_command.csv"
-  done
+rows=("main command: total" "$wall")
+while IFS=$'\t' read -r stage seconds; do
+  rows+=("main command: $stage" "$seconds")
+done < <(grep -oE '^\[sb3-pref\] [a-z_ -]+: done in [0-9.]+ s' run.log | sed -E 's/^\[sb3-pref\] (.*): done in ([0-9.]+) s/\1\t\2/')
+python "$repo/benchmarks/speed/harness.py" record time_main_command "${rows[@]}" --params "$params" \
+  --csv "$repo/benchmarks/results/speed/time_main_command.csv"   # one run: the rows share their time stamp
