@@ -228,3 +228,28 @@ def test_cli_sac_update_only_with_source_sac(data_root, capsys):
     err = capsys.readouterr().err
     assert "--sac-update only apply to --source sac, not --source policy" in err and "Traceback" not in err
     assert not (data_root / "datasets").exists()
+
+
+def test_parity_summary_pairs_the_seeds_of_both_updates():
+    """benchmarks/analysis/sac_fused_parity.py --summary: mean ± sample std over the seeds, the paired difference,
+    the first step at 0.5; a seed without rows of both updates is left out."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "benchmarks" / "analysis" / "sac_fused_parity.py"
+    spec = importlib.util.spec_from_file_location("sac_fused_parity_script", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    rows = []
+    for update, seed, by_step in [("sb3", 0, (0.0, 0.5)), ("fused", 0, (0.2, 0.6)), ("sb3", 1, (0.2, 0.3)),
+                                  ("fused", 1, (0.0, 0.5)), ("sb3", 2, (0.1, 0.1))]:  # fmt: skip
+        for step, value in zip((10_000, 20_000), by_step, strict=True):
+            rows.append({"update": update, "seed": str(seed), "step": str(step), "episodes": "1",
+                         "success_last_window": str(value), "success_all": str(value / 2), "window": "10", "wall_s": ""})
+    text = script.summary(rows, 10_000)
+    lines = text.splitlines()
+    assert lines[0].startswith("Seeds 0, 1 (mean ± sample std over seeds, ddof = 1)")
+    assert lines[4] == "| 10,000 | 0.10 ± 0.14 | 0.10 ± 0.14 | 0.00 ± 0.28 | 0.05 ± 0.07 | 0.05 ± 0.07 | 0.00 ± 0.14 |"
+    assert lines[5].startswith("| 20,000 | 0.40 ± 0.14 | 0.55 ± 0.07 | 0.15 ± 0.07 |")
+    assert lines[-2:] == ["| 0 | 20,000 | 20,000 |", "| 1 | not by 20,000 | 20,000 |"]
+    assert script.summary(rows[-2:], 10_000) == "No seed has rows of both updates yet."

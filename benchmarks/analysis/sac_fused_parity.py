@@ -16,6 +16,11 @@ uninterrupted one). Finished runs are skipped.
 
     python benchmarks/analysis/sac_fused_parity.py [--env button-press-topdown] [--seeds 0 1 2]
         [--steps 300000] [--every 10000] [--window 10] [--updates sb3 fused] [--csv PATH] [--state-dir DIR]
+    python benchmarks/analysis/sac_fused_parity.py --summary [--csv PATH] [--every 10000]
+
+``--summary`` runs nothing: from the CSV it prints, every ``--every`` steps, each update's success over the last
+``--window`` episodes and over all episodes so far (mean and sample std over the seeds, ddof = 1), the paired
+difference fused - SB3, and for each seed the first logged step at which the last-window success reached 0.5.
 """
 
 from __future__ import annotations
@@ -145,6 +150,40 @@ def run_one(env_name: str, update: str, seed: int, steps: int, every: int, windo
     env.close()
 
 
+def summary(rows: list[dict[str, str]], every: int) -> str:
+    """The markdown tables of ``--summary`` (see the module docstring)."""
+    runs: dict[tuple[str, int], dict[int, dict[str, str]]] = {}
+    for r in rows:
+        runs.setdefault((r["update"], int(r["seed"])), {})[int(r["step"])] = r
+    seeds = sorted({seed for update, seed in runs if (("sb3", seed) in runs and ("fused", seed) in runs)})
+    if not seeds:
+        return "No seed has rows of both updates yet."
+    last = min(max(runs[(u, s)]) for u in ("sb3", "fused") for s in seeds)
+    steps = [t for t in range(every, last + 1, every) if all(t in runs[(u, s)] for u in ("sb3", "fused") for s in seeds)]
+
+    def cell(values: list[float]) -> str:
+        return f"{np.mean(values):.2f} ± {np.std(values, ddof=1):.2f}" if len(values) > 1 else f"{values[0]:.2f} (n=1)"
+
+    out = [f"Seeds {', '.join(map(str, seeds))} (mean ± sample std over seeds, ddof = 1); success of the last "
+           f"{rows[0]['window']} finished episodes / of all finished episodes so far:", "",
+           "| step | SB3, last window | fused, last window | fused - SB3 | SB3, all | fused, all | fused - SB3 |",
+           "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for t in steps:
+        cols = []
+        for key in ("success_last_window", "success_all"):
+            v = {u: [float(runs[(u, s)][t][key] or 0.0) for s in seeds] for u in ("sb3", "fused")}
+            cols += [cell(v["sb3"]), cell(v["fused"]), cell([f - b for f, b in zip(v["fused"], v["sb3"], strict=True)])]
+        out.append(f"| {t:,} | " + " | ".join(cols) + " |")
+    out += ["", "| seed | SB3: first step at 0.5 (last window) | fused |", "|---|---|---|"]
+    for s in seeds:
+        first = []
+        for u in ("sb3", "fused"):
+            hit = [t for t in sorted(runs[(u, s)]) if float(runs[(u, s)][t]["success_last_window"] or 0) >= 0.5]
+            first.append(f"{hit[0]:,}" if hit else f"not by {max(runs[(u, s)]):,}")
+        out.append(f"| {s} | {first[0]} | {first[1]} |")
+    return "\n".join(out)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="button-press-topdown")
@@ -155,7 +194,13 @@ def main() -> None:
     p.add_argument("--updates", nargs="+", choices=("sb3", "fused"), default=["sb3", "fused"])
     p.add_argument("--csv", type=Path, default=RESULTS / "sac_fused_parity.csv")
     p.add_argument("--state-dir", type=Path, default=None, help="checkpoints (default: beside --csv, <csv>.state)")
+    p.add_argument("--summary", action="store_true", help="print the comparison from --csv and run nothing")
     args = p.parse_args()
+    if args.summary:
+        if not _read_rows(args.csv):
+            p.error(f"{args.csv}: no rows to summarize")
+        print(summary(_read_rows(args.csv), args.every))
+        return
     for name in ("steps", "every", "window"):
         if getattr(args, name) < 1:
             p.error(f"--{name} must be >= 1, got {getattr(args, name)}")
