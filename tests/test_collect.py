@@ -432,7 +432,7 @@ def test_default_workers_follow_torch_threads_and_the_episode_count(monkeypatch)
     """None: this process's torch threads (at most the cores), -1: every core; one worker per 25,000 steps at most."""
     import sb3_pref.data.collect as collect
 
-    monkeypatch.setattr(collect, "_cores", lambda: 2)
+    monkeypatch.setattr(collect, "available_cores", lambda: 2)
     threads = th.get_num_threads()
     try:
         th.set_num_threads(2)

@@ -74,12 +74,6 @@ def model_steps(section: dict, pairs: int) -> int:
     return min(steps, section["max_steps"]) if section.get("max_steps") else steps
 
 
-def _n_jobs(n_jobs, n_episodes: int) -> int:
-    from sb3_pref.data.collect import _n_jobs as resolve
-
-    return resolve(n_jobs, n_episodes)
-
-
 def stages(config: dict, obs_dim: int, act_dim: int, rate: float, step_s: float, n_eval_envs: int) -> list[tuple]:
     """(stage, work, floor seconds, kind of floor, units: steps or episodes) for the resolved ``config``."""
     length, labels = config["feedback"]["segment_length"], config["feedback"]["n_feedback"]
@@ -98,6 +92,8 @@ def stages(config: dict, obs_dim: int, act_dim: int, rate: float, step_s: float,
     out.append(("evaluation", f"{episodes:,} episodes on {n_eval_envs} workers",
                 episodes * EPISODE_STEPS * step_s / n_eval_envs, "env.step", episodes))  # fmt: skip
     data_episodes = config["data"].get("n_episodes") or 300
+    from sb3_pref.data.collect import _n_jobs  # the workers collect_dataset would start
+
     jobs = _n_jobs(config["data"].get("n_jobs"), data_episodes)
     out.append(("dataset", f"{data_episodes} episodes on {jobs} worker(s)", data_episodes * EPISODE_STEPS * step_s / jobs,
                 "env.step", data_episodes / jobs))  # fmt: skip

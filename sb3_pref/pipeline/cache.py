@@ -23,7 +23,7 @@ from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.data.preferences import PreferenceDataset
 from sb3_pref.precision import resolve_precision
 from sb3_pref.reward._common import resolve_device
-from sb3_pref.utils import DataError, atomic_path, data_root, remove_stale_temps
+from sb3_pref.utils import DataError, atomic_path, data_root, file_sha256, remove_stale_temps
 
 # Bump when a stage's cached output format or meaning changes.
 CACHE_VERSION = 1
@@ -112,14 +112,6 @@ def canonical_kwargs(cls: Any, kwargs: dict[str, Any]) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------------------------- entry cards
-def file_sha256(path: str | os.PathLike) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def write_card(card: Path, files: list[Path], **extra: Any) -> None:
     """Write an entry's card last: the checksums of its files (and ``extra``). The card marks the entry complete."""
     sums = {f.name: file_sha256(f) for f in files if f.exists()}

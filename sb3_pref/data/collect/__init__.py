@@ -23,7 +23,14 @@ from typing import Any
 import numpy as np
 
 from sb3_pref._version import __version__
-from sb3_pref.data.collect.cache import card_path, dataset_card, dataset_path, format_card, write_card
+from sb3_pref.data.collect.cache import (
+    card_path,
+    dataset_card,
+    dataset_path,
+    format_card,
+    load_existing,
+    write_card,
+)
 from sb3_pref.data.collect.parallel import Recipe, collect_in_workers, torch_threads
 from sb3_pref.data.collect.rollouts import (
     PROGRESS_INTERVAL_S,
@@ -53,11 +60,11 @@ from sb3_pref.utils import DataError, StageEstimate, available_cores, check_fold
 __all__ = [
     "DEFAULT_EPISODES",
     "DEFAULT_SAC_STEPS",
-    "STEPS_PER_JOB",
     "PROGRESS_INTERVAL_S",
     "SCRIPTED_POWER",
     "SOURCES",
     "SOURCE_KEYWORDS",
+    "STEPS_PER_JOB",
     "Policy",
     "ScriptedMixture",
     "card_path",
@@ -78,16 +85,14 @@ STEPS_PER_JOB = 25_000
 
 
 # ---------------------------------------------------------------------------------------------- entry point
-def _cores() -> int:
-    return available_cores()
-
-
 def _n_jobs(n_jobs: Any, n_episodes: int | None, episode_steps: int = 500) -> int:
     # None: this process's share of the cores (its torch threads, so a grid that runs 2 jobs of 1 thread each keeps
     # one process per job); -1: every core. Both start one worker per STEPS_PER_JOB steps at most. Measured on a free
     # 2-core AVX2 EPYC, 300 box-close episodes took 105 s in one process and 64 s in 2 workers (docs/zoo.md).
     if n_jobs is None or (n_jobs == -1 and not isinstance(n_jobs, bool)):
-        cores = _cores() if n_jobs == -1 else min(_cores(), torch_threads() or _cores())
+        cores = available_cores()
+        if n_jobs is None:
+            cores = min(cores, torch_threads() or cores)
         return max(1, min(cores, (n_episodes or 0) * episode_steps // STEPS_PER_JOB))
     if isinstance(n_jobs, bool) or not isinstance(n_jobs, (int, np.integer)) or n_jobs < 1:
         raise DataError(f"must be a positive integer, -1 (every core) or None (this process's torch threads), got {n_jobs!r}",
@@ -175,8 +180,8 @@ def collect_dataset(
     :param n_jobs: ``scripted`` and ``policy`` (with ``n_episodes``; not a model object): play the episodes in this
         many worker processes, with the bytes of one process (``sb3_pref.data.collect.parallel``); None (the
         default): as many as this process has torch threads (at most the cores), -1: every core, both at most one
-        worker per ``STEPS_PER_JOB`` env steps (50 MetaWorld episodes); 1: in this process. ``sac`` is one online run, in this process.
-        Not part of the cache name: it does not change the dataset.
+        worker per ``STEPS_PER_JOB`` env steps (50 MetaWorld episodes); 1: in this process. ``sac`` is one online
+        run, in this process. Not part of the cache name: it does not change the dataset.
     :param kw: ``scripted``: ``bias, novice, chunk, noise_min, noise_max, correlation`` (``ScriptedMixture``) and
         ``jitter, power`` (``quality_schedule``); ``sac``: ``sac_kwargs`` (passed to ``SAC``), ``until_success``
         (stop once the last ``success_window`` episodes, default 10, succeed at this fraction; ``n_steps`` is then
@@ -237,11 +242,7 @@ def collect_dataset(
             raise DataError("a policy object cannot be cached; pass out=PATH", field="policy")
         path = dataset_path(env_name_c, source, n_episodes, n_steps, seed, extra)
         if path.exists() and not force:
-            dataset = OfflineDataset.load(path)
-            if verbose:
-                print(f"Loaded cached dataset {path}")
-                print(format_card(dataset_card(dataset)))
-            return dataset
+            return load_existing(path, "cached dataset", verbose)
 
     if runs > 1:
         if resumable and kw.get("checkpoint_dir") is not None:  # one folder per run

@@ -52,3 +52,14 @@ def format_card(card: dict[str, Any]) -> str:
         f"{card['transitions']} transitions, return min/median/max {r['min']:.1f}/{r['median']:.1f}/{r['max']:.1f}, "
         f"success fraction {card['success_fraction']:.3f}"
     )
+
+
+def load_existing(path: Path, what: str, verbose: bool) -> OfflineDataset:
+    """The dataset already at ``path``; with ``verbose``, ``Loaded <what> <path>`` and its card."""
+    dataset = OfflineDataset.load(path)
+    if verbose:
+        print(f"Loaded {what} {path}")
+        print(format_card(dataset_card(dataset)))
+    return dataset
+
+

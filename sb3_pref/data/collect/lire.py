@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from sb3_pref.data.collect import collect_dataset
-from sb3_pref.data.collect.cache import card_path, dataset_card, format_card, write_card
+from sb3_pref.data.collect.cache import card_path, dataset_card, load_existing, write_card
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.envs.make import canonical_name
 from sb3_pref.utils import DataError, data_root
@@ -90,11 +90,7 @@ def lire_buffer(
     if target.suffix != ".npz":
         target = target.with_name(target.name + ".npz")
     if target.exists() and not force:
-        dataset = OfflineDataset.load(target)
-        if verbose:
-            print(f"Loaded LiRE-style buffer {target}")
-            print(format_card(dataset_card(dataset)))
-        return dataset
+        return load_existing(target, "LiRE-style buffer", verbose)
     dataset = collect_dataset(task, "sac", n_steps=steps, seed=seed, out=target, force=force, progress=progress,
                               verbose=verbose, runs=runs, checkpoint_every=checkpoint_every,
                               checkpoint_dir=checkpoint_dir, **kw)  # fmt: skip
