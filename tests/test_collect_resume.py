@@ -150,6 +150,14 @@ def test_lire_protocol_steps_card_and_bad_flags(tmp_path, capsys):
         (["--env", "box-close", "--lire", "--steps", "5", "--keep-last", "9"],
          "--lire fixes the data (--steps, --keep-last cannot be given with it)"),
         (["--env", "box-close", "--lire", "--source", "scripted"], "--lire fixes the data (--source scripted cannot"),
+        (["--env", "box-close", "--cut", "success50"], "field 'lire': --cut goes with --lire"),
+        (["--env", "box-close", "--lire", "--q-buffer", "q.npz"], "field 'q_buffer': --q-buffer goes with --cut success50"),
+        (["--env", "box-close", "--lire", "--cut", "success50", "--runs", "3"],
+         "field 'runs': --cut success50 is one SAC run's own 50 % point; got --runs 3"),
+        (["--env", "box-close", "--lire", "--cut", "success50", "--steps", "5000"],
+         "field 'max_steps': must be an integer of at least q x 100k = 800000 for box-close, got 5000"),
+        (["--env", "box-close", "--lire", "--cut", "success50", "--q-buffer", str(tmp_path / "none.npz")],
+         "none.npz: field 'q_buffer': file not found"),
         (["--env", "box-close", "--checkpoint-every", "500"],
          "--checkpoint-every and --checkpoint-dir only apply to --source sac, not --source scripted"),
         (["--env", "Pendulum-v1", "--checkpoint-dir", str(tmp_path)], "--checkpoint-dir needs --checkpoint-every"),
@@ -190,6 +198,28 @@ def test_lire_buffers_script_records_a_row_and_checks_the_fingerprint(tmp_path, 
     assert int(np.cumsum(data.episode_lengths)[n - 1]) == int(rows[0]["success_50_step"])
     assert float(rows[0]["cut50_success_fraction"]) == pytest.approx(data.episode_successes[:n].mean(), abs=1e-4)
     assert script.main(["check", str(path)]) == 0
+    # a success50 run that went on past q x 100k: its row, and the q row read off its card's q_cut
+    from sb3_pref.data.collect.lire import _figures, prefix
+
+    q_part = prefix(data, int(np.cumsum(data.episode_lengths)[4]))
+    data.metadata.update(env="drawer-open")
+    write_card(data, path, lire={**lire_card(data, "drawer-open", 1, "success50"), "q_cut": _figures(q_part),
+                                 "success50_reached": True})  # fmt: skip
+    assert script.main(["record", str(path), "--machine", "EPYC"]) == 0
+    rows = {(r["env"], r["cut"]): r for r in script._read()}
+    assert set(rows) == {("box-close", "q"), ("drawer-open", "success50"), ("drawer-open", "q")}
+    s50, q = rows["drawer-open", "success50"], rows["drawer-open", "q"]
+    assert s50["fingerprint"] == data.fingerprint() and s50["transitions"] == str(len(data))
+    assert q["fingerprint"] == q_part.fingerprint() and q["transitions"] == str(len(q_part))
+    assert q["success_50_step"] == "" and q["cut50_fingerprint"] == "" and q["collect_seconds"] == ""
+    assert rows["box-close", "q"]["cut"] == "q"  # the rows of before keep their cut
+    capsys.readouterr()
+    assert script.main(["table"]) == 0
+    lines = {line.split(" | ")[0][2:]: line for line in capsys.readouterr().out.splitlines()[2:]}
+    assert list(lines) == list(script.LIRE_Q)
+    assert lines["drawer-open"].startswith(f"| drawer-open | 1 | {len(q_part):,} | 300,000 | ")
+    assert f"`{q_part.fingerprint()}` / `{data.fingerprint()}`" in lines["drawer-open"]
+    assert lines["sweep"] == "| sweep | 7 | - | 2,100,000 | - | n/a | - | - | - / - |"
     other = make_point_dataset(20, seed=1)
     other.metadata.update(env="box-close", seed=0)
     assert script.main(["check", str(other.save(tmp_path / "c.npz"))]) == 1
@@ -211,3 +241,94 @@ def test_lire_buffer_writes_the_protocols_card_and_loads_it_back(tmp_path, monke
     assert card["lire"]["cut"] == "1 SAC run(s) instead of LiRE's 3" and "collect_seconds" in card
     again = lire.lire_buffer("button-press-topdown", seed=2, checkpoint_every=100, verbose=True, **kw)
     assert again.fingerprint() == data.fingerprint() and "Loaded LiRE-style buffer" in capsys.readouterr().out
+
+
+# point-reach with fixed 20-step episodes (no termination at success: MetaWorld-like) and a tiny SAC, whose seed-1
+# run first has 2 successes in 5 episodes (the "50 % point" here: SUCCESS_TARGET 0.4, SUCCESS_WINDOW 5) at step
+# S50; LIRE_UNIT is set so that q x 100k is BIG (past S50) or SMALL (before it)
+POINT = {"env_kwargs": {"max_episode_steps": 20, "terminate_on_success": False},
+         "sac_kwargs": dict(SAC, learning_starts=100), "progress": False, "verbose": False}  # fmt: skip
+S50, BIG, SMALL = 580, 1000, 400
+
+
+def _point_lire(monkeypatch, tmp_path, unit):
+    from sb3_pref.data.collect import lire
+
+    monkeypatch.setitem(lire.LIRE_Q, "point-reach", 1)
+    monkeypatch.setattr(lire, "LIRE_UNIT", unit)
+    monkeypatch.setattr(lire, "SUCCESS_TARGET", 0.4)
+    monkeypatch.setattr(lire, "SUCCESS_WINDOW", 5)
+    monkeypatch.setenv("SB3_PREF_DATA", str(tmp_path / "data"))
+    return lire
+
+
+def test_success50_cut_is_the_same_runs_prefix_or_runs_on_past_q(tmp_path, monkeypatch, capsys):
+    """The success50 cut (our SAC's own 50 % point): when SAC reaches it before q x 100k, it is the prefix of the q
+    cut of the same seed, collected (SAC runs to q x 100k, the later of the two) or derived from the q buffer; when
+    after, the run goes on past q x 100k and its first q x 100k transitions are the q cut, bit for bit."""
+    from sb3_pref.data.collect import card_path
+
+    lire = _point_lire(monkeypatch, tmp_path, BIG)
+    q_big = lire.lire_buffer("point-reach", seed=1, out=tmp_path / "q_big.npz", checkpoint_every=200, **POINT)
+    at = lire.success_step(q_big)
+    assert len(q_big) == BIG and at == S50
+    s50 = lire.lire_buffer("point-reach", seed=1, cut="success50", out=tmp_path / "s50.npz", checkpoint_every=200,
+                           **POINT)  # fmt: skip
+    assert len(s50) == S50 and s50.fingerprint() == lire.prefix(q_big, S50).fingerprint()
+    card = json.loads(card_path(tmp_path / "s50.npz").read_text())["lire"]
+    assert card["cut_at"] == "success50" and card["success50_reached"] and card["success_50_step"] == S50
+    assert card["q_cut"]["fingerprint"] == q_big.fingerprint() and card["run"] == {"steps": BIG, "episodes": BIG // 20}
+    assert not (tmp_path / "s50.run.npz").exists() and not (tmp_path / "s50.run.ckpt").exists()
+    derived = lire.lire_buffer("point-reach", seed=1, cut="success50", q_buffer=tmp_path / "q_big.npz",
+                               out=tmp_path / "derived.npz", **POINT)  # fmt: skip
+    assert derived.fingerprint() == s50.fingerprint()
+    assert json.loads(card_path(tmp_path / "derived.npz").read_text())["lire"]["derived_from"] == str(tmp_path / "q_big.npz")
+
+    lire = _point_lire(monkeypatch, tmp_path, SMALL)
+    q_small = lire.prefix(q_big, SMALL)  # the q cut at SMALL: the same run's first SMALL transitions
+    on = lire.lire_buffer("point-reach", seed=1, cut="success50", out=tmp_path / "on.npz", checkpoint_every=200,
+                          **POINT)  # fmt: skip
+    card = json.loads(card_path(tmp_path / "on.npz").read_text())["lire"]
+    assert on.fingerprint() == s50.fingerprint() and card["q_cut"]["fingerprint"] == q_small.fingerprint()
+    assert card["q_cut"]["transitions"] == SMALL and card["steps_per_run"] == SMALL
+    q_small.metadata.update(env="point-reach", seed=1)
+    from sb3_pref.data.collect import write_card
+
+    write_card(q_small, q_small.save(tmp_path / "q_small.npz"), lire=lire.lire_card(q_small, "point-reach", 1))
+    with pytest.raises(DataError, match="its SAC never reaches 50 % success within q x 100k"):
+        lire.lire_buffer("point-reach", seed=1, cut="success50", q_buffer=tmp_path / "q_small.npz",
+                         out=tmp_path / "x.npz", **POINT)  # fmt: skip
+    with pytest.raises(DataError, match=r"not the q cut of one SAC run of point-reach with seed 2"):
+        lire.lire_buffer("point-reach", seed=2, cut="success50", q_buffer=tmp_path / "q_small.npz",
+                         out=tmp_path / "x.npz", **POINT)  # fmt: skip
+    with pytest.raises(DataError, match=f"must be an integer of at least q x 100k = {SMALL} for point-reach, got 20"):
+        lire.lire_buffer("point-reach", seed=1, cut="success50", max_steps=20, out=tmp_path / "x.npz", **POINT)
+    assert not (tmp_path / "x.npz").exists()
+
+    capsys.readouterr()
+    short = lire.lire_buffer("point-reach", seed=1, cut="success50", max_steps=SMALL, out=tmp_path / "short.npz",
+                             checkpoint_every=200, **{**POINT, "verbose": True})  # fmt: skip
+    assert short.fingerprint() == q_small.fingerprint()
+    assert f"SAC did not reach 40% success over 5 episodes in {SMALL} steps" in capsys.readouterr().out
+    assert json.loads(card_path(tmp_path / "short.npz").read_text())["lire"]["success50_reached"] is False
+
+
+def test_success50_collection_stopped_after_a_checkpoint_resumes_to_the_same_cut(tmp_path, monkeypatch):
+    """Stopped at a checkpoint past its 50 % point but before q x 100k, the resumed run sees from the restored
+    episodes that the point is behind it and stops at q x 100k: the cut of an uninterrupted run."""
+    lire = _point_lire(monkeypatch, tmp_path, BIG)
+    real_save = checkpoint.save
+
+    def save_then_die(folder, settings, model, *a, **k):
+        real_save(folder, settings, model, *a, **k)
+        if model.num_timesteps > S50:
+            raise _Killed
+
+    monkeypatch.setattr(checkpoint, "save", save_then_die)
+    with pytest.raises(_Killed):
+        lire.lire_buffer("point-reach", seed=1, cut="success50", out=tmp_path / "k.npz", checkpoint_every=200, **POINT)
+    monkeypatch.setattr(checkpoint, "save", real_save)
+    resumed = lire.lire_buffer("point-reach", seed=1, cut="success50", out=tmp_path / "k.npz", checkpoint_every=200,
+                               **POINT)  # fmt: skip
+    plain = lire.lire_buffer("point-reach", seed=1, cut="q", out=tmp_path / "q.npz", **POINT)
+    assert resumed.fingerprint() == lire.prefix(plain, S50).fingerprint()

@@ -165,6 +165,36 @@ def test_same_seed_same_weights_and_buffer(one_thread):
     assert not th.equal(w_c["actor.mu.weight"], w_a["actor.mu.weight"])
 
 
+def test_flat_set_training_mode_sets_sb3s_flags_and_changes_no_byte(one_thread):
+    """sb3_pref's MlpPolicy sets the same training flags as SB3's SACPolicy.set_training_mode, module by module,
+    and learn() gives the same weights and buffer as with SB3's policy class."""
+    from stable_baselines3.sac.policies import SACPolicy
+
+    from sb3_pref.algos.sac import MlpPolicy
+
+    ours, sb3 = _model(SAC), _model(SAC)
+    sb3.policy.__class__ = SACPolicy  # the same weights, SB3's recursion
+    assert isinstance(ours.policy, MlpPolicy) and type(sb3.policy) is SACPolicy
+    for mode in (False, True, False):
+        ours.policy.set_training_mode(mode)
+        sb3.policy.set_training_mode(mode)
+        flags = [(name, m.training) for name, m in ours.policy.named_modules()]
+        assert flags == [(name, m.training) for name, m in sb3.policy.named_modules()]
+        assert ours.policy.actor.latent_pi[0].training is mode and ours.policy.critic_target.training is False
+
+    def run(policy):
+        model = SAC(policy, "Pendulum-v1", seed=0, device="cpu", learning_starts=50, batch_size=32,
+                    buffer_size=400, policy_kwargs={"net_arch": [32, 32]})  # fmt: skip
+        model.learn(150)
+        rb = model.replay_buffer
+        return _weights(model), b"".join(a.tobytes() for a in (rb.observations, rb.actions, rb.rewards, rb.dones))
+
+    (w_ours, buf_ours), (w_sb3, buf_sb3) = run("MlpPolicy"), run(SACPolicy)
+    assert buf_ours == buf_sb3
+    for key, value in w_sb3.items():
+        assert th.equal(w_ours[key], value), key
+
+
 def test_unsupported_models_train_with_sb3s_update(one_thread):
     """gSDE (and any model fused_unsupported_reason names) falls back to SB3's own train(), which still learns."""
     model = _model(SAC, use_sde=True)

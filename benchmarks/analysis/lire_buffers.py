@@ -4,6 +4,7 @@
     python benchmarks/analysis/lire_buffers.py record /work/lire_runs/button-press-topdown-lire-s0.npz \\
         --seconds 2700 --machine "AMD EPYC (AVX2), load 6"
     python benchmarks/analysis/lire_buffers.py check /path/to/regenerated.npz   # against the committed fingerprint
+    python benchmarks/analysis/lire_buffers.py table    # docs/benchmark.md's table of the buffers
 
 LiRE's figures (reference facts): 3 SAC (PEBBLE) runs per task, each cut to its first q x 100k transitions; of its
 box-close buffer (2.4M transitions) about 8 % of the episodes succeed; the other tasks' success shares are not
@@ -22,18 +23,20 @@ import numpy as np
 
 from sb3_pref.data import OfflineDataset
 from sb3_pref.data.collect.cache import card_path
-from sb3_pref.data.collect.lire import LIRE_Q, LIRE_RUNS, LIRE_UNIT
+from sb3_pref.data.collect.lire import LIRE_Q, LIRE_RUNS, LIRE_UNIT, prefix
 from sb3_pref.utils import DataError, atomic_path
 
 CSV = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "lire_buffers.csv"
-COLUMNS = ["env", "seed", "runs", "q", "transitions", "episodes", "success_fraction", "success_50_step",
+COLUMNS = ["env", "seed", "runs", "q", "cut", "transitions", "episodes", "success_fraction", "success_50_step",
            "return_hist_counts", "return_hist_edges", "fingerprint", "cut50_episodes", "cut50_success_fraction",
            "cut50_fingerprint", "collect_seconds", "machine",
            "lire_transitions", "lire_success_fraction"]  # fmt: skip
 LIRE_SUCCESS = {"box-close": 0.08}  # "only ~8 % of episodes reach success at any step"
 
 
-def _row(npz: Path, seconds: float | None, machine: str) -> dict[str, str]:
+def _rows(npz: Path, seconds: float | None, machine: str) -> list[dict[str, str]]:
+    """The buffer's row; for a success50 buffer whose SAC ran past q x 100k, also the q cut's row (from the card's
+    ``q_cut``: the same run's first q x 100k transitions)."""
     card_file = card_path(npz)
     if not card_file.is_file():
         raise DataError("no dataset card beside the buffer", card_file)
@@ -42,27 +45,77 @@ def _row(npz: Path, seconds: float | None, machine: str) -> dict[str, str]:
     if not isinstance(lire, dict):
         raise DataError("the card has no 'lire' block (not made by sb3-pref collect --lire)", card_file)
     env = card["env"]
-    hist = lire["return_histogram"]
-    # the protocol's other cut: the buffer up to its SAC's 50 % point (the episodes ending there)
-    cut = {"cut50_episodes": "", "cut50_success_fraction": "", "cut50_fingerprint": ""}
-    if lire["success_50_step"] is not None:
+    cut = lire.get("cut_at", "q")
+    # the protocol's other cut, for a q buffer: the buffer up to its SAC's 50 % point (the episodes ending there)
+    cut50 = {"cut50_episodes": "", "cut50_success_fraction": "", "cut50_fingerprint": ""}
+    if cut == "q" and lire["success_50_step"] is not None:
         data = OfflineDataset.load(npz)
-        n = int(np.searchsorted(np.cumsum(data.episode_lengths), lire["success_50_step"]) + 1)
-        part = data.subset(np.arange(n))
-        cut = {"cut50_episodes": str(n), "cut50_success_fraction": f"{part.episode_successes.mean():.4f}",
-               "cut50_fingerprint": part.fingerprint()}  # fmt: skip
-    return {
+        part = prefix(data, lire["success_50_step"])
+        cut50 = {"cut50_episodes": str(part.n_episodes), "cut50_success_fraction": f"{part.episode_successes.mean():.4f}",
+                 "cut50_fingerprint": part.fingerprint()}  # fmt: skip
+    common = {
         "env": env, "seed": str(card["seed"]), "runs": str(lire["runs"]), "q": f"{lire['q']:g}",
-        "transitions": str(lire["transitions"]), "episodes": str(lire["episodes"]),
-        "success_fraction": f"{lire['success_fraction']:.4f}",
-        "success_50_step": "" if lire["success_50_step"] is None else str(lire["success_50_step"]),
-        "return_hist_counts": " ".join(map(str, hist["counts"])),
-        "return_hist_edges": " ".join(f"{e:.1f}" for e in hist["edges"]),
-        "fingerprint": lire["fingerprint"], **cut,
-        "collect_seconds": "" if seconds is None else f"{seconds:.0f}", "machine": machine,
         "lire_transitions": str(int(LIRE_Q[env] * LIRE_UNIT * LIRE_RUNS)),
         "lire_success_fraction": "" if env not in LIRE_SUCCESS else f"{LIRE_SUCCESS[env]:.2f}",
     }  # fmt: skip
+    row = {
+        **common, "cut": cut, **_figures(lire), **cut50,
+        "success_50_step": "" if lire["success_50_step"] is None else str(lire["success_50_step"]),
+        "collect_seconds": "" if seconds is None else f"{seconds:.0f}", "machine": machine,
+    }  # fmt: skip
+    rows = [row]
+    if cut == "success50" and "q_cut" in lire and "derived_from" not in lire:
+        ran_past = lire["transitions"] > lire["q_cut"]["transitions"]  # the 50 % point lies beyond q x 100k
+        rows.append({**common, "cut": "q", **_figures(lire["q_cut"]), **cut50,
+                     **({} if ran_past else {"cut50_episodes": str(lire["episodes"]),
+                                             "cut50_success_fraction": f"{lire['success_fraction']:.4f}",
+                                             "cut50_fingerprint": lire["fingerprint"]}),
+                     "success_50_step": "" if ran_past else str(lire["success_50_step"] or ""), "collect_seconds": "",
+                     "machine": f"{machine}; the first q x 100k transitions of the success50 run"})  # fmt: skip
+    return rows
+
+
+def _figures(block: dict) -> dict[str, str]:
+    hist = block["return_histogram"]
+    return {
+        "transitions": str(block["transitions"]), "episodes": str(block["episodes"]),
+        "success_fraction": f"{block['success_fraction']:.4f}",
+        "return_hist_counts": " ".join(map(str, hist["counts"])),
+        "return_hist_edges": " ".join(f"{e:.1f}" for e in hist["edges"]), "fingerprint": block["fingerprint"],
+    }  # fmt: skip
+
+
+def _key(r: dict[str, str]) -> tuple[str, int, int, str]:
+    return r["env"], int(r["seed"]), int(r["runs"]), r.get("cut") or "q"
+
+
+def table(rows: list[dict[str, str]], seed: str = "0") -> str:
+    """One line per LiRE task (seed ``seed``, one run): both cuts beside LiRE's figures; '-': not made yet."""
+    out = ["| task | q | q cut: transitions (1 run) | LiRE (3 runs) | q cut: success | LiRE | our 50 % point "
+           "(step) | own-50 % cut: transitions, success | fingerprint: q cut / own cut |", "|---" * 9 + "|"]
+    for env in LIRE_Q:
+        mine = {r.get("cut") or "q": r for r in rows if r["env"] == env and r["seed"] == seed and r["runs"] == "1"}
+        q, s50 = mine.get("q"), mine.get("success50")
+        lire_n = f"{int(LIRE_Q[env] * LIRE_UNIT * LIRE_RUNS):,}"
+        lire_s = f"~{LIRE_SUCCESS[env]:.2f}" if env in LIRE_SUCCESS else "n/a"
+        if s50 is not None:
+            reached = s50["success_50_step"] != ""
+            point = f"{int(s50['success_50_step']):,}" if reached else f"not by {int(s50['transitions']):,}"
+            own = f"{int(s50['transitions']):,}, {float(s50['success_fraction']):.3f}" + ("" if reached else " (capped)")
+            own_fp = s50["fingerprint"]
+        elif q is not None and q["cut50_fingerprint"]:
+            point = f"{int(q['success_50_step']):,}"
+            own = f"{int(q['success_50_step']):,}, {float(q['cut50_success_fraction']):.3f}"
+            own_fp = q["cut50_fingerprint"]
+        else:
+            point = "-" if q is None else f"not by {int(q['transitions']):,}"
+            own, own_fp = "-", "-"
+        q_n = "-" if q is None else f"{int(q['transitions']):,}"
+        q_s = "-" if q is None else f"{float(q['success_fraction']):.3f}"
+        q_fp = "-" if q is None else f"`{q['fingerprint']}`"
+        own_fp = own_fp if own_fp == "-" else f"`{own_fp}`"
+        out.append(f"| {env} | {LIRE_Q[env]:g} | {q_n} | {lire_n} | {q_s} | {lire_s} | {point} | {own} | {q_fp} / {own_fp} |")
+    return "\n".join(out)
 
 
 def _read() -> list[dict[str, str]]:
@@ -75,24 +128,31 @@ def _read() -> list[dict[str, str]]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
-    rec = sub.add_parser("record", help="add or replace the buffer's row (by env, seed, runs)")
+    rec = sub.add_parser("record", help="add or replace the buffer's row (by env, seed, runs, cut)")
     rec.add_argument("npz", type=Path)
     rec.add_argument("--seconds", type=float, default=None, help="the collection's wall time, if the card has none")
     rec.add_argument("--machine", default="", help="CPU and load during the collection")
     chk = sub.add_parser("check", help="compare a regenerated buffer's fingerprint with the committed row")
     chk.add_argument("npz", type=Path)
+    sub.add_parser("table", help="the markdown table of docs/benchmark.md's LiRE-style buffers, from the CSV")
     args = p.parse_args(argv)
     try:
+        if args.cmd == "table":
+            print(table(_read()))
+            return 0
         if args.cmd == "record":
             card = json.loads(card_path(args.npz).read_text()) if card_path(args.npz).is_file() else {}
-            row = _row(args.npz, args.seconds if args.seconds is not None else card.get("collect_seconds"), args.machine)
-            key = (row["env"], row["seed"], row["runs"])
-            rows = [r for r in _read() if (r["env"], r["seed"], r["runs"]) != key] + [row]
+            new = _rows(args.npz, args.seconds if args.seconds is not None else card.get("collect_seconds"), args.machine)
+            old = {_key(r): r for r in _read()}
+            for i, row in enumerate(new):
+                if i == 0 or _key(row) not in old:  # a q row of its own (timed) stays over one read off a card
+                    old[_key(row)] = row
             with atomic_path(CSV) as tmp, open(tmp, "w", newline="") as f:
-                w = csv.DictWriter(f, fieldnames=COLUMNS)
+                w = csv.DictWriter(f, fieldnames=COLUMNS, restval="")
                 w.writeheader()
-                w.writerows(sorted(rows, key=lambda r: (r["env"], int(r["seed"]), int(r["runs"]))))
-            print(",".join(row[c] for c in COLUMNS))
+                w.writerows({**r, "cut": r.get("cut") or "q"} for _, r in sorted(old.items()))
+            for row in new:
+                print(",".join(row.get(c, "") for c in COLUMNS))
             return 0
         ds = OfflineDataset.load(args.npz)
         env, seed = ds.metadata.get("env"), str(ds.metadata.get("seed"))
@@ -100,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
         if not want:
             raise DataError(f"no committed row for {env} seed {seed}", CSV)
         got = ds.fingerprint()
-        ok = any(r["fingerprint"] == got for r in want)
+        ok = any(got in (r["fingerprint"], r["cut50_fingerprint"]) for r in want)
         print(f"{env} seed {seed}: fingerprint {got} {'matches' if ok else 'DIFFERS from ' + want[0]['fingerprint']}")
         return 0 if ok else 1
     except (DataError, OSError, KeyError, ValueError) as exc:

@@ -6,7 +6,7 @@ import argparse
 
 from sb3_pref.commands.common import RANDOM_SEED_HELP, resolve_seed
 from sb3_pref.data.collect import SOURCES, collect_dataset
-from sb3_pref.data.collect.lire import DEFAULT_CHECKPOINT_EVERY, lire_buffer, lire_steps
+from sb3_pref.data.collect.lire import CUTS, DEFAULT_CHECKPOINT_EVERY, lire_buffer, lire_steps
 from sb3_pref.envs.make import env_suite
 from sb3_pref.utils import DataError
 
@@ -71,6 +71,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--runs (LiRE: 3)",
     )  # fmt: skip
     lire.add_argument(
+        "--cut", choices=CUTS, default=None,
+        help="with --lire: q (default: the first q x 100k transitions) or success50 (our own SAC run up to where its "
+        "last 10 episodes first succeed at 50 %%, past q x 100k if it must, --steps: the cap, default 1,000,000; the "
+        "card reports both cuts)",
+    )  # fmt: skip
+    lire.add_argument(
+        "--q-buffer", default=None, metavar="NPZ",
+        help="with --cut success50: the same seed's q-cut buffer, if its SAC reached 50 %% within it (the buffer is "
+        "then its prefix; no SAC runs)",
+    )  # fmt: skip
+    lire.add_argument(
         "--checkpoint-every", type=int, default=None, metavar="N",
         help="checkpoint SAC every N steps (a multiple of the episode length) so that a killed collection resumes "
         "bit for bit (rerun the same command); --lire: 10000",
@@ -101,8 +112,14 @@ def run(args: argparse.Namespace) -> int:
     for flag, value in sizes.items():
         if value is not None and value < 1:
             raise DataError(f"must be a positive integer, got {value}", field=flag)
+    if not args.lire and (args.cut or args.q_buffer):
+        raise DataError(f"{'--cut' if args.cut else '--q-buffer'} goes with --lire", field="lire")
+    if args.q_buffer is not None and args.cut != "success50":
+        raise DataError("--q-buffer goes with --cut success50", field="q_buffer")
     if args.lire:
-        fixed = {"--steps": args.steps, "--episodes": args.episodes, "--until-success": args.until_success,
+        cut = args.cut or "q"
+        fixed = {"--steps": None if cut == "success50" else args.steps, "--episodes": args.episodes,
+                 "--until-success": args.until_success,
                  "--success-window": args.success_window, "--keep-last": args.keep_last, "--policy": policy,
                  "--max-episode-steps": args.max_episode_steps}  # fmt: skip
         given = [flag for flag, value in fixed.items() if value is not None]
@@ -111,8 +128,11 @@ def run(args: argparse.Namespace) -> int:
         if given:
             raise DataError(f"--lire fixes the data ({', '.join(given)} cannot be given with it)", field="lire")
         lire_steps(args.env)  # a task of LiRE's, before anything runs
-        lire_buffer(args.env, seed=args.seed, runs=args.runs or 1, out=args.out, force=args.force,
-                    progress=not args.no_progress,
+        if cut == "success50" and args.runs not in (None, 1):
+            raise DataError(f"--cut success50 is one SAC run's own 50 % point; got --runs {args.runs}", field="runs")
+        size = {} if args.steps is None else {"max_steps": args.steps}
+        lire_buffer(args.env, seed=args.seed, runs=args.runs or 1, out=args.out, cut=cut, q_buffer=args.q_buffer,
+                    force=args.force, progress=not args.no_progress, **size,
                     checkpoint_every=args.checkpoint_every or DEFAULT_CHECKPOINT_EVERY,
                     checkpoint_dir=args.checkpoint_dir, **({"sac_update": args.sac_update} if args.sac_update else {}))
         return 0

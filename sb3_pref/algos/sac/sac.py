@@ -9,12 +9,15 @@ from identical weights, batches and noise, within fp32 tolerance.
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import torch as th
 from gymnasium import spaces
 from stable_baselines3 import SAC as _SB3SAC
+from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.torch_layers import FlattenExtractor
-from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN, Actor
+from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN, Actor, SACPolicy
 
 from sb3_pref.algos.sac.fused import AdamStep, FusedSACLayout, FusedSACUpdate, _mlp_linears, adam_unsupported_reason
 
@@ -60,6 +63,20 @@ def fused_unsupported_reason(model: _SB3SAC) -> str | None:
     return None
 
 
+class MlpPolicy(SACPolicy):
+    """SB3's ``SACPolicy`` whose ``set_training_mode`` sets the flag of its actor's and critics' modules from a list
+    made once, instead of recursing over them: SB3 calls it twice per environment step (``collect_rollouts`` and
+    ``predict``), about 4 % of a SAC collection's time on one thread. No module of the policy reads the flag."""
+
+    def set_training_mode(self, mode: bool) -> None:
+        modules = self.__dict__.get("_mode_modules")
+        if modules is None:  # not registered as submodules: a plain attribute, outside the state dict
+            modules = self.__dict__["_mode_modules"] = [*self.actor.modules(), *self.critic.modules()]
+        for module in modules:
+            module.__dict__["training"] = mode
+        self.training = mode
+
+
 class SAC(_SB3SAC):
     """``stable_baselines3.SAC`` whose ``train()`` runs the fused update (fused.py) when it can.
 
@@ -69,6 +86,7 @@ class SAC(_SB3SAC):
     agree with SB3's to fp32 rounding, not bit for bit; at a fixed thread count it is deterministic.
     """
 
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {**_SB3SAC.policy_aliases, "MlpPolicy": MlpPolicy}
     #: train with ``FusedSACUpdate`` when the model can be fused; False: SB3's ``train()``
     fused_update: bool = True
 

@@ -185,7 +185,8 @@ def collect_dataset(
     :param kw: ``scripted``: ``bias, novice, chunk, noise_min, noise_max, correlation`` (``ScriptedMixture``) and
         ``jitter, power`` (``quality_schedule``); ``sac``: ``sac_kwargs`` (passed to ``SAC``), ``until_success``
         (stop once the last ``success_window`` episodes, default 10, succeed at this fraction; ``n_steps`` is then
-        the cap: LiRE's "SAC replay buffer up to ~50 % success") and ``keep_last`` (keep the newest whole episodes
+        the cap: LiRE's "SAC replay buffer up to ~50 % success"; with ``success_min_steps``, not before that many steps)
+        and ``keep_last`` (keep the newest whole episodes
         holding at most this many transitions, as a FIFO replay buffer of that size would) and ``runs`` (this many
         SAC runs, seeds ``seed``, ``seed + 1``, ..., each of ``n_steps`` and cached on its own, their buffers
         concatenated in seed order as LiRE's files hold 3 runs; ``force`` rewrites the output, not the cached runs)

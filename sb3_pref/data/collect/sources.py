@@ -228,6 +228,7 @@ def _collect_sac(
     sac_kw = dict(kw.pop("sac_kwargs", None) or {})
     until_success = kw.pop("until_success", None)
     window = kw.pop("success_window", 10)
+    min_steps = kw.pop("success_min_steps", None)
     keep_last = kw.pop("keep_last", None)
     threads = kw.pop("torch_threads", 1)
     update = kw.pop("sac_update", "fused")
@@ -240,8 +241,10 @@ def _collect_sac(
         raise DataError(f"must be a success fraction in (0, 1], got {until_success!r}", field="until_success")
     if (every is None) != (checkpoint_dir is None):
         raise DataError("checkpoint_every and checkpoint_dir go together", field="checkpoint_every")
+    if min_steps is not None and until_success is None:
+        raise DataError("success_min_steps needs until_success", field="success_min_steps")
     for name, value in (("success_window", window), ("keep_last", keep_last), ("torch_threads", threads),
-                        ("checkpoint_every", every)):  # fmt: skip
+                        ("checkpoint_every", every), ("success_min_steps", min_steps)):  # fmt: skip
         if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1):
             raise DataError(f"must be a positive integer, got {value!r}", field=name)
     sac_kw.setdefault("learning_starts", min(1000, max(1, n_steps // 10)))
@@ -265,14 +268,15 @@ def _collect_sac(
         callbacks = [_sac_progress_callback(bar, recorder)] if progress else []
         stop = None
         if until_success is not None:
-            stop = _stop_at_success(recorder, float(until_success), int(window))
+            stop = _stop_at_success(recorder, float(until_success), int(window), int(min_steps or 0))
             callbacks.append(stop)
         if every is None:
             model.learn(total_timesteps=n_steps, callback=CallbackList(callbacks) if callbacks else None)
         else:
             settings = {"env": _env_id(env), "n_steps": int(n_steps), "seed": int(seed), "sac": dict(sac_kw),
                         "sac_update": update, "until_success": until_success, "success_window": int(window),
-                        "torch_threads": threads, "checkpoint_every": int(every)}  # fmt: skip
+                        "torch_threads": threads, "checkpoint_every": int(every),
+                        **({"success_min_steps": int(min_steps)} if min_steps else {})}  # fmt: skip
             _learn_in_chunks(model, n_steps, int(every), Path(checkpoint_dir), settings, callbacks, stop, recorder,
                              reset_rng, physics, bar)  # fmt: skip
     finally:
@@ -286,7 +290,8 @@ def _collect_sac(
     episodes = recorder.finished_episodes()
     if stop is not None:
         params["until_success"] = {"target": float(until_success), "window": int(window), "reached": stop.reached,
-                                   "stopped_at_step": int(model.num_timesteps)}  # fmt: skip
+                                   "stopped_at_step": int(model.num_timesteps),
+                                   **({"min_steps": int(min_steps)} if min_steps else {})}  # fmt: skip
     if keep_last is not None:  # the newest whole episodes holding at most keep_last transitions (a FIFO buffer's)
         total, first = 0, len(episodes)
         while first > 0 and total + len(episodes[first - 1]["rewards"]) <= keep_last:
@@ -320,28 +325,37 @@ def _learn_in_chunks(model: Any, n_steps: int, every: int, folder: Path, setting
         if model.num_timesteps < n_steps:
             checkpoint.save(folder, settings, model, recorder, reset_rng, physics)
 
-def _stop_at_success(recorder: _Recorder, target: float, window: int) -> Any:
-    """An SB3 callback that stops SAC once the success fraction of its last ``window`` finished episodes reaches
-    ``target`` (LiRE's datasets: SAC's replay buffer up to a medium success rate). ``reached`` says whether it did."""
+def _stop_at_success(recorder: _Recorder, target: float, window: int, min_steps: int = 0) -> Any:
+    """An SB3 callback that stops SAC once the success fraction of ``window`` consecutive finished episodes has
+    reached ``target`` (LiRE's datasets: SAC's replay buffer up to a medium success rate) and at least
+    ``min_steps`` steps are done (the later of the two: LiRE's q x 100k and the run's own 50 % point). ``reached``
+    says whether it stopped so. A resumed run's new callback reads the restored episodes from the start, so it stops
+    where an uninterrupted run does."""
     from stable_baselines3.common.callbacks import BaseCallback
 
     class StopAtSuccess(BaseCallback):
         def __init__(self) -> None:
             super().__init__(verbose=0)
             self.reached = False
+            self.hit = False  # some window of finished episodes has reached the target
+            self.scanned = 0  # finished episodes whose windows have been looked at (0 again after a restore)
 
         def _on_step(self) -> bool:
             dones = self.locals.get("dones")
             if dones is None or not np.any(dones):
                 return True
             ended = recorder.episodes[:-1]  # the VecEnv has reset: the last episode is the new one
-            if len(ended) < window:
-                return True
-            recent = [any(ep["successes"]) for ep in ended[-window:]]
-            self.reached = float(np.mean(recent)) >= target
+            if not self.hit and len(ended) >= window:
+                first = max(0, min(self.scanned, len(ended)) - window + 1)  # windows ending at a new episode
+                success = np.array([any(ep["successes"]) for ep in ended[first:]], dtype=np.float64)
+                counts = np.convolve(success, np.ones(window), mode="valid")
+                self.hit = bool(np.any(counts >= target * window - 1e-9))
+            self.scanned = len(ended)
+            self.reached = self.hit and self.num_timesteps >= min_steps
             return not self.reached
 
     return StopAtSuccess()
+
 
 def _env_id(env: gym.Env) -> str:
     return env.spec.id if env.spec is not None else type(env.unwrapped).__name__
