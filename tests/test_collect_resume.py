@@ -213,6 +213,16 @@ def test_lire_buffers_script_records_a_row_and_checks_the_fingerprint(tmp_path, 
     assert q["fingerprint"] == q_part.fingerprint() and q["transitions"] == str(len(q_part))
     assert q["success_50_step"] == "" and q["cut50_fingerprint"] == "" and q["collect_seconds"] == ""
     assert rows["box-close", "q"]["cut"] == "q"  # the rows of before keep their cut
+    # recorded again, the q row stays (it is checked against the card's q_cut); a q_cut of other bytes is flagged
+    capsys.readouterr()
+    assert script.main(["record", str(path), "--machine", "EPYC"]) == 0
+    assert "the run's first q x 100k transitions match the recorded q buffer" in capsys.readouterr().out
+    write_card(data, path, lire={**lire_card(data, "drawer-open", 1, "success50"),
+                                 "q_cut": _figures(prefix(data, int(np.cumsum(data.episode_lengths)[5]))),
+                                 "success50_reached": True})  # fmt: skip
+    assert script.main(["record", str(path), "--machine", "EPYC"]) == 1
+    assert f"DIFFER from the recorded q buffer ({q_part.fingerprint()})" in capsys.readouterr().out
+    assert {(r["env"], r["cut"]): r for r in script._read()}["drawer-open", "q"]["fingerprint"] == q_part.fingerprint()
     capsys.readouterr()
     assert script.main(["table"]) == 0
     lines = {line.split(" | ")[0][2:]: line for line in capsys.readouterr().out.splitlines()[2:]}

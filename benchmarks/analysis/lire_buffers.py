@@ -144,16 +144,23 @@ def main(argv: list[str] | None = None) -> int:
             card = json.loads(card_path(args.npz).read_text()) if card_path(args.npz).is_file() else {}
             new = _rows(args.npz, args.seconds if args.seconds is not None else card.get("collect_seconds"), args.machine)
             old = {_key(r): r for r in _read()}
+            status = 0
             for i, row in enumerate(new):
-                if i == 0 or _key(row) not in old:  # a q row of its own (timed) stays over one read off a card
-                    old[_key(row)] = row
+                kept = old.get(_key(row))
+                if i > 0 and kept is not None:  # a q row of its own (timed) stays over one read off a card
+                    same = kept["fingerprint"] == row["fingerprint"]
+                    print(f"{row['env']} seed {row['seed']}: the run's first q x 100k transitions "
+                          f"{'match' if same else 'DIFFER from'} the recorded q buffer ({kept['fingerprint']})")
+                    status = status or (0 if same else 1)
+                    continue
+                old[_key(row)] = row
             with atomic_path(CSV) as tmp, open(tmp, "w", newline="") as f:
                 w = csv.DictWriter(f, fieldnames=COLUMNS, restval="")
                 w.writeheader()
                 w.writerows({**r, "cut": r.get("cut") or "q"} for _, r in sorted(old.items()))
             for row in new:
                 print(",".join(row.get(c, "") for c in COLUMNS))
-            return 0
+            return status
         ds = OfflineDataset.load(args.npz)
         env, seed = ds.metadata.get("env"), str(ds.metadata.get("seed"))
         want = [r for r in _read() if r["env"] == env and r["seed"] == seed]
