@@ -66,7 +66,8 @@ def fused_unsupported_reason(model: _SB3SAC) -> str | None:
 class MlpPolicy(SACPolicy):
     """SB3's ``SACPolicy`` whose ``set_training_mode`` sets the flag of its actor's and critics' modules from a list
     made once, instead of recursing over them: SB3 calls it twice per environment step (``collect_rollouts`` and
-    ``predict``), about 4 % of a SAC collection's time on one thread. No module of the policy reads the flag."""
+    ``predict``), and the recursion costs about 0.25 ms a step, 1-2 % of a one-thread collection step. No module of
+    the policy reads the flag."""
 
     def set_training_mode(self, mode: bool) -> None:
         modules = self.__dict__.get("_mode_modules")
