@@ -342,3 +342,32 @@ def test_success50_collection_stopped_after_a_checkpoint_resumes_to_the_same_cut
                                **POINT)  # fmt: skip
     plain = lire.lire_buffer("point-reach", seed=1, cut="q", out=tmp_path / "q.npz", **POINT)
     assert resumed.fingerprint() == lire.prefix(plain, S50).fingerprint()
+
+
+def test_lire_buffers_progress_reads_reach_and_move_per_block(capsys):
+    """lire_buffers.py progress: per block, the closest hand-object and object-goal distances (MetaWorld's
+    observation slots) and the success share; a non-MetaWorld buffer is refused in one line."""
+    import importlib.util
+
+    from sb3_pref.data import OfflineDataset
+    from sb3_pref.envs.point import make_point_dataset
+
+    spec = importlib.util.spec_from_file_location("lire_buffers", ROOT / "benchmarks" / "analysis" / "lire_buffers.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    n, length = 4, 5
+    obs = np.zeros((n * length, 39), np.float32)
+    obs[:, 36:39] = 1.0  # the goal
+    obs[:, 4:7] = 0.5  # the object, until episodes 2-3 move it onto the goal at their last step
+    for e in range(n):
+        obs[e * length: (e + 1) * length, 0:3] = [0.5 + 0.1 * (e + 1), 0.5, 0.5]  # the hand 0.1 (e + 1) from it
+    obs[[2 * length - 1, 4 * length - 1], 0:7] = 1.0  # hand and object on the goal
+    zeros = np.zeros(n * length, np.float32)
+    data = OfflineDataset(obs, np.zeros((n * length, 4), np.float32), zeros + 1, obs.copy(), zeros.astype(bool),
+                          zeros.astype(bool), np.isin(np.arange(n * length), [2 * length - 1, 4 * length - 1]),
+                          np.arange(0, n * length + 1, length))  # fmt: skip
+    lines = script.progress(data, block=2).splitlines()
+    assert lines[2] == "| 1-2 | 0.050 | 0.433 | 5 | 0.50 |"  # medians of (0.1, 0) and (0.866, 0)
+    assert lines[3] == "| 3-4 | 0.150 | 0.433 | 5 | 0.50 |" and len(lines) == 4
+    with pytest.raises(DataError, match="expected MetaWorld's 39-dim observations, got 4"):
+        script.progress(make_point_dataset(3, seed=0))

@@ -5,6 +5,7 @@
         --seconds 2700 --machine "AMD EPYC (AVX2), load 6"
     python benchmarks/analysis/lire_buffers.py check /path/to/regenerated.npz   # against the committed fingerprint
     python benchmarks/analysis/lire_buffers.py table    # docs/benchmark.md's table of the buffers
+    python benchmarks/analysis/lire_buffers.py progress BUFFER.npz   # reach, move, succeed: per 20 episodes
 
 LiRE's figures (reference facts): 3 SAC (PEBBLE) runs per task, each cut to its first q x 100k transitions; of its
 box-close buffer (2.4M transitions) about 8 % of the episodes succeed; the other tasks' success shares are not
@@ -118,6 +119,30 @@ def table(rows: list[dict[str, str]], seed: str = "0") -> str:
     return "\n".join(out)
 
 
+def progress(data: OfflineDataset, block: int = 20) -> str:
+    """Per block of ``block`` episodes of a MetaWorld buffer (observation: hand position ``[0:3]``, the object's
+    ``[4:7]``, the goal's ``[36:39]``): the median over its episodes of the closest hand-object and object-goal
+    distances, the median return and the success share. Where SAC has learnt to reach but not to move the object,
+    the hand-object distance falls and the object-goal distance stays."""
+    if data.obs_dim != 39:
+        raise DataError(f"expected MetaWorld's 39-dim observations, got {data.obs_dim}", field="observations")
+    if block < 1:
+        raise DataError(f"must be a positive integer, got {block}", field="block")
+    obs, bounds = data.observations, data.episode_starts
+    hand = np.linalg.norm(obs[:, 0:3] - obs[:, 4:7], axis=1)
+    goal = np.linalg.norm(obs[:, 4:7] - obs[:, 36:39], axis=1)
+    starts = bounds[:-1]
+    hand_min, goal_min = np.minimum.reduceat(hand, starts), np.minimum.reduceat(goal, starts)
+    returns, success = data.episode_returns, data.episode_successes
+    lines = ["| episodes | closest hand-object (m), median | closest object-goal (m), median | return, median | "
+             "success |", "|---|---|---|---|---|"]  # fmt: skip
+    for a in range(0, data.n_episodes, block):
+        b = min(a + block, data.n_episodes)
+        lines.append(f"| {a + 1}-{b} | {np.median(hand_min[a:b]):.3f} | {np.median(goal_min[a:b]):.3f} | "
+                     f"{np.median(returns[a:b]):.0f} | {success[a:b].mean():.2f} |")
+    return "\n".join(lines)
+
+
 def _read() -> list[dict[str, str]]:
     if not CSV.is_file():
         return []
@@ -135,10 +160,17 @@ def main(argv: list[str] | None = None) -> int:
     chk = sub.add_parser("check", help="compare a regenerated buffer's fingerprint with the committed row")
     chk.add_argument("npz", type=Path)
     sub.add_parser("table", help="the markdown table of docs/benchmark.md's LiRE-style buffers, from the CSV")
+    prg = sub.add_parser("progress", help="a MetaWorld buffer's SAC, per block of episodes: how near the hand gets "
+                                          "to the object and the object to its goal, and the success share")  # fmt: skip
+    prg.add_argument("npz", type=Path)
+    prg.add_argument("--block", type=int, default=20, help="episodes a line (20)")
     args = p.parse_args(argv)
     try:
         if args.cmd == "table":
             print(table(_read()))
+            return 0
+        if args.cmd == "progress":
+            print(progress(OfflineDataset.load(args.npz), args.block))
             return 0
         if args.cmd == "record":
             card = json.loads(card_path(args.npz).read_text()) if card_path(args.npz).is_file() else {}
