@@ -112,30 +112,8 @@ def run(args: argparse.Namespace) -> int:
     for flag, value in sizes.items():
         if value is not None and value < 1:
             raise DataError(f"must be a positive integer, got {value}", field=flag)
-    if not args.lire and (args.cut or args.q_buffer):
-        raise DataError(f"{'--cut' if args.cut else '--q-buffer'} goes with --lire", field="lire")
-    if args.q_buffer is not None and args.cut != "success50":
-        raise DataError("--q-buffer goes with --cut success50", field="q_buffer")
-    if args.lire:
-        cut = args.cut or "q"
-        fixed = {"--steps": None if cut == "success50" else args.steps, "--episodes": args.episodes,
-                 "--until-success": args.until_success,
-                 "--success-window": args.success_window, "--keep-last": args.keep_last, "--policy": policy,
-                 "--max-episode-steps": args.max_episode_steps}  # fmt: skip
-        given = [flag for flag, value in fixed.items() if value is not None]
-        if source not in (None, "sac"):
-            given.insert(0, f"--source {source}")
-        if given:
-            raise DataError(f"--lire fixes the data ({', '.join(given)} cannot be given with it)", field="lire")
-        lire_steps(args.env)  # a task of LiRE's, before anything runs
-        if cut == "success50" and args.runs not in (None, 1):
-            raise DataError(f"--cut success50 is one SAC run's own 50 % point; got --runs {args.runs}", field="runs")
-        size = {} if args.steps is None else {"max_steps": args.steps}
-        lire_buffer(args.env, seed=args.seed, runs=args.runs or 1, out=args.out, cut=cut, q_buffer=args.q_buffer,
-                    force=args.force, progress=not args.no_progress, **size,
-                    checkpoint_every=args.checkpoint_every or DEFAULT_CHECKPOINT_EVERY,
-                    checkpoint_dir=args.checkpoint_dir, **({"sac_update": args.sac_update} if args.sac_update else {}))
-        return 0
+    if args.lire or args.cut or args.q_buffer:
+        return _run_lire(args, source, policy)
     sac = {"until_success": args.until_success, "success_window": args.success_window, "keep_last": args.keep_last,
            "runs": args.runs, "sac_update": args.sac_update}  # fmt: skip
     sac = {k: v for k, v in sac.items() if v is not None}
@@ -180,4 +158,30 @@ def run(args: argparse.Namespace) -> int:
         **sac,
         **resume,
     )
+    return 0
+
+
+def _run_lire(args: argparse.Namespace, source: str | None, policy: str | None) -> int:
+    """``--lire`` (with ``--cut`` and ``--q-buffer``): LiRE's protocol, whose flags fix the data."""
+    if not args.lire:
+        raise DataError(f"{'--cut' if args.cut else '--q-buffer'} goes with --lire", field="lire")
+    if args.q_buffer is not None and args.cut != "success50":
+        raise DataError("--q-buffer goes with --cut success50", field="q_buffer")
+    cut = args.cut or "q"
+    fixed = {"--steps": None if cut == "success50" else args.steps, "--episodes": args.episodes,
+             "--until-success": args.until_success, "--success-window": args.success_window,
+             "--keep-last": args.keep_last, "--policy": policy, "--max-episode-steps": args.max_episode_steps}  # fmt: skip
+    given = [flag for flag, value in fixed.items() if value is not None]
+    if source not in (None, "sac"):
+        given.insert(0, f"--source {source}")
+    if given:
+        raise DataError(f"--lire fixes the data ({', '.join(given)} cannot be given with it)", field="lire")
+    lire_steps(args.env)  # a task of LiRE's, before anything runs
+    if cut == "success50" and args.runs not in (None, 1):
+        raise DataError(f"--cut success50 is one SAC run's own 50 % point; got --runs {args.runs}", field="runs")
+    size = {} if args.steps is None else {"max_steps": args.steps}
+    lire_buffer(args.env, seed=args.seed, runs=args.runs or 1, out=args.out, cut=cut, q_buffer=args.q_buffer,
+                force=args.force, progress=not args.no_progress, **size,
+                checkpoint_every=args.checkpoint_every or DEFAULT_CHECKPOINT_EVERY,
+                checkpoint_dir=args.checkpoint_dir, **({"sac_update": args.sac_update} if args.sac_update else {}))
     return 0
