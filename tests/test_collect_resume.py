@@ -292,6 +292,9 @@ def test_success50_cut_is_the_same_runs_prefix_or_runs_on_past_q(tmp_path, monke
     derived = lire.lire_buffer("point-reach", seed=1, cut="success50", q_buffer=tmp_path / "q_big.npz",
                                out=tmp_path / "derived.npz", **POINT)  # fmt: skip
     assert derived.fingerprint() == s50.fingerprint()
+    again = lire.lire_buffer("point-reach", seed=1, cut="success50", q_buffer=tmp_path / "q_big.npz",
+                             out=tmp_path / "derived.npz", force=True, **POINT)  # over a card with a lire block
+    assert again.fingerprint() == s50.fingerprint()
     assert json.loads(card_path(tmp_path / "derived.npz").read_text())["lire"]["derived_from"] == str(tmp_path / "q_big.npz")
 
     lire = _point_lire(monkeypatch, tmp_path, SMALL)

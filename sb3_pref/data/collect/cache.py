@@ -61,5 +61,3 @@ def load_existing(path: Path, what: str, verbose: bool) -> OfflineDataset:
         print(f"Loaded {what} {path}")
         print(format_card(dataset_card(dataset)))
     return dataset
-
-

@@ -22,6 +22,7 @@ import numpy as np
 
 from sb3_pref.data.collect import collect_dataset
 from sb3_pref.data.collect.cache import card_path, dataset_card, format_card, load_existing, write_card
+from sb3_pref.data.collect.sources import first_success_window
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.envs.make import canonical_name
 from sb3_pref.utils import DataError, data_root
@@ -75,14 +76,8 @@ def success_step(dataset: OfflineDataset, target: float | None = None, window: i
     ``SUCCESS_WINDOW``) succeed at ``target`` (default ``SUCCESS_TARGET``) or more (None: never within the buffer)."""
     target = SUCCESS_TARGET if target is None else target
     window = SUCCESS_WINDOW if window is None else window
-    success = dataset.episode_successes.astype(np.float64)
-    if success.size < window:
-        return None
-    counts = np.convolve(success, np.ones(window), mode="valid")  # counts[j]: successes of episodes j .. j + window - 1
-    hits = np.flatnonzero(counts >= target * window - 1e-9)
-    if hits.size == 0:
-        return None
-    return int(np.cumsum(dataset.episode_lengths)[hits[0] + window - 1])
+    last = first_success_window(dataset.episode_successes, target, window)  # the test SAC's stop applies
+    return None if last is None else int(np.cumsum(dataset.episode_lengths)[last])
 
 
 def prefix(dataset: OfflineDataset, steps: int) -> OfflineDataset:
@@ -133,15 +128,14 @@ def lire_buffer(
     if target.exists() and not force:
         return load_existing(target, "LiRE-style buffer", verbose)
     extra: dict[str, Any] = {}
+    card_from, spent = target, []  # the card whose extra fields (collect_seconds, ...) the new one keeps
     if cut == "q":
         dataset = collect_dataset(task, "sac", n_steps=steps, seed=seed, out=target, force=force, progress=progress,
                                   verbose=verbose, runs=runs, checkpoint_every=checkpoint_every,
                                   checkpoint_dir=checkpoint_dir, **kw)  # fmt: skip
     elif q_buffer is not None:
-        run = _q_buffer(Path(q_buffer), task, seed)
-        dataset = prefix(run, success_step(run))  # type: ignore[arg-type]
-        dataset.metadata["name"] = target.stem
-        dataset.save(target, force=force)
+        run, at = _q_buffer(Path(q_buffer), task, seed)
+        dataset = _save(prefix(run, at), target, force)
         extra.update(q_cut=_figures(run), derived_from=str(q_buffer), success50_reached=True)
         if verbose:
             print(f"Wrote {target}: the first {dataset.n_episodes} episodes of {q_buffer}, up to its 50 % point")
@@ -157,28 +151,31 @@ def lire_buffer(
                                   checkpoint_dir=checkpoint_dir, until_success=SUCCESS_TARGET,
                                   success_window=SUCCESS_WINDOW, success_min_steps=steps, **kw)  # fmt: skip
         at = success_step(run)
-        dataset = run if at is None else prefix(run, at)
-        dataset.metadata["name"] = target.stem
-        dataset.save(target, force=force)
-        old = json.loads(card_path(run_path).read_text()) if card_path(run_path).is_file() else {}
+        dataset = _save(run if at is None else prefix(run, at), target, force)
         extra.update(q_cut=_figures(prefix(run, steps)), success50_reached=at is not None,
                      run={"steps": len(run), "episodes": run.n_episodes})  # fmt: skip
         if at is None and verbose:
             print(f"[sb3-pref] {task}: SAC did not reach {SUCCESS_TARGET:.0%} success over {SUCCESS_WINDOW} episodes "
                   f"in {max_steps} steps; the buffer holds all of them")  # fmt: skip
-        write_card(dataset, target, **{k: v for k, v in old.items() if k not in dataset_card(dataset)},
-                   lire={**lire_card(dataset, task, runs, cut), **extra})  # fmt: skip
-        run_path.unlink()
-        card_path(run_path).unlink(missing_ok=True)
-        return dataset
-    old = json.loads(card_path(target).read_text()) if card_path(target).is_file() else {}
-    write_card(dataset, target, **{k: v for k, v in old.items() if k not in dataset_card(dataset)},
-               lire={**lire_card(dataset, task, runs, cut), **extra})  # fmt: skip
+        card_from, spent = run_path, [run_path, card_path(run_path)]
+    old = json.loads(card_path(card_from).read_text()) if card_path(card_from).is_file() else {}
+    keep = {k: v for k, v in old.items() if k not in dataset_card(dataset) and k != "lire"}
+    write_card(dataset, target, **keep, lire={**lire_card(dataset, task, runs, cut), **extra})
+    for path in spent:
+        path.unlink(missing_ok=True)
     return dataset
 
 
-def _q_buffer(path: Path, task: str, seed: int) -> OfflineDataset:
-    """The same seed's q-cut buffer at ``path``, checked to be one and to reach 50 % success within it."""
+def _save(dataset: OfflineDataset, target: Path, force: bool) -> OfflineDataset:
+    """``dataset`` written to ``target`` under that file's name."""
+    dataset.metadata["name"] = target.stem
+    dataset.save(target, force=force)
+    return dataset
+
+
+def _q_buffer(path: Path, task: str, seed: int) -> tuple[OfflineDataset, int]:
+    """The same seed's q-cut buffer at ``path``, checked to be one and to reach 50 % success within it, and the
+    step of its 50 % point."""
     card_file = card_path(path)
     if not path.is_file():
         raise DataError("file not found", path, "q_buffer")
@@ -192,10 +189,11 @@ def _q_buffer(path: Path, task: str, seed: int) -> OfflineDataset:
         raise DataError(f"not the q cut of one SAC run of {want['env']} with seed {seed} (its card: {have})", path,
                         "q_buffer")  # fmt: skip
     data = OfflineDataset.load(path)
-    if success_step(data) is None:
+    at = success_step(data)
+    if at is None:
         raise DataError("its SAC never reaches 50 % success within q x 100k (slower than PEBBLE's); collect without "
                         "q_buffer to run SAC on past it", path, "q_buffer")  # fmt: skip
-    return data
+    return data, at
 
 
 def lire_path(task: str, seed: int, runs: int, cut: str = "q") -> Path:

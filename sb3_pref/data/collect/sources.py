@@ -325,6 +325,16 @@ def _learn_in_chunks(model: Any, n_steps: int, every: int, folder: Path, setting
         if model.num_timesteps < n_steps:
             checkpoint.save(folder, settings, model, recorder, reset_rng, physics)
 
+def first_success_window(success: np.ndarray, target: float, window: int) -> int | None:
+    """The index of the episode that ends the first ``window`` consecutive episodes of which a share of at least
+    ``target`` succeed (None: no such window). ``success``: one bool per episode, in order."""
+    if len(success) < window:
+        return None
+    counts = np.convolve(np.asarray(success, dtype=np.float64), np.ones(window), mode="valid")
+    hits = np.flatnonzero(counts >= target * window - 1e-9)  # counts[j]: successes of episodes j .. j + window - 1
+    return None if hits.size == 0 else int(hits[0] + window - 1)
+
+
 def _stop_at_success(recorder: _Recorder, target: float, window: int, min_steps: int = 0) -> Any:
     """An SB3 callback that stops SAC once the success fraction of ``window`` consecutive finished episodes has
     reached ``target`` (LiRE's datasets: SAC's replay buffer up to a medium success rate) and at least
@@ -345,11 +355,10 @@ def _stop_at_success(recorder: _Recorder, target: float, window: int, min_steps:
             if dones is None or not np.any(dones):
                 return True
             ended = recorder.episodes[:-1]  # the VecEnv has reset: the last episode is the new one
-            if not self.hit and len(ended) >= window:
-                first = max(0, min(self.scanned, len(ended)) - window + 1)  # windows ending at a new episode
-                success = np.array([any(ep["successes"]) for ep in ended[first:]], dtype=np.float64)
-                counts = np.convolve(success, np.ones(window), mode="valid")
-                self.hit = bool(np.any(counts >= target * window - 1e-9))
+            if not self.hit:
+                first = max(0, self.scanned - window + 1)  # the windows that end at a newly finished episode
+                success = [any(ep["successes"]) for ep in ended[first:]]
+                self.hit = first_success_window(success, target, window) is not None
             self.scanned = len(ended)
             self.reached = self.hit and self.num_timesteps >= min_steps
             return not self.reached
