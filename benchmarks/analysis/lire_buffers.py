@@ -67,10 +67,11 @@ def _rows(npz: Path, seconds: float | None, machine: str) -> list[dict[str, str]
     rows = [row]
     if cut == "success50" and "q_cut" in lire and "derived_from" not in lire:
         ran_past = lire["transitions"] > lire["q_cut"]["transitions"]  # the 50 % point lies beyond q x 100k
-        rows.append({**common, "cut": "q", **_figures(lire["q_cut"]), **cut50,
-                     **({} if ran_past else {"cut50_episodes": str(lire["episodes"]),
-                                             "cut50_success_fraction": f"{lire['success_fraction']:.4f}",
-                                             "cut50_fingerprint": lire["fingerprint"]}),
+        # within q x 100k, the q buffer's own 50 % cut is this buffer; past it, the q buffer has none (empty columns)
+        own = cut50 if ran_past else {"cut50_episodes": str(lire["episodes"]),
+                                      "cut50_success_fraction": f"{lire['success_fraction']:.4f}",
+                                      "cut50_fingerprint": lire["fingerprint"]}  # fmt: skip
+        rows.append({**common, "cut": "q", **_figures(lire["q_cut"]), **own,
                      "success_50_step": "" if ran_past else str(lire["success_50_step"] or ""), "collect_seconds": "",
                      "machine": f"{machine}; the first q x 100k transitions of the success50 run"})  # fmt: skip
     return rows
