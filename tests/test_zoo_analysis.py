@@ -142,3 +142,117 @@ def test_grid_cost_sums_run_and_stage_times_and_marks_resumed_grids(tmp_path, ca
     assert report.splitlines()[-1] == "| g | 3 | 0 | 2.3 | 0.6 |"  # 600 + 7200 + 360 s = 2.27 h; over 4 runs at a time
     with pytest.raises(ValueError, match=r"^parallel must be at least 1, got 0$"):
         analysis.grid_cost_report(analysis.read_grid_runs(tmp_path / "g"), parallel=0)
+
+
+def _grid_csv(path: Path, runs: dict[tuple[str, str], list[float]]) -> Path:
+    rows = [{"env": env, "method": method, "seed": s, "success_rate": v, "mean_return": 0.0}
+            for (env, method), values in runs.items() for s, v in enumerate(values)]  # fmt: skip
+    pd.DataFrame(rows).to_csv(path, index=False)
+    return path
+
+
+def test_data_kind_pairs_each_grids_seeds_and_bootstraps_the_gap_between_grids(tmp_path, capsys):
+    script = _load("data_kind")
+    envs = ("box-close", "dial-turn", "sweep-into")
+    scripted = {}
+    lire = {}
+    for i, env in enumerate(envs):
+        scripted[(env, "gt")] = [1.0, 1.0, 1.0] if env == "dial-turn" else [0.5, 0.6, 0.7]
+        scripted[(env, "mr-linear")] = [1.0, 0.96, 1.0] if env == "dial-turn" else [0.3, 0.3, 0.4]
+        scripted[(env, "cuda")] = [1.0, 1.0, 0.98] if env == "dial-turn" else [0.3, 0.4, 0.4]
+        lire[(env, "gt")] = [0.1, 0.2, 0.1]
+        lire[(env, "mr-linear")] = [0.0, 0.1, 0.0]
+        lire[(env, "cuda")] = [0.2 + 0.1 * i, 0.3, 0.2]
+    lire[("box-close", "confidence")] = [0.9, 0.9, 0.9]  # a method the comparison does not use
+    s_csv, l_csv = _grid_csv(tmp_path / "s.csv", scripted), _grid_csv(tmp_path / "l.csv", lire)
+    pd.DataFrame({"task": list(envs), "file": "x.npz", "succeeding": [0.2, 0.3, 0.39]}).to_csv(tmp_path / "sd.csv", index=False)
+    buffers = pd.DataFrame({"env": ["box-close", "box-close", "dial-turn", "dial-turn"], "seed": 0,
+                            "cut": ["q", "success50", "q", "success50"], "success_fraction": [0.2, 0.05, 0.01, 0.0],
+                            "success_50_step": [400000, 400000, None, None]})  # fmt: skip
+    buffers.to_csv(tmp_path / "lb.csv", index=False)
+    shares = script.lire_shares(tmp_path / "lb.csv")
+    assert shares == {"box-close": (0.05, "success50"), "dial-turn": (0.01, "q")}  # own cut where reached, q otherwise
+
+    args = ["--scripted", str(s_csv), "--lire", str(l_csv), "--scripted-data", str(tmp_path / "sd.csv"),
+            "--lire-data", str(tmp_path / "lb.csv"), "--bootstrap-reps", "200", "--out", str(tmp_path / "dk.md"),
+            "--figure", str(tmp_path / "dk.png")]  # fmt: skip
+    assert script.main(args) == 0
+    grids = {"scripted": script.grid_scores(pd.read_csv(s_csv), None), "lire": script.grid_scores(pd.read_csv(l_csv), None)}
+    result = script.compute(grids, {"scripted": {}, "lire": {}}, 200, 0)
+    rows = {r["env"]: r for r in result["rows"]}
+    assert rows["box-close"]["scripted"]["gain"] == pytest.approx(0.1 / 3)
+    assert rows["sweep-into"]["lire"]["gain"] == pytest.approx((0.4 + 0.2 + 0.2) / 3)
+    assert rows["dial-turn"]["scripted"]["headroom"] == "ceiling" and rows["box-close"]["scripted"]["headroom"] == ""
+    assert rows["box-close"]["paper"] == pytest.approx(0.64 - 0.44)  # Table 2's CUDA - MR-linear
+    lire_gain = np.mean([rows[e]["lire"]["gain"] for e in envs])
+    scripted_gain = np.mean([rows[e]["scripted"]["gain"] for e in envs])
+    gap, (lo, hi) = result["pooled"]["gap"]
+    assert gap == pytest.approx(lire_gain - scripted_gain) and lo <= gap <= hi
+    assert result["with_headroom"]["envs"] == ["box-close", "sweep-into"]
+    assert result == script.compute(grids, {"scripted": {}, "lire": {}}, 200, 0)  # the same bootstrap seed, the same draws
+    text = (tmp_path / "dk.md").read_text()
+    assert "| box-close | 0.20 / 0.05 | 0.60 / 0.13 |" in text and "(n=3, ceiling)" in text
+    assert (tmp_path / "dk.png").stat().st_size > 0
+
+    assert script.main(["--scripted", str(tmp_path / "none.csv"), "--lire", str(l_csv)]) == 2
+    assert capsys.readouterr().err.strip() == f"data_kind.py: error: --scripted {tmp_path / 'none.csv'}: no such file"
+    pd.DataFrame({"env": ["box-close"], "method": ["gt"], "seed": [0]}).to_csv(tmp_path / "bad.csv", index=False)
+    assert script.main(["--scripted", str(s_csv), "--lire", str(tmp_path / "bad.csv")]) == 2
+    assert capsys.readouterr().err.strip() == f"data_kind.py: error: --lire {tmp_path / 'bad.csv'}: no column success_rate"
+
+
+def test_dataset_quality_csv_holds_the_tables_figures_unrounded(tmp_path, capsys):
+    from sb3_pref.data import OfflineDataset
+
+    script = _load("dataset_quality")
+    rng = np.random.RandomState(0)
+    length = 5
+    episodes = []
+    for reward, ok in ((3.0, True), (1.0, False), (2.0, True), (0.5, False)):
+        success = np.zeros(length, dtype=bool)
+        success[-1] = ok
+        timeouts = np.zeros(length, dtype=bool)
+        timeouts[-1] = True
+        episodes.append({"observations": rng.randn(length, 3), "actions": rng.randn(length, 2),
+                         "rewards": np.full(length, reward), "next_observations": rng.randn(length, 3),
+                         "terminals": np.zeros(length, dtype=bool), "timeouts": timeouts, "successes": success})  # fmt: skip
+    ds = OfflineDataset.from_episodes(episodes, metadata={"env": "box-close"})
+    ds.save(tmp_path / "d.npz")
+    assert script.main([str(tmp_path / "d.npz"), "--csv", str(tmp_path / "q.csv")]) == 0
+    row = pd.read_csv(tmp_path / "q.csv").iloc[0]
+    assert (row["task"], row["episodes"], row["succeeding"]) == ("box-close", 4, 0.5)
+    assert row["return_succeeding"] == pytest.approx(length * 2.5) and row["return_failing"] == pytest.approx(length * 0.75)
+    assert "| box-close | d.npz | 4 | 0.500 |" in capsys.readouterr().out
+
+
+def test_label_draws_splits_the_gains_variance_between_pair_sets_and_seeds(tmp_path, capsys):
+    script = _load("label_draws")
+    gains = {0: [0.1, 0.2, 0.3], 1: [0.3, 0.4, 0.5], 2: [-0.2, -0.1, 0.0]}  # seed spread 0.1 in each, means 0.2/0.4/-0.1
+    paths = []
+    for k, g in gains.items():
+        runs = {("sweep-into", "mr-linear"): [0.2, 0.2, 0.2], ("sweep-into", "cuda"): [0.2 + x for x in g]}
+        if k == 0:
+            runs[("sweep-into", "gt")] = [0.5, 0.6, 0.7]
+        paths.append(f"{k}={_grid_csv(tmp_path / f'p{k}.csv', runs)}")
+    args = [a for p in paths for a in ("--pair-set", p)] + ["--envs", "sweep-into", "--out", str(tmp_path / "ld.md")]
+    assert script.main(args) == 0
+    tables = {k: pd.read_csv(tmp_path / f"p{k}.csv") for k in gains}
+    (row,) = script.compute(tables, ["sweep-into"], [0, 1, 2])
+    # MS_within = 0.01 (every set's seed variance), MS_between = 3 * var(0.2, 0.4, -0.1) = 3 * 0.19 / 3 = 0.19
+    between = 3 * np.var([0.2, 0.4, -0.1], ddof=1)
+    assert between == pytest.approx(0.19)
+    assert row["split"]["seeds"] == pytest.approx(0.01)
+    assert row["split"]["pairs"] == pytest.approx((0.19 - 0.01) / 3)
+    assert row["split"]["pairs_share"] == pytest.approx(0.06 / 0.07)
+    assert row["same_sign"] is False
+    text = (tmp_path / "ld.md").read_text()
+    assert "| sweep-into | gt | 0.60 ± 0.10 | 0.60 ± 0.10 | 0.60 ± 0.10 | - | 0.10 |" in text
+    assert "| sweep-into | +0.20 [-0.05, +0.45] | +0.40 [+0.15, +0.65] | -0.10 [-0.35, +0.15] | no |" in text
+
+    assert script.main(["--pair-set", "one=x.csv", "--envs", "sweep-into"]) == 2
+    assert capsys.readouterr().err.strip() == "label_draws.py: error: --pair-set takes K=RESULTS.csv (K the feedback seed), got 'one=x.csv'"
+    assert script.main(["--pair-set", paths[0], "--pair-set", paths[0], "--envs", "sweep-into"]) == 2
+    assert capsys.readouterr().err.strip() == "label_draws.py: error: --pair-set: pair set 0 given twice"
+    assert script.main(["--pair-set", paths[0], "--envs", "sweep-into", "--seeds", "0", "1", "2", "3"]) == 2
+    assert capsys.readouterr().err.strip() == (
+        "label_draws.py: error: pair set 0, sweep-into: cuda and mr-linear need seeds [0, 1, 2, 3], both have [0, 1, 2]")
