@@ -54,3 +54,25 @@ def test_publish_then_restore_makes_the_grid_skip_the_runs(tmp_path):
 def test_restore_from_a_folder_without_runs_fails_in_one_line(tmp_path, capsys):
     assert _script().main(["restore", "--from", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
     assert capsys.readouterr().err == f"publish_runs.py: error: {tmp_path} holds no published runs (runs/)\n"
+
+
+def test_git_commit_waits_for_another_git_process_to_release_the_index_lock(tmp_path):
+    import subprocess
+    import threading
+
+    script = _script()
+    repo = tmp_path / "repo"
+    repo.mkdir()
+    for args in (["init", "-q"], ["config", "user.email", "t@t"], ["config", "user.name", "t"]):
+        subprocess.run(["git", *args], cwd=repo, check=True)
+    (repo / "other.txt").write_text("someone else's staged work\n")
+    subprocess.run(["git", "add", "other.txt"], cwd=repo, check=True)
+    out, docs = tmp_path / "logs", repo / "docs"
+    _finished(out, "point-reach", "cuda", 0, 0.5)
+    lock = repo / ".git" / "index.lock"
+    lock.write_text("")  # a commit beside holds the index
+    threading.Timer(1.0, lock.unlink).start()
+    assert script.publish(out, docs, git_commit=True) == 1
+    log = subprocess.run(["git", "log", "--name-only", "--format=%s"], cwd=repo, capture_output=True, text=True).stdout
+    assert log.splitlines()[0] == "benchmark: point-reach cuda seed 0"
+    assert "docs/results.csv" in log and "other.txt" not in log  # only the run's files, the staged work left alone

@@ -54,8 +54,14 @@ def _add_row(path: Path, row: dict) -> None:
         tmp.write_text(text + ("" if not text or text.endswith("\n") else "\n") + line)
 
 
-def _git(cwd: Path, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True)
+def _git(cwd: Path, *args: str, tries: int = 5, wait: float = 2.0) -> subprocess.CompletedProcess:
+    """``git ARGS`` in ``cwd``, retried while another git process holds the index lock (someone committing beside)."""
+    for attempt in range(tries):
+        done = subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True)
+        if done.returncode == 0 or "index.lock" not in done.stderr or attempt == tries - 1:
+            return done
+        time.sleep(wait)
+    return done
 
 
 def publish(out: Path, to: Path, git_commit: bool) -> int:
