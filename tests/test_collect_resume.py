@@ -374,3 +374,45 @@ def test_lire_buffers_progress_reads_reach_and_move_per_block(capsys):
     assert lines[3] == "| 3-4 | 0.150 | 0.433 | 5 | 0.50 |" and len(lines) == 4
     with pytest.raises(DataError, match="expected MetaWorld's 39-dim observations, got 4"):
         script.progress(make_point_dataset(3, seed=0))
+
+
+def test_peek_reads_a_running_collections_episodes_and_entropy_coefficient(tmp_path, monkeypatch, capsys):
+    """checkpoint.peek (and lire_buffers.py progress on a checkpoint folder) on a collection stopped after its first
+    checkpoint: the finished episodes are the first episodes of the uninterrupted buffer, and the entropy
+    coefficient is SAC's at that step."""
+    import importlib.util
+
+    import torch
+
+    kw = {"n_steps": 200, "seed": 1, "progress": False, "verbose": False, "env_kwargs": {"max_episode_steps": 50},
+          "sac_kwargs": dict(SAC, learning_starts=20, ent_coef="auto_0.1")}  # fmt: skip
+    real_save = checkpoint.save
+
+    def save_then_die(*a, **k):
+        real_save(*a, **k)
+        raise _Killed
+
+    monkeypatch.setattr(checkpoint, "save", save_then_die)
+    with pytest.raises(_Killed):
+        collect_dataset("button-press-topdown", "sac", out=tmp_path / "m.npz", checkpoint_every=100,
+                        checkpoint_dir=tmp_path / "ck", **kw)  # fmt: skip
+    monkeypatch.setattr(checkpoint, "save", real_save)
+    full = collect_dataset("button-press-topdown", "sac", out=tmp_path / "p.npz", **kw)
+    folder = tmp_path / "ck" / "seed_1"
+    step, episodes, ent = checkpoint.peek(folder)
+    assert step == 100 and len(episodes) == 2
+    for i, ep in enumerate(episodes):
+        a, b = full.episode_starts[i], full.episode_starts[i + 1]
+        assert np.array_equal(ep["observations"], full.observations[a:b]) and np.array_equal(ep["rewards"].astype(np.float32), full.rewards[a:b])
+    saved = torch.load(folder / "ckpt_100" / "weights.pt", weights_only=True)["log_ent_coef"]
+    assert ent == pytest.approx(float(saved.exp())) and ent != pytest.approx(0.1)  # learnt from 0.1 over 80 updates
+
+    spec = importlib.util.spec_from_file_location("lire_buffers", ROOT / "benchmarks" / "analysis" / "lire_buffers.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    assert script.main(["progress", str(folder), "--block", "1"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == f"checkpoint at step 100: 2 finished episodes; SAC's entropy coefficient {ent:.4g}"
+    assert out[3].startswith("| 1-1 |") and out[4].startswith("| 2-2 |") and len(out) == 5
+    with pytest.raises(DataError, match="no checkpoint"):
+        checkpoint.peek(tmp_path)

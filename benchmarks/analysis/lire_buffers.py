@@ -6,6 +6,7 @@
     python benchmarks/analysis/lire_buffers.py check /path/to/regenerated.npz   # against the committed fingerprint
     python benchmarks/analysis/lire_buffers.py table    # docs/benchmark.md's table of the buffers
     python benchmarks/analysis/lire_buffers.py progress BUFFER.npz   # reach, move, succeed: per 20 episodes
+    python benchmarks/analysis/lire_buffers.py progress OUT.run.ckpt # the same for a collection still running
 
 LiRE's figures (reference facts): 3 SAC (PEBBLE) runs per task, each cut to its first q x 100k transitions; of its
 box-close buffer (2.4M transitions) about 8 % of the episodes succeed; the other tasks' success shares are not
@@ -23,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from sb3_pref.data import OfflineDataset
+from sb3_pref.data.collect import checkpoint
 from sb3_pref.data.collect.cache import card_path
 from sb3_pref.data.collect.lire import LIRE_Q, LIRE_RUNS, LIRE_UNIT, prefix
 from sb3_pref.utils import DataError, atomic_path
@@ -163,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("table", help="the markdown table of docs/benchmark.md's LiRE-style buffers, from the CSV")
     prg = sub.add_parser("progress", help="a MetaWorld buffer's SAC, per block of episodes: how near the hand gets "
                                           "to the object and the object to its goal, and the success share")  # fmt: skip
-    prg.add_argument("npz", type=Path)
+    prg.add_argument("npz", type=Path, help="a buffer, or a running collection's checkpoint folder (OUT.run.ckpt)")
     prg.add_argument("--block", type=int, default=20, help="episodes a line (20)")
     args = p.parse_args(argv)
     try:
@@ -171,7 +173,15 @@ def main(argv: list[str] | None = None) -> int:
             print(table(_read()))
             return 0
         if args.cmd == "progress":
-            print(progress(OfflineDataset.load(args.npz), args.block))
+            if not args.npz.is_dir():
+                print(progress(OfflineDataset.load(args.npz), args.block))
+                return 0
+            step, episodes, ent = checkpoint.peek(args.npz)
+            if not episodes:
+                raise DataError(f"no finished episode yet at step {step}", args.npz)
+            print(f"checkpoint at step {step:,}: {len(episodes)} finished episodes"
+                  + ("" if ent is None else f"; SAC's entropy coefficient {ent:.4g}"))  # fmt: skip
+            print(progress(OfflineDataset.from_episodes(episodes), args.block))
             return 0
         if args.cmd == "record":
             card = json.loads(card_path(args.npz).read_text()) if card_path(args.npz).is_file() else {}

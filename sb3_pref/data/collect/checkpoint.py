@@ -162,6 +162,29 @@ def latest(folder: Path, settings: dict[str, Any]) -> Path | None:
     return ckpt
 
 
+def peek(folder: Path) -> tuple[int, list[dict[str, np.ndarray]], float | None]:
+    """A collection's state at its latest checkpoint, read without resuming it: the step, the finished episodes
+    and SAC's entropy coefficient (None for a fixed one)."""
+    import torch
+
+    pointer = folder / LATEST
+    if not pointer.is_file():
+        raise DataError(f"no checkpoint ({LATEST} missing)", folder, "checkpoint_dir")
+    try:
+        info = json.loads(pointer.read_text())
+        ckpt = folder / str(info["checkpoint"])
+        step = int(info["step"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise DataError(f"unreadable checkpoint pointer ({exc})", pointer) from exc
+    try:
+        with np.load(ckpt / "arrays.npz") as npz:
+            episodes = _split_episodes({k: npz[k] for k in npz.files if k == "episode_lengths" or k.startswith("ep_")})
+        ent = torch.load(ckpt / "weights.pt", weights_only=True)["log_ent_coef"]
+    except (OSError, ValueError, KeyError) as exc:  # a checkpoint replaced while it was read: read it again
+        raise DataError(f"unreadable checkpoint ({exc}); the collection may have just replaced it, try again", ckpt) from exc
+    return step, episodes, None if ent is None else float(ent.exp())
+
+
 def restore(ckpt: Path, model: Any, recorder: Any, vec_env: Any, reset_rng: ResetRNG, physics: Any) -> None:
     """Load checkpoint ``ckpt`` into a freshly built ``model`` (same arguments and seed) and replay the current
     episode's reset; afterwards ``model.learn(..., reset_num_timesteps=False)`` continues the run."""
