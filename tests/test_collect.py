@@ -267,6 +267,11 @@ def test_concatenate_refuses_datasets_of_different_widths():
         (["--success-window", "4"], "field 'success_window': --success-window needs --until-success"),
         (["--runs", "0"], "field 'runs': must be a positive integer, got 0"),
         (["--runs", "2", "--source", "scripted"], "field 'source': --runs only apply to --source sac, not --source scripted"),
+        (["--sac-params", "batch_size"], "--sac-params 'batch_size' must look like key:value (e.g. batch_size:512)"),
+        (["--sac-params", "bogus:1"], "field 'sac_kwargs': SAC has no parameter 'bogus'; it takes action_noise, batch_size"),
+        (["--sac-params", "seed:1"], "field 'sac_kwargs': 'seed' is set by the collection itself, not by sac_kwargs"),
+        (["--sac-params", "batch_size:8", "--source", "scripted"],
+         "field 'source': --sac-params only apply to --source sac, not --source scripted"),
     ],
 )  # fmt: skip
 def test_sac_stop_options_bad_input(data_root, capsys, argv, message):
@@ -277,6 +282,26 @@ def test_sac_stop_options_bad_input(data_root, capsys, argv, message):
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
     assert not (data_root / "datasets").exists() or not list((data_root / "datasets").rglob("*.npz"))
+
+
+def test_sac_params_reach_sac_and_the_card(data_root, tmp_path, one_thread):
+    """--sac-params key:value: SAC is built with them (a smaller net: fewer weights, other bytes) and the card says so."""
+    import json
+
+    from sb3_pref.commands.main import main
+    from sb3_pref.data.collect.cache import card_path
+
+    base = ["collect", "--env", "Pendulum-v1", "--source", "sac", "--steps", "220", "--no-progress"]
+    assert main([*base, "--out", str(tmp_path / "a.npz"), "--sac-params", "learning_starts:200", "batch_size:16"]) == 0
+    assert main([*base, "--out", str(tmp_path / "b.npz"), "--sac-params", "learning_starts:200", "batch_size:16",
+                 "policy_kwargs:{net_arch: [8]}"]) == 0  # fmt: skip
+    a, b = (json.loads(card_path(tmp_path / f"{n}.npz").read_text())["params"]["sac"] for n in "ab")
+    assert a["batch_size"] == 16 and a["learning_starts"] == 200 and "policy_kwargs" not in a
+    assert b["policy_kwargs"].startswith("{'net_arch': [8]")
+    first = OfflineDataset.load(tmp_path / "a.npz")
+    second = OfflineDataset.load(tmp_path / "b.npz")
+    assert np.array_equal(first.observations[:200], second.observations[:200])  # the same random warm-up
+    assert not np.array_equal(first.actions[200:], second.actions[200:])  # then two different policies
 
 
 def _lines(stream) -> list[str]:

@@ -65,6 +65,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(SB3's own train(): the datasets and cache names of before)",
     )  # fmt: skip
     lire.add_argument(
+        "--sac-params", nargs="+", default=None, metavar="KEY:VALUE",
+        help="SAC's constructor arguments, as rl-zoo's -params (batch_size:512 ent_coef:auto_0.1 "
+        "'policy_kwargs:{net_arch: [256, 256, 256]}'); with --lire, over the protocol's (lire.LIRE_SAC)",
+    )  # fmt: skip
+    lire.add_argument(
         "--lire", action="store_true",
         help="LiRE's protocol: the first q x 100k transitions of SAC on the task (q per task: sb3_pref.data.collect.lire."
         "LIRE_Q), resumable; the card gets steps, success fraction, return histogram and fingerprint. One run unless "
@@ -115,16 +120,16 @@ def run(args: argparse.Namespace) -> int:
     if args.lire or args.cut or args.q_buffer:
         return _run_lire(args, source, policy)
     sac = {"until_success": args.until_success, "success_window": args.success_window, "keep_last": args.keep_last,
-           "runs": args.runs, "sac_update": args.sac_update}  # fmt: skip
+           "runs": args.runs, "sac_update": args.sac_update, "sac_kwargs": _sac_params(args)}  # fmt: skip
     sac = {k: v for k, v in sac.items() if v is not None}
-    if sac and source != "sac":
-        flags = ", ".join("--" + k.replace("_", "-") for k in sac)
-        raise DataError(f"{flags} only apply to --source sac, not --source {source}", field="source")
+    effective = source or ("scripted" if env_suite(args.env) == "metaworld" else "sac")
+    if sac and effective != "sac":
+        flags = ", ".join("--sac-params" if k == "sac_kwargs" else "--" + k.replace("_", "-") for k in sac)
+        raise DataError(f"{flags} only apply to --source sac, not --source {effective}", field="source")
     if args.success_window is not None and args.until_success is None:
         raise DataError("--success-window needs --until-success", field="success_window")
     resume = {"checkpoint_every": args.checkpoint_every, "checkpoint_dir": args.checkpoint_dir}
     resume = {k: v for k, v in resume.items() if v is not None}
-    effective = source or ("scripted" if env_suite(args.env) == "metaworld" else "sac")
     if resume and effective != "sac":
         raise DataError("--checkpoint-every and --checkpoint-dir only apply to --source sac, not --source "
                         f"{effective}", field="source")  # fmt: skip
@@ -180,8 +185,22 @@ def _run_lire(args: argparse.Namespace, source: str | None, policy: str | None) 
     if cut == "success50" and args.runs not in (None, 1):
         raise DataError(f"--cut success50 is one SAC run's own 50 % point; got --runs {args.runs}", field="runs")
     size = {} if args.steps is None else {"max_steps": args.steps}
+    params = _sac_params(args)
+    if params and args.q_buffer is not None:
+        raise DataError("--sac-params cannot go with --q-buffer (no SAC runs: the q buffer's SAC made the data)",
+                        field="sac_params")  # fmt: skip
     lire_buffer(args.env, seed=args.seed, runs=args.runs or 1, out=args.out, cut=cut, q_buffer=args.q_buffer,
                 force=args.force, progress=not args.no_progress, **size,
                 checkpoint_every=args.checkpoint_every or DEFAULT_CHECKPOINT_EVERY,
-                checkpoint_dir=args.checkpoint_dir, **({"sac_update": args.sac_update} if args.sac_update else {}))
+                checkpoint_dir=args.checkpoint_dir, **({"sac_update": args.sac_update} if args.sac_update else {}),
+                **({"sac_kwargs": params} if params else {}))  # fmt: skip
     return 0
+
+
+def _sac_params(args: argparse.Namespace) -> dict | None:
+    """``--sac-params key:value ...`` as a dict (values as in -params), None when not given."""
+    if args.sac_params is None:
+        return None
+    from sb3_pref.zoo.hyperparams import parse_env_kwargs
+
+    return parse_env_kwargs(args.sac_params, "--sac-params", example="batch_size:512")

@@ -338,12 +338,12 @@ def check_env(env: str, env_kwargs: dict[str, Any] | None = None, flag: str = "-
     return spaces
 
 
-def parse_env_kwargs(items: list[str] | None, flag: str = "--env-kwargs") -> dict[str, Any]:
+def parse_env_kwargs(items: list[str] | None, flag: str = "--env-kwargs", example: str = "max_episode_steps:200") -> dict[str, Any]:
     """``--env-kwargs key:value ...`` (values as in -params: numbers, booleans, null, YAML lists and dicts)."""
     out: dict[str, Any] = {}
     for item in items or []:
         if ":" not in item:
-            raise ConfigError(f"{flag} {item!r} must look like key:value (e.g. max_episode_steps:200)")
+            raise ConfigError(f"{flag} {item!r} must look like key:value (e.g. {example})")
         key, text = item.split(":", 1)
         out[key] = parse_value(text)
     return out

@@ -218,6 +218,21 @@ def episode_plan(
     return policy_plan(env_name, env, n_episodes, n_steps, seed, policy, deterministic, kw)
 
 
+_SAC_SET_HERE = frozenset({"self", "policy", "env", "seed", "verbose", "_init_setup_model"})
+
+
+def _check_sac_kwargs(sac_kw: dict[str, Any]) -> None:
+    """Refuse, before anything runs, a ``sac_kwargs`` key that SAC's constructor lacks or that the collection sets."""
+    import inspect
+
+    taken = set(inspect.signature(FusedSAC.__init__).parameters) - _SAC_SET_HERE
+    for key in sac_kw:
+        if key in _SAC_SET_HERE:
+            raise DataError(f"{key!r} is set by the collection itself, not by sac_kwargs", field="sac_kwargs")
+        if key not in taken:
+            raise DataError(f"SAC has no parameter {key!r}; it takes {', '.join(sorted(taken))}", field="sac_kwargs")
+
+
 def _collect_sac(
     env: gym.Env, n_steps: int, seed: int, progress: bool, kw: dict[str, Any]
 ) -> tuple[list[dict[str, np.ndarray]], dict[str, Any]]:
@@ -247,6 +262,7 @@ def _collect_sac(
                         ("checkpoint_every", every), ("success_min_steps", min_steps)):  # fmt: skip
         if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1):
             raise DataError(f"must be a positive integer, got {value!r}", field=name)
+    _check_sac_kwargs(sac_kw)
     sac_kw.setdefault("learning_starts", min(1000, max(1, n_steps // 10)))
     sac_kw.setdefault("buffer_size", max(n_steps, 1))
     sac_kw.setdefault("device", "cpu")
