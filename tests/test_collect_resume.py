@@ -249,6 +249,8 @@ def test_lire_buffer_writes_the_protocols_card_and_loads_it_back(tmp_path, monke
     card = json.loads(card_path(path).read_text())
     assert card["lire"]["steps_per_run"] == 200 and card["lire"]["fingerprint"] == data.fingerprint()
     assert card["lire"]["cut"] == "1 SAC run(s) instead of LiRE's 3" and "collect_seconds" in card
+    assert card["params"]["sac"]["ent_coef"] == lire.LIRE_SAC["ent_coef"] == "auto_0.1"  # PEBBLE's start, unless given
+    assert card["params"]["sac"]["batch_size"] == SAC["batch_size"]
     again = lire.lire_buffer("button-press-topdown", seed=2, checkpoint_every=100, verbose=True, **kw)
     assert again.fingerprint() == data.fingerprint() and "Loaded LiRE-style buffer" in capsys.readouterr().out
 
@@ -256,8 +258,9 @@ def test_lire_buffer_writes_the_protocols_card_and_loads_it_back(tmp_path, monke
 # point-reach with fixed 20-step episodes (no termination at success: MetaWorld-like) and a tiny SAC, whose seed-1
 # run first has 2 successes in 5 episodes (the "50 % point" here: SUCCESS_TARGET 0.4, SUCCESS_WINDOW 5) at step
 # S50; LIRE_UNIT is set so that q x 100k is BIG (past S50) or SMALL (before it)
+# (ent_coef "auto": SB3's start of 1.0 over the protocol's LIRE_SAC, the run these step counts were read from)
 POINT = {"env_kwargs": {"max_episode_steps": 20, "terminate_on_success": False},
-         "sac_kwargs": dict(SAC, learning_starts=100), "progress": False, "verbose": False}  # fmt: skip
+         "sac_kwargs": dict(SAC, learning_starts=100, ent_coef="auto"), "progress": False, "verbose": False}  # fmt: skip
 S50, BIG, SMALL = 580, 1000, 400
 
 
@@ -296,6 +299,11 @@ def test_success50_cut_is_the_same_runs_prefix_or_runs_on_past_q(tmp_path, monke
                              out=tmp_path / "derived.npz", force=True, **POINT)  # over a card with a lire block
     assert again.fingerprint() == s50.fingerprint()
     assert json.loads(card_path(tmp_path / "derived.npz").read_text())["lire"]["derived_from"] == str(tmp_path / "q_big.npz")
+    protocol = {**POINT, "sac_kwargs": dict(SAC, learning_starts=100)}  # LIRE_SAC's ent_coef: not q_big's
+    with pytest.raises(DataError, match=r"made with other SAC settings \(ent_coef 'auto'; these runs use ent_coef 'auto_0.1'\)"):
+        lire.lire_buffer("point-reach", seed=1, cut="success50", q_buffer=tmp_path / "q_big.npz",
+                         out=tmp_path / "other.npz", **protocol)  # fmt: skip
+    assert not (tmp_path / "other.npz").exists()
 
     lire = _point_lire(monkeypatch, tmp_path, SMALL)
     q_small = lire.prefix(q_big, SMALL)  # the q cut at SMALL: the same run's first SMALL transitions

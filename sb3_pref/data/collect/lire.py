@@ -39,6 +39,10 @@ RETURN_BINS = 10
 CUTS = ("q", "success50")
 SUCCESS_TARGET, SUCCESS_WINDOW = 0.5, 10  # LiRE's "about 50 % success", over the last 10 episodes
 SUCCESS50_MAX_STEPS = 1_000_000  # the cap of a run that has to go on past q x 100k to reach its 50 % point
+# SAC's settings in the protocol's runs, over SB3's defaults (sac_kwargs= adds to and overrides them): PEBBLE's
+# initial entropy coefficient ("init_temperature" 0.1; SB3 starts it at 1.0). docs/analysis/lire-sac.md: on
+# dial-turn, SB3's start reached 10 % success by 160k steps, PEBBLE's 38 % by 140k.
+LIRE_SAC: dict[str, Any] = {"ent_coef": "auto_0.1"}
 
 
 def lire_steps(task: str) -> int:
@@ -111,6 +115,7 @@ def lire_buffer(
         bit for bit). A run that never reaches 50 % keeps all ``max_steps`` and says so (``success50_reached``).
     :param q_buffer: for ``"success50"``: the same seed's q-cut buffer, when its SAC reached 50 % within it; the
         buffer is then its prefix, and no SAC runs.
+    SAC runs with ``LIRE_SAC`` over SB3's defaults; ``sac_kwargs`` in ``kw`` adds to and overrides them.
     """
     if cut not in CUTS:
         raise DataError(f"unknown cut {cut!r}; expected one of {CUTS}", field="cut")
@@ -127,6 +132,7 @@ def lire_buffer(
         target = target.with_name(target.name + ".npz")
     if target.exists() and not force:
         return load_existing(target, "LiRE-style buffer", verbose)
+    kw["sac_kwargs"] = {**LIRE_SAC, **dict(kw.get("sac_kwargs") or {})}
     extra: dict[str, Any] = {}
     card_from, spent = target, []  # the card whose extra fields (collect_seconds, ...) the new one keeps
     if cut == "q":
@@ -134,7 +140,7 @@ def lire_buffer(
                                   verbose=verbose, runs=runs, checkpoint_every=checkpoint_every,
                                   checkpoint_dir=checkpoint_dir, **kw)  # fmt: skip
     elif q_buffer is not None:
-        run, at = _q_buffer(Path(q_buffer), task, seed)
+        run, at = _q_buffer(Path(q_buffer), task, seed, kw["sac_kwargs"])
         dataset = _save(prefix(run, at), target, force)
         extra.update(q_cut=_figures(run), derived_from=str(q_buffer), success50_reached=True)
         if verbose:
@@ -173,9 +179,9 @@ def _save(dataset: OfflineDataset, target: Path, force: bool) -> OfflineDataset:
     return dataset
 
 
-def _q_buffer(path: Path, task: str, seed: int) -> tuple[OfflineDataset, int]:
-    """The same seed's q-cut buffer at ``path``, checked to be one and to reach 50 % success within it, and the
-    step of its 50 % point."""
+def _q_buffer(path: Path, task: str, seed: int, sac: dict[str, Any]) -> tuple[OfflineDataset, int]:
+    """The same seed's q-cut buffer at ``path``, checked to be one, made with the SAC settings ``sac``, and to reach
+    50 % success within it, and the step of its 50 % point."""
     card_file = card_path(path)
     if not path.is_file():
         raise DataError("file not found", path, "q_buffer")
@@ -188,6 +194,12 @@ def _q_buffer(path: Path, task: str, seed: int) -> tuple[OfflineDataset, int]:
     if not lire or have != want:
         raise DataError(f"not the q cut of one SAC run of {want['env']} with seed {seed} (its card: {have})", path,
                         "q_buffer")  # fmt: skip
+    made = (card.get("params") or {}).get("sac") or {}
+    differ = [k for k, v in sac.items() if made.get(k) != (v if isinstance(v, (int, float, str, bool)) else str(v))]
+    if differ:
+        had = ", ".join(f"{k} {made[k]!r}" if k in made else f"{k} SB3's default" for k in differ)
+        raise DataError(f"made with other SAC settings ({had}; these runs use {', '.join(f'{k} {sac[k]!r}' for k in differ)})",
+                        path, "q_buffer")  # fmt: skip
     data = OfflineDataset.load(path)
     at = success_step(data)
     if at is None:
