@@ -188,12 +188,17 @@ def test_lire_buffers_script_records_a_row_and_checks_the_fingerprint(tmp_path, 
     assert script.main(["record", str(path)]) == 2
     assert "the card has no 'lire' block (not made by sb3-pref collect --lire)" in capsys.readouterr().err
     assert not (tmp_path / "lire_buffers.csv").exists()
+    data.metadata["params"] = {"sac": {"ent_coef": "auto_0.1", "learning_starts": 1000, "buffer_size": 9, "device": "cpu"}}
     write_card(data, path, collect_seconds=12.0, lire=lire_card(data, "box-close", 1))
     assert script.main(["record", str(path), "--machine", "EPYC"]) == 0
     assert script.main(["record", str(path), "--machine", "EPYC"]) == 0  # replaced, not added
     rows = script._read()
     assert len(rows) == 1 and rows[0]["fingerprint"] == data.fingerprint() and rows[0]["collect_seconds"] == "12"
     assert rows[0]["lire_transitions"] == "2400000" and rows[0]["lire_success_fraction"] == "0.08"
+    assert rows[0]["sac"] == "ent_coef=auto_0.1 learning_starts=1000"  # what changes the data, not where it is kept
+    other = tmp_path / "other.csv"
+    assert script.main(["--csv", str(other), "record", str(path)]) == 0 and len(script._read(other)) == 1
+    assert script.main(["--csv", str(other), "table"]) == 0 and "| box-close | 8 |" in capsys.readouterr().out
     n = int(rows[0]["cut50_episodes"])
     assert int(np.cumsum(data.episode_lengths)[n - 1]) == int(rows[0]["success_50_step"])
     assert float(rows[0]["cut50_success_fraction"]) == pytest.approx(data.episode_successes[:n].mean(), abs=1e-4)

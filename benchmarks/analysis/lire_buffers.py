@@ -33,7 +33,9 @@ CSV = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "lire_buf
 COLUMNS = ["env", "seed", "runs", "q", "cut", "transitions", "episodes", "success_fraction", "success_50_step",
            "return_hist_counts", "return_hist_edges", "fingerprint", "cut50_episodes", "cut50_success_fraction",
            "cut50_fingerprint", "collect_seconds", "machine",
-           "lire_transitions", "lire_success_fraction"]  # fmt: skip
+           "lire_transitions", "lire_success_fraction", "sac"]  # fmt: skip
+# SAC's settings the card records and the row keeps (buffer_size and device change nothing in the data)
+SAC_KEYS_LEFT_OUT = ("buffer_size", "device")
 LIRE_SUCCESS = {"box-close": 0.08}  # "only ~8 % of episodes reach success at any step"
 
 
@@ -56,8 +58,10 @@ def _rows(npz: Path, seconds: float | None, machine: str) -> list[dict[str, str]
         part = prefix(data, lire["success_50_step"])
         cut50 = {"cut50_episodes": str(part.n_episodes), "cut50_success_fraction": f"{part.episode_successes.mean():.4f}",
                  "cut50_fingerprint": part.fingerprint()}  # fmt: skip
+    sac = {k: v for k, v in sorted(((card.get("params") or {}).get("sac") or {}).items()) if k not in SAC_KEYS_LEFT_OUT}
     common = {
         "env": env, "seed": str(card["seed"]), "runs": str(lire["runs"]), "q": f"{lire['q']:g}",
+        "sac": " ".join(f"{k}={v}" for k, v in sac.items()),
         "lire_transitions": str(int(LIRE_Q[env] * LIRE_UNIT * LIRE_RUNS)),
         "lire_success_fraction": "" if env not in LIRE_SUCCESS else f"{LIRE_SUCCESS[env]:.2f}",
     }  # fmt: skip
@@ -146,15 +150,17 @@ def progress(data: OfflineDataset, block: int = 20) -> str:
     return "\n".join(lines)
 
 
-def _read() -> list[dict[str, str]]:
-    if not CSV.is_file():
+def _read(csv_path: Path | None = None) -> list[dict[str, str]]:
+    csv_path = CSV if csv_path is None else csv_path
+    if not csv_path.is_file():
         return []
-    with open(CSV, newline="") as f:
+    with open(csv_path, newline="") as f:
         return list(csv.DictReader(f))
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--csv", type=Path, default=None, help=f"the buffers' CSV (default {CSV.relative_to(CSV.parents[2])})")
     sub = p.add_subparsers(dest="cmd", required=True)
     rec = sub.add_parser("record", help="add or replace the buffer's row (by env, seed, runs, cut)")
     rec.add_argument("npz", type=Path)
@@ -170,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     try:
         if args.cmd == "table":
-            print(table(_read()))
+            print(table(_read(args.csv)))
             return 0
         if args.cmd == "progress":
             if not args.npz.is_dir():
@@ -186,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.cmd == "record":
             card = json.loads(card_path(args.npz).read_text()) if card_path(args.npz).is_file() else {}
             new = _rows(args.npz, args.seconds if args.seconds is not None else card.get("collect_seconds"), args.machine)
-            old = {_key(r): r for r in _read()}
+            old = {_key(r): r for r in _read(args.csv)}
             status = 0
             for i, row in enumerate(new):
                 kept = old.get(_key(row))
@@ -197,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
                     status = status or (0 if same else 1)
                     continue
                 old[_key(row)] = row
-            with atomic_path(CSV) as tmp, open(tmp, "w", newline="") as f:
+            with atomic_path(args.csv or CSV) as tmp, open(tmp, "w", newline="") as f:
                 w = csv.DictWriter(f, fieldnames=COLUMNS, restval="")
                 w.writeheader()
                 w.writerows({**r, "cut": r.get("cut") or "q"} for _, r in sorted(old.items()))
@@ -206,9 +212,9 @@ def main(argv: list[str] | None = None) -> int:
             return status
         ds = OfflineDataset.load(args.npz)
         env, seed = ds.metadata.get("env"), str(ds.metadata.get("seed"))
-        want = [r for r in _read() if r["env"] == env and r["seed"] == seed]
+        want = [r for r in _read(args.csv) if r["env"] == env and r["seed"] == seed]
         if not want:
-            raise DataError(f"no committed row for {env} seed {seed}", CSV)
+            raise DataError(f"no committed row for {env} seed {seed}", args.csv or CSV)
         got = ds.fingerprint()
         ok = any(got in (r["fingerprint"], r["cut50_fingerprint"]) for r in want)
         print(f"{env} seed {seed}: fingerprint {got} {'matches' if ok else 'DIFFERS from ' + want[0]['fingerprint']}")

@@ -9,6 +9,7 @@ from sb3_pref.data.collect import SOURCES, collect_dataset
 from sb3_pref.data.collect.lire import CUTS, DEFAULT_CHECKPOINT_EVERY, lire_buffer, lire_steps
 from sb3_pref.envs.make import env_suite
 from sb3_pref.utils import DataError
+from sb3_pref.zoo.hyperparams import parse_env_kwargs
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -201,6 +202,4 @@ def _sac_params(args: argparse.Namespace) -> dict | None:
     """``--sac-params key:value ...`` as a dict (values as in -params), None when not given."""
     if args.sac_params is None:
         return None
-    from sb3_pref.zoo.hyperparams import parse_env_kwargs
-
     return parse_env_kwargs(args.sac_params, "--sac-params", example="batch_size:512")
