@@ -429,3 +429,23 @@ def test_peek_reads_a_running_collections_episodes_and_entropy_coefficient(tmp_p
     assert out[3].startswith("| 1-1 |") and out[4].startswith("| 2-2 |") and len(out) == 5
     with pytest.raises(DataError, match="no checkpoint"):
         checkpoint.peek(tmp_path)
+
+    # values: the critics of the checkpoint (not fresh ones) against the discounted return-to-go of each block
+    table = script.critic_values(folder, "button-press-topdown", n_blocks=2, block=1, every=10).splitlines()
+    assert table[0] == f"checkpoint at step 100; SAC's entropy coefficient {ent:.4g}" and len(table) == 5
+    r = full.rewards[full.episode_starts[1]:full.episode_starts[2]].astype(np.float64)
+    to_go = [sum(0.99 ** k * x for k, x in enumerate(r[i:])) for i in range(0, len(r), 10)]
+    q_cell, g_cell = table[4].split(" | ")[1:3]
+    assert table[4].startswith("| 2-2 |") and float(g_cell) == pytest.approx(np.mean(to_go), abs=0.05)
+    from stable_baselines3 import SAC as SB3SAC
+
+    from sb3_pref.envs.make import make_env
+
+    fresh = SB3SAC("MlpPolicy", make_env("button-press-topdown"), buffer_size=1, policy_kwargs=SAC["policy_kwargs"])
+    obs = torch.as_tensor(episodes[1]["observations"][::10], dtype=torch.float32)
+    act = torch.as_tensor(episodes[1]["actions"][::10], dtype=torch.float32)
+    with torch.no_grad():
+        untrained = float(torch.min(*fresh.critic(obs, act)).mean())
+    assert np.isfinite(float(q_cell)) and abs(float(q_cell) - untrained) > 0.05
+    with pytest.raises(DataError, match="2 finished episodes at step 100, fewer than a block of 20"):
+        script.critic_values(folder, "button-press-topdown")

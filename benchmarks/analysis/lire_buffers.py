@@ -7,6 +7,7 @@
     python benchmarks/analysis/lire_buffers.py table    # docs/benchmark.md's table of the buffers
     python benchmarks/analysis/lire_buffers.py progress BUFFER.npz   # reach, move, succeed: per 20 episodes
     python benchmarks/analysis/lire_buffers.py progress OUT.run.ckpt # the same for a collection still running
+    python benchmarks/analysis/lire_buffers.py values OUT.run.ckpt --env box-close  # its critics against its returns
 
 LiRE's figures (reference facts): 3 SAC (PEBBLE) runs per task, each cut to its first q x 100k transitions; of its
 box-close buffer (2.4M transitions) about 8 % of the episodes succeed; the other tasks' success shares are not
@@ -150,6 +151,53 @@ def progress(data: OfflineDataset, block: int = 20) -> str:
     return "\n".join(lines)
 
 
+def critic_values(folder: Path, task: str, n_blocks: int = 3, block: int = 20, every: int = 50) -> str:
+    """SAC's critics against what happened, at a collection's latest checkpoint: per block of ``block`` episodes
+    (the first, the middle and the last of ``n_blocks``), the mean of min(Q1, Q2)(s, a) over every ``every``-th
+    step and the mean discounted return-to-go from those steps (gamma 0.99, to the episode's end). A critic whose
+    values run far above the returns has diverged; the policy it trains then loses return."""
+    import torch
+    from stable_baselines3 import SAC
+
+    from sb3_pref.envs.make import make_env
+
+    pointer = json.loads((folder / checkpoint.LATEST).read_text()) if (folder / checkpoint.LATEST).is_file() else None
+    if pointer is None:
+        raise DataError(f"no checkpoint ({checkpoint.LATEST} missing)", folder)
+    sac = dict(pointer["settings"].get("sac") or {})
+    if not isinstance(sac.get("policy_kwargs", {}), dict):  # kept as its repr when it held more than JSON holds
+        raise DataError("the run's policy_kwargs cannot be rebuilt from the checkpoint's settings", folder)
+    step, episodes, ent = checkpoint.peek(folder)
+    if len(episodes) < block:
+        raise DataError(f"{len(episodes)} finished episodes at step {step}, fewer than a block of {block}", folder)
+    gamma = float(sac.get("gamma", 0.99))
+    kept = {k: v for k, v in sac.items() if k not in ("buffer_size", "device", "learning_starts")}
+    model = SAC("MlpPolicy", make_env(task), buffer_size=1, device="cpu", **kept)
+    weights = torch.load(folder / pointer["checkpoint"] / "weights.pt", weights_only=True)
+    model.set_parameters(weights["params"], exact_match=False)
+    starts = np.unique(np.linspace(0, len(episodes) - block, n_blocks).round().astype(int))
+    lines = [f"checkpoint at step {step:,}" + ("" if ent is None else f"; SAC's entropy coefficient {ent:.4g}"),
+             "| episodes | min(Q1, Q2), mean | discounted return-to-go, mean | mean abs(action) |", "|---|---|---|---|"]
+    for a in starts:
+        q, g, act = [], [], []
+        for ep in episodes[a : a + block]:
+            r = ep["rewards"].astype(np.float64)
+            to_go = np.zeros_like(r)
+            acc = 0.0
+            for i in range(len(r) - 1, -1, -1):
+                acc = r[i] + gamma * acc
+                to_go[i] = acc
+            obs = torch.as_tensor(ep["observations"][::every], dtype=torch.float32)
+            actions = torch.as_tensor(ep["actions"][::every], dtype=torch.float32)
+            with torch.no_grad():
+                q.append(torch.min(*model.critic(obs, actions)).numpy().ravel())
+            g.append(to_go[::every])
+            act.append(np.abs(ep["actions"]).mean())
+        lines.append(f"| {a + 1}-{a + block} | {np.concatenate(q).mean():.1f} | {np.concatenate(g).mean():.1f} | "
+                     f"{np.mean(act):.2f} |")
+    return "\n".join(lines)
+
+
 def _read(csv_path: Path | None = None) -> list[dict[str, str]]:
     csv_path = CSV if csv_path is None else csv_path
     if not csv_path.is_file():
@@ -173,8 +221,14 @@ def main(argv: list[str] | None = None) -> int:
                                           "to the object and the object to its goal, and the success share")  # fmt: skip
     prg.add_argument("npz", type=Path, help="a buffer, or a running collection's checkpoint folder (OUT.run.ckpt)")
     prg.add_argument("--block", type=int, default=20, help="episodes a line (20)")
+    val = sub.add_parser("values", help="a running SAC collection's critics against its returns (has it diverged?)")
+    val.add_argument("ckpt", type=Path, help="the collection's checkpoint folder (OUT.run.ckpt)")
+    val.add_argument("--env", required=True, help="the task it collects")
     args = p.parse_args(argv)
     try:
+        if args.cmd == "values":
+            print(critic_values(args.ckpt, args.env))
+            return 0
         if args.cmd == "table":
             print(table(_read(args.csv)))
             return 0
