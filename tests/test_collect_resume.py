@@ -95,11 +95,9 @@ class _Killed(Exception):
     pass
 
 
-def test_metaworld_collection_interrupted_after_a_checkpoint_resumes_bit_identically(tmp_path, monkeypatch):
-    """The MetaWorld case (a goal drawn from the env's RNG at every reset; make_env's seed applied at the first
-    reset): stopped right after its first checkpoint, as a kill there would, and resumed."""
-    kw = {"n_steps": 200, "seed": 1, "progress": False, "verbose": False, "env_kwargs": {"max_episode_steps": 50},
-          "sac_kwargs": dict(SAC, learning_starts=20)}  # fmt: skip
+def _collect_until_first_checkpoint(monkeypatch, tmp_path: Path, kw: dict):
+    """button-press-topdown's SAC collection into tmp_path/m.npz, checkpointing every 100 steps into tmp_path/ck,
+    stopped right after its first checkpoint as a kill there would; returns checkpoint.save (patched out)."""
     real_save = checkpoint.save
 
     def save_then_die(*a, **k):
@@ -110,6 +108,15 @@ def test_metaworld_collection_interrupted_after_a_checkpoint_resumes_bit_identic
     with pytest.raises(_Killed):
         collect_dataset("button-press-topdown", "sac", out=tmp_path / "m.npz", checkpoint_every=100,
                         checkpoint_dir=tmp_path / "ck", **kw)  # fmt: skip
+    return real_save
+
+
+def test_metaworld_collection_interrupted_after_a_checkpoint_resumes_bit_identically(tmp_path, monkeypatch):
+    """The MetaWorld case (a goal drawn from the env's RNG at every reset; make_env's seed applied at the first
+    reset): stopped right after its first checkpoint, as a kill there would, and resumed."""
+    kw = {"n_steps": 200, "seed": 1, "progress": False, "verbose": False, "env_kwargs": {"max_episode_steps": 50},
+          "sac_kwargs": dict(SAC, learning_starts=20)}  # fmt: skip
+    real_save = _collect_until_first_checkpoint(monkeypatch, tmp_path, kw)
     assert json.loads((tmp_path / "ck" / "seed_1" / checkpoint.LATEST).read_text())["step"] == 100
     monkeypatch.setattr(checkpoint, "save", real_save)
     restored = []
@@ -399,16 +406,7 @@ def test_peek_reads_a_running_collections_episodes_and_entropy_coefficient(tmp_p
 
     kw = {"n_steps": 200, "seed": 1, "progress": False, "verbose": False, "env_kwargs": {"max_episode_steps": 50},
           "sac_kwargs": dict(SAC, learning_starts=20, ent_coef="auto_0.1")}  # fmt: skip
-    real_save = checkpoint.save
-
-    def save_then_die(*a, **k):
-        real_save(*a, **k)
-        raise _Killed
-
-    monkeypatch.setattr(checkpoint, "save", save_then_die)
-    with pytest.raises(_Killed):
-        collect_dataset("button-press-topdown", "sac", out=tmp_path / "m.npz", checkpoint_every=100,
-                        checkpoint_dir=tmp_path / "ck", **kw)  # fmt: skip
+    real_save = _collect_until_first_checkpoint(monkeypatch, tmp_path, kw)
     monkeypatch.setattr(checkpoint, "save", real_save)
     full = collect_dataset("button-press-topdown", "sac", out=tmp_path / "p.npz", **kw)
     folder = tmp_path / "ck" / "seed_1"

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from sb3_pref.utils import atomic_path
 from sb3_pref.zoo.paper import TABLE2, paper_value
 from sb3_pref.zoo.stats import _t_interval
 from sb3_pref.zoo.task_stats import BOOTSTRAP_SEED, DEFAULT_REPS, _percentile_interval, wilcoxon_task_means
@@ -274,10 +275,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.out is None:
         print(text)
     else:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.out.with_name(args.out.name + ".tmp")
-        tmp.write_text(text)
-        tmp.replace(args.out)
+        with atomic_path(args.out) as tmp:
+            tmp.write_text(text)
     if args.figure is not None:
         plot(result, args.figure)
     return 0

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from sb3_pref.utils import atomic_path
 from sb3_pref.zoo.stats import _t_interval
 
 CHALLENGER, BASELINE = "cuda", "mr-linear"
@@ -146,10 +147,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.out is None:
         print(text)
     else:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.out.with_name(args.out.name + ".tmp")
-        tmp.write_text(text)
-        tmp.replace(args.out)
+        with atomic_path(args.out) as tmp:
+            tmp.write_text(text)
     return 0
 
 
