@@ -76,3 +76,20 @@ def test_git_commit_waits_for_another_git_process_to_release_the_index_lock(tmp_
     log = subprocess.run(["git", "log", "--name-only", "--format=%s"], cwd=repo, capture_output=True, text=True).stdout
     assert log.splitlines()[0] == "benchmark: point-reach cuda seed 0"
     assert "docs/results.csv" in log and "other.txt" not in log  # only the run's files, the staged work left alone
+
+
+def test_lire_scripts_refuse_bad_arguments_in_one_line(tmp_path):
+    import subprocess
+
+    def run(script: str, *args: str) -> subprocess.CompletedProcess:
+        return subprocess.run(["bash", str(ROOT / "benchmarks" / "checks" / script), *args], capture_output=True,
+                              text=True)  # fmt: skip
+
+    for script, usage in (("lire_grid.sh", "DIR OUT [SEED ...]"), ("lire_buffers.sh", "DIR TASK [TASK ...]")):
+        done = run(script, str(tmp_path))
+        assert done.returncode == 2 and done.stderr == f"usage: bash benchmarks/checks/{script} {usage}\n"
+    (tmp_path / "buffers").mkdir()
+    (tmp_path / "buffers" / "box-close.run.npz").write_bytes(b"")  # a run still being cut is not a buffer
+    done = run("lire_grid.sh", str(tmp_path / "buffers"), str(tmp_path / "out"))
+    assert done.returncode == 2 and done.stderr == f"lire_grid.sh: error: {tmp_path / 'buffers'} holds no buffer (<task>.npz)\n"
+    assert not (tmp_path / "out").exists()

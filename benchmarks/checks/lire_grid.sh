@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# The LiRE-style grid (docs/benchmark.md, "The LiRE-style grid") on the buffers in DIR (<task>.npz, made by
+# lire_buffers.sh), runs in OUT, one run at a time on one torch thread at nice 19. Each finished run is published
+# into docs/benchmark/lire_grid and committed, one commit a run (publish_runs.py, in the background). On a fresh
+# machine the published runs are restored first, so the grid continues where it stopped. Tasks: those with a
+# buffer in DIR. Seeds: SEEDS, default 0 1 2 (the issue's first cut).
+#   bash benchmarks/checks/lire_grid.sh DIR OUT [SEED ...]
+set -euo pipefail
+if (( $# < 2 )); then
+    echo "usage: bash benchmarks/checks/lire_grid.sh DIR OUT [SEED ...]" >&2
+    exit 2
+fi
+dir=$1
+out=$2
+shift 2
+seeds=("$@")
+(( ${#seeds[@]} )) || seeds=(0 1 2)
+cd "$(dirname "$0")/../.."
+envs=()
+for buffer in "$dir"/*.npz; do
+    [[ -f $buffer && $buffer != *.run.npz ]] && envs+=("$(basename "$buffer" .npz)")
+done
+if (( ${#envs[@]} == 0 )); then
+    echo "lire_grid.sh: error: $dir holds no buffer (<task>.npz)" >&2
+    exit 2
+fi
+echo 19 > /proc/self/autogroup 2>/dev/null || true
+export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 MUJOCO_GL=${MUJOCO_GL:-osmesa}
+published=docs/benchmark/lire_grid
+if [[ -d $published/runs && ! -d $out/runs ]]; then
+    python benchmarks/checks/publish_runs.py restore --from $published --out "$out"
+fi
+mkdir -p "$out"
+nice -n 19 python benchmarks/checks/publish_runs.py publish --out "$out" --to $published --git-commit --watch 120 \
+    > "$out/publish.log" 2>&1 &
+publisher=$!
+trap 'kill $publisher 2>/dev/null || true' EXIT
+nice -n 19 python zoo/benchmark.py --envs "${envs[@]}" --methods gt mr-linear confidence cuda --seeds "${seeds[@]}" \
+    --n-jobs 1 --threads 1 --dataset-dir "$dir" --out "$out" --train-args -conf iql_lire_grid
+python benchmarks/checks/publish_runs.py publish --out "$out" --to $published --git-commit  # the last runs
