@@ -41,7 +41,7 @@ SUCCESS_TARGET, SUCCESS_WINDOW = 0.5, 10  # LiRE's "about 50 % success", over th
 SUCCESS50_MAX_STEPS = 1_000_000  # the cap of a run that has to go on past q x 100k to reach its 50 % point
 # SAC's settings in the protocol's runs, over SB3's defaults (sac_kwargs= adds to and overrides them): PEBBLE's
 # initial entropy coefficient ("init_temperature" 0.1; SB3 starts it at 1.0). docs/analysis/lire-sac.md: on
-# dial-turn, SB3's start reached 10 % success by 160k steps, PEBBLE's 38 % by 140k.
+# dial-turn, success per 40 episodes reached 0.38 by 140k steps from 0.1, and at most 0.23 in 290k from 1.0.
 LIRE_SAC: dict[str, Any] = {"ent_coef": "auto_0.1"}
 
 
