@@ -161,7 +161,7 @@ def critic_values(folder: Path, task: str, n_blocks: int = 3, block: int = 20, e
 
     from sb3_pref.envs.make import make_env
 
-    pointer = json.loads((folder / checkpoint.LATEST).read_text()) if (folder / checkpoint.LATEST).is_file() else None
+    pointer = checkpoint.read_pointer(folder)
     if pointer is None:
         raise DataError(f"no checkpoint ({checkpoint.LATEST} missing)", folder)
     sac = dict(pointer["settings"].get("sac") or {})
@@ -173,7 +173,7 @@ def critic_values(folder: Path, task: str, n_blocks: int = 3, block: int = 20, e
     gamma = float(sac.get("gamma", 0.99))
     kept = {k: v for k, v in sac.items() if k not in ("buffer_size", "device", "learning_starts")}
     model = SAC("MlpPolicy", make_env(task), buffer_size=1, device="cpu", **kept)
-    weights = torch.load(folder / pointer["checkpoint"] / "weights.pt", weights_only=True)
+    weights = torch.load(pointer["path"] / "weights.pt", weights_only=True)
     model.set_parameters(weights["params"], exact_match=False)
     starts = np.unique(np.linspace(0, len(episodes) - block, n_blocks).round().astype(int))
     lines = [f"checkpoint at step {step:,}" + ("" if ent is None else f"; SAC's entropy coefficient {ent:.4g}"),

@@ -137,19 +137,26 @@ def save(folder: Path, settings: dict[str, Any], model: Any, recorder: Any, rese
     return final
 
 
-def latest(folder: Path, settings: dict[str, Any]) -> Path | None:
-    """The checkpoint ``latest.json`` names, after checking its files and that it is of this collection; None when
-    the folder holds none."""
+def read_pointer(folder: Path) -> dict[str, Any] | None:
+    """``latest.json`` of ``folder`` (None when there is none), with ``path``: the checkpoint folder it names."""
     pointer = folder / LATEST
     if not pointer.is_file():
         return None
     try:
         info = json.loads(pointer.read_text())
-        ckpt = folder / str(info["checkpoint"])
-        files = dict(info["files"])
-        saved = info["settings"]
+        return {**info, "path": folder / str(info["checkpoint"]), "step": int(info["step"]),
+                "files": dict(info["files"]), "settings": info["settings"]}  # fmt: skip
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise DataError(f"unreadable checkpoint pointer ({exc})", pointer) from exc
+
+
+def latest(folder: Path, settings: dict[str, Any]) -> Path | None:
+    """The checkpoint ``latest.json`` names, after checking its files and that it is of this collection; None when
+    the folder holds none."""
+    info = read_pointer(folder)
+    if info is None:
+        return None
+    ckpt, files, saved = info["path"], info["files"], info["settings"]
     wanted = json.loads(json.dumps(settings, default=str))
     if wanted != saved:
         diff = sorted(k for k in set(saved) | set(wanted) if saved.get(k) != wanted.get(k))
@@ -167,15 +174,10 @@ def peek(folder: Path) -> tuple[int, list[dict[str, np.ndarray]], float | None]:
     and SAC's entropy coefficient (None for a fixed one)."""
     import torch
 
-    pointer = folder / LATEST
-    if not pointer.is_file():
+    info = read_pointer(folder)
+    if info is None:
         raise DataError(f"no checkpoint ({LATEST} missing)", folder, "checkpoint_dir")
-    try:
-        info = json.loads(pointer.read_text())
-        ckpt = folder / str(info["checkpoint"])
-        step = int(info["step"])
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise DataError(f"unreadable checkpoint pointer ({exc})", pointer) from exc
+    ckpt, step = info["path"], info["step"]
     try:
         with np.load(ckpt / "arrays.npz") as npz:
             episodes = _split_episodes({k: npz[k] for k in npz.files if k == "episode_lengths" or k.startswith("ep_")})

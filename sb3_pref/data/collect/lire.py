@@ -22,7 +22,7 @@ import numpy as np
 
 from sb3_pref.data.collect import collect_dataset
 from sb3_pref.data.collect.cache import card_path, dataset_card, format_card, load_existing, write_card
-from sb3_pref.data.collect.sources import first_success_window
+from sb3_pref.data.collect.sources import first_success_window, sac_card_params
 from sb3_pref.data.dataset import OfflineDataset
 from sb3_pref.envs.make import canonical_name
 from sb3_pref.utils import DataError, data_root
@@ -194,8 +194,8 @@ def _q_buffer(path: Path, task: str, seed: int, sac: dict[str, Any]) -> tuple[Of
     if not lire or have != want:
         raise DataError(f"not the q cut of one SAC run of {want['env']} with seed {seed} (its card: {have})", path,
                         "q_buffer")  # fmt: skip
-    made = (card.get("params") or {}).get("sac") or {}
-    differ = [k for k, v in sac.items() if made.get(k) != (v if isinstance(v, (int, float, str, bool)) else str(v))]
+    made, wanted = (card.get("params") or {}).get("sac") or {}, sac_card_params(sac)
+    differ = [k for k, v in wanted.items() if made.get(k) != v]
     if differ:
         had = ", ".join(f"{k} {made[k]!r}" if k in made else f"{k} SB3's default" for k in differ)
         raise DataError(f"made with other SAC settings ({had}; these runs use {', '.join(f'{k} {sac[k]!r}' for k in differ)})",

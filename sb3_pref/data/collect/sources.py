@@ -221,6 +221,11 @@ def episode_plan(
 _SAC_SET_HERE = frozenset({"self", "policy", "env", "seed", "verbose", "_init_setup_model"})
 
 
+def sac_card_params(sac_kw: dict[str, Any]) -> dict[str, Any]:
+    """SAC's arguments as the dataset card records them (``params.sac``): JSON scalars as they are, the rest as text."""
+    return {k: (v if isinstance(v, (int, float, str, bool)) or v is None else str(v)) for k, v in sac_kw.items()}
+
+
 def _check_sac_kwargs(sac_kw: dict[str, Any]) -> None:
     """Refuse, before anything runs, a ``sac_kwargs`` key that SAC's constructor lacks or that the collection sets."""
     import inspect
@@ -299,7 +304,7 @@ def _collect_sac(
         bar.close()
         torch.set_num_threads(threads_before)
     params: dict[str, Any] = {
-        "sac": {k: (v if isinstance(v, (int, float, str, bool)) or v is None else str(v)) for k, v in sac_kw.items()},
+        "sac": sac_card_params(sac_kw),
         "torch_threads": int(threads if threads is not None else threads_before),
         **({"sac_update": update} if update != "sb3" else {}),  # "sb3": the params (and bytes) of before
     }
