@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from sb3_pref.data import OfflineDataset
 from sb3_pref.data.collect import checkpoint, collect_dataset
 from sb3_pref.utils import DataError, file_sha256
 
@@ -73,6 +74,7 @@ def test_a_checkpoint_of_another_collection_or_changed_files_is_refused(tmp_path
     (folder / checkpoint.LATEST).write_text(json.dumps({"checkpoint": "ckpt_200", "step": 200, "settings": settings,
                                                         "files": {"state.json": digest}}))  # fmt: skip
     assert checkpoint.latest(folder, settings) == folder / "ckpt_200"
+    assert checkpoint.latest(folder, {**settings, "success_window": 50, "until_success": 0.5}) == folder / "ckpt_200"
     with pytest.raises(DataError, match=r"the checkpoint is of another collection \(differs in seed\)"):
         checkpoint.latest(folder, {**settings, "seed": 1})
     (folder / "ckpt_200" / "state.json").write_text("{} ")
@@ -145,12 +147,13 @@ def test_lire_protocol_steps_card_and_bad_flags(tmp_path, capsys):
     assert card["success_fraction"] == pytest.approx(data.episode_successes.mean())
     three = lire_card(data, "box-close", runs=3)
     assert three["cut"] is None and three["success_50_step"] is None
-    from sb3_pref.data.collect.lire import success_step
+    from sb3_pref.data.collect.lire import SUCCESS_WINDOW, success_step
 
     ends = np.cumsum(data.episode_lengths)
     rate = np.array([data.episode_successes[max(0, i - 9): i + 1].mean() if i >= 9 else 0 for i in range(data.n_episodes)])
     want = int(ends[np.flatnonzero(rate >= 0.5)[0]]) if (rate >= 0.5).any() else None
-    assert card["success_50_step"] == success_step(data) == want
+    assert want is not None and success_step(data, window=10) == want
+    assert SUCCESS_WINDOW == card["success_window"] == 50 and card["success_50_step"] == success_step(data) is None
     assert success_step(data, target=1.01) is None
     for argv, message in (
         (["--env", "walker-walk", "--lire"], "field 'env': LiRE's protocol has no q for 'walker-walk'"),
@@ -178,9 +181,11 @@ def test_lire_protocol_steps_card_and_bad_flags(tmp_path, capsys):
 def test_lire_buffers_script_records_a_row_and_checks_the_fingerprint(tmp_path, monkeypatch, capsys):
     import importlib.util
 
-    from sb3_pref.data.collect import write_card
+    from sb3_pref.data.collect import lire, write_card
     from sb3_pref.data.collect.lire import lire_card
     from sb3_pref.envs.point import make_point_dataset
+
+    monkeypatch.setattr(lire, "SUCCESS_WINDOW", 10)  # a 50 % point within the 20 episodes
 
     spec = importlib.util.spec_from_file_location("lire_buffers", ROOT / "benchmarks" / "analysis" / "lire_buffers.py")
     script = importlib.util.module_from_spec(spec)
@@ -203,6 +208,7 @@ def test_lire_buffers_script_records_a_row_and_checks_the_fingerprint(tmp_path, 
     assert len(rows) == 1 and rows[0]["fingerprint"] == data.fingerprint() and rows[0]["collect_seconds"] == "12"
     assert rows[0]["lire_transitions"] == "2400000" and rows[0]["lire_success_fraction"] == "0.08"
     assert rows[0]["sac"] == "ent_coef=auto_0.1 learning_starts=1000"  # what changes the data, not where it is kept
+    assert rows[0]["success_window"] == "10"
     other = tmp_path / "other.csv"
     assert script.main(["--csv", str(other), "record", str(path)]) == 0 and len(script._read(other)) == 1
     assert script.main(["--csv", str(other), "table"]) == 0 and "| box-close | 8 |" in capsys.readouterr().out
@@ -302,8 +308,10 @@ def test_success50_cut_is_the_same_runs_prefix_or_runs_on_past_q(tmp_path, monke
     assert len(s50) == S50 and s50.fingerprint() == lire.prefix(q_big, S50).fingerprint()
     card = json.loads(card_path(tmp_path / "s50.npz").read_text())["lire"]
     assert card["cut_at"] == "success50" and card["success50_reached"] and card["success_50_step"] == S50
-    assert card["q_cut"]["fingerprint"] == q_big.fingerprint() and card["run"] == {"steps": BIG, "episodes": BIG // 20}
-    assert not (tmp_path / "s50.run.npz").exists() and not (tmp_path / "s50.run.ckpt").exists()
+    assert card["q_cut"]["fingerprint"] == q_big.fingerprint() and card["success_window"] == 5
+    assert card["run"] == {"steps": BIG, "episodes": BIG // 20, "file": "s50.run.npz"}
+    run = OfflineDataset.load(tmp_path / "s50.run.npz")  # the whole run stays: the cut can move without SAC
+    assert run.fingerprint() == q_big.fingerprint() and not (tmp_path / "s50.run.ckpt").exists()
     derived = lire.lire_buffer("point-reach", seed=1, cut="success50", q_buffer=tmp_path / "q_big.npz",
                                out=tmp_path / "derived.npz", **POINT)  # fmt: skip
     assert derived.fingerprint() == s50.fingerprint()
@@ -365,6 +373,29 @@ def test_success50_collection_stopped_after_a_checkpoint_resumes_to_the_same_cut
                                **POINT)  # fmt: skip
     plain = lire.lire_buffer("point-reach", seed=1, cut="q", out=tmp_path / "q.npz", **POINT)
     assert resumed.fingerprint() == lire.prefix(plain, S50).fingerprint()
+
+
+def test_success50_collection_resumes_under_another_window_to_that_windows_cut(tmp_path, monkeypatch):
+    """The stop settings are not the collection's: a run killed under one success window resumes under another (the
+    steps before the stop are the same) and gives the cut a fresh run with the new window gives."""
+    lire = _point_lire(monkeypatch, tmp_path, BIG)
+    monkeypatch.setattr(lire, "SUCCESS_WINDOW", 4)
+    real_save = checkpoint.save
+
+    def save_then_die(folder, settings, model, *a, **k):
+        real_save(folder, settings, model, *a, **k)
+        raise _Killed
+
+    monkeypatch.setattr(checkpoint, "save", save_then_die)
+    with pytest.raises(_Killed):
+        lire.lire_buffer("point-reach", seed=1, cut="success50", out=tmp_path / "w.npz", checkpoint_every=200, **POINT)
+    assert json.loads((tmp_path / "w.run.ckpt" / checkpoint.LATEST).read_text())["settings"]["success_window"] == 4
+    monkeypatch.setattr(checkpoint, "save", real_save)
+    monkeypatch.setattr(lire, "SUCCESS_WINDOW", 5)
+    resumed = lire.lire_buffer("point-reach", seed=1, cut="success50", out=tmp_path / "w.npz", checkpoint_every=200,
+                               **POINT)  # fmt: skip
+    plain = lire.lire_buffer("point-reach", seed=1, cut="q", out=tmp_path / "q.npz", **POINT)
+    assert lire.success_step(plain) == S50 and resumed.fingerprint() == lire.prefix(plain, S50).fingerprint()
 
 
 def test_lire_buffers_progress_reads_reach_and_move_per_block(capsys):

@@ -34,7 +34,7 @@ CSV = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "lire_buf
 COLUMNS = ["env", "seed", "runs", "q", "cut", "transitions", "episodes", "success_fraction", "success_50_step",
            "return_hist_counts", "return_hist_edges", "fingerprint", "cut50_episodes", "cut50_success_fraction",
            "cut50_fingerprint", "collect_seconds", "machine",
-           "lire_transitions", "lire_success_fraction", "sac"]  # fmt: skip
+           "lire_transitions", "lire_success_fraction", "sac", "success_window"]  # fmt: skip
 # SAC's settings the card records and the row keeps (buffer_size and device change nothing in the data)
 SAC_KEYS_LEFT_OUT = ("buffer_size", "device")
 LIRE_SUCCESS = {"box-close": 0.08}  # "only ~8 % of episodes reach success at any step"
@@ -63,6 +63,7 @@ def _rows(npz: Path, seconds: float | None, machine: str) -> list[dict[str, str]
     common = {
         "env": env, "seed": str(card["seed"]), "runs": str(lire["runs"]), "q": f"{lire['q']:g}",
         "sac": " ".join(f"{k}={v}" for k, v in sac.items()),
+        "success_window": str(lire.get("success_window", 10)),  # the episodes the 50 % point is read over (10: before it was recorded)
         "lire_transitions": str(int(LIRE_Q[env] * LIRE_UNIT * LIRE_RUNS)),
         "lire_success_fraction": "" if env not in LIRE_SUCCESS else f"{LIRE_SUCCESS[env]:.2f}",
     }  # fmt: skip

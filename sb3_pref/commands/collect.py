@@ -79,8 +79,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     lire.add_argument(
         "--cut", choices=CUTS, default=None,
         help="with --lire: q (default: the first q x 100k transitions) or success50 (our own SAC run up to where its "
-        "last 10 episodes first succeed at 50 %%, past q x 100k if it must, --steps: the cap, default 1,000,000; the "
-        "card reports both cuts)",
+        "last 50 episodes first succeed at 50 %%, past q x 100k if it must, --steps: the cap, default 1,000,000; the "
+        "card reports both cuts; the whole run stays beside it as NAME.run.npz)",
     )  # fmt: skip
     lire.add_argument(
         "--q-buffer", default=None, metavar="NPZ",

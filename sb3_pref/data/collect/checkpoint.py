@@ -150,14 +150,20 @@ def read_pointer(folder: Path) -> dict[str, Any] | None:
         raise DataError(f"unreadable checkpoint pointer ({exc})", pointer) from exc
 
 
+# Settings that only say when SAC stops: the steps before the stop do not depend on them, so a run may resume
+# under others (a new stop that lies behind the checkpoint stops the run at its next episode end)
+STOP_SETTINGS = ("until_success", "success_window", "success_min_steps")
+
+
 def latest(folder: Path, settings: dict[str, Any]) -> Path | None:
-    """The checkpoint ``latest.json`` names, after checking its files and that it is of this collection; None when
-    the folder holds none."""
+    """The checkpoint ``latest.json`` names, after checking its files and that it is of this collection (the same
+    settings but for ``STOP_SETTINGS``); None when the folder holds none."""
     info = read_pointer(folder)
     if info is None:
         return None
-    ckpt, files, saved = info["path"], info["files"], info["settings"]
-    wanted = json.loads(json.dumps(settings, default=str))
+    ckpt, files = info["path"], info["files"]
+    saved = {k: v for k, v in info["settings"].items() if k not in STOP_SETTINGS}
+    wanted = {k: v for k, v in json.loads(json.dumps(settings, default=str)).items() if k not in STOP_SETTINGS}
     if wanted != saved:
         diff = sorted(k for k in set(saved) | set(wanted) if saved.get(k) != wanted.get(k))
         raise DataError(f"the checkpoint is of another collection (differs in {', '.join(diff)}); remove the folder "

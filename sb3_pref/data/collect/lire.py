@@ -6,9 +6,10 @@ LiRE concatenates 3 SAC runs per task; ``lire_buffer(runs=1)`` is the allowed cu
 The collection is resumable (checkpoint.py): a killed one continues bit for bit from its last checkpoint.
 
 q is where PEBBLE's online policy neared 50 % success. Where our SAC learns faster or slower, the protocol's other
-cut is our own run's 50 % point (``cut="success50"``): the run up to the first episode at which its last 10
+cut is our own run's 50 % point (``cut="success50"``): the run up to the first episode at which its last 50
 episodes succeed at 50 %. It is a prefix of the same seed's q x 100k run when our SAC is faster, and runs on past
-q x 100k when it is slower; either way the card reports both cuts.
+q x 100k when it is slower; either way the card reports both cuts. The whole run stays beside the cut
+(``<name>.run.npz``), so that the cut can be moved without running SAC again.
 """
 
 from __future__ import annotations
@@ -37,7 +38,9 @@ LIRE_RUNS = 3  # LiRE's SAC runs per task
 DEFAULT_CHECKPOINT_EVERY = 10_000  # a multiple of MetaWorld's 500-step episodes
 RETURN_BINS = 10
 CUTS = ("q", "success50")
-SUCCESS_TARGET, SUCCESS_WINDOW = 0.5, 10  # LiRE's "about 50 % success", over the last 10 episodes
+# LiRE's "about 50 % success", over the last 50 training episodes: over 10 (binomial error 0.16 at 50 %) a policy
+# that succeeds a quarter of the time shows 5 in 10 by chance (button-press-topdown: at episode 24, 21 % successful)
+SUCCESS_TARGET, SUCCESS_WINDOW = 0.5, 50
 SUCCESS50_MAX_STEPS = 1_000_000  # the cap of a run that has to go on past q x 100k to reach its 50 % point
 # SAC's settings in the protocol's runs, over SB3's defaults (sac_kwargs= adds to and overrides them): PEBBLE's
 # initial entropy coefficient ("init_temperature" 0.1; SB3 starts it at 1.0). docs/analysis/lire-sac.md: on
@@ -59,9 +62,9 @@ def lire_card(dataset: OfflineDataset, task: str, runs: int, cut: str = "q") -> 
         "protocol": "lire", "q": LIRE_Q[canonical_name(task)], "steps_per_run": lire_steps(task), "runs": runs,
         "runs_lire": LIRE_RUNS, "cut": None if runs >= LIRE_RUNS else f"{runs} SAC run(s) instead of LiRE's {LIRE_RUNS}",
         "cut_at": cut, **_figures(dataset),
-        # where this buffer's SAC reaches LiRE's "about 50 % success" (the last 10 episodes): the other cut the
+        # where this buffer's SAC reaches LiRE's "about 50 % success" (SUCCESS_WINDOW episodes): the other cut the
         # protocol allows when our SAC learns faster or slower than PEBBLE's (one run only)
-        "success_50_step": success_step(dataset) if runs == 1 else None,
+        "success_50_step": success_step(dataset) if runs == 1 else None, "success_window": SUCCESS_WINDOW,
     }  # fmt: skip
 
 
@@ -134,7 +137,7 @@ def lire_buffer(
         return load_existing(target, "LiRE-style buffer", verbose)
     kw["sac_kwargs"] = {**LIRE_SAC, **dict(kw.get("sac_kwargs") or {})}
     extra: dict[str, Any] = {}
-    card_from, spent = target, []  # the card whose extra fields (collect_seconds, ...) the new one keeps
+    card_from = target  # the card whose extra fields (collect_seconds, ...) the new one keeps
     if cut == "q":
         dataset = collect_dataset(task, "sac", n_steps=steps, seed=seed, out=target, force=force, progress=progress,
                                   verbose=verbose, runs=runs, checkpoint_every=checkpoint_every,
@@ -147,7 +150,7 @@ def lire_buffer(
             print(f"Wrote {target}: the first {dataset.n_episodes} episodes of {q_buffer}, up to its 50 % point")
             print(format_card(dataset_card(dataset)))
     else:
-        # the run goes to a file of its own, removed once its cut is in place: a kill in between leaves a run to cut
+        # the run goes to a file of its own, kept beside the cut (a kill in between leaves a run to cut)
         run_path = target.with_name(target.stem + ".run.npz")
         if run_path.is_file():
             run = OfflineDataset.load(run_path)
@@ -159,16 +162,14 @@ def lire_buffer(
         at = success_step(run)
         dataset = _save(run if at is None else prefix(run, at), target, force)
         extra.update(q_cut=_figures(prefix(run, steps)), success50_reached=at is not None,
-                     run={"steps": len(run), "episodes": run.n_episodes})  # fmt: skip
+                     run={"steps": len(run), "episodes": run.n_episodes, "file": run_path.name})  # fmt: skip
         if at is None and verbose:
             print(f"[sb3-pref] {task}: SAC did not reach {SUCCESS_TARGET:.0%} success over {SUCCESS_WINDOW} episodes "
                   f"in {max_steps} steps; the buffer holds all of them")  # fmt: skip
-        card_from, spent = run_path, [run_path, card_path(run_path)]
+        card_from = run_path
     old = json.loads(card_path(card_from).read_text()) if card_path(card_from).is_file() else {}
     keep = {k: v for k, v in old.items() if k not in dataset_card(dataset) and k != "lire"}
     write_card(dataset, target, **keep, lire={**lire_card(dataset, task, runs, cut), **extra})
-    for path in spent:
-        path.unlink(missing_ok=True)
     return dataset
 
 
