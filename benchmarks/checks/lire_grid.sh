@@ -4,10 +4,21 @@
 # into docs/benchmark/lire_grid and committed, one commit a run (publish_runs.py, in the background). On a fresh
 # machine the published runs are restored first, so the grid continues where it stopped. Tasks: those with a
 # buffer in DIR. Seeds: SEEDS, default 0 1 2 (the issue's first cut).
-#   bash benchmarks/checks/lire_grid.sh DIR OUT [SEED ...]
+# --pair-set K (K >= 1): the label-draw check instead: pair set K (feedback.seed K) for MR-linear and CUDA on
+# button-press-topdown and sweep-into, published into docs/benchmark/lire_pairs_K.
+#   bash benchmarks/checks/lire_grid.sh [--pair-set K] DIR OUT [SEED ...]
 set -euo pipefail
+pair_set=0
+if [[ ${1:-} == --pair-set ]]; then
+    pair_set=${2:-}
+    shift 2 || true
+    if ! [[ $pair_set =~ ^[1-9][0-9]*$ ]]; then
+        echo "lire_grid.sh: error: --pair-set takes a positive integer (0 is the grid's own pair set), got '$pair_set'" >&2
+        exit 2
+    fi
+fi
 if (( $# < 2 )); then
-    echo "usage: bash benchmarks/checks/lire_grid.sh DIR OUT [SEED ...]" >&2
+    echo "usage: bash benchmarks/checks/lire_grid.sh [--pair-set K] DIR OUT [SEED ...]" >&2
     exit 2
 fi
 dir=$1
@@ -18,15 +29,29 @@ seeds=("$@")
 cd "$(dirname "$0")/../.."
 envs=()
 for buffer in "$dir"/*.npz; do
-    [[ -f $buffer && $buffer != *.run.npz ]] && envs+=("$(basename "$buffer" .npz)")
+    task=$(basename "$buffer" .npz)
+    if [[ -f $buffer && $buffer != *.run.npz ]] && { (( pair_set == 0 )) || [[ $task == button-press-topdown || $task == sweep-into ]]; }; then
+        envs+=("$task")
+    fi
 done
 if (( ${#envs[@]} == 0 )); then
-    echo "lire_grid.sh: error: $dir holds no buffer (<task>.npz)" >&2
+    if (( pair_set > 0 )); then
+        echo "lire_grid.sh: error: $dir holds no buffer of button-press-topdown or sweep-into (<task>.npz)" >&2
+    else
+        echo "lire_grid.sh: error: $dir holds no buffer (<task>.npz)" >&2
+    fi
     exit 2
 fi
 echo 19 > /proc/self/autogroup 2>/dev/null || true
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 MUJOCO_GL=${MUJOCO_GL:-osmesa}
 published=docs/benchmark/lire_grid
+methods=(gt mr-linear confidence cuda)
+params=()
+if (( pair_set > 0 )); then
+    published=docs/benchmark/lire_pairs_$pair_set
+    methods=(mr-linear cuda)  # GT uses no labels: its rows are the grid's for every pair set
+    params=(-params "feedback.seed:$pair_set")
+fi
 if [[ -d $published/runs && ! -d $out/runs ]]; then
     python benchmarks/checks/publish_runs.py restore --from $published --out "$out"
 fi
@@ -35,6 +60,6 @@ nice -n 19 python benchmarks/checks/publish_runs.py publish --out "$out" --to $p
     > "$out/publish.log" 2>&1 &
 publisher=$!
 trap 'kill $publisher 2>/dev/null || true' EXIT
-nice -n 19 python zoo/benchmark.py --envs "${envs[@]}" --methods gt mr-linear confidence cuda --seeds "${seeds[@]}" \
-    --n-jobs 1 --threads 1 --dataset-dir "$dir" --out "$out" --train-args -conf iql_lire_grid
+nice -n 19 python zoo/benchmark.py --envs "${envs[@]}" --methods "${methods[@]}" --seeds "${seeds[@]}" \
+    --n-jobs 1 --threads 1 --dataset-dir "$dir" --out "$out" --train-args -conf iql_lire_grid "${params[@]}"
 python benchmarks/checks/publish_runs.py publish --out "$out" --to $published --git-commit  # the last runs
