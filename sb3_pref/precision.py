@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import os
 from collections.abc import Callable
 
 import torch
@@ -73,3 +74,23 @@ def in_fp32(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor) -> torc
         return fn(x)
     with torch.autocast(x.device.type, enabled=False):
         return fn(x.float())
+
+
+# Environment variables that pin the CPU code paths of fp32 arithmetic, so that a seed gives the same bytes on
+# every x86 CPU with AVX2 (our machines: an AMX Xeon, an AVX-512 EPYC, an AVX2-only EPYC). Each must be set before
+# the library it names loads; benchmarks/checks/pins.sh exports them. MKL_CBWR=AVX2 changes the bytes of a SAC
+# collection on the AVX2-only EPYC itself (MKL's default path for AMD is not its AVX2 branch); the others do not.
+ARITHMETIC_PINS = {
+    "MKL_CBWR": "AVX2",  # MKL: conditional numerical reproducibility, its AVX2 branch on any CPU
+    "ATEN_CPU_CAPABILITY": "avx2",  # torch's vectorised elementwise and reduction kernels
+    "ONEDNN_MAX_CPU_ISA": "AVX2",  # oneDNN's kernels
+    "NPY_DISABLE_CPU_FEATURES": "X86_V4 AVX512_ICL AVX512_SPR",  # numpy's ufuncs dispatched for AVX-512
+}
+
+
+def arithmetic() -> dict[str, str]:
+    """The CPU code paths this process's fp32 arithmetic takes: torch's kernel capability and the pins of
+    ``ARITHMETIC_PINS`` that are set (a dataset card records it; the same pins give the same bytes on any of our
+    CPU kinds, by MKL's and the kernels' contracts)."""
+    pins = {k: os.environ[k] for k in ARITHMETIC_PINS if os.environ.get(k)}
+    return {"cpu_capability": str(torch.backends.cpu.get_cpu_capability()), **pins}

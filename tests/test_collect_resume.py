@@ -200,7 +200,8 @@ def test_lire_buffers_script_records_a_row_and_checks_the_fingerprint(tmp_path, 
     assert script.main(["record", str(path)]) == 2
     assert "the card has no 'lire' block (not made by sb3-pref collect --lire)" in capsys.readouterr().err
     assert not (tmp_path / "lire_buffers.csv").exists()
-    data.metadata["params"] = {"sac": {"ent_coef": "auto_0.1", "learning_starts": 1000, "buffer_size": 9, "device": "cpu"}}
+    data.metadata["params"] = {"sac": {"ent_coef": "auto_0.1", "learning_starts": 1000, "buffer_size": 9, "device": "cpu"},
+                               "arithmetic": {"cpu_capability": "AVX2", "MKL_CBWR": "AVX2"}}
     write_card(data, path, collect_seconds=12.0, lire=lire_card(data, "box-close", 1))
     assert script.main(["record", str(path), "--machine", "EPYC"]) == 0
     assert script.main(["record", str(path), "--machine", "EPYC"]) == 0  # replaced, not added
@@ -208,7 +209,7 @@ def test_lire_buffers_script_records_a_row_and_checks_the_fingerprint(tmp_path, 
     assert len(rows) == 1 and rows[0]["fingerprint"] == data.fingerprint() and rows[0]["collect_seconds"] == "12"
     assert rows[0]["lire_transitions"] == "2400000" and rows[0]["lire_success_fraction"] == "0.08"
     assert rows[0]["sac"] == "ent_coef=auto_0.1 learning_starts=1000"  # what changes the data, not where it is kept
-    assert rows[0]["success_window"] == "10"
+    assert rows[0]["success_window"] == "10" and rows[0]["arithmetic"] == "cpu_capability=AVX2 MKL_CBWR=AVX2"
     other = tmp_path / "other.csv"
     assert script.main(["--csv", str(other), "record", str(path)]) == 0 and len(script._read(other)) == 1
     assert script.main(["--csv", str(other), "table"]) == 0 and "| box-close | 8 |" in capsys.readouterr().out
@@ -478,3 +479,40 @@ def test_peek_reads_a_running_collections_episodes_and_entropy_coefficient(tmp_p
     assert np.isfinite(float(q_cell)) and abs(float(q_cell) - untrained) > 0.05
     with pytest.raises(DataError, match="2 finished episodes at step 100, fewer than a block of 20"):
         script.critic_values(folder, "button-press-topdown")
+
+
+def test_arithmetic_pins_are_recorded_and_a_resume_under_other_pins_is_refused(tmp_path, monkeypatch):
+    """pins.sh exports precision.ARITHMETIC_PINS; a SAC card records the pins set, and a checkpoint made under one
+    set of code paths does not resume under another (the bytes would mix two arithmetics)."""
+    import shlex
+
+    from sb3_pref.precision import ARITHMETIC_PINS
+
+    exported = {}
+    for line in (ROOT / "benchmarks" / "checks" / "pins.sh").read_text().splitlines():
+        if line.startswith("export "):
+            exported.update(word.partition("=")[::2] for word in shlex.split(line)[1:])
+    assert {k: exported[k] for k in ARITHMETIC_PINS} == ARITHMETIC_PINS
+    for key in ARITHMETIC_PINS:
+        monkeypatch.delenv(key, raising=False)
+    monkeypatch.setenv("MKL_CBWR", "AVX2")  # recorded as set; it acts only before MKL loads
+    real_save = checkpoint.save
+
+    def save_then_die(*a, **k):
+        real_save(*a, **k)
+        raise _Killed
+
+    monkeypatch.setattr(checkpoint, "save", save_then_die)
+    kw = {"checkpoint_every": EVERY, "checkpoint_dir": tmp_path / "ck"}
+    with pytest.raises(_Killed):
+        _collect(tmp_path / "a.npz", **kw)
+    monkeypatch.setattr(checkpoint, "save", real_save)
+    monkeypatch.delenv("MKL_CBWR")
+    with pytest.raises(DataError, match=r"the checkpoint is of another collection \(differs in arithmetic\)"):
+        _collect(tmp_path / "a.npz", **kw)
+    monkeypatch.setenv("MKL_CBWR", "AVX2")
+    data = _collect(tmp_path / "a.npz", **kw)
+    import torch
+
+    capability = str(torch.backends.cpu.get_cpu_capability())
+    assert data.metadata["params"]["arithmetic"] == {"cpu_capability": capability, "MKL_CBWR": "AVX2"}

@@ -63,3 +63,6 @@ def test_the_lire_grid_config_resolves_with_disjoint_evaluation_and_one_pair_set
         assert resolved["eval"]["seed_scheme"] == "disjoint" and resolved["eval"]["final_eval_episodes"] == 50
         assert resolved["feedback"]["seed"] == 0 and resolved["feedback"]["n_feedback"] == 500
         assert resolved["reward"]["max_steps"] == 3200 and resolved["iql"]["n_timesteps"] == 50000
+        # one arithmetic on every CPU kind a long grid meets (precision auto would take bf16 on AMX), fused reward steps
+        assert resolved["iql"]["precision"] == resolved["reward"]["precision"] == resolved["score"]["precision"] == "fp32"
+        assert resolved["reward"]["update"] == resolved["score"]["update"] == "fused"

@@ -34,7 +34,7 @@ CSV = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "lire_buf
 COLUMNS = ["env", "seed", "runs", "q", "cut", "transitions", "episodes", "success_fraction", "success_50_step",
            "return_hist_counts", "return_hist_edges", "fingerprint", "cut50_episodes", "cut50_success_fraction",
            "cut50_fingerprint", "collect_seconds", "machine",
-           "lire_transitions", "lire_success_fraction", "sac", "success_window"]  # fmt: skip
+           "lire_transitions", "lire_success_fraction", "sac", "success_window", "arithmetic"]  # fmt: skip
 # SAC's settings the card records and the row keeps (buffer_size and device change nothing in the data)
 SAC_KEYS_LEFT_OUT = ("buffer_size", "device")
 LIRE_SUCCESS = {"box-close": 0.08}  # "only ~8 % of episodes reach success at any step"
@@ -63,6 +63,7 @@ def _rows(npz: Path, seconds: float | None, machine: str) -> list[dict[str, str]
     common = {
         "env": env, "seed": str(card["seed"]), "runs": str(lire["runs"]), "q": f"{lire['q']:g}",
         "sac": " ".join(f"{k}={v}" for k, v in sac.items()),
+        "arithmetic": _arithmetic((card.get("params") or {}).get("arithmetic")),
         "success_window": str(lire.get("success_window", 10)),  # the episodes the 50 % point is read over (10: before it was recorded)
         "lire_transitions": str(int(LIRE_Q[env] * LIRE_UNIT * LIRE_RUNS)),
         "lire_success_fraction": "" if env not in LIRE_SUCCESS else f"{LIRE_SUCCESS[env]:.2f}",
@@ -83,6 +84,11 @@ def _rows(npz: Path, seconds: float | None, machine: str) -> list[dict[str, str]
                      "success_50_step": "" if ran_past else str(lire["success_50_step"] or ""), "collect_seconds": "",
                      "machine": f"{machine}; the first q x 100k transitions of the success50 run"})  # fmt: skip
     return rows
+
+
+def _arithmetic(block: dict | None) -> str:
+    """The card's CPU code paths as one cell ('' for a card from before they were recorded)."""
+    return "" if not block else " ".join(f"{k}={v}" for k, v in block.items())
 
 
 def _figures(block: dict) -> dict[str, str]:
@@ -273,6 +279,10 @@ def main(argv: list[str] | None = None) -> int:
         got = ds.fingerprint()
         ok = any(got in (r["fingerprint"], r["cut50_fingerprint"]) for r in want)
         print(f"{env} seed {seed}: fingerprint {got} {'matches' if ok else 'DIFFERS from ' + want[0]['fingerprint']}")
+        mine = _arithmetic((ds.metadata.get("params") or {}).get("arithmetic"))
+        if not ok and want[0].get("arithmetic", "") != mine:  # the likely reason: other CPU code paths
+            print(f"  the committed row's arithmetic: {want[0].get('arithmetic') or 'not recorded'}; this buffer's: "
+                  f"{mine or 'not recorded'} (source benchmarks/checks/pins.sh before collecting)")
         return 0 if ok else 1
     except (DataError, OSError, KeyError, ValueError) as exc:
         print(f"lire_buffers.py: error: {exc}", file=sys.stderr)

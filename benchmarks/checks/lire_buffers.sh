@@ -15,7 +15,7 @@ shift
 cd "$(dirname "$0")/../.."
 mkdir -p "$dir"
 echo 19 > /proc/self/autogroup 2>/dev/null || true  # nice acts only within an autogroup (a terminal session)
-export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 MUJOCO_GL=${MUJOCO_GL:-osmesa}
+. benchmarks/checks/pins.sh  # one thread; the fp32 code paths pinned to AVX2 on every CPU kind
 machine="$(lscpu | sed -n 's/^Model name: *//p' | head -1), 1 torch thread at nice 19"
 for task in "$@"; do
     out=$dir/$task.npz

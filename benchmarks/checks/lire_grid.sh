@@ -43,7 +43,7 @@ if (( ${#envs[@]} == 0 )); then
     exit 2
 fi
 echo 19 > /proc/self/autogroup 2>/dev/null || true
-export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 MUJOCO_GL=${MUJOCO_GL:-osmesa}
+. benchmarks/checks/pins.sh  # one thread; the fp32 code paths pinned to AVX2 on every CPU kind
 published=docs/benchmark/lire_grid
 methods=(gt mr-linear confidence cuda)
 params=()

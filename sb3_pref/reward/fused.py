@@ -76,7 +76,8 @@ class FusedRewardStep:
         layers, acts, d_hidden, w, bias = self.net.layers, p["acts"], p["d_hidden"], p["weights"], p["biases"]
         torch.index_select(feats, 0, batch_rows.reshape(-1), out=p["x"].view(e * b * 2 * self.length, -1))
 
-        # forward: hidden layers through the route (bias added, ReLU in place), the output layer (one column) in torch
+        # forward: hidden layers through the route (bias added, ReLU in place), the output layer (one column) in torch,
+        # as matrix-vector products
         for i, matmul in enumerate(p["forward"]):
             h = acts[i + 1]
             if self.gemm == "mkl":
@@ -86,7 +87,9 @@ class FusedRewardStep:
                 h.add_(bias[i])
             h.clamp_min_(0.0)
         out = layers[-1]
-        torch.baddbmm(bias[-1], acts[-1], w[-1], out=p["y"])
+        y = p["y"]
+        for k in range(e):  # one matrix-vector product a member: MKL's bmm with one column is 5-10x slower
+            torch.addmv(bias[-1][k, 0], acts[-1][k], w[-1][k, :, 0], out=y[k, :, 0])
         t = p["y"].view(e, b, 2, self.length).tanh_()  # tanh(y), in place: the output activation's derivative needs t only
         ret = torch.sum(t, -1, out=p["ret"])
         if self.kind == "linear":
@@ -113,9 +116,10 @@ class FusedRewardStep:
 
         # backward: the output layer (one column), then the hidden layers through the route
         d_y = p["d_y"]
-        torch.bmm(acts[-1].transpose(1, 2), d_y, out=out.weight.grad)
+        for k in range(e):  # as in the forward: a matrix-vector product a member
+            torch.mv(acts[-1][k].T, d_y[k, :, 0], out=out.weight.grad[k, :, 0])
         torch.sum(d_y, 1, keepdim=True, out=out.bias.grad)
-        torch.bmm(d_y, w[-1].transpose(1, 2), out=d_hidden[-1])  # rank one: (E, N, 1) x (E, 1, H)
+        torch.mul(d_y, w[-1].transpose(1, 2), out=d_hidden[-1])  # rank one, (E, N, 1) x (E, 1, H): a broadcast product
         for j, (w_grad, in_grad) in enumerate(zip(p["w_grads"], p["in_grads"], strict=True)):
             i = len(d_hidden) - 1 - j
             d = torch.ops.aten.threshold_backward.grad_input(d_hidden[i], acts[i + 1], 0.0, grad_input=d_hidden[i])

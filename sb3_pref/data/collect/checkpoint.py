@@ -164,6 +164,8 @@ def latest(folder: Path, settings: dict[str, Any]) -> Path | None:
     ckpt, files = info["path"], info["files"]
     saved = {k: v for k, v in info["settings"].items() if k not in STOP_SETTINGS}
     wanted = {k: v for k, v in json.loads(json.dumps(settings, default=str)).items() if k not in STOP_SETTINGS}
+    if "arithmetic" not in saved:  # a checkpoint from before the code paths were recorded
+        wanted.pop("arithmetic", None)
     if wanted != saved:
         diff = sorted(k for k in set(saved) | set(wanted) if saved.get(k) != wanted.get(k))
         raise DataError(f"the checkpoint is of another collection (differs in {', '.join(diff)}); remove the folder "

@@ -245,6 +245,8 @@ def _collect_sac(
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import CallbackList
 
+    from sb3_pref.precision import arithmetic
+
     sac_kw = dict(kw.pop("sac_kwargs", None) or {})
     until_success = kw.pop("until_success", None)
     window = kw.pop("success_window", 10)
@@ -296,7 +298,7 @@ def _collect_sac(
         else:
             settings = {"env": _env_id(env), "n_steps": int(n_steps), "seed": int(seed), "sac": dict(sac_kw),
                         "sac_update": update, "until_success": until_success, "success_window": int(window),
-                        "torch_threads": threads, "checkpoint_every": int(every),
+                        "torch_threads": threads, "checkpoint_every": int(every), "arithmetic": arithmetic(),
                         **({"success_min_steps": int(min_steps)} if min_steps else {})}  # fmt: skip
             _learn_in_chunks(model, n_steps, int(every), Path(checkpoint_dir), settings, callbacks, stop, recorder,
                              reset_rng, physics, bar)  # fmt: skip
@@ -306,6 +308,7 @@ def _collect_sac(
     params: dict[str, Any] = {
         "sac": sac_card_params(sac_kw),
         "torch_threads": int(threads if threads is not None else threads_before),
+        "arithmetic": arithmetic(),  # the CPU code paths (pinned or not): the bytes depend on them
         **({"sac_update": update} if update != "sb3" else {}),  # "sb3": the params (and bytes) of before
     }
     episodes = recorder.finished_episodes()
