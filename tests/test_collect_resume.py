@@ -516,3 +516,17 @@ def test_arithmetic_pins_are_recorded_and_a_resume_under_other_pins_is_refused(t
 
     capability = str(torch.backends.cpu.get_cpu_capability())
     assert data.metadata["params"]["arithmetic"] == {"cpu_capability": capability, "MKL_CBWR": "AVX2"}
+
+
+def test_lire_protocol_sets_box_closes_learning_rate_and_the_user_overrides_it(tmp_path, monkeypatch):
+    """LIRE_SAC_TASK: box-close's SAC at a learning rate of 1e-4 over LIRE_SAC; sac_kwargs still overrides it."""
+    from sb3_pref.data.collect import lire
+
+    monkeypatch.setattr(lire, "LIRE_UNIT", 25)  # q = 8: 200 steps
+    kw = {"env_kwargs": {"max_episode_steps": 50}, "progress": False, "verbose": False}
+    data = lire.lire_buffer("box-close", seed=0, out=tmp_path / "b.npz", sac_kwargs=dict(SAC), **kw)
+    sac = data.metadata["params"]["sac"]
+    assert sac["learning_rate"] == lire.LIRE_SAC_TASK["box-close"]["learning_rate"] == 1e-4
+    assert sac["ent_coef"] == "auto_0.1"
+    other = lire.lire_buffer("box-close", seed=0, out=tmp_path / "o.npz", sac_kwargs={**SAC, "learning_rate": 3e-4}, **kw)
+    assert other.metadata["params"]["sac"]["learning_rate"] == 3e-4 and other.fingerprint() != data.fingerprint()

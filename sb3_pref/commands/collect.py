@@ -68,7 +68,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     lire.add_argument(
         "--sac-params", nargs="+", default=None, metavar="KEY:VALUE",
         help="SAC's constructor arguments, as rl-zoo's -params (batch_size:512 ent_coef:auto_0.1 "
-        "'policy_kwargs:{net_arch: [256, 256, 256]}'); with --lire, over the protocol's (lire.LIRE_SAC)",
+        "'policy_kwargs:{net_arch: [256, 256, 256]}'); with --lire, over the protocol's (lire.LIRE_SAC and the task's lire.LIRE_SAC_TASK)",
     )  # fmt: skip
     lire.add_argument(
         "--lire", action="store_true",

@@ -46,6 +46,9 @@ SUCCESS50_MAX_STEPS = 1_000_000  # the cap of a run that has to go on past q x 1
 # initial entropy coefficient ("init_temperature" 0.1; SB3 starts it at 1.0). docs/analysis/lire-sac.md: on
 # dial-turn, success per 40 episodes reached 0.38 by 140k steps from 0.1, and at most 0.23 in 290k from 1.0.
 LIRE_SAC: dict[str, Any] = {"ent_coef": "auto_0.1"}
+# per task, over LIRE_SAC: box-close's critics diverge at SB3's learning rate of 3e-4 from either entropy start
+# (min Q 142 against a return-to-go of 29 at 150k steps) and track the returns at 1e-4 (docs/analysis/lire-sac.md)
+LIRE_SAC_TASK: dict[str, dict[str, Any]] = {"box-close": {"learning_rate": 1e-4}}
 
 
 def lire_steps(task: str) -> int:
@@ -118,7 +121,8 @@ def lire_buffer(
         bit for bit). A run that never reaches 50 % keeps all ``max_steps`` and says so (``success50_reached``).
     :param q_buffer: for ``"success50"``: the same seed's q-cut buffer, when its SAC reached 50 % within it; the
         buffer is then its prefix, and no SAC runs.
-    SAC runs with ``LIRE_SAC`` over SB3's defaults; ``sac_kwargs`` in ``kw`` adds to and overrides them.
+    SAC runs with ``LIRE_SAC`` (and the task's ``LIRE_SAC_TASK``) over SB3's defaults; ``sac_kwargs`` in ``kw`` adds
+    to and overrides them.
     """
     if cut not in CUTS:
         raise DataError(f"unknown cut {cut!r}; expected one of {CUTS}", field="cut")
@@ -135,7 +139,7 @@ def lire_buffer(
         target = target.with_name(target.name + ".npz")
     if target.exists() and not force:
         return load_existing(target, "LiRE-style buffer", verbose)
-    kw["sac_kwargs"] = {**LIRE_SAC, **dict(kw.get("sac_kwargs") or {})}
+    kw["sac_kwargs"] = {**LIRE_SAC, **LIRE_SAC_TASK.get(canonical_name(task), {}), **dict(kw.get("sac_kwargs") or {})}
     extra: dict[str, Any] = {}
     card_from = target  # the card whose extra fields (collect_seconds, ...) the new one keeps
     if cut == "q":
