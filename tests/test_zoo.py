@@ -115,6 +115,7 @@ def test_train_writes_every_file_of_the_run_folder(first_run):
 
     assert summary["precision"] == {"reward": reward.precision_, "policy": resolve_precision("auto", "cpu")}
     assert reward.precision_ == resolve_precision("auto", "cpu")
+    assert summary["update"] == {"score": "autograd", "reward": reward.update_} and reward.update_ == "autograd"
 
 
 def test_existing_run_is_never_overwritten_and_stages_come_from_the_cache(env_dirs, first_run, capsys):

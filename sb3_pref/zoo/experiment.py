@@ -408,6 +408,9 @@ class Experiment:
             # what ran, not what was asked: "auto" is bf16 on a CPU with fast bf16 matmuls and fp32 elsewhere
             "precision": {"reward": getattr(result.reward_model, "precision_", None),
                           "policy": getattr(model, "precision_", None)},
+            # the ensembles' training step that ran (autograd or fused), None where the stage did not run
+            "update": {"score": getattr(result.score_model, "update_", None),
+                       "reward": getattr(result.reward_model, "update_", None)},
             "num_threads": self.num_threads,  # torch's intra-op threads while training (--num-threads)
             "trained_agent": None if self.trained_agent is None else str(self.trained_agent.path),
             "timings": result.timings,
