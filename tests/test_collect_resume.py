@@ -530,3 +530,30 @@ def test_lire_protocol_sets_box_closes_learning_rate_and_the_user_overrides_it(t
     assert sac["ent_coef"] == "auto_0.1"
     other = lire.lire_buffer("box-close", seed=0, out=tmp_path / "o.npz", sac_kwargs={**SAC, "learning_rate": 3e-4}, **kw)
     assert other.metadata["params"]["sac"]["learning_rate"] == 3e-4 and other.fingerprint() != data.fingerprint()
+
+
+def test_sac_long_horizon_check_runs_the_three_models_from_a_checkpoint(tmp_path, monkeypatch, capsys):
+    """benchmarks/checks/sac_long_horizon.py: from a collection's checkpoint, the fused model starts on SB3's step
+    (a distance at fp32 rounding after one update) and the table has a row per --every updates."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("slh", ROOT / "benchmarks" / "checks" / "sac_long_horizon.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    assert script.main([str(tmp_path / "none")]) == 2
+    assert "no checkpoint (latest.json missing)" in capsys.readouterr().err
+    real_save = checkpoint.save
+
+    def save_then_die(*a, **k):
+        real_save(*a, **k)
+        raise _Killed
+
+    monkeypatch.setattr(checkpoint, "save", save_then_die)
+    with pytest.raises(_Killed):
+        _collect(tmp_path / "a.npz", checkpoint_every=EVERY, checkpoint_dir=tmp_path / "ck")
+    folder = tmp_path / "ck" / "seed_3"
+    assert script.main([str(folder), "--steps", "4", "--every", "2", "--batch-size", "16"]) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ") and line[2].isdigit()]
+    assert [r.split(" | ")[0] for r in rows] == ["| 1", "| 2", "| 4"]
+    fused_first = float(rows[0].split(" | ")[1])
+    assert fused_first < 1e-6  # one update apart from SB3's: fp32 rounding
