@@ -24,6 +24,7 @@ from sb3_pref.data.collect.rollouts import (
 )
 from sb3_pref.envs.make import canonical_name, env_suite
 from sb3_pref.envs.point import PointReachExpert
+from sb3_pref.precision import arithmetic
 from sb3_pref.utils import DataError
 
 
@@ -244,8 +245,6 @@ def _collect_sac(
     import torch
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import CallbackList
-
-    from sb3_pref.precision import arithmetic
 
     sac_kw = dict(kw.pop("sac_kwargs", None) or {})
     until_success = kw.pop("until_success", None)
