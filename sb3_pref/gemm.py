@@ -4,6 +4,9 @@ Routes:
 
 - ``"mkl"``: torch's own kernels (``torch.bmm``: MKL on a CPU, cuBLAS on a GPU). The code path that existed before
   routes did, bit for bit.
+- ``"mkl_mm"``: torch's own kernels, one ``torch.mm`` per member instead of one ``torch.bmm``. On two threads MKL's
+  ``bmm`` of 3 or 4 members is 10-30 % slower than the members one by one (each product then takes both threads);
+  the same kernels, so within rounding of ``"mkl"``.
 - ``"openblas"``: ``numpy.matmul`` (numpy's OpenBLAS) on zero-copy numpy views of the same tensors, writing into
   the same output buffers. MKL is known to take slow paths on some AMD CPUs; OpenBLAS does not.
 - ``"onednn"``: oneDNN's inner-product primitive (``torch.ops.mkldnn._linear_pointwise``), one call per member.
@@ -32,7 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-ROUTES = ("mkl", "openblas", "onednn")
+ROUTES = ("mkl", "mkl_mm", "openblas", "onednn")
 GEMM_CHOICES = (*ROUTES, "auto")
 ENV_VAR = "SB3_PREF_GEMM"
 ENV_CACHE = "SB3_PREF_GEMM_CACHE"
@@ -81,6 +84,14 @@ def bind_bmm(route: str, a: torch.Tensor, b: torch.Tensor, out: torch.Tensor) ->
     The operands are fixed buffers (views are taken once here); ``out`` must be contiguous for ``"openblas"``."""
     if route == "mkl":
         return functools.partial(torch.bmm, a, b, out=out)
+    if route == "mkl_mm":
+        triples = [(a[i], b[i], out[i]) for i in range(a.shape[0])]
+
+        def run_mm() -> None:
+            for x, y, o in triples:
+                torch.mm(x, y, out=o)
+
+        return run_mm
     if route == "openblas":
         _openblas_threads(torch.get_num_threads())
         if not out.is_contiguous():

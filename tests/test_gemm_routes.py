@@ -35,10 +35,10 @@ def test_route_from_argument_and_environment(monkeypatch):
     assert resolve_gemm("openblas", "cpu", th.bfloat16) == "mkl"
     assert resolve_gemm("openblas", "cuda") == "mkl"
     monkeypatch.setenv("SB3_PREF_GEMM", "blis")
-    msg = r"^environment variable SB3_PREF_GEMM must be one of mkl, openblas, onednn, auto, got 'blis'$"
+    msg = r"^environment variable SB3_PREF_GEMM must be one of mkl, mkl_mm, openblas, onednn, auto, got 'blis'$"
     with pytest.raises(ValueError, match=msg):
         resolve_gemm()
-    with pytest.raises(ValueError, match=r"^gemm must be one of mkl, openblas, onednn, auto, got 'MKL'$"):
+    with pytest.raises(ValueError, match=r"^gemm must be one of mkl, mkl_mm, openblas, onednn, auto, got 'MKL'$"):
         resolve_gemm("MKL")
 
 
@@ -96,7 +96,7 @@ def _iql_grads(route: str):
     return sums, th.cat([layout.members(VALUE, 4, grad=True), layout.log_std(grad=True)])
 
 
-@pytest.mark.parametrize("route", ["openblas", "onednn"])
+@pytest.mark.parametrize("route", ["mkl_mm", "openblas", "onednn"])
 def test_iql_fused_update_on_each_route_matches_mkl(route):
     sums_mkl, grad_mkl = _iql_grads("mkl")
     sums, grad = _iql_grads(route)
@@ -188,7 +188,7 @@ def test_fused_ensemble_rejects_bf16_and_unknown_updates(prefs):
         RewardEnsemble(update="fused", precision="bf16").fit(prefs[0])
     with pytest.raises(ValueError, match=r"^update must be one of autograd, fused, got 'hand'$"):
         RewardEnsemble(update="hand").fit(prefs[0])
-    with pytest.raises(ValueError, match=r"^gemm must be one of mkl, openblas, onednn, auto, got 'cublas'$"):
+    with pytest.raises(ValueError, match=r"^gemm must be one of mkl, mkl_mm, openblas, onednn, auto, got 'cublas'$"):
         RewardEnsemble(update="fused", gemm="cublas").fit(prefs[0])
 
 
