@@ -97,9 +97,9 @@ class _Killed(Exception):
     pass
 
 
-def _collect_until_first_checkpoint(monkeypatch, tmp_path: Path, kw: dict):
-    """button-press-topdown's SAC collection into tmp_path/m.npz, checkpointing every 100 steps into tmp_path/ck,
-    stopped right after its first checkpoint as a kill there would; returns checkpoint.save (patched out)."""
+def _die_after_save(monkeypatch):
+    """Patch checkpoint.save to write its checkpoint and then raise _Killed, as a kill right after it would;
+    returns the real checkpoint.save."""
     real_save = checkpoint.save
 
     def save_then_die(*a, **k):
@@ -107,6 +107,13 @@ def _collect_until_first_checkpoint(monkeypatch, tmp_path: Path, kw: dict):
         raise _Killed
 
     monkeypatch.setattr(checkpoint, "save", save_then_die)
+    return real_save
+
+
+def _collect_until_first_checkpoint(monkeypatch, tmp_path: Path, kw: dict):
+    """button-press-topdown's SAC collection into tmp_path/m.npz, checkpointing every 100 steps into tmp_path/ck,
+    stopped right after its first checkpoint as a kill there would; returns checkpoint.save (patched out)."""
+    real_save = _die_after_save(monkeypatch)
     with pytest.raises(_Killed):
         collect_dataset("button-press-topdown", "sac", out=tmp_path / "m.npz", checkpoint_every=100,
                         checkpoint_dir=tmp_path / "ck", **kw)  # fmt: skip
@@ -381,13 +388,7 @@ def test_success50_collection_resumes_under_another_window_to_that_windows_cut(t
     steps before the stop are the same) and gives the cut a fresh run with the new window gives."""
     lire = _point_lire(monkeypatch, tmp_path, BIG)
     monkeypatch.setattr(lire, "SUCCESS_WINDOW", 4)
-    real_save = checkpoint.save
-
-    def save_then_die(folder, settings, model, *a, **k):
-        real_save(folder, settings, model, *a, **k)
-        raise _Killed
-
-    monkeypatch.setattr(checkpoint, "save", save_then_die)
+    real_save = _die_after_save(monkeypatch)
     with pytest.raises(_Killed):
         lire.lire_buffer("point-reach", seed=1, cut="success50", out=tmp_path / "w.npz", checkpoint_every=200, **POINT)
     assert json.loads((tmp_path / "w.run.ckpt" / checkpoint.LATEST).read_text())["settings"]["success_window"] == 4
@@ -496,13 +497,7 @@ def test_arithmetic_pins_are_recorded_and_a_resume_under_other_pins_is_refused(t
     for key in ARITHMETIC_PINS:
         monkeypatch.delenv(key, raising=False)
     monkeypatch.setenv("MKL_CBWR", "AVX2")  # recorded as set; it acts only before MKL loads
-    real_save = checkpoint.save
-
-    def save_then_die(*a, **k):
-        real_save(*a, **k)
-        raise _Killed
-
-    monkeypatch.setattr(checkpoint, "save", save_then_die)
+    real_save = _die_after_save(monkeypatch)
     kw = {"checkpoint_every": EVERY, "checkpoint_dir": tmp_path / "ck"}
     with pytest.raises(_Killed):
         _collect(tmp_path / "a.npz", **kw)
@@ -542,13 +537,7 @@ def test_sac_long_horizon_check_runs_the_three_models_from_a_checkpoint(tmp_path
     spec.loader.exec_module(script)
     assert script.main([str(tmp_path / "none")]) == 2
     assert "no checkpoint (latest.json missing)" in capsys.readouterr().err
-    real_save = checkpoint.save
-
-    def save_then_die(*a, **k):
-        real_save(*a, **k)
-        raise _Killed
-
-    monkeypatch.setattr(checkpoint, "save", save_then_die)
+    real_save = _die_after_save(monkeypatch)
     with pytest.raises(_Killed):
         _collect(tmp_path / "a.npz", checkpoint_every=EVERY, checkpoint_dir=tmp_path / "ck")
     folder = tmp_path / "ck" / "seed_3"
