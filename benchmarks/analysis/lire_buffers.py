@@ -62,8 +62,8 @@ def _rows(npz: Path, seconds: float | None, machine: str) -> list[dict[str, str]
     sac = {k: v for k, v in sorted(((card.get("params") or {}).get("sac") or {}).items()) if k not in SAC_KEYS_LEFT_OUT}
     common = {
         "env": env, "seed": str(card["seed"]), "runs": str(lire["runs"]), "q": f"{lire['q']:g}",
-        "sac": " ".join(f"{k}={v}" for k, v in sac.items()),
-        "arithmetic": _arithmetic((card.get("params") or {}).get("arithmetic")),
+        "sac": _cell(sac),
+        "arithmetic": _cell((card.get("params") or {}).get("arithmetic")),
         "success_window": str(lire.get("success_window", 10)),  # the episodes the 50 % point is read over (10: before it was recorded)
         "lire_transitions": str(int(LIRE_Q[env] * LIRE_UNIT * LIRE_RUNS)),
         "lire_success_fraction": "" if env not in LIRE_SUCCESS else f"{LIRE_SUCCESS[env]:.2f}",
@@ -86,8 +86,9 @@ def _rows(npz: Path, seconds: float | None, machine: str) -> list[dict[str, str]
     return rows
 
 
-def _arithmetic(block: dict | None) -> str:
-    """The card's CPU code paths as one cell ('' for a card from before they were recorded)."""
+def _cell(block: dict | None) -> str:
+    """A card's settings as one CSV cell, ``key=value`` pairs ('' for none: e.g. a card from before the CPU code
+    paths were recorded)."""
     return "" if not block else " ".join(f"{k}={v}" for k, v in block.items())
 
 
@@ -279,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
         got = ds.fingerprint()
         ok = any(got in (r["fingerprint"], r["cut50_fingerprint"]) for r in want)
         print(f"{env} seed {seed}: fingerprint {got} {'matches' if ok else 'DIFFERS from ' + want[0]['fingerprint']}")
-        mine = _arithmetic((ds.metadata.get("params") or {}).get("arithmetic"))
+        mine = _cell((ds.metadata.get("params") or {}).get("arithmetic"))
         if not ok and want[0].get("arithmetic", "") != mine:  # the likely reason: other CPU code paths
             print(f"  the committed row's arithmetic: {want[0].get('arithmetic') or 'not recorded'}; this buffer's: "
                   f"{mine or 'not recorded'} (source benchmarks/checks/pins.sh before collecting)")

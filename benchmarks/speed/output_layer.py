@@ -9,26 +9,30 @@ input gradient as ``bmm`` against a broadcast product. docs/precision.md ("The r
 from __future__ import annotations
 
 import argparse
-import statistics
+import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import torch
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from harness import run_blocks, summarize
+
 MEMBERS, ROWS, HIDDEN = 3, 1600, 256  # 3 x MR-linear, 32 pairs x 2 segments x 25 steps, 256 hidden units
+CALLS, BLOCKS = 100, 5
 
 
-def per_call_us(fn: Callable[[], object], calls: int = 100, blocks: int = 5) -> float:
-    """The median over ``blocks`` of the mean time of ``calls`` calls, in microseconds."""
-    for _ in range(5):
-        fn()
-    times = []
-    for _ in range(blocks):
+def per_call(fn: Callable[[], object]) -> Callable[[], float]:
+    """A harness case: ``CALLS`` calls of ``fn``, returning the seconds per call."""
+
+    def case() -> float:
         start = time.perf_counter()
-        for _ in range(calls):
+        for _ in range(CALLS):
             fn()
-        times.append((time.perf_counter() - start) / calls * 1e6)
-    return statistics.median(times)
+        return (time.perf_counter() - start) / CALLS
+
+    return case
 
 
 def main() -> None:
@@ -56,11 +60,13 @@ def main() -> None:
         ("rank one, (1600 x 1) x (1 x 256)", lambda: torch.bmm(d_y, w.transpose(1, 2), out=d_h),
          lambda: torch.mul(d_y, w.transpose(1, 2), out=d_h)),
     ]  # fmt: skip
-    print(f"{e} members x {n} rows x {h}, {args.threads} thread(s); us per call (median of 5 blocks of 100)")
+    print(f"{e} members x {n} rows x {h}, {args.threads} thread(s); us per call (median of {BLOCKS} interleaved "
+          f"blocks of {CALLS})")
     print("| product | bmm / baddbmm | matrix-vector a member (rank one: broadcast mul) | ratio |")
     print("|---|---|---|---|")
     for name, old, new in rows:
-        t_old, t_new = per_call_us(old), per_call_us(new)
+        stats = summarize(run_blocks({"old": per_call(old), "new": per_call(new)}, BLOCKS, warmup=True), baseline="new")
+        t_old, t_new = stats["old"]["median"] * 1e6, stats["new"]["median"] * 1e6
         print(f"| {name} | {t_old:,.0f} | {t_new:,.0f} | {t_old / t_new:.1f}x |")
 
 

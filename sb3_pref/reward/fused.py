@@ -90,7 +90,7 @@ class FusedRewardStep:
         y = p["y"]
         for k in range(e):  # one matrix-vector product a member: MKL's bmm with one column is 5-10x slower
             torch.addmv(bias[-1][k, 0], acts[-1][k], w[-1][k, :, 0], out=y[k, :, 0])
-        t = p["y"].view(e, b, 2, self.length).tanh_()  # tanh(y), in place: the output activation's derivative needs t only
+        t = y.view(e, b, 2, self.length).tanh_()  # tanh(y), in place: the output activation's derivative needs t only
         ret = torch.sum(t, -1, out=p["ret"])
         if self.kind == "linear":
             ret.add_(float(self.length))  # r = 1 + tanh summed over L steps

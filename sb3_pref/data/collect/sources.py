@@ -272,6 +272,7 @@ def _collect_sac(
     sac_kw.setdefault("learning_starts", min(1000, max(1, n_steps // 10)))
     sac_kw.setdefault("buffer_size", max(n_steps, 1))
     sac_kw.setdefault("device", "cpu")
+    paths = arithmetic()  # the CPU code paths (pinned or not): the bytes depend on them
     physics = env if isinstance(env, _PhysicsStateRecorder) else None
     recorder = _Recorder(env)
     reset_rng = checkpoint.ResetRNG(recorder) if every is not None else None
@@ -297,7 +298,7 @@ def _collect_sac(
         else:
             settings = {"env": _env_id(env), "n_steps": int(n_steps), "seed": int(seed), "sac": dict(sac_kw),
                         "sac_update": update, "until_success": until_success, "success_window": int(window),
-                        "torch_threads": threads, "checkpoint_every": int(every), "arithmetic": arithmetic(),
+                        "torch_threads": threads, "checkpoint_every": int(every), "arithmetic": paths,
                         **({"success_min_steps": int(min_steps)} if min_steps else {})}  # fmt: skip
             _learn_in_chunks(model, n_steps, int(every), Path(checkpoint_dir), settings, callbacks, stop, recorder,
                              reset_rng, physics, bar)  # fmt: skip
@@ -307,7 +308,7 @@ def _collect_sac(
     params: dict[str, Any] = {
         "sac": sac_card_params(sac_kw),
         "torch_threads": int(threads if threads is not None else threads_before),
-        "arithmetic": arithmetic(),  # the CPU code paths (pinned or not): the bytes depend on them
+        "arithmetic": paths,
         **({"sac_update": update} if update != "sb3" else {}),  # "sb3": the params (and bytes) of before
     }
     episodes = recorder.finished_episodes()
