@@ -3,6 +3,7 @@ it gives the bytes of an uninterrupted collection, which are those of the plain 
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import signal
@@ -381,6 +382,52 @@ def test_success50_collection_stopped_after_a_checkpoint_resumes_to_the_same_cut
                                **POINT)  # fmt: skip
     plain = lire.lire_buffer("point-reach", seed=1, cut="q", out=tmp_path / "q.npz", **POINT)
     assert resumed.fingerprint() == lire.prefix(plain, S50).fingerprint()
+
+
+def test_lire_buffers_check_reads_a_running_regeneration_at_its_checkpoint(tmp_path, monkeypatch, capsys):
+    """lire_buffers.py check OUT.run.ckpt: a regeneration still running is compared, at its latest checkpoint, with
+    the committed cuts its finished episodes cover (here the own 50 % cut at step 580, not yet the q cut at 1000)."""
+    import importlib.util
+
+    lire = _point_lire(monkeypatch, tmp_path, BIG)
+    spec = importlib.util.spec_from_file_location("lire_buffers", ROOT / "benchmarks" / "analysis" / "lire_buffers.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    rows_csv = tmp_path / "rows.csv"
+    full = lire.lire_buffer("point-reach", seed=1, cut="success50", out=tmp_path / "full.npz", checkpoint_every=200,
+                            **POINT)  # fmt: skip
+    assert script.main(["--csv", str(rows_csv), "record", str(tmp_path / "full.npz")]) == 0
+    capsys.readouterr()
+    real_save = checkpoint.save
+
+    def save_then_die(folder, settings, model, *a, **k):
+        real_save(folder, settings, model, *a, **k)
+        if model.num_timesteps > S50:
+            raise _Killed
+
+    monkeypatch.setattr(checkpoint, "save", save_then_die)
+    with pytest.raises(_Killed):
+        lire.lire_buffer("point-reach", seed=1, cut="success50", out=tmp_path / "k.npz", checkpoint_every=200, **POINT)
+    folder = tmp_path / "k.run.ckpt"
+    assert script.main(["--csv", str(rows_csv), "check", str(folder)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out == [f"point-reach seed 1, own-50 % cut (580 transitions): fingerprint {full.fingerprint()} matches",
+                   "point-reach seed 1, q cut (1,000 transitions): not reached yet (checkpoint at step 600)"]
+    rows = script._read(rows_csv)
+    for r in rows:
+        r["fingerprint"] = "0" * 20 if r["cut"] == "success50" else r["fingerprint"]
+    bad = tmp_path / "bad.csv"
+    with open(bad, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=script.COLUMNS)
+        w.writeheader()
+        w.writerows(rows)
+    assert script.main(["--csv", str(bad), "check", str(folder)]) == 1
+    assert f"fingerprint {full.fingerprint()} DIFFERS from {'0' * 20}" in capsys.readouterr().out
+    (folder / checkpoint.LATEST).unlink()
+    assert script.main(["--csv", str(rows_csv), "check", str(folder)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("lire_buffers.py: error: ") and "no checkpoint (latest.json missing)" in err
+    assert len(err.strip().splitlines()) == 1
 
 
 def test_success50_collection_resumes_under_another_window_to_that_windows_cut(tmp_path, monkeypatch):

@@ -4,6 +4,7 @@
     python benchmarks/analysis/lire_buffers.py record /work/lire_runs/button-press-topdown-lire-s0.npz \\
         --seconds 2700 --machine "AMD EPYC (AVX2), load 6"
     python benchmarks/analysis/lire_buffers.py check /path/to/regenerated.npz   # against the committed fingerprint
+    python benchmarks/analysis/lire_buffers.py check OUT.run.ckpt   # a regeneration still running: the cuts it has passed
     python benchmarks/analysis/lire_buffers.py table    # docs/benchmark.md's table of the buffers
     python benchmarks/analysis/lire_buffers.py progress BUFFER.npz   # reach, move, succeed: per 20 episodes
     python benchmarks/analysis/lire_buffers.py progress OUT.run.ckpt # the same for a collection still running
@@ -28,6 +29,7 @@ from sb3_pref.data import OfflineDataset
 from sb3_pref.data.collect import checkpoint
 from sb3_pref.data.collect.cache import card_path
 from sb3_pref.data.collect.lire import LIRE_Q, LIRE_RUNS, LIRE_UNIT, prefix
+from sb3_pref.envs.make import canonical_name
 from sb3_pref.utils import DataError, atomic_path
 
 CSV = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "lire_buffers.csv"
@@ -206,6 +208,38 @@ def critic_values(folder: Path, task: str, n_blocks: int = 3, block: int = 20, e
     return "\n".join(lines)
 
 
+def check_running(folder: Path, rows: list[dict[str, str]], csv_path: Path) -> int:
+    """A regeneration still running, read at its latest checkpoint: the committed rows of its task and seed whose
+    transitions its finished episodes already cover (the q cut at q x 100k, the own cut at its 50 % point) are
+    compared with the same prefix of the run. 0: every cut passed so far matches; 1: one differs."""
+    info = checkpoint.read_pointer(folder)
+    if info is None:
+        raise DataError(f"no checkpoint ({checkpoint.LATEST} missing)", folder)
+    env, seed = canonical_name(str(info["settings"]["env"])), str(info["settings"]["seed"])
+    want = sorted((r for r in rows if r["env"] == env and r["seed"] == seed and r["runs"] == "1"),
+                  key=lambda r: int(r["transitions"]))  # fmt: skip
+    if not want:
+        raise DataError(f"no committed row for {env} seed {seed}", csv_path)
+    step, episodes, _ = checkpoint.peek(folder)
+    run = OfflineDataset.from_episodes(episodes) if episodes else None
+    status = 0
+    for r in want:
+        n = int(r["transitions"])
+        name = f"{env} seed {seed}, {'q' if r['cut'] == 'q' else 'own-50 %'} cut ({n:,} transitions)"
+        if run is None or len(run) < n:
+            print(f"{name}: not reached yet (checkpoint at step {step:,})")
+            continue
+        got = prefix(run, n).fingerprint()
+        same = got == r["fingerprint"]
+        print(f"{name}: fingerprint {got} {'matches' if same else 'DIFFERS from ' + r['fingerprint']}")
+        mine = _cell(info["settings"].get("arithmetic"))
+        if not same and r.get("arithmetic", "") != mine:
+            print(f"  the committed row's arithmetic: {r.get('arithmetic') or 'not recorded'}; this run's: "
+                  f"{mine or 'not recorded'} (source benchmarks/checks/pins.sh before collecting)")
+        status = status or (0 if same else 1)
+    return status
+
+
 def _read(csv_path: Path | None = None) -> list[dict[str, str]]:
     csv_path = CSV if csv_path is None else csv_path
     if not csv_path.is_file():
@@ -223,7 +257,8 @@ def main(argv: list[str] | None = None) -> int:
     rec.add_argument("--seconds", type=float, default=None, help="the collection's wall time, if the card has none")
     rec.add_argument("--machine", default="", help="CPU and load during the collection")
     chk = sub.add_parser("check", help="compare a regenerated buffer's fingerprint with the committed row")
-    chk.add_argument("npz", type=Path)
+    chk.add_argument("npz", type=Path, help="a regenerated buffer, or a regeneration's checkpoint folder (OUT.run.ckpt): "
+                                            "the committed cuts its finished episodes have passed")  # fmt: skip
     sub.add_parser("table", help="the markdown table of docs/benchmark.md's LiRE-style buffers, from the CSV")
     prg = sub.add_parser("progress", help="a MetaWorld buffer's SAC, per block of episodes: how near the hand gets "
                                           "to the object and the object to its goal, and the success share")  # fmt: skip
@@ -272,6 +307,8 @@ def main(argv: list[str] | None = None) -> int:
             for row in new:
                 print(",".join(row.get(c, "") for c in COLUMNS))
             return status
+        if args.npz.is_dir():
+            return check_running(args.npz, _read(args.csv), args.csv or CSV)
         ds = OfflineDataset.load(args.npz)
         env, seed = ds.metadata.get("env"), str(ds.metadata.get("seed"))
         want = [r for r in _read(args.csv) if r["env"] == env and r["seed"] == seed]
