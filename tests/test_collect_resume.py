@@ -98,14 +98,15 @@ class _Killed(Exception):
     pass
 
 
-def _die_after_save(monkeypatch):
-    """Patch checkpoint.save to write its checkpoint and then raise _Killed, as a kill right after it would;
-    returns the real checkpoint.save."""
+def _die_after_save(monkeypatch, past: int = -1):
+    """Patch checkpoint.save to write its checkpoint and then raise _Killed, as a kill right after it would (at the
+    first checkpoint past step ``past``); returns the real checkpoint.save."""
     real_save = checkpoint.save
 
-    def save_then_die(*a, **k):
-        real_save(*a, **k)
-        raise _Killed
+    def save_then_die(folder, settings, model, *a, **k):
+        real_save(folder, settings, model, *a, **k)
+        if model.num_timesteps > past:
+            raise _Killed
 
     monkeypatch.setattr(checkpoint, "save", save_then_die)
     return real_save
@@ -367,14 +368,7 @@ def test_success50_collection_stopped_after_a_checkpoint_resumes_to_the_same_cut
     """Stopped at a checkpoint past its 50 % point but before q x 100k, the resumed run sees from the restored
     episodes that the point is behind it and stops at q x 100k: the cut of an uninterrupted run."""
     lire = _point_lire(monkeypatch, tmp_path, BIG)
-    real_save = checkpoint.save
-
-    def save_then_die(folder, settings, model, *a, **k):
-        real_save(folder, settings, model, *a, **k)
-        if model.num_timesteps > S50:
-            raise _Killed
-
-    monkeypatch.setattr(checkpoint, "save", save_then_die)
+    real_save = _die_after_save(monkeypatch, past=S50)
     with pytest.raises(_Killed):
         lire.lire_buffer("point-reach", seed=1, cut="success50", out=tmp_path / "k.npz", checkpoint_every=200, **POINT)
     monkeypatch.setattr(checkpoint, "save", real_save)
@@ -398,14 +392,7 @@ def test_lire_buffers_check_reads_a_running_regeneration_at_its_checkpoint(tmp_p
                             **POINT)  # fmt: skip
     assert script.main(["--csv", str(rows_csv), "record", str(tmp_path / "full.npz")]) == 0
     capsys.readouterr()
-    real_save = checkpoint.save
-
-    def save_then_die(folder, settings, model, *a, **k):
-        real_save(folder, settings, model, *a, **k)
-        if model.num_timesteps > S50:
-            raise _Killed
-
-    monkeypatch.setattr(checkpoint, "save", save_then_die)
+    _die_after_save(monkeypatch, past=S50)
     with pytest.raises(_Killed):
         lire.lire_buffer("point-reach", seed=1, cut="success50", out=tmp_path / "k.npz", checkpoint_every=200, **POINT)
     folder = tmp_path / "k.run.ckpt"
