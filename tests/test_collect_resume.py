@@ -330,7 +330,8 @@ def test_success50_cut_is_the_same_runs_prefix_or_runs_on_past_q(tmp_path, monke
     assert again.fingerprint() == s50.fingerprint()
     assert json.loads(card_path(tmp_path / "derived.npz").read_text())["lire"]["derived_from"] == str(tmp_path / "q_big.npz")
     protocol = {**POINT, "sac_kwargs": dict(SAC, learning_starts=100)}  # LIRE_SAC's ent_coef: not q_big's
-    with pytest.raises(DataError, match=r"made with other SAC settings \(ent_coef 'auto'; these runs use ent_coef 'auto_0.1'\)"):
+    other_sac = r"made with other SAC settings \(ent_coef 'auto'; these runs use ent_coef 'auto_0.1'\)"
+    with pytest.raises(DataError, match=other_sac):
         lire.lire_buffer("point-reach", seed=1, cut="success50", q_buffer=tmp_path / "q_big.npz",
                          out=tmp_path / "other.npz", **protocol)  # fmt: skip
     assert not (tmp_path / "other.npz").exists()
@@ -481,7 +482,8 @@ def test_peek_reads_a_running_collections_episodes_and_entropy_coefficient(tmp_p
     assert step == 100 and len(episodes) == 2
     for i, ep in enumerate(episodes):
         a, b = full.episode_starts[i], full.episode_starts[i + 1]
-        assert np.array_equal(ep["observations"], full.observations[a:b]) and np.array_equal(ep["rewards"].astype(np.float32), full.rewards[a:b])
+        assert np.array_equal(ep["observations"], full.observations[a:b])
+        assert np.array_equal(ep["rewards"].astype(np.float32), full.rewards[a:b])
     saved = torch.load(folder / "ckpt_100" / "weights.pt", weights_only=True)["log_ent_coef"]
     assert ent == pytest.approx(float(saved.exp())) and ent != pytest.approx(0.1)  # learnt from 0.1 over 80 updates
 
@@ -571,7 +573,7 @@ def test_sac_long_horizon_check_runs_the_three_models_from_a_checkpoint(tmp_path
     spec.loader.exec_module(script)
     assert script.main([str(tmp_path / "none")]) == 2
     assert "no checkpoint (latest.json missing)" in capsys.readouterr().err
-    real_save = _die_after_save(monkeypatch)
+    _die_after_save(monkeypatch)
     with pytest.raises(_Killed):
         _collect(tmp_path / "a.npz", checkpoint_every=EVERY, checkpoint_dir=tmp_path / "ck")
     folder = tmp_path / "ck" / "seed_3"

@@ -66,7 +66,8 @@ def _rows(npz: Path, seconds: float | None, machine: str) -> list[dict[str, str]
         "env": env, "seed": str(card["seed"]), "runs": str(lire["runs"]), "q": f"{lire['q']:g}",
         "sac": _cell(sac),
         "arithmetic": _cell((card.get("params") or {}).get("arithmetic")),
-        "success_window": str(lire.get("success_window", 10)),  # the episodes the 50 % point is read over (10: before it was recorded)
+        # the episodes the 50 % point is read over (10: before it was recorded)
+        "success_window": str(lire.get("success_window", 10)),
         "lire_transitions": str(int(LIRE_Q[env] * LIRE_UNIT * LIRE_RUNS)),
         "lire_success_fraction": "" if env not in LIRE_SUCCESS else f"{LIRE_SUCCESS[env]:.2f}",
     }  # fmt: skip
