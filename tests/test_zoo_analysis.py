@@ -194,6 +194,21 @@ def test_data_kind_pairs_each_grids_seeds_and_bootstraps_the_gap_between_grids(t
     assert "| box-close | 0.20 / 0.05 | 0.60 / 0.13 |" in text and "(n=3, ceiling)" in text
     assert (tmp_path / "dk.png").stat().st_size > 0
 
+    # a LiRE-style grid still running: a task without CUDA and MR-linear runs of one seed is left out and listed
+    partial = {k: v for k, v in lire.items() if k != ("dial-turn", "cuda")}
+    p_csv = _grid_csv(tmp_path / "p.csv", partial)
+    assert script.main([*args[:2], "--lire", str(p_csv), "--bootstrap-reps", "50", "--out", str(tmp_path / "p.md")]) == 0
+    result = script.compute({"scripted": grids["scripted"], "lire": script.grid_scores(pd.read_csv(p_csv), None)},
+                            {"scripted": {}, "lire": {}}, 50, 0)  # fmt: skip
+    assert result["envs"] == ["box-close", "sweep-into"] and result["pending"] == ["dial-turn"]
+    text = (tmp_path / "p.md").read_text()
+    assert "Not yet in the LiRE-style grid with runs of both methods for a seed: dial-turn." in text
+    assert "## Over the 2 tasks" not in text  # the over-task statistics need 3 tasks
+    only_gt = _grid_csv(tmp_path / "g.csv", {k: v for k, v in lire.items() if k[1] == "gt"})
+    assert script.main([*args[:2], "--lire", str(only_gt)]) == 2
+    assert capsys.readouterr().err.strip() == ("data_kind.py: error: no task of the LiRE-style grid has a seed with "
+                                               "runs of both cuda and mr-linear yet")  # fmt: skip
+
     assert script.main(["--scripted", str(tmp_path / "none.csv"), "--lire", str(l_csv)]) == 2
     assert capsys.readouterr().err.strip() == f"data_kind.py: error: --scripted {tmp_path / 'none.csv'}: no such file"
     pd.DataFrame({"env": ["box-close"], "method": ["gt"], "seed": [0]}).to_csv(tmp_path / "bad.csv", index=False)

@@ -127,15 +127,20 @@ def bootstrap_gap(lire: list[tuple[np.ndarray, np.ndarray]], scripted: list[tupl
 
 
 def compute(grids: dict[str, dict], shares: dict[str, dict], reps: int, seed: int) -> dict:
-    envs = sorted(e for e in grids["lire"] if e in grids["scripted"])
+    both = sorted(e for e in grids["lire"] if e in grids["scripted"])
+    unpaired = [e for e in both if paired(grids["scripted"][e])[0].size == 0]
+    if unpaired:
+        raise ValueError(f"scripted grid, {unpaired[0]}: no seed with runs of both {CHALLENGER} and {BASELINE}")
+    # a LiRE-style task without a seed of both methods yet is left out and listed (a grid still running)
+    envs = [e for e in both if paired(grids["lire"][e])[0].size > 0]
+    if not envs:
+        raise ValueError(f"no task of the LiRE-style grid has a seed with runs of both {CHALLENGER} and {BASELINE} yet")
     rows, pairs = [], {g: [] for g in GRIDS}
     for env in envs:
         row: dict = {"env": env}
         for g in GRIDS:
             s = grids[g][env]
             x, y = paired(s)
-            if x.size == 0:
-                raise ValueError(f"{GRID_NAMES[g]} grid, {env}: no seed with runs of both {CHALLENGER} and {BASELINE}")
             pairs[g].append((x, y))
             d = x - y
             row[g] = {"share": shares[g].get(env), "n": int(x.size), "gain": float(d.mean()), "ci": _t_interval(d),
@@ -144,7 +149,8 @@ def compute(grids: dict[str, dict], shares: dict[str, dict], reps: int, seed: in
         ours = [paper_value(TABLE2, m, env) for m in (CHALLENGER, BASELINE)]
         row["paper"] = None if None in ours else ours[0][0] - ours[1][0]
         rows.append(row)
-    out: dict = {"envs": envs, "rows": rows, "bootstrap": {"reps": reps, "seed": seed}}
+    out: dict = {"envs": envs, "rows": rows, "bootstrap": {"reps": reps, "seed": seed},
+                 "pending": [e for e in both if e not in envs]}
     if len(envs) >= 3:
         lire, scripted, gap = bootstrap_gap(pairs["lire"], pairs["scripted"], reps, seed)
         out["pooled"] = {"lire": lire, "scripted": scripted, "gap": gap}
@@ -183,6 +189,8 @@ def to_markdown(result: dict, command: str) -> str:
                      + " | ".join(f"{_num(s[m])} / {_num(lv[m])}" for m in METHODS)
                      + f" | {_gain(s)} | {_gain(lv)} | {_num(r['paper'], sign=True)} |")  # fmt: skip
     lines += ["", "GT, MR-linear and CUDA cells: scripted / LiRE-style.", ""]
+    if result.get("pending"):
+        lines += [f"Not yet in the LiRE-style grid with runs of both methods for a seed: {', '.join(result['pending'])}.", ""]
     if "pooled" in result:
         p, w, h, b = result["pooled"], result["wilcoxon"], result["with_headroom"], result["bootstrap"]
 

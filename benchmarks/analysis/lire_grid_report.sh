@@ -23,7 +23,13 @@ if (( ${#pair_sets[@]} > 2 )); then
     python benchmarks/analysis/label_draws.py "${pair_sets[@]}" --envs button-press-topdown sweep-into --seeds 0 1 2 \
         --out docs/benchmark/lire_pairs.md
 fi
-python benchmarks/analysis/data_kind.py --scripted docs/benchmark/grid/results.csv --lire $grid/results.csv \
-    --seeds 0 1 2 --scripted-data benchmarks/results/scripted_datasets.csv \
-    --lire-data benchmarks/results/lire_buffers.csv --out $grid/data_kind.md --figure $grid/data_kind.png
+# the comparison needs a task with CUDA and MR-linear runs of one seed; a grid that has none yet skips it
+if python -c "import pandas as pd, sys; r = pd.read_csv('$grid/results.csv'); m = r.groupby(['env', 'seed']).method.agg(set)
+sys.exit(0 if any({'cuda', 'mr-linear'} <= s for s in m) else 1)"; then
+    python benchmarks/analysis/data_kind.py --scripted docs/benchmark/grid/results.csv --lire $grid/results.csv \
+        --seeds 0 1 2 --scripted-data benchmarks/results/scripted_datasets.csv \
+        --lire-data benchmarks/results/lire_buffers.csv --out $grid/data_kind.md --figure $grid/data_kind.png
+else
+    echo "lire_grid_report.sh: no task has CUDA and MR-linear runs of one seed yet: data_kind.py skipped"
+fi
 python benchmarks/analysis/lire_buffers.py table
