@@ -85,13 +85,15 @@ def test_lire_scripts_refuse_bad_arguments_in_one_line(tmp_path):
         return subprocess.run(["bash", str(ROOT / "benchmarks" / "checks" / script), *args], capture_output=True,
                               text=True)  # fmt: skip
 
-    for script, usage in (("lire_grid.sh", "[--pair-set K] DIR OUT [SEED ...]"), ("lire_buffers.sh", "DIR TASK [TASK ...]")):
+    usages = (("lire_grid.sh", "[--pair-set K] [--jobs N] DIR OUT [SEED ...]"), ("lire_buffers.sh", "DIR TASK [TASK ...]"))
+    for script, usage in usages:
         done = run(script, str(tmp_path))
         assert done.returncode == 2 and done.stderr == f"usage: bash benchmarks/checks/{script} {usage}\n"
     (tmp_path / "buffers").mkdir()
     (tmp_path / "buffers" / "box-close.run.npz").write_bytes(b"")  # a run still being cut is not a buffer
     done = run("lire_grid.sh", str(tmp_path / "buffers"), str(tmp_path / "out"))
-    assert done.returncode == 2 and done.stderr == f"lire_grid.sh: error: {tmp_path / 'buffers'} holds no buffer (<task>.npz)\n"
+    no_buffer = f"lire_grid.sh: error: {tmp_path / 'buffers'} holds no buffer (<task>.npz)\n"
+    assert done.returncode == 2 and done.stderr == no_buffer
     (tmp_path / "buffers" / "dial-turn.npz").write_bytes(b"")  # no label-draw task
     done = run("lire_grid.sh", "--pair-set", "1", str(tmp_path / "buffers"), str(tmp_path / "out"))
     assert done.returncode == 2 and done.stderr == (f"lire_grid.sh: error: {tmp_path / 'buffers'} holds no buffer of "
@@ -100,4 +102,8 @@ def test_lire_scripts_refuse_bad_arguments_in_one_line(tmp_path):
         done = run("lire_grid.sh", "--pair-set", bad, str(tmp_path / "buffers"), str(tmp_path / "out"))
         assert done.returncode == 2 and done.stderr == ("lire_grid.sh: error: --pair-set takes a positive integer "
                                                         f"(0 is the grid's own pair set), got '{bad}'\n")  # fmt: skip
+    for args in (("0", str(tmp_path / "buffers"), str(tmp_path / "out")), ("two", str(tmp_path / "buffers")), ()):
+        done = run("lire_grid.sh", "--jobs", *args)
+        got = args[0] if args else ""
+        assert done.returncode == 2 and done.stderr == f"lire_grid.sh: error: --jobs takes a positive integer, got '{got}'\n"
     assert not (tmp_path / "out").exists()

@@ -1,24 +1,36 @@
 #!/usr/bin/env bash
 # The LiRE-style grid (docs/benchmark.md, "The LiRE-style grid") on the buffers in DIR (<task>.npz, made by
-# lire_buffers.sh), runs in OUT, one run at a time on one torch thread at nice 19. Each finished run is published
-# into docs/benchmark/lire_grid and committed, one commit a run (publish_runs.py, in the background). On a fresh
+# lire_buffers.sh), runs in OUT, one torch thread a run at nice 19. Each finished run is published into
+# docs/benchmark/lire_grid and committed, one commit a run (publish_runs.py, in the background). On a fresh
 # machine the published runs are restored first, so the grid continues where it stopped. Tasks: those with a
 # buffer in DIR. Seeds: SEEDS, default 0 1 2 (the first cut).
 # --pair-set K (K >= 1): the label-draw check instead: pair set K (feedback.seed K) for MR-linear and CUDA on
 # button-press-topdown and sweep-into, published into docs/benchmark/lire_pairs_K.
-#   bash benchmarks/checks/lire_grid.sh [--pair-set K] DIR OUT [SEED ...]
+# --jobs N: N runs at a time (default 1), each on one thread: 2 on 2 cores once no collection runs beside it.
+#   bash benchmarks/checks/lire_grid.sh [--pair-set K] [--jobs N] DIR OUT [SEED ...]
 set -euo pipefail
 pair_set=0
-if [[ ${1:-} == --pair-set ]]; then
-    pair_set=${2:-}
-    shift 2 || true
-    if ! [[ $pair_set =~ ^[1-9][0-9]*$ ]]; then
-        echo "lire_grid.sh: error: --pair-set takes a positive integer (0 is the grid's own pair set), got '$pair_set'" >&2
-        exit 2
+jobs=1
+while [[ ${1:-} == --pair-set || ${1:-} == --jobs ]]; do
+    flag=$1
+    value=${2:-}
+    shift 2 || shift
+    if [[ $flag == --pair-set ]]; then
+        pair_set=$value
+        if ! [[ $pair_set =~ ^[1-9][0-9]*$ ]]; then
+            echo "lire_grid.sh: error: --pair-set takes a positive integer (0 is the grid's own pair set), got '$pair_set'" >&2
+            exit 2
+        fi
+    else
+        jobs=$value
+        if ! [[ $jobs =~ ^[1-9][0-9]*$ ]]; then
+            echo "lire_grid.sh: error: --jobs takes a positive integer, got '$jobs'" >&2
+            exit 2
+        fi
     fi
-fi
+done
 if (( $# < 2 )); then
-    echo "usage: bash benchmarks/checks/lire_grid.sh [--pair-set K] DIR OUT [SEED ...]" >&2
+    echo "usage: bash benchmarks/checks/lire_grid.sh [--pair-set K] [--jobs N] DIR OUT [SEED ...]" >&2
     exit 2
 fi
 dir=$1
@@ -61,5 +73,5 @@ nice -n 19 python benchmarks/checks/publish_runs.py publish --out "$out" --to $p
 publisher=$!
 trap 'kill $publisher 2>/dev/null || true' EXIT
 nice -n 19 python zoo/benchmark.py --envs "${envs[@]}" --methods "${methods[@]}" --seeds "${seeds[@]}" \
-    --n-jobs 1 --threads 1 --dataset-dir "$dir" --out "$out" --train-args -conf iql_lire_grid "${params[@]}"
+    --n-jobs "$jobs" --threads 1 --dataset-dir "$dir" --out "$out" --train-args -conf iql_lire_grid "${params[@]}"
 python benchmarks/checks/publish_runs.py publish --out "$out" --to $published --git-commit  # the last runs
