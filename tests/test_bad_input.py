@@ -72,7 +72,7 @@ def _make_inputs(folder: Path) -> None:
     (folder / "latin.yml").write_bytes("default:\n  iql:\n    n_timesteps: 5  # caf\xe9\n".encode("latin-1"))
     (folder / "deep.yml").write_text("a: " + "[" * 5000 + "]" * 5000 + "\n")
     (folder / "bomb.yml").write_text("a: &a [1, 1, 1, 1, 1, 1, 1, 1, 1]\n" + "".join(
-        f"{c}: &{c} [{', '.join([f'*{p}'] * 9)}]\n" for p, c in zip("abcde", "bcdef")))
+        f"{c}: &{c} [{', '.join([f'*{p}'] * 9)}]\n" for p, c in zip("abcde", "bcdef", strict=True)))
     (folder / "loop.yml").write_text("a: &a [1, *a]\n")
     (folder / "unclosed.yml").write_text("default:\n  iql: [1, 2\n")
     # 43 bytes of pickle for list(range(3 * 10**7)) (1.9 GB), 65 for bytes(1.25e9) through copyreg._reconstructor
@@ -87,7 +87,7 @@ TRAIN = ["train", "--env", "point-reach", "-n", "5", "--eval-freq", "-1", "--n-f
 AUGMENT = ["augment", "--env", "point-reach", "--dataset", "point.npz", "--segment-length", str(SEG), "--out", "aug"]
 PWN = "iql.policy_kwargs:dict(a=__import__('os').system('touch PWNED'))"
 BOMB = "{a: &a [1, 1, 1, 1, 1, 1, 1, 1, 1], " + ", ".join(f"{c}: &{c} [{', '.join([f'*{p}'] * 9)}]"
-                                                         for p, c in zip("abcde", "bcdef")) + "}"
+                                                         for p, c in zip("abcde", "bcdef", strict=True)) + "}"
 BUDGET = (" from a {size}-byte file, over what an untrusted pickle may allocate (16 x its size, at least 64 MiB); set "
           "SB3_PREF_PICKLE_MAX_BYTES (bytes, or 'unlimited') to raise the limit, or pass trust_pickle=True "
           "(--trust-pickle) if you trust this file")
@@ -324,7 +324,7 @@ def test_pickle_allocation_budget_and_its_opt_out(inputs, tmp_path, monkeypatch)
     for protocol in range(3, pickle.HIGHEST_PROTOCOL + 1):
         (tmp_path / "ok.pkl").write_bytes(pickle.dumps(obj, protocol=protocol))
         assert repr(read_pickle(tmp_path / "ok.pkl")) == repr(obj)
-    with pytest.raises(DataError, match="builtins.list would take 1920000000 bytes"):
+    with pytest.raises(DataError, match=r"builtins\.list would take 1920000000 bytes"):
         read_pickle(inputs / "range.pkl")
 
 

@@ -208,7 +208,7 @@ def test_routes_on_cuda_take_torch_kernels():
     net, feats, rows, mu = net.cuda(), feats.cuda(), rows.cuda(), mu.cuda()
     step = FusedRewardStep(net, 5, "openblas")
     assert step.gemm == "mkl"
-    losses, ret, grads = _autograd_step(net, feats, rows, mu, "exp")
+    losses, _, _ = _autograd_step(net, feats, rows, mu, "exp")
     f_losses, _ = step(feats, rows, mu)
     th.testing.assert_close(f_losses, losses, rtol=1e-4, atol=1e-5)
     model = IQL("MlpPolicy", None, dataset=random_transitions(300, 6, 3), seed=0, device="cuda", precision="fp32",

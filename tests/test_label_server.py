@@ -567,7 +567,7 @@ def test_a_torn_last_line_of_a_good_log_is_dropped_by_a_rename(point, tmp_path, 
 
 @pytest.mark.parametrize("which", ["log", "out"])
 def test_a_symlinked_log_or_out_is_refused(point, tmp_path, capsys, no_serving, which):
-    argv, out, lines = _a_log(point, tmp_path, capsys)
+    argv, out, _ = _a_log(point, tmp_path, capsys)
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     link = log_path_for(out) if which == "log" else out

@@ -79,7 +79,7 @@ def test_fewer_than_three_tasks_get_no_task_level_comparison():
 
 
 def test_paired_bootstrap_needs_equal_seed_counts():
-    with pytest.raises(ValueError, match="^a paired bootstrap needs the same seeds for every method of a task$"):
+    with pytest.raises(ValueError, match=r"^a paired bootstrap needs the same seeds for every method of a task$"):
         task_stats.hierarchical_bootstrap(lambda t: 0.0, [(np.zeros(3), np.zeros(2))], reps=5, paired=True)
-    with pytest.raises(ValueError, match="^no task to resample$"):
+    with pytest.raises(ValueError, match=r"^no task to resample$"):
         task_stats.hierarchical_bootstrap(lambda t: 0.0, [], reps=5)

@@ -160,7 +160,6 @@ def _weights(run: Path) -> dict:
 def test_enjoy_with_the_final_evaluation_seeds_reproduces_the_summary(first_run, capsys):
     """The run's final evaluation plays episodes seed + 2000 + i (docs/zoo.md#evaluation): enjoy.py with
     --seed 2000 and the same number of episodes gives the summary's success rate and returns exactly."""
-    enjoy = _load_zoo("enjoy")
     summary = json.loads((first_run / "summary.json").read_text())
     n = summary["n_eval_episodes"]
     assert summary["seed"] == 0 and n == 2
@@ -372,7 +371,7 @@ def test_disjoint_seed_scheme_evaluates_the_seeds_block_and_records_it(env_dirs,
     """eval.seed_scheme disjoint: run seed 1 plays its final episodes from 1 * 100000 + 2000 (enjoy.py with that seed
     reproduces the summary), its in-training ones from 101000; summary.json names the scheme, the first final seed
     and the pair set's seed (feedback.seed, 0 whatever the run seed)."""
-    root, dataset = env_dirs
+    _, dataset = env_dirs
     args = tiny_args(dataset, tmp_path / "logs", "eval.seed_scheme:disjoint")
     args[args.index("--seed") + 1] = "1"
     assert train_cmd.main(args) == 0
@@ -446,7 +445,6 @@ def test_bad_input_stops_before_any_long_work(env_dirs, tmp_path, capsys, change
 
 
 def test_benchmark_aggregates_finished_runs_and_resumes(env_dirs, first_run, tmp_path, capsys):
-    bench = _load_zoo("benchmark")
     out = tmp_path / "bench"
     # Finished runs copied from a real tiny run, with known final figures.
     figures = {("cuda", 0): (0.2, 0.9, 0.1), ("cuda", 1): (0.6, 0.8, 0.3), ("mr-linear", 0): (0.5, None, None)}
@@ -534,7 +532,6 @@ def test_benchmark_curves_of_one_task_keep_the_whole_legend(tmp_path, figures):
     """One panel is narrower than a legend of four methods: the png still holds all of it (its border is background)."""
     from PIL import Image
 
-    bench = _load_zoo("benchmark")
     methods = ["gt", "mr-linear", "cuda", "confidence"]
     rows = [{"env": "point-reach", "method": m, "seed": 0, "success_rate": 0.5, "mean_return": 1.0, "n_timesteps": 200,
              "curve_steps": [100, 200], "curve_success": [0.2, 0.5], "curve_return": [1, 2], "agreement": None,
@@ -549,7 +546,6 @@ def test_benchmark_curves_of_one_task_keep_the_whole_legend(tmp_path, figures):
 
 def test_benchmark_curves_wrap_into_rows_of_four(tmp_path, figures):
     """Five tasks: two rows of at most four panels, titled in task order, the three unused panels hidden."""
-    bench = _load_zoo("benchmark")
     envs = [f"task-{i}" for i in range(5)]
     rows = [{"env": env, "method": "gt", "seed": 0, "success_rate": 0.5, "mean_return": 1.0, "n_timesteps": 200,
              "curve_steps": [100, 200], "curve_success": [0.2, 0.5], "curve_return": [1, 2], "agreement": None,
@@ -565,7 +561,6 @@ def test_benchmark_curves_wrap_into_rows_of_four(tmp_path, figures):
 def test_benchmark_reward_quality_plots_each_run(tmp_path, figures):
     """reward_quality.png: one point per run with a learned reward at (reward_pearson, final success), one colour per
     method, GT's mean as a dashed line; not written when no run has a reward_pearson."""
-    bench = _load_zoo("benchmark")
     base = {"mean_return": 1.0, "n_timesteps": 100, "agreement": None, "kl": None}
     rows = [
         {**base, "env": "point-reach", "method": "gt", "seed": 0, "success_rate": 0.9, "reward_pearson": None},
@@ -590,7 +585,6 @@ def test_benchmark_reward_quality_plots_each_run(tmp_path, figures):
 
 def test_benchmark_runs_on_a_local_ray(env_dirs, tmp_path, capsys):
     pytest.importorskip("ray", reason="the ray extra is not installed (CI installs it)")
-    bench = _load_zoo("benchmark")
     _, dataset = env_dirs
     (dataset.parent / "point-reach.npz").write_bytes(dataset.read_bytes())
     out = tmp_path / "ray"
@@ -613,7 +607,6 @@ def test_benchmark_runs_on_a_local_ray(env_dirs, tmp_path, capsys):
 
 
 def test_benchmark_dry_run_lists_the_other_methods_with_their_flags(tmp_path, capsys):
-    bench = _load_zoo("benchmark")
     # Written out here, independently of benchmark.METHODS: method -> the zoo/train.py flags it must pass.
     expected = {
         "ipl": "--algo ipl --augment none", "ipl+cuda": "--algo ipl --augment cuda",
@@ -640,7 +633,6 @@ def test_benchmark_dry_run_lists_the_other_methods_with_their_flags(tmp_path, ca
 
 
 def test_benchmark_bad_input(tmp_path, capsys):
-    bench = _load_zoo("benchmark")
     assert bench_main(["--envs", "point-reach", "--methods", "cudaa", "--out", str(tmp_path)]) == 2
     assert "unknown method 'cudaa' (did you mean 'cuda'?)" in capsys.readouterr().err
     assert bench_main(["--envs", "point-reach", "--out", str(tmp_path), "--threads", "0"]) == 2

@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
             q.copy_(th.nextafter(q, th.full_like(q, float("inf"))))  # one float32 step up, every weight
     print(f"checkpoint {info['path'].name} (step {info['step']:,}); {len(arrays['rb_rewards']):,} transitions; "
           f"SAC {json.dumps(info['settings'].get('sac'))}")
-    print(f"| updates | fused: distance from SB3 | perturbed SB3: distance from SB3 | critic loss: SB3 | fused | perturbed |")
+    print("| updates | fused: distance from SB3 | perturbed SB3: distance from SB3 | critic loss: SB3 | fused | perturbed |")
     print("|---|---|---|---|---|---|")
     w0 = _flat(sb3)
     for k in range(1, args.steps + 1):

@@ -300,7 +300,7 @@ def write_reward_log(folder: str | os.PathLike, env_name: str, scores: dict[str,
     elapsed = round(time.time() - t_start, 6)
     try:
         for r, n, ok, s in zip(scores["episode_returns"], scores["episode_lengths"], scores["episode_successes"],
-                               scores["episode_seeds"]):  # fmt: skip
+                               scores["episode_seeds"], strict=True):  # fmt: skip
             writer.write_row({"r": round(float(r), 6), "l": int(n), "t": elapsed, "is_success": bool(ok), "seed": int(s)})
     finally:
         writer.close()

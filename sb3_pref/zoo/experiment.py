@@ -133,7 +133,7 @@ class Experiment:
         self.build_pipeline()
         run_dir = self.run_dir
         try:
-            model, train_env = self.setup_experiment()
+            model, _ = self.setup_experiment()
             evaluator = Evaluator(
                 EnvRecipe(self.args.env, self.eval_seeds[0], self.eval_env_kwargs),
                 n_envs=n_eval_envs(self.config.eval.n_eval_envs, self.args.env),

@@ -159,7 +159,7 @@ def to_markdown(result: Mapping[str, Any]) -> str:
     lines = [f"### Tasks as the unit: {c} against {b}", ""]
     if "mean_difference" not in result:
         return "\n".join([*lines, result.get("note", f"No task with runs of both {c} and {b}.") + ".", ""])
-    conf = int(round(100 * result["bootstrap"]["confidence"]))
+    conf = round(100 * result["bootstrap"]["confidence"])
     d, p, w = result["mean_difference"], result["probability_of_improvement"], result["wilcoxon"]
     lines += [
         "| statistic | estimate | what is random |", "|---|---|---|",
