@@ -65,6 +65,48 @@ def test_killed_collection_resumes_bit_identically(tmp_path, monkeypatch):
     assert resumed.metadata["params"] == plain.metadata["params"]
 
 
+def _set_recorded_seconds(folder: Path, seconds: float | None) -> None:
+    """Rewrite the latest checkpoint's recorded wall time (None: drop it, as a checkpoint of before it was kept)."""
+    pointer = json.loads((folder / checkpoint.LATEST).read_text())
+    state_file = folder / pointer["checkpoint"] / "state.json"
+    state = json.loads(state_file.read_text())
+    if seconds is None:
+        del state["seconds"]
+    else:
+        state["seconds"] = seconds
+    state_file.write_text(json.dumps(state) + "\n")
+    pointer["files"]["state.json"] = file_sha256(state_file)
+    (folder / checkpoint.LATEST).write_text(json.dumps(pointer))
+
+
+@pytest.mark.parametrize("recorded", [1000.0, None])
+def test_a_resumed_collections_card_counts_the_time_before_its_checkpoint(tmp_path, monkeypatch, recorded):
+    """collect_seconds of a resumed collection is its whole wall time: the time the checkpoint recorded plus the
+    resumed process's; unknown (None) after a checkpoint that did not record it."""
+    from sb3_pref.data.collect import card_path
+
+    real_save = _die_after_save(monkeypatch)
+    with pytest.raises(_Killed):
+        _collect(tmp_path / "a.npz", checkpoint_every=EVERY, checkpoint_dir=tmp_path / "ck")
+    folder = tmp_path / "ck" / "seed_3"
+    first = checkpoint.seconds_before(folder)
+    assert first is not None and first > 0.0
+    _set_recorded_seconds(folder, recorded)
+    assert checkpoint.seconds_before(folder) == recorded
+    seen = []
+    monkeypatch.setattr(checkpoint, "save", lambda *a: seen.append(a[-1]) or real_save(*a))
+    t0 = time.perf_counter()
+    _collect(tmp_path / "a.npz", checkpoint_every=EVERY, checkpoint_dir=tmp_path / "ck")
+    elapsed = time.perf_counter() - t0
+    card = json.loads(card_path(tmp_path / "a.npz").read_text())
+    if recorded is None:
+        assert card["collect_seconds"] is None and seen == [None]  # the step-400 checkpoint: still unknown
+    else:
+        assert recorded < card["collect_seconds"] <= recorded + elapsed + 0.1
+        assert len(seen) == 1 and recorded < seen[0] < card["collect_seconds"]
+    assert checkpoint.seconds_before(tmp_path / "none") == 0.0
+
+
 def test_a_checkpoint_of_another_collection_or_changed_files_is_refused(tmp_path):
     folder = tmp_path / "ck"
     folder.mkdir()

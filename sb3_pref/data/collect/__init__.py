@@ -31,6 +31,7 @@ from sb3_pref.data.collect.cache import (
     load_existing,
     write_card,
 )
+from sb3_pref.data.collect import checkpoint
 from sb3_pref.data.collect.parallel import Recipe, collect_in_workers, torch_threads
 from sb3_pref.data.collect.rollouts import (
     PROGRESS_INTERVAL_S,
@@ -140,10 +141,13 @@ def _concatenate_runs(
                     params={"runs": [p.metadata["params"] for p in parts]})  # fmt: skip
     return _save(OfflineDataset.concatenate(parts, metadata), path, start, verbose, f" ({runs} SAC runs)")
 
-def _save(dataset: OfflineDataset, path: Path, start: float, verbose: bool, what: str = "") -> OfflineDataset:
+def _save(dataset: OfflineDataset, path: Path, start: float, verbose: bool, what: str = "",
+          before: float | None = 0.0) -> OfflineDataset:
     dataset.save(path, force=True)
-    # The time goes into the card, not the .npz: the same seed gives the same bytes.
-    write_card(dataset, path, collect_seconds=round(time.perf_counter() - start, 1))
+    # The time goes into the card, not the .npz: the same seed gives the same bytes. A resumed collection adds the
+    # time its checkpoint recorded (``before``; None: a checkpoint that did not record it, so the total is unknown).
+    seconds = None if before is None else round(before + time.perf_counter() - start, 1)
+    write_card(dataset, path, collect_seconds=seconds)
     if verbose:
         print(f"Saved dataset {path}{what}")
         print(format_card(dataset_card(dataset)))
@@ -249,7 +253,7 @@ def collect_dataset(
         if resumable and kw.get("checkpoint_dir") is not None:  # one folder per run
             kw = {**kw, "checkpoint_dir": Path(kw["checkpoint_dir"])}
         return _concatenate_runs(env_name, path, runs, seed, n_episodes, n_steps, progress, env_kwargs, verbose, kw)
-    start = time.perf_counter()
+    start, before = time.perf_counter(), 0.0
     env, flattened, state_recorder = open_env(env_name, seed, env_kwargs)
     try:
         if source == "sac":
@@ -257,6 +261,7 @@ def collect_dataset(
             if resumable:
                 ckpt_dir = checkpoint_folder(path, kw.get("checkpoint_dir"), seed)
                 kw = {**kw, "checkpoint_dir": ckpt_dir}
+                before = checkpoint.seconds_before(ckpt_dir)
             episodes, params = _collect_sac(env, steps, seed, progress, kw)
             physics_meta = _PhysicsStateRecorder.attach_to(state_recorder, episodes)
         else:
@@ -309,7 +314,7 @@ def collect_dataset(
     if obs_keys is not None:
         metadata["obs_order"] = env_kwargs.get("obs_order", "dm_control")
         metadata["obs_keys"] = [[k, n] for k, n in obs_keys]
-    dataset = _save(OfflineDataset.from_episodes(episodes, metadata=metadata), path, start, verbose)
+    dataset = _save(OfflineDataset.from_episodes(episodes, metadata=metadata), path, start, verbose, before=before)
     if resumable:  # the dataset is saved: its checkpoints are spent
         shutil.rmtree(ckpt_dir, ignore_errors=True)
     return dataset

@@ -83,8 +83,10 @@ def _split_episodes(arrays: Any) -> list[dict[str, np.ndarray]]:
     return [{key: columns[key][a:b] for key in _EPISODE_KEYS} for a, b in pairwise(bounds)]
 
 
-def save(folder: Path, settings: dict[str, Any], model: Any, recorder: Any, reset_rng: ResetRNG, physics: Any) -> Path:
-    """Write a checkpoint of ``model`` (at an episode boundary) under ``folder``; returns its directory."""
+def save(folder: Path, settings: dict[str, Any], model: Any, recorder: Any, reset_rng: ResetRNG, physics: Any,
+         seconds: float | None = None) -> Path:
+    """Write a checkpoint of ``model`` (at an episode boundary) under ``folder``; returns its directory. ``seconds``:
+    the collection's wall time so far, over every process that worked on it (None: not known)."""
     import torch
 
     if recorder.episodes and recorder.episodes[-1]["rewards"]:
@@ -111,7 +113,7 @@ def save(folder: Path, settings: dict[str, Any], model: Any, recorder: Any, rese
     np.savez(tmp / "arrays.npz", **arrays)
     legacy = np.random.get_state()
     state = {
-        "version": VERSION, "step": step, "settings": settings,
+        "version": VERSION, "step": step, "settings": settings, "seconds": seconds,
         "counters": {"num_timesteps": step, "_n_updates": int(model._n_updates), "_episode_num": int(model._episode_num),
                      "_current_progress_remaining": float(model._current_progress_remaining),
                      "buffer_pos": int(buf.pos), "buffer_full": bool(buf.full)},
@@ -195,9 +197,10 @@ def peek(folder: Path) -> tuple[int, list[dict[str, np.ndarray]], float | None]:
     return step, episodes, None if ent is None else float(ent.exp())
 
 
-def restore(ckpt: Path, model: Any, recorder: Any, vec_env: Any, reset_rng: ResetRNG, physics: Any) -> None:
+def restore(ckpt: Path, model: Any, recorder: Any, vec_env: Any, reset_rng: ResetRNG, physics: Any) -> float | None:
     """Load checkpoint ``ckpt`` into a freshly built ``model`` (same arguments and seed) and replay the current
-    episode's reset; afterwards ``model.learn(..., reset_num_timesteps=False)`` continues the run."""
+    episode's reset; afterwards ``model.learn(..., reset_num_timesteps=False)`` continues the run. Returns the
+    collection's wall time up to the checkpoint (None: a checkpoint that did not record it)."""
     import torch
 
     state = json.loads((ckpt / "state.json").read_text())
@@ -249,3 +252,21 @@ def restore(ckpt: Path, model: Any, recorder: Any, vec_env: Any, reset_rng: Rese
     np.random.set_state((rng["numpy"][0], np.array(rng["numpy"][1], dtype=np.uint32), *rng["numpy"][2:]))
     random.setstate((rng["python"][0], tuple(rng["python"][1]), rng["python"][2]))
     torch.set_rng_state(weights["torch_rng"])
+    return _seconds(state)
+
+
+def _seconds(state: dict[str, Any]) -> float | None:
+    value = state.get("seconds")  # absent in checkpoints written before the time was kept
+    return None if value is None else float(value)
+
+
+def seconds_before(folder: Path) -> float | None:
+    """The wall time a collection resuming from ``folder`` has behind it: 0.0 without a checkpoint, the latest
+    checkpoint's recorded time, or None when that checkpoint did not record it."""
+    info = read_pointer(folder)
+    if info is None:
+        return 0.0
+    try:
+        return _seconds(json.loads((info["path"] / "state.json").read_text()))
+    except (OSError, ValueError) as exc:
+        raise DataError(f"unreadable checkpoint ({exc})", info["path"], "checkpoint_dir") from exc

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -336,9 +337,10 @@ def _learn_in_chunks(model: Any, n_steps: int, every: int, folder: Path, setting
     from stable_baselines3.common.callbacks import CallbackList
 
     folder.mkdir(parents=True, exist_ok=True)
+    t0, before = time.perf_counter(), 0.0
     ckpt = checkpoint.latest(folder, settings)
     if ckpt is not None:
-        checkpoint.restore(ckpt, model, recorder, model.get_env(), reset_rng, physics)
+        before = checkpoint.restore(ckpt, model, recorder, model.get_env(), reset_rng, physics)
         bar.update(model.num_timesteps)
     callback = CallbackList(callbacks) if callbacks else None
     while model.num_timesteps < n_steps:
@@ -347,7 +349,8 @@ def _learn_in_chunks(model: Any, n_steps: int, every: int, folder: Path, setting
         if stop is not None and stop.reached:
             break
         if model.num_timesteps < n_steps:
-            checkpoint.save(folder, settings, model, recorder, reset_rng, physics)
+            seconds = None if before is None else round(before + time.perf_counter() - t0, 1)
+            checkpoint.save(folder, settings, model, recorder, reset_rng, physics, seconds)
 
 def first_success_window(success: np.ndarray, target: float, window: int) -> int | None:
     """The index of the episode that ends the first ``window`` consecutive episodes of which a share of at least
