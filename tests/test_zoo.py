@@ -1272,14 +1272,14 @@ def test_an_overlapped_run_killed_and_resumed_ends_as_the_synchronous_run(env_di
 
 
 def test_long_stages_say_how_long_they_will_take(env_dirs, tmp_path, capsys):
-    """One line per long stage: the training's from its first steps, the final evaluation's from the last one;
-    none with --verbose 0."""
+    """One line per long stage: the training's from its first steps (the first one, which sets up, untimed), the
+    final evaluation's from the last one; none with --verbose 0."""
     _, dataset = env_dirs
     argv = [*tiny_args(dataset, tmp_path / "loud"), "--verbose", "1"]
     assert train_cmd.main(argv) == 0
     out = capsys.readouterr().out
     lines = [line for line in out.splitlines() if line.startswith("[sb3-pref] iql: 30 gradient steps, about ")]
-    assert len(lines) == 1 and lines[0].endswith(" steps/s over 30 steps)"), out  # 30 steps take under 2 s
+    assert len(lines) == 1 and lines[0].endswith(" steps/s over 29 steps)"), out  # 30 steps take under 2 s
     assert len([line for line in out.splitlines() if line.startswith("[sb3-pref] evaluate: 2 episodes, about ")]) == 1
     assert train_cmd.main(tiny_args(dataset, tmp_path / "quiet")) == 0
     assert "[sb3-pref]" not in capsys.readouterr().out

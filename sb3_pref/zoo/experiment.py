@@ -357,8 +357,9 @@ class Experiment:
         args, algo_cfg, point = self.args, self.config.algo, self.point
         n_timesteps = algo_cfg.n_timesteps
         done = 0 if point is None else point.step
+        # the first step sets up what the later ones reuse (220 ms against 8 ms a step for IQL on one thread): untimed
         estimate = StageEstimate(args.algo, f"{n_timesteps - done} gradient steps", n_timesteps - done, "steps",
-                                 args.verbose)  # fmt: skip
+                                 args.verbose, warmup=1)  # fmt: skip
         callback = CallbackList([_EstimateCallback(estimate), *([callback] if callback is not None else [])])
         t0 = time.perf_counter()
         if point is None:
