@@ -300,6 +300,13 @@ def test_lire_buffers_script_records_a_row_and_checks_the_fingerprint(tmp_path, 
     assert lines["drawer-open"].startswith(f"| drawer-open | 1 | {len(q_part):,} | 300,000 | ")
     assert f"`{q_part.fingerprint()}` / `{data.fingerprint()}`" in lines["drawer-open"]
     assert lines["sweep"] == "| sweep | 7 | - | 2,100,000 | - | n/a | - | - | - / - |"
+    assert script.main(["plot", str(tmp_path / "h.png")]) == 0  # one panel per task with a row, in LIRE_Q's order
+    assert capsys.readouterr().out.strip() == f"{tmp_path / 'h.png'}: box-close, drawer-open"
+    assert (tmp_path / "h.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert script.main(["--csv", str(tmp_path / "none.csv"), "plot", str(tmp_path / "n.png")]) == 2
+    err = capsys.readouterr().err
+    assert err.strip() == f"lire_buffers.py: error: {tmp_path / 'none.csv'}: no buffer of seed 0 in the CSV to plot"
+    assert not (tmp_path / "n.png").exists()
     other = make_point_dataset(20, seed=1)
     other.metadata.update(env="box-close", seed=0)
     assert script.main(["check", str(other.save(tmp_path / "c.npz"))]) == 1

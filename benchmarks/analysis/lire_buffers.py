@@ -6,6 +6,7 @@
     python benchmarks/analysis/lire_buffers.py check /path/to/regenerated.npz   # against the committed fingerprint
     python benchmarks/analysis/lire_buffers.py check OUT.run.ckpt   # a regeneration still running: the cuts it has passed
     python benchmarks/analysis/lire_buffers.py table    # docs/benchmark.md's table of the buffers
+    python benchmarks/analysis/lire_buffers.py plot docs/figures/lire_buffers.png   # their return histograms
     python benchmarks/analysis/lire_buffers.py progress BUFFER.npz   # reach, move, succeed: per 20 episodes
     python benchmarks/analysis/lire_buffers.py progress OUT.run.ckpt # the same for a collection still running
     python benchmarks/analysis/lire_buffers.py values OUT.run.ckpt --env box-close  # its critics against its returns
@@ -138,6 +139,49 @@ def table(rows: list[dict[str, str]], seed: str = "0") -> str:
     return "\n".join(out)
 
 
+def plot(rows: list[dict[str, str]], path: Path, csv_path: Path = CSV, seed: str = "0") -> list[str]:
+    """Each made buffer's episode-return histogram (the CSV's counts and edges), its q cut and its own cut in one
+    panel per task, titled with their success shares; returns the tasks drawn."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cuts: dict[str, dict[str, dict[str, str]]] = {}
+    for r in rows:
+        if r["seed"] == seed and r["runs"] == "1":
+            cuts.setdefault(r["env"], {})[r.get("cut") or "q"] = r
+    envs = [e for e in LIRE_Q if e in cuts]
+    if not envs:
+        raise DataError(f"no buffer of seed {seed} in the CSV to plot", csv_path)
+    cols = min(4, len(envs))
+    n_rows = -(-len(envs) // cols)
+    fig, axes = plt.subplots(n_rows, cols, figsize=(3.4 * cols, 2.6 * n_rows), squeeze=False)
+    for ax in axes.flat[len(envs):]:
+        ax.set_visible(False)
+    styles = {"q": ("tab:gray", "q cut"), "success50": ("tab:red", "own-50 % cut")}
+    for ax, env in zip(axes.flat, envs, strict=False):  # the grid may hold more panels than tasks
+        title = []
+        for cut, (color, label) in styles.items():
+            r = cuts[env].get(cut)
+            if r is None:
+                continue
+            counts = np.array(r["return_hist_counts"].split(), dtype=float)
+            edges = np.array(r["return_hist_edges"].split(), dtype=float)
+            ax.stairs(counts, edges, color=color, label=f"{label}: {int(r['episodes'])} episodes", lw=1.6)
+            title.append(f"{float(r['success_fraction']):.3f} ({'q' if cut == 'q' else 'own'})")
+        ax.set_title(f"{env}\nsuccessful episodes: {', '.join(title)}", fontsize=9)
+        ax.set_xlabel("episode return (GT)", fontsize=8)
+        ax.set_ylabel("episodes", fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
+    plt.close(fig)
+    return envs
+
+
 def progress(data: OfflineDataset, block: int = 20) -> str:
     """Per block of ``block`` episodes of a MetaWorld buffer (observation: hand position ``[0:3]``, the object's
     ``[4:7]``, the goal's ``[36:39]``): the median over its episodes of the closest hand-object and object-goal
@@ -261,6 +305,8 @@ def main(argv: list[str] | None = None) -> int:
     chk.add_argument("npz", type=Path, help="a regenerated buffer, or a regeneration's checkpoint folder (OUT.run.ckpt): "
                                             "the committed cuts its finished episodes have passed")  # fmt: skip
     sub.add_parser("table", help="the markdown table of docs/benchmark.md's LiRE-style buffers, from the CSV")
+    plt_ = sub.add_parser("plot", help="each buffer's episode-return histogram (q cut and own cut), from the CSV")
+    plt_.add_argument("png", type=Path)
     prg = sub.add_parser("progress", help="a MetaWorld buffer's SAC, per block of episodes: how near the hand gets "
                                           "to the object and the object to its goal, and the success share")  # fmt: skip
     prg.add_argument("npz", type=Path, help="a buffer, or a running collection's checkpoint folder (OUT.run.ckpt)")
@@ -275,6 +321,10 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if args.cmd == "table":
             print(table(_read(args.csv)))
+            return 0
+        if args.cmd == "plot":
+            envs = plot(_read(args.csv), args.png, args.csv or CSV)
+            print(f"{args.png}: {', '.join(envs)}")
             return 0
         if args.cmd == "progress":
             if not args.npz.is_dir():

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Every table and figure of docs/benchmark.md's LiRE-style grid, regenerated from the committed results; no run is
 # repeated and nothing is collected. In order: the grid's tables, statistics and figures (all seeds, and seeds 0-2,
-# which every task has), the label-draw check, the comparison with the scripted grid, and the buffer table.
+# which every task has), the label-draw check, the comparison with the scripted grid, and the buffers' table and figure.
 #   bash benchmarks/analysis/lire_grid_report.sh            # from the repository root, in the project's venv
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -33,3 +33,4 @@ else
     echo "lire_grid_report.sh: no task has CUDA and MR-linear runs of one seed yet: data_kind.py skipped"
 fi
 python benchmarks/analysis/lire_buffers.py table
+python benchmarks/analysis/lire_buffers.py plot docs/figures/lire_buffers.png
