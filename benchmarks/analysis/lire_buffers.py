@@ -253,6 +253,14 @@ def critic_values(folder: Path, task: str, n_blocks: int = 3, block: int = 20, e
     return "\n".join(lines)
 
 
+def _arithmetic_hint(row: dict[str, str], arithmetic: dict | None, what: str) -> None:
+    """After a fingerprint differs: name both CPU code paths when they differ, the likely reason."""
+    mine = _cell(arithmetic)
+    if row.get("arithmetic", "") != mine:
+        print(f"  the committed row's arithmetic: {row.get('arithmetic') or 'not recorded'}; this {what}'s: "
+              f"{mine or 'not recorded'} (source benchmarks/checks/pins.sh before collecting)")
+
+
 def check_running(folder: Path, rows: list[dict[str, str]], csv_path: Path) -> int:
     """A regeneration still running, read at its latest checkpoint: the committed rows of its task and seed whose
     transitions its finished episodes already cover (the q cut at q x 100k, the own cut at its 50 % point) are
@@ -277,10 +285,8 @@ def check_running(folder: Path, rows: list[dict[str, str]], csv_path: Path) -> i
         got = prefix(run, n).fingerprint()
         same = got == r["fingerprint"]
         print(f"{name}: fingerprint {got} {'matches' if same else 'DIFFERS from ' + r['fingerprint']}")
-        mine = _cell(info["settings"].get("arithmetic"))
-        if not same and r.get("arithmetic", "") != mine:
-            print(f"  the committed row's arithmetic: {r.get('arithmetic') or 'not recorded'}; this run's: "
-                  f"{mine or 'not recorded'} (source benchmarks/checks/pins.sh before collecting)")
+        if not same:
+            _arithmetic_hint(r, info["settings"].get("arithmetic"), "run")
         status = status or (0 if same else 1)
     return status
 
@@ -368,10 +374,8 @@ def main(argv: list[str] | None = None) -> int:
         got = ds.fingerprint()
         ok = any(got in (r["fingerprint"], r["cut50_fingerprint"]) for r in want)
         print(f"{env} seed {seed}: fingerprint {got} {'matches' if ok else 'DIFFERS from ' + want[0]['fingerprint']}")
-        mine = _cell((ds.metadata.get("params") or {}).get("arithmetic"))
-        if not ok and want[0].get("arithmetic", "") != mine:  # the likely reason: other CPU code paths
-            print(f"  the committed row's arithmetic: {want[0].get('arithmetic') or 'not recorded'}; this buffer's: "
-                  f"{mine or 'not recorded'} (source benchmarks/checks/pins.sh before collecting)")
+        if not ok:
+            _arithmetic_hint(want[0], (ds.metadata.get("params") or {}).get("arithmetic"), "buffer")
         return 0 if ok else 1
     except (DataError, OSError, KeyError, ValueError) as exc:
         print(f"lire_buffers.py: error: {exc}", file=sys.stderr)

@@ -141,13 +141,12 @@ def _concatenate_runs(
                     params={"runs": [p.metadata["params"] for p in parts]})  # fmt: skip
     return _save(OfflineDataset.concatenate(parts, metadata), path, start, verbose, f" ({runs} SAC runs)")
 
-def _save(dataset: OfflineDataset, path: Path, start: float, verbose: bool, what: str = "",
-          before: float | None = 0.0) -> OfflineDataset:
+def _save(dataset: OfflineDataset, path: Path, origin: float | None, verbose: bool, what: str = "") -> OfflineDataset:
     dataset.save(path, force=True)
-    # The time goes into the card, not the .npz: the same seed gives the same bytes. A resumed collection adds the
-    # time its checkpoint recorded (``before``; None: a checkpoint that did not record it, so the total is unknown).
-    seconds = None if before is None else round(before + time.perf_counter() - start, 1)
-    write_card(dataset, path, collect_seconds=seconds)
+    # The time goes into the card, not the .npz: the same seed gives the same bytes. ``origin``: the perf_counter
+    # reading the collection's wall time counts from (a resumed one's is moved back by the time its checkpoint
+    # recorded); None: a checkpoint that recorded no time, so the total is unknown.
+    write_card(dataset, path, collect_seconds=None if origin is None else round(time.perf_counter() - origin, 1))
     if verbose:
         print(f"Saved dataset {path}{what}")
         print(format_card(dataset_card(dataset)))
@@ -253,7 +252,7 @@ def collect_dataset(
         if resumable and kw.get("checkpoint_dir") is not None:  # one folder per run
             kw = {**kw, "checkpoint_dir": Path(kw["checkpoint_dir"])}
         return _concatenate_runs(env_name, path, runs, seed, n_episodes, n_steps, progress, env_kwargs, verbose, kw)
-    start, before = time.perf_counter(), 0.0
+    origin: float | None = time.perf_counter()
     env, flattened, state_recorder = open_env(env_name, seed, env_kwargs)
     try:
         if source == "sac":
@@ -262,7 +261,8 @@ def collect_dataset(
                 ckpt_dir = checkpoint_folder(path, kw.get("checkpoint_dir"), seed)
                 kw = {**kw, "checkpoint_dir": ckpt_dir}
                 before = checkpoint.seconds_before(ckpt_dir)
-            episodes, params = _collect_sac(env, steps, seed, progress, kw)
+                origin = None if before is None else origin - before
+            episodes, params = _collect_sac(env, steps, seed, progress, kw, origin)
             physics_meta = _PhysicsStateRecorder.attach_to(state_recorder, episodes)
         else:
             recipe_kw = dict(kw)  # the plan takes its keywords out of kw
@@ -314,7 +314,7 @@ def collect_dataset(
     if obs_keys is not None:
         metadata["obs_order"] = env_kwargs.get("obs_order", "dm_control")
         metadata["obs_keys"] = [[k, n] for k, n in obs_keys]
-    dataset = _save(OfflineDataset.from_episodes(episodes, metadata=metadata), path, start, verbose, before=before)
+    dataset = _save(OfflineDataset.from_episodes(episodes, metadata=metadata), path, origin, verbose)
     if resumable:  # the dataset is saved: its checkpoints are spent
         shutil.rmtree(ckpt_dir, ignore_errors=True)
     return dataset

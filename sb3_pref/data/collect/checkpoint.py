@@ -197,10 +197,9 @@ def peek(folder: Path) -> tuple[int, list[dict[str, np.ndarray]], float | None]:
     return step, episodes, None if ent is None else float(ent.exp())
 
 
-def restore(ckpt: Path, model: Any, recorder: Any, vec_env: Any, reset_rng: ResetRNG, physics: Any) -> float | None:
+def restore(ckpt: Path, model: Any, recorder: Any, vec_env: Any, reset_rng: ResetRNG, physics: Any) -> None:
     """Load checkpoint ``ckpt`` into a freshly built ``model`` (same arguments and seed) and replay the current
-    episode's reset; afterwards ``model.learn(..., reset_num_timesteps=False)`` continues the run. Returns the
-    collection's wall time up to the checkpoint (None: a checkpoint that did not record it)."""
+    episode's reset; afterwards ``model.learn(..., reset_num_timesteps=False)`` continues the run."""
     import torch
 
     state = json.loads((ckpt / "state.json").read_text())
@@ -252,12 +251,6 @@ def restore(ckpt: Path, model: Any, recorder: Any, vec_env: Any, reset_rng: Rese
     np.random.set_state((rng["numpy"][0], np.array(rng["numpy"][1], dtype=np.uint32), *rng["numpy"][2:]))
     random.setstate((rng["python"][0], tuple(rng["python"][1]), rng["python"][2]))
     torch.set_rng_state(weights["torch_rng"])
-    return _seconds(state)
-
-
-def _seconds(state: dict[str, Any]) -> float | None:
-    value = state.get("seconds")  # absent in checkpoints written before the time was kept
-    return None if value is None else float(value)
 
 
 def seconds_before(folder: Path) -> float | None:
@@ -267,6 +260,7 @@ def seconds_before(folder: Path) -> float | None:
     if info is None:
         return 0.0
     try:
-        return _seconds(json.loads((info["path"] / "state.json").read_text()))
+        value = json.loads((info["path"] / "state.json").read_text()).get("seconds")  # absent: written before it was kept
     except (OSError, ValueError) as exc:
         raise DataError(f"unreadable checkpoint ({exc})", info["path"], "checkpoint_dir") from exc
+    return None if value is None else float(value)

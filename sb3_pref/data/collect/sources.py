@@ -241,8 +241,9 @@ def _check_sac_kwargs(sac_kw: dict[str, Any]) -> None:
 
 
 def _collect_sac(
-    env: gym.Env, n_steps: int, seed: int, progress: bool, kw: dict[str, Any]
+    env: gym.Env, n_steps: int, seed: int, progress: bool, kw: dict[str, Any], origin: float | None = None
 ) -> tuple[list[dict[str, np.ndarray]], dict[str, Any]]:
+    """``origin``: the perf_counter reading the checkpoints' recorded wall time counts from (None: unknown)."""
     import torch
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import CallbackList
@@ -302,7 +303,7 @@ def _collect_sac(
                         "torch_threads": threads, "checkpoint_every": int(every), "arithmetic": paths,
                         **({"success_min_steps": int(min_steps)} if min_steps else {})}  # fmt: skip
             _learn_in_chunks(model, n_steps, int(every), Path(checkpoint_dir), settings, callbacks, stop, recorder,
-                             reset_rng, physics, bar)  # fmt: skip
+                             reset_rng, physics, bar, origin)  # fmt: skip
     finally:
         bar.close()
         torch.set_num_threads(threads_before)
@@ -329,7 +330,8 @@ def _collect_sac(
     return episodes, params
 
 def _learn_in_chunks(model: Any, n_steps: int, every: int, folder: Path, settings: dict[str, Any], callbacks: list,
-                     stop: Any, recorder: _Recorder, reset_rng: Any, physics: Any, bar: Any) -> None:  # fmt: skip
+                     stop: Any, recorder: _Recorder, reset_rng: Any, physics: Any, bar: Any,
+                     origin: float | None) -> None:  # fmt: skip
     """``model.learn(n_steps)`` as chunks of ``every`` steps with a checkpoint after each (checkpoint.py), resuming
     from the folder's latest checkpoint if it has one. The chunks make the same steps and updates as one call (a
     constant learning rate: SB3's default; a schedule would see each chunk as a whole run); the result is that of
@@ -337,10 +339,9 @@ def _learn_in_chunks(model: Any, n_steps: int, every: int, folder: Path, setting
     from stable_baselines3.common.callbacks import CallbackList
 
     folder.mkdir(parents=True, exist_ok=True)
-    t0, before = time.perf_counter(), 0.0
     ckpt = checkpoint.latest(folder, settings)
     if ckpt is not None:
-        before = checkpoint.restore(ckpt, model, recorder, model.get_env(), reset_rng, physics)
+        checkpoint.restore(ckpt, model, recorder, model.get_env(), reset_rng, physics)
         bar.update(model.num_timesteps)
     callback = CallbackList(callbacks) if callbacks else None
     while model.num_timesteps < n_steps:
@@ -349,7 +350,7 @@ def _learn_in_chunks(model: Any, n_steps: int, every: int, folder: Path, setting
         if stop is not None and stop.reached:
             break
         if model.num_timesteps < n_steps:
-            seconds = None if before is None else round(before + time.perf_counter() - t0, 1)
+            seconds = None if origin is None else round(time.perf_counter() - origin, 1)
             checkpoint.save(folder, settings, model, recorder, reset_rng, physics, seconds)
 
 def first_success_window(success: np.ndarray, target: float, window: int) -> int | None:
