@@ -24,15 +24,26 @@ _FAST_BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
 
 
 @functools.cache
-def _cpu_flags() -> frozenset[str]:
+def _cpuinfo_field(name: str) -> str:
+    """The first value of ``name`` in /proc/cpuinfo ("" where there is none, or no such file)."""
     try:
         with open("/proc/cpuinfo") as fh:
             for line in fh:
-                if line.startswith("flags"):
-                    return frozenset(line.split(":", 1)[1].split())
+                if line.split(":", 1)[0].strip() == name:
+                    return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    return frozenset()
+    return ""
+
+
+def _cpu_flags() -> frozenset[str]:
+    return frozenset(_cpuinfo_field("flags").split())
+
+
+def cpu_vendor() -> str:
+    """The CPU's vendor (``GenuineIntel``, ``AuthenticAMD``; "" off x86 Linux). MKL honours a pinned branch
+    (``MKL_CBWR=AVX2``) on Intel CPUs only and takes its AUTO branch on others, so fp32 bytes differ by vendor."""
+    return _cpuinfo_field("vendor_id")
 
 
 def fast_bf16(device: str | torch.device = "cpu") -> bool:
@@ -77,11 +88,12 @@ def in_fp32(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor) -> torc
 
 
 # Environment variables that pin the CPU code paths of fp32 arithmetic, so that a seed gives the same bytes on
-# every x86 CPU with AVX2 (our machines: an AMX Xeon, an AVX-512 EPYC, an AVX2-only EPYC). Each must be set before
-# the library it names loads; benchmarks/checks/pins.sh exports them. MKL_CBWR=AVX2 changes the bytes of a SAC
+# every x86 CPU with AVX2 of one vendor: MKL honours MKL_CBWR=AVX2 on Intel CPUs only (on an AMD EPYC it takes its
+# AUTO branch, with fixed cache sizes), so an AMX Xeon and an EPYC give different bytes even pinned. Each must be
+# set before the library it names loads; benchmarks/checks/pins.sh exports them. MKL_CBWR=AVX2 changes the bytes of a SAC
 # collection on the AVX2-only EPYC itself (MKL's default path for AMD is not its AVX2 branch); the others do not.
 ARITHMETIC_PINS = {
-    "MKL_CBWR": "AVX2",  # MKL: conditional numerical reproducibility, its AVX2 branch on any CPU
+    "MKL_CBWR": "AVX2",  # MKL: conditional numerical reproducibility, its AVX2 branch on an Intel CPU
     "ATEN_CPU_CAPABILITY": "avx2",  # torch's vectorised elementwise and reduction kernels
     "ONEDNN_MAX_CPU_ISA": "AVX2",  # oneDNN's kernels
     "NPY_DISABLE_CPU_FEATURES": "X86_V4 AVX512_ICL AVX512_SPR",  # numpy's ufuncs dispatched for AVX-512
@@ -89,8 +101,8 @@ ARITHMETIC_PINS = {
 
 
 def arithmetic() -> dict[str, str]:
-    """The CPU code paths this process's fp32 arithmetic takes: torch's kernel capability and the pins of
-    ``ARITHMETIC_PINS`` that are set (a dataset card records it; the same pins give the same bytes on any of our
-    CPU kinds, by MKL's and the kernels' contracts)."""
+    """The CPU code paths this process's fp32 arithmetic takes: the CPU vendor, torch's kernel capability and the
+    pins of ``ARITHMETIC_PINS`` that are set (a dataset card records it). The same pins give the same bytes on CPUs
+    of one vendor; between Intel and AMD, MKL's branches differ (docs/analysis/cross-cpu-bytes.md)."""
     pins = {k: os.environ[k] for k in ARITHMETIC_PINS if os.environ.get(k)}
-    return {"cpu_capability": str(torch.backends.cpu.get_cpu_capability()), **pins}
+    return {"cpu_vendor": cpu_vendor(), "cpu_capability": str(torch.backends.cpu.get_cpu_capability()), **pins}

@@ -128,3 +128,26 @@ def test_record_appends_one_row_and_rejects_bad_input(harness, tmp_path, capsys)
     total, stage = harness.read_csv(out)[1:]
     assert (total["case"], stage["case"], float(stage["seconds"])) == ("total", "stage", 1.25)
     assert total["utc"] == stage["utc"]
+
+
+def test_sac_update_breakdown_accounts_for_every_matmul_of_the_fused_update(one_thread):
+    """``sac_update.py --breakdown``: the products it lists are the fused update's whole matmul work, the actor loss's
+    backward (rows per critic varying from update to update) summed into one row per shape pattern."""
+    sys.path.insert(0, str(ROOT / "benchmarks" / "speed"))
+    try:
+        spec = importlib.util.spec_from_file_location("sac_update_script", ROOT / "benchmarks" / "speed" / "sac_update.py")
+        script = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(script)
+        from sb3_pref.algos.sac import SAC
+
+        model = script.make_model(SAC, n=500)
+        rows, ms = script.product_breakdown(model, updates=4, batch_size=32)
+        least = script.sac_step_flops(32, 39, 4)  # without the bias rows that the fused layout folds into products
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks" / "speed"))
+    flop = sum(r["flop"] for r in rows)
+    assert least < flop < 1.02 * least and ms > 0
+    shapes = {r["shape"] for r in rows}
+    # the actor's backward through each sample's minimum critic (k rows), the critics' first layer, the actor on
+    # [obs; next_obs] (2 B rows) and its heads
+    assert {"k x 256 x 256", "k x 256 x 4", "2 x 32 x 44 x 256", "64 x 257 x 256", "8 x 257 x 64"} <= shapes

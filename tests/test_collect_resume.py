@@ -181,6 +181,25 @@ def test_metaworld_collection_interrupted_after_a_checkpoint_resumes_bit_identic
     assert restored == ["ckpt_100"] and resumed.fingerprint() == plain.fingerprint() and len(resumed) == 200
 
 
+def test_a_fused_collection_resumed_past_its_first_updates_acts_as_the_uninterrupted_one(tmp_path, monkeypatch):
+    """Stopped after its step-200 checkpoint (of 300; updates from step 20 on) and resumed: the fused update's
+    layout is bound before the resumed run acts, as it was in the uninterrupted run (else the first action after
+    the resume differs in the last bit: 1 of its 4 numbers by 6e-8 here)."""
+    kw = {"n_steps": 300, "seed": 1, "progress": False, "verbose": False, "env_kwargs": {"max_episode_steps": 50},
+          "sac_kwargs": dict(SAC, learning_starts=20)}  # fmt: skip
+    real_save = _die_after_save(monkeypatch, past=100)
+    with pytest.raises(_Killed):
+        collect_dataset("button-press-topdown", "sac", out=tmp_path / "m.npz", checkpoint_every=100,
+                        checkpoint_dir=tmp_path / "ck", **kw)  # fmt: skip
+    monkeypatch.setattr(checkpoint, "save", real_save)
+    assert json.loads((tmp_path / "ck" / "seed_1" / checkpoint.LATEST).read_text())["step"] == 200
+    resumed = collect_dataset("button-press-topdown", "sac", out=tmp_path / "m.npz", checkpoint_every=100,
+                              checkpoint_dir=tmp_path / "ck", **kw)  # fmt: skip
+    plain = collect_dataset("button-press-topdown", "sac", out=tmp_path / "p.npz", **kw)
+    np.testing.assert_array_equal(resumed.actions, plain.actions)
+    assert resumed.fingerprint() == plain.fingerprint()
+
+
 def test_lire_protocol_steps_card_and_bad_flags(tmp_path, capsys):
     from sb3_pref.commands.main import main
     from sb3_pref.data.collect.lire import LIRE_Q, lire_card, lire_steps
@@ -595,7 +614,10 @@ def test_arithmetic_pins_are_recorded_and_a_resume_under_other_pins_is_refused(t
     import torch
 
     capability = str(torch.backends.cpu.get_cpu_capability())
-    assert data.metadata["params"]["arithmetic"] == {"cpu_capability": capability, "MKL_CBWR": "AVX2"}
+    from sb3_pref.precision import cpu_vendor
+
+    assert data.metadata["params"]["arithmetic"] == {"cpu_vendor": cpu_vendor(), "cpu_capability": capability,
+                                                     "MKL_CBWR": "AVX2"}  # fmt: skip
 
 
 def test_lire_protocol_sets_box_closes_learning_rate_and_the_user_overrides_it(tmp_path, monkeypatch):
@@ -631,3 +653,49 @@ def test_sac_long_horizon_check_runs_the_three_models_from_a_checkpoint(tmp_path
     assert [r.split(" | ")[0] for r in rows] == ["| 1", "| 2", "| 4"]
     fused_first = float(rows[0].split(" | ")[1])
     assert fused_first < 1e-6  # one update apart from SB3's: fp32 rounding
+
+
+def test_a_differing_fingerprint_names_the_vendor_when_the_buffer_was_made_on_another(capsys):
+    """MKL honours MKL_CBWR=AVX2 on Intel CPUs only: a buffer made on an EPYC does not regenerate on a Xeon, and the
+    check says so rather than blaming the pins (rows from before cpu_vendor was recorded: read off their machine)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("lire_buffers", ROOT / "benchmarks" / "analysis" / "lire_buffers.py")
+    lb = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(lb)
+    pins = "cpu_capability=AVX2 MKL_CBWR=AVX2"
+    epyc = {"machine": "AMD EPYC (AVX2 only), 1 thread", "arithmetic": pins}
+    xeon = {"cpu_vendor": "GenuineIntel", "cpu_capability": "AVX2", "MKL_CBWR": "AVX2"}
+    lb._arithmetic_hint(epyc, xeon, "buffer")
+    assert capsys.readouterr().out == (
+        "  the CPU vendors differ (the committed row's: AuthenticAMD; this buffer's: GenuineIntel): MKL takes its "
+        "MKL_CBWR=AVX2 branch on Intel CPUs only (its AUTO branch elsewhere), so the pinned bytes differ between "
+        "vendors (docs/analysis/cross-cpu-bytes.md)\n")
+    amd = {**xeon, "cpu_vendor": "AuthenticAMD"}
+    lb._arithmetic_hint(epyc, {**amd, "MKL_CBWR": "COMPATIBLE"}, "buffer")  # one vendor, other pins: the pins named
+    assert capsys.readouterr().out == (
+        f"  the committed row's arithmetic: {pins}; this buffer's: cpu_vendor=AuthenticAMD cpu_capability=AVX2 "
+        "MKL_CBWR=COMPATIBLE (source benchmarks/checks/pins.sh before collecting)\n")
+    lb._arithmetic_hint({"machine": "", "arithmetic": lb._cell(amd)}, amd, "buffer")  # nothing to blame: silent
+    assert capsys.readouterr().out == ""
+
+
+def test_a_resumed_collections_bar_counts_only_its_own_steps_in_the_rate():
+    """Resumed at step 100,000 of 1,000,000, the bar starts there, and its rate and time left come from the steps
+    this process made (before, the resumed steps entered the rate as one burst: 1,571 steps/s for a SAC run of 65)."""
+    import io
+
+    from tqdm import tqdm
+
+    from sb3_pref.data.collect.rollouts import _resume_bar
+
+    out = io.StringIO()
+    bar = tqdm(total=1_000_000, file=out, mininterval=0, unit="step")
+    _resume_bar(bar, 100_000)
+    assert bar.n == 100_000 and bar.initial == 100_000
+    assert bar.format_dict["rate"] is None  # no burst of 100,000 steps in the smoothed rate
+    bar.n = 100_650  # ten seconds in, 650 new steps
+    meter = {**bar.format_dict, "elapsed": 10.0}
+    line = tqdm.format_meter(**meter)
+    assert "100650/1000000" in line and "65.00step/s" in line and "3:50:36" in line  # 899,350 steps left at 65/s
+    bar.close()

@@ -14,13 +14,20 @@ from sb3_pref import IQL, RewardEnsemble
 from sb3_pref import gemm as gemm_mod
 from sb3_pref.algos.iql.fused import FusedUpdate
 from sb3_pref.algos.iql.policies import VALUE
-from sb3_pref.gemm import ROUTES, bind_bmm, resolve_gemm
+from sb3_pref.gemm import PER_PRODUCT, ROUTES, bind_bmm, resolve_gemm
 from sb3_pref.reward.fused import FusedRewardStep
 from sb3_pref.reward.networks import EnsembleMLP, preference_loss
 
 from conftest import linear_reward_dataset, random_transitions, return_prefs
 
 pytestmark = pytest.mark.usefixtures("one_thread")
+VARIANTS = (*ROUTES, PER_PRODUCT)
+
+
+@pytest.fixture(autouse=True)
+def _gemm_cache(monkeypatch, tmp_path):
+    """Each test times "auto" and "per_product" into a cache of its own, never the user's."""
+    monkeypatch.setenv("SB3_PREF_GEMM_CACHE", str(tmp_path / "gemm_cache.json"))
 needs_gpu = pytest.mark.skipif(not th.cuda.is_available(), reason="needs a CUDA GPU")
 
 
@@ -35,10 +42,10 @@ def test_route_from_argument_and_environment(monkeypatch):
     assert resolve_gemm("openblas", "cpu", th.bfloat16) == "mkl"
     assert resolve_gemm("openblas", "cuda") == "mkl"
     monkeypatch.setenv("SB3_PREF_GEMM", "blis")
-    msg = r"^environment variable SB3_PREF_GEMM must be one of mkl, mkl_mm, openblas, onednn, auto, got 'blis'$"
+    msg = r"^environment variable SB3_PREF_GEMM must be one of mkl, mkl_mm, openblas, onednn, per_product, auto, got 'blis'$"
     with pytest.raises(ValueError, match=msg):
         resolve_gemm()
-    with pytest.raises(ValueError, match=r"^gemm must be one of mkl, mkl_mm, openblas, onednn, auto, got 'MKL'$"):
+    with pytest.raises(ValueError, match=r"^gemm must be one of mkl, mkl_mm, openblas, onednn, per_product, auto, got 'MKL'$"):
         resolve_gemm("MKL")
 
 
@@ -62,7 +69,54 @@ def test_auto_reads_the_machine_cache_and_writes_it_once(monkeypatch, tmp_path):
         gemm_mod.auto_route.cache_clear()
 
 
-@pytest.mark.parametrize("route", ROUTES)
+def test_per_product_times_each_layout_once_and_caches_it(monkeypatch, tmp_path):
+    cache = tmp_path / "products.json"
+    monkeypatch.setenv("SB3_PREF_GEMM_CACHE", str(cache))
+    timed = []
+
+    def fake_times(a, b, out):
+        timed.append(gemm_mod.product_layout(a, b, out))
+        return {"mkl": 2.0, "onednn": 1.0} if a.shape[1] == 5 else {"mkl": 1.0, "onednn": 2.0}
+
+    monkeypatch.setattr(gemm_mod, "time_product", fake_times)
+    a, b = th.randn(2, 5, 4), th.randn(2, 4, 3)
+    a2 = th.randn(2, 7, 4)
+    assert gemm_mod.product_route(a, b, th.empty(2, 5, 3)) == "onednn"
+    assert gemm_mod.product_route(a2, b, th.empty(2, 7, 3)) == "mkl"
+    assert gemm_mod.product_route(a, b, th.empty(2, 5, 3)) == "onednn"  # cached: not timed again
+    assert timed == ["2x5x4/20.4.1 2x4x3/12.3.1 2x5x3/15.3.1", "2x7x4/28.4.1 2x4x3/12.3.1 2x7x3/21.3.1"]
+    entry = json.loads(cache.read_text())[f"{gemm_mod._machine_key()} per_product"]
+    assert entry["routes"] == {timed[0]: "onednn", timed[1]: "mkl"} and entry["threads"] == 1
+    # the same layout transposed is another layout, timed on its own
+    assert gemm_mod.product_route(th.randn(2, 4, 5).transpose(1, 2), b, th.empty(2, 5, 3)) == "onednn"
+    assert len(timed) == 3
+    # a cache entry that is not a layout table (edited by hand, another version) is timed anew, not trusted
+    cache.write_text(json.dumps({f"{gemm_mod._machine_key()} per_product": {"routes": ["onednn"]}}))
+    assert gemm_mod.product_route(a, b, th.empty(2, 5, 3)) == "onednn" and len(timed) == 4
+    # bf16 and GPU products take torch's kernels untimed
+    assert gemm_mod.product_route(a.bfloat16(), b.bfloat16(), th.empty(2, 5, 3, dtype=th.bfloat16)) == "mkl"
+    assert len(timed) == 4
+
+
+def test_time_product_leaves_the_operands_alone():
+    a, b, out = th.randn(3, 6, 5), th.randn(3, 5, 4), th.full((3, 6, 4), 7.0)
+    a0, b0 = a.clone(), b.clone()
+    times = gemm_mod.time_product(a, b, out, repeats=1, budget_s=1e-4)
+    assert set(times) == ({*ROUTES} if th.backends.mkldnn.is_available() else {*ROUTES} - {"onednn"})
+    assert all(t > 0 for t in times.values())
+    assert th.equal(a, a0) and th.equal(b, b0) and th.equal(out, th.full((3, 6, 4), 7.0))
+    # a strided output rules out OpenBLAS, which writes into contiguous outputs only
+    strided = th.empty(3, 6, 8)[:, :, :4]
+    assert "openblas" not in gemm_mod.time_product(a, b, strided, repeats=1, budget_s=1e-4)
+    # and so does more than one thread: OpenBLAS's spinning threads would take the cores from torch's
+    th.set_num_threads(2)
+    try:
+        assert set(gemm_mod.time_product(a, b, out, repeats=1, budget_s=1e-4)) == set(times) - {"openblas"}
+    finally:
+        th.set_num_threads(1)
+
+
+@pytest.mark.parametrize("route", VARIANTS)
 def test_bound_products_on_strided_views(route):
     gen = th.Generator().manual_seed(0)
     a = th.randn(3, 9, 5, generator=gen).transpose(1, 2)  # (3, 5, 9), column-major matrices
@@ -96,7 +150,7 @@ def _iql_grads(route: str):
     return sums, th.cat([layout.members(VALUE, 4, grad=True), layout.log_std(grad=True)])
 
 
-@pytest.mark.parametrize("route", ["mkl_mm", "openblas", "onednn"])
+@pytest.mark.parametrize("route", ["mkl_mm", "openblas", "onednn", PER_PRODUCT])
 def test_iql_fused_update_on_each_route_matches_mkl(route):
     sums_mkl, grad_mkl = _iql_grads("mkl")
     sums, grad = _iql_grads(route)
@@ -134,7 +188,7 @@ def _autograd_step(net, feats, rows, mu, kind):
 
 
 @pytest.mark.parametrize("kind", ["exp", "linear"])
-@pytest.mark.parametrize("route", ROUTES)
+@pytest.mark.parametrize("route", VARIANTS)
 def test_fused_reward_step_matches_autograd(kind, route):
     """Losses, returns and every gradient of the hand-written step equal autograd's on the readable step; over
     five Adam steps the weights stay together."""
@@ -188,7 +242,8 @@ def test_fused_ensemble_rejects_bf16_and_unknown_updates(prefs):
         RewardEnsemble(update="fused", precision="bf16").fit(prefs[0])
     with pytest.raises(ValueError, match=r"^update must be one of autograd, fused, got 'hand'$"):
         RewardEnsemble(update="hand").fit(prefs[0])
-    with pytest.raises(ValueError, match=r"^gemm must be one of mkl, mkl_mm, openblas, onednn, auto, got 'cublas'$"):
+    msg = r"^gemm must be one of mkl, mkl_mm, openblas, onednn, per_product, auto, got 'cublas'$"
+    with pytest.raises(ValueError, match=msg):
         RewardEnsemble(update="fused", gemm="cublas").fit(prefs[0])
 
 

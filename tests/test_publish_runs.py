@@ -85,7 +85,10 @@ def test_lire_scripts_refuse_bad_arguments_in_one_line(tmp_path):
         return subprocess.run(["bash", str(ROOT / "benchmarks" / "checks" / script), *args], capture_output=True,
                               text=True)  # fmt: skip
 
-    usages = (("lire_grid.sh", "[--pair-set K] [--jobs N] DIR OUT [SEED ...]"), ("lire_buffers.sh", "DIR TASK [TASK ...]"))
+    usages = (
+        ("lire_grid.sh", "[--pair-set K] [--jobs N] [--follow] DIR OUT [SEED ...]"),
+        ("lire_buffers.sh", "[--jobs N] [--collect] DIR TASK [TASK ...]"),
+    )
     for script, usage in usages:
         done = run(script, str(tmp_path))
         assert done.returncode == 2 and done.stderr == f"usage: bash benchmarks/checks/{script} {usage}\n"
@@ -107,3 +110,190 @@ def test_lire_scripts_refuse_bad_arguments_in_one_line(tmp_path):
         got = args[0] if args else ""
         assert done.returncode == 2 and done.stderr == f"lire_grid.sh: error: --jobs takes a positive integer, got '{got}'\n"
     assert not (tmp_path / "out").exists()
+
+
+def _run_buffers(*args: str, path: str | None = None, **env_vars: str):
+    import os
+    import subprocess
+
+    env = dict(os.environ, **env_vars)
+    if path:
+        env["PATH"] = f"{path}{os.pathsep}{os.environ['PATH']}"
+    return subprocess.run(["bash", str(ROOT / "benchmarks" / "checks" / "lire_buffers.sh"), *args], capture_output=True,
+                          text=True, env=env)  # fmt: skip
+
+
+def test_lire_buffers_refuses_a_bad_job_count_or_task_before_it_starts_anything(tmp_path):
+    out = tmp_path / "buffers"
+    for args, got in ((("--jobs", "0", str(out), "sweep"), "0"), (("--jobs", "x", str(out), "sweep"), "x"), (("--jobs",), "")):
+        done = _run_buffers(*args)
+        assert done.returncode == 2
+        assert done.stderr == f"lire_buffers.sh: error: --jobs takes a positive integer, got '{got}'\n"
+    done = _run_buffers(str(out), "sweep", "box-close-v3")  # the name of the buffer is the grid's task: exact names
+    assert done.returncode == 2 and done.stderr == (
+        "lire_buffers.sh: error: LiRE's protocol has no task 'box-close-v3'; its tasks: box-close, button-press-topdown, "
+        "button-press-topdown-wall, dial-turn, drawer-open, lever-pull, sweep-into, sweep\n")  # fmt: skip
+    assert not out.exists()
+
+
+def test_lire_buffers_skips_finished_and_locked_tasks_and_names_a_failed_one(tmp_path):
+    import fcntl
+
+    out = tmp_path / "buffers"
+    out.mkdir()
+    (out / "drawer-open.npz").write_bytes(b"")  # finished, its action record written
+    (tmp_path / "actions").mkdir()
+    (tmp_path / "actions" / "drawer-open.npz").write_bytes(b"")
+    fake = tmp_path / "bin"  # a collection that fails at once, in place of sb3-pref
+    fake.mkdir()
+    (fake / "sb3-pref").write_text("#!/usr/bin/env bash\necho \"sb3-pref $*\"\necho 'boom: no such thing' >&2\nexit 3\n")
+    (fake / "sb3-pref").chmod(0o755)
+    autogroup = Path("/proc/self/autogroup")
+    before = autogroup.read_text() if autogroup.exists() else None
+    with open(out / "sweep.lock", "w") as lock:  # another invocation collects sweep
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        done = _run_buffers("--jobs", "2", str(out), "drawer-open", "sweep", "dial-turn", path=str(fake),
+                            LIRE_ACTIONS_DIR=str(tmp_path / "actions"))  # fmt: skip
+    # the script lowers only a session of its own (setsid): the test runner's, which started it, keeps its weight
+    assert (autogroup.read_text() if autogroup.exists() else None) == before
+    assert done.returncode == 1
+    lines = sorted(done.stdout.splitlines())
+    assert lines == [f"lire_buffers.sh: drawer-open: {out / 'drawer-open.npz'}",
+                     "lire_buffers.sh: sweep: another invocation is collecting it (skipped)"]  # fmt: skip
+    assert done.stderr == (f"lire_buffers.sh: dial-turn: failed (the end of {out / 'dial-turn.log'}):\n"
+                           "sb3-pref collect --env dial-turn --lire --cut success50 --seed 0 "
+                           f"--out {out / 'dial-turn.npz'}\nboom: no such thing\n")  # fmt: skip
+    assert not (out / "dial-turn.npz").exists() and not (out / "sweep.log").exists()
+
+
+def test_lire_buffers_replays_a_committed_action_record_and_records_a_finished_buffers(tmp_path):
+    import csv
+
+    from sb3_pref.data import OfflineDataset
+    from sb3_pref.data.collect import collect_dataset
+
+    buffers, actions, table = tmp_path / "buffers", tmp_path / "actions", tmp_path / "lire_buffers.csv"
+    buffers.mkdir()
+    made = collect_dataset("drawer-open", "policy", n_episodes=2, seed=0, out=buffers / "drawer-open.npz",
+                           progress=False, verbose=False, env_kwargs={"max_episode_steps": 20})  # fmt: skip
+    env = {"LIRE_ACTIONS_DIR": str(actions), "LIRE_BUFFERS_CSV": str(table)}
+
+    def write_row(fingerprint: str) -> None:
+        with open(table, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=["env", "seed", "runs", "cut", "fingerprint", "cut50_fingerprint"])
+            w.writeheader()
+            w.writerow({"env": "drawer-open", "seed": "0", "runs": "1", "cut": "success50", "fingerprint": fingerprint,
+                        "cut50_fingerprint": ""})  # fmt: skip
+
+    write_row("0" * 20)  # a finished buffer of other bytes than the CSV's row: no record from it
+    done = _run_buffers(str(buffers), "drawer-open", **env)
+    assert done.returncode == 1 and not actions.exists()
+    assert done.stderr == (f"lire_buffers.sh: drawer-open: {buffers / 'drawer-open.npz'} is not the buffer of {table}'s "
+                           "row; no action record written\n")  # fmt: skip
+    write_row(made.fingerprint())
+    done = _run_buffers(str(buffers), "drawer-open", **env)
+    assert (done.returncode, done.stdout) == (0, f"lire_buffers.sh: drawer-open: {buffers / 'drawer-open.npz'}\n")
+    assert (actions / "drawer-open.npz").is_file()
+    (buffers / "drawer-open.npz").unlink()  # a fresh machine: the buffer rebuilt from the record, then checked
+    done = _run_buffers(str(buffers), "drawer-open", **env)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines() == [f"drawer-open seed 0: fingerprint {made.fingerprint()} matches",
+                                        f"lire_buffers.sh: drawer-open: {buffers / 'drawer-open.npz'} (replayed from "
+                                        f"{actions / 'drawer-open.npz'})"]  # fmt: skip
+    rebuilt = OfflineDataset.load(buffers / "drawer-open.npz")
+    assert rebuilt.fingerprint() == made.fingerprint()
+    np.testing.assert_array_equal(rebuilt.observations, made.observations)
+
+
+def test_a_packed_collection_is_committed_and_continues_on_a_fresh_machine(tmp_path, monkeypatch):
+    import shutil
+    import subprocess
+
+    import pytest
+
+    from sb3_pref.data.collect import checkpoint, collect_dataset, portable
+
+    script = _script()
+    repo = tmp_path / "repo"
+    repo.mkdir()
+    for args in (["init", "-q"], ["config", "user.email", "t@t"], ["config", "user.name", "t"]):
+        subprocess.run(["git", *args], cwd=repo, check=True)
+    buffers, packs = tmp_path / "buffers", repo / "lire_runs"
+    real_save = checkpoint.save
+
+    def save_then_die(folder, settings, model, *a, **k):
+        real_save(folder, settings, model, *a, **k)
+        raise KeyboardInterrupt  # the machine went right after its first checkpoint
+
+    monkeypatch.setattr(checkpoint, "save", save_then_die)
+    with pytest.raises(KeyboardInterrupt):  # lire_buffers.sh's layout: DIR/<task>.run.npz, DIR/<task>.run.ckpt
+        collect_dataset("button-press-topdown", "sac", n_steps=200, seed=1, out=buffers / "button-press-topdown.run.npz",
+                        progress=False, verbose=False, checkpoint_every=100, env_kwargs={"max_episode_steps": 50},
+                        sac_kwargs={"policy_kwargs": {"net_arch": [32, 32]}, "batch_size": 32, "learning_starts": 20})
+    monkeypatch.setattr(checkpoint, "save", real_save)
+    assert script.pack(buffers, packs, git_commit=True, tasks=["sweep"]) == 0 and not packs.exists()
+    assert script.main(["pack", "--dir", str(buffers), "--to", str(packs), "--git-commit"]) == 0
+    assert script.pack(buffers, packs, git_commit=True) == 0  # packed at this step already
+    log = subprocess.run(["git", "log", "--name-only", "--format=%s"], cwd=repo, capture_output=True, text=True).stdout
+    assert log.splitlines()[0] == "lire_runs: button-press-topdown's collection packed at step 100"
+    assert "lire_runs/button-press-topdown/manifest.json" in log and "lire_runs/button-press-topdown/weights.pt" in log
+    shutil.rmtree(buffers)  # a fresh machine: lire_buffers.sh unpacks the committed pack, then collects from it
+    real = shutil.which("sb3-pref")
+    fake = tmp_path / "bin"  # the real unpack; a collection that stops at once, in place of hours of SAC
+    fake.mkdir()
+    (fake / "sb3-pref").write_text(f"#!/usr/bin/env bash\nif [[ $1 == actions ]]; then exec {real} \"$@\"; fi\n"
+                                   "echo 'collect: stopped' >&2\nexit 3\n")  # fmt: skip
+    (fake / "sb3-pref").chmod(0o755)
+    done = _run_buffers(str(buffers), "button-press-topdown", path=str(fake), LIRE_RUNS_DIR=str(packs),
+                        LIRE_ACTIONS_DIR=str(tmp_path / "actions"))  # fmt: skip
+    assert done.returncode == 1 and "button-press-topdown: failed" in done.stderr
+    pointer = json.loads((buffers / "button-press-topdown.run.ckpt" / "latest.json").read_text())
+    assert pointer["step"] == 100 and pointer["settings"] == portable.read_manifest(packs / "button-press-topdown")["settings"]
+
+
+def test_lire_grid_follow_waits_while_a_collection_runs_and_ends_when_none_is_left(tmp_path):
+    import fcntl
+    import os
+    import subprocess
+    import time
+
+    buffers, out = tmp_path / "buffers", tmp_path / "out"
+    buffers.mkdir()
+    (buffers / "sweep.run.npz").write_bytes(b"")  # a run still being cut is not a buffer
+    cmd = ["bash", str(ROOT / "benchmarks" / "checks" / "lire_grid.sh"), "--follow", str(buffers), str(out)]
+    with open(buffers / "sweep.lock", "w") as lock:  # lire_buffers.sh collecting sweep
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        grid = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                env=dict(os.environ, LIRE_GRID_POLL="0.2"))  # fmt: skip
+        time.sleep(2.0)
+        assert grid.poll() is None  # still waiting for the first buffer
+    _, stderr = grid.communicate(timeout=30)  # the collection gave up its lock without a buffer
+    assert grid.returncode == 2 and stderr == (f"lire_grid.sh: error: {buffers} holds no buffer (<task>.npz), and no "
+                                               f"collection is left (no {buffers}/<task>.lock held)\n")  # fmt: skip
+    assert not out.exists()
+
+
+def test_arithmetic_probe_refuses_bad_arguments_and_records_one_row_a_pin_set(tmp_path):
+    import csv
+    import os
+    import subprocess
+
+    out = tmp_path / "probe.csv"
+    env = {**os.environ, "ARITHMETIC_PROBE_CSV": str(out)}
+
+    def run(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run(["bash", str(ROOT / "benchmarks" / "checks" / "arithmetic_probe.sh"), *args],
+                              capture_output=True, text=True, env=env, timeout=600)  # fmt: skip
+
+    bad = run("avx2", "avx512")
+    assert (bad.returncode, bad.stderr) == (2, "arithmetic_probe.sh: error: unknown pin set 'avx512' (none, avx2, compatible)\n")
+    bad = run("--steps", "0")
+    assert (bad.returncode, bad.stderr) == (2, "arithmetic_probe.sh: error: --steps takes a positive integer, got '0'\n")
+    assert not out.exists()  # refused before anything ran
+    done = run("--steps", "60", "avx2", "avx2")
+    assert done.returncode == 0, done.stderr
+    rows = list(csv.DictReader(out.open()))
+    assert [r["pin_set"] for r in rows] == ["avx2", "avx2"] and {r["steps"] for r in rows} == {"60"}
+    assert rows[0]["fingerprint"] == rows[1]["fingerprint"]  # a pin set's collection is a function of its seed
+    assert "MKL_CBWR=AVX2" in rows[0]["arithmetic"] and "DIFFERENT" not in done.stdout
+    assert done.stdout.splitlines()[1].startswith(f"      avx2: {rows[0]['fingerprint']} in ")

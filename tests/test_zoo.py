@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
+import io
 import json
 import os
 import re
 import shutil
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -1281,5 +1284,40 @@ def test_long_stages_say_how_long_they_will_take(env_dirs, tmp_path, capsys):
     lines = [line for line in out.splitlines() if line.startswith("[sb3-pref] iql: 30 gradient steps, about ")]
     assert len(lines) == 1 and lines[0].endswith(" steps/s over 29 steps)"), out  # 30 steps take under 2 s
     assert len([line for line in out.splitlines() if line.startswith("[sb3-pref] evaluate: 2 episodes, about ")]) == 1
+    # after the first of its evaluations (steps 15 and 30), the training's time with them
+    with_evals = [line for line in out.splitlines() if line.startswith("[sb3-pref] iql: with its ")]
+    assert len(with_evals) == 1 and re.fullmatch(
+        r"\[sb3-pref\] iql: with its 2 evaluations, about \d+ s in all \(an evaluation holds the training \d+ s\)",
+        with_evals[0]), out  # fmt: skip
     assert train_cmd.main(tiny_args(dataset, tmp_path / "quiet")) == 0
     assert "[sb3-pref]" not in capsys.readouterr().out
+
+
+def test_the_training_time_with_its_evaluations_counts_those_to_come():
+    """The second line's arithmetic: the steps left at the training's own rate (the time evaluations held it
+    taken out), plus each evaluation to come at what the ones so far held it."""
+    from types import SimpleNamespace
+
+    from sb3_pref.utils import StageEstimate
+    from sb3_pref.zoo.experiment import _EstimateCallback
+
+    def line(steps: int, step: int, restored: list[int]) -> str:
+        estimate = StageEstimate("iql", f"{steps} gradient steps", steps, "steps")
+        ev = SimpleNamespace(eval_freq=250, evaluations_timesteps=list(restored), wait_seconds=0.0)
+        tick = _EstimateCallback(estimate, ev, 1000)
+        tick.num_timesteps = step - 1
+        assert tick._on_step() and len(ev.evaluations_timesteps) == len(restored)  # no evaluation of its own yet
+        ev.evaluations_timesteps.append(step - 1)
+        ev.wait_seconds = 20.0
+        tick.num_timesteps = step
+        estimate.start = time.perf_counter() - 100.0  # 100 s so far, 20 of them evaluating
+        with contextlib.redirect_stdout(io.StringIO()) as out:
+            assert tick._on_step() and tick.eval_callback is None
+        return out.getvalue()
+
+    # 251 steps in 80 s; 749 left at that rate (239 s) and 3 evaluations at 20 s: 100 + 239 + 60 s
+    assert line(1000, 251, []) == ("[sb3-pref] iql: with its 4 evaluations, about 6.6 min in all "
+                                   "(an evaluation holds the training 20 s)\n")  # fmt: skip
+    # resumed at step 500 (its evaluations at 250 and 500 restored): 251 steps since, 249 left (79 s), 1 evaluation to come
+    assert line(500, 751, [250, 500]) == ("[sb3-pref] iql: with its 2 evaluations, about 3.3 min in all "
+                                          "(an evaluation holds the training 20 s)\n")  # fmt: skip

@@ -31,6 +31,7 @@ from sb3_pref.data.collect import checkpoint
 from sb3_pref.data.collect.cache import card_path
 from sb3_pref.data.collect.lire import LIRE_Q, LIRE_RUNS, LIRE_UNIT, prefix
 from sb3_pref.envs.make import canonical_name
+from sb3_pref.precision import cpu_vendor
 from sb3_pref.utils import DataError, atomic_path
 
 CSV = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "lire_buffers.csv"
@@ -253,10 +254,25 @@ def critic_values(folder: Path, task: str, n_blocks: int = 3, block: int = 20, e
     return "\n".join(lines)
 
 
+def _row_vendor(row: dict[str, str]) -> str:
+    """The CPU vendor a committed row was made on: its arithmetic's ``cpu_vendor``, or for a row from before that
+    was recorded, read off its machine column."""
+    for word in row.get("arithmetic", "").split():
+        if word.startswith("cpu_vendor="):
+            return word.split("=", 1)[1]
+    machine = row.get("machine", "")
+    return "AuthenticAMD" if "AMD" in machine else "GenuineIntel" if ("Intel" in machine or "Xeon" in machine) else ""
+
+
 def _arithmetic_hint(row: dict[str, str], arithmetic: dict | None, what: str) -> None:
     """After a fingerprint differs: name both CPU code paths when they differ, the likely reason."""
     mine = _cell(arithmetic)
-    if row.get("arithmetic", "") != mine:
+    theirs, here = _row_vendor(row), (arithmetic or {}).get("cpu_vendor") or cpu_vendor()
+    if theirs and here and theirs != here:
+        print(f"  the CPU vendors differ (the committed row's: {theirs}; this {what}'s: {here}): MKL takes its "
+              "MKL_CBWR=AVX2 branch on Intel CPUs only (its AUTO branch elsewhere), so the pinned bytes differ "
+              "between vendors (docs/analysis/cross-cpu-bytes.md)")  # fmt: skip
+    elif row.get("arithmetic", "") != mine:
         print(f"  the committed row's arithmetic: {row.get('arithmetic') or 'not recorded'}; this {what}'s: "
               f"{mine or 'not recorded'} (source benchmarks/checks/pins.sh before collecting)")
 

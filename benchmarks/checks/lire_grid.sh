@@ -7,12 +7,21 @@
 # --pair-set K (K >= 1): the label-draw check instead: pair set K (feedback.seed K) for MR-linear and CUDA on
 # button-press-topdown and sweep-into, published into docs/benchmark/lire_pairs_K.
 # --jobs N: N runs at a time (default 1), each on one thread: 2 on 2 cores once no collection runs beside it.
-#   bash benchmarks/checks/lire_grid.sh [--pair-set K] [--jobs N] DIR OUT [SEED ...]
+# --follow: for a grid started beside lire_buffers.sh on the same DIR: waits for the first buffer, and after each
+# pass over the buffers there, runs again over any that landed meanwhile; ends once no collection holds a
+# DIR/<task>.lock and every buffer's runs are done.
+#   bash benchmarks/checks/lire_grid.sh [--pair-set K] [--jobs N] [--follow] DIR OUT [SEED ...]
 set -euo pipefail
 pair_set=0
 jobs=1
-while [[ ${1:-} == --pair-set || ${1:-} == --jobs ]]; do
+follow=0
+while [[ ${1:-} == --pair-set || ${1:-} == --jobs || ${1:-} == --follow ]]; do
     flag=$1
+    if [[ $flag == --follow ]]; then
+        follow=1
+        shift
+        continue
+    fi
     value=${2:-}
     shift 2 || shift
     if [[ $flag == --pair-set ]]; then
@@ -30,7 +39,7 @@ while [[ ${1:-} == --pair-set || ${1:-} == --jobs ]]; do
     fi
 done
 if (( $# < 2 )); then
-    echo "usage: bash benchmarks/checks/lire_grid.sh [--pair-set K] [--jobs N] DIR OUT [SEED ...]" >&2
+    echo "usage: bash benchmarks/checks/lire_grid.sh [--pair-set K] [--jobs N] [--follow] DIR OUT [SEED ...]" >&2
     exit 2
 fi
 dir=$1
@@ -39,22 +48,44 @@ shift 2
 seeds=("$@")
 (( ${#seeds[@]} )) || seeds=(0 1 2)
 cd "$(dirname "$0")/../.."
-envs=()
-for buffer in "$dir"/*.npz; do
-    task=$(basename "$buffer" .npz)
-    if [[ -f $buffer && $buffer != *.run.npz ]] && { (( pair_set == 0 )) || [[ $task == button-press-topdown || $task == sweep-into ]]; }; then
-        envs+=("$task")
-    fi
+scan() {  # the tasks with a finished buffer in DIR, into envs
+    envs=()
+    local buffer task
+    for buffer in "$dir"/*.npz; do
+        task=$(basename "$buffer" .npz)
+        if [[ -f $buffer && $buffer != *.run.npz ]] && { (( pair_set == 0 )) || [[ $task == button-press-topdown || $task == sweep-into ]]; }; then
+            envs+=("$task")
+        fi
+    done
+}
+collecting() {  # whether lire_buffers.sh still collects into DIR (its DIR/lire_buffers.lock or a task's lock is held)
+    local lock
+    for lock in "$dir"/*.lock; do
+        if [[ -f $lock ]] && ! flock -n "$lock" true; then
+            return 0
+        fi
+    done
+    return 1
+}
+poll=${LIRE_GRID_POLL:-300}  # seconds between two looks at DIR while following
+scan
+first=1  # started with lire_buffers.sh, the grid may look before the collection holds its locks: look once more
+while (( follow && ${#envs[@]} == 0 )) && { collecting || (( first )); }; do
+    first=0
+    sleep "$poll"
+    scan
 done
 if (( ${#envs[@]} == 0 )); then
+    left=""
+    (( follow )) && left=", and no collection is left (no $dir/<task>.lock held)"
     if (( pair_set > 0 )); then
-        echo "lire_grid.sh: error: $dir holds no buffer of button-press-topdown or sweep-into (<task>.npz)" >&2
+        echo "lire_grid.sh: error: $dir holds no buffer of button-press-topdown or sweep-into (<task>.npz)$left" >&2
     else
-        echo "lire_grid.sh: error: $dir holds no buffer (<task>.npz)" >&2
+        echo "lire_grid.sh: error: $dir holds no buffer (<task>.npz)$left" >&2
     fi
     exit 2
 fi
-echo 19 > /proc/self/autogroup 2>/dev/null || true
+. benchmarks/checks/yield.sh  # its own session (setsid) yields the cores; a terminal's is left alone
 . benchmarks/checks/pins.sh  # one thread; the fp32 code paths pinned to AVX2 on every CPU kind
 published=docs/benchmark/lire_grid
 methods=(gt mr-linear confidence cuda)
@@ -72,6 +103,20 @@ nice -n 19 python benchmarks/checks/publish_runs.py publish --out "$out" --to $p
     > "$out/publish.log" 2>&1 &
 publisher=$!
 trap 'kill $publisher 2>/dev/null || true' EXIT
-nice -n 19 python zoo/benchmark.py --envs "${envs[@]}" --methods "${methods[@]}" --seeds "${seeds[@]}" \
-    --n-jobs "$jobs" --threads 1 --dataset-dir "$dir" --out "$out" --train-args -conf iql_lire_grid "${params[@]}"
+ran=0  # how many buffers the last pass covered
+while true; do
+    if (( ${#envs[@]} > ran )); then
+        nice -n 19 python zoo/benchmark.py --envs "${envs[@]}" --methods "${methods[@]}" --seeds "${seeds[@]}" \
+            --n-jobs "$jobs" --threads 1 --dataset-dir "$dir" --out "$out" --train-args -conf iql_lire_grid "${params[@]}"
+        ran=${#envs[@]}
+    fi
+    (( follow )) || break
+    if ! collecting; then
+        scan
+        (( ${#envs[@]} > ran )) || break  # no collection left, and no buffer landed since the last pass
+        continue
+    fi
+    sleep "$poll"
+    scan
+done
 python benchmarks/checks/publish_runs.py publish --out "$out" --to $published --git-commit  # the last runs

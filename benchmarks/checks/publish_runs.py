@@ -11,6 +11,12 @@ only writes runs under ``--out`` and skips the jobs whose run folder holds a ``s
 
 ``restore`` writes ``<out>/runs/<env>/<method>/seed_<s>/published/run_0/summary.json`` (and evaluations.npz),
 which ``Job.finished_run`` finds, so the grid skips the job and its aggregate takes the published figures.
+
+    # beside lire_buffers.sh: pack each running collection's latest checkpoint (DIR/<task>.run.ckpt) into
+    # benchmarks/results/lire_runs/<task>/ (sb3-pref actions pack) and commit it, so that a collection longer than
+    # the machine's life continues on the next one (lire_buffers.sh unpacks it there)
+    python benchmarks/checks/publish_runs.py pack --dir lire_buffers --to benchmarks/results/lire_runs --git-commit \
+        --watch 3600 [--tasks box-close sweep]
 """
 
 from __future__ import annotations
@@ -94,6 +100,42 @@ def publish(out: Path, to: Path, git_commit: bool) -> int:
     return n
 
 
+def pack(folder: Path, to: Path, git_commit: bool, tasks: list[str] | None = None) -> int:
+    """Pack the latest checkpoint of every collection running in ``folder`` (of ``tasks`` only, if given) into
+    ``to/<task>`` where it is newer than the pack there; with ``git_commit``, one commit a task. Returns how many
+    were packed."""
+    from sb3_pref.data.collect import checkpoint, portable
+    from sb3_pref.utils import DataError
+
+    n = 0
+    for ckpt in sorted(folder.glob("*.run.ckpt")):
+        task = ckpt.name[: -len(".run.ckpt")]
+        if tasks is not None and task not in tasks:
+            continue
+        dest = to / task
+        try:
+            info = checkpoint.read_pointer(ckpt)
+            if info is None:
+                continue
+            if (dest / portable.MANIFEST).is_file() and portable.read_manifest(dest)["step"] >= info["step"]:
+                continue
+            portable.pack(ckpt, dest)
+        except DataError as exc:  # a checkpoint replaced while it was read: the next pass takes the new one
+            print(f"publish_runs.py: {task}: not packed ({exc})", file=sys.stderr)
+            continue
+        n += 1
+        step = info["step"]
+        print(f"publish_runs.py: packed {task} at step {step:,} into {dest}")
+        if git_commit:
+            done = _git(dest, "add", "-A", "--", ".")
+            if done.returncode == 0:
+                done = _git(dest, "commit", "-q", "-m", f"lire_runs: {task}'s collection packed at step {step}", "--", ".")
+            if done.returncode:
+                print(f"publish_runs.py: git could not commit {dest}: {(done.stderr or done.stdout).strip()}",
+                      file=sys.stderr)  # fmt: skip
+    return n
+
+
 def restore(source: Path, out: Path) -> int:
     """Copy the published runs of ``source`` under ``out`` so that the grid counts them as finished."""
     n = 0
@@ -119,6 +161,12 @@ def main(argv: list[str] | None = None) -> int:
     pub.add_argument("--to", type=Path, required=True, help="the published grid, e.g. docs/benchmark/grid")
     pub.add_argument("--git-commit", action="store_true", help="one commit per run (only those files)")
     pub.add_argument("--watch", type=float, default=None, metavar="SECONDS", help="publish again every SECONDS")
+    pk = sub.add_parser("pack", help="pack the running collections' checkpoints into the repository (and commit)")
+    pk.add_argument("--dir", type=Path, required=True, help="lire_buffers.sh's DIR")
+    pk.add_argument("--to", type=Path, required=True, help="e.g. benchmarks/results/lire_runs")
+    pk.add_argument("--git-commit", action="store_true", help="one commit per packed task (only its folder)")
+    pk.add_argument("--watch", type=float, default=None, metavar="SECONDS", help="pack again every SECONDS")
+    pk.add_argument("--tasks", nargs="+", default=None, metavar="TASK", help="only these tasks (default: every one)")
     res = sub.add_parser("restore", help="count the published runs as finished under --out")
     res.add_argument("--from", dest="source", type=Path, required=True)
     res.add_argument("--out", type=Path, required=True)
@@ -133,7 +181,10 @@ def main(argv: list[str] | None = None) -> int:
         print("publish_runs.py: error: --git-commit: not in a git working tree with a user identity", file=sys.stderr)
         return 2
     while True:
-        publish(args.out, args.to, args.git_commit)
+        if args.command == "pack":
+            pack(args.dir, args.to, args.git_commit, args.tasks)
+        else:
+            publish(args.out, args.to, args.git_commit)
         if args.watch is None:
             return 0
         time.sleep(args.watch)

@@ -1,9 +1,12 @@
 """Hashes of what a seed produces end to end (labels, augmented pairs, reward-model weights, IQL weights), to check
 that a refactor leaves results unchanged.
 
-    python benchmarks/checks/refactor_fingerprints.py --check tests/data/refactor_fingerprints.json # compare
+    python benchmarks/checks/refactor_fingerprints.py --check tests/data/refactor_fingerprints.json \
+        --point-dataset tests/data/fingerprint_point_reach.npz      # compare (the golden point-reach set is on it)
     python benchmarks/checks/refactor_fingerprints.py --out tests/data/refactor_fingerprints.json   # record anew
     python benchmarks/checks/refactor_fingerprints.py --check tests/data/refactor_fingerprints.json --cases point-reach
+    python benchmarks/checks/refactor_fingerprints.py --out tests/data/refactor_fingerprints.json \
+        --point-dataset tests/data/fingerprint_point_reach.npz      # a new CPU kind, on the test's dataset
 
 tests/test_fingerprints.py checks the point-reach cases against the same golden file on every test run; this script
 also runs the box-close case (minutes on a small CPU).
@@ -12,6 +15,12 @@ Cases: point-reach (tiny budget) and box-close (30 scripted episodes, 100 labels
 through ``make_pref_env`` + ``IQL`` with CUDA, and point-reach through ``sb3-pref train`` (the zoo CLI). fp32
 throughout, so the hashes do not depend on whether the CPU has bf16 units, and on the ``mkl`` GEMM route
 (``SB3_PREF_GEMM=mkl``, sb3_pref/gemm.py), so they do not depend on which route ``auto`` picks on the machine.
+
+fp32 bytes still depend on the CPU kind: MKL (torch's BLAS on a CPU) takes other code paths on Intel and AMD CPUs and
+by instruction set, so the golden file keeps one set of hashes per kind (``cpu_kind()``: the CPU vendor and torch's
+kernel capability, e.g. ``AuthenticAMD AVX2``). ``--check`` compares with this machine's kind; ``--out`` records
+under it, the other kinds' sets kept. On a kind without a set, record one at a commit whose results are trusted,
+then check the change against it.
 """
 
 from __future__ import annotations
@@ -26,6 +35,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+
+def cpu_kind() -> str:
+    """The kind of CPU whose fp32 bytes this process computes: its vendor (``vendor_id`` in /proc/cpuinfo) and the
+    kernel capability torch dispatches to, plus MKL's reproducibility branch where ``MKL_CBWR`` is set."""
+    import torch
+
+    from sb3_pref.precision import cpu_vendor
+
+    kind = f"{cpu_vendor() or 'unknown'} {torch.backends.cpu.get_cpu_capability()}"
+    return f"{kind} MKL_CBWR={os.environ['MKL_CBWR']}" if os.environ.get("MKL_CBWR") else kind
 
 
 def _hash_arrays(*arrays: Any) -> str:
@@ -142,8 +162,9 @@ def box_close(tmp: Path) -> dict[str, dict[str, str]]:
 CASES = {"point-reach": point_reach, "box-close": box_close}
 
 
-def fingerprints(cases: tuple[str, ...] = tuple(CASES)) -> dict[str, dict[str, str]]:
-    """The hashes of ``cases`` (keys of ``CASES``), each computed with an empty data cache and one torch thread."""
+def fingerprints(cases: tuple[str, ...] = tuple(CASES), point_dataset: Path | None = None) -> dict[str, dict[str, str]]:
+    """The hashes of ``cases`` (keys of ``CASES``), each computed with an empty data cache and one torch thread;
+    ``point_dataset`` stands in for point-reach's SAC collection."""
     import torch
 
     torch.set_num_threads(1)
@@ -153,7 +174,8 @@ def fingerprints(cases: tuple[str, ...] = tuple(CASES)) -> dict[str, dict[str, s
         os.environ["SB3_PREF_DATA"] = tmp  # no shared cache: every stage runs
         try:
             for case in cases:
-                out.update(CASES[case](Path(tmp)))
+                kw = {"dataset": point_dataset} if case == "point-reach" and point_dataset is not None else {}
+                out.update(CASES[case](Path(tmp), **kw))
         finally:
             if previous is None:
                 os.environ.pop("SB3_PREF_DATA", None)
@@ -173,22 +195,32 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=None, help="record the fingerprints here (other cases kept)")
     p.add_argument("--check", type=Path, default=None, help="compare with fingerprints recorded earlier")
     p.add_argument("--cases", nargs="+", choices=list(CASES), default=list(CASES), help="which cases to run")
+    p.add_argument("--point-dataset", type=Path, default=None,
+                   help="point-reach's dataset from this file instead of its SAC collection (the test's: "
+                        "tests/data/fingerprint_point_reach.npz, which a CPU kind other than its own cannot collect)")
     args = p.parse_args(argv)
-    want = None
+    kind, want = cpu_kind(), None
     if args.check is not None:  # read before minutes of work
         try:
-            want = json.loads(args.check.read_text())
+            recorded = json.loads(args.check.read_text())
         except (OSError, json.JSONDecodeError) as exc:
             print(f"refactor_fingerprints.py: error: --check {args.check}: {exc}", file=sys.stderr)
             return 2
-    got = fingerprints(tuple(args.cases))
+        if kind not in recorded:
+            print(f"refactor_fingerprints.py: error: --check {args.check} holds no hashes for this CPU kind ({kind}; "
+                  f"it has {', '.join(recorded) or 'none'}): record them with --out at a trusted commit first",
+                  file=sys.stderr)  # fmt: skip
+            return 2
+        want = recorded[kind]
+    got = fingerprints(tuple(args.cases), args.point_dataset)
+    print(f"CPU kind: {kind}")
     print(json.dumps(got, indent=2))
-    if args.out is not None:  # the cases run replace theirs; the file's other cases stay
+    if args.out is not None:  # the cases run replace theirs; the kind's other cases and the other kinds stay
         from sb3_pref.utils import atomic_path
 
         recorded = json.loads(args.out.read_text()) if args.out.exists() else {}
         with atomic_path(args.out) as tmp:
-            tmp.write_text(json.dumps({**recorded, **got}, indent=2) + "\n")
+            tmp.write_text(json.dumps({**recorded, kind: {**recorded.get(kind, {}), **got}}, indent=2) + "\n")
     if want is not None:
         diff = differences(got, want)
         print("identical" if not diff else "DIFFERENT:\n  " + "\n  ".join(diff))

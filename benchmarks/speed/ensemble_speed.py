@@ -95,6 +95,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--epochs", type=int, default=3)
     parser.add_argument("--repeats", type=int, default=2, help="interleaved timed blocks of each (best is kept)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own setting)")
+    parser.add_argument("--precision", default="fp32", choices=["fp32", "auto", "bf16"],
+                        help="the vectorized ensemble's (the looped baseline is fp32; bf16 speed: precision_speed.py)")
     add_arguments(parser)
     args = parser.parse_args(argv)
     if args.threads is not None:
@@ -102,10 +104,11 @@ def main(argv: list[str] | None = None) -> int:
 
     prefs = make_data(args.pairs, args.length, args.obs_dim, args.act_dim)
     model = RewardEnsemble(
-        kind=args.kind, n_members=args.members, hidden_sizes=(args.hidden, args.hidden), n_epochs=args.epochs, random_state=0
+        kind=args.kind, n_members=args.members, hidden_sizes=(args.hidden, args.hidden), n_epochs=args.epochs, random_state=0,
+        precision=args.precision,
     )
     params = {k: getattr(args, k) for k in ("kind", "members", "pairs", "length", "obs_dim", "act_dim", "hidden",
-                                            "epochs", "repeats")}
+                                            "epochs", "repeats", "precision")}
     rec = Recorder.from_args("ensemble_speed", args, params)
     looped: list[torch.nn.Sequential] = []
 

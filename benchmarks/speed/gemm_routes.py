@@ -27,11 +27,13 @@ from __future__ import annotations
 import argparse
 import csv
 import itertools
+import json
 import math
 import os
 import platform
 import statistics
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -45,7 +47,9 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from iql_throughput import iql_step_flops, make_data  # noqa: E402
 
-from sb3_pref.gemm import ROUTES  # noqa: E402
+from sb3_pref.gemm import ENV_CACHE, PER_PRODUCT, ROUTES  # noqa: E402
+
+VARIANTS = (*ROUTES, PER_PRODUCT)  # the routes timed as whole steps
 
 REWARD = {"members": 3, "batch": 32, "length": 25, "features": 43, "hidden": 256, "pairs_per_epoch": 10_500}
 
@@ -105,7 +109,7 @@ def iql_variants(steps: int) -> dict[str, Callable[[], None]]:
             ref.update(*ref.sample(tensors, 256))
 
     variants = {"straightforward (ReferenceIQL)": run_ref}
-    for route in ROUTES:
+    for route in VARIANTS:
         os.environ["SB3_PREF_GEMM"] = route  # read when the fused update is built, in the first learn()
         model = IQL("MlpPolicy", None, dataset=data, batch_size=256, seed=0, device="cpu", precision="fp32")
         model.learn(20, log_interval=0)
@@ -171,7 +175,7 @@ def reward_variants(steps: int) -> dict[str, Callable[[], None]]:
 
         return run
 
-    return {"readable autograd step": readable(), **{f"fused, {r}": fused(r) for r in ROUTES}}
+    return {"readable autograd step": readable(), **{f"fused, {r}": fused(r) for r in VARIANTS}}
 
 
 # ---------------------------------------------------------------------- where a step's time goes
@@ -281,6 +285,8 @@ def main() -> None:
     parser.add_argument("--reward-steps", type=int, default=20, help="reward-model steps per block")
     parser.add_argument("--out", default=str(ROOT / "benchmarks/results/speed/gemm_routes.csv"))
     args = parser.parse_args()
+    # per_product times each product layout afresh in this run (a cache of its own), and its choices are printed
+    cache = Path(os.environ.setdefault(ENV_CACHE, str(Path(tempfile.mkdtemp()) / "gemm_routes.json")))
     torch.set_num_threads(args.threads)
 
     load_start = os.getloadavg()
@@ -331,6 +337,10 @@ def main() -> None:
         for row in rows:
             if row["workload"] == title:
                 row["shape_floor_ms"] = f"{shape_floor * 1e3:.3f}"
+    if cache.is_file():
+        for entry in json.loads(cache.read_text()).values():
+            for layout, route in entry.get("routes", {}).items():
+                print(f"  per_product: {layout} -> {route}")
     load_end = os.getloadavg()
     print(f"\nload average at the end: {load_end[0]:.2f} (1 min), {load_end[1]:.2f} (5 min)")
     for row in rows:

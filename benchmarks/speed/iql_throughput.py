@@ -30,6 +30,8 @@ import torch as th
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from harness import Recorder, add_arguments
 
+from sb3_pref.gemm import requested_gemm
+
 
 def linear_flops(batch: int, dims: list[int], input_grad: bool) -> tuple[int, int]:
     """(forward, backward) FLOPs of an MLP with layer widths ``dims``; backward = weight grads + input grads."""
@@ -186,6 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     ref_times: list[tuple[float, float]] = []
     times: dict[str, list[tuple[float, float]]] = {name: [] for name in models}
     params = {k: getattr(args, k) for k in ("threads", "steps", "repeats", "batch", "obs_dim", "act_dim")}
+    params["gemm"] = requested_gemm()  # the route of sb3_pref.IQL's fp32 products (SB3_PREF_GEMM)
     rec = Recorder.from_args("iql_throughput", args, params)
     for block in range(args.repeats):  # interleaved so load from other processes hits all alike
         ref_times.append(time_reference(data, args.steps, args.batch))

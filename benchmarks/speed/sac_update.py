@@ -11,6 +11,7 @@ and after the rounds), the CPU and the load average, and adds one row per round 
 counts are kept).
 
     python benchmarks/speed/sac_update.py [--threads 1] [--rounds 15] [--steps 20] [--csv PATH]
+    python benchmarks/speed/sac_update.py --threads 2 --breakdown 200   # where the fused update's time goes
 """
 
 from __future__ import annotations
@@ -93,6 +94,55 @@ def time_steps(model, steps: int, batch_size: int) -> tuple[float, float]:
     return (time.perf_counter() - t0) / steps, (time.process_time() - c0) / steps
 
 
+def product_breakdown(model, updates: int, batch_size: int) -> tuple[list[dict], float]:
+    """The matrix products of ``updates`` calls of ``model.train(1, batch_size)``, from a torch profile: per product
+    shape, its calls and milliseconds per update and its GFLOP/s; and the profiled milliseconds per update. The
+    actor loss's backward runs each sample through the critic that is its minimum, so those products' row counts
+    vary from update to update: they are summed into one row per shape pattern, with ``k`` for the rows."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
+        t0 = time.perf_counter()
+        for _ in range(updates):
+            model.train(1, batch_size)
+        wall = (time.perf_counter() - t0) / updates
+    obs_dim, act_dim = model.observation_space.shape[0], model.action_space.shape[0]
+    rows: dict[str, dict] = {}
+    for event in prof.key_averages(group_by_input_shape=True):
+        if event.key not in ("aten::mm", "aten::bmm") or len(event.input_shapes) < 2:
+            continue
+        a, b = event.input_shapes[:2]
+        batch = a[0] if event.key == "aten::bmm" else 1
+        m, k, n = a[-2], a[-1], b[-1]
+        shape = f"{batch} x " if event.key == "aten::bmm" else ""
+        # fewer rows than the batch: one critic's share of it, unless the heads' (2 act) or a first layer's (obs + 1)
+        varies = event.key == "aten::mm" and m < batch_size and m not in (2 * act_dim, obs_dim + 1)
+        shape += f"{'k' if varies else m} x {k} x {n}"
+        row = rows.setdefault(shape, {"product": event.key[6:], "shape": shape, "calls": 0, "ms": 0.0, "flop": 0.0})
+        row["calls"] += event.count / updates
+        row["ms"] += event.self_cpu_time_total / 1e3 / updates
+        row["flop"] += 2.0 * batch * m * k * n * event.count / updates
+    out = sorted(rows.values(), key=lambda r: -r["ms"])
+    for row in out:
+        row["gflops"] = row["flop"] / (row["ms"] * 1e6)
+    return out, wall * 1e3
+
+
+def print_breakdown(model, updates: int, batch_size: int, rate: float) -> None:
+    rows, profiled_ms = product_breakdown(model, updates, batch_size)
+    plain_ms = 1e3 * time_steps(model, updates, batch_size)[0]
+    total = sum(r["ms"] for r in rows)
+    flop = sum(r["flop"] for r in rows)
+    print(f"the fused update's products ({updates} updates profiled; GFLOP/s against {rate / 1e9:.1f} for 1024^3):")
+    print("| product | shape (batch x m x k x n) | calls per update | ms per update | GFLOP/s |")
+    print("|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['product']} | {r['shape']} | {r['calls']:.1f} | {r['ms']:.3f} | {r['gflops']:.1f} |")
+    print(f"products: {total:.2f} ms per update ({flop / 1e9:.3f} GFLOP, {flop / (total * 1e6):.1f} GFLOP/s); the update "
+          f"timed without the profiler: {plain_ms:.2f} ms (profiled {profiled_ms:.2f} ms), so the rest (elementwise "
+          f"work, Adam, sampling, Python) is about {plain_ms - total:.2f} ms")  # fmt: skip
+
+
 def main() -> None:
     from stable_baselines3 import SAC as SB3SAC
 
@@ -104,11 +154,24 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20, help="train(1, batch) calls per model per round")
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--csv", type=Path, default=DEFAULT_CSV)
+    parser.add_argument("--breakdown", type=int, default=0, metavar="UPDATES",
+                        help="instead of the rounds: profile UPDATES fused updates and print where their time goes, "
+                             "product by product (nothing is written)")  # fmt: skip
     args = parser.parse_args()
     for name in ("threads", "rounds", "steps", "batch_size"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     th.set_num_threads(args.threads)
+    if args.breakdown < 0:
+        parser.error(f"--breakdown must be >= 1, got {args.breakdown}")
+    if args.breakdown:
+        from iql_throughput import sgemm_rate
+
+        model = make_model(SAC)
+        time_steps(model, 20, args.batch_size)
+        print(f"CPU: {cpu_name()}; torch threads {args.threads}; load average {os.getloadavg()[0]:.2f} (1 min)")
+        print_breakdown(model, args.breakdown, args.batch_size, sgemm_rate())
+        return
     models = {"sb3": make_model(SB3SAC), "fused": make_model(SAC)}
     for model in models.values():  # warm-up: optimizer state, buffers, allocator
         time_steps(model, 5, args.batch_size)
@@ -138,9 +201,11 @@ def main() -> None:
     print(f"ratio SB3 / fused, CPU : {np.median(cpu_ratios):.2f}x median (min {cpu_ratios.min():.2f}, "
           f"max {cpu_ratios.max():.2f})")  # fmt: skip
     fused_ms = np.median([r["fused_ms"] for r in rows])
-    print(f"compute floor: {sac_step_flops(args.batch_size, 39, 4) / 1e9:.3f} GFLOP at {rate / 1e9:.1f} GFLOP/s = "
-          f"{floor * 1e3:.2f} ms; fused {fused_ms / (floor * 1e3):.2f} x floor; SB3 / floor = "
-          f"{np.median([r['sb3_ms'] for r in rows]) / (floor * 1e3):.2f} (the most any update can gain here)")
+    print(
+        f"compute floor: {sac_step_flops(args.batch_size, 39, 4) / 1e9:.3f} GFLOP at {rate / 1e9:.1f} GFLOP/s = "
+        f"{floor * 1e3:.2f} ms; fused {fused_ms / (floor * 1e3):.2f} x floor; SB3 / floor = "
+        f"{np.median([r['sb3_ms'] for r in rows]) / (floor * 1e3):.2f} (the most any update can gain here)"
+    )
     args.csv.parent.mkdir(parents=True, exist_ok=True)
     kept = []
     if args.csv.is_file():

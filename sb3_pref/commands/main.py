@@ -1,4 +1,4 @@
-"""``sb3-pref`` command line: collect | augment | train | label | enjoy | benchmark.
+"""``sb3-pref`` command line: collect | actions | augment | train | label | enjoy | benchmark.
 
 Each subcommand's flags are in its own module of ``sb3_pref.commands``, which hands the parsed arguments to the
 layer below; this file only wires them together, importing a subcommand's module when it is chosen.
@@ -15,6 +15,7 @@ from sb3_pref.utils import DataError, one_line
 # subcommand -> (module with add_arguments(parser) and run(args) -> int, help)
 SUBCOMMANDS = {
     "collect": ("sb3_pref.commands.collect", "collect an offline dataset (scripted experts, SAC replay buffer or a policy)"),
+    "actions": ("sb3_pref.commands.actions", "a dataset as its env's actions: export its record, or rebuild it by replay"),
     "augment": ("sb3_pref.commands.augment", "train the score ensemble and augment preference pairs (CUDA and baselines)"),
     "train": ("sb3_pref.commands.train", "run the whole pipeline and train a policy (same as zoo/train.py)"),
     "label": ("sb3_pref.commands.label", "label segment pairs by hand in a local web page"),

@@ -360,7 +360,10 @@ class Experiment:
         # the first step sets up what the later ones reuse (220 ms against 8 ms a step for IQL on one thread): untimed
         estimate = StageEstimate(args.algo, f"{n_timesteps - done} gradient steps", n_timesteps - done, "steps",
                                  args.verbose, warmup=1)  # fmt: skip
-        callback = CallbackList([_EstimateCallback(estimate), *([callback] if callback is not None else [])])
+        # overlapped evaluations hold the training only while it waits for them: the first line stands for them
+        synchronous = eval_callback if eval_callback is not None and not eval_callback.overlap else None
+        tick = _EstimateCallback(estimate, synchronous, n_timesteps)
+        callback = CallbackList([tick, *([callback] if callback is not None else [])])
         t0 = time.perf_counter()
         if point is None:
             torch.manual_seed(self.config.pipeline.seed)
@@ -635,16 +638,40 @@ def _restore_losses(model: Any, point: ResumePoint, logged_at_point: bool) -> No
 
 
 class _EstimateCallback(BaseCallback):
-    """Ticks the training's ``StageEstimate`` once per gradient step until it has printed its line."""
+    """Ticks the training's ``StageEstimate`` once per gradient step until it has printed its line. That line
+    cannot know what the in-training evaluations will cost, so after the first one a second line gives the time
+    with them: ``[sb3-pref] iql: with its 5 evaluations, about 48 min in all (an evaluation holds the training 31 s)``.
+    """
 
-    def __init__(self, estimate: StageEstimate) -> None:
+    def __init__(self, estimate: StageEstimate, eval_callback: Any = None, n_timesteps: int = 0) -> None:
         super().__init__(verbose=0)
         self.estimate = estimate
+        self.eval_callback = eval_callback if estimate.enabled else None
+        self.n_timesteps, self.first_step = n_timesteps, n_timesteps - estimate.total
+        # a resumed run's evaluations before its resume point are restored into the callback: not this run's
+        self.evals_before = len(eval_callback.evaluations_timesteps) if eval_callback is not None else 0
 
     def _on_step(self) -> bool:
         if self.estimate.enabled:
             self.estimate.tick()
+        ev = self.eval_callback
+        if ev is not None and len(ev.evaluations_timesteps) > self.evals_before:
+            self.eval_callback = None
+            self._say_with_evaluations(ev)
         return True
+
+    def _say_with_evaluations(self, ev: Any) -> None:
+        step, freq = self.num_timesteps, ev.eval_freq
+        # this step's own evaluation (at a multiple of eval_freq) runs after this callback
+        to_come = self.n_timesteps // freq - step // freq + (step % freq == 0)
+        done = len(ev.evaluations_timesteps) - self.evals_before
+        held = ev.wait_seconds / done  # the training's wait at each evaluation so far
+        elapsed = time.perf_counter() - self.estimate.start
+        rate = (step - self.first_step) / max(elapsed - ev.wait_seconds, 1e-9)
+        total = elapsed + (self.n_timesteps - step) / rate + to_come * held
+        n_evals = done + to_come
+        print(f"[sb3-pref] {self.estimate.name}: with its {n_evals} evaluations, about {duration(total)} in all "
+              f"(an evaluation holds the training {duration(held)})", flush=True)  # fmt: skip
 
 
 def _model_diagnostics(result: Any) -> dict[str, Any]:

@@ -117,6 +117,14 @@ class SAC(_SB3SAC):
             self._fused = (layout, update, actor_step, critic_step, ent, modules)
         return self._fused
 
+    def bind_fused_layout(self) -> None:
+        """Bind the parameters into the fused layout now, as the first fused ``train()`` does. A run restored from
+        a checkpoint past ``learning_starts`` calls it before it acts: the layout's views are transposed weights,
+        which give the action's forward pass another matmul kernel, so acting before the resumed process's first
+        ``train()`` would differ from the uninterrupted run in the last bit (and the run would part from it)."""
+        if self.fused_update and self._fused_reason is None:
+            self._fused_state(self.batch_size)
+
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         if not self.fused_update or self._fused_reason is not None:
             return super().train(gradient_steps, batch_size)

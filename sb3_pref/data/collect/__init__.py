@@ -262,7 +262,7 @@ def collect_dataset(
                 kw = {**kw, "checkpoint_dir": ckpt_dir}
                 before = checkpoint.seconds_before(ckpt_dir)
                 origin = None if before is None else origin - before
-            episodes, params = _collect_sac(env, steps, seed, progress, kw, origin)
+            episodes, params = _collect_sac(env, steps, seed, progress, kw, origin, env_kwargs)
             physics_meta = _PhysicsStateRecorder.attach_to(state_recorder, episodes)
         else:
             recipe_kw = dict(kw)  # the plan takes its keywords out of kw

@@ -93,7 +93,6 @@ def save(folder: Path, settings: dict[str, Any], model: Any, recorder: Any, rese
         raise DataError("a checkpoint needs an episode boundary; checkpoint_every must be a multiple of the episode "
                         "length", field="checkpoint_every")  # fmt: skip
     step = int(model.num_timesteps)
-    final = folder / f"ckpt_{step}"
     tmp = folder / f"ckpt_{step}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -127,15 +126,23 @@ def save(folder: Path, settings: dict[str, Any], model: Any, recorder: Any, rese
         },
     }  # fmt: skip
     (tmp / "state.json").write_text(json.dumps(state, default=float) + "\n")
+    final = publish(folder, tmp, step, settings)
+    for old in folder.glob("ckpt_*"):
+        if old != final and old.is_dir():
+            shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def publish(folder: Path, tmp: Path, step: int, settings: dict[str, Any]) -> Path:
+    """Rename the written checkpoint ``tmp`` to ``folder/ckpt_<step>`` and point ``latest.json`` at it (written
+    last, atomically, with each file's SHA-256); returns the checkpoint's directory."""
+    final = folder / f"ckpt_{step}"
     shutil.rmtree(final, ignore_errors=True)
     tmp.rename(final)
     files = {p.name: file_sha256(p) for p in sorted(final.iterdir())}
     with atomic_path(folder / LATEST) as out:
         out.write_text(json.dumps({"checkpoint": final.name, "step": step, "settings": settings, "files": files},
                                   indent=1) + "\n")  # fmt: skip
-    for old in folder.glob("ckpt_*"):
-        if old != final and old.is_dir():
-            shutil.rmtree(old, ignore_errors=True)
     return final
 
 
@@ -211,6 +218,8 @@ def restore(ckpt: Path, model: Any, recorder: Any, vec_env: Any, reset_rng: Rese
     c = state["counters"]
     model.num_timesteps, model._n_updates, model._episode_num = c["num_timesteps"], c["_n_updates"], c["_episode_num"]
     model._current_progress_remaining = c["_current_progress_remaining"]
+    if model.num_timesteps > model.learning_starts and hasattr(model, "bind_fused_layout"):
+        model.bind_fused_layout()  # the uninterrupted run has trained, so it acts through the fused layout
     with np.load(ckpt / "arrays.npz") as npz:
         arrays = {k: npz[k] for k in npz.files}
     buf = model.replay_buffer

@@ -31,6 +31,13 @@ def _progress_bar(total: int | None, desc: str, enabled: bool, unit: str = "ep")
     return tqdm(total=total or None, desc=desc, unit=unit, disable=not enabled, leave=not tty,
                 mininterval=0.5 if tty else PROGRESS_INTERVAL_S, dynamic_ncols=tty)  # fmt: skip
 
+
+def _resume_bar(bar: Any, n: int) -> None:
+    """Start ``bar`` at ``n`` steps already done (a resumed collection), kept out of its rate and time left."""
+    bar.initial = bar.n = bar.last_print_n = int(n)
+    bar.refresh()
+
+
 def rollout(
     env: gym.Env,
     policy: Policy,

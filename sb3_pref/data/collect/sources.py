@@ -22,6 +22,7 @@ from sb3_pref.data.collect.rollouts import (
     _PhysicsStateRecorder,
     _progress_bar,
     _Recorder,
+    _resume_bar,
 )
 from sb3_pref.envs.make import canonical_name, env_suite
 from sb3_pref.envs.point import PointReachExpert
@@ -241,9 +242,12 @@ def _check_sac_kwargs(sac_kw: dict[str, Any]) -> None:
 
 
 def _collect_sac(
-    env: gym.Env, n_steps: int, seed: int, progress: bool, kw: dict[str, Any], origin: float | None = None
+    env: gym.Env, n_steps: int, seed: int, progress: bool, kw: dict[str, Any], origin: float | None = None,
+    env_kwargs: dict[str, Any] | None = None,
 ) -> tuple[list[dict[str, np.ndarray]], dict[str, Any]]:
-    """``origin``: the perf_counter reading the checkpoints' recorded wall time counts from (None: unknown)."""
+    """``origin``: the perf_counter reading the checkpoints' recorded wall time counts from (None: unknown).
+    ``env_kwargs``: the ``make_env`` arguments ``env`` was made with, which a checkpoint records (portable.py
+    rebuilds the env from them)."""
     import torch
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import CallbackList
@@ -301,7 +305,8 @@ def _collect_sac(
             settings = {"env": _env_id(env), "n_steps": int(n_steps), "seed": int(seed), "sac": dict(sac_kw),
                         "sac_update": update, "until_success": until_success, "success_window": int(window),
                         "torch_threads": threads, "checkpoint_every": int(every), "arithmetic": paths,
-                        **({"success_min_steps": int(min_steps)} if min_steps else {})}  # fmt: skip
+                        **({"success_min_steps": int(min_steps)} if min_steps else {}),
+                        **({"env_kwargs": dict(env_kwargs)} if env_kwargs else {})}  # fmt: skip
             _learn_in_chunks(model, n_steps, int(every), Path(checkpoint_dir), settings, callbacks, stop, recorder,
                              reset_rng, physics, bar, origin)  # fmt: skip
     finally:
@@ -342,7 +347,7 @@ def _learn_in_chunks(model: Any, n_steps: int, every: int, folder: Path, setting
     ckpt = checkpoint.latest(folder, settings)
     if ckpt is not None:
         checkpoint.restore(ckpt, model, recorder, model.get_env(), reset_rng, physics)
-        bar.update(model.num_timesteps)
+        _resume_bar(bar, model.num_timesteps)
     callback = CallbackList(callbacks) if callbacks else None
     while model.num_timesteps < n_steps:
         chunk = min(every - model.num_timesteps % every, n_steps - model.num_timesteps)
