@@ -16,6 +16,8 @@ from collections.abc import Callable
 
 import torch
 
+from sb3_pref.gemm import ENV_VAR, requested_gemm
+
 PRECISIONS = ("fp32", "bf16", "auto")
 #: the default of every model's ``precision`` parameter (chosen from the parity study in docs/precision.md)
 DEFAULT_PRECISION = "auto"
@@ -103,6 +105,11 @@ ARITHMETIC_PINS = {
 def arithmetic() -> dict[str, str]:
     """The CPU code paths this process's fp32 arithmetic takes: the CPU vendor, torch's kernel capability and the
     pins of ``ARITHMETIC_PINS`` that are set (a dataset card records it). The same pins give the same bytes on CPUs
-    of one vendor; between Intel and AMD, MKL's branches differ (docs/analysis/cross-cpu-bytes.md)."""
+    of one vendor; between Intel and AMD, MKL's branches differ (docs/analysis/cross-cpu-bytes.md). A GEMM route
+    other than ``mkl`` set through ``SB3_PREF_GEMM`` (sb3_pref/gemm.py: the fused SAC and IQL updates read it) is
+    recorded too; unset or ``mkl``, the record is what it was before routes existed."""
     pins = {k: os.environ[k] for k in ARITHMETIC_PINS if os.environ.get(k)}
+    gemm = requested_gemm()
+    if gemm != "mkl":
+        pins[ENV_VAR] = gemm
     return {"cpu_vendor": cpu_vendor(), "cpu_capability": str(torch.backends.cpu.get_cpu_capability()), **pins}

@@ -221,6 +221,11 @@ CASES = [
      "error: iql.batch_size 1000000 is more than the dataset's 433 transitions; use at most 433\n"),
     ([*TRAIN, "--dataset", "point.npz", "-params", f"feedback.segment_length:{2**62}"],
      f"feedback.segment_length must be at most 2**31 - 1, got {2**62}"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", "iql.gemm:blis"],
+     "error: unknown iql.gemm 'blis' (did you mean 'openblas'?); choose one of mkl, mkl_mm, openblas, onednn, "
+     "per_product, auto\n"),
+    ([*TRAIN, "--dataset", "point.npz", "-params", "reward.gemm:MKL"],
+     "error: unknown reward.gemm 'MKL'; choose one of mkl, mkl_mm, openblas, onednn, per_product, auto\n"),
 ]  # fmt: skip
 
 

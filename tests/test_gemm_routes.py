@@ -167,6 +167,29 @@ def test_iql_takes_the_route_of_the_environment(monkeypatch):
     assert model._fused_update.gemm == "openblas"
 
 
+def test_iql_gemm_argument_beats_the_environment_and_survives_save_and_load(monkeypatch, tmp_path):
+    monkeypatch.setenv("SB3_PREF_GEMM", "openblas")
+    data = random_transitions(300, 6, 3)
+    kwargs = {"dataset": data, "seed": 0, "precision": "fp32", "policy_kwargs": {"net_arch": [16, 16]}}
+    model = IQL("MlpPolicy", None, gemm="mkl_mm", **kwargs).learn(5)
+    assert model.gemm_ == "mkl_mm"
+    reference = IQL("MlpPolicy", None, gemm="mkl", **kwargs).learn(5)
+    assert reference.gemm_ == "mkl"
+    for p, q in zip(model.policy.parameters(), reference.policy.parameters(), strict=True):
+        th.testing.assert_close(p, q, rtol=1e-4, atol=1e-6)
+    model.save(tmp_path / "iql.zip")
+    loaded = IQL.load(tmp_path / "iql.zip", dataset=data)
+    assert loaded.gemm == "mkl_mm"
+    loaded.learn(2)
+    assert loaded.gemm_ == "mkl_mm"
+
+
+def test_iql_rejects_an_unknown_gemm_route():
+    with pytest.raises(ValueError) as err:
+        IQL("MlpPolicy", None, dataset=random_transitions(50, 6, 3), gemm="blis")
+    assert str(err.value) == "gemm must be one of mkl, mkl_mm, openblas, onednn, per_product, auto, got 'blis'"
+
+
 # ---------------------------------------------------------------------- the fused reward step
 def _reward_case(kind: str, seed: int = 0):
     gen = th.Generator().manual_seed(seed)
@@ -273,3 +296,18 @@ def test_routes_on_cuda_take_torch_kernels():
                             update="fused", gemm="openblas")  # fmt: skip
     fitted.fit(return_prefs(linear_reward_dataset(obs_dim=6, act_dim=2), 50, 10))
     assert fitted.gemm_ == "mkl" and fitted.update_ == "fused"
+
+
+def test_a_route_set_in_the_environment_is_part_of_the_recorded_arithmetic(monkeypatch):
+    """A dataset card's ``arithmetic`` (precision.arithmetic) names SB3_PREF_GEMM when it routes the fused SAC
+    update's products elsewhere than ``mkl``, so a collection checkpoint does not resume on another route; unset or
+    ``mkl``, the record is the one from before routes existed (the committed LiRE-style cards)."""
+    from sb3_pref.precision import arithmetic
+
+    monkeypatch.delenv("SB3_PREF_GEMM", raising=False)
+    base = arithmetic()
+    assert "SB3_PREF_GEMM" not in base
+    monkeypatch.setenv("SB3_PREF_GEMM", "mkl")
+    assert arithmetic() == base
+    monkeypatch.setenv("SB3_PREF_GEMM", "per_product")
+    assert arithmetic() == {**base, "SB3_PREF_GEMM": "per_product"}

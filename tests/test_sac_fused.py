@@ -94,6 +94,41 @@ def test_fused_losses_and_weights_match_sb3(kw, one_thread):
             th.testing.assert_close(s_fused["exp_avg"], s_ref["exp_avg"], rtol=1e-3, atol=1e-5)
 
 
+@pytest.mark.parametrize("route", ["mkl_mm", "openblas", "onednn", "per_product"])
+def test_fused_update_on_each_gemm_route_matches_sb3_and_mkl(route, one_thread, monkeypatch, tmp_path):
+    """With its products on another library (sb3_pref/gemm.py), the fused update still gives SB3's losses and
+    weights after 8 steps, and the weights of the ``mkl`` route, within fp32 rounding."""
+    monkeypatch.setenv("SB3_PREF_GEMM_CACHE", str(tmp_path / "gemm_cache.json"))  # per_product times into it
+    monkeypatch.setenv("SB3_PREF_GEMM", "openblas")  # the attribute wins over the variable
+    kw = {"policy_kwargs": {"net_arch": {"pi": [24, 16], "qf": [16, 8]}, "n_critics": 2}}
+    ref, on_mkl, fused = _model(SB3SAC, **kw), _model(SAC, **kw), _model(SAC, **kw)
+    on_mkl.gemm, fused.gemm = "mkl", route
+    for k in range(4):
+        losses_ref, losses_mkl, losses = (_train(m, k, gradient_steps=2) for m in (ref, on_mkl, fused))
+        for key, value in losses_ref.items():
+            assert losses[key] == pytest.approx(value, rel=1e-5, abs=1e-6), (k, key)
+            assert losses[key] == pytest.approx(losses_mkl[key], rel=1e-5, abs=1e-6), (k, key)
+    assert fused._fused[1].gemm == route and on_mkl._fused[1].gemm == "mkl"
+    w_ref, w_mkl, w = _weights(ref), _weights(on_mkl), _weights(fused)
+    for key, value in w_ref.items():
+        th.testing.assert_close(w[key], value, rtol=1e-4, atol=2e-5, msg=key)
+        th.testing.assert_close(w[key], w_mkl[key], rtol=1e-4, atol=2e-5, msg=key)
+
+
+def test_mkl_route_keeps_the_plain_torch_calls(one_thread):
+    """On ``mkl`` a bound product is the plain ``torch.mm`` / ``torch.bmm`` call on the same buffers, so the update's
+    bytes are those from before routes (a 2-D product is not turned into a batch of one)."""
+    model = _model(SAC)
+    model.gemm = "mkl"
+    _train(model, 0)
+    update = model._fused[1]
+    assert update.gemm == "mkl"
+    head = update._heads_grad
+    assert head.func is th.mm and head.args[0] is update.d_heads and head.keywords["out"] is update.g_heads
+    critic = update._q_out_grad
+    assert critic.func is th.bmm and critic.keywords["out"] is update.g_q[-1]
+
+
 def test_fused_update_detects_a_wrong_gradient(one_thread, monkeypatch):
     """The comparison above can fail: a fused update whose squash correction is off by 1e-3 in epsilon gives
     different weights."""

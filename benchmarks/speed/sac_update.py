@@ -8,9 +8,10 @@ median ms per update of each (wall, and this process's CPU time, which a shared 
 inflate less), the ratios SB3 / fused per round (median, min, max), the compute floor (the fused step's matmul
 FLOPs, ``sac_step_flops``, over the rate of a 1024^3 fp32 ``torch.mm`` at the same thread count, measured before
 and after the rounds), the CPU and the load average, and adds one row per round to ``--csv`` (rows of other thread
-counts are kept).
+counts are kept). ``--gemm mkl per_product``: one fused model per GEMM route (sb3_pref/gemm.py), timed in the same
+rounds against the same SB3 model, a row per round and route.
 
-    python benchmarks/speed/sac_update.py [--threads 1] [--rounds 15] [--steps 20] [--csv PATH]
+    python benchmarks/speed/sac_update.py [--threads 1] [--rounds 15] [--steps 20] [--gemm ROUTE ...] [--csv PATH]
     python benchmarks/speed/sac_update.py --threads 2 --breakdown 200   # where the fused update's time goes
 """
 
@@ -30,7 +31,7 @@ import torch as th
 
 DEFAULT_CSV = Path(__file__).resolve().parents[1] / "results" / "speed" / "sac_update.csv"
 FIELDS = ["round", "sb3_ms", "fused_ms", "ratio", "sb3_cpu_ms", "fused_cpu_ms", "cpu_ratio", "threads", "batch_size",
-          "cpu", "load_before", "load_after", "floor_ms"]  # fmt: skip
+          "cpu", "load_before", "load_after", "floor_ms", "gemm"]  # fmt: skip
 
 
 def sac_step_flops(batch: int, obs_dim: int, act_dim: int, hidden: int = 256, n_critics: int = 2) -> int:
@@ -154,6 +155,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20, help="train(1, batch) calls per model per round")
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--csv", type=Path, default=DEFAULT_CSV)
+    parser.add_argument("--gemm", nargs="+", default=["mkl"], metavar="ROUTE",
+                        help="the fused update's GEMM routes to time (sb3_pref/gemm.py; default mkl)")  # fmt: skip
     parser.add_argument("--breakdown", type=int, default=0, metavar="UPDATES",
                         help="instead of the rounds: profile UPDATES fused updates and print where their time goes, "
                              "product by product (nothing is written)")  # fmt: skip
@@ -161,6 +164,11 @@ def main() -> None:
     for name in ("threads", "rounds", "steps", "batch_size"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    from sb3_pref.gemm import GEMM_CHOICES
+
+    for route in args.gemm:
+        if route not in GEMM_CHOICES:
+            parser.error(f"--gemm: unknown route {route!r}; choose from {', '.join(GEMM_CHOICES)}")
     th.set_num_threads(args.threads)
     if args.breakdown < 0:
         parser.error(f"--breakdown must be >= 1, got {args.breakdown}")
@@ -168,11 +176,15 @@ def main() -> None:
         from iql_throughput import sgemm_rate
 
         model = make_model(SAC)
+        model.gemm = args.gemm[0]
         time_steps(model, 20, args.batch_size)
         print(f"CPU: {cpu_name()}; torch threads {args.threads}; load average {os.getloadavg()[0]:.2f} (1 min)")
         print_breakdown(model, args.breakdown, args.batch_size, sgemm_rate())
         return
-    models = {"sb3": make_model(SB3SAC), "fused": make_model(SAC)}
+    models = {"sb3": make_model(SB3SAC)}
+    for route in args.gemm:
+        models[route] = make_model(SAC)
+        models[route].gemm = route
     for model in models.values():  # warm-up: optimizer state, buffers, allocator
         time_steps(model, 5, args.batch_size)
     from iql_throughput import sgemm_rate
@@ -182,30 +194,31 @@ def main() -> None:
     rows = []
     for r in range(args.rounds):
         t = {name: time_steps(model, args.steps, args.batch_size) for name, model in models.items()}
-        rows.append({"round": r, "sb3_ms": 1e3 * t["sb3"][0], "fused_ms": 1e3 * t["fused"][0],
-                     "ratio": t["sb3"][0] / t["fused"][0], "sb3_cpu_ms": 1e3 * t["sb3"][1],
-                     "fused_cpu_ms": 1e3 * t["fused"][1], "cpu_ratio": t["sb3"][1] / t["fused"][1]})  # fmt: skip
+        for route in args.gemm:
+            rows.append({"round": r, "sb3_ms": 1e3 * t["sb3"][0], "fused_ms": 1e3 * t[route][0],
+                         "ratio": t["sb3"][0] / t[route][0], "sb3_cpu_ms": 1e3 * t["sb3"][1],
+                         "fused_cpu_ms": 1e3 * t[route][1], "cpu_ratio": t["sb3"][1] / t[route][1],
+                         "gemm": route})  # fmt: skip
     load_after = os.getloadavg()
     rate = max(rate, sgemm_rate())
     floor = sac_step_flops(args.batch_size, 39, 4) / rate
     cpu = cpu_name()
-    ratios = np.array([row["ratio"] for row in rows])
-    cpu_ratios = np.array([row["cpu_ratio"] for row in rows])
     print(f"CPU: {cpu}; torch threads {args.threads}; load average before {load_before[0]:.2f}, "
           f"after {load_after[0]:.2f} (1 min); {args.rounds} rounds x {args.steps} updates, "
           f"batch {args.batch_size}")  # fmt: skip
-    for name, label in (("sb3", "SB3 SAC.train  "), ("fused", "fused SAC.train")):
-        print(f"{label}: {np.median([r[name + '_ms'] for r in rows]):.2f} ms/update wall, "
-              f"{np.median([r[name + '_cpu_ms'] for r in rows]):.2f} ms CPU (medians over rounds)")  # fmt: skip
-    print(f"ratio SB3 / fused, wall: {np.median(ratios):.2f}x median (min {ratios.min():.2f}, max {ratios.max():.2f})")
-    print(f"ratio SB3 / fused, CPU : {np.median(cpu_ratios):.2f}x median (min {cpu_ratios.min():.2f}, "
-          f"max {cpu_ratios.max():.2f})")  # fmt: skip
-    fused_ms = np.median([r["fused_ms"] for r in rows])
-    print(
-        f"compute floor: {sac_step_flops(args.batch_size, 39, 4) / 1e9:.3f} GFLOP at {rate / 1e9:.1f} GFLOP/s = "
-        f"{floor * 1e3:.2f} ms; fused {fused_ms / (floor * 1e3):.2f} x floor; SB3 / floor = "
-        f"{np.median([r['sb3_ms'] for r in rows]) / (floor * 1e3):.2f} (the most any update can gain here)"
-    )
+    print(f"SB3 SAC.train: {np.median([r['sb3_ms'] for r in rows]):.2f} ms/update wall, "
+          f"{np.median([r['sb3_cpu_ms'] for r in rows]):.2f} ms CPU (medians over rounds)")  # fmt: skip
+    print(f"compute floor: {sac_step_flops(args.batch_size, 39, 4) / 1e9:.3f} GFLOP at {rate / 1e9:.1f} GFLOP/s = "
+          f"{floor * 1e3:.2f} ms; SB3 / floor = {np.median([r['sb3_ms'] for r in rows]) / (floor * 1e3):.2f} "
+          "(the most any update can gain here)")  # fmt: skip
+    for route in args.gemm:
+        mine = [r for r in rows if r["gemm"] == route]
+        ratios, cpu_ratios = np.array([r["ratio"] for r in mine]), np.array([r["cpu_ratio"] for r in mine])
+        fused_ms = np.median([r["fused_ms"] for r in mine])
+        print(f"fused SAC.train, gemm {route}: {fused_ms:.2f} ms/update wall "
+              f"({fused_ms / (floor * 1e3):.2f} x floor), {np.median([r['fused_cpu_ms'] for r in mine]):.2f} ms CPU; "
+              f"SB3 / fused {np.median(ratios):.2f}x wall median (min {ratios.min():.2f}, max {ratios.max():.2f}), "
+              f"{np.median(cpu_ratios):.2f}x CPU")  # fmt: skip
     args.csv.parent.mkdir(parents=True, exist_ok=True)
     kept = []
     if args.csv.is_file():

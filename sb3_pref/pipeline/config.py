@@ -29,6 +29,7 @@ from sb3_pref.augment import AUGMENTERS, augment_methods, split_method
 from sb3_pref.data.collect import SOURCE_KEYWORDS, SOURCES, collect_dataset
 from sb3_pref.data.teacher import ScriptedTeacher
 from sb3_pref.envs.make import env_suite
+from sb3_pref.gemm import GEMM_CHOICES
 from sb3_pref.registry import unknown_message
 from sb3_pref.reward import REWARD_MODELS, reward_choices, reward_defaults
 from sb3_pref.reward.active import OPRLQuerySelector
@@ -115,6 +116,8 @@ def check_value(where: str, key: str, value: Any, param: inspect.Parameter | Non
             raise ConfigError(f"{where}.{key} must be {names}, got {value!r}")
     if isinstance(value, bool) or value is None:
         return
+    if key == "gemm":  # the fused updates' matmul library (sb3_pref/gemm.py), checked before any stage runs
+        check_choice(f"{where}.{key}", value, GEMM_CHOICES)
     if isinstance(value, float) and not math.isfinite(value):
         raise ConfigError(f"{where}.{key} must be a finite number, got {value!r}")
     if key in POSITIVE_INT and (not isinstance(value, int) or value < 1):

@@ -51,8 +51,9 @@ class RewardEnsemble(BaseEstimator):
     :param update: ``"autograd"`` (the readable step: ``net(x)``, the loss, ``backward``) or ``"fused"`` (the same
         step written out by hand in fused.py, fp32 only: with ``precision="auto"`` resolved to bf16 the autograd
         bf16 step runs). What ran is ``update_``.
-    :param gemm: the library for the fused step's matmuls: ``"mkl"``, ``"mkl_mm"``, ``"openblas"``, ``"onednn"``, ``"auto"``, or
-        ``None`` for the environment variable ``SB3_PREF_GEMM`` (see sb3_pref/gemm.py); the route is ``gemm_``.
+    :param gemm: the library for the fused step's matmuls: ``"mkl"``, ``"mkl_mm"``, ``"openblas"``, ``"onednn"``,
+        ``"per_product"``, ``"auto"``, or ``None`` for the environment variable ``SB3_PREF_GEMM`` (see
+        sb3_pref/gemm.py); the route is ``gemm_``.
     :param verbose: 0 silent, 1 a progress bar over epochs (loss and accuracy), 2 also a line every 10 epochs.
     """
 

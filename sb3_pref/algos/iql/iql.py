@@ -19,6 +19,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from sb3_pref.algos.common import OfflineAlgorithm, OfflineData, TransitionSampler
 from sb3_pref.algos.iql.fused import FusedUpdate, direct_adam_step
 from sb3_pref.algos.iql.policies import IQLPolicy, MlpPolicy
+from sb3_pref.gemm import check_gemm
 from sb3_pref.precision import DEFAULT_PRECISION
 
 SelfIQL = TypeVar("SelfIQL", bound="IQL")
@@ -48,6 +49,9 @@ class IQL(OfflineAlgorithm):
     :param compile: run ``losses`` through ``torch.compile`` when the autograd update is used (networks that
         cannot be fused, or ``fused_update = False``); the fused update is faster than compiled code and
         ignores it (see docs/iql.md)
+    :param gemm: the library for the fused update's fp32 matmuls on a CPU (sb3_pref/gemm.py): ``"mkl"``,
+        ``"mkl_mm"``, ``"openblas"``, ``"onednn"``, ``"per_product"``, ``"auto"``, or ``None`` for the environment
+        variable ``SB3_PREF_GEMM`` (default ``"mkl"``); the route taken is ``gemm_`` after the first update
     :param policy_kwargs: ``net_arch`` (list, or dict with ``pi``/``qf``/``vf``), ``activation_fn``,
         ``optimizer_class``, ``optimizer_kwargs``
     """
@@ -77,6 +81,7 @@ class IQL(OfflineAlgorithm):
         actor_cosine_decay: bool = True,
         normalize_obs: bool = True,
         compile: bool = False,
+        gemm: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -104,6 +109,8 @@ class IQL(OfflineAlgorithm):
         )
         if not 0.0 < expectile < 1.0:
             raise ValueError(f"expectile must be in (0, 1), got {expectile}")
+        if gemm is not None:
+            check_gemm(gemm, "gemm")
         self.gamma = gamma
         self.tau = tau
         self.expectile = expectile
@@ -111,6 +118,8 @@ class IQL(OfflineAlgorithm):
         self.max_exp_adv = max_exp_adv
         self.actor_cosine_decay = actor_cosine_decay
         self.compile = compile
+        self.gemm = gemm
+        self.gemm_: str | None = None
         if _init_setup_model:
             self._setup_model()
 
@@ -216,8 +225,10 @@ class IQL(OfflineAlgorithm):
         update = self._fused_update
         if update is None or update.batch_size != sampler.batch_size or update.precision != precision:
             update = self._fused_update = FusedUpdate(
-                policy.fused_, sampler.batch_size, self.gamma, self.expectile, self.beta, self.max_exp_adv, precision
-            )
+                policy.fused_, sampler.batch_size, self.gamma, self.expectile, self.beta, self.max_exp_adv, precision,
+                self.gemm,
+            )  # fmt: skip
+            self.gemm_ = update.gemm
         adam_step = (self._direct_adam_step() if self.direct_adam else None) or policy.optimizer.step
         for _ in range(gradient_steps):
             update(*sampler.sample(), self._loss_sums)  # overwrites the gradients: no zero_grad

@@ -11,19 +11,25 @@ weights, batches and noise). docs/datasets.md ("The fused SAC update") has the m
   the last row, so inputs carry a column of ones and a layer's forward, and its weight-and-bias gradient, is one
   matmul. Every parameter view is dense (a transposed block or a row): torch's fused CPU Adam walks raw memory
   and would misplace updates on a view with gaps.
-- ``FusedSACUpdate``: one gradient step (SB3's order: entropy coefficient, critics, actor, targets).
+- ``FusedSACUpdate``: one gradient step (SB3's order: entropy coefficient, critics, actor, targets). Its products
+  on fixed buffers are bound once to a GEMM route (sb3_pref/gemm.py: ``gemm=``, else ``SB3_PREF_GEMM``, default
+  ``"mkl"``: the plain ``torch.mm`` / ``torch.bmm`` calls).
 - ``AdamStep``: ``optimizer.step`` of a plain ``torch.optim.Adam`` as one ``torch._fused_adam_`` call on the
   optimizer's own state.
 """
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
+from collections.abc import Callable
 
 import torch as th
 import torch.optim.optimizer as _optim
 from torch import nn
+
+from sb3_pref.gemm import bind_bmm, resolve_gemm
 
 _HALF_LOG_2PI = math.log(math.sqrt(2 * math.pi))  # as in torch.distributions.Normal.log_prob
 
@@ -221,11 +227,12 @@ class FusedSACUpdate:
     """
 
     def __init__(self, layout: FusedSACLayout, batch_size: int, log_std_bounds: tuple[float, float],
-                 epsilon: float) -> None:  # fmt: skip
+                 epsilon: float, gemm: str | None = None) -> None:  # fmt: skip
         self.layout, self.batch_size = layout, batch_size
         self.log_std_min, self.log_std_max = log_std_bounds
         self.epsilon = epsilon
         like = layout.actor_data
+        self.gemm = resolve_gemm(gemm, like.device, like.dtype)
         b, n, d, a = batch_size, layout.n_critics, layout.obs_dim, layout.act_dim
 
         def buf(*shape: int) -> th.Tensor:
@@ -266,34 +273,69 @@ class FusedSACUpdate:
         self.d_h_q = [buf(n, b, w) for w in dq[1:-1]]
         self.d_act = buf(b, a)
 
-    @staticmethod
-    def _forward(acts: tuple, weights: list[th.Tensor]) -> None:
+        # the products on fixed buffers, bound once (the minimum critic's backward to the action gathers rows
+        # that change every step and stays on torch.mm)
+        self._fwd_pi = self._forward_plan((self.x_pi, self.pre_pi, self.h_pi, self.heads_out), [*self.w_pi, self.heads])
+        self._fwd_target = self._forward_plan(self.q_target, self.w_q_target)
+        self._fwd_online = self._forward_plan(self.q_online, self.w_q)
+        self._fwd_q_pi = self._forward_plan(self.q_pi, self.w_q)
+        x_q, _, hidden_q, _ = self.q_online
+        self._q_out_grad = self._mm(self.d_q, hidden_q[-1], self.g_q[-1])
+        self._bwd_q = self._backward_plan(self.w_q[:-1], [x_q, *hidden_q[:-1]], self.d_h_q, self.g_q[:-1])
+        self._heads_grad = self._mm(self.d_heads, self.h_pi[-1][:b], self.g_heads)
+        self._heads_in_grad = self._mm(self.d_heads.T, self.heads[:, :-1], self.d_h_pi[-1])
+        self._bwd_pi = self._backward_plan(self.w_pi, [self.x_pi[:b], *(h[:b] for h in self.h_pi[:-1])],
+                                           self.d_h_pi, self.g_pi)  # fmt: skip
+
+    def _mm(self, a: th.Tensor, b: th.Tensor, out: th.Tensor) -> Callable[[], None]:
+        """``out = a @ b`` on the update's route, bound to these buffers; 2-D products on ``"mkl"`` stay ``torch.mm``."""
+        if a.dim() == 3:
+            return bind_bmm(self.gemm, a, b, out)
+        if self.gemm == "mkl":
+            return functools.partial(th.mm, a, b, out=out)
+        return bind_bmm(self.gemm, a[None], b[None], out[None])
+
+    def _forward_plan(self, acts: tuple, weights: list[th.Tensor]) -> list[tuple]:
         """Hidden layers (matmul into the pre-activations, ReLU into the next input past its ones column), then
         the transposed output layer: ``out = W h^T``."""
         x, pre, hidden, out = acts
-        mm = th.bmm if x.dim() == 3 else th.mm
+        plan = []
         for w, p, h in zip(weights, pre, hidden, strict=False):
-            mm(x, w, out=p)
-            th.clamp_min(p, 0.0, out=h[..., :-1])
+            plan.append((self._mm(x, w, p), p, h[..., :-1]))
             x = h
-        mm(weights[-1], x.transpose(-2, -1), out=out)
+        return [*plan, (self._mm(weights[-1], x.transpose(-2, -1), out), None, None)]
 
-    @staticmethod
-    def _backward(grad: th.Tensor, weights: list[th.Tensor], inputs: list[th.Tensor], d_h: list[th.Tensor],
-                  grads: list[th.Tensor] | None) -> th.Tensor:  # fmt: skip
-        """From the gradient ``grad`` of the last hidden layer's output (after its ReLU's backward) down the hidden
-        ``weights``; ``inputs[i]`` is layer ``i``'s input (ones column included); weight gradients into ``grads``
-        if given. Returns the gradient of the first layer's pre-activation."""
-        mm = th.bmm if grad.dim() == 3 else th.mm
+    def _backward_plan(self, weights: list[th.Tensor], inputs: list[th.Tensor], d_h: list[th.Tensor],
+                       grads: list[th.Tensor]) -> list[tuple]:  # fmt: skip
+        """Down the hidden ``weights`` from the gradient in ``d_h[-1]`` (the last hidden layer's output, after its
+        ReLU's backward); ``inputs[i]`` is layer ``i``'s input (ones column included). Per layer, last first: the
+        weight-gradient product into ``grads[i]``, and below the first layer the input-gradient product into
+        ``d_h[i - 1]`` (the bias row dropped) with the ReLU mask of its input."""
+        plan = []
         for i in range(len(weights) - 1, -1, -1):
             x = inputs[i]
-            if grads is not None:
-                mm(x.transpose(-2, -1), grad, out=grads[i])
+            w_grad = self._mm(x.transpose(-2, -1), d_h[i], grads[i])
             if i == 0:
+                plan.append((w_grad, None, None, None))
                 break
-            nxt = mm(grad, weights[i][..., :-1, :].transpose(-2, -1), out=d_h[i - 1])  # the bias row dropped
-            grad = th.ops.aten.threshold_backward.grad_input(nxt, x[..., :-1], 0.0, grad_input=nxt)
-        return grad
+            in_grad = self._mm(d_h[i], weights[i][..., :-1, :].transpose(-2, -1), d_h[i - 1])
+            plan.append((w_grad, in_grad, d_h[i - 1], x[..., :-1]))
+        return plan
+
+    @staticmethod
+    def _forward(plan: list[tuple]) -> None:
+        for matmul, pre, relu_out in plan:
+            matmul()
+            if relu_out is not None:
+                th.clamp_min(pre, 0.0, out=relu_out)
+
+    @staticmethod
+    def _backward(plan: list[tuple]) -> None:
+        for w_grad, in_grad, d_h, mask in plan:
+            w_grad()
+            if in_grad is not None:
+                in_grad()
+                th.ops.aten.threshold_backward.grad_input(d_h, mask, 0.0, grad_input=d_h)
 
     def _output_backward(self, d_out: th.Tensor, w_out: th.Tensor, h: th.Tensor, d_h: th.Tensor) -> th.Tensor:
         """Through a critic output layer (one output): ``d_h = d_out^T w`` (an outer product) and ReLU's backward."""
@@ -311,8 +353,7 @@ class FusedSACUpdate:
         # actor on [obs; next_obs]; u = mean + std * eps, a = tanh(u); (act, 2 B) layout
         self.in_actor[0].copy_(obs)
         self.in_actor[1].copy_(next_obs)
-        x_pi = (self.x_pi, self.pre_pi, self.h_pi, self.heads_out)
-        self._forward(x_pi, [*self.w_pi, self.heads])
+        self._forward(self._fwd_pi)
         mean, log_std_raw = self.heads_out[:a], self.heads_out[a:]
         log_std = log_std_raw.clamp(self.log_std_min, self.log_std_max)
         std = log_std.exp()
@@ -343,8 +384,8 @@ class FusedSACUpdate:
         self.in_target[1].copy_(act[:, b:].T)
         self.in_online[0].copy_(obs)
         self.in_online[1].copy_(actions)
-        self._forward(self.q_target, self.w_q_target)
-        self._forward(self.q_online, self.w_q)
+        self._forward(self._fwd_target)
+        self._forward(self._fwd_online)
         q_t = self.q_target[3][:, 0]
         q_next = q_t.amin(0) if n > 1 else q_t[0].clone()
         target = th.addcmul(rewards, not_done_discount, q_next.sub_(log_prob_next * ent_coef))
@@ -352,17 +393,17 @@ class FusedSACUpdate:
         q_err = self.q_online[3][:, 0] - target
         th.mul(q_err, inv_b, out=self.d_q[:, 0])
         losses[2].add_(q_err.square().sum(), alpha=0.5 * inv_b)
-        x, _, hidden, _ = self.q_online
-        th.bmm(self.d_q, hidden[-1], out=self.g_q[-1])
-        grad = self._output_backward(self.d_q, self.w_q[-1], hidden[-1], self.d_h_q[-1])
-        self._backward(grad, self.w_q[:-1], [x, *hidden[:-1]], self.d_h_q, self.g_q[:-1])
+        hidden = self.q_online[2]
+        self._q_out_grad()
+        self._output_backward(self.d_q, self.w_q[-1], hidden[-1], self.d_h_q[-1])
+        self._backward(self._bwd_q)
         critic_step()
 
         # actor: L = mean(alpha log_prob(a | s) - min_k Q_k(s, a)), a = tanh(mean + std eps), critics updated
         a_pi = act[:, :b]
         self.in_pi[0].copy_(obs)
         self.in_pi[1].copy_(a_pi.T)
-        self._forward(self.q_pi, self.w_q)
+        self._forward(self._fwd_q_pi)
         q_pi = self.q_pi[3][:, 0]
         q_min, k_min = q_pi.min(0) if n > 1 else (q_pi[0], None)
         losses[3].add_((log_prob_pi * ent_coef).sub_(q_min).sum(), alpha=inv_b)
@@ -393,8 +434,9 @@ class FusedSACUpdate:
         inside = log_std[:, :b] == log_std_raw[:, :b]  # the clamp passes the gradient only inside its bounds
         th.mul(g_u.mul_(eps[:, :b]).mul_(std[:, :b]).sub_(ent_coef * inv_b), inside, out=self.d_heads[a:])
         h_obs = self.h_pi[-1][:b]
-        th.mm(self.d_heads, h_obs, out=self.g_heads)
-        d_h = th.mm(self.d_heads.T, self.heads[:, :-1], out=self.d_h_pi[-1])
+        self._heads_grad()
+        self._heads_in_grad()
+        d_h = self.d_h_pi[-1]
         th.ops.aten.threshold_backward.grad_input(d_h, h_obs[:, :-1], 0.0, grad_input=d_h)
-        self._backward(d_h, self.w_pi, [self.x_pi[:b], *(h[:b] for h in self.h_pi[:-1])], self.d_h_pi, self.g_pi)
+        self._backward(self._bwd_pi)
         actor_step()

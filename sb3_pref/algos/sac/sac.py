@@ -4,7 +4,8 @@
 ``train()`` runs ``FusedSACUpdate`` when the model can be fused (``fused_unsupported_reason`` is None: an
 ``MlpPolicy`` of ReLU MLPs on a flat Box observation, no gSDE) and ``fused_update`` is true; otherwise it is
 SB3's ``train()``. tests/test_sac_fused.py holds the fused step to SB3's: losses and weights after several steps
-from identical weights, batches and noise, within fp32 tolerance.
+from identical weights, batches and noise, within fp32 tolerance. ``model.gemm`` picks the library for its matrix
+products (sb3_pref/gemm.py; default ``"mkl"``, which the LiRE-style collections use).
 """
 
 from __future__ import annotations
@@ -90,6 +91,9 @@ class SAC(_SB3SAC):
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {**_SB3SAC.policy_aliases, "MlpPolicy": MlpPolicy}
     #: train with ``FusedSACUpdate`` when the model can be fused; False: SB3's ``train()``
     fused_update: bool = True
+    #: the library for the fused update's fp32 products (sb3_pref/gemm.py), read when the update is built (the
+    #: first ``train()``); None: ``SB3_PREF_GEMM``, default ``"mkl"`` (the plain torch calls)
+    gemm: str | None = None
 
     def _setup_model(self) -> None:
         super()._setup_model()
@@ -105,7 +109,8 @@ class SAC(_SB3SAC):
             layout = self._fused[0] if self._fused is not None else None
             if layout is None:
                 layout = FusedSACLayout(self.actor, self.critic, self.critic_target)
-            update = FusedSACUpdate(layout, batch_size, (LOG_STD_MIN, LOG_STD_MAX), self.actor.action_dist.epsilon)
+            update = FusedSACUpdate(layout, batch_size, (LOG_STD_MIN, LOG_STD_MAX), self.actor.action_dist.epsilon,
+                                    self.gemm)  # fmt: skip
             actor_step = AdamStep(self.actor.optimizer, layout.actor_params, layout.actor_data, layout.actor_grad)
             critic_step = AdamStep(self.critic.optimizer, layout.critic_params,
                                    layout.critic_data[: layout.qf_region], layout.critic_grad)  # fmt: skip
