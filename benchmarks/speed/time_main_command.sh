@@ -43,7 +43,7 @@ h, m, s = re.search(r"Elapsed \(wall clock\).*: (?:(\d+):)?(\d+):([\d.]+)", open
 print(int(h or 0) * 3600 + int(m) * 60 + float(s))
 PY
 )
-params="{\"args\": \"$*\", \"ref\": \"$(git rev-parse --short HEAD)\"}"
+params="{\"args\": \"$*\", \"ref\": \"$(git rev-parse --short HEAD)\", \"SB3_PREF_GEMM\": \"${SB3_PREF_GEMM:-}\"}"
 rows=("main command: total" "$wall")
 while IFS=$'\t' read -r stage seconds; do
   rows+=("main command: $stage" "$seconds")
