@@ -115,6 +115,19 @@ def test_fused_update_on_each_gemm_route_matches_sb3_and_mkl(route, one_thread, 
         th.testing.assert_close(w[key], w_mkl[key], rtol=1e-4, atol=2e-5, msg=key)
 
 
+def test_gemm_route_survives_save_and_load(tmp_path, one_thread):
+    model = _model(SAC)
+    model.gemm = "mkl_mm"
+    _train(model, 0)
+    model.save(tmp_path / "m.zip")
+    loaded = SAC.load(tmp_path / "m.zip", device="cpu")
+    loaded.set_logger(configure(None, [""]))
+    loaded.replay_buffer = model.replay_buffer
+    assert loaded.gemm == "mkl_mm"
+    _train(loaded, 1)
+    assert loaded._fused[1].gemm == "mkl_mm"
+
+
 def test_mkl_route_keeps_the_plain_torch_calls(one_thread):
     """On ``mkl`` a bound product is the plain ``torch.mm`` / ``torch.bmm`` call on the same buffers, so the update's
     bytes are those from before routes (a 2-D product is not turned into a batch of one)."""
