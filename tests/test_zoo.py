@@ -119,6 +119,21 @@ def test_train_writes_every_file_of_the_run_folder(first_run):
     assert summary["precision"] == {"reward": reward.precision_, "policy": resolve_precision("auto", "cpu")}
     assert reward.precision_ == resolve_precision("auto", "cpu")
     assert summary["update"] == {"score": "autograd", "reward": reward.update_} and reward.update_ == "autograd"
+    assert summary["gemm"] == {"score": None, "reward": None, "policy": "mkl"}  # what ran: no fused ensemble step
+
+
+def test_gemm_routes_from_the_command_line_are_what_the_summary_says_ran(env_dirs, tmp_path, monkeypatch):
+    """-params iql.gemm / reward.gemm / score.gemm reach the fused fp32 updates, and summary.json names the route
+    each one ran on."""
+    _, dataset = env_dirs
+    monkeypatch.setenv("SB3_PREF_DATA", str(tmp_path / "data"))
+    monkeypatch.setenv("SB3_PREF_GEMM", "openblas")  # the config's keys win over the variable
+    args = tiny_args(dataset, tmp_path / "logs", "reward.update:fused", "score.update:fused", "reward.gemm:mkl_mm",
+                     "score.gemm:mkl_mm", "iql.gemm:mkl_mm")  # fmt: skip
+    assert train_cmd.main([*args, "--precision", "fp32"]) == 0
+    summary = json.loads((tmp_path / "logs" / "iql" / "point-reach_1" / "summary.json").read_text())
+    assert summary["update"] == {"score": "fused", "reward": "fused"}
+    assert summary["gemm"] == {"score": "mkl_mm", "reward": "mkl_mm", "policy": "mkl_mm"}
 
 
 def test_existing_run_is_never_overwritten_and_stages_come_from_the_cache(env_dirs, first_run, capsys):

@@ -415,6 +415,9 @@ class Experiment:
             # the ensembles' training step that ran (autograd or fused), None where the stage did not run
             "update": {"score": getattr(result.score_model, "update_", None),
                        "reward": getattr(result.reward_model, "update_", None)},
+            # the GEMM route of each fused fp32 update that ran (sb3_pref/gemm.py), None where none ran
+            "gemm": {"score": _fused_gemm(result.score_model), "reward": _fused_gemm(result.reward_model),
+                     "policy": getattr(model, "gemm_", None)},
             "num_threads": self.num_threads,  # torch's intra-op threads while training (--num-threads)
             "trained_agent": None if self.trained_agent is None else str(self.trained_agent.path),
             "timings": result.timings,
@@ -426,6 +429,11 @@ class Experiment:
 
     def _trial(self, args: argparse.Namespace, after_eval: Any = None) -> int:
         return Experiment(args, self.parser, after_eval).run()
+
+
+def _fused_gemm(ensemble: Any) -> str | None:
+    """The GEMM route of an ensemble's fused training step, None if it trained another way (or did not train)."""
+    return getattr(ensemble, "gemm_", None) if getattr(ensemble, "update_", None) == "fused" else None
 
 
 def run(args: argparse.Namespace, parser: argparse.ArgumentParser, after_eval: Any = None) -> int:
