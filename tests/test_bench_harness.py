@@ -151,3 +151,30 @@ def test_sac_update_breakdown_accounts_for_every_matmul_of_the_fused_update(one_
     # the actor's backward through each sample's minimum critic (k rows), the critics' first layer, the actor on
     # [obs; next_obs] (2 B rows) and its heads
     assert {"k x 256 x 256", "k x 256 x 4", "2 x 32 x 44 x 256", "64 x 257 x 256", "8 x 257 x 64"} <= shapes
+
+
+def test_sac_update_times_each_gemm_route_against_the_same_sb3_rounds(tmp_path, capsys, monkeypatch, one_thread):
+    """``sac_update.py --gemm mkl mkl_mm``: a CSV row per round and route, both routes timed against the same SB3
+    rounds; an unknown route is refused before anything is timed."""
+    monkeypatch.setenv("SB3_PREF_GEMM_CACHE", str(tmp_path / "gemm.json"))
+    sys.path.insert(0, str(ROOT / "benchmarks" / "speed"))
+    try:
+        spec = importlib.util.spec_from_file_location("sac_update_routes", ROOT / "benchmarks" / "speed" / "sac_update.py")
+        script = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(script)
+        out = tmp_path / "sac.csv"
+        argv = ["sac_update.py", "--rounds", "2", "--steps", "1", "--batch-size", "32", "--csv", str(out)]
+        monkeypatch.setattr(sys, "argv", [*argv, "--gemm", "blis"])
+        with pytest.raises(SystemExit) as exc:
+            script.main()
+        assert exc.value.code == 2 and "--gemm: unknown route 'blis'" in capsys.readouterr().err
+        assert not out.exists()
+        monkeypatch.setattr(sys, "argv", [*argv, "--gemm", "mkl", "mkl_mm"])
+        script.main()
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks" / "speed"))
+    rows = list(csv.DictReader(out.open()))
+    assert [(r["round"], r["gemm"]) for r in rows] == [("0", "mkl"), ("0", "mkl_mm"), ("1", "mkl"), ("1", "mkl_mm")]
+    assert rows[0]["sb3_ms"] == rows[1]["sb3_ms"] and float(rows[1]["fused_ms"]) > 0
+    printed = capsys.readouterr().out
+    assert "fused SAC.train, gemm mkl:" in printed and "fused SAC.train, gemm mkl_mm:" in printed
