@@ -40,6 +40,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from sb3_pref.utils import cpuinfo_field
+
 ROUTES = ("mkl", "mkl_mm", "openblas", "onednn")
 PER_PRODUCT = "per_product"
 GEMM_CHOICES = (*ROUTES, PER_PRODUCT, "auto")
@@ -133,24 +135,11 @@ _PROBE_SHAPES = (
 
 
 def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as fh:
-            return next((ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")), "")
-    except OSError:
-        return ""
+    return cpuinfo_field("model name")
 
 
 def _machine_key() -> str:
-    model, flags = "", ""
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name") and not model:
-                    model = line.split(":", 1)[1].strip()
-                if line.startswith("flags") and not flags:
-                    flags = line.split(":", 1)[1].strip()
-    except OSError:
-        pass
+    model, flags = cpuinfo_field("model name"), cpuinfo_field("flags")
     parts = [platform.node(), platform.machine(), model, flags, torch.__version__, np.__version__,
              str(torch.get_num_threads())]  # fmt: skip
     return hashlib.sha256("|".join(parts).encode()).hexdigest()[:16]

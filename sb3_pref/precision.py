@@ -10,13 +10,13 @@ See docs/precision.md for the parity study behind the defaults.
 from __future__ import annotations
 
 import contextlib
-import functools
 import os
 from collections.abc import Callable
 
 import torch
 
 from sb3_pref.gemm import ENV_VAR, requested_gemm
+from sb3_pref.utils import cpuinfo_field
 
 PRECISIONS = ("fp32", "bf16", "auto")
 #: the default of every model's ``precision`` parameter (chosen from the parity study in docs/precision.md)
@@ -25,27 +25,14 @@ DEFAULT_PRECISION = "auto"
 _FAST_BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
 
 
-@functools.cache
-def _cpuinfo_field(name: str) -> str:
-    """The first value of ``name`` in /proc/cpuinfo ("" where there is none, or no such file)."""
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.split(":", 1)[0].strip() == name:
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return ""
-
-
 def _cpu_flags() -> frozenset[str]:
-    return frozenset(_cpuinfo_field("flags").split())
+    return frozenset(cpuinfo_field("flags").split())
 
 
 def cpu_vendor() -> str:
     """The CPU's vendor (``GenuineIntel``, ``AuthenticAMD``; "" off x86 Linux). MKL honours a pinned branch
     (``MKL_CBWR=AVX2``) on Intel CPUs only and takes its AUTO branch on others, so fp32 bytes differ by vendor."""
-    return _cpuinfo_field("vendor_id")
+    return cpuinfo_field("vendor_id")
 
 
 def fast_bf16(device: str | torch.device = "cpu") -> bool:

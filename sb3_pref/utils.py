@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import functools
 import hashlib
 import os
 import pickle
@@ -120,6 +121,20 @@ class StageEstimate:
         if self.enabled:
             self.enabled = False
             print(f"[sb3-pref] {self.name}: {self.what}, {estimate}", flush=True)
+
+
+@functools.cache
+def cpuinfo_field(name: str) -> str:
+    """The first value of ``name`` in /proc/cpuinfo (``"model name"``, ``"flags"``, ``"vendor_id"``); "" where
+    there is none, or no such file."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.split(":", 1)[0].strip() == name:
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return ""
 
 
 def available_cores() -> int:
