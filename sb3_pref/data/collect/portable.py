@@ -85,8 +85,8 @@ def pack(folder: str | os.PathLike, out: str | os.PathLike, force: bool = False)
     with atomic_path(out / "small.npz") as tmp:
         _write_npz(tmp, {k: arrays[k] for k in _SMALL})
     for name in _KEPT:
-        shutil.copyfile(ckpt / name, out / f"{name}.tmp")
-        os.replace(out / f"{name}.tmp", out / name)
+        with atomic_path(out / name) as tmp:
+            shutil.copyfile(ckpt / name, tmp)
     manifest = {
         "format": FORMAT, "step": info["step"], "settings": info["settings"],
         "action_chunks": chunks,

@@ -189,10 +189,11 @@ def replay_actions(record: str | os.PathLike | dict[str, Any], out: str | os.Pat
     if target is not None:
         dataset.metadata["name"] = target.stem
         dataset.save(target, force=True)
-        card = {**rec["card"], **dataset_card(dataset), "replayed_from": Path(rec["path"]).name}
+        new_card = dataset_card(dataset)
         with atomic_path(card_path(target)) as tmp:
+            card = {**rec["card"], **new_card, "replayed_from": Path(rec["path"]).name}
             tmp.write_text(json.dumps(card, indent=2, default=str) + "\n")
         if verbose:
             print(f"Wrote {target}: {rec['path']} replayed, fingerprint {rec['fingerprint']} matches")
-            print(format_card(dataset_card(dataset)))
+            print(format_card(new_card))
     return dataset
