@@ -70,6 +70,15 @@ def _git(cwd: Path, *args: str, tries: int = 5, wait: float = 2.0) -> subprocess
     return done
 
 
+def _commit(cwd: Path, paths: list[str], message: str, what: str) -> None:
+    """``git add -A`` and ``git commit`` of ``paths`` only (relative to ``cwd``); a failure is said, not raised."""
+    done = _git(cwd, "add", "-A", "--", *paths)
+    if done.returncode == 0:
+        done = _git(cwd, "commit", "-q", "-m", message, "--", *paths)
+    if done.returncode:
+        print(f"publish_runs.py: git could not commit {what}: {(done.stderr or done.stdout).strip()}", file=sys.stderr)
+
+
 def publish(out: Path, to: Path, git_commit: bool) -> int:
     """Publish every finished run under ``out`` that ``to`` lacks; the number published."""
     to.mkdir(parents=True, exist_ok=True)
@@ -88,13 +97,7 @@ def publish(out: Path, to: Path, git_commit: bool) -> int:
         relative = dest.relative_to(to).as_posix()
         _add_row(to / "results.csv", run_row(env, method, seed, dest, name=relative))
         if git_commit:
-            paths = [relative, "results.csv"]
-            done = _git(to, "add", "--", *paths)
-            if done.returncode == 0:
-                done = _git(to, "commit", "-q", "-m", f"benchmark: {env} {method} seed {seed}", "--", *paths)
-            if done.returncode:
-                print(f"publish_runs.py: git could not commit {relative}: {(done.stderr or done.stdout).strip()}",
-                      file=sys.stderr)  # fmt: skip
+            _commit(to, [relative, "results.csv"], f"benchmark: {env} {method} seed {seed}", relative)
         print(f"published {env} {method} seed {seed} in {dest}", flush=True)
         n += 1
     return n
@@ -127,12 +130,7 @@ def pack(folder: Path, to: Path, git_commit: bool, tasks: list[str] | None = Non
         step = info["step"]
         print(f"publish_runs.py: packed {task} at step {step:,} into {dest}")
         if git_commit:
-            done = _git(dest, "add", "-A", "--", ".")
-            if done.returncode == 0:
-                done = _git(dest, "commit", "-q", "-m", f"lire_runs: {task}'s collection packed at step {step}", "--", ".")
-            if done.returncode:
-                print(f"publish_runs.py: git could not commit {dest}: {(done.stderr or done.stdout).strip()}",
-                      file=sys.stderr)  # fmt: skip
+            _commit(dest, ["."], f"lire_runs: {task}'s collection packed at step {step}", str(dest))
     return n
 
 
