@@ -271,3 +271,35 @@ def test_label_draws_splits_the_gains_variance_between_pair_sets_and_seeds(tmp_p
     assert script.main(["--pair-set", paths[0], "--envs", "sweep-into", "--seeds", "0", "1", "2", "3"]) == 2
     assert capsys.readouterr().err.strip() == (
         "label_draws.py: error: pair set 0, sweep-into: cuda and mr-linear need seeds [0, 1, 2, 3], both have [0, 1, 2]")
+
+
+def test_box_close_reward_terms_rebuild_the_envs_reward_and_the_descent_table_reads_them(tmp_path, capsys):
+    from sb3_pref.data import OfflineDataset
+    from sb3_pref.envs import make_env
+
+    mod = _load("box_close_reward")
+    env, rng = make_env("box-close", seed=0), np.random.default_rng(0)
+    episodes = []
+    for seed in range(2):
+        obs, _ = env.reset(seed=seed)
+        rows = {k: [] for k in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")}
+        for t in range(60):  # random moves, the gripper half the time shut
+            act = rng.uniform(-1, 1, 4).astype(np.float32)
+            nxt, reward, *_ = env.step(act)
+            for k, v in zip(rows, (obs, act, reward, nxt, False, t == 59)):
+                rows[k].append(v)
+            obs = nxt
+        episodes.append({k: np.asarray(v) for k, v in rows.items()})
+    data = OfflineDataset.from_episodes(episodes)
+    terms = mod.terms(data.next_observations, data.actions)
+    np.testing.assert_allclose(terms["reward"], data.rewards, atol=1e-4)  # float32 observations: rounding only
+    assert terms["reward"].std() > 0.1  # the steps differ, so the match is not of a constant
+    shut = mod.terms(data.next_observations, np.concatenate([data.actions[:, :3], np.ones((len(data), 1))], 1))
+    assert (shut["grab"] == 1.0).all() and (shut["reward"] >= terms["reward"] - 1e-9).all()
+
+    table = mod.descent(data, heights=(0.05,)).splitlines()
+    assert len(table) == 4 and table[2].startswith("| as played") and table[3].startswith("| 0.05 |")
+    path = tmp_path / "box.npz"
+    data.save(path)
+    assert mod.main([str(path), "--last", "0"]) == 2
+    assert capsys.readouterr().err.strip() == "box_close_reward.py: error: field '--last': must be a positive integer, got 0"
