@@ -301,5 +301,10 @@ def test_box_close_reward_terms_rebuild_the_envs_reward_and_the_descent_table_re
     assert len(table) == 4 and table[2].startswith("| as played") and table[3].startswith("| 0.05 |")
     path = tmp_path / "box.npz"
     data.save(path)
+    assert mod.main([str(path), "--last", "1", "--expert", "1"]) == 0
+    out = capsys.readouterr().out
+    gap = np.linalg.norm(data.next_observations[:, :3] - data.next_observations[:, 4:7] - [0, 0, 0.02], axis=1).min()
+    assert f"Over all 2 episodes, the hand's closest approach to the handle: {gap:.3f} m" in out
+    assert "| SAC, every step | 60 |" in out and "| expert, above the lid |" in out
     assert mod.main([str(path), "--last", "0"]) == 2
     assert capsys.readouterr().err.strip() == "box_close_reward.py: error: field '--last': must be a positive integer, got 0"

@@ -59,17 +59,21 @@ def terms(next_obs: np.ndarray, actions: np.ndarray) -> dict[str, np.ndarray]:
     return {k: np.asarray(v) for k, v in out.items()}
 
 
-def load_episodes(path: Path, last: int) -> tuple[OfflineDataset, str]:
-    """The last ``last`` finished episodes of a buffer or of a running collection's checkpoint folder."""
+def load_episodes(path: Path) -> tuple[OfflineDataset, str]:
+    """A buffer, or the finished episodes of a running collection's checkpoint folder."""
     if path.is_dir():
         step, episodes, _ = checkpoint.peek(path)
         if not episodes:
             raise DataError(f"no finished episode yet at step {step}", path)
-        where = f"checkpoint at step {step:,}, episodes {max(len(episodes) - last, 0) + 1}-{len(episodes)}"
-        return OfflineDataset.from_episodes(episodes[-last:]), where
-    data = OfflineDataset.load(path)
-    first = max(data.n_episodes - last, 0)
-    return data.subset(np.arange(first, data.n_episodes)), f"{path.name}, episodes {first + 1}-{data.n_episodes}"
+        return OfflineDataset.from_episodes(episodes), f"checkpoint at step {step:,}"
+    return OfflineDataset.load(path), path.name
+
+
+def closest(data: OfflineDataset) -> np.ndarray:
+    """Each episode's closest approach of the hand to the lid's handle (m)."""
+    obs = data.next_observations
+    gap = np.linalg.norm(obs[:, :3] - obs[:, 4:7] - np.array([0.0, 0.0, 0.02]), axis=1)
+    return np.minimum.reduceat(gap, data.episode_starts[:-1])
 
 
 def expert_episodes(n: int, closed: bool = False) -> list[dict[str, np.ndarray]]:
@@ -116,13 +120,18 @@ def _row(label: str, t: dict[str, np.ndarray], mask: np.ndarray, extra: str) -> 
 
 
 def report(path: Path, last: int, n_expert: int) -> str:
-    data, where = load_episodes(path, last)
+    full, where = load_episodes(path)
+    first = max(full.n_episodes - last, 0)
+    data, where = full.subset(np.arange(first, full.n_episodes)), f"{where}, episodes {first + 1}-{full.n_episodes}"
+    near = closest(full)
     t = terms(data.next_observations, data.actions)
     err = float(np.abs(t["reward"] - data.rewards).max())
     hand_lid = np.linalg.norm(data.next_observations[:, :3] - data.next_observations[:, 4:7], axis=1)
     z = data.next_observations[:, 2]
     head = ["| steps | n | " + " | ".join(TERMS) + " | hand |", "|---|" + "---|" * (len(TERMS) + 2)]
-    lines = [f"SAC: {where}; recomputed reward against the stored one: largest difference {err:.2g}", "", *head]
+    lines = [f"SAC: {where}; recomputed reward against the stored one: largest difference {err:.2g}. Over all "
+             f"{full.n_episodes:,} episodes, the hand's closest approach to the handle: {near.min():.3f} m; "
+             f"episodes within 5 cm: {(near < 0.05).sum()}", "", *head]  # fmt: skip
     lines.append(_row("SAC, every step", t, np.ones(len(z), bool),
                       f"{np.median(hand_lid):.3f} m from the lid, height {np.median(z):.3f}"))  # fmt: skip
     opened = terms(data.next_observations, np.concatenate([data.actions[:, :3], -np.ones((len(z), 1))], 1))
