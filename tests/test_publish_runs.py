@@ -116,7 +116,8 @@ def _run_buffers(*args: str, path: str | None = None, **env_vars: str):
     import os
     import subprocess
 
-    env = dict(os.environ, **env_vars)
+    # the repository's own packs (benchmarks/results/lire_runs) stay out unless a test names a folder of its own
+    env = {**os.environ, "LIRE_RUNS_DIR": os.path.join(os.devnull, "no-packs"), **env_vars}
     if path:
         env["PATH"] = f"{path}{os.pathsep}{os.environ['PATH']}"
     return subprocess.run(["bash", str(ROOT / "benchmarks" / "checks" / "lire_buffers.sh"), *args], capture_output=True,
