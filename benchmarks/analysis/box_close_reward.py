@@ -41,7 +41,7 @@ def terms(next_obs: np.ndarray, actions: np.ndarray) -> dict[str, np.ndarray]:
     from metaworld.envs.sawyer_box_close_v3 import SawyerBoxCloseEnvV3 as Env
 
     out: dict[str, list[float]] = {k: [] for k in (*TERMS, "success")}
-    for obs, act in zip(np.asarray(next_obs, np.float64), np.asarray(actions, np.float64)):
+    for obs, act in zip(np.asarray(next_obs, np.float64), np.asarray(actions, np.float64), strict=True):
         target = obs[36:39]
         hand, lid = obs[:3], obs[4:7] + np.array([0.0, 0.0, 0.02])
         radius = np.linalg.norm(hand[:2] - lid[:2])
@@ -54,7 +54,8 @@ def terms(next_obs: np.ndarray, actions: np.ndarray) -> dict[str, np.ndarray]:
         grab, upright = Env._reward_grab_effort(act), Env._reward_quat(obs)
         success = bool(np.linalg.norm(obs[4:7] - target) < 0.08)
         reward = 10.0 if success else 2.0 * reward_utils.hamacher_product(grab, ready) + 8.0 * lifted
-        for k, v in zip((*TERMS, "success"), (grab, above, in_place, ready, lifted, upright, reward * upright, success)):
+        for k, v in zip((*TERMS, "success"), (grab, above, in_place, ready, lifted, upright, reward * upright, success),
+                        strict=True):
             out[k].append(float(v))
     return {k: np.asarray(v) for k, v in out.items()}
 
@@ -89,7 +90,7 @@ def expert_episodes(n: int, closed: bool = False) -> list[dict[str, np.ndarray]]
     runs = []
     for seed in range(n):
         obs, _ = env.reset(seed=seed)
-        nexts, acts, phases, rewards = [], [], [], []
+        nexts, acts, phases, rewards, successes = [], [], [], [], []
         done = False
         while not done:
             hand, lid = obs[:3], obs[4:7] + np.array([0.0, 0.0, 0.02])
@@ -106,10 +107,11 @@ def expert_episodes(n: int, closed: bool = False) -> list[dict[str, np.ndarray]]
                 act[3] = 1.0
             obs, reward, term, trunc, info = env.step(act)
             nexts.append(obs), acts.append(act), phases.append(max(phase, phases[-1] if phases else 0))
-            rewards.append(reward)
-            done = term or trunc or info.get("success", 0.0) >= 1.0
+            rewards.append(reward), successes.append(info.get("success", 0.0) >= 1.0)
+            done = term or trunc or successes[-1]
         runs.append({"next_observations": np.asarray(nexts), "actions": np.asarray(acts),
-                     "phase": np.asarray(phases), "rewards": np.asarray(rewards)})  # fmt: skip
+                     "phase": np.asarray(phases), "rewards": np.asarray(rewards),
+                     "successes": np.asarray(successes)})  # fmt: skip
     env.close()
     return runs
 
@@ -177,7 +179,7 @@ def descent(data: OfflineDataset, heights: tuple[float, ...] = (0.15, 0.10, 0.06
 
 
 def _solved(runs: list[dict[str, np.ndarray]]) -> int:
-    return sum(bool(len(r["rewards"]) < 500) for r in runs)
+    return sum(bool(r["successes"][-1]) for r in runs)
 
 
 def main(argv: list[str] | None = None) -> int:
