@@ -59,7 +59,12 @@ csv=${LIRE_BUFFERS_CSV:-benchmarks/results/lire_buffers.csv}
 actions=${LIRE_ACTIONS_DIR:-benchmarks/results/lire_actions}
 packs=${LIRE_RUNS_DIR:-benchmarks/results/lire_runs}
 capability=$(python -c "import torch; print(torch.backends.cpu.get_cpu_capability())")
-machine="$(lscpu | sed -n 's/^Model name: *//p' | head -1) ($capability), 1 torch thread at nice 19; benchmarks/checks/pins.sh"
+flags=$(lscpu | sed -n 's/^Flags: *//p' | head -1)
+isa="AVX2 only"  # the CPU kind, as the docs name it (the kinds met so far differ in these flags)
+[[ " $flags " == *" avx512f "* ]] && isa="AVX-512"
+[[ " $flags " == *" avx512_bf16 "* ]] && isa="AVX-512 BF16"
+[[ " $flags " == *" amx_tile "* ]] && isa="AMX"
+machine="$(lscpu | sed -n 's/^Model name: *//p' | head -1) with $isa (torch's fp32 paths pinned to $capability), 1 torch thread at nice 19; benchmarks/checks/pins.sh"
 
 collect() {  # one task, under its lock
     local task=$1 out=$dir/$1.npz
