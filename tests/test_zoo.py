@@ -638,8 +638,9 @@ def test_benchmark_dry_run_lists_the_other_methods_with_their_flags(tmp_path, ca
     argv = ["--envs", "box-close", "dial-turn", "--methods", *expected, "--seeds", "0", "1", "2", "--out", str(tmp_path),
             "--dry-run", "--train-args", "-conf", "zoo/hyperparams/cpu_grid.yml"]  # fmt: skip
     assert bench_main(argv) == 0
-    lines = capsys.readouterr().out.splitlines()
+    *lines, estimate = capsys.readouterr().out.splitlines()
     assert len(lines) == 2 * 3 * len(expected) and all(line.startswith("[pending]") for line in lines)
+    assert estimate == f"[benchmark] no time estimate yet: {', '.join(expected)} has no finished run here to time"
     for line in lines:
         words = line.split()
         method = Path(words[words.index("-f") + 1]).parent.name
@@ -648,6 +649,33 @@ def test_benchmark_dry_run_lists_the_other_methods_with_their_flags(tmp_path, ca
         assert line.endswith("-conf zoo/hyperparams/cpu_grid.yml")
     assert {Path(line.split()[line.split().index("-f") + 1]).parent.name for line in lines} == set(expected)
     assert not (tmp_path / "runs").exists()  # a dry run starts nothing
+
+
+def test_benchmark_estimates_the_time_left_from_each_methods_finished_runs(tmp_path, capsys):
+    def finish(method, seed, seconds, resumed_at_step=None):
+        run = tmp_path / "runs" / "box-close" / method / f"seed_{seed}" / "iql" / "box-close_1"
+        run.mkdir(parents=True)
+        (run / "summary.json").write_text(json.dumps({"total_seconds": seconds, "resumed_at_step": resumed_at_step}))
+
+    finish("gt", 0, 600.0)
+    finish("gt", 1, 10.0, resumed_at_step=40000)  # times its last process only: not a run's time
+    finish("cuda", 0, 1200.0)
+    finish("cuda", 1, 1800.0)
+    argv = ["--envs", "box-close", "--methods", "gt", "cuda", "--seeds", "0", "1", "2", "--out", str(tmp_path),
+            "--dry-run", "--n-jobs", "2"]  # fmt: skip
+    assert bench_main(argv) == 0
+    *lines, estimate = capsys.readouterr().out.splitlines()
+    assert [line.split()[0] for line in lines] == ["[done]", "[done]", "[done]", "[done]", "[pending]", "[pending]"]
+    # pending: gt seed 2 at gt's 600 s and cuda seed 2 at cuda's median 1,500 s, two at a time
+    assert estimate == ("[benchmark] about 17.5 min left at 2 at a time, at each method's median time over its "
+                        "finished runs here (gt 10.0 min, cuda 25.0 min)")  # fmt: skip
+    assert bench_main([*argv[:5], "mr-linear", *argv[5:]]) == 0
+    assert capsys.readouterr().out.splitlines()[-1] == (
+        "[benchmark] no time estimate yet: mr-linear has no finished run here to time")
+    finish("gt", 2, 600.0)
+    finish("cuda", 2, 600.0)
+    assert bench_main(argv) == 0  # nothing pending: no estimate line
+    assert all(line.startswith("[done]") for line in capsys.readouterr().out.splitlines())
 
 
 def test_benchmark_bad_input(tmp_path, capsys):

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import difflib
+import json
 import os
 import subprocess
 import sys
@@ -31,7 +32,7 @@ from sb3_pref.algos import ALGOS, learns_from_preferences
 from sb3_pref.augment import augment_methods
 from sb3_pref.registry import load_entry_points, load_plugins
 from sb3_pref.reward import REWARD_MODELS
-from sb3_pref.utils import atomic_path, one_line
+from sb3_pref.utils import atomic_path, duration, one_line
 from sb3_pref.zoo import paper, stats
 from sb3_pref.zoo.plots import _method_colors, _plot_bars, _plot_curves, _plot_reward_quality
 from sb3_pref.zoo.results import (
@@ -52,7 +53,7 @@ from sb3_pref.zoo.stats import DEFAULT_REPS as DEFAULT_BOOTSTRAP_REPS
 __all__ = [
     "BUILTIN_ORDER", "LABELS", "RESULT_COLUMNS", "TRAIN_COMMAND", "BenchmarkError", "Job", "Method", "aggregate",
     "collect_results", "make_jobs", "method_flags", "method_names", "parse_method", "read_results", "run", "run_job",
-    "run_jobs", "run_row", "to_markdown", "write_outputs",
+    "run_jobs", "run_row", "time_left", "to_markdown", "write_outputs",
 ]  # fmt: skip
 
 
@@ -226,6 +227,35 @@ def prepare_datasets(jobs: list[Job], out: Path) -> None:
         if rc != 0:
             raise BenchmarkError(f"collecting the {env} dataset failed (exit {rc}); see {log_path}")
 
+def time_left(jobs: list[Job], n_jobs: int) -> str | None:
+    """How long the pending jobs take, ``n_jobs`` at a time, if each takes its method's median ``total_seconds``
+    over the finished runs among ``jobs`` (those resumed from a checkpoint are left out: their summary times the
+    last process only). None when nothing is pending."""
+    pending = [j for j in jobs if j.finished_run() is None]
+    if not pending:
+        return None
+    times: dict[str, list[float]] = {}
+    for job in jobs:
+        run = job.finished_run()
+        if run is None:
+            continue
+        try:
+            summary = json.loads((run / "summary.json").read_text())
+            if summary.get("resumed_at_step") is None:
+                times.setdefault(job.method, []).append(float(summary["total_seconds"]))
+        except (OSError, ValueError, KeyError, TypeError):  # a summary without a time: no estimate from it
+            continue
+    methods = list(dict.fromkeys(j.method for j in pending))
+    untimed = [m for m in methods if m not in times]
+    if untimed:
+        return f"[benchmark] no time estimate yet: {', '.join(untimed)} has no finished run here to time"
+    median = {m: float(pd.Series(times[m]).median()) for m in methods}
+    total = sum(median[j.method] for j in pending) / min(max(1, n_jobs), len(pending))
+    each = ", ".join(f"{m} {duration(median[m])}" for m in methods)
+    return (f"[benchmark] about {duration(total)} left at {n_jobs} at a time, at each method's median time over its "
+            f"finished runs here ({each})")  # fmt: skip
+
+
 def run_jobs(
     jobs: list[Job], n_jobs: int = 1, backend: str = "local", ray_address: str | None = None, threads: int | None = None
 ) -> list[dict[str, Any]]:
@@ -238,6 +268,8 @@ def run_jobs(
     )
     if not todo:
         return []
+    if backend == "local":  # a Ray cluster runs as many at a time as it has cores for
+        print(time_left(jobs, n_jobs), flush=True)
     threads = threads or max(1, (os.cpu_count() or 1) // max(1, n_jobs))
     statuses = []
     if backend == "ray":
@@ -352,6 +384,9 @@ def run(args: argparse.Namespace) -> int:
                 else:
                     note = f"  (rerun: {len(killed)} killed run folder(s), e.g. {killed[-1]})" if killed else ""
                 print(f"[{state}] {' '.join(TRAIN_COMMAND)} {' '.join(job.argv)}{note}")
+            estimate = time_left(jobs, args.n_jobs)
+            if estimate is not None:
+                print(estimate)
             return 0
         elif args.backend == "ray" and not args.aggregate_only:
             _require_ray()
