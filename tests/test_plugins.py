@@ -143,8 +143,9 @@ def test_user_augmenter_runs_through_train_augment_and_benchmark(plugin, dataset
     argv = ["--envs", "point-reach", "--methods", "extremes", "mr-exp+extremes", "--seeds", "0", "--out",
             str(tmp_path / "bench"), "--import", plugin, "--dry-run", "--no-prepare"]  # fmt: skip
     assert bench_main(argv) == 0
-    lines = capsys.readouterr().out.splitlines()
+    *lines, estimate = capsys.readouterr().out.splitlines()
     assert len(lines) == 2 and all("--import my_augmenters" in line for line in lines)
+    assert estimate == "[benchmark] no time estimate yet: extremes, mr-exp+extremes have no finished run here to time"
     assert "--augment extremes --reward mr-linear" in lines[0] and "--augment extremes --reward mr-exp" in lines[1]
 
 

@@ -25,7 +25,8 @@ from sb3_pref.commands.enjoy import main as enjoy_main
 from sb3_pref.data.preferences import PreferenceDataset
 from sb3_pref.envs.point import make_point_dataset
 from sb3_pref.reward.ensemble import RewardEnsemble
-from sb3_pref.zoo import hyperparams, plots, run_folder
+from sb3_pref.utils import duration
+from sb3_pref.zoo import benchmark, hyperparams, plots, run_folder
 from sb3_pref.zoo.config import RunConfig
 
 ZOO = Path(__file__).resolve().parent.parent / "zoo"
@@ -497,8 +498,11 @@ def test_benchmark_aggregates_finished_runs_and_resumes(env_dirs, first_run, tmp
     assert bench_main(gt) == 0
     assert "1 runs: 1 finished before, 0 to run" in capsys.readouterr().out
     assert bench_main([*gt[: gt.index("--train-args")], "--seeds", "0", "1", "--dry-run"]) == 0
-    lines = capsys.readouterr().out.splitlines()
+    *lines, estimate = capsys.readouterr().out.splitlines()
     assert [line.split()[0] for line in lines] == ["[done]", "[pending]"] and "--seed 1" in lines[1]
+    took = duration(json.loads((run / "summary.json").read_text())["total_seconds"])  # seed 1 at seed 0's time
+    assert estimate == f"[benchmark] about {took} left at 1 at a time, at each method's median time over its " \
+                       f"finished runs here (gt {took})"
     assert not (run.parent / "point-reach_2").exists()
 
 
@@ -640,7 +644,8 @@ def test_benchmark_dry_run_lists_the_other_methods_with_their_flags(tmp_path, ca
     assert bench_main(argv) == 0
     *lines, estimate = capsys.readouterr().out.splitlines()
     assert len(lines) == 2 * 3 * len(expected) and all(line.startswith("[pending]") for line in lines)
-    assert estimate == f"[benchmark] no time estimate yet: {', '.join(expected)} has no finished run here to time"
+    untimed = ", ".join(benchmark.run_order(list(expected)))  # in the order the runs start
+    assert estimate == f"[benchmark] no time estimate yet: {untimed} have no finished run here to time"
     for line in lines:
         words = line.split()
         method = Path(words[words.index("-f") + 1]).parent.name
@@ -676,6 +681,19 @@ def test_benchmark_estimates_the_time_left_from_each_methods_finished_runs(tmp_p
     finish("cuda", 2, 600.0)
     assert bench_main(argv) == 0  # nothing pending: no estimate line
     assert all(line.startswith("[done]") for line in capsys.readouterr().out.splitlines())
+
+
+def test_benchmark_runs_the_first_score_ensemble_user_first_and_the_others_last(tmp_path, capsys):
+    argv = ["--envs", "box-close", "dial-turn", "--methods", "gt", "mr-linear", "confidence", "cuda", "--seeds", "0",
+            "1", "--out", str(tmp_path), "--dry-run"]  # fmt: skip
+    assert bench_main(argv) == 0
+    *lines, _ = capsys.readouterr().out.splitlines()
+    runs = [Path(line.split()[line.split().index("-f") + 1]).parts[-3:] for line in lines]
+    # seed-major, then task; within a task and seed, CUDA runs after confidence has trained the shared score models
+    order = ("confidence", "gt", "mr-linear", "cuda")
+    assert runs == [(env, m, f"seed_{s}") for s in (0, 1) for env in ("box-close", "dial-turn") for m in order]
+    assert benchmark.run_order(["gt", "cuda", "mr-linear"]) == ["gt", "cuda", "mr-linear"]  # one user: as given
+    assert benchmark.run_order(["cuda", "ipl", "lire+cuda"]) == ["cuda", "ipl", "lire+cuda"]
 
 
 def test_benchmark_bad_input(tmp_path, capsys):

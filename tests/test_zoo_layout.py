@@ -69,8 +69,9 @@ def test_enjoy_and_benchmark_are_subcommands_and_scripts(tmp_path, capsys):
     argv = ["benchmark", "--envs", "point-reach", "--methods", "cuda", "gt", "--seeds", "0", "--out", str(tmp_path),
             "--dry-run"]  # fmt: skip
     assert main(argv) == 0
-    lines = capsys.readouterr().out.splitlines()
+    *lines, estimate = capsys.readouterr().out.splitlines()
     assert len(lines) == 2 and all("-m sb3_pref.commands.train --algo iql" in line for line in lines)
+    assert estimate == "[benchmark] no time estimate yet: cuda, gt have no finished run here to time"
     assert main(["enjoy", "--run", str(tmp_path / "missing")]) == 2
     root = Path(__file__).resolve().parents[1]
     for script in ("train", "enjoy", "benchmark"):  # rl-zoo's entry points still run

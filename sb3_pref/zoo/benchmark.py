@@ -29,7 +29,7 @@ from typing import Any, NamedTuple
 import pandas as pd
 
 from sb3_pref.algos import ALGOS, learns_from_preferences
-from sb3_pref.augment import augment_methods
+from sb3_pref.augment import AUGMENTERS, augment_methods
 from sb3_pref.registry import load_entry_points, load_plugins
 from sb3_pref.reward import REWARD_MODELS
 from sb3_pref.utils import atomic_path, duration, one_line
@@ -53,7 +53,7 @@ from sb3_pref.zoo.stats import DEFAULT_REPS as DEFAULT_BOOTSTRAP_REPS
 __all__ = [
     "BUILTIN_ORDER", "LABELS", "RESULT_COLUMNS", "TRAIN_COMMAND", "BenchmarkError", "Job", "Method", "aggregate",
     "collect_results", "make_jobs", "method_flags", "method_names", "parse_method", "read_results", "run", "run_job",
-    "run_jobs", "run_row", "time_left", "to_markdown", "write_outputs",
+    "run_jobs", "run_order", "run_row", "time_left", "to_markdown", "write_outputs",
 ]  # fmt: skip
 
 
@@ -109,6 +109,22 @@ def method_names() -> list[str]:
     extra = [*augment_methods(), *heads, *(f"{h}+{a}" for h in heads for a in augment_methods() if a != "none")]
     return names + [n for n in extra if n not in names]
 
+def run_order(methods: list[str]) -> list[str]:
+    """The order in which a task's methods run within a seed: the first that trains a score ensemble first, the
+    others that use one last, the rest between. A score ensemble depends on the dataset, the labels and the seed,
+    not on the augmenter that uses it, so with ``--n-jobs 2`` the later ones find the first one's models in the stage
+    cache (sb3_pref/pipeline/cache.py) instead of training the same models beside it."""
+    scored = [m for m in methods if _uses_score_model(m)]
+    if len(scored) < 2:
+        return list(methods)
+    return [scored[0], *(m for m in methods if m not in scored), *scored[1:]]
+
+
+def _uses_score_model(name: str) -> bool:
+    augment = parse_method(name).augment.rpartition("+")[2]  # lire+cuda: CUDA uses it
+    return augment in AUGMENTERS and bool(AUGMENTERS[augment].uses_score_model)
+
+
 def method_flags(name: str) -> list[str]:
     """The zoo/train.py flags that select method ``name`` (``parse_method``)."""
     m = parse_method(name)
@@ -160,7 +176,7 @@ def make_jobs(args: argparse.Namespace) -> list[Job]:
     # Seed-major order: the first finished runs already fill a whole table row by row.
     for seed in args.seeds:
         for env in args.envs:
-            for method in args.methods:
+            for method in run_order(list(args.methods)):
                 folder = out / "runs" / env / method / f"seed_{seed}"
                 flags = method_flags(method)
                 # --algo first, then the run's own flags, then the rest of the method's (the order of older runs)
@@ -248,7 +264,8 @@ def time_left(jobs: list[Job], n_jobs: int) -> str | None:
     methods = list(dict.fromkeys(j.method for j in pending))
     untimed = [m for m in methods if m not in times]
     if untimed:
-        return f"[benchmark] no time estimate yet: {', '.join(untimed)} has no finished run here to time"
+        verb = "has" if len(untimed) == 1 else "have"
+        return f"[benchmark] no time estimate yet: {', '.join(untimed)} {verb} no finished run here to time"
     median = {m: float(pd.Series(times[m]).median()) for m in methods}
     total = sum(median[j.method] for j in pending) / min(max(1, n_jobs), len(pending))
     each = ", ".join(f"{m} {duration(median[m])}" for m in methods)
