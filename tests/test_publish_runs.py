@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -167,6 +168,29 @@ def test_lire_buffers_skips_finished_and_locked_tasks_and_names_a_failed_one(tmp
     assert not (out / "dial-turn.npz").exists() and not (out / "sweep.log").exists()
 
 
+def test_lire_buffers_in_a_session_of_its_own_runs_below_the_terminal_and_above_the_grid(tmp_path):
+    import os
+    import subprocess
+
+    if not Path("/proc/self/autogroup").exists():
+        pytest.skip("no autogroup scheduling on this kernel")
+    out = tmp_path / "buffers"
+    fake = tmp_path / "bin"  # in place of sb3-pref: says which autogroup the collection runs in, then fails
+    fake.mkdir()
+    (fake / "sb3-pref").write_text("#!/usr/bin/env bash\ncat /proc/self/autogroup\nexit 3\n")
+    (fake / "sb3-pref").chmod(0o755)
+    env = {**os.environ, "LIRE_RUNS_DIR": os.path.join(os.devnull, "no-packs"),
+           "PATH": f"{fake}{os.pathsep}{os.environ['PATH']}"}  # fmt: skip
+    script = str(ROOT / "benchmarks" / "checks" / "lire_buffers.sh")
+    done = subprocess.run(["bash", script, str(out), "dial-turn"], capture_output=True, text=True, env=env,
+                          start_new_session=True)  # as setsid starts it
+    assert done.returncode == 1
+    assert (out / "dial-turn.log").read_text().split()[-2:] == ["nice", "10"]  # the grid's session takes 19
+    done = subprocess.run(["bash", script, str(out), "dial-turn"], capture_output=True, text=True, env=env)
+    assert done.returncode == 1  # started from the test runner's session: it runs in that one, left as it was
+    assert (out / "dial-turn.log").read_text() == Path("/proc/self/autogroup").read_text()
+
+
 def test_lire_buffers_replays_a_committed_action_record_and_records_a_finished_buffers(tmp_path):
     import csv
 
@@ -209,8 +233,6 @@ def test_lire_buffers_replays_a_committed_action_record_and_records_a_finished_b
 def test_a_packed_collection_is_committed_and_continues_on_a_fresh_machine(tmp_path, monkeypatch):
     import shutil
     import subprocess
-
-    import pytest
 
     from sb3_pref.data.collect import checkpoint, collect_dataset, portable
 

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The LiRE-style grid's buffers (docs/benchmark.md, "The LiRE-style grid"): each task's own-50 % cut
 # (sb3-pref collect --lire --cut success50, seed 0) into DIR/<task>.npz, the layout zoo/benchmark.py's
-# --dataset-dir reads. One torch thread a task at nice 19 (started with setsid, its session's autogroup lowered too).
+# --dataset-dir reads. One torch thread a task at nice 19 (started with setsid, its session's autogroup at nice 10:
+# below the terminal's work, above lire_grid.sh's 19).
 # --jobs N: N tasks at a time (default 1, one after another); each task is its own one-thread process, so on 2 cores
 # several can share the machine (and the grid beside them) without OpenMP's threads fighting.
 # Resumable: after a kill, rerun the same command; a task continues from its last checkpoint and finished ones are
@@ -53,7 +54,7 @@ mkdir -p "$dir"
 # collection between two tasks too, when no task lock is held
 exec 8> "$dir/lire_buffers.lock"
 flock -s 8
-. benchmarks/checks/yield.sh  # its own session (setsid) yields the cores; a terminal's is left alone
+. benchmarks/checks/yield.sh 10  # its own session (setsid) yields to the terminal, and the grid to it; a terminal's is left alone
 . benchmarks/checks/pins.sh  # one thread; the fp32 code paths pinned to AVX2 on every CPU kind
 csv=${LIRE_BUFFERS_CSV:-benchmarks/results/lire_buffers.csv}
 actions=${LIRE_ACTIONS_DIR:-benchmarks/results/lire_actions}
