@@ -85,6 +85,37 @@ def test_bf16_forward_keeps_the_output_layer_in_fp32(labels):
     np.testing.assert_allclose(out.detach().numpy(), model.net_(x).detach().numpy(), atol=2e-2)
 
 
+def test_bf16_output_layer_as_a_broadcast_sum_matches_the_one_column_product_and_fp32_is_untouched():
+    from sb3_pref.reward.networks import EnsembleMLP
+
+    net = EnsembleMLP(3, 7, (32, 32), kind="linear", generator=th.Generator().manual_seed(0))
+    x = th.randn(3, 40, 7, generator=th.Generator().manual_seed(1))
+    out = net.layers[-1]
+
+    def reference(z):  # what the bf16 forward ran before: the hidden layers in bf16, the one-column bmm in fp32
+        for layer in net.layers[:-1]:
+            z = th.relu(layer(z))
+        return 1.0 + th.tanh(P.in_fp32(out, z).squeeze(-1))
+
+    grads = []
+    for forward in (net, reference):
+        net.zero_grad()
+        with th.autocast("cpu", dtype=th.bfloat16):
+            y = forward(x)
+        assert y.dtype == th.float32 and y.shape == (3, 40)
+        (y * th.linspace(-1, 1, 40)).sum().backward()
+        grads.append((y.detach(), [p.grad.clone() for p in net.parameters()]))
+    (y_new, g_new), (y_ref, g_ref) = grads
+    th.testing.assert_close(y_new, y_ref, rtol=1e-5, atol=1e-6)  # the same fp32 numbers, summed in another order
+    for a, b in zip(g_new, g_ref, strict=True):  # the hidden layers' bf16 gradients round alike from there
+        th.testing.assert_close(a, b, rtol=2e-2, atol=2e-3)
+    # fp32 (no autocast): exactly the one-column product, as before
+    z = x
+    for layer in net.layers[:-1]:
+        z = th.relu(layer(z))
+    assert th.equal(net(x), 1.0 + th.tanh(th.baddbmm(out.bias, z, out.weight).squeeze(-1)))
+
+
 def test_precision_round_trips_through_save_load(labels, tmp_path):
     model = RewardEnsemble(n_members=2, n_epochs=1, hidden_sizes=(16,), random_state=0, precision="bf16").fit(labels)
     loaded = RewardEnsemble.load(model.save(tmp_path / "m.pt"))

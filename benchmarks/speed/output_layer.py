@@ -1,6 +1,8 @@
 """The fused reward step's one-column output layer, alone at the step's shapes: MKL's batched ``bmm`` with one
 column (what the step ran before) against one matrix-vector product a member (what it runs now), and the rank-one
-input gradient as ``bmm`` against a broadcast product. docs/precision.md ("The reward step's output layer").
+input gradient as ``bmm`` against a broadcast product. Then the bf16 autograd reward step (``precision: bf16``,
+the readable step under autocast) with its output layer as the one-column product (before) and as a broadcast
+product and a sum (``EnsembleMLP.forward`` now). docs/precision.md ("The reward step's output layer").
 
     python benchmarks/speed/output_layer.py --threads 1
     python benchmarks/speed/output_layer.py --threads 2
@@ -23,14 +25,14 @@ MEMBERS, ROWS, HIDDEN = 3, 1600, 256  # 3 x MR-linear, 32 pairs x 2 segments x 2
 CALLS, BLOCKS = 100, 5
 
 
-def per_call(fn: Callable[[], object]) -> Callable[[], float]:
-    """A harness case: ``CALLS`` calls of ``fn``, returning the seconds per call."""
+def per_call(fn: Callable[[], object], calls: int = CALLS) -> Callable[[], float]:
+    """A harness case: ``calls`` calls of ``fn``, returning the seconds per call."""
 
     def case() -> float:
         start = time.perf_counter()
-        for _ in range(CALLS):
+        for _ in range(calls):
             fn()
-        return (time.perf_counter() - start) / CALLS
+        return (time.perf_counter() - start) / calls
 
     return case
 
@@ -68,6 +70,45 @@ def main() -> None:
         stats = summarize(run_blocks({"old": per_call(old), "new": per_call(new)}, BLOCKS, warmup=True), baseline="new")
         t_old, t_new = stats["old"]["median"] * 1e6, stats["new"]["median"] * 1e6
         print(f"| {name} | {t_old:,.0f} | {t_new:,.0f} | {t_old / t_new:.1f}x |")
+    steps = {name: bf16_step(one_column) for name, one_column in (("old", True), ("new", False))}
+    stats = summarize(run_blocks({k: per_call(v, 20) for k, v in steps.items()}, BLOCKS, warmup=True), baseline="new")
+    t_old, t_new = stats["old"]["median"] * 1e3, stats["new"]["median"] * 1e3
+    print(f"\nthe bf16 autograd step, 3 x MR-linear, 32 pairs x 2 x 25 steps, 43 features, 256 x 256; ms per step "
+          f"(median of {BLOCKS} interleaved blocks of 20)")
+    print("| step | output layer as one-column bmm | as broadcast product and sum | ratio |")
+    print("|---|---|---|---|")
+    print(f"| bf16 autograd reward step | {t_old:.2f} | {t_new:.2f} | {t_old / t_new:.2f}x |")
+
+
+def bf16_step(one_column: bool) -> Callable[[], None]:
+    """One bf16 training step of RewardEnsemble's readable path (gather, autocast forward, loss, backward, fused
+    Adam); ``one_column``: the output layer as ``in_fp32(layer, x)``, what ``EnsembleMLP.forward`` ran before."""
+    from sb3_pref.precision import autocast, in_fp32
+    from sb3_pref.reward.networks import EnsembleMLP, output_activation, preference_loss
+
+    class OneColumn(EnsembleMLP):
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            for layer in self.layers[:-1]:
+                x = torch.relu(layer(x))
+            return output_activation(in_fp32(self.layers[-1], x).squeeze(-1), self.kind)
+
+    gen = torch.Generator().manual_seed(0)
+    e, b, length, features = MEMBERS, ROWS // 50, 25, 43
+    net = (OneColumn if one_column else EnsembleMLP)(e, features, (HIDDEN, HIDDEN), kind="linear", generator=gen)
+    optimizer = torch.optim.Adam(net.parameters(), lr=3e-4, fused=True)
+    feats = torch.randn(20_000, features, generator=gen).to(torch.bfloat16)
+    rows = torch.randint(0, 20_000, (e, b, 2, length), generator=gen)
+    mu = torch.randint(0, 2, (e, b), generator=gen).float()
+
+    def step() -> None:
+        with autocast("bf16", "cpu"):
+            ret = net(feats[rows.reshape(e, -1)]).reshape(e, b, 2, length).sum(-1)
+        losses = preference_loss(ret[..., 0], ret[..., 1], mu, "linear")
+        optimizer.zero_grad(set_to_none=True)
+        losses.mean(1).sum().backward()
+        optimizer.step()
+
+    return step
 
 
 if __name__ == "__main__":

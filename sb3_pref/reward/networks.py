@@ -73,7 +73,15 @@ class EnsembleMLP(nn.Module):
         rewards (summed over segments) carry fp32 precision."""
         for layer in self.layers[:-1]:
             x = F.relu(layer(x))
-        return output_activation(in_fp32(self.layers[-1], x).squeeze(-1), self.kind)
+        out = self.layers[-1]
+        if x.dim() == 3 and out.out_features == 1 and torch.is_autocast_enabled(x.device.type):
+            # bf16 training: the one-column layer as a broadcast product and a sum. MKL's bmm with one column takes
+            # a slow path, forward and backward (a third of the step; docs/precision.md, "The reward step's output
+            # layer"). Without autocast (fp32 training, every prediction) the layer runs as before, bit for bit.
+            y = in_fp32(lambda z: torch.sum(z * out.weight.transpose(1, 2), -1) + out.bias[..., 0], x)
+        else:
+            y = in_fp32(out, x).squeeze(-1)
+        return output_activation(y, self.kind)
 
     def member(self, i: int) -> nn.Sequential:
         """Member ``i`` as a plain ``nn.Sequential`` of ``nn.Linear`` (a copy; the output activation is not included)."""
