@@ -259,10 +259,49 @@ def test_fused_ensemble_fit_selects_the_same_checkpoints(prefs, kind):
     np.testing.assert_allclose(fused.predict(obs, act), ref.predict(obs, act), rtol=1e-4, atol=1e-5)
 
 
-def test_fused_ensemble_rejects_bf16_and_unknown_updates(prefs):
-    msg = r"^update='fused' runs in fp32; use precision='fp32' \(or 'auto'\) with it, or update='autograd'$"
-    with pytest.raises(ValueError, match=msg):
-        RewardEnsemble(update="fused", precision="bf16").fit(prefs[0])
+@pytest.mark.parametrize("kind", ["exp", "linear"])
+def test_fused_bf16_reward_step_rounds_where_autocast_does(kind):
+    """In bf16 the hand-written step agrees with autograd's bf16 step (the readable step under autocast) to bf16
+    rounding, each step from the same weights; it differs from the fp32 step by more, so bf16 really ran."""
+    net, feats, rows, mu = _reward_case(kind)
+    twin = EnsembleMLP(3, 7, (16, 16), kind)
+    twin.load_state_dict(net.state_dict())
+    step = FusedRewardStep(twin, 5, "openblas", precision="bf16")
+    assert step.gemm == "mkl"  # bf16 products take torch's own
+    low = feats.to(th.bfloat16)
+    opt = th.optim.Adam(twin.parameters(), lr=1e-2, fused=True)
+    for i in range(3):
+        net.load_state_dict(twin.state_dict())
+        with th.autocast("cpu", dtype=th.bfloat16):
+            losses, ret, grads = _autograd_step(net, low, rows, mu, kind)
+        f_losses, f_ret = step(low, rows, mu)
+        assert f_losses.dtype == f_ret.dtype == th.float32
+        th.testing.assert_close(f_losses, losses, rtol=2e-2, atol=2e-3)
+        th.testing.assert_close(f_ret, ret, rtol=2e-2, atol=2e-2)
+        for g, p in zip(grads, twin.parameters(), strict=True):
+            assert p.grad.dtype == th.float32
+            th.testing.assert_close(p.grad, g, rtol=1e-2, atol=1e-2 * g.abs().max().item())
+        if i == 0:  # the fp32 step's gradients are 8-16 % away (of each tensor's largest), outside that tolerance
+            _, _, grads32 = _autograd_step(net, feats, rows, mu, kind)
+            assert max(((a - b).abs().max() / b.abs().max()).item() for a, b in zip(grads32, grads, strict=True)) > 5e-2
+        opt.step()
+
+
+def test_fused_ensemble_fit_in_bf16_trains_like_the_autograd_bf16_fit(prefs):
+    train, val = prefs
+    kw = dict(kind="linear", hidden_sizes=(16, 16), n_members=3, n_epochs=6, random_state=0, precision="bf16")
+    ref = RewardEnsemble(**kw).fit(train, val)
+    fused = RewardEnsemble(**kw, update="fused", gemm="openblas").fit(train, val)
+    assert (ref.update_, fused.update_, fused.gemm_, fused.precision_) == ("autograd", "fused", "mkl", "bf16")
+    np.testing.assert_allclose(fused.history_["train_loss"], ref.history_["train_loss"], rtol=3e-2)
+    assert fused.history_["train_loss"][-1].mean() < fused.history_["train_loss"][0].mean()  # it learned
+    obs, act = train.dataset.observations[:50], train.dataset.actions[:50]
+    assert np.corrcoef(fused.predict(obs, act), ref.predict(obs, act))[0, 1] > 0.99
+
+
+def test_fused_ensemble_rejects_unknown_updates(prefs):
+    with pytest.raises(ValueError, match=r"^the fused reward step runs in fp32 or bf16, got precision 'fp16'$"):
+        FusedRewardStep(EnsembleMLP(2, 3, (4,), "linear"), 5, precision="fp16")
     with pytest.raises(ValueError, match=r"^update must be one of autograd, fused, got 'hand'$"):
         RewardEnsemble(update="hand").fit(prefs[0])
     msg = r"^gemm must be one of mkl, mkl_mm, openblas, onednn, per_product, auto, got 'cublas'$"

@@ -70,20 +70,25 @@ def main() -> None:
         stats = summarize(run_blocks({"old": per_call(old), "new": per_call(new)}, BLOCKS, warmup=True), baseline="new")
         t_old, t_new = stats["old"]["median"] * 1e6, stats["new"]["median"] * 1e6
         print(f"| {name} | {t_old:,.0f} | {t_new:,.0f} | {t_old / t_new:.1f}x |")
-    steps = {name: bf16_step(one_column) for name, one_column in (("old", True), ("new", False))}
-    stats = summarize(run_blocks({k: per_call(v, 20) for k, v in steps.items()}, BLOCKS, warmup=True), baseline="new")
-    t_old, t_new = stats["old"]["median"] * 1e3, stats["new"]["median"] * 1e3
-    print(f"\nthe bf16 autograd step, 3 x MR-linear, 32 pairs x 2 x 25 steps, 43 features, 256 x 256; ms per step "
+    steps = {"one-column": bf16_step("one-column"), "autograd": bf16_step("autograd"), "fused": bf16_step("fused")}
+    stats = summarize(run_blocks({k: per_call(v, 20) for k, v in steps.items()}, BLOCKS, warmup=True),
+                      baseline="one-column")  # fmt: skip
+    t = {k: stats[k]["median"] * 1e3 for k in steps}
+    print(f"\nthe bf16 reward step, 3 x MR-linear, 32 pairs x 2 x 25 steps, 43 features, 256 x 256; ms per step "
           f"(median of {BLOCKS} interleaved blocks of 20)")
-    print("| step | output layer as one-column bmm | as broadcast product and sum | ratio |")
-    print("|---|---|---|---|")
-    print(f"| bf16 autograd reward step | {t_old:.2f} | {t_new:.2f} | {t_old / t_new:.2f}x |")
+    print("| autograd, output layer as one-column bmm | autograd, as broadcast product and sum | fused (update: fused) "
+          "| autograd / one-column | fused / one-column |")
+    print("|---|---|---|---|---|")
+    print(f"| {t['one-column']:.2f} | {t['autograd']:.2f} | {t['fused']:.2f} | "
+          f"{t['one-column'] / t['autograd']:.2f}x | {t['one-column'] / t['fused']:.2f}x |")
 
 
-def bf16_step(one_column: bool) -> Callable[[], None]:
-    """One bf16 training step of RewardEnsemble's readable path (gather, autocast forward, loss, backward, fused
-    Adam); ``one_column``: the output layer as ``in_fp32(layer, x)``, what ``EnsembleMLP.forward`` ran before."""
+def bf16_step(update: str) -> Callable[[], None]:
+    """One bf16 training step of RewardEnsemble: ``"autograd"`` its readable path (gather, autocast forward, loss,
+    backward, fused Adam), ``"one-column"`` the same with the output layer as ``in_fp32(layer, x)`` (what
+    ``EnsembleMLP.forward`` ran before), ``"fused"`` the hand-written step of reward/fused.py in bf16."""
     from sb3_pref.precision import autocast, in_fp32
+    from sb3_pref.reward.fused import FusedRewardStep
     from sb3_pref.reward.networks import EnsembleMLP, output_activation, preference_loss
 
     class OneColumn(EnsembleMLP):
@@ -94,11 +99,19 @@ def bf16_step(one_column: bool) -> Callable[[], None]:
 
     gen = torch.Generator().manual_seed(0)
     e, b, length, features = MEMBERS, ROWS // 50, 25, 43
-    net = (OneColumn if one_column else EnsembleMLP)(e, features, (HIDDEN, HIDDEN), kind="linear", generator=gen)
+    net = (OneColumn if update == "one-column" else EnsembleMLP)(e, features, (HIDDEN, HIDDEN), "linear", gen)
     optimizer = torch.optim.Adam(net.parameters(), lr=3e-4, fused=True)
     feats = torch.randn(20_000, features, generator=gen).to(torch.bfloat16)
     rows = torch.randint(0, 20_000, (e, b, 2, length), generator=gen)
     mu = torch.randint(0, 2, (e, b), generator=gen).float()
+    if update == "fused":
+        fused = FusedRewardStep(net, length, precision="bf16")
+
+        def fused_step() -> None:
+            fused(feats, rows, mu)
+            optimizer.step()
+
+        return fused_step
 
     def step() -> None:
         with autocast("bf16", "cpu"):

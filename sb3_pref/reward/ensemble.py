@@ -49,8 +49,8 @@ class RewardEnsemble(BaseEstimator):
         layer, segment sums and the loss in fp32) or ``"auto"`` (bf16 where the device has fast bf16 matmuls);
         prediction always runs in fp32. The resolved choice is ``precision_``.
     :param update: ``"autograd"`` (the readable step: ``net(x)``, the loss, ``backward``) or ``"fused"`` (the same
-        step written out by hand in fused.py, fp32 only: with ``precision="auto"`` resolved to bf16 the autograd
-        bf16 step runs). What ran is ``update_``.
+        step written out by hand in fused.py, in fp32 or, rounding where autocast does, in bf16). What ran is
+        ``update_``.
     :param gemm: the library for the fused step's matmuls: ``"mkl"``, ``"mkl_mm"``, ``"openblas"``, ``"onednn"``,
         ``"per_product"``, ``"auto"``, or ``None`` for the environment variable ``SB3_PREF_GEMM`` (see
         sb3_pref/gemm.py); the route is ``gemm_``.
@@ -107,8 +107,6 @@ class RewardEnsemble(BaseEstimator):
         check_precision(self.precision, "precision")
         if self.update not in UPDATES:
             raise ValueError(f"update must be one of {', '.join(UPDATES)}, got {self.update!r}")
-        if self.update == "fused" and self.precision == "bf16":
-            raise ValueError("update='fused' runs in fp32; use precision='fp32' (or 'auto') with it, or update='autograd'")
         if self.gemm is not None:
             check_gemm(self.gemm, "gemm")
         if not isinstance(self.normalize_obs, (bool, np.bool_)):
@@ -144,7 +142,7 @@ class RewardEnsemble(BaseEstimator):
         n_members, n_pairs, length = net.n_members, rows.shape[0], rows.shape[2]
         # fp32 keeps the single-tensor Adam it always had (bit-identical results); the bf16 path takes the fused
         # kernel, one call instead of ~10 small ops per parameter tensor
-        fused_step = FusedRewardStep(net, length, self.gemm) if self.update == "fused" and precision == "fp32" else None
+        fused_step = FusedRewardStep(net, length, self.gemm, precision) if self.update == "fused" else None
         fused_adam = precision == "bf16" or fused_step is not None
         optimizer = torch.optim.Adam(net.parameters(), lr=self.learning_rate, fused=True if fused_adam else None)
         best_loss = torch.full((n_members,), float("inf"), device=device)

@@ -415,7 +415,7 @@ class Experiment:
             # the ensembles' training step that ran (autograd or fused), None where the stage did not run
             "update": {"score": getattr(result.score_model, "update_", None),
                        "reward": getattr(result.reward_model, "update_", None)},
-            # the GEMM route of each fused fp32 update that ran (sb3_pref/gemm.py), None where none ran
+            # the GEMM route of each fused update that ran (sb3_pref/gemm.py; mkl for a bf16 one), None where none ran
             "gemm": {"score": _fused_gemm(result.score_model), "reward": _fused_gemm(result.reward_model),
                      "policy": getattr(model, "gemm_", None)},
             "num_threads": self.num_threads,  # torch's intra-op threads while training (--num-threads)
