@@ -57,7 +57,6 @@ class FusedRewardStep:
             return plan
         layers, route = list(self.net.layers), self.gemm
         e, rows, dev = self.net.n_members, n_pairs * 2 * self.length, layers[0].weight.device
-
         low = self.low
 
         def buf(*shape: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
@@ -65,7 +64,7 @@ class FusedRewardStep:
 
         weights = [layer.weight.detach() for layer in layers]  # views of the parameters Adam updates in place
         biases = [layer.bias.detach() for layer in layers]
-        if low != torch.float32:  # bf16: the hidden layers read copies, refreshed every step (self._refresh)
+        if low != torch.float32:  # bf16: the hidden layers read copies, refreshed at every call
             weights[:-1] = [w.to(low) for w in weights[:-1]]
             biases[:-1] = [b.to(low) for b in biases[:-1]]
         x = buf(e, rows, layers[0].in_features, dtype=low)
