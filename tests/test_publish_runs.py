@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -166,6 +167,45 @@ def test_lire_buffers_skips_finished_and_locked_tasks_and_names_a_failed_one(tmp
                            "sb3-pref collect --env dial-turn --lire --cut success50 --seed 0 "
                            f"--out {out / 'dial-turn.npz'}\nboom: no such thing\n")  # fmt: skip
     assert not (out / "dial-turn.npz").exists() and not (out / "sweep.log").exists()
+
+
+def test_lire_grid_following_a_collection_takes_a_landed_task_from_the_first_seed(tmp_path):
+    import os
+    import subprocess
+
+    buffers, fake = tmp_path / "buffers", tmp_path / "bin"
+    buffers.mkdir()
+    fake.mkdir()
+    (buffers / "box-close.npz").write_bytes(b"")
+    # a collection of dial-turn holds its lock until the grid's second pass has begun
+    holder = subprocess.Popen(["flock", "-x", str(buffers / "dial-turn.lock"), "-c",
+                               f"while [ ! -f {tmp_path / 'done'} ]; do sleep 0.05; done"])  # fmt: skip
+    for _ in range(100):  # until the holder has the lock
+        if subprocess.run(["flock", "-n", str(buffers / "dial-turn.lock"), "true"]).returncode:
+            break
+        time.sleep(0.05)
+    # in place of python: logs each call; its first grid call lands dial-turn's buffer, its second ends the collection
+    (fake / "python").write_text(f"""#!/usr/bin/env bash
+echo "$*" >> {tmp_path / 'calls'}
+if [[ $1 == zoo/benchmark.py ]]; then
+    if [[ -f {buffers / 'dial-turn.npz'} ]]; then : > {tmp_path / 'done'}; else : > {buffers / 'dial-turn.npz'}; fi
+fi
+""")
+    (fake / "python").chmod(0o755)
+    env = {**os.environ, "PATH": f"{fake}{os.pathsep}{os.environ['PATH']}", "LIRE_GRID_POLL": "0.1"}
+    done = subprocess.run(["bash", str(ROOT / "benchmarks" / "checks" / "lire_grid.sh"), "--follow", str(buffers),
+                           str(tmp_path / "out"), "0", "1"], capture_output=True, text=True, env=env, timeout=60)  # fmt: skip
+    holder.wait(timeout=10)
+    assert done.returncode == 0, done.stderr
+    grids = []
+    for call in (tmp_path / "calls").read_text().splitlines():
+        words = call.split()
+        if words[0] == "zoo/benchmark.py":
+            envs = words[words.index("--envs") + 1 : words.index("--methods")]
+            seeds = words[words.index("--seeds") + 1 : words.index("--n-jobs")]
+            grids.append((" ".join(envs), " ".join(seeds)))
+    # seed 0 on box-close; dial-turn lands: seed 0 again on both (box-close's runs skipped), then seed 1 on both
+    assert grids == [("box-close", "0"), ("box-close dial-turn", "0"), ("box-close dial-turn", "1")]
 
 
 def test_lire_buffers_in_a_session_of_its_own_runs_below_the_terminal_and_above_the_grid(tmp_path):

@@ -7,9 +7,9 @@
 # --pair-set K (K >= 1): the label-draw check instead: pair set K (feedback.seed K) for MR-linear and CUDA on
 # button-press-topdown and sweep-into, published into docs/benchmark/lire_pairs_K.
 # --jobs N: N runs at a time (default 1), each on one thread: 2 on 2 cores once no collection runs beside it.
-# --follow: for a grid started beside lire_buffers.sh on the same DIR: waits for the first buffer, and after each
-# pass over the buffers there, runs again over any that landed meanwhile; ends once no collection holds a
-# DIR/<task>.lock and every buffer's runs are done.
+# --follow: for a grid started beside lire_buffers.sh on the same DIR: waits for the first buffer; while a collection
+# runs, goes one seed at a time and looks for new buffers between seeds (a landed task joins from the first seed
+# on); ends once no collection holds a DIR/<task>.lock and every buffer's runs are done.
 #   bash benchmarks/checks/lire_grid.sh [--pair-set K] [--jobs N] [--follow] DIR OUT [SEED ...]
 set -euo pipefail
 pair_set=0
@@ -103,19 +103,30 @@ nice -n 19 python benchmarks/checks/publish_runs.py publish --out "$out" --to $p
     > "$out/publish.log" 2>&1 &
 publisher=$!
 trap 'kill $publisher 2>/dev/null || true' EXIT
+grid() {  # the grid's runs on the buffers in envs, for the seeds given
+    nice -n 19 python zoo/benchmark.py --envs "${envs[@]}" --methods "${methods[@]}" --seeds "$@" \
+        --n-jobs "$jobs" --threads 1 --dataset-dir "$dir" --out "$out" --train-args -conf iql_lire_grid "${params[@]}"
+}
 ran=0  # how many buffers the last pass covered
 while true; do
     if (( ${#envs[@]} > ran )); then
-        nice -n 19 python zoo/benchmark.py --envs "${envs[@]}" --methods "${methods[@]}" --seeds "${seeds[@]}" \
-            --n-jobs "$jobs" --threads 1 --dataset-dir "$dir" --out "$out" --train-args -conf iql_lire_grid "${params[@]}"
         ran=${#envs[@]}
+        if (( follow )) && collecting; then
+            # buffers may land during the pass: a seed at a time, looking between seeds, and on a landing back to
+            # the first seed, so that the new task's runs also go seed-major (finished runs are skipped)
+            for seed in "${seeds[@]}"; do
+                grid "$seed"
+                scan
+                (( ${#envs[@]} > ran )) && break
+            done
+        else
+            grid "${seeds[@]}"
+        fi
     fi
     (( follow )) || break
-    if ! collecting; then
-        scan
-        (( ${#envs[@]} > ran )) || break  # no collection left, and no buffer landed since the last pass
-        continue
-    fi
+    scan
+    (( ${#envs[@]} > ran )) && continue
+    collecting || break  # no collection left, and no buffer landed since the last pass
     sleep "$poll"
     scan
 done
