@@ -151,9 +151,8 @@ class FusedRewardStep:
             i = len(d_hidden) - 1 - j
             d = torch.ops.aten.threshold_backward.grad_input(d_hidden[i], acts[i + 1], 0.0, grad_input=d_hidden[i])
             w_grad()
-            if bf16:
+            if bf16:  # the bf16 products' weight gradient into fp32, the bias gradient summed in fp32
                 layers[i].weight.grad.copy_(p["w_grad_low"][i])
-            if bf16:
                 torch.sum(d, 1, keepdim=True, dtype=torch.float32, out=layers[i].bias.grad)
             else:
                 torch.sum(d, 1, keepdim=True, out=layers[i].bias.grad)

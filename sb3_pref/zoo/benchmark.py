@@ -247,12 +247,12 @@ def time_left(jobs: list[Job], n_jobs: int) -> str | None:
     """How long the pending jobs take, ``n_jobs`` at a time, if each takes its method's median ``total_seconds``
     over the finished runs among ``jobs`` (those resumed from a checkpoint are left out: their summary times the
     last process only). None when nothing is pending."""
-    pending = [j for j in jobs if j.finished_run() is None]
+    runs = [(job, job.finished_run()) for job in jobs]  # one look at each job's folder
+    pending = [job for job, run in runs if run is None]
     if not pending:
         return None
     times: dict[str, list[float]] = {}
-    for job in jobs:
-        run = job.finished_run()
+    for job, run in runs:
         if run is None:
             continue
         try:
